@@ -1,0 +1,11 @@
+//! Encoders, decoders and the assembled segmentation networks of memseg.
+
+pub mod heads;
+pub mod layers;
+pub mod mobilenetv2;
+pub mod registry;
+pub mod resnet;
+pub mod segmentor;
+
+pub use registry::{DecoderKind, EncoderKind, ModelSpec, REGISTRY, lookup};
+pub use segmentor::{BuildOptions, Segmentor, SegmentorTrainOutput};

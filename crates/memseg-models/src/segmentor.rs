@@ -1,0 +1,153 @@
+//! Encoder + optional memory + decoder + auxiliary head, assembled from a [`ModelSpec`].
+
+use crate::heads::{Aspp, ClassifierBlock, Decoder, DeepLabV3Head};
+use crate::layers::resize_bilinear;
+use crate::mobilenetv2::MobileNetV2;
+use crate::registry::{DecoderKind, EncoderKind, ModelSpec};
+use crate::resnet::ResNet18;
+use burn::module::Module;
+use burn::tensor::{Device, Int, Tensor};
+use memseg_nn::memory::{Memory, MemoryOptions};
+
+#[derive(Module, Debug)]
+pub enum Encoder {
+    ResNet18(ResNet18),
+    MobileNetV2(MobileNetV2),
+}
+
+impl Encoder {
+    fn forward(&self, x: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
+        match self {
+            Encoder::ResNet18(e) => e.forward(x),
+            Encoder::MobileNetV2(e) => e.forward(x),
+        }
+    }
+}
+
+/// How a [`Segmentor`] is built besides its architecture.
+#[derive(Clone, Debug)]
+pub struct BuildOptions {
+    pub classes: usize,
+    /// Number of memory items K (ignored without memory).
+    pub memory_items: usize,
+    pub memory_options: MemoryOptions,
+    /// Build the auxiliary head on the stage before last.
+    pub aux_head: bool,
+    /// Seed of the memory-item initialisation.
+    pub seed: u64,
+}
+
+impl BuildOptions {
+    pub fn new(classes: usize) -> Self {
+        Self { classes, memory_items: classes, memory_options: MemoryOptions::official(), aux_head: true, seed: 0 }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct Segmentor {
+    pub encoder: Encoder,
+    pub memory: Option<Memory>,
+    pub decoder: Decoder,
+    pub aux: Option<ClassifierBlock>,
+    #[module(skip)]
+    pub spec: ModelSpec,
+    #[module(skip)]
+    pub classes: usize,
+}
+
+/// Everything one training forward produces.
+pub struct SegmentorTrainOutput {
+    /// Main logits, bilinearly upsampled to the input size.
+    pub logits: Tensor<4>,
+    /// Auxiliary logits at the input size, when the model has an aux head.
+    pub aux_logits: Option<Tensor<4>>,
+    /// Triplet and compactness losses and the written items, when the model has memory.
+    pub triplet: Option<Tensor<1>>,
+    pub compact: Option<Tensor<1>>,
+    pub new_items: Option<Tensor<2>>,
+    pub assignment: Option<Tensor<1, Int>>,
+}
+
+/// The official code upsamples logits with align_corners = True (semseg convention).
+pub const LOGIT_ALIGN_CORNERS: bool = true;
+
+impl Segmentor {
+    pub fn new(spec: ModelSpec, options: &BuildOptions, device: &Device) -> Self {
+        let (encoder, aux_ch, out_ch) = match spec.encoder {
+            EncoderKind::ResNet18 => (
+                Encoder::ResNet18(ResNet18::new(spec.output_stride, device)),
+                ResNet18::AUX_CHANNELS,
+                ResNet18::OUT_CHANNELS,
+            ),
+            EncoderKind::MobileNetV2 => (
+                Encoder::MobileNetV2(MobileNetV2::new(spec.output_stride, device)),
+                MobileNetV2::AUX_CHANNELS,
+                MobileNetV2::OUT_CHANNELS,
+            ),
+        };
+        let classes = options.classes;
+        let decoder = match spec.decoder {
+            DecoderKind::Upsampling => Decoder::Upsampling(ClassifierBlock::new(out_ch, 256, classes, 0.1, device)),
+            DecoderKind::DeepLabV3 => {
+                let rates = if spec.output_stride == 8 { [12, 24, 36] } else { [6, 12, 18] };
+                Decoder::DeepLabV3(DeepLabV3Head {
+                    aspp: Aspp::new(out_ch, rates, device),
+                    cls: ClassifierBlock::new(Aspp::CHANNELS, 256, classes, 0.1, device),
+                })
+            }
+        };
+        // The official aux head keeps 256 hidden channels for ResNet and the block's own 96 for
+        // MobileNetV2 (reference.md 1.2, 8).
+        let aux_hidden = match spec.encoder {
+            EncoderKind::ResNet18 => 256,
+            EncoderKind::MobileNetV2 => aux_ch,
+        };
+        let aux = options.aux_head.then(|| ClassifierBlock::new(aux_ch, aux_hidden, classes, 0.1, device));
+        let memory = spec
+            .memory
+            .then(|| Memory::new(options.memory_items, out_ch, options.memory_options.clone(), options.seed, device));
+        Self { encoder, memory, decoder, aux, spec, classes }
+    }
+
+    /// Inference: logits at the input size (memory read only).
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let [_, _, h, w] = x.dims();
+        let (_, features) = self.encoder.forward(x);
+        let features = match &self.memory {
+            Some(m) => m.read(features),
+            None => features,
+        };
+        resize_bilinear(self.decoder.forward(features), [h, w], LOGIT_ALIGN_CORNERS)
+    }
+
+    /// Training: main and aux logits at the input size, memory losses and the written items
+    /// (computed against the items this forward read; the caller installs them).
+    pub fn forward_train(&self, x: Tensor<4>) -> SegmentorTrainOutput {
+        let [_, _, h, w] = x.dims();
+        let (aux_features, features) = self.encoder.forward(x);
+        let (features, triplet, compact, new_items, assignment) = match &self.memory {
+            Some(m) => {
+                let o = m.forward_train(features);
+                (o.features, Some(o.triplet), Some(o.compact), Some(o.new_items), Some(o.assignment))
+            }
+            None => (features, None, None, None, None),
+        };
+        let logits = resize_bilinear(self.decoder.forward(features), [h, w], LOGIT_ALIGN_CORNERS);
+        let aux_logits =
+            self.aux.as_ref().map(|a| resize_bilinear(a.forward(aux_features), [h, w], LOGIT_ALIGN_CORNERS));
+        SegmentorTrainOutput { logits, aux_logits, triplet, compact, new_items, assignment }
+    }
+
+    /// Encoder features and, with memory, the item each position addresses most.
+    pub fn addressing(&self, x: Tensor<4>) -> Option<Tensor<3, Int>> {
+        let (_, features) = self.encoder.forward(x);
+        self.memory.as_ref().map(|m| m.addressing(features))
+    }
+
+    /// Trainable parameters, as the paper's #Param counts them: the memory items are state, so
+    /// only gamma of the memory counts.
+    pub fn num_trainable_params(&self) -> usize {
+        let items = self.memory.as_ref().map(|m| m.num_items() * m.dim()).unwrap_or(0);
+        self.num_params() - items
+    }
+}

@@ -1,0 +1,9 @@
+//! Neural-network pieces of memseg that are not encoders or decoders: the memory module and the
+//! losses segmentation training needs.
+
+pub mod compare;
+pub mod loss;
+pub mod memory;
+
+pub use loss::{IGNORE_INDEX, masked_cross_entropy};
+pub use memory::{MaxScope, Memory, MemoryOptions, MemoryTrainOutput, Reduction, SoftmaxScope};

@@ -1,0 +1,291 @@
+//! The memory module of Jin, Han and Ko (section III-B): read (Eq. 1-4), write (Eq. 5-9), the
+//! triplet loss (Eq. 11) and the optional compactness loss.
+//!
+//! The paper's equations and the official PyTorch code differ in several places; each difference
+//! is one field of [`MemoryOptions`]. [`MemoryOptions::official`] reproduces the code that produced
+//! the paper's numbers (the default), [`MemoryOptions::paper`] the equations as written.
+//! `docs/fidelity.md` lists them point by point.
+
+use burn::module::{Module, Param};
+use burn::tensor::activation::softmax;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Over which positions the write's update weights (Eq. 6) are normalised.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SoftmaxScope {
+    /// One softmax over every position of the whole batch (official code).
+    Batch,
+    /// One softmax per image, over its H x W positions (Eq. 6 as written).
+    Image,
+}
+
+/// Which positions the renormalising maximum of Eq. 8 is taken over.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MaxScope {
+    /// Over every position of the batch (official code).
+    All,
+    /// Over the positions assigned to the item, the set A_j (Eq. 8 as written).
+    Assigned,
+}
+
+/// How per-position losses are reduced.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Reduction {
+    /// Mean over all positions of the batch (official code, `TripletMarginLoss` default).
+    Mean,
+    /// Sum over the positions of each image, then mean over the images (Eq. 11 per image).
+    Sum,
+}
+
+/// Every point where the paper and the official code differ, as one switch each.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MemoryOptions {
+    /// L2-normalise the encoder features before read, write and losses; the output is then
+    /// G = normalize(F) + gamma * F~ (official) instead of G = F + gamma * F~ (paper).
+    pub normalize_query: bool,
+    /// Detach the read weights w (Eq. 1) so that the read passes gradient only to gamma (official).
+    pub detach_read_weights: bool,
+    /// Scope of the write's softmax over positions (Eq. 6).
+    pub write_softmax: SoftmaxScope,
+    /// Scope of the renormalising maximum (Eq. 8).
+    pub write_max: MaxScope,
+    /// Reduction of the triplet loss (Eq. 11).
+    pub triplet_reduction: Reduction,
+    /// Triplet margin alpha (1.0 in the paper and the code).
+    pub margin: f64,
+    /// Initial value of gamma (0.1 in the paper and the code).
+    pub gamma_init: f64,
+}
+
+impl Default for MemoryOptions {
+    fn default() -> Self {
+        Self::official()
+    }
+}
+
+impl MemoryOptions {
+    /// The official code's behaviour (`model/memory.py` of youngsjjn/MemSeg).
+    pub fn official() -> Self {
+        Self {
+            normalize_query: true,
+            detach_read_weights: true,
+            write_softmax: SoftmaxScope::Batch,
+            write_max: MaxScope::All,
+            triplet_reduction: Reduction::Mean,
+            margin: 1.0,
+            gamma_init: 0.1,
+        }
+    }
+
+    /// The paper's equations, literally.
+    pub fn paper() -> Self {
+        Self {
+            normalize_query: false,
+            detach_read_weights: false,
+            write_softmax: SoftmaxScope::Image,
+            write_max: MaxScope::Assigned,
+            triplet_reduction: Reduction::Sum,
+            margin: 1.0,
+            gamma_init: 0.1,
+        }
+    }
+
+    /// A preset by name: `"official"` or `"paper"`.
+    pub fn from_variant(name: &str) -> Option<Self> {
+        match name {
+            "official" => Some(Self::official()),
+            "paper" => Some(Self::paper()),
+            _ => None,
+        }
+    }
+}
+
+/// The memory module: K unit-norm items of dimension D (state, not parameters) and gamma.
+#[derive(Module, Debug)]
+pub struct Memory {
+    /// The scale of the memory term, trainable (whether it is trained is the optimiser's choice).
+    pub gamma: Param<Tensor<1>>,
+    /// K x D items. Saved and loaded with the model, never touched by the optimiser.
+    pub items: Param<Tensor<2>>,
+    #[module(skip)]
+    pub options: MemoryOptions,
+}
+
+/// What a training forward of the memory returns besides the refined features.
+#[derive(Debug, Clone)]
+pub struct MemoryTrainOutput {
+    /// Refined features G, shaped like the input.
+    pub features: Tensor<4>,
+    /// Separateness (triplet) loss, Eq. 11.
+    pub triplet: Tensor<1>,
+    /// Compactness loss: mean squared distance between query and its top-1 item.
+    pub compact: Tensor<1>,
+    /// The written items (K x D, detached), computed from the items this forward read.
+    pub new_items: Tensor<2>,
+    /// Top-1 item of every position (N = B*h*w, in b, h, w order).
+    pub assignment: Tensor<1, Int>,
+}
+
+/// Row-wise L2 normalisation with PyTorch's `F.normalize` epsilon.
+pub fn l2_normalize<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
+    let norm = x.clone().powi_scalar(2).sum_dim(dim).sqrt().clamp_min(1e-12);
+    x / norm
+}
+
+/// Items as the official code initialises them: rows uniform on [0, 1), L2-normalised.
+pub fn init_items(k: usize, d: usize, seed: u64, device: &Device) -> Tensor<2> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let values: Vec<f32> = (0..k * d).map(|_| rng.random::<f32>()).collect();
+    let t = Tensor::<2>::from_data(TensorData::new(values, [k, d]), device);
+    l2_normalize(t, 1)
+}
+
+impl Memory {
+    /// A memory of `k` items of dimension `d`, items seeded, gamma at `options.gamma_init`.
+    pub fn new(k: usize, d: usize, options: MemoryOptions, seed: u64, device: &Device) -> Self {
+        let gamma = Tensor::<1>::from_data(TensorData::new(vec![options.gamma_init as f32], [1]), device);
+        let items = init_items(k, d, seed, device);
+        Self {
+            gamma: Param::from_tensor(gamma),
+            items: Param::from_tensor(items).set_require_grad(false),
+            options,
+        }
+    }
+
+    pub fn num_items(&self) -> usize {
+        self.items.val().dims()[0]
+    }
+
+    pub fn dim(&self) -> usize {
+        self.items.val().dims()[1]
+    }
+
+    /// Replaces the items (after a write, or from a warm-start file).
+    pub fn set_items(&mut self, items: Tensor<2>) {
+        let id = self.items.id;
+        self.items = Param::initialized(id, items.detach()).set_require_grad(false);
+    }
+
+    /// Flattens B x D x h x w features into N x D rows (b, h, w order).
+    fn rows(features: Tensor<4>) -> Tensor<2> {
+        let [b, d, h, w] = features.dims();
+        features.permute([0, 2, 3, 1]).reshape([b * h * w, d])
+    }
+
+    fn unrows(rows: Tensor<2>, [b, d, h, w]: [usize; 4]) -> Tensor<4> {
+        rows.reshape([b, h, w, d]).permute([0, 3, 1, 2])
+    }
+
+    /// Query rows, the items, the similarity scores and the read output G (rows).
+    fn read_rows(&self, features: Tensor<4>) -> (Tensor<2>, Tensor<2>, Tensor<2>, Tensor<2>) {
+        let query = Self::rows(features);
+        let items = self.items.val().detach();
+        // Cosine similarity (Eq. 2): the items are unit-norm, so only the query needs normalising.
+        let unit = l2_normalize(query.clone(), 1);
+        let base = if self.options.normalize_query { unit.clone() } else { query };
+        let scores = unit.matmul(items.clone().transpose());
+        let mut weights = softmax(scores.clone(), 1);
+        if self.options.detach_read_weights {
+            weights = weights.detach();
+        }
+        let read = weights.matmul(items.clone());
+        let gamma = self.gamma.val().reshape([1, 1]);
+        let refined = base.clone() + read * gamma;
+        (base, items, scores, refined)
+    }
+
+    /// Eval-mode read: G from F (Eq. 1-4). The items are not changed.
+    pub fn read(&self, features: Tensor<4>) -> Tensor<4> {
+        let dims = features.dims();
+        let (_, _, _, refined) = self.read_rows(features);
+        Self::unrows(refined, dims)
+    }
+
+    /// Index of the item each position addresses most (for analysis pictures), B x h x w.
+    pub fn addressing(&self, features: Tensor<4>) -> Tensor<3, Int> {
+        let [b, _, h, w] = features.dims();
+        let (_, _, scores, _) = self.read_rows(features);
+        scores.argmax(1).reshape([b, h, w])
+    }
+
+    /// Training forward: read, losses against the old items, then the write (Eq. 5-9).
+    pub fn forward_train(&self, features: Tensor<4>) -> MemoryTrainOutput {
+        let dims = features.dims();
+        let [b, _, h, w] = dims;
+        let (query, items, scores, refined) = self.read_rows(features);
+        let n = query.dims()[0];
+        let k = items.dims()[0];
+        let device = query.device();
+
+        // Top-1 and top-2 items by addressing weight (softmax is monotone, so by score).
+        let (_, top) = scores.clone().detach().topk_with_indices(2, 1);
+        let top1 = top.clone().narrow(1, 0, 1).reshape([n]);
+        let top2 = top.narrow(1, 1, 1).reshape([n]);
+        let positive = items.clone().select(0, top1.clone());
+        let negative = items.clone().select(0, top2);
+
+        // Triplet loss, as torch.nn.TripletMarginLoss (p = 2, eps = 1e-6 inside the distance).
+        let dist = |a: Tensor<2>, p: Tensor<2>| (a - p).add_scalar(1e-6).powi_scalar(2).sum_dim(1).sqrt();
+        let per_position = (dist(query.clone(), positive.clone()) - dist(query.clone(), negative))
+            .add_scalar(self.options.margin)
+            .clamp_min(0.0)
+            .reshape([n]);
+        let triplet = match self.options.triplet_reduction {
+            Reduction::Mean => per_position.mean(),
+            Reduction::Sum => per_position.sum().div_scalar(b as f64),
+        };
+        let compact = (query.clone() - positive).powi_scalar(2).mean();
+
+        // Write, on detached values: assignment, update weights, renormalising max, sum, L2.
+        let q = query.detach();
+        let s = scores.detach();
+        let update_weights = match self.options.write_softmax {
+            SoftmaxScope::Batch => softmax(s, 0),
+            SoftmaxScope::Image => softmax(s.reshape([b, h * w, k]), 1).reshape([n, k]),
+        };
+        let classes = Tensor::<1, Int>::arange(0..k as i64, &device).reshape([1, k]);
+        let assigned = top1.clone().reshape([n, 1]).equal(classes).float();
+        let max = match self.options.write_max {
+            MaxScope::All => update_weights.clone().max_dim(0),
+            MaxScope::Assigned => (update_weights.clone() * assigned.clone()).max_dim(0),
+        };
+        let weights = update_weights / max.clamp_min(f32::MIN_POSITIVE) * assigned;
+        let update = weights.transpose().matmul(q);
+        let new_items = l2_normalize(items + update, 1).detach();
+
+        MemoryTrainOutput {
+            features: Self::unrows(refined, dims),
+            triplet,
+            compact,
+            new_items,
+            assignment: top1,
+        }
+    }
+}
+
+/// Mean cosine similarity over all pairs of distinct items (the paper reports 0.50 without the
+/// triplet loss and 0.19 with it), and the full K x K matrix, row-major.
+pub fn item_similarity(items: &Tensor<2>) -> (f64, Vec<f32>) {
+    let k = items.dims()[0];
+    let unit = l2_normalize(items.clone(), 1);
+    let sim = unit.clone().matmul(unit.transpose());
+    let values: Vec<f32> = sim.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 similarity matrix");
+    let mut total = 0.0f64;
+    let mut pairs = 0usize;
+    for i in 0..k {
+        for j in 0..k {
+            if i != j {
+                total += values[i * k + j] as f64;
+                pairs += 1;
+            }
+        }
+    }
+    (if pairs > 0 { total / pairs as f64 } else { 0.0 }, values)
+}
