@@ -1,5 +1,6 @@
 //! Encoders, decoders and the assembled segmentation networks of memseg.
 
+pub mod count;
 pub mod heads;
 pub mod layers;
 pub mod mobilenetv2;

@@ -147,7 +147,6 @@ impl Segmentor {
     /// Trainable parameters, as the paper's #Param counts them: the memory items are state, so
     /// only gamma of the memory counts.
     pub fn num_trainable_params(&self) -> usize {
-        let items = self.memory.as_ref().map(|m| m.num_items() * m.dim()).unwrap_or(0);
-        self.num_params() - items
+        crate::count::trainable_params(self)
     }
 }
