@@ -1,1 +1,67 @@
-fn main(){}
+//! `memseg`: train, evaluate and run memory-augmented segmentation networks.
+
+mod commands;
+mod demo;
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(
+    name = "memseg",
+    version,
+    about = "Memory-augmented semantic segmentation for off-road robots"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Generate the synthetic off-road dataset (RUGD layout).
+    Synth(commands::SynthArgs),
+    /// Train a network from a TOML config.
+    Train(commands::TrainArgs),
+    /// Evaluate a checkpoint on a split: mIoU, mAcc, aAcc, per-class IoU.
+    Eval(commands::EvalArgs),
+    /// Write colour masks, overlays and id PNGs for an image, a folder or a list file.
+    Predict(commands::PredictArgs),
+    /// Parameter counts of every registered network beside the paper's Table I.
+    Stats(commands::StatsArgs),
+    /// Generate data, train with and without memory, evaluate both, write a report.
+    Demo(demo::DemoArgs),
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("MEMSEG_LOG")
+                .unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Synth(a) => commands::synth(a),
+        Command::Train(a) => commands::train(a),
+        Command::Eval(a) => commands::eval(a),
+        Command::Predict(a) => commands::predict(a),
+        Command::Stats(a) => commands::stats(a),
+        Command::Demo(a) => demo::run(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Default output folder of commands that write files.
+pub fn default_out(name: &str) -> PathBuf {
+    PathBuf::from("out").join(name)
+}

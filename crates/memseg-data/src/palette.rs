@@ -22,7 +22,10 @@ pub struct Palette {
 impl Palette {
     pub fn new(classes: Vec<ClassInfo>, void_colors: Vec<[u8; 3]>) -> Result<Self, String> {
         if classes.len() > 255 {
-            return Err(format!("{} classes: at most 255 are supported", classes.len()));
+            return Err(format!(
+                "{} classes: at most 255 are supported",
+                classes.len()
+            ));
         }
         let mut lookup = HashMap::new();
         for (i, c) in classes.iter().enumerate() {
@@ -39,7 +42,11 @@ impl Palette {
             }
             lookup.insert(*v, IGNORE);
         }
-        Ok(Self { classes, void_colors, lookup })
+        Ok(Self {
+            classes,
+            void_colors,
+            lookup,
+        })
     }
 
     pub fn num_classes(&self) -> usize {
@@ -53,11 +60,17 @@ impl Palette {
 
     /// Colour of a train id; ignore (and anything out of range) is black.
     pub fn color_of(&self, id: u8) -> [u8; 3] {
-        self.classes.get(id as usize).map(|c| c.color).unwrap_or([0, 0, 0])
+        self.classes
+            .get(id as usize)
+            .map(|c| c.color)
+            .unwrap_or([0, 0, 0])
     }
 
     pub fn index_of(&self, name: &str) -> Option<u8> {
-        self.classes.iter().position(|c| c.name == name).map(|i| i as u8)
+        self.classes
+            .iter()
+            .position(|c| c.name == name)
+            .map(|i| i as u8)
     }
 
     /// RUGD's 24 classes in MemSeg train-id order (RUGD id - 1), void (0,0,0) ignored.
@@ -88,7 +101,13 @@ impl Palette {
             ("concrete", [101, 101, 11]),
             ("picnic-table", [114, 85, 47]),
         ];
-        let classes = table.iter().map(|(n, c)| ClassInfo { name: n.to_string(), color: *c }).collect();
+        let classes = table
+            .iter()
+            .map(|(n, c)| ClassInfo {
+                name: n.to_string(),
+                color: *c,
+            })
+            .collect();
         Self::new(classes, vec![[0, 0, 0]]).expect("RUGD table is consistent")
     }
 
@@ -97,7 +116,14 @@ impl Palette {
     pub fn to_rugd_colormap(&self) -> String {
         let mut s = String::from("0 void 0 0 0\n");
         for (i, c) in self.classes.iter().enumerate() {
-            s.push_str(&format!("{} {} {} {} {}\n", i + 1, c.name, c.color[0], c.color[1], c.color[2]));
+            s.push_str(&format!(
+                "{} {} {} {} {}\n",
+                i + 1,
+                c.name,
+                c.color[0],
+                c.color[1],
+                c.color[2]
+            ));
         }
         s
     }
@@ -113,18 +139,33 @@ impl Palette {
             }
             let f: Vec<&str> = line.split_whitespace().collect();
             if f.len() != 5 {
-                return Err(format!("line {}: expected 'id name R G B', found '{line}'", n + 1));
+                return Err(format!(
+                    "line {}: expected 'id name R G B', found '{line}'",
+                    n + 1
+                ));
             }
-            let num = |s: &str| s.parse::<u8>().map_err(|_| format!("line {}: '{s}' is not a number 0-255", n + 1));
-            let id: usize = f[0].parse().map_err(|_| format!("line {}: bad id '{}'", n + 1, f[0]))?;
+            let num = |s: &str| {
+                s.parse::<u8>()
+                    .map_err(|_| format!("line {}: '{s}' is not a number 0-255", n + 1))
+            };
+            let id: usize = f[0]
+                .parse()
+                .map_err(|_| format!("line {}: bad id '{}'", n + 1, f[0]))?;
             let color = [num(f[2])?, num(f[3])?, num(f[4])?];
             if id == 0 {
                 void.push(color);
             } else {
                 if id != classes.len() + 1 {
-                    return Err(format!("line {}: id {id} out of order (expected {})", n + 1, classes.len() + 1));
+                    return Err(format!(
+                        "line {}: id {id} out of order (expected {})",
+                        n + 1,
+                        classes.len() + 1
+                    ));
                 }
-                classes.push(ClassInfo { name: f[1].to_string(), color });
+                classes.push(ClassInfo {
+                    name: f[1].to_string(),
+                    color,
+                });
             }
         }
         Self::new(classes, void)

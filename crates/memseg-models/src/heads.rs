@@ -17,16 +17,27 @@ pub struct ClassifierBlock {
 }
 
 impl ClassifierBlock {
-    pub fn new(in_channels: usize, hidden: usize, classes: usize, dropout: f64, device: &Device) -> Self {
+    pub fn new(
+        in_channels: usize,
+        hidden: usize,
+        classes: usize,
+        dropout: f64,
+        device: &Device,
+    ) -> Self {
         Self {
-            conv: ConvBn::new(ConvSpec::new(in_channels, hidden, 3), Activation::Relu, device),
+            conv: ConvBn::new(
+                ConvSpec::new(in_channels, hidden, 3),
+                Activation::Relu,
+                device,
+            ),
             dropout: Dropout2d::new(dropout),
             classifier: ConvSpec::new(hidden, classes, 1).bias(true).init(device),
         }
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.classifier.forward(self.dropout.forward(self.conv.forward(x)))
+        self.classifier
+            .forward(self.dropout.forward(self.conv.forward(x)))
     }
 }
 
@@ -50,7 +61,13 @@ impl Aspp {
             branch1x1: ConvBn::new(ConvSpec::new(in_channels, c, 1), Activation::Relu, device),
             atrous: rates
                 .iter()
-                .map(|&r| ConvBn::new(ConvSpec::new(in_channels, c, 3).dilation(r), Activation::Relu, device))
+                .map(|&r| {
+                    ConvBn::new(
+                        ConvSpec::new(in_channels, c, 3).dilation(r),
+                        Activation::Relu,
+                        device,
+                    )
+                })
                 .collect(),
             pooling: ConvBn::new(ConvSpec::new(in_channels, c, 1), Activation::Relu, device),
             project: ConvBn::new(ConvSpec::new(5 * c, c, 1), Activation::Relu, device),
@@ -67,11 +84,14 @@ impl Aspp {
         let pooled = self.pooling.forward(adaptive_avg_pool2d(x, [1, 1]));
         // Upsampling a 1x1 map is a broadcast under either corner convention.
         parts.push(pooled.repeat_dim(2, h).repeat_dim(3, w));
-        self.dropout.forward(self.project.forward(Tensor::cat(parts, 1)))
+        self.dropout
+            .forward(self.project.forward(Tensor::cat(parts, 1)))
     }
 }
 
 /// The decoders of the paper that exist so far.
+// One decoder per model, built once: the size difference between variants costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum Decoder {
     Upsampling(ClassifierBlock),

@@ -21,7 +21,15 @@ pub struct ConvSpec {
 
 impl ConvSpec {
     pub fn new(in_channels: usize, out_channels: usize, kernel: usize) -> Self {
-        Self { in_channels, out_channels, kernel, stride: 1, dilation: 1, groups: 1, bias: false }
+        Self {
+            in_channels,
+            out_channels,
+            kernel,
+            stride: 1,
+            dilation: 1,
+            groups: 1,
+            bias: false,
+        }
     }
     pub fn stride(mut self, s: usize) -> Self {
         self.stride = s;
@@ -48,13 +56,16 @@ impl ConvSpec {
 
     pub fn init(&self, device: &Device) -> Conv2d {
         let p = self.padding();
-        Conv2dConfig::new([self.in_channels, self.out_channels], [self.kernel, self.kernel])
-            .with_stride([self.stride, self.stride])
-            .with_dilation([self.dilation, self.dilation])
-            .with_groups(self.groups)
-            .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
-            .with_bias(self.bias)
-            .init(device)
+        Conv2dConfig::new(
+            [self.in_channels, self.out_channels],
+            [self.kernel, self.kernel],
+        )
+        .with_stride([self.stride, self.stride])
+        .with_dilation([self.dilation, self.dilation])
+        .with_groups(self.groups)
+        .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+        .with_bias(self.bias)
+        .init(device)
     }
 }
 
@@ -88,7 +99,11 @@ pub struct ConvBn {
 
 impl ConvBn {
     pub fn new(spec: ConvSpec, activation: Activation, device: &Device) -> Self {
-        Self { conv: spec.init(device), bn: BatchNormConfig::new(spec.out_channels).init(device), activation }
+        Self {
+            conv: spec.init(device),
+            bn: BatchNormConfig::new(spec.out_channels).init(device),
+            activation,
+        }
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
@@ -106,8 +121,14 @@ pub struct Dropout2d {
 
 impl Dropout2d {
     pub fn new(prob: f64) -> Self {
-        assert!((0.0..1.0).contains(&prob), "dropout probability must be in [0, 1)");
-        Self { training: Param::from_bool(true), prob }
+        assert!(
+            (0.0..1.0).contains(&prob),
+            "dropout probability must be in [0, 1)"
+        );
+        Self {
+            training: Param::from_bool(true),
+            prob,
+        }
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
@@ -129,6 +150,8 @@ pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2], align_corners: bool) -> T
     }
     interpolate(
         x,
-        InterpolateOptions::new(InterpolateMode::Bilinear).with_align_corners(align_corners).with_output_size(size),
+        InterpolateOptions::new(InterpolateMode::Bilinear)
+            .with_align_corners(align_corners)
+            .with_output_size(size),
     )
 }

@@ -17,12 +17,23 @@ pub struct InvertedResidual {
 }
 
 impl InvertedResidual {
-    fn new(inp: usize, out: usize, stride: usize, expansion: usize, dilation: usize, device: &Device) -> Self {
+    fn new(
+        inp: usize,
+        out: usize,
+        stride: usize,
+        expansion: usize,
+        dilation: usize,
+        device: &Device,
+    ) -> Self {
         let hidden = inp * expansion;
         Self {
-            expand: (expansion != 1).then(|| ConvBn::new(ConvSpec::new(inp, hidden, 1), Activation::Relu6, device)),
+            expand: (expansion != 1)
+                .then(|| ConvBn::new(ConvSpec::new(inp, hidden, 1), Activation::Relu6, device)),
             depthwise: ConvBn::new(
-                ConvSpec::new(hidden, hidden, 3).stride(stride).dilation(dilation).groups(hidden),
+                ConvSpec::new(hidden, hidden, 3)
+                    .stride(stride)
+                    .dilation(dilation)
+                    .groups(hidden),
                 Activation::Relu6,
                 device,
             ),
@@ -49,8 +60,15 @@ pub struct MobileNetV2 {
 }
 
 /// (expansion t, channels c, repeats n, stride s) of torchvision's MobileNetV2.
-const SETTINGS: [(usize, usize, usize, usize); 7] =
-    [(1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1), (6, 160, 3, 2), (6, 320, 1, 1)];
+const SETTINGS: [(usize, usize, usize, usize); 7] = [
+    (1, 16, 1, 1),
+    (6, 24, 2, 2),
+    (6, 32, 3, 2),
+    (6, 64, 4, 2),
+    (6, 96, 3, 1),
+    (6, 160, 3, 2),
+    (6, 320, 1, 1),
+];
 
 impl MobileNetV2 {
     pub const AUX_CHANNELS: usize = 96;
@@ -72,9 +90,19 @@ impl MobileNetV2 {
         for (t, c, n, s) in SETTINGS {
             for r in 0..n {
                 let nominal_stride = if r == 0 { s } else { 1 };
-                let stage_dilation = if index >= 14 { d14 } else if index >= 7 { d7 } else { 1 };
+                let stage_dilation = if index >= 14 {
+                    d14
+                } else if index >= 7 {
+                    d7
+                } else {
+                    1
+                };
                 let (stride, dilation) = if stage_dilation > 1 {
-                    if nominal_stride == 2 { (1, stage_dilation / 2) } else { (1, stage_dilation) }
+                    if nominal_stride == 2 {
+                        (1, stage_dilation / 2)
+                    } else {
+                        (1, stage_dilation)
+                    }
                 } else {
                     (nominal_stride, 1)
                 };
@@ -83,7 +111,10 @@ impl MobileNetV2 {
                 index += 1;
             }
         }
-        Self { stem: ConvBn::new(ConvSpec::new(3, 32, 3).stride(2), Activation::Relu6, device), blocks }
+        Self {
+            stem: ConvBn::new(ConvSpec::new(3, 32, 3).stride(2), Activation::Relu6, device),
+            blocks,
+        }
     }
 
     /// Returns (block-13 output for the aux head, last block output).

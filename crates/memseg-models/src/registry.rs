@@ -48,7 +48,14 @@ pub struct ModelSpec {
 
 impl fmt::Display for ModelSpec {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}-os{}-{}{}", self.encoder.name(), self.output_stride, self.decoder.name(), if self.memory { "-mem" } else { "" })
+        write!(
+            f,
+            "{}-os{}-{}{}",
+            self.encoder.name(),
+            self.output_stride,
+            self.decoder.name(),
+            if self.memory { "-mem" } else { "" }
+        )
     }
 }
 
@@ -125,13 +132,21 @@ pub const REGISTRY: &[RegistryEntry] = &[
 
 impl RegistryEntry {
     pub fn spec(&self, memory: bool) -> ModelSpec {
-        ModelSpec { encoder: self.encoder, output_stride: self.output_stride, decoder: self.decoder, memory }
+        ModelSpec {
+            encoder: self.encoder,
+            output_stride: self.output_stride,
+            decoder: self.decoder,
+            memory,
+        }
     }
 }
 
 /// Every registered name, with and without memory.
 pub fn all_names() -> Vec<String> {
-    REGISTRY.iter().flat_map(|e| [e.spec(false).to_string(), e.spec(true).to_string()]).collect()
+    REGISTRY
+        .iter()
+        .flat_map(|e| [e.spec(false).to_string(), e.spec(true).to_string()])
+        .collect()
 }
 
 /// Looks a name up in the registry. The error lists the valid names.
@@ -144,5 +159,8 @@ pub fn lookup(name: &str) -> Result<(ModelSpec, &'static RegistryEntry), String>
             }
         }
     }
-    Err(format!("unknown model '{name}'; known models: {}", all_names().join(", ")))
+    Err(format!(
+        "unknown model '{name}'; known models: {}",
+        all_names().join(", ")
+    ))
 }

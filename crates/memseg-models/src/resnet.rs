@@ -19,11 +19,24 @@ pub struct BasicBlock {
 
 impl BasicBlock {
     fn new(inp: usize, out: usize, stride: usize, dilation: usize, device: &Device) -> Self {
-        let downsample =
-            (stride != 1 || inp != out).then(|| ConvBn::new(ConvSpec::new(inp, out, 1).stride(stride), Activation::None, device));
+        let downsample = (stride != 1 || inp != out).then(|| {
+            ConvBn::new(
+                ConvSpec::new(inp, out, 1).stride(stride),
+                Activation::None,
+                device,
+            )
+        });
         Self {
-            conv1: ConvBn::new(ConvSpec::new(inp, out, 3).stride(stride).dilation(dilation), Activation::Relu, device),
-            conv2: ConvBn::new(ConvSpec::new(out, out, 3).dilation(dilation), Activation::None, device),
+            conv1: ConvBn::new(
+                ConvSpec::new(inp, out, 3).stride(stride).dilation(dilation),
+                Activation::Relu,
+                device,
+            ),
+            conv2: ConvBn::new(
+                ConvSpec::new(out, out, 3).dilation(dilation),
+                Activation::None,
+                device,
+            ),
             downsample,
         }
     }
@@ -43,7 +56,14 @@ pub struct Stage {
 }
 
 impl Stage {
-    fn new(inp: usize, out: usize, blocks: usize, stride: usize, dilation: usize, device: &Device) -> Self {
+    fn new(
+        inp: usize,
+        out: usize,
+        blocks: usize,
+        stride: usize,
+        dilation: usize,
+        device: &Device,
+    ) -> Self {
         let mut v = vec![BasicBlock::new(inp, out, stride, dilation, device)];
         for _ in 1..blocks {
             v.push(BasicBlock::new(out, out, 1, dilation, device));
@@ -93,7 +113,12 @@ impl ResNet18 {
     /// Returns (layer3 output for the aux head, layer4 output).
     pub fn forward(&self, x: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
         let x = self.stem.forward(x);
-        let x = max_pool2d(x, MaxPoolOptions::new([3, 3]).with_stride([2, 2]).with_padding([1, 1]));
+        let x = max_pool2d(
+            x,
+            MaxPoolOptions::new([3, 3])
+                .with_stride([2, 2])
+                .with_padding([1, 1]),
+        );
         let x = self.layer2.forward(self.layer1.forward(x));
         let c3 = self.layer3.forward(x);
         let c4 = self.layer4.forward(c3.clone());

@@ -9,6 +9,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor};
 use memseg_nn::memory::{Memory, MemoryOptions};
 
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum Encoder {
     ResNet18(ResNet18),
@@ -39,7 +40,13 @@ pub struct BuildOptions {
 
 impl BuildOptions {
     pub fn new(classes: usize) -> Self {
-        Self { classes, memory_items: classes, memory_options: MemoryOptions::official(), aux_head: true, seed: 0 }
+        Self {
+            classes,
+            memory_items: classes,
+            memory_options: MemoryOptions::official(),
+            aux_head: true,
+            seed: 0,
+        }
     }
 }
 
@@ -87,9 +94,15 @@ impl Segmentor {
         };
         let classes = options.classes;
         let decoder = match spec.decoder {
-            DecoderKind::Upsampling => Decoder::Upsampling(ClassifierBlock::new(out_ch, 256, classes, 0.1, device)),
+            DecoderKind::Upsampling => {
+                Decoder::Upsampling(ClassifierBlock::new(out_ch, 256, classes, 0.1, device))
+            }
             DecoderKind::DeepLabV3 => {
-                let rates = if spec.output_stride == 8 { [12, 24, 36] } else { [6, 12, 18] };
+                let rates = if spec.output_stride == 8 {
+                    [12, 24, 36]
+                } else {
+                    [6, 12, 18]
+                };
                 Decoder::DeepLabV3(DeepLabV3Head {
                     aspp: Aspp::new(out_ch, rates, device),
                     cls: ClassifierBlock::new(Aspp::CHANNELS, 256, classes, 0.1, device),
@@ -102,11 +115,26 @@ impl Segmentor {
             EncoderKind::ResNet18 => 256,
             EncoderKind::MobileNetV2 => aux_ch,
         };
-        let aux = options.aux_head.then(|| ClassifierBlock::new(aux_ch, aux_hidden, classes, 0.1, device));
-        let memory = spec
-            .memory
-            .then(|| Memory::new(options.memory_items, out_ch, options.memory_options.clone(), options.seed, device));
-        Self { encoder, memory, decoder, aux, spec, classes }
+        let aux = options
+            .aux_head
+            .then(|| ClassifierBlock::new(aux_ch, aux_hidden, classes, 0.1, device));
+        let memory = spec.memory.then(|| {
+            Memory::new(
+                options.memory_items,
+                out_ch,
+                options.memory_options.clone(),
+                options.seed,
+                device,
+            )
+        });
+        Self {
+            encoder,
+            memory,
+            decoder,
+            aux,
+            spec,
+            classes,
+        }
     }
 
     /// Inference: logits at the input size (memory read only).
@@ -128,14 +156,29 @@ impl Segmentor {
         let (features, triplet, compact, new_items, assignment) = match &self.memory {
             Some(m) => {
                 let o = m.forward_train(features);
-                (o.features, Some(o.triplet), Some(o.compact), Some(o.new_items), Some(o.assignment))
+                (
+                    o.features,
+                    Some(o.triplet),
+                    Some(o.compact),
+                    Some(o.new_items),
+                    Some(o.assignment),
+                )
             }
             None => (features, None, None, None, None),
         };
         let logits = resize_bilinear(self.decoder.forward(features), [h, w], LOGIT_ALIGN_CORNERS);
-        let aux_logits =
-            self.aux.as_ref().map(|a| resize_bilinear(a.forward(aux_features), [h, w], LOGIT_ALIGN_CORNERS));
-        SegmentorTrainOutput { logits, aux_logits, triplet, compact, new_items, assignment }
+        let aux_logits = self
+            .aux
+            .as_ref()
+            .map(|a| resize_bilinear(a.forward(aux_features), [h, w], LOGIT_ALIGN_CORNERS));
+        SegmentorTrainOutput {
+            logits,
+            aux_logits,
+            triplet,
+            compact,
+            new_items,
+            assignment,
+        }
     }
 
     /// Encoder features and, with memory, the item each position addresses most.

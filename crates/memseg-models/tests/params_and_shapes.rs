@@ -22,7 +22,10 @@ fn table_one_parameter_counts() {
         let with = count(&format!("{name}-mem"), 24);
         assert_eq!(with, without + 1, "{name}: memory must add exactly gamma");
         let m = without as f64 / 1e6;
-        assert!((m - paper).abs() < 0.005, "{name}: {m:.4}M vs paper {paper}M");
+        assert!(
+            (m - paper).abs() < 0.005,
+            "{name}: {m:.4}M vs paper {paper}M"
+        );
     }
     // Exact values, worked out by hand in docs/fidelity.md.
     assert_eq!(count("resnet18-os16-upsampling", 24), 12_959_344);
@@ -49,4 +52,3 @@ fn unknown_model_lists_known_names() {
     let err = lookup("resnet19-os16-upsampling").unwrap_err();
     assert!(err.contains("resnet18-os16-upsampling"), "{err}");
 }
-

@@ -19,14 +19,21 @@ pub fn agreement(ours: &[f32], reference: &[f64]) -> Agreement {
         ref2 += r * r;
         max_abs = max_abs.max(d.abs());
     }
-    let relative = if ref2 > 0.0 { (diff2 / ref2).sqrt() } else { diff2.sqrt() };
+    let relative = if ref2 > 0.0 {
+        (diff2 / ref2).sqrt()
+    } else {
+        diff2.sqrt()
+    };
     Agreement { relative, max_abs }
 }
 
 /// Panics with the name, the relative error and the max abs difference when above `tol`.
 pub fn assert_close(name: &str, ours: &[f32], reference: &[f64], tol: f64) -> Agreement {
     let a = agreement(ours, reference);
-    eprintln!("{name}: relative {:.3e}, max abs {:.3e}", a.relative, a.max_abs);
+    eprintln!(
+        "{name}: relative {:.3e}, max abs {:.3e}",
+        a.relative, a.max_abs
+    );
     assert!(
         a.relative <= tol && a.relative.is_finite(),
         "{name}: relative error {:.3e} > {tol:.1e} (max abs {:.3e})",

@@ -1,1 +1,15 @@
+//! Training, evaluation and inference for memseg.
 
+pub mod checkpoint;
+pub mod config;
+pub mod data;
+pub mod evaluate;
+pub mod metrics;
+pub mod plot;
+pub mod progress;
+pub mod schedule;
+pub mod trainer;
+pub mod visual;
+
+pub use config::Config;
+pub use metrics::{ConfusionMatrix, MiouConvention, Scores};

@@ -1,0 +1,345 @@
+//! `memseg demo`: the README's main job. Generates the synthetic off-road set, trains one compact
+//! network with and without memory (several seeds), evaluates every run on the held-out
+//! harsh-light test sequences and on the normally lit validation sequences, and writes a
+//! Markdown report with the figures, per-class IoU, curves and prediction pictures.
+
+use crate::commands::palette_of;
+use anyhow::Result;
+use burn::module::Module;
+use burn::tensor::Device;
+use clap::Args;
+use memseg_data::io::{atomic_write, write_png_rgb};
+use memseg_train::data::open_splits;
+use memseg_train::evaluate::{evaluate, majority_baseline, predict_sample};
+use memseg_train::{
+    Config, ConfusionMatrix, MiouConvention, Scores, checkpoint, plot, trainer, visual,
+};
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Args)]
+pub struct DemoArgs {
+    /// Output folder for data, runs and the report.
+    #[arg(long, default_value = "out/demo")]
+    pub out: PathBuf,
+    /// Registry model (the memory arm adds `-mem`).
+    #[arg(long, default_value = "mobilenetv2-os16-upsampling")]
+    pub model: String,
+    /// Training seeds per arm.
+    #[arg(long, default_value_t = 2)]
+    pub seeds: usize,
+    /// Epochs per run.
+    #[arg(long, default_value_t = 10)]
+    pub epochs: usize,
+    /// A much smaller run (a smoke test: minutes become seconds, figures become meaningless).
+    #[arg(long)]
+    pub quick: bool,
+    /// Overwrite earlier results in the output folder.
+    #[arg(long, default_value_t = true)]
+    pub force: bool,
+}
+
+struct RunResult {
+    arm: &'static str,
+    seed: u64,
+    test: Scores,
+    test_official: f64,
+    val: Option<Scores>,
+    seconds: f64,
+    run_dir: PathBuf,
+    item_similarity: Option<f64>,
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let s = if v.len() > 1 {
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+    } else {
+        f64::NAN
+    };
+    (m, s)
+}
+
+fn base_config(a: &DemoArgs) -> Config {
+    let mut cfg = Config::default();
+    cfg.data.root = a.out.join("data");
+    if a.quick {
+        cfg.data.synth.train_sequences = 2;
+        cfg.data.synth.val_sequences = 1;
+        cfg.data.synth.test_sequences = 3;
+        cfg.data.synth.frames_per_sequence = 4;
+        cfg.data.synth.width = 96;
+        cfg.data.synth.height = 80;
+    }
+    cfg.model.name = a.model.clone();
+    cfg.train.epochs = if a.quick { 1 } else { a.epochs };
+    cfg.train.batch_size = 8;
+    cfg.train.crop = if a.quick { [64, 64] } else { [112, 112] };
+    // The frames are small, so the paper's 0.5-2.0 scale range would crop mostly padding.
+    cfg.train.scale_min = 0.75;
+    cfg.train.scale_max = 1.5;
+    cfg.train.log_every = 20;
+    cfg
+}
+
+pub fn run(a: DemoArgs) -> Result<()> {
+    let started = Instant::now();
+    let device = Device::flex();
+    let base = base_config(&a);
+    memseg_train::data::ensure_dataset(&base)?;
+    let splits = open_splits(&base)?;
+    let (major, major_cm) = majority_baseline(&splits.train, &splits.test)?;
+    let convention = MiouConvention::Present;
+    let mut results = Vec::new();
+    for seed in 0..a.seeds as u64 {
+        for (arm, name) in [
+            ("baseline", a.model.clone()),
+            ("memory", format!("{}-mem", a.model)),
+        ] {
+            let mut cfg = base.clone();
+            cfg.model.name = name;
+            cfg.train.seed = seed;
+            let run_dir = a.out.join("runs").join(format!("{arm}-seed{seed}"));
+            tracing::info!("demo: training {arm} seed {seed}");
+            let r = trainer::train(&cfg, &run_dir, a.force)?;
+            let model = r.model.valid();
+            let cm = evaluate(&model, &splits.test, cfg.eval.flip, &device)?;
+            let val = match &splits.val {
+                Some(v) => Some(Scores::from_matrix(
+                    &evaluate(&model, v, cfg.eval.flip, &device)?,
+                    convention,
+                    names(&base)?,
+                )),
+                None => None,
+            };
+            let item_similarity = model
+                .memory
+                .as_ref()
+                .map(|m| memseg_nn::memory::item_similarity(&m.items.val()).0);
+            results.push(RunResult {
+                arm,
+                seed,
+                test: Scores::from_matrix(&cm, convention, names(&base)?),
+                test_official: cm.miou(MiouConvention::Official),
+                val,
+                seconds: r.seconds,
+                run_dir,
+                item_similarity,
+            });
+        }
+    }
+    write_report(
+        &a,
+        &base,
+        &results,
+        major,
+        &major_cm,
+        started.elapsed().as_secs_f64(),
+    )
+}
+
+fn names(cfg: &Config) -> Result<Vec<String>> {
+    Ok(memseg_train::data::palette_for(cfg)?
+        .classes
+        .iter()
+        .map(|c| c.name.clone())
+        .collect())
+}
+
+fn write_report(
+    a: &DemoArgs,
+    base: &Config,
+    results: &[RunResult],
+    major: u8,
+    major_cm: &ConfusionMatrix,
+    total_s: f64,
+) -> Result<()> {
+    let palette = memseg_train::data::palette_for(base)?;
+    let splits = open_splits(base)?;
+    let device = Device::flex();
+    let mut md = String::new();
+    let s = &base.data.synth;
+    writeln!(md, "# memseg demo report\n")?;
+    writeln!(
+        md,
+        "Synthetic off-road set (seed {}): {} train, {} val and {} test sequences of {} frames at {}x{} (WxH). \
+         Test sequences are lit more harshly than any training sequence (dusk, glare, deep shade); val sequences are lit like training.\n",
+        s.seed,
+        s.train_sequences,
+        s.val_sequences,
+        s.test_sequences,
+        s.frames_per_sequence,
+        s.width,
+        s.height
+    )?;
+    writeln!(
+        md,
+        "Model `{}` trained from scratch (no pretrained weights can be downloaded here) for {} epochs, batch {}, crop {:?}, \
+         SGD lr {} (heads x{}), poly 0.9, memory variant `{}`, K = {}. Evaluation: whole image, flip averaging {}. \
+         mIoU convention: **{}**; the official 24-class mean (absent classes = 0) is shown beside it.\n",
+        a.model,
+        base.train.epochs,
+        base.train.batch_size,
+        base.train.crop,
+        base.train.base_lr,
+        base.train.head_lr_mult,
+        base.model.memory_variant,
+        base.model.memory_items,
+        if base.eval.flip { "on" } else { "off" },
+        MiouConvention::Present.describe()
+    )?;
+    writeln!(md, "## Results\n")?;
+    writeln!(
+        md,
+        "| arm | seed | test mIoU (%) | test mIoU, official 24-class (%) | test aAcc (%) | val mIoU (%) | item cos-sim | train time (s) |"
+    )?;
+    writeln!(md, "|---|---|---|---|---|---|---|---|")?;
+    for r in results {
+        writeln!(
+            md,
+            "| {} | {} | {:.2} | {:.2} | {:.2} | {} | {} | {:.0} |",
+            r.arm,
+            r.seed,
+            100.0 * r.test.miou,
+            100.0 * r.test_official,
+            100.0 * r.test.aacc,
+            r.val
+                .as_ref()
+                .map(|v| format!("{:.2}", 100.0 * v.miou))
+                .unwrap_or("-".into()),
+            r.item_similarity
+                .map(|v| format!("{v:.3}"))
+                .unwrap_or("-".into()),
+            r.seconds
+        )?;
+    }
+    writeln!(
+        md,
+        "| majority class ({}) | - | {:.2} | {:.2} | {:.2} | - | - | - |\n",
+        palette.classes[major as usize].name,
+        100.0 * major_cm.miou(MiouConvention::Present),
+        100.0 * major_cm.miou(MiouConvention::Official),
+        100.0 * major_cm.aacc()
+    )?;
+    let arm_stats = |arm: &str, f: &dyn Fn(&RunResult) -> Option<f64>| {
+        let v: Vec<f64> = results
+            .iter()
+            .filter(|r| r.arm == arm)
+            .filter_map(f)
+            .collect();
+        mean_std(&v)
+    };
+    writeln!(
+        md,
+        "| arm | runs | test mIoU mean ± sd (%) | val mIoU mean ± sd (%) |\n|---|---|---|---|"
+    )?;
+    for arm in ["baseline", "memory"] {
+        let n = results.iter().filter(|r| r.arm == arm).count();
+        let (tm, ts) = arm_stats(arm, &|r| Some(100.0 * r.test.miou));
+        let (vm, vs) = arm_stats(arm, &|r| r.val.as_ref().map(|v| 100.0 * v.miou));
+        writeln!(
+            md,
+            "| {arm} | {n} | {tm:.2} ± {ts:.2} | {vm:.2} ± {vs:.2} |"
+        )?;
+    }
+    let (bm, bs) = arm_stats("baseline", &|r| Some(100.0 * r.test.miou));
+    let (mm, ms) = arm_stats("memory", &|r| Some(100.0 * r.test.miou));
+    let spread = if a.seeds > 1 {
+        format!("standard deviations over {} seeds per arm", a.seeds)
+    } else {
+        "one seed per arm, so no spread is known".into()
+    };
+    writeln!(
+        md,
+        "\nMemory minus baseline on the held-out test split: **{:+.2} mIoU points** ({spread}: baseline ± {bs:.2}, memory ± {ms:.2}). \
+         A difference smaller than the spread is not evidence either way.\n",
+        mm - bm
+    )?;
+    writeln!(md, "## Per-class IoU on the test split (seed 0)\n")?;
+    writeln!(md, "| class | baseline | memory |\n|---|---|---|")?;
+    let first = |arm: &str| results.iter().find(|r| r.arm == arm && r.seed == 0);
+    if let (Some(b), Some(m)) = (first("baseline"), first("memory")) {
+        for (c, name) in palette.classes.iter().map(|c| &c.name).enumerate() {
+            let f = |s: &Scores| {
+                s.per_class_iou[c]
+                    .map(|v| format!("{:.2}", 100.0 * v))
+                    .unwrap_or("-".into())
+            };
+            if b.test.per_class_iou[c].is_some() || m.test.per_class_iou[c].is_some() {
+                writeln!(md, "| {name} | {} | {} |", f(&b.test), f(&m.test))?;
+            }
+        }
+        writeln!(
+            md,
+            "\nClasses with no pixel in ground truth or prediction are left out.\n"
+        )?;
+        writeln!(
+            md,
+            "## Predictions on held-out frames\n\nEach row: image | ground truth | baseline | memory.\n"
+        )?;
+        let (bm_model, meta) = checkpoint::load(&b.run_dir, &device)?;
+        let (mm_model, _) = checkpoint::load(&m.run_dir, &device)?;
+        let pal = palette_of(&meta)?;
+        let n = splits.test.len();
+        for (k, i) in [0, n / 3, 2 * n / 3].into_iter().enumerate() {
+            let img = memseg_data::io::read_rgb(&splits.test.samples[i].image)?;
+            let (pb, gt, h, w) = predict_sample(&bm_model, &splits.test, i, true, &device)?;
+            let (pm, _, _, _) = predict_sample(&mm_model, &splits.test, i, true, &device)?;
+            let row = visual::hstack(&[
+                &img,
+                &visual::color_mask(&gt, w, h, &pal),
+                &visual::color_mask(&pb, w, h, &pal),
+                &visual::color_mask(&pm, w, h, &pal),
+            ]);
+            let file = format!("prediction-{k}.png");
+            write_png_rgb(&a.out.join(&file), &row)?;
+            writeln!(
+                md,
+                "![{}]({file})\n",
+                splits.test.samples[i]
+                    .image
+                    .file_name()
+                    .unwrap()
+                    .to_string_lossy()
+            )?;
+        }
+        let curve = |r: &RunResult| -> Vec<(f64, f64)> {
+            std::fs::read_to_string(r.run_dir.join("metrics.jsonl"))
+                .unwrap_or_default()
+                .lines()
+                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+                .map(|v| {
+                    (
+                        v["iteration"].as_f64().unwrap_or(0.0),
+                        v["main"].as_f64().unwrap_or(f64::NAN),
+                    )
+                })
+                .collect()
+        };
+        let chart = plot::line_chart(
+            &[
+                (curve(b), image::Rgb([31, 119, 180])),
+                (curve(m), image::Rgb([214, 39, 40])),
+            ],
+            640,
+            360,
+        );
+        write_png_rgb(&a.out.join("loss.png"), &chart)?;
+        writeln!(
+            md,
+            "## Training loss (main cross entropy per iteration, seed 0)\n\nBlue: baseline. Red: memory.\n\n![loss](loss.png)\n"
+        )?;
+    }
+    writeln!(
+        md,
+        "Total demo time: {:.0} s on this machine ({} threads).",
+        total_s,
+        rayon::current_num_threads()
+    )?;
+    atomic_write(&a.out.join("report.md"), md.as_bytes())?;
+    println!("{md}");
+    println!("report written to {}", a.out.join("report.md").display());
+    Ok(())
+}

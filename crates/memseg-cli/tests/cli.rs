@@ -1,0 +1,244 @@
+//! The binary on bad input: a one-line error naming the file and the problem, a non-zero exit,
+//! never a panic. And the commands a README reader runs first.
+
+use std::path::Path;
+use std::process::Command;
+
+fn memseg(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_memseg"))
+        .args(args)
+        .env("MEMSEG_LOG", "warn")
+        .output()
+        .expect("binary runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn assert_clean_failure(args: &[&str], must_contain: &[&str]) {
+    let (ok, _, err) = memseg(args);
+    assert!(!ok, "{args:?} should fail");
+    assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
+    let line = err
+        .lines()
+        .find(|l| l.starts_with("error:"))
+        .unwrap_or_else(|| panic!("no error line in {err}"));
+    for m in must_contain {
+        assert!(line.contains(m), "{args:?}: '{line}' lacks '{m}'");
+    }
+}
+
+fn write_config(dir: &Path, body: &str) -> String {
+    let p = dir.join("cfg.toml");
+    std::fs::write(&p, body).unwrap();
+    p.to_string_lossy().into_owned()
+}
+
+#[test]
+fn stats_prints_the_paper_parameter_counts() {
+    let (ok, out, err) = memseg(&["stats"]);
+    assert!(ok, "{err}");
+    for (name, m) in [
+        ("resnet18-os16-upsampling", "12.9593"),
+        ("resnet18-os16-deeplabv3", "16.5014"),
+        ("mobilenetv2-os16-upsampling", "2.6411"),
+    ] {
+        let line = out
+            .lines()
+            .find(|l| l.starts_with(&format!("{name} ")))
+            .unwrap_or_else(|| panic!("{name} missing:\n{out}"));
+        assert!(line.contains(m), "{line}");
+    }
+}
+
+#[test]
+fn missing_config_file() {
+    assert_clean_failure(
+        &[
+            "train",
+            "--config",
+            "/nonexistent/x.toml",
+            "--run",
+            "/tmp/never",
+        ],
+        &["/nonexistent/x.toml", "cannot read config"],
+    );
+}
+
+#[test]
+fn wrong_config_key_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = write_config(dir.path(), "[train]\nepochz = 3\n");
+    assert_clean_failure(
+        &[
+            "train",
+            "--config",
+            &cfg,
+            "--run",
+            dir.path().join("run").to_str().unwrap(),
+        ],
+        &["cfg.toml", "epochz"],
+    );
+    let cfg = write_config(dir.path(), "[model]\nname = \"resnet99-os16-upsampling\"\n");
+    assert_clean_failure(
+        &[
+            "train",
+            "--config",
+            &cfg,
+            "--run",
+            dir.path().join("run").to_str().unwrap(),
+        ],
+        &["unknown model", "resnet18-os16-upsampling"],
+    );
+    let cfg = write_config(dir.path(), "[train]\nepochs = 1\n");
+    assert_clean_failure(
+        &[
+            "train",
+            "--config",
+            &cfg,
+            "--set",
+            "train.bacth_size=2",
+            "--run",
+            dir.path().join("run").to_str().unwrap(),
+        ],
+        &["bacth_size"],
+    );
+}
+
+/// A RUGD-layout tree of one frame, with a label the test then corrupts.
+fn tiny_tree(dir: &Path) -> String {
+    let (ok, _, err) = memseg(&[
+        "synth",
+        "--out",
+        dir.join("data").to_str().unwrap(),
+        "--width",
+        "48",
+        "--height",
+        "40",
+        "--train-sequences",
+        "1",
+        "--val-sequences",
+        "0",
+        "--test-sequences",
+        "1",
+        "--frames",
+        "1",
+    ]);
+    assert!(ok, "{err}");
+    write_config(
+        dir,
+        &format!(
+            "[data]\nroot = \"{}\"\n[train]\nepochs = 1\nbatch_size = 1\ncrop = [32, 32]\n",
+            dir.join("data").display()
+        ),
+    )
+}
+
+fn label_path(dir: &Path) -> std::path::PathBuf {
+    dir.join("data/RUGD_annotations/train-00-day/train-00-day_00000.png")
+}
+
+#[test]
+fn corrupt_png_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_tree(dir.path());
+    std::fs::write(label_path(dir.path()), b"\x89PNG garbage").unwrap();
+    assert_clean_failure(
+        &[
+            "train",
+            "--config",
+            &cfg,
+            "--run",
+            dir.path().join("run").to_str().unwrap(),
+        ],
+        &["train-00-day_00000.png", "not a readable"],
+    );
+}
+
+#[test]
+fn unknown_label_colour_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_tree(dir.path());
+    let mut img = image::open(label_path(dir.path())).unwrap().to_rgb8();
+    img.put_pixel(3, 4, image::Rgb([1, 2, 3]));
+    img.save(label_path(dir.path())).unwrap();
+    assert_clean_failure(
+        &[
+            "train",
+            "--config",
+            &cfg,
+            "--run",
+            dir.path().join("run").to_str().unwrap(),
+        ],
+        &["train-00-day_00000.png", "(1, 2, 3)", "x=3, y=4"],
+    );
+}
+
+#[test]
+fn missing_image_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_tree(dir.path());
+    std::fs::remove_file(
+        dir.path()
+            .join("data/RUGD_frames-with-annotations/train-00-day/train-00-day_00000.png"),
+    )
+    .unwrap();
+    assert_clean_failure(
+        &[
+            "train",
+            "--config",
+            &cfg,
+            "--run",
+            dir.path().join("run").to_str().unwrap(),
+        ],
+        &["train-00-day_00000.png", "cannot read image"],
+    );
+}
+
+#[test]
+fn missing_checkpoint_is_named() {
+    assert_clean_failure(
+        &["eval", "--checkpoint", "/nonexistent/run"],
+        &["/nonexistent/run", "no checkpoint"],
+    );
+}
+
+#[test]
+fn train_eval_predict_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_tree(dir.path());
+    let run = dir.path().join("run");
+    let (ok, out, err) = memseg(&["train", "--config", &cfg, "--run", run.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("checkpoint"), "{out}");
+    let (ok, out, err) = memseg(&["eval", "--checkpoint", run.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("mIoU") && run.join("checkpoint/eval-test/scores.json").exists(),
+        "{out}"
+    );
+    let pred = dir.path().join("pred");
+    let input = dir
+        .path()
+        .join("data/RUGD_frames-with-annotations/test-00-dusk");
+    let (ok, out, err) = memseg(&[
+        "predict",
+        "--checkpoint",
+        run.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--out",
+        pred.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("frames/s"), "{out}");
+    let mask = image::open(pred.join("test-00-dusk_00000_mask.png")).unwrap();
+    assert_eq!((mask.width(), mask.height()), (48, 40));
+    let ids = image::open(pred.join("test-00-dusk_00000_ids.png"))
+        .unwrap()
+        .to_luma8();
+    assert!(ids.pixels().all(|p| p.0[0] < 24));
+    assert!(pred.join("test-00-dusk_00000_overlay.png").exists());
+}

@@ -1,0 +1,174 @@
+//! Training augmentation in the official order (random scale, horizontal flip, random crop with
+//! padding) and ImageNet normalisation. Images are bilinear (half-pixel centres, as OpenCV's
+//! INTER_LINEAR), labels nearest, so every label stays a class id or 255.
+
+use crate::palette::IGNORE;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// ImageNet mean and std on the 0-255 scale (the official code's `value_scale = 255`).
+pub const MEAN: [f32; 3] = [123.675, 116.28, 103.53];
+pub const STD: [f32; 3] = [58.395, 57.12, 57.375];
+
+/// An image as H x W x 3 floats on the 0-255 scale with its label map.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Example {
+    pub width: usize,
+    pub height: usize,
+    pub pixels: Vec<f32>,
+    pub labels: Vec<u8>,
+}
+
+impl Example {
+    pub fn from_rgb(img: &image::RgbImage, labels: Vec<u8>) -> Self {
+        Self {
+            width: img.width() as usize,
+            height: img.height() as usize,
+            pixels: img.as_raw().iter().map(|&v| v as f32).collect(),
+            labels,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct AugmentConfig {
+    /// Random scale range (aspect ratio kept); [0.5, 2.0] in the paper's recipe.
+    pub scale_min: f32,
+    pub scale_max: f32,
+    /// Probability of a horizontal flip.
+    pub flip_prob: f32,
+    /// Crop height and width.
+    pub crop: [usize; 2],
+}
+
+impl Default for AugmentConfig {
+    fn default() -> Self {
+        Self {
+            scale_min: 0.5,
+            scale_max: 2.0,
+            flip_prob: 0.5,
+            crop: [512, 512],
+        }
+    }
+}
+
+/// Bilinear resize of an H x W x 3 image with half-pixel centres.
+pub fn resize_bilinear(src: &[f32], w: usize, h: usize, nw: usize, nh: usize) -> Vec<f32> {
+    let mut out = vec![0.0; nw * nh * 3];
+    let (sx, sy) = (w as f32 / nw as f32, h as f32 / nh as f32);
+    for y in 0..nh {
+        let fy = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
+        let y0 = (fy as usize).min(h - 1);
+        let y1 = (y0 + 1).min(h - 1);
+        let ty = fy - y0 as f32;
+        for x in 0..nw {
+            let fx = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
+            let x0 = (fx as usize).min(w - 1);
+            let x1 = (x0 + 1).min(w - 1);
+            let tx = fx - x0 as f32;
+            for c in 0..3 {
+                let p = |xx: usize, yy: usize| src[(yy * w + xx) * 3 + c];
+                let top = p(x0, y0) + (p(x1, y0) - p(x0, y0)) * tx;
+                let bot = p(x0, y1) + (p(x1, y1) - p(x0, y1)) * tx;
+                out[(y * nw + x) * 3 + c] = top + (bot - top) * ty;
+            }
+        }
+    }
+    out
+}
+
+/// Nearest-neighbour resize of a label map (OpenCV INTER_NEAREST: src = floor(dst * scale)).
+pub fn resize_nearest(src: &[u8], w: usize, h: usize, nw: usize, nh: usize) -> Vec<u8> {
+    let mut out = vec![0u8; nw * nh];
+    for y in 0..nh {
+        let sy = ((y as f32 * h as f32 / nh as f32) as usize).min(h - 1);
+        for x in 0..nw {
+            let sx = ((x as f32 * w as f32 / nw as f32) as usize).min(w - 1);
+            out[y * nw + x] = src[sy * w + sx];
+        }
+    }
+    out
+}
+
+pub fn scale(ex: &Example, factor: f32) -> Example {
+    let nw = ((ex.width as f32 * factor).round() as usize).max(1);
+    let nh = ((ex.height as f32 * factor).round() as usize).max(1);
+    Example {
+        width: nw,
+        height: nh,
+        pixels: resize_bilinear(&ex.pixels, ex.width, ex.height, nw, nh),
+        labels: resize_nearest(&ex.labels, ex.width, ex.height, nw, nh),
+    }
+}
+
+pub fn hflip(ex: &Example) -> Example {
+    let (w, h) = (ex.width, ex.height);
+    let mut out = ex.clone();
+    for y in 0..h {
+        for x in 0..w {
+            let (d, s) = (y * w + x, y * w + (w - 1 - x));
+            out.labels[d] = ex.labels[s];
+            out.pixels[d * 3..d * 3 + 3].copy_from_slice(&ex.pixels[s * 3..s * 3 + 3]);
+        }
+    }
+    out
+}
+
+/// Crop of `ch` x `cw` starting at (`top`, `left`) of the image padded on the bottom and right
+/// (image with the mean, label with 255) up to at least the crop size, as the official
+/// `Crop(padding=mean, ignore_label=255)` pads symmetrically: we pad half on each side.
+pub fn crop_padded(ex: &Example, ch: usize, cw: usize, top: usize, left: usize) -> Example {
+    let (ph, pw) = (ch.saturating_sub(ex.height), cw.saturating_sub(ex.width));
+    let (pt, pl) = (ph / 2, pw / 2);
+    let mut out = Example {
+        width: cw,
+        height: ch,
+        pixels: vec![0.0; cw * ch * 3],
+        labels: vec![IGNORE; cw * ch],
+    };
+    for y in 0..ch {
+        for x in 0..cw {
+            let d = y * cw + x;
+            let sy = (y + top) as isize - pt as isize;
+            let sx = (x + left) as isize - pl as isize;
+            if sy >= 0 && sx >= 0 && (sy as usize) < ex.height && (sx as usize) < ex.width {
+                let s = sy as usize * ex.width + sx as usize;
+                out.labels[d] = ex.labels[s];
+                out.pixels[d * 3..d * 3 + 3].copy_from_slice(&ex.pixels[s * 3..s * 3 + 3]);
+            } else {
+                out.pixels[d * 3..d * 3 + 3].copy_from_slice(&MEAN);
+            }
+        }
+    }
+    out
+}
+
+/// The training pipeline: random scale, flip, random crop.
+pub fn train_augment(ex: &Example, cfg: &AugmentConfig, rng: &mut impl Rng) -> Example {
+    let s = if cfg.scale_max > cfg.scale_min {
+        rng.random_range(cfg.scale_min..cfg.scale_max)
+    } else {
+        cfg.scale_min
+    };
+    let mut out = scale(ex, s);
+    if rng.random::<f32>() < cfg.flip_prob {
+        out = hflip(&out);
+    }
+    let [ch, cw] = cfg.crop;
+    let top = rng.random_range(0..=out.height.max(ch) - ch);
+    let left = rng.random_range(0..=out.width.max(cw) - cw);
+    crop_padded(&out, ch, cw, top, left)
+}
+
+/// H x W x 3 on 0-255 to 3 x H x W normalised by the ImageNet mean and std.
+pub fn normalize_chw(ex: &Example) -> Vec<f32> {
+    let n = ex.width * ex.height;
+    let mut out = vec![0.0; 3 * n];
+    for i in 0..n {
+        for c in 0..3 {
+            out[c * n + i] = (ex.pixels[i * 3 + c] - MEAN[c]) / STD[c];
+        }
+    }
+    out
+}

@@ -1,0 +1,274 @@
+//! Run configuration: TOML with defaults from the official code; unknown keys are rejected.
+
+use anyhow::{Context, Result, bail};
+use memseg_data::augment::AugmentConfig;
+use memseg_data::synth::SynthConfig;
+use memseg_nn::memory::MemoryOptions;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub data: DataConfig,
+    pub model: ModelConfig,
+    pub train: TrainConfig,
+    pub eval: EvalConfig,
+}
+
+/// Which dataset and where.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    /// `"synthetic"` (generated under `root` when missing) or `"rugd-list"` (a RUGD-layout tree
+    /// with "image label" list files and colour labels).
+    pub dataset: String,
+    pub root: PathBuf,
+    /// List files relative to `root`.
+    pub train_list: PathBuf,
+    pub val_list: PathBuf,
+    pub test_list: PathBuf,
+    /// Generator settings for `dataset = "synthetic"`.
+    pub synth: SynthConfig,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            dataset: "synthetic".into(),
+            root: PathBuf::from("data/synthetic"),
+            train_list: PathBuf::from("list/train.txt"),
+            val_list: PathBuf::from("list/val.txt"),
+            test_list: PathBuf::from("list/test.txt"),
+            synth: SynthConfig::default(),
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// A registry name, e.g. `mobilenetv2-os16-upsampling-mem` (`memseg stats` lists them).
+    pub name: String,
+    /// Number of classes; 24 for RUGD.
+    pub classes: usize,
+    /// Number of memory items K.
+    pub memory_items: usize,
+    /// `"official"` (default: the code that produced the paper's numbers) or `"paper"`.
+    pub memory_variant: String,
+    /// Individual overrides of the variant's switches (see docs/fidelity.md).
+    pub memory: Option<MemoryOptions>,
+    /// Whether gamma is updated by the optimiser (the official DeepLabv3 configs leave it out).
+    pub train_gamma: bool,
+    /// Build the auxiliary head (weight `train.aux_weight`).
+    pub aux_head: bool,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            name: "mobilenetv2-os16-upsampling-mem".into(),
+            classes: 24,
+            memory_items: 24,
+            memory_variant: "official".into(),
+            memory: None,
+            train_gamma: false,
+            aux_head: true,
+        }
+    }
+}
+
+impl ModelConfig {
+    /// The memory switches in force: the variant's, unless given one by one.
+    pub fn memory_options(&self) -> Result<MemoryOptions> {
+        if let Some(m) = &self.memory {
+            return Ok(m.clone());
+        }
+        MemoryOptions::from_variant(&self.memory_variant).with_context(|| {
+            format!(
+                "model.memory_variant = '{}': expected 'official' or 'paper'",
+                self.memory_variant
+            )
+        })
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub epochs: usize,
+    pub batch_size: usize,
+    /// Crop height and width.
+    pub crop: [usize; 2],
+    pub scale_min: f32,
+    pub scale_max: f32,
+    pub flip_prob: f32,
+    pub base_lr: f64,
+    /// Decoder, aux head and memory gamma learn at `head_lr_mult` x the backbone's rate.
+    pub head_lr_mult: f64,
+    pub momentum: f64,
+    pub weight_decay: f64,
+    pub poly_power: f64,
+    pub aux_weight: f64,
+    pub triplet_weight: f64,
+    pub compact_weight: f64,
+    /// Optional per-class weights of the cross entropy.
+    pub class_weights: Option<Vec<f32>>,
+    pub seed: u64,
+    /// Batches decoded ahead of the trainer.
+    pub prefetch: usize,
+    /// Log a line every this many iterations.
+    pub log_every: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 150,
+            batch_size: 8,
+            crop: [512, 512],
+            scale_min: 0.5,
+            scale_max: 2.0,
+            flip_prob: 0.5,
+            base_lr: 0.01,
+            head_lr_mult: 10.0,
+            momentum: 0.9,
+            weight_decay: 1e-4,
+            poly_power: 0.9,
+            aux_weight: 0.4,
+            triplet_weight: 0.05,
+            compact_weight: 0.0,
+            class_weights: None,
+            seed: 0,
+            prefetch: 2,
+            log_every: 10,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn augment(&self) -> AugmentConfig {
+        AugmentConfig {
+            scale_min: self.scale_min,
+            scale_max: self.scale_max,
+            flip_prob: self.flip_prob,
+            crop: self.crop,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Average the softmax of the image and its mirror (on in the official evaluation).
+    pub flip: bool,
+    /// `"official"` (a class absent from ground truth and prediction counts 0) or `"present"`
+    /// (such classes are skipped, as mmsegmentation's nanmean).
+    pub miou: String,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            flip: true,
+            miou: "present".into(),
+        }
+    }
+}
+
+impl Config {
+    /// Parses TOML; errors name the file and the offending key.
+    pub fn from_toml(text: &str, origin: &Path) -> Result<Self> {
+        let cfg: Config = toml::from_str(text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", origin.display(), one_line(&e.to_string())))?;
+        cfg.validate()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", origin.display()))?;
+        Ok(cfg)
+    }
+
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("{}: cannot read config", path.display()))?;
+        Self::from_toml(&text, path)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+
+    /// Applies `key=value` overrides (dotted keys, TOML values; bare words are strings).
+    pub fn with_overrides(&self, overrides: &[String]) -> Result<Self> {
+        let mut value = toml::Value::try_from(self).context("config to TOML")?;
+        for o in overrides {
+            let (key, raw) = o
+                .split_once('=')
+                .with_context(|| format!("--set {o}: expected key=value"))?;
+            let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+                .map(|mut t| t.remove("v").unwrap())
+                .unwrap_or_else(|_| toml::Value::String(raw.to_string()));
+            let mut node = &mut value;
+            let parts: Vec<&str> = key.trim().split('.').collect();
+            for (i, p) in parts.iter().enumerate() {
+                let table = node
+                    .as_table_mut()
+                    .with_context(|| format!("--set {key}: '{p}' is not inside a table"))?;
+                if i + 1 == parts.len() {
+                    table.insert(p.to_string(), parsed.clone());
+                    break;
+                }
+                node = table
+                    .entry(p.to_string())
+                    .or_insert_with(|| toml::Value::Table(Default::default()));
+            }
+        }
+        let text = toml::to_string(&value).context("config to TOML")?;
+        Self::from_toml(&text, Path::new("--set"))
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        memseg_models::lookup(&self.model.name).map_err(anyhow::Error::msg)?;
+        if self.model.classes == 0 {
+            bail!("model.classes must be at least 1");
+        }
+        self.model.memory_options()?;
+        if self.train.batch_size == 0 {
+            bail!("train.batch_size must be at least 1");
+        }
+        if self.train.crop[0] < 16 || self.train.crop[1] < 16 {
+            bail!("train.crop must be at least 16 x 16");
+        }
+        if !(self.train.scale_min > 0.0 && self.train.scale_max >= self.train.scale_min) {
+            bail!("train.scale_min must be > 0 and <= train.scale_max");
+        }
+        if let Some(w) = &self.train.class_weights
+            && w.len() != self.model.classes
+        {
+            bail!(
+                "train.class_weights has {} values for {} classes",
+                w.len(),
+                self.model.classes
+            );
+        }
+        if !["official", "present"].contains(&self.eval.miou.as_str()) {
+            bail!(
+                "eval.miou = '{}': expected 'official' or 'present'",
+                self.eval.miou
+            );
+        }
+        if !["synthetic", "rugd-list"].contains(&self.data.dataset.as_str()) {
+            bail!(
+                "data.dataset = '{}': expected 'synthetic' or 'rugd-list'",
+                self.data.dataset
+            );
+        }
+        Ok(())
+    }
+}
+
+fn one_line(s: &str) -> String {
+    s.lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect::<Vec<_>>()
+        .join(" ")
+}

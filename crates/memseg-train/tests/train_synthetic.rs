@@ -1,0 +1,100 @@
+//! A short training on the synthetic set beats the majority-class prediction by a wide margin on
+//! the held-out sequences, and the training step does what the recipe says.
+
+use burn::module::Module;
+use burn::tensor::Device;
+use memseg_data::synth::SynthConfig;
+use memseg_train::checkpoint;
+use memseg_train::data::open_splits;
+use memseg_train::evaluate::{evaluate, majority_baseline};
+use memseg_train::{Config, MiouConvention, trainer};
+
+fn tiny_config(root: &std::path::Path, model: &str) -> Config {
+    let mut cfg = Config::default();
+    cfg.data.root = root.to_path_buf();
+    cfg.data.synth = SynthConfig {
+        seed: 1,
+        width: 64,
+        height: 48,
+        train_sequences: 4,
+        val_sequences: 1,
+        test_sequences: 3,
+        frames_per_sequence: 8,
+    };
+    cfg.model.name = model.into();
+    cfg.train.epochs = 14;
+    cfg.train.batch_size = 8;
+    cfg.train.crop = [48, 48];
+    cfg.train.scale_min = 0.8;
+    cfg.train.scale_max = 1.25;
+    cfg.train.log_every = 1000;
+    cfg
+}
+
+#[test]
+fn short_training_beats_twice_the_majority_class() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(&dir.path().join("data"), "mobilenetv2-os16-upsampling-mem");
+    let r = trainer::train(&cfg, &dir.path().join("run"), false).unwrap();
+    let splits = open_splits(&cfg).unwrap();
+    let device = Device::flex();
+    let model = r.model.valid();
+    let cm = evaluate(&model, &splits.test, true, &device).unwrap();
+    let (_, major) = majority_baseline(&splits.train, &splits.test).unwrap();
+    for conv in [MiouConvention::Present, MiouConvention::Official] {
+        let (ours, base) = (cm.miou(conv), major.miou(conv));
+        eprintln!("{conv:?}: trained {ours:.4} vs majority {base:.4}");
+        assert!(
+            ours >= 2.0 * base,
+            "{conv:?}: mIoU {ours:.4} is not twice the majority-class {base:.4}"
+        );
+    }
+    // The checkpoint reloads to the same predictions, memory items included.
+    let (reloaded, meta) = checkpoint::load(&dir.path().join("run"), &device).unwrap();
+    assert_eq!(meta.config, cfg);
+    let cm2 = evaluate(&reloaded, &splits.test, true, &device).unwrap();
+    assert_eq!(cm, cm2);
+    let items = |m: &memseg_models::Segmentor| {
+        m.memory
+            .as_ref()
+            .unwrap()
+            .items
+            .val()
+            .into_data()
+            .convert::<f32>()
+            .try_to_vec::<f32>()
+            .unwrap()
+    };
+    assert_eq!(items(&model), items(&reloaded));
+    // Loss went down.
+    let log = std::fs::read_to_string(dir.path().join("run/metrics.jsonl")).unwrap();
+    let main: Vec<f64> = log
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["main"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect();
+    let head: f64 = main[..5].iter().sum::<f64>() / 5.0;
+    let tail: f64 = main[main.len() - 5..].iter().sum::<f64>() / 5.0;
+    assert!(tail < 0.7 * head, "main loss {head:.3} -> {tail:.3}");
+    assert!(dir.path().join("run/loss.png").exists());
+}
+
+#[test]
+fn run_folder_is_not_overwritten_without_force() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config(&dir.path().join("data"), "mobilenetv2-os16-upsampling");
+    cfg.data.synth.train_sequences = 1;
+    cfg.data.synth.frames_per_sequence = 8;
+    cfg.train.epochs = 1;
+    let run = dir.path().join("run");
+    trainer::train(&cfg, &run, false).unwrap();
+    let err = trainer::train(&cfg, &run, false)
+        .err()
+        .expect("second run must refuse")
+        .to_string();
+    assert!(err.contains("--force"), "{err}");
+    trainer::train(&cfg, &run, true).unwrap();
+}
