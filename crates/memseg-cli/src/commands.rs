@@ -6,6 +6,7 @@ use clap::Args;
 use memseg_data::io::{atomic_write, encode_png_gray, read_rgb, write_png_rgb};
 use memseg_data::palette::{ClassInfo, Palette};
 use memseg_data::synth::{self, SynthConfig};
+use memseg_models::cost::CostScope;
 use memseg_models::registry::REGISTRY;
 use memseg_models::{BuildOptions, Segmentor};
 use memseg_train::checkpoint;
@@ -59,11 +60,7 @@ pub fn synth(a: SynthArgs) -> Result<()> {
             100.0 * q.lighting.shadow_prob
         );
     }
-    println!(
-        "wrote {} sequences to {}",
-        s.sequences.len(),
-        a.out.display()
-    );
+    println!("wrote {} sequences to {}", s.sequences.len(), a.out.display());
     Ok(())
 }
 
@@ -152,10 +149,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         &out.join("scores.json"),
         serde_json::to_string_pretty(&scores)?.as_bytes(),
     )?;
-    atomic_write(
-        &out.join("confusion.json"),
-        serde_json::to_string(&cm)?.as_bytes(),
-    )?;
+    atomic_write(&out.join("confusion.json"), serde_json::to_string(&cm)?.as_bytes())?;
     atomic_write(&out.join("per_class.md"), scores.class_table().as_bytes())?;
     println!("wrote {}", out.display());
     Ok(())
@@ -183,9 +177,8 @@ fn collect_inputs(input: &Path) -> Result<Vec<PathBuf>> {
             .with_context(|| format!("{}: cannot list folder", input.display()))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| {
-                p.extension().is_some_and(|e| {
-                    ["png", "jpg", "jpeg"].contains(&e.to_string_lossy().to_lowercase().as_str())
-                })
+                p.extension()
+                    .is_some_and(|e| ["png", "jpg", "jpeg"].contains(&e.to_string_lossy().to_lowercase().as_str()))
             })
             .collect();
         v.sort();
@@ -194,8 +187,7 @@ fn collect_inputs(input: &Path) -> Result<Vec<PathBuf>> {
         }
         Ok(v)
     } else if input.extension().is_some_and(|e| e == "txt" || e == "lst") {
-        let text = std::fs::read_to_string(input)
-            .with_context(|| format!("{}: cannot read list", input.display()))?;
+        let text = std::fs::read_to_string(input).with_context(|| format!("{}: cannot read list", input.display()))?;
         let base = input.parent().unwrap_or(Path::new("."));
         Ok(text
             .lines()
@@ -232,14 +224,7 @@ pub fn predict(a: PredictArgs) -> Result<()> {
         let img = read_rgb(path)?;
         let (w, h) = (img.width() as usize, img.height() as usize);
         let ex = memseg_data::augment::Example::from_rgb(&img, vec![0; w * h]);
-        let p = probabilities(
-            &model,
-            memseg_data::augment::normalize_chw(&ex),
-            h,
-            w,
-            a.flip,
-            &device,
-        );
+        let p = probabilities(&model, memseg_data::augment::normalize_chw(&ex), h, w, a.flip, &device);
         let ids = argmax_ids(p);
         let stem = path
             .file_stem()
@@ -272,57 +257,188 @@ pub struct StatsArgs {
     /// Number of classes (24 for RUGD, as Table I).
     #[arg(long, default_value_t = 24)]
     pub classes: usize,
+    /// `all` (every registered network) or `paper` (Table I rows beside the paper and the
+    /// official code's figures).
+    #[arg(long, default_value = "all")]
+    pub table: String,
+    /// Input size HxW for the multiply-accumulate count (the paper's figures reproduce at 688x512).
+    #[arg(long, default_value = "688x512")]
+    pub input: String,
+    /// Print the per-layer count of one model.
+    #[arg(long)]
+    pub detail: Option<String>,
+    /// Number of memory items K for the memory variants.
+    #[arg(long, default_value_t = 24)]
+    pub items: usize,
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
 }
 
+fn parse_hw(s: &str) -> Result<[usize; 2]> {
+    let (h, w) = s
+        .split_once(['x', 'X'])
+        .with_context(|| format!("--input {s}: expected HxW, e.g. 688x512"))?;
+    let p = |v: &str| v.trim().parse::<usize>().ok().filter(|&n| n >= 16);
+    match (p(h), p(w)) {
+        (Some(h), Some(w)) => Ok([h, w]),
+        _ => bail!("--input {s}: expected HxW with both at least 16"),
+    }
+}
+
+/// GMAC in the official code's scope (what the paper's figures count).
+fn gmacs(m: &Segmentor, hw: [usize; 2]) -> f64 {
+    m.cost_in(hw, CostScope::Official).total() as f64 / 1e9
+}
+
+fn pct(ours: f64, theirs: f64) -> String {
+    format!("{:+.1}%", 100.0 * (ours - theirs) / theirs)
+}
+
+fn opt2(v: Option<f64>) -> String {
+    v.map(|x| format!("{x:.2}")).unwrap_or_else(|| "-".into())
+}
+
 pub fn stats(a: StatsArgs) -> Result<()> {
     let device = Device::flex();
+    let hw = parse_hw(&a.input)?;
+    let build = |spec: memseg_models::ModelSpec| {
+        let mut o = BuildOptions::new(a.classes);
+        o.memory_items = a.items;
+        Segmentor::new(spec, &o, &device)
+    };
+    if let Some(name) = &a.detail {
+        let (spec, _) = memseg_models::lookup(name).map_err(anyhow::Error::msg)?;
+        let cost = build(spec).cost(hw);
+        if a.json {
+            println!("{}", serde_json::to_string_pretty(&cost.layers)?);
+            return Ok(());
+        }
+        println!("{name} at {}x{}: {:.3} GMAC", hw[0], hw[1], cost.total() as f64 / 1e9);
+        for l in &cost.layers {
+            println!("{:<48} {:<11} {:>14} {:?}", l.path, l.op, l.macs, l.output);
+        }
+        return Ok(());
+    }
     let mut rows = Vec::new();
     for entry in REGISTRY {
-        let count = |memory: bool| {
-            let spec = entry.spec(memory);
-            let m = Segmentor::new(spec, &BuildOptions::new(a.classes), &device);
-            (spec.to_string(), m.num_trainable_params())
-        };
-        let (name, base) = count(false);
-        let (_, with_mem) = count(true);
-        rows.push(serde_json::json!({
-            "model": name,
-            "params": base,
-            "params_with_memory": with_mem,
-            "paper_row": entry.paper_row,
-            "paper_params_m": entry.paper_params_m,
-        }));
+        if a.table == "paper" && entry.paper.is_none() {
+            continue;
+        }
+        let base = build(entry.spec(false));
+        let mem = build(entry.spec(true));
+        let mem_cost = mem.cost_in(hw, CostScope::Official);
+        let mut row = serde_json::json!({
+            "model": entry.spec(false).to_string(),
+            "params": base.num_trainable_params(),
+            "params_with_memory": mem.num_trainable_params(),
+            "input": hw,
+            "gmacs": gmacs(&base, hw),
+            "gmacs_with_memory": mem_cost.total() as f64 / 1e9,
+            "gmacs_inference": base.cost(hw).total() as f64 / 1e9,
+            "gmacs_inference_with_memory": mem.cost(hw).total() as f64 / 1e9,
+            "memory_gmacs_full": mem_cost.under("memory") as f64 / 1e9,
+            "memory_gmacs_paper_convention": mem_cost.memory_similarity as f64 / 1e9,
+        });
+        if let Some(p) = entry.paper {
+            let at = p.compare_at;
+            row["paper"] = serde_json::json!({
+                "row": p.label, "params_m": p.params_m, "gflops": [p.gflops.0, p.gflops.1],
+                "official_688x512": [p.official_688x512.0, p.official_688x512.1],
+                "official_550x688": [p.official_550x688.0, p.official_550x688.1],
+                "compare_at": at,
+                "ours_550x688": [gmacs(&base, [550, 688]), gmacs(&mem, [550, 688])],
+                "ours_at_compare": gmacs(&base, at),
+            });
+        }
+        rows.push(row);
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(());
     }
     println!(
-        "#Param (M) with {} classes, aux head included; memory items are state, so memory adds only gamma.",
+        "{} classes; #Param includes the aux head; memory adds only gamma to #Param (its items are state).",
         a.classes
     );
     println!(
-        "{:<32} {:>10} {:>12} {:>8} {:>8}  paper row",
-        "model", "#Param", "+memory", "paper", "diff"
+        "GMAC = multiply-accumulates (ptflops convention, the paper's 'GFLOPs') at {}x{} (HxW), batch 1, in the official code's scope \
+         (its DeepLabv3 class, used for the Upsampling rows too, runs the aux head at inference); 'infer' = what memseg runs (no aux head).",
+        hw[0], hw[1]
     );
-    for r in rows {
-        let p = r["params"].as_u64().unwrap() as f64 / 1e6;
-        let pm = r["params_with_memory"].as_u64().unwrap() as f64 / 1e6;
-        let (paper, diff) = match r["paper_params_m"].as_f64() {
-            Some(v) => (format!("{v:.2}"), format!("{:+.3}", p - v)),
-            None => ("-".into(), "-".into()),
-        };
+    if a.table == "paper" {
         println!(
-            "{:<32} {:>10.4} {:>12.6} {:>8} {:>8}  {}",
-            r["model"].as_str().unwrap(),
-            p,
-            pm,
-            paper,
-            diff,
-            r["paper_row"].as_str().unwrap_or("")
+            "\n{:<30} {:>8} {:>6} | {:>15} {:>15} {:>15} {:>7} {:>7} | {:>8} {:>8} | {:>9} {:>9}",
+            "model",
+            "#Param",
+            "paper",
+            "GMAC ours",
+            "official code",
+            "paper",
+            "vs code",
+            "vs paper",
+            "550x688",
+            "code",
+            "mem full",
+            "mem NxDxK"
+        );
+    } else {
+        println!(
+            "\n{:<32} {:>10} {:>10} {:>9} {:>10} {:>9} {:>9} {:>10}",
+            "model", "#Param (M)", "+memory", "GMAC", "+memory", "infer", "mem full", "mem NxDxK"
+        );
+    }
+    for r in &rows {
+        let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+        let params = r["params"].as_u64().unwrap() as f64 / 1e6;
+        if a.table == "paper" {
+            let p = &r["paper"];
+            let pair = |v: &serde_json::Value| (v[0].as_f64().unwrap_or(f64::NAN), v[1].as_f64());
+            let (code0, code1) = match hw {
+                [688, 512] => pair(&p["official_688x512"]),
+                [550, 688] => pair(&p["official_550x688"]),
+                _ => (f64::NAN, None),
+            };
+            let (paper0, paper1) = pair(&p["gflops"]);
+            let (c550, _) = pair(&p["official_550x688"]);
+            let ours550 = p["ours_550x688"][0].as_f64().unwrap();
+            println!(
+                "{:<30} {:>8.4} {:>6.2} | {:>7.2} / {:>5.2} {:>7.2} / {:>5} {:>7.2} / {:>5} {:>7} {:>8} | {:>8.2} {:>8.2} | {:>9.4} {:>9.4}",
+                r["model"].as_str().unwrap(),
+                params,
+                p["params_m"].as_f64().unwrap(),
+                f("gmacs"),
+                f("gmacs_with_memory"),
+                code0,
+                opt2(code1),
+                paper0,
+                opt2(paper1),
+                pct(f("gmacs"), code0),
+                pct(p["ours_at_compare"].as_f64().unwrap(), paper0),
+                ours550,
+                c550,
+                f("memory_gmacs_full"),
+                f("memory_gmacs_paper_convention"),
+            );
+        } else {
+            println!(
+                "{:<32} {:>10.4} {:>10.6} {:>9.2} {:>10.2} {:>9.2} {:>9.4} {:>10.4}",
+                r["model"].as_str().unwrap(),
+                params,
+                r["params_with_memory"].as_u64().unwrap() as f64 / 1e6,
+                f("gmacs"),
+                f("gmacs_with_memory"),
+                f("gmacs_inference"),
+                f("memory_gmacs_full"),
+                f("memory_gmacs_paper_convention"),
+            );
+        }
+    }
+    if a.table == "paper" {
+        println!(
+            "\nThe official code does not reproduce two paper figures: MobileNetV2 + Upsampling (8.17 measured vs 4.65 printed; memseg's \
+             count of the network as described is near the paper's) and ResNet18 + DANet (23.87 vs 25.61; memseg matches the code). 'vs paper' is taken at the input \
+             where the paper's figure reproduces: 688x512 for every row but HRNetV2-W48, whose figure matches 550x688."
         );
     }
     Ok(())

@@ -11,9 +11,7 @@ use clap::Args;
 use memseg_data::io::{atomic_write, write_png_rgb};
 use memseg_train::data::open_splits;
 use memseg_train::evaluate::{evaluate, majority_baseline, predict_sample};
-use memseg_train::{
-    Config, ConfusionMatrix, MiouConvention, Scores, checkpoint, plot, trainer, visual,
-};
+use memseg_train::{Config, ConfusionMatrix, MiouConvention, Scores, checkpoint, plot, trainer, visual};
 use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -30,7 +28,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 2)]
     pub seeds: usize,
     /// Epochs per run.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 14)]
     pub epochs: usize,
     /// A much smaller run (a smoke test: minutes become seconds, figures become meaningless).
     #[arg(long)]
@@ -94,10 +92,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let convention = MiouConvention::Present;
     let mut results = Vec::new();
     for seed in 0..a.seeds as u64 {
-        for (arm, name) in [
-            ("baseline", a.model.clone()),
-            ("memory", format!("{}-mem", a.model)),
-        ] {
+        for (arm, name) in [("baseline", a.model.clone()), ("memory", format!("{}-mem", a.model))] {
             let mut cfg = base.clone();
             cfg.model.name = name;
             cfg.train.seed = seed;
@@ -130,14 +125,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             });
         }
     }
-    write_report(
-        &a,
-        &base,
-        &results,
-        major,
-        &major_cm,
-        started.elapsed().as_secs_f64(),
-    )
+    write_report(&a, &base, &results, major, &major_cm, started.elapsed().as_secs_f64())
 }
 
 fn names(cfg: &Config) -> Result<Vec<String>> {
@@ -166,13 +154,7 @@ fn write_report(
         md,
         "Synthetic off-road set (seed {}): {} train, {} val and {} test sequences of {} frames at {}x{} (WxH). \
          Test sequences are lit more harshly than any training sequence (dusk, glare, deep shade); val sequences are lit like training.\n",
-        s.seed,
-        s.train_sequences,
-        s.val_sequences,
-        s.test_sequences,
-        s.frames_per_sequence,
-        s.width,
-        s.height
+        s.seed, s.train_sequences, s.val_sequences, s.test_sequences, s.frames_per_sequence, s.width, s.height
     )?;
     writeln!(
         md,
@@ -209,9 +191,7 @@ fn write_report(
                 .as_ref()
                 .map(|v| format!("{:.2}", 100.0 * v.miou))
                 .unwrap_or("-".into()),
-            r.item_similarity
-                .map(|v| format!("{v:.3}"))
-                .unwrap_or("-".into()),
+            r.item_similarity.map(|v| format!("{v:.3}")).unwrap_or("-".into()),
             r.seconds
         )?;
     }
@@ -224,11 +204,7 @@ fn write_report(
         100.0 * major_cm.aacc()
     )?;
     let arm_stats = |arm: &str, f: &dyn Fn(&RunResult) -> Option<f64>| {
-        let v: Vec<f64> = results
-            .iter()
-            .filter(|r| r.arm == arm)
-            .filter_map(f)
-            .collect();
+        let v: Vec<f64> = results.iter().filter(|r| r.arm == arm).filter_map(f).collect();
         mean_std(&v)
     };
     writeln!(
@@ -239,10 +215,7 @@ fn write_report(
         let n = results.iter().filter(|r| r.arm == arm).count();
         let (tm, ts) = arm_stats(arm, &|r| Some(100.0 * r.test.miou));
         let (vm, vs) = arm_stats(arm, &|r| r.val.as_ref().map(|v| 100.0 * v.miou));
-        writeln!(
-            md,
-            "| {arm} | {n} | {tm:.2} ± {ts:.2} | {vm:.2} ± {vs:.2} |"
-        )?;
+        writeln!(md, "| {arm} | {n} | {tm:.2} ± {ts:.2} | {vm:.2} ± {vs:.2} |")?;
     }
     let (bm, bs) = arm_stats("baseline", &|r| Some(100.0 * r.test.miou));
     let (mm, ms) = arm_stats("memory", &|r| Some(100.0 * r.test.miou));
@@ -298,11 +271,7 @@ fn write_report(
             writeln!(
                 md,
                 "![{}]({file})\n",
-                splits.test.samples[i]
-                    .image
-                    .file_name()
-                    .unwrap()
-                    .to_string_lossy()
+                splits.test.samples[i].image.file_name().unwrap().to_string_lossy()
             )?;
         }
         let curve = |r: &RunResult| -> Vec<(f64, f64)> {

@@ -56,13 +56,7 @@ fn stats_prints_the_paper_parameter_counts() {
 #[test]
 fn missing_config_file() {
     assert_clean_failure(
-        &[
-            "train",
-            "--config",
-            "/nonexistent/x.toml",
-            "--run",
-            "/tmp/never",
-        ],
+        &["train", "--config", "/nonexistent/x.toml", "--run", "/tmp/never"],
         &["/nonexistent/x.toml", "cannot read config"],
     );
 }
@@ -220,9 +214,7 @@ fn train_eval_predict_round_trip() {
         "{out}"
     );
     let pred = dir.path().join("pred");
-    let input = dir
-        .path()
-        .join("data/RUGD_frames-with-annotations/test-00-dusk");
+    let input = dir.path().join("data/RUGD_frames-with-annotations/test-00-dusk");
     let (ok, out, err) = memseg(&[
         "predict",
         "--checkpoint",
@@ -236,9 +228,7 @@ fn train_eval_predict_round_trip() {
     assert!(out.contains("frames/s"), "{out}");
     let mask = image::open(pred.join("test-00-dusk_00000_mask.png")).unwrap();
     assert_eq!((mask.width(), mask.height()), (48, 40));
-    let ids = image::open(pred.join("test-00-dusk_00000_ids.png"))
-        .unwrap()
-        .to_luma8();
+    let ids = image::open(pred.join("test-00-dusk_00000_ids.png")).unwrap().to_luma8();
     assert!(ids.pixels().all(|p| p.0[0] < 24));
     assert!(pred.join("test-00-dusk_00000_overlay.png").exists());
 }

@@ -91,13 +91,42 @@ pub fn resize_nearest(src: &[u8], w: usize, h: usize, nw: usize, nh: usize) -> V
     out
 }
 
+/// Nearest-neighbour resize of an H x W x 3 image, with the same index mapping as the labels.
+pub fn resize_nearest_rgb(src: &[f32], w: usize, h: usize, nw: usize, nh: usize) -> Vec<f32> {
+    let mut out = vec![0.0; nw * nh * 3];
+    for y in 0..nh {
+        let sy = ((y as f32 * h as f32 / nh as f32) as usize).min(h - 1);
+        for x in 0..nw {
+            let sx = ((x as f32 * w as f32 / nw as f32) as usize).min(w - 1);
+            out[(y * nw + x) * 3..(y * nw + x) * 3 + 3].copy_from_slice(&src[(sy * w + sx) * 3..(sy * w + sx) * 3 + 3]);
+        }
+    }
+    out
+}
+
+/// How the image (not the label, always nearest) is resampled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ImageResample {
+    Bilinear,
+    /// Used by the alignment tests: image and label then take the same source pixel.
+    Nearest,
+}
+
 pub fn scale(ex: &Example, factor: f32) -> Example {
+    scale_with(ex, factor, ImageResample::Bilinear)
+}
+
+pub fn scale_with(ex: &Example, factor: f32, resample: ImageResample) -> Example {
     let nw = ((ex.width as f32 * factor).round() as usize).max(1);
     let nh = ((ex.height as f32 * factor).round() as usize).max(1);
+    let pixels = match resample {
+        ImageResample::Bilinear => resize_bilinear(&ex.pixels, ex.width, ex.height, nw, nh),
+        ImageResample::Nearest => resize_nearest_rgb(&ex.pixels, ex.width, ex.height, nw, nh),
+    };
     Example {
         width: nw,
         height: nh,
-        pixels: resize_bilinear(&ex.pixels, ex.width, ex.height, nw, nh),
+        pixels,
         labels: resize_nearest(&ex.labels, ex.width, ex.height, nw, nh),
     }
 }
@@ -146,12 +175,17 @@ pub fn crop_padded(ex: &Example, ch: usize, cw: usize, top: usize, left: usize) 
 
 /// The training pipeline: random scale, flip, random crop.
 pub fn train_augment(ex: &Example, cfg: &AugmentConfig, rng: &mut impl Rng) -> Example {
+    train_augment_with(ex, cfg, rng, ImageResample::Bilinear)
+}
+
+/// [`train_augment`] with a choice of image resampling (the alignment tests use nearest).
+pub fn train_augment_with(ex: &Example, cfg: &AugmentConfig, rng: &mut impl Rng, resample: ImageResample) -> Example {
     let s = if cfg.scale_max > cfg.scale_min {
         rng.random_range(cfg.scale_min..cfg.scale_max)
     } else {
         cfg.scale_min
     };
-    let mut out = scale(ex, s);
+    let mut out = scale_with(ex, s, resample);
     if rng.random::<f32>() < cfg.flip_prob {
         out = hflip(&out);
     }

@@ -38,8 +38,7 @@ pub struct SegDataset {
 
 /// Reads a list file of "image label" lines relative to `root`. Errors name the list and line.
 pub fn read_list(root: &Path, list: &Path) -> Result<Vec<Sample>> {
-    let text = std::fs::read_to_string(list)
-        .with_context(|| format!("{}: cannot read list file", list.display()))?;
+    let text = std::fs::read_to_string(list).with_context(|| format!("{}: cannot read list file", list.display()))?;
     let mut out = Vec::new();
     for (n, line) in text.lines().enumerate() {
         let line = line.trim();
@@ -48,11 +47,7 @@ pub fn read_list(root: &Path, list: &Path) -> Result<Vec<Sample>> {
         }
         let parts: Vec<&str> = line.split_whitespace().collect();
         if parts.len() != 2 {
-            bail!(
-                "{}:{}: expected 'image label', found '{line}'",
-                list.display(),
-                n + 1
-            );
+            bail!("{}:{}: expected 'image label', found '{line}'", list.display(), n + 1);
         }
         out.push(Sample {
             image: root.join(parts[0]),
@@ -98,12 +93,7 @@ pub fn colors_to_ids(path: &Path, img: &RgbImage, palette: &Palette) -> Result<V
 }
 
 impl SegDataset {
-    pub fn from_list(
-        root: &Path,
-        list: &Path,
-        palette: Palette,
-        encoding: LabelEncoding,
-    ) -> Result<Self> {
+    pub fn from_list(root: &Path, list: &Path, palette: Palette, encoding: LabelEncoding) -> Result<Self> {
         let samples = read_list(root, list)?;
         Ok(Self {
             root: root.to_path_buf(),
@@ -138,11 +128,7 @@ impl SegDataset {
                         s.label.display()
                     );
                 }
-                (
-                    c.width(),
-                    c.height(),
-                    colors_to_ids(&s.label, &c, &self.palette)?,
-                )
+                (c.width(), c.height(), colors_to_ids(&s.label, &c, &self.palette)?)
             }
             RawLabel::Ids { width, height, ids } => {
                 if self.encoding == LabelEncoding::Color {

@@ -12,24 +12,17 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir)
-        .with_context(|| format!("{}: cannot create folder", dir.display()))?;
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create folder", dir.display()))?;
     let name = path
         .file_name()
         .with_context(|| format!("{}: not a file path", path.display()))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    let mut f =
-        std::fs::File::create(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+    let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
+    let mut f = std::fs::File::create(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
     f.write_all(bytes)
         .with_context(|| format!("{}: write failed", tmp.display()))?;
     f.sync_all().ok();
     drop(f);
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("{}: cannot move into place", path.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("{}: cannot move into place", path.display()))?;
     Ok(())
 }
 
@@ -37,12 +30,7 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
 pub fn encode_png_rgb(img: &RgbImage) -> Result<Vec<u8>> {
     let mut out = Vec::new();
     image::codecs::png::PngEncoder::new(&mut out)
-        .write_image(
-            img.as_raw(),
-            img.width(),
-            img.height(),
-            image::ExtendedColorType::Rgb8,
-        )
+        .write_image(img.as_raw(), img.width(), img.height(), image::ExtendedColorType::Rgb8)
         .context("PNG encoding failed")?;
     Ok(out)
 }
@@ -62,8 +50,7 @@ pub fn write_png_rgb(path: &Path, img: &RgbImage) -> Result<()> {
 
 /// Reads an image (PNG or JPEG) as 8-bit RGB; the error names the file and what is wrong.
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
-    let bytes = std::fs::read(path)
-        .with_context(|| format!("{}: cannot read image file", path.display()))?;
+    let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read image file", path.display()))?;
     let img = image::load_from_memory(&bytes)
         .map_err(|e| anyhow::anyhow!("{}: not a readable image ({e})", path.display()))?;
     Ok(img.to_rgb8())
@@ -72,16 +59,11 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
 /// Reads a label image as stored: RGB colours, or single-channel ids.
 pub enum RawLabel {
     Color(RgbImage),
-    Ids {
-        width: u32,
-        height: u32,
-        ids: Vec<u8>,
-    },
+    Ids { width: u32, height: u32, ids: Vec<u8> },
 }
 
 pub fn read_label(path: &Path) -> Result<RawLabel> {
-    let bytes = std::fs::read(path)
-        .with_context(|| format!("{}: cannot read label file", path.display()))?;
+    let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read label file", path.display()))?;
     let img = image::load_from_memory(&bytes)
         .map_err(|e| anyhow::anyhow!("{}: not a readable label image ({e})", path.display()))?;
     Ok(match img.color() {

@@ -27,8 +27,7 @@ pub struct Batch {
 /// The sample order of one epoch: a seeded shuffle of all indices.
 pub fn epoch_order(len: usize, seed: u64, epoch: usize) -> Vec<usize> {
     let mut order: Vec<usize> = (0..len).collect();
-    let mut rng =
-        ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
     order.shuffle(&mut rng);
     order
 }
@@ -71,11 +70,7 @@ fn stack(examples: Vec<Example>, indices: Vec<usize>) -> Batch {
     let mut images = Vec::with_capacity(examples.len() * 3 * h * w);
     let mut labels = Vec::with_capacity(examples.len() * h * w);
     for ex in &examples {
-        assert_eq!(
-            (ex.height, ex.width),
-            (h, w),
-            "batch members must share a size"
-        );
+        assert_eq!((ex.height, ex.width), (h, w), "batch members must share a size");
         images.extend(normalize_chw(ex));
         labels.extend_from_slice(&ex.labels);
     }
@@ -109,11 +104,7 @@ impl TrainLoader {
         std::thread::spawn(move || {
             let order = epoch_order(ds.len(), seed, epoch);
             // Drop the last incomplete batch, as the official loader (drop_last=True).
-            for (b, chunk) in order
-                .chunks_exact(batch_size)
-                .enumerate()
-                .skip(skip_batches)
-            {
+            for (b, chunk) in order.chunks_exact(batch_size).enumerate().skip(skip_batches) {
                 let batch = make_train_batch(&ds, chunk, &aug, seed, epoch, b * batch_size);
                 let failed = batch.is_err();
                 if tx.send(batch).is_err() || failed {

@@ -22,10 +22,7 @@ pub struct Palette {
 impl Palette {
     pub fn new(classes: Vec<ClassInfo>, void_colors: Vec<[u8; 3]>) -> Result<Self, String> {
         if classes.len() > 255 {
-            return Err(format!(
-                "{} classes: at most 255 are supported",
-                classes.len()
-            ));
+            return Err(format!("{} classes: at most 255 are supported", classes.len()));
         }
         let mut lookup = HashMap::new();
         for (i, c) in classes.iter().enumerate() {
@@ -60,17 +57,11 @@ impl Palette {
 
     /// Colour of a train id; ignore (and anything out of range) is black.
     pub fn color_of(&self, id: u8) -> [u8; 3] {
-        self.classes
-            .get(id as usize)
-            .map(|c| c.color)
-            .unwrap_or([0, 0, 0])
+        self.classes.get(id as usize).map(|c| c.color).unwrap_or([0, 0, 0])
     }
 
     pub fn index_of(&self, name: &str) -> Option<u8> {
-        self.classes
-            .iter()
-            .position(|c| c.name == name)
-            .map(|i| i as u8)
+        self.classes.iter().position(|c| c.name == name).map(|i| i as u8)
     }
 
     /// RUGD's 24 classes in MemSeg train-id order (RUGD id - 1), void (0,0,0) ignored.
@@ -139,18 +130,13 @@ impl Palette {
             }
             let f: Vec<&str> = line.split_whitespace().collect();
             if f.len() != 5 {
-                return Err(format!(
-                    "line {}: expected 'id name R G B', found '{line}'",
-                    n + 1
-                ));
+                return Err(format!("line {}: expected 'id name R G B', found '{line}'", n + 1));
             }
             let num = |s: &str| {
                 s.parse::<u8>()
                     .map_err(|_| format!("line {}: '{s}' is not a number 0-255", n + 1))
             };
-            let id: usize = f[0]
-                .parse()
-                .map_err(|_| format!("line {}: bad id '{}'", n + 1, f[0]))?;
+            let id: usize = f[0].parse().map_err(|_| format!("line {}: bad id '{}'", n + 1, f[0]))?;
             let color = [num(f[2])?, num(f[3])?, num(f[4])?];
             if id == 0 {
                 void.push(color);

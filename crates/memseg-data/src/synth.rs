@@ -125,9 +125,8 @@ fn lighting_for(split: &str, index: usize, rng: &mut ChaCha8Rng) -> Lighting {
 
 /// Integer hash to [0, 1).
 fn hash(x: i32, y: i32, seed: u32) -> f32 {
-    let mut h = (x as u32).wrapping_mul(0x8da6_b343)
-        ^ (y as u32).wrapping_mul(0xd816_3841)
-        ^ seed.wrapping_mul(0xcb1a_b31f);
+    let mut h =
+        (x as u32).wrapping_mul(0x8da6_b343) ^ (y as u32).wrapping_mul(0xd816_3841) ^ seed.wrapping_mul(0xcb1a_b31f);
     h ^= h >> 13;
     h = h.wrapping_mul(0x85eb_ca6b);
     h ^= h >> 16;
@@ -199,21 +198,15 @@ fn scene_for(seq_seed: u64, frame: usize, frames: usize, w: f32, h: f32) -> Scen
     // Layout comes from the sequence; the camera drifts forward over the frames.
     let mut rng = ChaCha8Rng::seed_from_u64(seq_seed);
     let t = frame as f32 / frames.max(1) as f32;
-    let horizon = h
-        * (rng.random_range(0.3..0.45)
-            + 0.04 * (6.0 * t + rng.random_range(0.0..std::f32::consts::TAU)).sin());
+    let horizon =
+        h * (rng.random_range(0.3..0.45) + 0.04 * (6.0 * t + rng.random_range(0.0..std::f32::consts::TAU)).sin());
     let tree_phase = rng.random_range(0.0..100.0) + 3.0 * t;
     let tree_height = h * rng.random_range(0.08..0.2);
     let trail_center = w * (rng.random_range(0.35..0.65) + 0.1 * (4.0 * t).sin());
     let trail_curve = rng.random_range(-0.35..0.35f32) * w;
     let trail_width = w * rng.random_range(0.25..0.55);
-    let trail_class = if rng.random_bool(0.5) {
-        "dirt"
-    } else {
-        "gravel"
-    };
-    let ground =
-        |rng: &mut ChaCha8Rng, lo: f32| horizon + (h - horizon) * rng.random_range(lo..1.0f32);
+    let trail_class = if rng.random_bool(0.5) { "dirt" } else { "gravel" };
+    let ground = |rng: &mut ChaCha8Rng, lo: f32| horizon + (h - horizon) * rng.random_range(lo..1.0f32);
     let water = rng.random_bool(0.4).then(|| {
         let cy = ground(&mut rng, 0.25) + t * 0.3 * (h - horizon);
         Blob {
@@ -227,34 +220,30 @@ fn scene_for(seq_seed: u64, frame: usize, frames: usize, w: f32, h: f32) -> Scen
         }
     });
     let mut blobs = Vec::new();
-    let mut add = |rng: &mut ChaCha8Rng,
-                   class: &'static str,
-                   count: usize,
-                   size: (f32, f32),
-                   aspect: (f32, f32),
-                   rough: f32| {
-        for _ in 0..count {
-            let depth = rng.random_range(0.05..1.0f32);
-            let cy = horizon + (h - horizon) * (depth + 0.25 * t).min(1.1);
-            let scale = 0.3 + 0.9 * ((cy - horizon) / (h - horizon)).clamp(0.0, 1.2);
-            let rx = w * rng.random_range(size.0..size.1) * scale;
-            let ry = rx * rng.random_range(aspect.0..aspect.1);
-            let angle = if class == "log" {
-                rng.random_range(-0.5..0.5)
-            } else {
-                0.0
-            };
-            blobs.push(Blob {
-                class,
-                cx: w * rng.random_range(-0.05..1.05),
-                cy,
-                rx,
-                ry,
-                angle,
-                rough,
-            });
-        }
-    };
+    let mut add =
+        |rng: &mut ChaCha8Rng, class: &'static str, count: usize, size: (f32, f32), aspect: (f32, f32), rough: f32| {
+            for _ in 0..count {
+                let depth = rng.random_range(0.05..1.0f32);
+                let cy = horizon + (h - horizon) * (depth + 0.25 * t).min(1.1);
+                let scale = 0.3 + 0.9 * ((cy - horizon) / (h - horizon)).clamp(0.0, 1.2);
+                let rx = w * rng.random_range(size.0..size.1) * scale;
+                let ry = rx * rng.random_range(aspect.0..aspect.1);
+                let angle = if class == "log" {
+                    rng.random_range(-0.5..0.5)
+                } else {
+                    0.0
+                };
+                blobs.push(Blob {
+                    class,
+                    cx: w * rng.random_range(-0.05..1.05),
+                    cy,
+                    rx,
+                    ry,
+                    angle,
+                    rough,
+                });
+            }
+        };
     let n_bush = rng.random_range(1..5);
     add(&mut rng, "bush", n_bush, (0.06, 0.14), (0.5, 0.8), 0.6);
     let n_rock = rng.random_range(1..4);
@@ -280,12 +269,7 @@ fn scene_for(seq_seed: u64, frame: usize, frames: usize, w: f32, h: f32) -> Scen
             h * rng.random_range(0.1..0.2),
         )
     });
-    let palette = [
-        [0.7, 0.1, 0.08],
-        [0.1, 0.2, 0.6],
-        [0.85, 0.85, 0.8],
-        [0.2, 0.2, 0.22],
-    ];
+    let palette = [[0.7, 0.1, 0.08], [0.1, 0.2, 0.6], [0.85, 0.85, 0.8], [0.2, 0.2, 0.22]];
     let vehicle_color = palette[rng.random_range(0..palette.len())];
     Scene {
         horizon,
@@ -335,11 +319,7 @@ pub fn render_frame(
     let mut frame_rng = ChaCha8Rng::seed_from_u64(seq_seed ^ ((frame as u64 + 1) << 32));
     let exposure = light.exposure
         * if frame_rng.random_bool(light.bad_exposure_prob as f64) {
-            if frame_rng.random_bool(0.5) {
-                0.45
-            } else {
-                1.9
-            }
+            if frame_rng.random_bool(0.5) { 0.45 } else { 1.9 }
         } else {
             1.0
         };
@@ -366,19 +346,15 @@ pub fn render_frame(
             let (x, y) = (px as f32 + 0.5, py as f32 + 0.5);
             let n1 = fractal(x, y, 9.0, tex_seed);
             let n2 = value_noise(x, y, 1.6, tex_seed + 11);
-            let tree_top = sc.horizon
-                - sc.tree_height
-                    * (0.4 + 1.2 * fractal(x + sc.tree_phase * 20.0, 0.0, 14.0, tex_seed + 5));
+            let tree_top =
+                sc.horizon - sc.tree_height * (0.4 + 1.2 * fractal(x + sc.tree_phase * 20.0, 0.0, 14.0, tex_seed + 5));
             let depth = ((y - sc.horizon) / (h - sc.horizon)).clamp(0.0, 1.0);
             let (mut class, mut rgb);
             if y < tree_top {
                 class = sky;
                 let g = y / sc.horizon.max(1.0);
                 rgb = [0.35 + 0.4 * g, 0.5 + 0.35 * g, 0.85 + 0.1 * g];
-                let cloud = (fractal(x * 0.6, y * 1.5, 18.0, tex_seed + 3) - 0.55
-                    + sc.clouds * 0.2)
-                    .max(0.0)
-                    * 2.5;
+                let cloud = (fractal(x * 0.6, y * 1.5, 18.0, tex_seed + 3) - 0.55 + sc.clouds * 0.2).max(0.0) * 2.5;
                 rgb = rgb.map(|c| c + (0.97 - c) * cloud.min(1.0));
             } else if y < sc.horizon + 2.0 {
                 class = tree;
@@ -409,11 +385,7 @@ pub fn render_frame(
                 {
                     class = water;
                     let ripple = value_noise(x * 0.3, y * 3.0, 2.0, tex_seed + 19);
-                    rgb = [
-                        0.16 + 0.2 * ripple,
-                        0.26 + 0.2 * ripple,
-                        0.38 + 0.25 * ripple,
-                    ];
+                    rgb = [0.16 + 0.2 * ripple, 0.26 + 0.2 * ripple, 0.38 + 0.25 * ripple];
                 }
             }
             if let Some((x0, x1, top)) = sc.building
@@ -424,8 +396,7 @@ pub fn render_frame(
             {
                 class = building;
                 let roof = y < sc.horizon - top * 0.75;
-                let window =
-                    ((x - x0) % 8.0) < 3.0 && ((y - sc.horizon + top) % 7.0) < 3.0 && !roof;
+                let window = ((x - x0) % 8.0) < 3.0 && ((y - sc.horizon + top) % 7.0) < 3.0 && !roof;
                 rgb = if roof {
                     [0.45, 0.12, 0.1]
                 } else if window {
@@ -481,20 +452,13 @@ pub fn render_frame(
             }
             // Light: cast shadows on the ground, then exposure, gamma, colour temperature.
             let mut gain = exposure;
-            if class != sky
-                && y > sc.horizon
-                && shadows
-                    .iter()
-                    .any(|s| s.contains(x, y, seed + 31).is_some())
-            {
+            if class != sky && y > sc.horizon && shadows.iter().any(|s| s.contains(x, y, seed + 31).is_some()) {
                 gain *= light.shadow_strength;
             }
             let temp = [1.0 + light.temperature, 1.0, 1.0 - light.temperature];
             let mut out = [0u8; 3];
             for c in 0..3 {
-                let v = (rgb[c].max(0.0) * gain * temp[c])
-                    .clamp(0.0, 1.0)
-                    .powf(light.gamma);
+                let v = (rgb[c].max(0.0) * gain * temp[c]).clamp(0.0, 1.0).powf(light.gamma);
                 out[c] = (v * 255.0 + 0.5) as u8;
             }
             img.put_pixel(px as u32, py as u32, image::Rgb(out));
@@ -520,9 +484,7 @@ pub fn generate(root: &Path, cfg: &SynthConfig) -> Result<SynthSummary> {
         );
     }
     if cfg.train_sequences == 0 || cfg.test_sequences == 0 || cfg.frames_per_sequence == 0 {
-        bail!(
-            "synthetic dataset needs at least one train and one test sequence of at least one frame"
-        );
+        bail!("synthetic dataset needs at least one train and one test sequence of at least one frame");
     }
     let palette = Palette::rugd();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
@@ -551,14 +513,10 @@ pub fn generate(root: &Path, cfg: &SynthConfig) -> Result<SynthSummary> {
     let jobs: Vec<(usize, usize)> = (0..sequences.len())
         .flat_map(|s| (0..cfg.frames_per_sequence).map(move |f| (s, f)))
         .collect();
-    let pb =
-        indicatif::ProgressBar::new(jobs.len() as u64).with_message("rendering synthetic frames");
+    let pb = indicatif::ProgressBar::new(jobs.len() as u64).with_message("rendering synthetic frames");
     jobs.par_iter().try_for_each(|&(s, f)| -> Result<()> {
         let seq = &sequences[s];
-        let seq_seed = cfg
-            .seed
-            .wrapping_mul(1_000_003)
-            .wrapping_add(s as u64 * 7_777 + 1);
+        let seq_seed = cfg.seed.wrapping_mul(1_000_003).wrapping_add(s as u64 * 7_777 + 1);
         let (img, ids) = render_frame(
             &palette,
             seq_seed,
@@ -590,23 +548,14 @@ pub fn generate(root: &Path, cfg: &SynthConfig) -> Result<SynthSummary> {
         for seq in sequences.iter().filter(|s| s.split == split) {
             for f in 0..seq.frames {
                 let stem = format!("{}_{:05}.png", seq.name, f);
-                list.push_str(&format!(
-                    "{FRAMES_DIR}/{0}/{stem} {LABELS_DIR}/{0}/{stem}\n",
-                    seq.name
-                ));
+                list.push_str(&format!("{FRAMES_DIR}/{0}/{stem} {LABELS_DIR}/{0}/{stem}\n", seq.name));
             }
         }
         if !list.is_empty() {
-            atomic_write(
-                &root.join("list").join(format!("{split}.txt")),
-                list.as_bytes(),
-            )?;
+            atomic_write(&root.join("list").join(format!("{split}.txt")), list.as_bytes())?;
         }
     }
-    atomic_write(
-        &root.join(COLORMAP_FILE),
-        palette.to_rugd_colormap().as_bytes(),
-    )?;
+    atomic_write(&root.join(COLORMAP_FILE), palette.to_rugd_colormap().as_bytes())?;
     let summary = SynthSummary {
         config: cfg.clone(),
         sequences,

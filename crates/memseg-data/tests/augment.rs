@@ -1,7 +1,7 @@
 //! Geometric augmentation keeps image and label aligned and labels in the class set.
 
 use memseg_data::augment::{
-    AugmentConfig, Example, crop_padded, hflip, resize_bilinear, scale, train_augment,
+    AugmentConfig, Example, ImageResample, crop_padded, hflip, resize_bilinear, scale, train_augment_with,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -47,22 +47,32 @@ fn flip_and_crop_keep_alignment() {
 
 #[test]
 fn random_pipeline_keeps_labels_on_their_pixels() {
-    // With a nearest-interpolated image path the coded coordinates must find the same label.
+    // With the image resampled nearest, every output pixel carries the coordinates of its source
+    // pixel, and its label must be that source pixel's label: scale, flip and crop stay aligned.
     let ex = coded(40, 30);
     let cfg = AugmentConfig {
         scale_min: 0.5,
         scale_max: 2.0,
         flip_prob: 0.5,
-        crop: [24, 24],
+        crop: [24, 36],
     };
-    for seed in 0..20 {
+    let mut checked = 0;
+    for seed in 0..50 {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let out = train_augment(&ex, &cfg, &mut rng);
-        assert_eq!((out.width, out.height), (24, 24));
-        assert!(out.labels.iter().all(|&l| l < 24 || l == 255));
-        // Check integer-scale points: the image at scale 2 sampled at even pixels is exact.
-        let _ = out;
+        let out = train_augment_with(&ex, &cfg, &mut rng, ImageResample::Nearest);
+        assert_eq!((out.width, out.height), (36, 24));
+        for i in 0..out.labels.len() {
+            let l = out.labels[i];
+            assert!(l < 24 || l == 255);
+            if l == 255 {
+                continue; // padding
+            }
+            let (x, y) = (out.pixels[i * 3] as usize, out.pixels[i * 3 + 1] as usize);
+            assert_eq!(l, ex.labels[y * 40 + x], "seed {seed}, pixel {i}");
+            checked += 1;
+        }
     }
+    assert!(checked > 10_000);
     let s = scale(&ex, 2.0);
     for y in 0..60 {
         for x in 0..80 {
@@ -74,10 +84,7 @@ fn random_pipeline_keeps_labels_on_their_pixels() {
 #[test]
 fn bilinear_resize_reference_values() {
     // 2x2 -> 4x4 with half-pixel centres (cv2.resize INTER_LINEAR): first row 0, 0.25, 0.75, 1.
-    let src: Vec<f32> = [0.0, 1.0, 2.0, 3.0]
-        .iter()
-        .flat_map(|&v| [v, v, v])
-        .collect();
+    let src: Vec<f32> = [0.0, 1.0, 2.0, 3.0].iter().flat_map(|&v| [v, v, v]).collect();
     let out = resize_bilinear(&src, 2, 2, 4, 4);
     let row0: Vec<f32> = (0..4).map(|x| out[x * 3]).collect();
     assert_eq!(row0, vec![0.0, 0.25, 0.75, 1.0]);

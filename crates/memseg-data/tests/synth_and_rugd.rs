@@ -92,15 +92,9 @@ fn scenes_hold_the_offroad_classes_and_textures() {
         }
     }
     for name in ["sky", "tree", "grass", "bush", "rock"] {
-        assert!(
-            seen[p.index_of(name).unwrap() as usize] > 0,
-            "{name} never drawn"
-        );
+        assert!(seen[p.index_of(name).unwrap() as usize] > 0, "{name} never drawn");
     }
-    assert!(
-        seen[p.index_of("dirt").unwrap() as usize] + seen[p.index_of("gravel").unwrap() as usize]
-            > 0
-    );
+    assert!(seen[p.index_of("dirt").unwrap() as usize] + seen[p.index_of("gravel").unwrap() as usize] > 0);
     assert_eq!(flat_classes, 0);
 }
 
@@ -123,9 +117,7 @@ fn unknown_colour_names_file_colour_and_position() {
     let mut img = image::RgbImage::from_pixel(4, 3, image::Rgb([0, 102, 0]));
     img.put_pixel(2, 1, image::Rgb([1, 2, 3]));
     let path = dir.path().join("bad.png");
-    let err = colors_to_ids(&path, &img, &Palette::rugd())
-        .unwrap_err()
-        .to_string();
+    let err = colors_to_ids(&path, &img, &Palette::rugd()).unwrap_err().to_string();
     assert!(
         err.contains("bad.png") && err.contains("(1, 2, 3)") && err.contains("x=2, y=1"),
         "{err}"
@@ -148,13 +140,7 @@ fn size_mismatch_missing_and_corrupt_files_are_reported() {
         "a.png a_lbl.png\nmissing.png a_lbl.png\ncorrupt.png a_lbl.png\n",
     )
     .unwrap();
-    let ds = SegDataset::from_list(
-        root,
-        &root.join("list.txt"),
-        Palette::rugd(),
-        LabelEncoding::Color,
-    )
-    .unwrap();
+    let ds = SegDataset::from_list(root, &root.join("list.txt"), Palette::rugd(), LabelEncoding::Color).unwrap();
     let e0 = ds.load(0).unwrap_err().to_string();
     assert!(
         e0.contains("a_lbl.png") && e0.contains("8x5") && e0.contains("8x6"),
@@ -168,13 +154,8 @@ fn size_mismatch_missing_and_corrupt_files_are_reported() {
         "{e2}"
     );
     std::fs::write(root.join("bad_list.txt"), "only_one_field.png\n").unwrap();
-    let e3 = SegDataset::from_list(
-        root,
-        &root.join("bad_list.txt"),
-        Palette::rugd(),
-        LabelEncoding::Color,
-    )
-    .unwrap_err()
-    .to_string();
+    let e3 = SegDataset::from_list(root, &root.join("bad_list.txt"), Palette::rugd(), LabelEncoding::Color)
+        .unwrap_err()
+        .to_string();
     assert!(e3.contains("bad_list.txt:1"), "{e3}");
 }

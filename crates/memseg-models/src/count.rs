@@ -24,10 +24,7 @@ impl ModuleVisitor for TrainableCounter {
     }
 
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        let is_state = self
-            .path
-            .last()
-            .is_some_and(|n| STATE_FIELDS.contains(&n.as_str()));
+        let is_state = self.path.last().is_some_and(|n| STATE_FIELDS.contains(&n.as_str()));
         if !is_state {
             self.count += param.lazy_shape().num_elements();
         }

@@ -56,16 +56,13 @@ impl ConvSpec {
 
     pub fn init(&self, device: &Device) -> Conv2d {
         let p = self.padding();
-        Conv2dConfig::new(
-            [self.in_channels, self.out_channels],
-            [self.kernel, self.kernel],
-        )
-        .with_stride([self.stride, self.stride])
-        .with_dilation([self.dilation, self.dilation])
-        .with_groups(self.groups)
-        .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
-        .with_bias(self.bias)
-        .init(device)
+        Conv2dConfig::new([self.in_channels, self.out_channels], [self.kernel, self.kernel])
+            .with_stride([self.stride, self.stride])
+            .with_dilation([self.dilation, self.dilation])
+            .with_groups(self.groups)
+            .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+            .with_bias(self.bias)
+            .init(device)
     }
 }
 
@@ -121,10 +118,7 @@ pub struct Dropout2d {
 
 impl Dropout2d {
     pub fn new(prob: f64) -> Self {
-        assert!(
-            (0.0..1.0).contains(&prob),
-            "dropout probability must be in [0, 1)"
-        );
+        assert!((0.0..1.0).contains(&prob), "dropout probability must be in [0, 1)");
         Self {
             training: Param::from_bool(true),
             prob,

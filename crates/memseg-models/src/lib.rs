@@ -1,7 +1,10 @@
 //! Encoders, decoders and the assembled segmentation networks of memseg.
 
+pub mod cost;
 pub mod count;
+pub mod formula;
 pub mod heads;
+pub mod hrnet;
 pub mod layers;
 pub mod mobilenetv2;
 pub mod registry;

@@ -17,18 +17,10 @@ pub struct InvertedResidual {
 }
 
 impl InvertedResidual {
-    fn new(
-        inp: usize,
-        out: usize,
-        stride: usize,
-        expansion: usize,
-        dilation: usize,
-        device: &Device,
-    ) -> Self {
+    fn new(inp: usize, out: usize, stride: usize, expansion: usize, dilation: usize, device: &Device) -> Self {
         let hidden = inp * expansion;
         Self {
-            expand: (expansion != 1)
-                .then(|| ConvBn::new(ConvSpec::new(inp, hidden, 1), Activation::Relu6, device)),
+            expand: (expansion != 1).then(|| ConvBn::new(ConvSpec::new(inp, hidden, 1), Activation::Relu6, device)),
             depthwise: ConvBn::new(
                 ConvSpec::new(hidden, hidden, 3)
                     .stride(stride)

@@ -8,8 +8,15 @@ use std::fmt;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum EncoderKind {
+    /// torchvision layout (7x7 stem), "drn" dilation, as the official code's ResNet18.
     ResNet18,
+    /// semseg layout with the deep stem, as the official code's ResNet50.
+    ResNet50,
+    /// ResNet50 with torchvision's 7x7 stem (for torchvision ImageNet weights).
+    ResNet50Torchvision,
     MobileNetV2,
+    /// HRNetV2-W48 (output stride 4, 720 channels).
+    HrNetW48,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -17,13 +24,18 @@ pub enum EncoderKind {
 pub enum DecoderKind {
     Upsampling,
     DeepLabV3,
+    PspNet,
+    DaNet,
 }
 
 impl EncoderKind {
     pub fn name(self) -> &'static str {
         match self {
             EncoderKind::ResNet18 => "resnet18",
+            EncoderKind::ResNet50 => "resnet50",
+            EncoderKind::ResNet50Torchvision => "resnet50tv",
             EncoderKind::MobileNetV2 => "mobilenetv2",
+            EncoderKind::HrNetW48 => "hrnetv2w48",
         }
     }
 }
@@ -33,6 +45,8 @@ impl DecoderKind {
         match self {
             DecoderKind::Upsampling => "upsampling",
             DecoderKind::DeepLabV3 => "deeplabv3",
+            DecoderKind::PspNet => "pspnet",
+            DecoderKind::DaNet => "danet",
         }
     }
 }
@@ -59,16 +73,26 @@ impl fmt::Display for ModelSpec {
     }
 }
 
-/// A registered configuration and the paper's Table I figures for it, where it has a row.
+/// One row of the paper's Table I (RUGD, 24 classes) and what the official code measures for it
+/// (ptflops 0.7, reference.md section 8). GFLOPs are multiply-accumulates, without / with memory.
+#[derive(Clone, Copy, Debug)]
+pub struct PaperRow {
+    pub label: &'static str,
+    pub params_m: f64,
+    pub gflops: (f64, Option<f64>),
+    pub official_688x512: (f64, Option<f64>),
+    pub official_550x688: (f64, Option<f64>),
+    /// The input (H, W) at which the paper's figure reproduces from the official code.
+    pub compare_at: [usize; 2],
+}
+
+/// A registered configuration, with its Table I row where the paper has one.
 #[derive(Clone, Copy, Debug)]
 pub struct RegistryEntry {
     pub encoder: EncoderKind,
     pub output_stride: usize,
     pub decoder: DecoderKind,
-    /// Paper Table I #Param in millions (the same with and without memory), if a row exists.
-    pub paper_params_m: Option<f64>,
-    /// Paper Table I row label.
-    pub paper_row: Option<&'static str>,
+    pub paper: Option<PaperRow>,
 }
 
 pub const REGISTRY: &[RegistryEntry] = &[
@@ -76,57 +100,183 @@ pub const REGISTRY: &[RegistryEntry] = &[
         encoder: EncoderKind::ResNet18,
         output_stride: 16,
         decoder: DecoderKind::Upsampling,
-        paper_params_m: Some(12.96),
-        paper_row: Some("ResNet18 + Upsampling"),
+        paper: Some(PaperRow {
+            label: "ResNet18 + Upsampling",
+            params_m: 12.96,
+            gflops: (23.9, Some(23.92)),
+            official_688x512: (23.94, Some(23.97)),
+            official_550x688: (26.07, Some(26.11)),
+            compare_at: [688, 512],
+        }),
     },
     RegistryEntry {
         encoder: EncoderKind::ResNet18,
         output_stride: 8,
         decoder: DecoderKind::Upsampling,
-        paper_params_m: None,
-        paper_row: None,
+        paper: None,
+    },
+    RegistryEntry {
+        encoder: EncoderKind::ResNet18,
+        output_stride: 16,
+        decoder: DecoderKind::PspNet,
+        paper: Some(PaperRow {
+            label: "ResNet18 + PSPNet",
+            params_m: 16.77,
+            gflops: (27.83, Some(27.85)),
+            official_688x512: (28.01, Some(28.04)),
+            official_550x688: (30.52, Some(30.56)),
+            compare_at: [688, 512],
+        }),
+    },
+    RegistryEntry {
+        encoder: EncoderKind::ResNet18,
+        output_stride: 8,
+        decoder: DecoderKind::PspNet,
+        paper: None,
     },
     RegistryEntry {
         encoder: EncoderKind::ResNet18,
         output_stride: 16,
         decoder: DecoderKind::DeepLabV3,
-        paper_params_m: Some(16.5),
-        paper_row: Some("ResNet18 + DeepLabv3"),
+        paper: Some(PaperRow {
+            label: "ResNet18 + DeepLabv3",
+            params_m: 16.5,
+            gflops: (28.6, Some(28.62)),
+            official_688x512: (28.64, Some(28.67)),
+            official_550x688: (31.21, Some(31.25)),
+            compare_at: [688, 512],
+        }),
     },
     RegistryEntry {
         encoder: EncoderKind::ResNet18,
         output_stride: 8,
         decoder: DecoderKind::DeepLabV3,
-        paper_params_m: Some(16.5),
-        paper_row: Some("ResNet18 (OS 8) + DeepLabv3"),
+        paper: Some(PaperRow {
+            label: "ResNet18 (OS 8) + DeepLabv3",
+            params_m: 16.5,
+            gflops: (93.37, Some(93.43)),
+            official_688x512: (93.44, Some(93.57)),
+            official_550x688: (100.73, Some(100.88)),
+            compare_at: [688, 512],
+        }),
+    },
+    RegistryEntry {
+        encoder: EncoderKind::ResNet18,
+        output_stride: 16,
+        decoder: DecoderKind::DaNet,
+        paper: Some(PaperRow {
+            label: "ResNet18 + DANet",
+            params_m: 13.27,
+            gflops: (25.61, Some(25.64)),
+            official_688x512: (23.87, Some(24.72)),
+            official_550x688: (26.02, Some(26.96)),
+            compare_at: [688, 512],
+        }),
+    },
+    RegistryEntry {
+        encoder: EncoderKind::ResNet18,
+        output_stride: 8,
+        decoder: DecoderKind::DaNet,
+        paper: None,
+    },
+    RegistryEntry {
+        encoder: EncoderKind::ResNet50,
+        output_stride: 8,
+        decoder: DecoderKind::DeepLabV3,
+        paper: Some(PaperRow {
+            label: "ResNet50 (OS 8) + DeepLabv3",
+            params_m: 42.13,
+            gflops: (242.94, Some(243.21)),
+            official_688x512: (243.17, Some(243.71)),
+            official_550x688: (262.12, Some(262.71)),
+            compare_at: [688, 512],
+        }),
+    },
+    RegistryEntry {
+        encoder: EncoderKind::ResNet50,
+        output_stride: 16,
+        decoder: DecoderKind::DeepLabV3,
+        paper: None,
+    },
+    RegistryEntry {
+        encoder: EncoderKind::ResNet50,
+        output_stride: 8,
+        decoder: DecoderKind::PspNet,
+        paper: None,
+    },
+    RegistryEntry {
+        encoder: EncoderKind::ResNet50,
+        output_stride: 16,
+        decoder: DecoderKind::PspNet,
+        paper: None,
+    },
+    RegistryEntry {
+        encoder: EncoderKind::ResNet50Torchvision,
+        output_stride: 8,
+        decoder: DecoderKind::DeepLabV3,
+        paper: None,
+    },
+    RegistryEntry {
+        encoder: EncoderKind::ResNet50Torchvision,
+        output_stride: 16,
+        decoder: DecoderKind::DeepLabV3,
+        paper: None,
+    },
+    RegistryEntry {
+        encoder: EncoderKind::ResNet50Torchvision,
+        output_stride: 8,
+        decoder: DecoderKind::PspNet,
+        paper: None,
+    },
+    RegistryEntry {
+        encoder: EncoderKind::ResNet50Torchvision,
+        output_stride: 16,
+        decoder: DecoderKind::PspNet,
+        paper: None,
     },
     RegistryEntry {
         encoder: EncoderKind::MobileNetV2,
         output_stride: 16,
         decoder: DecoderKind::Upsampling,
-        paper_params_m: Some(2.64),
-        paper_row: Some("MobileNetV2 + Upsampling"),
+        paper: Some(PaperRow {
+            label: "MobileNetV2 + Upsampling",
+            params_m: 2.64,
+            gflops: (4.65, None),
+            official_688x512: (8.17, None),
+            official_550x688: (8.88, None),
+            compare_at: [688, 512],
+        }),
     },
     RegistryEntry {
         encoder: EncoderKind::MobileNetV2,
         output_stride: 8,
         decoder: DecoderKind::Upsampling,
-        paper_params_m: None,
-        paper_row: None,
+        paper: None,
     },
     RegistryEntry {
         encoder: EncoderKind::MobileNetV2,
         output_stride: 16,
         decoder: DecoderKind::DeepLabV3,
-        paper_params_m: None,
-        paper_row: Some("MobileNetV2 + DeepLabv3 (Table II)"),
+        paper: None,
     },
     RegistryEntry {
         encoder: EncoderKind::MobileNetV2,
         output_stride: 8,
         decoder: DecoderKind::DeepLabV3,
-        paper_params_m: None,
-        paper_row: None,
+        paper: None,
+    },
+    RegistryEntry {
+        encoder: EncoderKind::HrNetW48,
+        output_stride: 4,
+        decoder: DecoderKind::Upsampling,
+        paper: Some(PaperRow {
+            label: "HRNetV2-W48 (OS 4) + Upsampling",
+            params_m: 65.86,
+            gflops: (137.48, Some(137.74)),
+            official_688x512: (126.80, Some(127.56)),
+            official_550x688: (137.76, Some(138.58)),
+            compare_at: [550, 688],
+        }),
     },
 ];
 

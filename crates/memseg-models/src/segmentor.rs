@@ -1,10 +1,11 @@
 //! Encoder + optional memory + decoder + auxiliary head, assembled from a [`ModelSpec`].
 
-use crate::heads::{Aspp, ClassifierBlock, Decoder, DeepLabV3Head};
+use crate::heads::{Aspp, ClassifierBlock, DanetHead, Decoder, DeepLabV3Head, PointwiseHead, PspHead};
+use crate::hrnet::HrNet;
 use crate::layers::resize_bilinear;
 use crate::mobilenetv2::MobileNetV2;
 use crate::registry::{DecoderKind, EncoderKind, ModelSpec};
-use crate::resnet::ResNet18;
+use crate::resnet::{Depth, ResNet, Stem};
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor};
 use memseg_nn::memory::{Memory, MemoryOptions};
@@ -12,14 +13,21 @@ use memseg_nn::memory::{Memory, MemoryOptions};
 #[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum Encoder {
-    ResNet18(ResNet18),
+    ResNet(ResNet),
     MobileNetV2(MobileNetV2),
+    HrNet(HrNet),
 }
 
 impl Encoder {
-    fn forward(&self, x: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
+    /// (input of the aux head, encoder output).
+    pub fn forward(&self, x: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
         match self {
-            Encoder::ResNet18(e) => e.forward(x),
+            Encoder::ResNet(e) => e.forward(x),
+            // HRNet has no aux head; its features stand in for the aux input.
+            Encoder::HrNet(e) => {
+                let f = e.forward(x);
+                (f.clone(), f)
+            }
             Encoder::MobileNetV2(e) => e.forward(x),
         }
     }
@@ -80,23 +88,34 @@ pub const LOGIT_ALIGN_CORNERS: bool = true;
 
 impl Segmentor {
     pub fn new(spec: ModelSpec, options: &BuildOptions, device: &Device) -> Self {
+        let resnet = |depth, stem| {
+            let (aux, out) = ResNet::channels(depth);
+            (
+                Encoder::ResNet(ResNet::new(depth, stem, spec.output_stride, device)),
+                aux,
+                out,
+            )
+        };
         let (encoder, aux_ch, out_ch) = match spec.encoder {
-            EncoderKind::ResNet18 => (
-                Encoder::ResNet18(ResNet18::new(spec.output_stride, device)),
-                ResNet18::AUX_CHANNELS,
-                ResNet18::OUT_CHANNELS,
-            ),
+            EncoderKind::ResNet18 => resnet(Depth::R18, Stem::Torchvision),
+            EncoderKind::ResNet50 => resnet(Depth::R50, Stem::Deep),
+            EncoderKind::ResNet50Torchvision => resnet(Depth::R50, Stem::Torchvision),
             EncoderKind::MobileNetV2 => (
                 Encoder::MobileNetV2(MobileNetV2::new(spec.output_stride, device)),
                 MobileNetV2::AUX_CHANNELS,
                 MobileNetV2::OUT_CHANNELS,
             ),
+            EncoderKind::HrNetW48 => {
+                assert_eq!(spec.output_stride, 4, "HRNetV2-W48 runs at output stride 4");
+                (Encoder::HrNet(HrNet::w48(device)), 0, HrNet::OUT_CHANNELS)
+            }
         };
         let classes = options.classes;
         let decoder = match spec.decoder {
-            DecoderKind::Upsampling => {
-                Decoder::Upsampling(ClassifierBlock::new(out_ch, 256, classes, 0.1, device))
+            DecoderKind::Upsampling if spec.encoder == EncoderKind::HrNetW48 => {
+                Decoder::Pointwise(PointwiseHead::new(out_ch, classes, device))
             }
+            DecoderKind::Upsampling => Decoder::Upsampling(ClassifierBlock::new(out_ch, 256, classes, 0.1, device)),
             DecoderKind::DeepLabV3 => {
                 let rates = if spec.output_stride == 8 {
                     [12, 24, 36]
@@ -108,15 +127,17 @@ impl Segmentor {
                     cls: ClassifierBlock::new(Aspp::CHANNELS, 256, classes, 0.1, device),
                 })
             }
+            DecoderKind::PspNet => Decoder::PspNet(PspHead::new(out_ch, classes, device)),
+            DecoderKind::DaNet => Decoder::DaNet(DanetHead::new(out_ch, classes, device)),
         };
         // The official aux head keeps 256 hidden channels for ResNet and the block's own 96 for
         // MobileNetV2 (reference.md 1.2, 8).
         let aux_hidden = match spec.encoder {
-            EncoderKind::ResNet18 => 256,
             EncoderKind::MobileNetV2 => aux_ch,
+            _ => 256,
         };
-        let aux = options
-            .aux_head
+        // The official HRNet config sets aux_weight 0 and builds no aux head.
+        let aux = (options.aux_head && spec.encoder != EncoderKind::HrNetW48)
             .then(|| ClassifierBlock::new(aux_ch, aux_hidden, classes, 0.1, device));
         let memory = spec.memory.then(|| {
             Memory::new(

@@ -30,10 +30,7 @@ pub fn agreement(ours: &[f32], reference: &[f64]) -> Agreement {
 /// Panics with the name, the relative error and the max abs difference when above `tol`.
 pub fn assert_close(name: &str, ours: &[f32], reference: &[f64], tol: f64) -> Agreement {
     let a = agreement(ours, reference);
-    eprintln!(
-        "{name}: relative {:.3e}, max abs {:.3e}",
-        a.relative, a.max_abs
-    );
+    eprintln!("{name}: relative {:.3e}, max abs {:.3e}", a.relative, a.max_abs);
     assert!(
         a.relative <= tol && a.relative.is_finite(),
         "{name}: relative error {:.3e} > {tol:.1e} (max abs {:.3e})",

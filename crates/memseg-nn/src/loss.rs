@@ -10,11 +10,7 @@ pub const IGNORE_INDEX: i64 = 255;
 /// as `torch.nn.CrossEntropyLoss(weight, ignore_index=255)`: the mean over the non-ignored
 /// pixels, weighted by the class weights when given (sum of w[y] * nll / sum of w[y]).
 /// Burn's own `CrossEntropyLoss` gathers before masking and panics on 255.
-pub fn masked_cross_entropy(
-    logits: Tensor<4>,
-    labels: Tensor<3, Int>,
-    class_weights: Option<&Tensor<1>>,
-) -> Tensor<1> {
+pub fn masked_cross_entropy(logits: Tensor<4>, labels: Tensor<3, Int>, class_weights: Option<&Tensor<1>>) -> Tensor<1> {
     let logp = log_softmax(logits, 1);
     let valid = labels.clone().not_equal_elem(IGNORE_INDEX);
     let safe = labels.mask_fill(valid.clone().bool_not(), 0);
@@ -23,10 +19,7 @@ pub fn masked_cross_entropy(
     let mut weight = valid.float();
     if let Some(w) = class_weights {
         let [b, h, wd] = safe.dims();
-        let per_pixel = w
-            .clone()
-            .select(0, safe.reshape([b * h * wd]))
-            .reshape([b, h, wd]);
+        let per_pixel = w.clone().select(0, safe.reshape([b * h * wd])).reshape([b, h, wd]);
         weight = weight * per_pixel;
     }
     (nll * weight.clone()).sum() / weight.sum().clamp_min(f32::MIN_POSITIVE)

@@ -135,12 +135,7 @@ pub struct MemoryTrainOutput {
 
 /// Row-wise L2 normalisation with PyTorch's `F.normalize` epsilon.
 pub fn l2_normalize<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
-    let norm = x
-        .clone()
-        .powi_scalar(2)
-        .sum_dim(dim)
-        .sqrt()
-        .clamp_min(1e-12);
+    let norm = x.clone().powi_scalar(2).sum_dim(dim).sqrt().clamp_min(1e-12);
     x / norm
 }
 
@@ -155,10 +150,7 @@ pub fn init_items(k: usize, d: usize, seed: u64, device: &Device) -> Tensor<2> {
 impl Memory {
     /// A memory of `k` items of dimension `d`, items seeded, gamma at `options.gamma_init`.
     pub fn new(k: usize, d: usize, options: MemoryOptions, seed: u64, device: &Device) -> Self {
-        let gamma = Tensor::<1>::from_data(
-            TensorData::new(vec![options.gamma_init as f32], [1]),
-            device,
-        );
+        let gamma = Tensor::<1>::from_data(TensorData::new(vec![options.gamma_init as f32], [1]), device);
         let items = init_items(k, d, seed, device);
         Self {
             gamma: Param::from_tensor(gamma),
@@ -244,8 +236,7 @@ impl Memory {
         let negative = items.clone().select(0, top2);
 
         // Triplet loss, as torch.nn.TripletMarginLoss (p = 2, eps = 1e-6 inside the distance).
-        let dist =
-            |a: Tensor<2>, p: Tensor<2>| (a - p).add_scalar(1e-6).powi_scalar(2).sum_dim(1).sqrt();
+        let dist = |a: Tensor<2>, p: Tensor<2>| (a - p).add_scalar(1e-6).powi_scalar(2).sum_dim(1).sqrt();
         let per_position = (dist(query.clone(), positive.clone()) - dist(query.clone(), negative))
             .add_scalar(self.options.margin)
             .clamp_min(0.0)

@@ -15,11 +15,7 @@ fn fixture() -> Value {
 }
 
 fn floats(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect()
+    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
 }
 
 fn features(b: usize, d: usize, h: usize, w: usize, scale: f64) -> Vec<f32> {
@@ -35,10 +31,7 @@ fn items0(k: usize, d: usize, device: &Device) -> Tensor<2> {
     let raw: Vec<f32> = (0..k * d)
         .map(|i| (0.5 + 0.5 * (0.71 * i as f64 + 1.0).sin()) as f32)
         .collect();
-    memseg_nn::memory::l2_normalize(
-        Tensor::<2>::from_data(TensorData::new(raw, [k, d]), device),
-        1,
-    )
+    memseg_nn::memory::l2_normalize(Tensor::<2>::from_data(TensorData::new(raw, [k, d]), device), 1)
 }
 
 fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -56,11 +49,7 @@ fn check(case: &str, variant: &str) {
     let mut memory = Memory::new(k, d, options, 0, &device);
     memory.set_items(items0(k, d, &device));
 
-    let f = Tensor::<4>::from_data(
-        TensorData::new(features(b, d, h, w, scale), [b, d, h, w]),
-        &device,
-    )
-    .require_grad();
+    let f = Tensor::<4>::from_data(TensorData::new(features(b, d, h, w, scale), [b, d, h, w]), &device).require_grad();
     let out = memory.forward_train(f.clone());
     let n = b * d * h * w;
     let lw: Vec<f32> = (0..n).map(|i| (0.13 * i as f64).cos() as f32).collect();
@@ -69,12 +58,7 @@ fn check(case: &str, variant: &str) {
     let grads = total.backward();
 
     let tag = |t: &str| format!("{case}/{variant}/{t}");
-    assert_close(
-        &tag("output"),
-        &to_vec(out.features),
-        &floats(&c["output"]),
-        TOL,
-    );
+    assert_close(&tag("output"), &to_vec(out.features), &floats(&c["output"]), TOL);
     assert_close(
         &tag("triplet"),
         &to_vec(out.triplet),
@@ -87,26 +71,11 @@ fn check(case: &str, variant: &str) {
         &[c["compact"].as_f64().unwrap()],
         TOL,
     );
-    assert_close(
-        &tag("new_items"),
-        &to_vec(out.new_items),
-        &floats(&c["new_items"]),
-        TOL,
-    );
+    assert_close(&tag("new_items"), &to_vec(out.new_items), &floats(&c["new_items"]), TOL);
     let gf = f.grad(&grads).expect("feature gradient");
-    assert_close(
-        &tag("grad_features"),
-        &to_vec(gf),
-        &floats(&c["grad_features"]),
-        TOL,
-    );
+    assert_close(&tag("grad_features"), &to_vec(gf), &floats(&c["grad_features"]), TOL);
     let gg = memory.gamma.val().grad(&grads).expect("gamma gradient");
-    assert_close(
-        &tag("grad_gamma"),
-        &to_vec(gg),
-        &floats(&c["grad_gamma"]),
-        TOL,
-    );
+    assert_close(&tag("grad_gamma"), &to_vec(gg), &floats(&c["grad_gamma"]), TOL);
 }
 
 #[test]
@@ -132,12 +101,7 @@ fn paper_d512_k24() {
 #[test]
 fn official_with_unassigned_items() {
     let fx = fixture();
-    assert!(
-        fx["unassigned/official"]["assigned_items"]
-            .as_u64()
-            .unwrap()
-            < 24
-    );
+    assert!(fx["unassigned/official"]["assigned_items"].as_u64().unwrap() < 24);
     check("unassigned", "official");
 }
 
@@ -151,10 +115,7 @@ fn eval_read_leaves_items_alone_and_matches_training_output() {
     let device = Device::flex();
     let memory = Memory::new(6, 8, MemoryOptions::official(), 3, &device);
     let before = to_vec(memory.items.val());
-    let f = Tensor::<4>::from_data(
-        TensorData::new(features(2, 8, 3, 3, 1.0), [2, 8, 3, 3]),
-        &device,
-    );
+    let f = Tensor::<4>::from_data(TensorData::new(features(2, 8, 3, 3, 1.0), [2, 8, 3, 3]), &device);
     let read = to_vec(memory.read(f.clone()));
     let train = memory.forward_train(f);
     assert_eq!(to_vec(memory.items.val()), before);

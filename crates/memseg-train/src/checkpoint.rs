@@ -61,12 +61,8 @@ pub fn resolve(path: &Path) -> PathBuf {
 pub fn load_meta(path: &Path) -> Result<CheckpointMeta> {
     let dir = resolve(path);
     let meta_path = dir.join(META_FILE);
-    let text = std::fs::read_to_string(&meta_path).with_context(|| {
-        format!(
-            "{}: no checkpoint here (expected {META_FILE})",
-            path.display()
-        )
-    })?;
+    let text = std::fs::read_to_string(&meta_path)
+        .with_context(|| format!("{}: no checkpoint here (expected {META_FILE})", path.display()))?;
     serde_json::from_str(&text)
         .map_err(|e| anyhow::anyhow!("{}: corrupt checkpoint metadata ({e})", meta_path.display()))
 }
@@ -76,11 +72,10 @@ pub fn load(path: &Path, device: &Device) -> Result<(Segmentor, CheckpointMeta)>
     let meta = load_meta(path)?;
     let dir = resolve(path);
     let model_path = dir.join(MODEL_FILE);
-    let bytes = std::fs::read(&model_path)
-        .with_context(|| format!("{}: cannot read model weights", model_path.display()))?;
-    let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes)).map_err(|e| {
-        anyhow::anyhow!("{}: not a memseg model file ({e:?})", model_path.display())
-    })?;
+    let bytes =
+        std::fs::read(&model_path).with_context(|| format!("{}: cannot read model weights", model_path.display()))?;
+    let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes))
+        .map_err(|e| anyhow::anyhow!("{}: not a memseg model file ({e:?})", model_path.display()))?;
     let model = build_model(&meta.config, device)?
         .try_load_record(record)
         .map_err(|e| {

@@ -179,16 +179,15 @@ impl Default for EvalConfig {
 impl Config {
     /// Parses TOML; errors name the file and the offending key.
     pub fn from_toml(text: &str, origin: &Path) -> Result<Self> {
-        let cfg: Config = toml::from_str(text)
-            .map_err(|e| anyhow::anyhow!("{}: {}", origin.display(), one_line(&e.to_string())))?;
+        let cfg: Config =
+            toml::from_str(text).map_err(|e| anyhow::anyhow!("{}: {}", origin.display(), one_line(&e.to_string())))?;
         cfg.validate()
             .map_err(|e| anyhow::anyhow!("{}: {e}", origin.display()))?;
         Ok(cfg)
     }
 
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("{}: cannot read config", path.display()))?;
+        let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read config", path.display()))?;
         Self::from_toml(&text, path)
     }
 
@@ -250,10 +249,7 @@ impl Config {
             );
         }
         if !["official", "present"].contains(&self.eval.miou.as_str()) {
-            bail!(
-                "eval.miou = '{}': expected 'official' or 'present'",
-                self.eval.miou
-            );
+            bail!("eval.miou = '{}': expected 'official' or 'present'", self.eval.miou);
         }
         if !["synthetic", "rugd-list"].contains(&self.data.dataset.as_str()) {
             bail!(

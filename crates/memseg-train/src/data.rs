@@ -26,10 +26,7 @@ pub fn palette_for(cfg: &Config) -> Result<Palette> {
 /// Generates the synthetic set when it is the configured dataset and not there yet.
 pub fn ensure_dataset(cfg: &Config) -> Result<()> {
     if cfg.data.dataset == "synthetic" && !cfg.data.root.join(&cfg.data.train_list).exists() {
-        tracing::info!(
-            "generating the synthetic dataset under {}",
-            cfg.data.root.display()
-        );
+        tracing::info!("generating the synthetic dataset under {}", cfg.data.root.display());
         synth::generate(&cfg.data.root, &cfg.data.synth)?;
     }
     Ok(())
@@ -46,14 +43,8 @@ pub fn open_splits(cfg: &Config) -> Result<Splits> {
         );
     }
     let root = &cfg.data.root;
-    let open = |list: &std::path::Path| {
-        SegDataset::from_list(
-            root,
-            &root.join(list),
-            palette.clone(),
-            LabelEncoding::Color,
-        )
-    };
+    let open =
+        |list: &std::path::Path| SegDataset::from_list(root, &root.join(list), palette.clone(), LabelEncoding::Color);
     let val_path = root.join(&cfg.data.val_list);
     Ok(Splits {
         train: open(&cfg.data.train_list)?,

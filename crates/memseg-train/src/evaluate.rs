@@ -52,12 +52,7 @@ pub fn predict_sample(
 }
 
 /// Confusion matrix of `model` (in eval mode) over every image of `ds`.
-pub fn evaluate(
-    model: &Segmentor,
-    ds: &SegDataset,
-    flip: bool,
-    device: &Device,
-) -> Result<ConfusionMatrix> {
+pub fn evaluate(model: &Segmentor, ds: &SegDataset, flip: bool, device: &Device) -> Result<ConfusionMatrix> {
     let mut cm = ConfusionMatrix::new(ds.num_classes());
     let pb = crate::progress::bar(ds.len() as u64, "evaluating");
     for i in 0..ds.len() {

@@ -24,9 +24,7 @@ impl MiouConvention {
     pub fn describe(self) -> &'static str {
         match self {
             Self::Official => "official (classes absent from GT and prediction count as 0)",
-            Self::Present => {
-                "present (classes absent from GT and prediction skipped, as mmsegmentation)"
-            }
+            Self::Present => "present (classes absent from GT and prediction skipped, as mmsegmentation)",
         }
     }
 }
@@ -47,11 +45,7 @@ impl ConfusionMatrix {
     }
 
     pub fn add(&mut self, gt: &[u8], pred: &[u8]) {
-        assert_eq!(
-            gt.len(),
-            pred.len(),
-            "ground truth and prediction sizes differ"
-        );
+        assert_eq!(gt.len(), pred.len(), "ground truth and prediction sizes differ");
         let k = self.classes;
         for (&g, &p) in gt.iter().zip(pred) {
             let (g, p) = (g as usize, p as usize);
@@ -68,15 +62,11 @@ impl ConfusionMatrix {
     }
 
     fn row(&self, c: usize) -> u64 {
-        self.counts[c * self.classes..(c + 1) * self.classes]
-            .iter()
-            .sum()
+        self.counts[c * self.classes..(c + 1) * self.classes].iter().sum()
     }
 
     fn col(&self, c: usize) -> u64 {
-        (0..self.classes)
-            .map(|g| self.counts[g * self.classes + c])
-            .sum()
+        (0..self.classes).map(|g| self.counts[g * self.classes + c]).sum()
     }
 
     /// IoU per class; `None` where the class has neither ground truth nor prediction.
@@ -111,14 +101,8 @@ impl ConfusionMatrix {
     /// Overall pixel accuracy.
     pub fn aacc(&self) -> f64 {
         let total: u64 = self.counts.iter().sum();
-        let correct: u64 = (0..self.classes)
-            .map(|c| self.counts[c * self.classes + c])
-            .sum();
-        if total == 0 {
-            0.0
-        } else {
-            correct as f64 / total as f64
-        }
+        let correct: u64 = (0..self.classes).map(|c| self.counts[c * self.classes + c]).sum();
+        if total == 0 { 0.0 } else { correct as f64 / total as f64 }
     }
 
     pub fn total(&self) -> u64 {
@@ -128,9 +112,7 @@ impl ConfusionMatrix {
 
 fn mean_under(values: &[Option<f64>], convention: MiouConvention) -> f64 {
     match convention {
-        MiouConvention::Official => {
-            values.iter().map(|v| v.unwrap_or(0.0)).sum::<f64>() / values.len().max(1) as f64
-        }
+        MiouConvention::Official => values.iter().map(|v| v.unwrap_or(0.0)).sum::<f64>() / values.len().max(1) as f64,
         MiouConvention::Present => {
             let present: Vec<f64> = values.iter().flatten().copied().collect();
             if present.is_empty() {
@@ -154,11 +136,7 @@ pub struct Scores {
 }
 
 impl Scores {
-    pub fn from_matrix(
-        cm: &ConfusionMatrix,
-        convention: MiouConvention,
-        class_names: Vec<String>,
-    ) -> Self {
+    pub fn from_matrix(cm: &ConfusionMatrix, convention: MiouConvention, class_names: Vec<String>) -> Self {
         Self {
             convention,
             miou: cm.miou(convention),

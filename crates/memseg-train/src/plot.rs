@@ -34,11 +34,7 @@ pub fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: i64, col
                         for dx in 0..scale {
                             let px = x + (i as i64 * 4 + col) * scale + dx;
                             let py = y + row as i64 * scale + dy;
-                            if px >= 0
-                                && py >= 0
-                                && (px as u32) < img.width()
-                                && (py as u32) < img.height()
-                            {
+                            if px >= 0 && py >= 0 && (px as u32) < img.width() && (py as u32) < img.height() {
                                 img.put_pixel(px as u32, py as u32, color);
                             }
                         }
@@ -137,8 +133,7 @@ pub fn line_chart(series: &[Series], width: u32, height: u32) -> RgbImage {
 
 /// Loss per iteration (total in blue, main CE in orange) from a run's metrics.jsonl.
 pub fn loss_curve(metrics: &Path, out: &Path) -> Result<()> {
-    let text = std::fs::read_to_string(metrics)
-        .with_context(|| format!("{}: cannot read", metrics.display()))?;
+    let text = std::fs::read_to_string(metrics).with_context(|| format!("{}: cannot read", metrics.display()))?;
     let mut total = Vec::new();
     let mut main = Vec::new();
     for line in text.lines() {
@@ -147,10 +142,6 @@ pub fn loss_curve(metrics: &Path, out: &Path) -> Result<()> {
         total.push((it, v["loss"].as_f64().unwrap_or(f64::NAN)));
         main.push((it, v["main"].as_f64().unwrap_or(f64::NAN)));
     }
-    let img = line_chart(
-        &[(total, Rgb([31, 119, 180])), (main, Rgb([255, 127, 14]))],
-        640,
-        360,
-    );
+    let img = line_chart(&[(total, Rgb([31, 119, 180])), (main, Rgb([255, 127, 14]))], 640, 360);
     memseg_data::io::write_png_rgb(out, &img)
 }

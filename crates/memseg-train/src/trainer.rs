@@ -45,8 +45,7 @@ pub fn optimizer(cfg: &Config) -> ModuleOptimizer {
             nesterov: false,
         }))
         .with_weight_decay(
-            (cfg.train.weight_decay > 0.0)
-                .then(|| WeightDecayConfig::new(cfg.train.weight_decay as f32)),
+            (cfg.train.weight_decay > 0.0).then(|| WeightDecayConfig::new(cfg.train.weight_decay as f32)),
         )
         .init()
 }
@@ -158,11 +157,9 @@ pub fn train(cfg: &Config, run_dir: &Path, force: bool) -> Result<TrainResult> {
             run_dir.display()
         );
     }
-    std::fs::create_dir_all(run_dir)
-        .with_context(|| format!("{}: cannot create run folder", run_dir.display()))?;
+    std::fs::create_dir_all(run_dir).with_context(|| format!("{}: cannot create run folder", run_dir.display()))?;
     let probe = run_dir.join(".write-test");
-    std::fs::write(&probe, b"ok")
-        .with_context(|| format!("{}: run folder is not writable", run_dir.display()))?;
+    std::fs::write(&probe, b"ok").with_context(|| format!("{}: run folder is not writable", run_dir.display()))?;
     std::fs::remove_file(&probe).ok();
     memseg_data::io::atomic_write(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
 
@@ -234,15 +231,7 @@ pub fn train(cfg: &Config, run_dir: &Path, force: bool) -> Result<TrainResult> {
             wait_total += waited;
             let lr = poly_lr(cfg.train.base_lr, iteration, total, cfg.train.poly_power);
             let t1 = Instant::now();
-            let (m, parts) = train_step(
-                model,
-                &mut optim,
-                cfg,
-                &batch,
-                lr,
-                class_weights.as_ref(),
-                &device,
-            )?;
+            let (m, parts) = train_step(model, &mut optim, cfg, &batch, lr, class_weights.as_ref(), &device)?;
             model = m;
             let entry = StepLog {
                 epoch,

@@ -26,8 +26,7 @@ pub fn overlay(image: &RgbImage, mask: &RgbImage, alpha: f32) -> RgbImage {
 /// Images side by side (same height).
 pub fn hstack(images: &[&RgbImage]) -> RgbImage {
     let h = images.iter().map(|i| i.height()).max().unwrap_or(0);
-    let w: u32 =
-        images.iter().map(|i| i.width()).sum::<u32>() + 4 * images.len().saturating_sub(1) as u32;
+    let w: u32 = images.iter().map(|i| i.width()).sum::<u32>() + 4 * images.len().saturating_sub(1) as u32;
     let mut out = RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
     let mut x0 = 0;
     for img in images {

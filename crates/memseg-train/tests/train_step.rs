@@ -16,17 +16,9 @@ static RNG_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn batch() -> Batch {
     let (b, h, w) = (2, 32, 32);
-    let images = (0..b * 3 * h * w)
-        .map(|i| ((i as f32) * 0.37).sin())
-        .collect();
+    let images = (0..b * 3 * h * w).map(|i| ((i as f32) * 0.37).sin()).collect();
     let labels = (0..b * h * w)
-        .map(|i| {
-            if i % 17 == 0 {
-                255
-            } else {
-                ((i / 40) % 5) as u8
-            }
-        })
+        .map(|i| if i % 17 == 0 { 255 } else { ((i / 40) % 5) as u8 })
         .collect();
     Batch {
         batch: b,
@@ -53,7 +45,7 @@ fn config(train_gamma: bool) -> Config {
 
 fn stem(m: &Segmentor) -> Tensor<4> {
     match &m.encoder {
-        Encoder::ResNet18(e) => e.stem.conv.weight.val(),
+        Encoder::ResNet(e) => e.stem[0].conv.weight.val(),
         _ => unreachable!(),
     }
 }
@@ -74,16 +66,7 @@ fn gamma_moves_only_when_trained() {
         let model = build_model(&cfg, &device).unwrap();
         let before = values(model.memory.as_ref().unwrap().gamma.val())[0];
         assert!((before - 0.1).abs() < 1e-7);
-        let (model, _) = train_step(
-            model,
-            &mut optimizer(&cfg),
-            &cfg,
-            &batch(),
-            0.01,
-            None,
-            &device,
-        )
-        .unwrap();
+        let (model, _) = train_step(model, &mut optimizer(&cfg), &cfg, &batch(), 0.01, None, &device).unwrap();
         let after = values(model.memory.as_ref().unwrap().gamma.val())[0];
         assert_eq!(
             before != after,
@@ -111,23 +94,11 @@ fn step_installs_written_items_and_applies_ten_times_the_rate_to_heads() {
     let g_cls = values(classifier(&model).grad(&grads).unwrap());
     let (w_stem, w_cls) = (values(stem(&model)), values(classifier(&model)));
     device.seed(7);
-    let (model, parts) = train_step(
-        model,
-        &mut optimizer(&cfg),
-        &cfg,
-        &batch(),
-        lr,
-        None,
-        &device,
-    )
-    .unwrap();
+    let (model, parts) = train_step(model, &mut optimizer(&cfg), &cfg, &batch(), lr, None, &device).unwrap();
     assert!(parts.iter().all(|v| v.is_finite()));
     let items = values(model.memory.as_ref().unwrap().items.val());
     let expected = values(expected_items.unwrap());
-    let rel = memseg_nn::compare::agreement(
-        &items,
-        &expected.iter().map(|&v| v as f64).collect::<Vec<_>>(),
-    );
+    let rel = memseg_nn::compare::agreement(&items, &expected.iter().map(|&v| v as f64).collect::<Vec<_>>());
     assert!(
         rel.relative < 1e-6,
         "installed items differ from the written ones: {rel:?}"
