@@ -11,7 +11,7 @@ use memseg_models::registry::REGISTRY;
 use memseg_models::{BuildOptions, Segmentor};
 use memseg_train::checkpoint;
 use memseg_train::data::open_splits;
-use memseg_train::evaluate::{argmax_ids, evaluate, probabilities};
+use memseg_train::evaluate::{argmax_ids, evaluate_with, probabilities};
 use memseg_train::{Config, MiouConvention, Scores, visual};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -96,62 +96,141 @@ pub fn train(a: TrainArgs) -> Result<()> {
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// Run folder or checkpoint folder.
-    #[arg(long)]
-    pub checkpoint: PathBuf,
+    /// Run folder or checkpoint folder; repeat to compare runs (grouped by model, mean ± sd).
+    #[arg(long = "checkpoint", required = true)]
+    pub checkpoints: Vec<PathBuf>,
     /// Split: train, val or test.
     #[arg(long, default_value = "test")]
     pub split: String,
-    /// mIoU convention: official (absent classes count 0) or present (skipped).
+    /// mIoU convention: official, present, rellis19 or rellis18 (default: the run's config).
     #[arg(long)]
     pub miou: Option<String>,
     /// Disable horizontal-flip averaging.
     #[arg(long)]
     pub no_flip: bool,
-    /// Folder for scores.json and per_class.md (default: <checkpoint>/eval-<split>).
+    /// Resize the long side to this before inference (688 RUGD, 960 RELLIS).
+    #[arg(long)]
+    pub long_side: Option<usize>,
+    /// Test scales, comma-separated (e.g. 0.75,1,1.25).
+    #[arg(long, value_delimiter = ',')]
+    pub scales: Option<Vec<f32>>,
+    /// Sliding-window inference with windows of HxW.
+    #[arg(long)]
+    pub slide: Option<String>,
+    /// Window stride as a fraction of the window.
+    #[arg(long)]
+    pub stride_rate: Option<f32>,
+    /// Folder for the report files (default: <checkpoint>/eval-<split>; with several
+    /// checkpoints, a subfolder per checkpoint).
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
 
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let sd = if v.len() > 1 {
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+    } else {
+        f64::NAN
+    };
+    (m, sd)
+}
+
 pub fn eval(a: EvalArgs) -> Result<()> {
     let device = Device::flex();
-    let (model, meta) = checkpoint::load(&a.checkpoint, &device)?;
-    let splits = open_splits(&meta.config)?;
-    let ds = match a.split.as_str() {
-        "train" => splits.train,
-        "val" => splits.val.context("this dataset has no val list")?,
-        "test" => splits.test,
-        other => bail!("--split {other}: expected train, val or test"),
-    };
-    let conv_name = a.miou.unwrap_or(meta.config.eval.miou.clone());
-    let convention = MiouConvention::parse(&conv_name)
-        .with_context(|| format!("--miou {conv_name}: expected official or present"))?;
-    let cm = evaluate(&model, &ds, !a.no_flip && meta.config.eval.flip, &device)?;
-    let scores = Scores::from_matrix(&cm, convention, meta.class_names.clone());
-    println!(
-        "{} on {} ({} images), mIoU convention: {}",
-        meta.config.model.name,
-        a.split,
-        ds.len(),
-        convention.describe()
-    );
-    println!(
-        "mIoU {:.2}  mAcc {:.2}  aAcc {:.2}",
-        100.0 * scores.miou,
-        100.0 * scores.macc,
-        100.0 * scores.aacc
-    );
-    println!("{}", scores.class_table());
-    let out = a
-        .out
-        .unwrap_or_else(|| checkpoint::resolve(&a.checkpoint).join(format!("eval-{}", a.split)));
-    atomic_write(
-        &out.join("scores.json"),
-        serde_json::to_string_pretty(&scores)?.as_bytes(),
-    )?;
-    atomic_write(&out.join("confusion.json"), serde_json::to_string(&cm)?.as_bytes())?;
-    atomic_write(&out.join("per_class.md"), scores.class_table().as_bytes())?;
-    println!("wrote {}", out.display());
+    let mut groups: Vec<(String, Vec<f64>)> = Vec::new();
+    for (n, ckpt) in a.checkpoints.iter().enumerate() {
+        let (model, meta) = checkpoint::load(ckpt, &device)?;
+        let splits = open_splits(&meta.config)?;
+        let ds = match a.split.as_str() {
+            "train" => splits.train,
+            "val" => splits.val.context("this dataset has no val list")?,
+            "test" => splits.test,
+            other => bail!("--split {other}: expected train, val or test"),
+        };
+        let conv_name = a.miou.clone().unwrap_or(meta.config.eval.miou.clone());
+        let convention = MiouConvention::parse(&conv_name)
+            .with_context(|| format!("--miou {conv_name}: expected official, present, rellis19 or rellis18"))?;
+        let mut icfg = meta.config.eval.inference();
+        icfg.flip &= !a.no_flip;
+        if a.long_side.is_some() {
+            icfg.long_side = a.long_side;
+        }
+        if let Some(s) = &a.scales {
+            icfg.scales = s.clone();
+        }
+        if let Some(s) = &a.slide {
+            icfg.mode = "slide".into();
+            icfg.crop = parse_hw(s)?;
+        }
+        if let Some(r) = a.stride_rate {
+            icfg.stride_rate = r;
+        }
+        icfg.validate()?;
+        let cm = evaluate_with(&model, &ds, &icfg, None, &device)?;
+        let scores = Scores::from_matrix(&cm, convention, meta.class_names.clone());
+        println!(
+            "{} ({}) on {} ({} images); {}; mIoU convention: {}",
+            meta.config.model.name,
+            ckpt.display(),
+            a.split,
+            ds.len(),
+            icfg.describe(),
+            convention.describe()
+        );
+        println!(
+            "mIoU {:.2}  mAcc {:.2}  aAcc {:.2}",
+            100.0 * scores.miou,
+            100.0 * scores.macc,
+            100.0 * scores.aacc
+        );
+        let out = match (&a.out, a.checkpoints.len()) {
+            (Some(o), 1) => o.clone(),
+            (Some(o), _) => o.join(format!(
+                "{n}-{}",
+                ckpt.file_name()
+                    .map(|f| f.to_string_lossy().into_owned())
+                    .unwrap_or_default()
+            )),
+            (None, _) => checkpoint::resolve(ckpt).join(format!("eval-{}", a.split)),
+        };
+        if a.checkpoints.len() == 1 {
+            println!("{}", scores.class_table());
+        }
+        atomic_write(
+            &out.join("scores.json"),
+            serde_json::to_string_pretty(&scores)?.as_bytes(),
+        )?;
+        atomic_write(&out.join("confusion.json"), serde_json::to_string(&cm)?.as_bytes())?;
+        let table: String = meta
+            .class_names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| format!("{i}: {n}\n"))
+            .collect();
+        atomic_write(
+            &out.join("per_class.md"),
+            format!("{}\nClass indices in the pictures:\n\n{table}", scores.class_table()).as_bytes(),
+        )?;
+        write_png_rgb(&out.join("confusion.png"), &visual::confusion_png(&cm))?;
+        write_png_rgb(
+            &out.join("per_class_iou.png"),
+            &visual::class_bars(&scores.per_class_iou, &meta.class_colors),
+        )?;
+        println!("wrote {}", out.display());
+        match groups.iter_mut().find(|(m, _)| *m == meta.config.model.name) {
+            Some((_, v)) => v.push(100.0 * scores.miou),
+            None => groups.push((meta.config.model.name.clone(), vec![100.0 * scores.miou])),
+        }
+    }
+    if a.checkpoints.len() > 1 {
+        println!("\n{:<36} {:>5} {:>20}", "model", "runs", "mIoU mean ± sd (%)");
+        for (m, v) in &groups {
+            let (mean, sd) = mean_sd(v);
+            println!("{m:<36} {:>5} {:>12.2} ± {sd:<6.2}", v.len(), mean);
+        }
+    }
     Ok(())
 }
 

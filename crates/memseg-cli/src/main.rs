@@ -1,5 +1,6 @@
 //! `memseg`: train, evaluate and run memory-augmented segmentation networks.
 
+mod analysis;
 mod commands;
 mod demo;
 
@@ -32,6 +33,12 @@ enum Command {
     Stats(commands::StatsArgs),
     /// Generate data, train with and without memory, evaluate both, write a report.
     Demo(demo::DemoArgs),
+    /// mIoU of one or more checkpoints under gamma, brightness, contrast and colour-temperature shifts.
+    Robustness(analysis::RobustnessArgs),
+    /// Memory items: the K x K cosine-similarity heatmap, and which item each pixel of an image addresses.
+    Memory(analysis::MemoryArgs),
+    /// Inference latency (median, p90), frames per second and peak memory, with and without memory.
+    Bench(analysis::BenchArgs),
 }
 
 fn main() -> ExitCode {
@@ -55,6 +62,9 @@ fn main() -> ExitCode {
         Command::Predict(a) => commands::predict(a),
         Command::Stats(a) => commands::stats(a),
         Command::Demo(a) => demo::run(a),
+        Command::Robustness(a) => analysis::robustness(a),
+        Command::Memory(a) => analysis::memory(a),
+        Command::Bench(a) => analysis::bench(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -232,3 +232,96 @@ fn train_eval_predict_round_trip() {
     assert!(ids.pixels().all(|p| p.0[0] < 24));
     assert!(pred.join("test-00-dusk_00000_overlay.png").exists());
 }
+
+#[test]
+fn robustness_memory_and_bench_on_a_tiny_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_tree(dir.path());
+    let run = dir.path().join("run");
+    let (ok, _, err) = memseg(&[
+        "train",
+        "--config",
+        &cfg,
+        "--set",
+        "model.name=mobilenetv2-os16-upsampling-mem",
+        "--run",
+        run.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let out = dir.path().join("rob");
+    let (ok, stdout, err) = memseg(&[
+        "robustness",
+        "--checkpoint",
+        run.to_str().unwrap(),
+        "--split",
+        "test",
+        "--shift",
+        "gamma",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("gamma"), "{stdout}");
+    assert!(out.join("gamma.png").exists() && out.join("robustness.json").exists());
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("robustness.json")).unwrap()).unwrap();
+    assert_eq!(json["gamma"][run.to_str().unwrap()].as_array().unwrap().len(), 5);
+
+    let mem = dir.path().join("mem");
+    let image = dir
+        .path()
+        .join("data/RUGD_frames-with-annotations/test-00-dusk/test-00-dusk_00000.png");
+    let (ok, stdout, err) = memseg(&[
+        "memory",
+        "--checkpoint",
+        run.to_str().unwrap(),
+        "--image",
+        image.to_str().unwrap(),
+        "--out",
+        mem.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("mean pairwise cosine similarity"), "{stdout}");
+    let heat = image::open(mem.join("item_similarity.png")).unwrap();
+    assert_eq!((heat.width(), heat.height()), (24 * 16, 24 * 16));
+    assert!(mem.join("test-00-dusk_00000_addressing.png").exists());
+
+    let (ok, stdout, err) = memseg(&[
+        "bench",
+        "--model",
+        "mobilenetv2-os16-upsampling",
+        "--input",
+        "64x64",
+        "--iters",
+        "2",
+        "--warmup",
+        "1",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let rows: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(rows.as_array().unwrap().len(), 2);
+    assert!(rows[1]["model"].as_str().unwrap().ends_with("-mem"));
+    assert!(rows[0]["median_ms"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn memory_command_rejects_a_model_without_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_tree(dir.path());
+    let run = dir.path().join("run");
+    let (ok, _, err) = memseg(&[
+        "train",
+        "--config",
+        &cfg,
+        "--set",
+        "model.name=mobilenetv2-os16-upsampling",
+        "--run",
+        run.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert_clean_failure(
+        &["memory", "--checkpoint", run.to_str().unwrap()],
+        &["has no memory module"],
+    );
+}

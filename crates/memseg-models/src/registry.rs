@@ -299,7 +299,9 @@ pub fn all_names() -> Vec<String> {
         .collect()
 }
 
-/// Looks a name up in the registry. The error lists the valid names.
+/// Looks a name up in the registry. A name without `-os<N>` is accepted when the registry has
+/// that encoder/decoder pair at a single output stride (e.g. `hrnetv2w48-upsampling`). The error
+/// lists the valid names.
 pub fn lookup(name: &str) -> Result<(ModelSpec, &'static RegistryEntry), String> {
     for entry in REGISTRY {
         for memory in [false, true] {
@@ -308,6 +310,27 @@ pub fn lookup(name: &str) -> Result<(ModelSpec, &'static RegistryEntry), String>
                 return Ok((spec, entry));
             }
         }
+    }
+    let (base, memory) = match name.strip_suffix("-mem") {
+        Some(b) => (b, true),
+        None => (name, false),
+    };
+    let strides: Vec<&'static RegistryEntry> = REGISTRY
+        .iter()
+        .filter(|e| format!("{}-{}", e.encoder.name(), e.decoder.name()) == base)
+        .collect();
+    if let [only] = strides.as_slice() {
+        return Ok((only.spec(memory), only));
+    }
+    if strides.len() > 1 {
+        return Err(format!(
+            "model '{name}' exists at several output strides; name one: {}",
+            strides
+                .iter()
+                .map(|e| e.spec(memory).to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
     }
     Err(format!(
         "unknown model '{name}'; known models: {}",

@@ -36,6 +36,7 @@ fn table_one_parameter_counts() {
     assert_eq!(count("resnet18-os16-pspnet", 24), 16_768_112);
     assert_eq!(count("resnet18-os16-danet", 24), 13_272_338);
     assert_eq!(count("resnet50-os8-deeplabv3", 24), 42_129_392);
+    assert_eq!(count("hrnetv2w48-os4-upsampling", 24), 65_862_984);
     // The torchvision stem: 9,536 parameters instead of the deep stem's 112,832, and layer1's
     // first block reads 64 channels instead of 128.
     assert_eq!(
@@ -50,8 +51,22 @@ fn output_strides_and_odd_sizes() {
     for name in memseg_models::registry::all_names() {
         let (spec, _) = lookup(&name).unwrap();
         let model = Segmentor::new(spec, &BuildOptions::new(5), &device);
-        for (h, w) in [(64, 64), (49, 67)] {
+        for (h, w) in [(64, 64), (49, 67), (97, 131)] {
             let x = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
+            let (_, features) = model.encoder.forward(x.clone());
+            // The cost model derives the same feature size as the forward pass.
+            let cost = model.cost([h, w]);
+            let enc = cost
+                .layers
+                .iter()
+                .rev()
+                .find(|l| l.path.starts_with("encoder"))
+                .unwrap();
+            assert_eq!(
+                enc.output[2..],
+                features.dims()[2..],
+                "{name} at {h}x{w}: cost model feature size"
+            );
             let y = model.forward(x);
             assert_eq!(y.dims(), [1, 5, h, w], "{name} at {h}x{w}");
         }
@@ -59,9 +74,28 @@ fn output_strides_and_odd_sizes() {
 }
 
 #[test]
+fn full_size_forward_at_550_by_688() {
+    let device = Device::flex();
+    let (spec, _) = lookup("mobilenetv2-os16-upsampling-mem").unwrap();
+    let model = Segmentor::new(spec, &BuildOptions::new(24), &device);
+    let x = Tensor::<4>::random([1, 3, 550, 688], Distribution::Normal(0.0, 1.0), &device);
+    assert_eq!(model.forward(x).dims(), [1, 24, 550, 688]);
+}
+
+#[test]
 fn unknown_model_lists_known_names() {
     let err = lookup("resnet19-os16-upsampling").unwrap_err();
     assert!(err.contains("resnet18-os16-upsampling"), "{err}");
+    // A unique output stride may be left out; an ambiguous one must be named.
+    assert_eq!(
+        lookup("hrnetv2w48-upsampling-mem").unwrap().0.to_string(),
+        "hrnetv2w48-os4-upsampling-mem"
+    );
+    let err = lookup("resnet18-deeplabv3").unwrap_err();
+    assert!(
+        err.contains("resnet18-os8-deeplabv3") && err.contains("resnet18-os16-deeplabv3"),
+        "{err}"
+    );
 }
 
 #[test]

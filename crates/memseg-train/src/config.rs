@@ -1,5 +1,6 @@
 //! Run configuration: TOML with defaults from the official code; unknown keys are rejected.
 
+use crate::inference::InferenceConfig;
 use anyhow::{Context, Result, bail};
 use memseg_data::augment::AugmentConfig;
 use memseg_data::synth::SynthConfig;
@@ -162,16 +163,45 @@ impl TrainConfig {
 pub struct EvalConfig {
     /// Average the softmax of the image and its mirror (on in the official evaluation).
     pub flip: bool,
-    /// `"official"` (a class absent from ground truth and prediction counts 0) or `"present"`
-    /// (such classes are skipped, as mmsegmentation's nanmean).
+    /// `"official"` (a class absent from ground truth and prediction counts 0), `"present"`
+    /// (such classes are skipped, as mmsegmentation's nanmean), `"rellis19"` / `"rellis18"`
+    /// (the RELLIS-3D benchmark: class 0 ignored, mean over 19 rows with that row 0, or over 18).
     pub miou: String,
+    /// Resize the long side to this before inference (688 RUGD, 960 RELLIS); none = native.
+    pub long_side: Option<usize>,
+    /// Test scales (multi-scale averages the probabilities).
+    pub scales: Vec<f32>,
+    /// `"whole"` or `"slide"`.
+    pub mode: String,
+    /// Sliding-window size (height, width) and stride as a fraction of it.
+    pub crop: [usize; 2],
+    pub stride_rate: f32,
 }
 
 impl Default for EvalConfig {
     fn default() -> Self {
+        let i = InferenceConfig::default();
         Self {
-            flip: true,
+            flip: i.flip,
             miou: "present".into(),
+            long_side: i.long_side,
+            scales: i.scales,
+            mode: i.mode,
+            crop: i.crop,
+            stride_rate: i.stride_rate,
+        }
+    }
+}
+
+impl EvalConfig {
+    pub fn inference(&self) -> InferenceConfig {
+        InferenceConfig {
+            long_side: self.long_side,
+            scales: self.scales.clone(),
+            flip: self.flip,
+            mode: self.mode.clone(),
+            crop: self.crop,
+            stride_rate: self.stride_rate,
         }
     }
 }
@@ -248,9 +278,13 @@ impl Config {
                 self.model.classes
             );
         }
-        if !["official", "present"].contains(&self.eval.miou.as_str()) {
-            bail!("eval.miou = '{}': expected 'official' or 'present'", self.eval.miou);
+        if crate::metrics::MiouConvention::parse(&self.eval.miou).is_none() {
+            bail!(
+                "eval.miou = '{}': expected 'official', 'present', 'rellis19' or 'rellis18'",
+                self.eval.miou
+            );
         }
+        self.eval.inference().validate()?;
         if !["synthetic", "rugd-list"].contains(&self.data.dataset.as_str()) {
             bail!(
                 "data.dataset = '{}': expected 'synthetic' or 'rugd-list'",

@@ -1,11 +1,12 @@
-//! Whole-image inference and evaluation over a dataset split.
+//! Inference on dataset images and evaluation over a split.
 
+use crate::inference::{InferenceConfig, argmax_planes, infer_probabilities};
 use crate::metrics::ConfusionMatrix;
+use crate::shifts::ShiftKind;
 use anyhow::Result;
 use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor, TensorData};
 use memseg_data::dataset::SegDataset;
-use memseg_data::loader::make_eval_example;
 use memseg_models::Segmentor;
 
 /// Class probabilities (1 x K x H x W) of one normalised CHW image; with `flip`, the average of
@@ -38,7 +39,8 @@ pub fn argmax_ids(p: Tensor<4>) -> Vec<u8> {
         .collect()
 }
 
-/// Prediction for one dataset image at its native size.
+/// Prediction for one dataset image at its native size, whole image with optional flip:
+/// (prediction, ground truth, H, W).
 pub fn predict_sample(
     model: &Segmentor,
     ds: &SegDataset,
@@ -46,22 +48,83 @@ pub fn predict_sample(
     flip: bool,
     device: &Device,
 ) -> Result<(Vec<u8>, Vec<u8>, usize, usize)> {
-    let b = make_eval_example(ds, i)?;
-    let p = probabilities(model, b.images, b.height, b.width, flip, device);
-    Ok((argmax_ids(p), b.labels, b.height, b.width))
+    let cfg = InferenceConfig {
+        flip,
+        ..InferenceConfig::default()
+    };
+    predict_with(model, ds, i, &cfg, None, device)
 }
 
-/// Confusion matrix of `model` (in eval mode) over every image of `ds`.
+/// Prediction for one dataset image under an inference protocol and an optional illumination
+/// shift (kind, strength), at the label's size.
+pub fn predict_with(
+    model: &Segmentor,
+    ds: &SegDataset,
+    i: usize,
+    cfg: &InferenceConfig,
+    shift: Option<(ShiftKind, f32)>,
+    device: &Device,
+) -> Result<(Vec<u8>, Vec<u8>, usize, usize)> {
+    let mut d = ds.load(i)?;
+    if let Some((kind, strength)) = shift {
+        kind.apply(&mut d.image, strength);
+    }
+    let (h, w) = (d.image.height() as usize, d.image.width() as usize);
+    let p = infer_probabilities(model, &d.image, cfg, device);
+    Ok((argmax_planes(&p, model.classes, h, w, device), d.labels, h, w))
+}
+
+/// Confusion matrix of `model` (in eval mode) over every image of `ds`, whole images.
 pub fn evaluate(model: &Segmentor, ds: &SegDataset, flip: bool, device: &Device) -> Result<ConfusionMatrix> {
+    evaluate_with(
+        model,
+        ds,
+        &InferenceConfig {
+            flip,
+            ..InferenceConfig::default()
+        },
+        None,
+        device,
+    )
+}
+
+/// Confusion matrix over every image of `ds` under a protocol and an optional shift.
+pub fn evaluate_with(
+    model: &Segmentor,
+    ds: &SegDataset,
+    cfg: &InferenceConfig,
+    shift: Option<(ShiftKind, f32)>,
+    device: &Device,
+) -> Result<ConfusionMatrix> {
     let mut cm = ConfusionMatrix::new(ds.num_classes());
     let pb = crate::progress::bar(ds.len() as u64, "evaluating");
     for i in 0..ds.len() {
-        let (pred, gt, _, _) = predict_sample(model, ds, i, flip, device)?;
+        let (pred, gt, _, _) = predict_with(model, ds, i, cfg, shift, device)?;
         cm.add(&gt, &pred);
         pb.inc(1);
     }
     pb.finish_and_clear();
     Ok(cm)
+}
+
+/// [`evaluate`] with every image under an illumination shift.
+pub fn evaluate_shifted(
+    model: &Segmentor,
+    ds: &SegDataset,
+    flip: bool,
+    shift: Option<(ShiftKind, f32)>,
+    device: &Device,
+) -> Result<ConfusionMatrix> {
+    evaluate_with(
+        model,
+        ds,
+        &InferenceConfig {
+            flip,
+            ..InferenceConfig::default()
+        },
+        shift,
+        device,
+    )
 }
 
 /// The majority-class baseline: predict the most frequent class of `train` everywhere, scored on

@@ -4,10 +4,12 @@ pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod evaluate;
+pub mod inference;
 pub mod metrics;
 pub mod plot;
 pub mod progress;
 pub mod schedule;
+pub mod shifts;
 pub mod trainer;
 pub mod visual;
 

@@ -10,6 +10,11 @@ pub enum MiouConvention {
     Official,
     /// mmsegmentation: such classes are NaN and skipped (nanmean).
     Present,
+    /// RELLIS-3D benchmark: class 0 (void and dirt merged) is ignored; the mean runs over all
+    /// rows with row 0 scored 0 (the README table's "mean over 19").
+    Rellis19,
+    /// RELLIS-3D benchmark, mean over the 18 real classes (rows 1..).
+    Rellis18,
 }
 
 impl MiouConvention {
@@ -17,6 +22,8 @@ impl MiouConvention {
         match s {
             "official" => Some(Self::Official),
             "present" => Some(Self::Present),
+            "rellis19" => Some(Self::Rellis19),
+            "rellis18" => Some(Self::Rellis18),
             _ => None,
         }
     }
@@ -25,6 +32,8 @@ impl MiouConvention {
         match self {
             Self::Official => "official (classes absent from GT and prediction count as 0)",
             Self::Present => "present (classes absent from GT and prediction skipped, as mmsegmentation)",
+            Self::Rellis19 => "rellis19 (class 0 ignored, mean over all rows with row 0 = 0, as the RELLIS-3D table)",
+            Self::Rellis18 => "rellis18 (class 0 ignored, mean over the other classes)",
         }
     }
 }
@@ -91,11 +100,28 @@ impl ConfusionMatrix {
     }
 
     pub fn miou(&self, convention: MiouConvention) -> f64 {
-        mean_under(&self.iou(), convention)
+        self.under(convention).mean_iou(convention)
     }
 
     pub fn macc(&self, convention: MiouConvention) -> f64 {
-        mean_under(&self.class_accuracy(), convention)
+        let cm = self.under(convention);
+        mean_under(&cm.class_accuracy(), convention)
+    }
+
+    /// The matrix a convention scores: the RELLIS ones drop every pixel whose ground truth is
+    /// class 0 and score row 0 as 0.
+    fn under(&self, convention: MiouConvention) -> ConfusionMatrix {
+        let mut cm = self.clone();
+        if matches!(convention, MiouConvention::Rellis19 | MiouConvention::Rellis18) {
+            for p in 0..self.classes {
+                cm.counts[p] = 0;
+            }
+        }
+        cm
+    }
+
+    fn mean_iou(&self, convention: MiouConvention) -> f64 {
+        mean_under(&self.iou(), convention)
     }
 
     /// Overall pixel accuracy.
@@ -113,6 +139,12 @@ impl ConfusionMatrix {
 fn mean_under(values: &[Option<f64>], convention: MiouConvention) -> f64 {
     match convention {
         MiouConvention::Official => values.iter().map(|v| v.unwrap_or(0.0)).sum::<f64>() / values.len().max(1) as f64,
+        MiouConvention::Rellis19 => {
+            values.iter().skip(1).map(|v| v.unwrap_or(0.0)).sum::<f64>() / values.len().max(1) as f64
+        }
+        MiouConvention::Rellis18 => {
+            values.iter().skip(1).map(|v| v.unwrap_or(0.0)).sum::<f64>() / values.len().saturating_sub(1).max(1) as f64
+        }
         MiouConvention::Present => {
             let present: Vec<f64> = values.iter().flatten().copied().collect();
             if present.is_empty() {

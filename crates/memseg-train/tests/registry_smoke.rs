@@ -1,5 +1,6 @@
 //! Every registered network trains, with and without memory: a few SGD steps on one fixed tiny
-//! batch lower its loss on that batch (dropout masks fixed by reseeding before each measurement).
+//! batch of synthetic frames lower its loss on that batch (dropout masks fixed by reseeding
+//! before each measurement).
 
 use burn::tensor::Device;
 use memseg_data::loader::Batch;
@@ -8,31 +9,31 @@ use memseg_train::Config;
 use memseg_train::checkpoint::build_model;
 use memseg_train::trainer::{compute_loss, optimizer, train_step};
 
+/// Two frames of the synthetic off-road generator, normalised as the trainer sees them.
 fn batch(size: usize) -> Batch {
-    let (b, h, w) = (2, size, size);
-    // Two "classes" separated by a vertical edge with distinct colours, plus some ignore.
-    let mut images = vec![0.0; b * 3 * h * w];
-    let mut labels = vec![0u8; b * h * w];
-    for i in 0..b {
-        for y in 0..h {
-            for x in 0..w {
-                let class = if x + i * 4 < w / 2 { 0 } else { 1 };
-                labels[(i * h + y) * w + x] = if (x + y) % 29 == 0 { 255 } else { class };
-                for c in 0..3 {
-                    let v = if class == 0 {
-                        [1.0, -0.5, 0.2][c]
-                    } else {
-                        [-0.8, 0.6, -0.3][c]
-                    };
-                    images[((i * 3 + c) * h + y) * w + x] = v + 0.1 * ((x * 7 + y * 3 + c) as f32).sin();
-                }
-            }
-        }
+    let palette = memseg_data::Palette::rugd();
+    let light = memseg_data::synth::Lighting {
+        exposure: 1.0,
+        gamma: 1.0,
+        temperature: 0.0,
+        shadow_prob: 0.0,
+        shadow_strength: 1.0,
+        bad_exposure_prob: 0.0,
+    };
+    let mut images = Vec::new();
+    let mut labels = Vec::new();
+    for seq in [3u64, 8] {
+        let (img, ids) = memseg_data::synth::render_frame(&palette, seq, 0, 4, size, size, &light);
+        // Keep 3 classes: the model under test is built for 3.
+        let ids: Vec<u8> = ids.iter().map(|&l| if l == 255 { 255 } else { l % 3 }).collect();
+        let ex = memseg_data::augment::Example::from_rgb(&img, ids);
+        images.extend(memseg_data::augment::normalize_chw(&ex));
+        labels.extend(ex.labels);
     }
     Batch {
-        batch: b,
-        height: h,
-        width: w,
+        batch: 2,
+        height: size,
+        width: size,
         images,
         labels,
         indices: vec![0, 1],

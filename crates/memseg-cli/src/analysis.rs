@@ -1,0 +1,399 @@
+//! `robustness`, `memory` and `bench`: measuring the paper's claims on trained checkpoints.
+
+use anyhow::{Context, Result, bail};
+use burn::module::Module;
+use burn::tensor::{Device, Distribution, Tensor};
+use clap::Args;
+use image::{Rgb, RgbImage};
+use memseg_data::io::{atomic_write, read_rgb, write_png_rgb};
+use memseg_models::{BuildOptions, Segmentor, lookup};
+use memseg_train::data::open_splits;
+use memseg_train::evaluate::evaluate_shifted;
+use memseg_train::shifts::ShiftKind;
+use memseg_train::{MiouConvention, checkpoint, plot};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Args)]
+pub struct RobustnessArgs {
+    /// Checkpoints (run folders) to compare, e.g. a baseline and a memory run.
+    #[arg(long = "checkpoint", required = true)]
+    pub checkpoints: Vec<PathBuf>,
+    /// Split to evaluate.
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// Shift kinds (gamma, brightness, contrast, temperature); all when omitted.
+    #[arg(long = "shift")]
+    pub shifts: Vec<String>,
+    /// mIoU convention: official or present.
+    #[arg(long, default_value = "present")]
+    pub miou: String,
+    /// Average with the mirrored image.
+    #[arg(long)]
+    pub flip: bool,
+    #[arg(long, default_value = "out/robustness")]
+    pub out: PathBuf,
+}
+
+const COLORS: [[u8; 3]; 6] = [
+    [31, 119, 180],
+    [214, 39, 40],
+    [44, 160, 44],
+    [148, 103, 189],
+    [255, 127, 14],
+    [23, 190, 207],
+];
+
+pub fn robustness(a: RobustnessArgs) -> Result<()> {
+    let device = Device::flex();
+    let convention =
+        MiouConvention::parse(&a.miou).with_context(|| format!("--miou {}: expected official or present", a.miou))?;
+    let kinds: Vec<ShiftKind> = if a.shifts.is_empty() {
+        ShiftKind::ALL.to_vec()
+    } else {
+        a.shifts
+            .iter()
+            .map(|s| {
+                ShiftKind::parse(s)
+                    .with_context(|| format!("--shift {s}: expected gamma, brightness, contrast or temperature"))
+            })
+            .collect::<Result<_>>()?
+    };
+    let mut models = Vec::new();
+    for c in &a.checkpoints {
+        let (m, meta) = checkpoint::load(c, &device)?;
+        models.push((c.clone(), m, meta));
+    }
+    let splits = open_splits(&models[0].2.config)?;
+    let ds = match a.split.as_str() {
+        "val" => splits.val.context("this dataset has no val list")?,
+        "test" => splits.test,
+        "train" => splits.train,
+        other => bail!("--split {other}: expected train, val or test"),
+    };
+    // Runs of the same model are one arm: its mean is plotted and its spread printed.
+    let mut arms: Vec<String> = Vec::new();
+    for (_, _, meta) in &models {
+        if !arms.contains(&meta.config.model.name) {
+            arms.push(meta.config.model.name.clone());
+        }
+    }
+    let width = models
+        .iter()
+        .map(|(p, _, _)| label(p).len())
+        .chain(arms.iter().map(|a| a.len() + 7))
+        .max()
+        .unwrap_or(12)
+        .max(12);
+    let mut report = serde_json::Map::new();
+    println!(
+        "mIoU (%) on {} ({} images) under illumination shifts; convention: {}",
+        a.split,
+        ds.len(),
+        convention.describe()
+    );
+    for kind in kinds {
+        let strengths = kind.default_strengths();
+        println!(
+            "\n{:<width$} {}",
+            kind.name(),
+            strengths.iter().map(|s| format!("{s:>8.2}")).collect::<String>()
+        );
+        let mut per_model = serde_json::Map::new();
+        let mut results: Vec<(String, Vec<f64>)> = Vec::new();
+        for (path, model, meta) in &models {
+            let mut values = Vec::new();
+            for &s in &strengths {
+                let cm = evaluate_shifted(model, &ds, a.flip, Some((kind, s)), &device)?;
+                values.push(100.0 * cm.miou(convention));
+            }
+            println!(
+                "{:<width$} {}",
+                label(path),
+                values.iter().map(|v| format!("{v:>8.2}")).collect::<String>()
+            );
+            per_model.insert(path.display().to_string(), serde_json::json!(values));
+            results.push((meta.config.model.name.clone(), values));
+        }
+        let mut series = Vec::new();
+        for (k, arm) in arms.iter().enumerate() {
+            let runs: Vec<&Vec<f64>> = results.iter().filter(|(m, _)| m == arm).map(|(_, v)| v).collect();
+            let stats: Vec<(f64, f64)> = (0..strengths.len())
+                .map(|j| {
+                    let col: Vec<f64> = runs.iter().map(|v| v[j]).collect();
+                    let n = col.len() as f64;
+                    let m = col.iter().sum::<f64>() / n;
+                    let sd = if col.len() > 1 {
+                        (col.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+                    } else {
+                        f64::NAN
+                    };
+                    (m, sd)
+                })
+                .collect();
+            if runs.len() > 1 {
+                println!(
+                    "{:<width$} {}",
+                    format!("{arm} (mean)"),
+                    stats.iter().map(|(m, _)| format!("{m:>8.2}")).collect::<String>()
+                );
+                println!(
+                    "{:<width$} {}",
+                    format!("{arm} (sd)"),
+                    stats.iter().map(|(_, s)| format!("{s:>8.2}")).collect::<String>()
+                );
+            }
+            let points = strengths
+                .iter()
+                .zip(&stats)
+                .map(|(&s, (m, _))| (s as f64, *m))
+                .collect();
+            series.push((points, Rgb(COLORS[k % COLORS.len()])));
+            per_model.insert(format!("{arm} (mean, sd)"), serde_json::json!(stats));
+        }
+        let chart = plot::line_chart(&series, 640, 360);
+        write_png_rgb(&a.out.join(format!("{}.png", kind.name())), &chart)?;
+        per_model.insert("strengths".into(), serde_json::json!(strengths));
+        report.insert(kind.name().into(), serde_json::Value::Object(per_model));
+    }
+    let legend: Vec<String> = arms
+        .iter()
+        .enumerate()
+        .map(|(k, m)| format!("{m} = rgb{:?}", COLORS[k % COLORS.len()]))
+        .collect();
+    report.insert("legend".into(), serde_json::json!(legend));
+    atomic_write(
+        &a.out.join("robustness.json"),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    println!(
+        "\nplots (x: shift strength, y: mean mIoU per model; {}) and robustness.json in {}",
+        legend.join(", "),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn label(p: &std::path::Path) -> String {
+    p.file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| p.display().to_string())
+}
+
+#[derive(Args)]
+pub struct MemoryArgs {
+    /// Run folder or checkpoint of a model with memory.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// An image whose per-pixel item addressing to draw.
+    #[arg(long)]
+    pub image: Option<PathBuf>,
+    #[arg(long, default_value = "out/memory")]
+    pub out: PathBuf,
+}
+
+/// A distinct colour per item index.
+fn item_color(k: usize) -> [u8; 3] {
+    let h = (k as f32 * 0.618_034) % 1.0 * 6.0;
+    let x = 1.0 - (h % 2.0 - 1.0).abs();
+    let (r, g, b) = match h as usize {
+        0 => (1.0, x, 0.0),
+        1 => (x, 1.0, 0.0),
+        2 => (0.0, 1.0, x),
+        3 => (0.0, x, 1.0),
+        4 => (x, 0.0, 1.0),
+        _ => (1.0, 0.0, x),
+    };
+    let v = if k.is_multiple_of(2) { 230.0 } else { 160.0 };
+    [(r * v) as u8, (g * v) as u8, (b * v) as u8]
+}
+
+pub fn memory(a: MemoryArgs) -> Result<()> {
+    let device = Device::flex();
+    let (model, meta) = checkpoint::load(&a.checkpoint, &device)?;
+    let Some(mem) = &model.memory else {
+        bail!(
+            "{}: model '{}' has no memory module",
+            a.checkpoint.display(),
+            meta.config.model.name
+        );
+    };
+    let (mean, sim) = memseg_nn::memory::item_similarity(&mem.items.val());
+    let k = mem.num_items();
+    let img = memseg_train::visual::heatmap(&sim, k, -1.0, 1.0, 16);
+    write_png_rgb(&a.out.join("item_similarity.png"), &img)?;
+    let min = sim
+        .iter()
+        .enumerate()
+        .filter(|(n, _)| n / k != n % k)
+        .map(|(_, v)| *v)
+        .fold(f32::MAX, f32::min);
+    let max = sim
+        .iter()
+        .enumerate()
+        .filter(|(n, _)| n / k != n % k)
+        .map(|(_, v)| *v)
+        .fold(f32::MIN, f32::max);
+    println!(
+        "{k} items of dimension {}; gamma = {:.4}",
+        mem.dim(),
+        mem.gamma
+            .val()
+            .into_data()
+            .convert::<f32>()
+            .try_to_vec::<f32>()
+            .unwrap()[0]
+    );
+    println!(
+        "mean pairwise cosine similarity {mean:.4} (off-diagonal min {min:.4}, max {max:.4}); the paper reports 0.50 without and 0.19 with the triplet loss"
+    );
+    atomic_write(
+        &a.out.join("item_similarity.json"),
+        serde_json::to_string(&serde_json::json!({"items": k, "mean_pairwise": mean, "matrix": sim}))?.as_bytes(),
+    )?;
+    if let Some(path) = &a.image {
+        let rgb = read_rgb(path)?;
+        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+        let ex = memseg_data::augment::Example::from_rgb(&rgb, vec![0; w * h]);
+        let x = Tensor::<4>::from_data(
+            burn::tensor::TensorData::new(memseg_data::augment::normalize_chw(&ex), [1, 3, h, w]),
+            &device,
+        );
+        let addr = model.addressing(x).expect("model has memory");
+        let [_, fh, fw] = addr.dims();
+        let ids: Vec<i64> = addr.into_data().convert::<i64>().try_to_vec::<i64>().unwrap();
+        let mut counts = vec![0usize; k];
+        let mut map = RgbImage::new(w as u32, h as u32);
+        for (px, py, p) in map.enumerate_pixels_mut() {
+            let (fy, fx) = ((py as usize * fh / h).min(fh - 1), (px as usize * fw / w).min(fw - 1));
+            *p = Rgb(item_color(ids[fy * fw + fx] as usize));
+        }
+        for &i in &ids {
+            counts[i as usize] += 1;
+        }
+        let stem = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "image".into());
+        write_png_rgb(
+            &a.out.join(format!("{stem}_addressing.png")),
+            &memseg_train::visual::hstack(&[&rgb, &map]),
+        )?;
+        let used = counts.iter().filter(|&&c| c > 0).count();
+        println!(
+            "{}: {fh}x{fw} feature positions address {used} of {k} items; positions per item {counts:?}",
+            path.display()
+        );
+    }
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Registry model (without `-mem`: both variants are measured).
+    #[arg(long, default_value = "resnet18-os16-deeplabv3")]
+    pub model: String,
+    /// Input HxW.
+    #[arg(long, default_value = "688x512")]
+    pub input: String,
+    #[arg(long, default_value_t = 2)]
+    pub warmup: usize,
+    #[arg(long, default_value_t = 7)]
+    pub iters: usize,
+    #[arg(long, default_value_t = 24)]
+    pub classes: usize,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Peak resident set size of this process so far, in bytes (Linux).
+fn peak_rss() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse::<u64>().ok().map(|kb| kb * 1024)
+}
+
+/// Resets the peak so that each variant's peak is its own (Linux: "5" to clear_refs).
+fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+pub fn bench(a: BenchArgs) -> Result<()> {
+    let (h, w) = {
+        let (h, w) = a
+            .input
+            .split_once(['x', 'X'])
+            .with_context(|| format!("--input {}: expected HxW", a.input))?;
+        (
+            h.trim().parse::<usize>().context("--input height")?,
+            w.trim().parse::<usize>().context("--input width")?,
+        )
+    };
+    let base = a.model.strip_suffix("-mem").unwrap_or(&a.model).to_string();
+    let device = Device::flex();
+    let mut rows = Vec::new();
+    for name in [base.clone(), format!("{base}-mem")] {
+        let (spec, _) = lookup(&name).map_err(anyhow::Error::msg)?;
+        reset_peak_rss();
+        let model = Segmentor::new(spec, &BuildOptions::new(a.classes), &device).valid();
+        let x = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
+        let mut times = Vec::new();
+        for i in 0..a.warmup + a.iters {
+            let t = Instant::now();
+            let y = model.forward(x.clone());
+            let _ = y.into_data(); // wait for the result
+            if i >= a.warmup {
+                times.push(t.elapsed().as_secs_f64());
+            }
+        }
+        times.sort_by(|p, q| p.partial_cmp(q).unwrap());
+        let median = times[times.len() / 2];
+        let p90 = times[((times.len() as f64 * 0.9).ceil() as usize).min(times.len()) - 1];
+        rows.push(serde_json::json!({
+            "model": name, "input": [h, w], "iterations": a.iters, "warmup": a.warmup,
+            "median_ms": median * 1e3, "p90_ms": p90 * 1e3, "fps": 1.0 / median,
+            "peak_rss_mb": peak_rss().map(|b| b as f64 / 1e6),
+            "gmacs": model.cost([h, w]).total() as f64 / 1e9,
+            "threads": rayon::current_num_threads(),
+        }));
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    println!(
+        "Burn Flex CPU, batch 1, 3x{h}x{w}, {} warm-up + {} timed forwards, {} threads",
+        a.warmup,
+        a.iters,
+        rayon::current_num_threads()
+    );
+    println!(
+        "{:<34} {:>11} {:>9} {:>7} {:>14} {:>7}",
+        "model", "median (ms)", "p90 (ms)", "fps", "peak RSS (MB)", "GMAC"
+    );
+    for r in &rows {
+        println!(
+            "{:<34} {:>11.1} {:>9.1} {:>7.2} {:>14} {:>7.2}",
+            r["model"].as_str().unwrap(),
+            r["median_ms"].as_f64().unwrap(),
+            r["p90_ms"].as_f64().unwrap(),
+            r["fps"].as_f64().unwrap(),
+            r["peak_rss_mb"]
+                .as_f64()
+                .map(|v| format!("{v:.0}"))
+                .unwrap_or_else(|| "-".into()),
+            r["gmacs"].as_f64().unwrap(),
+        );
+    }
+    let (t0, t1) = (
+        rows[0]["median_ms"].as_f64().unwrap(),
+        rows[1]["median_ms"].as_f64().unwrap(),
+    );
+    println!(
+        "memory adds {:+.1} ms ({:+.1}%) to the median latency",
+        t1 - t0,
+        100.0 * (t1 - t0) / t0
+    );
+    Ok(())
+}

@@ -1,0 +1,249 @@
+//! Evaluation-time inference as the official `test_mem.py` (semseg) does it: resize so the long
+//! side has a given length, for each scale run the network on the whole image or on sliding
+//! windows, average the softmax with the mirrored image's, resize the probabilities back to the
+//! original size (bilinear, half-pixel centres), average over scales, then take the arg-max.
+
+use crate::evaluate::argmax_ids;
+use anyhow::{Result, bail};
+use burn::tensor::activation::softmax;
+use burn::tensor::{Device, Tensor, TensorData};
+use image::RgbImage;
+use memseg_data::augment::{MEAN, STD, resize_bilinear};
+use memseg_models::Segmentor;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct InferenceConfig {
+    /// Resize so that the long side has this many pixels (688 for RUGD, 960 for RELLIS in the
+    /// official evaluation); `None` keeps the native size.
+    pub long_side: Option<usize>,
+    /// Scales applied to the (long-side-resized) image; the probabilities are averaged.
+    pub scales: Vec<f32>,
+    /// Average the softmax of the image and of its mirror.
+    pub flip: bool,
+    /// `"whole"` or `"slide"`.
+    pub mode: String,
+    /// Sliding-window size (height, width).
+    pub crop: [usize; 2],
+    /// Window stride as a fraction of the window (the official 2/3).
+    pub stride_rate: f32,
+}
+
+impl Default for InferenceConfig {
+    fn default() -> Self {
+        Self {
+            long_side: None,
+            scales: vec![1.0],
+            flip: true,
+            mode: "whole".into(),
+            crop: [512, 512],
+            stride_rate: 2.0 / 3.0,
+        }
+    }
+}
+
+impl InferenceConfig {
+    pub fn validate(&self) -> Result<()> {
+        if self.scales.is_empty() || self.scales.iter().any(|s| !s.is_finite() || *s <= 0.0) {
+            bail!("inference scales must be positive and at least one");
+        }
+        if !["whole", "slide"].contains(&self.mode.as_str()) {
+            bail!("inference mode '{}': expected 'whole' or 'slide'", self.mode);
+        }
+        if self.mode == "slide"
+            && (self.crop[0] < 8 || self.crop[1] < 8 || !(self.stride_rate > 0.0 && self.stride_rate <= 1.0))
+        {
+            bail!("sliding window needs a crop of at least 8 x 8 and a stride rate in (0, 1]");
+        }
+        Ok(())
+    }
+
+    pub fn describe(&self) -> String {
+        let size = self
+            .long_side
+            .map(|l| format!("long side {l}"))
+            .unwrap_or_else(|| "native size".into());
+        let mode = if self.mode == "slide" {
+            format!(
+                "sliding {}x{} windows, stride {:.2}",
+                self.crop[0], self.crop[1], self.stride_rate
+            )
+        } else {
+            "whole image".into()
+        };
+        format!(
+            "{size}, scales {:?}, {mode}, flip {}",
+            self.scales,
+            if self.flip { "on" } else { "off" }
+        )
+    }
+}
+
+/// Bilinear resize of K x H x W planes with half-pixel centres (PyTorch `align_corners=False`,
+/// OpenCV INTER_LINEAR), no antialiasing.
+pub fn resize_planes(src: &[f32], k: usize, h: usize, w: usize, nh: usize, nw: usize) -> Vec<f32> {
+    if (h, w) == (nh, nw) {
+        return src.to_vec();
+    }
+    let (sy, sx) = (h as f32 / nh as f32, w as f32 / nw as f32);
+    let xs: Vec<(usize, usize, f32)> = (0..nw)
+        .map(|x| {
+            let f = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
+            let x0 = (f as usize).min(w - 1);
+            (x0, (x0 + 1).min(w - 1), f - x0 as f32)
+        })
+        .collect();
+    let mut out = vec![0.0; k * nh * nw];
+    for y in 0..nh {
+        let f = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
+        let y0 = (f as usize).min(h - 1);
+        let y1 = (y0 + 1).min(h - 1);
+        let ty = f - y0 as f32;
+        for c in 0..k {
+            let plane = &src[c * h * w..(c + 1) * h * w];
+            for (x, &(x0, x1, tx)) in xs.iter().enumerate() {
+                let top = plane[y0 * w + x0] + (plane[y0 * w + x1] - plane[y0 * w + x0]) * tx;
+                let bot = plane[y1 * w + x0] + (plane[y1 * w + x1] - plane[y1 * w + x0]) * tx;
+                out[c * nh * nw + y * nw + x] = top + (bot - top) * ty;
+            }
+        }
+    }
+    out
+}
+
+/// Softmax probabilities (K x h x w) of an H x W x 3 image on the 0-255 scale.
+fn net_probabilities(model: &Segmentor, hwc: &[f32], h: usize, w: usize, flip: bool, device: &Device) -> Vec<f32> {
+    let n = h * w;
+    let mut chw = vec![0.0; 3 * n];
+    for i in 0..n {
+        for c in 0..3 {
+            chw[c * n + i] = (hwc[i * 3 + c] - MEAN[c]) / STD[c];
+        }
+    }
+    let x = Tensor::<4>::from_data(TensorData::new(chw, [1, 3, h, w]), device);
+    let mut p = softmax(model.forward(x.clone()), 1);
+    if flip {
+        p = (p + softmax(model.forward(x.flip([3])), 1).flip([3])).div_scalar(2.0);
+    }
+    p.into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .expect("f32 probabilities")
+}
+
+/// The official `scale_process`: pad to at least the window with the mean (half before, half
+/// after), slide windows at ceil(crop * stride_rate) steps with the last window flush with the
+/// border, average overlapping probabilities, remove the padding.
+fn slide_probabilities(
+    model: &Segmentor,
+    hwc: &[f32],
+    h: usize,
+    w: usize,
+    k: usize,
+    cfg: &InferenceConfig,
+    device: &Device,
+) -> Vec<f32> {
+    let [ch, cw] = cfg.crop;
+    let (ph, pw) = (ch.saturating_sub(h), cw.saturating_sub(w));
+    let (pt, pl) = (ph / 2, pw / 2);
+    let (nh, nw) = (h + ph, w + pw);
+    let mut padded = vec![0.0; nh * nw * 3];
+    for y in 0..nh {
+        for x in 0..nw {
+            let d = (y * nw + x) * 3;
+            if y >= pt && y < pt + h && x >= pl && x < pl + w {
+                let s = ((y - pt) * w + (x - pl)) * 3;
+                padded[d..d + 3].copy_from_slice(&hwc[s..s + 3]);
+            } else {
+                padded[d..d + 3].copy_from_slice(&MEAN);
+            }
+        }
+    }
+    let (sh, sw) = (
+        ((ch as f32) * cfg.stride_rate).ceil() as usize,
+        ((cw as f32) * cfg.stride_rate).ceil() as usize,
+    );
+    let grid = |size: usize, crop: usize, stride: usize| (size.saturating_sub(crop)).div_ceil(stride) + 1;
+    let (gh, gw) = (grid(nh, ch, sh), grid(nw, cw, sw));
+    let mut acc = vec![0.0f32; k * nh * nw];
+    let mut count = vec![0.0f32; nh * nw];
+    for iy in 0..gh {
+        for ix in 0..gw {
+            let ey = (iy * sh + ch).min(nh);
+            let ex = (ix * sw + cw).min(nw);
+            let (y0, x0) = (ey - ch, ex - cw);
+            let mut win = vec![0.0; ch * cw * 3];
+            for y in 0..ch {
+                let s = ((y0 + y) * nw + x0) * 3;
+                win[y * cw * 3..(y + 1) * cw * 3].copy_from_slice(&padded[s..s + cw * 3]);
+            }
+            let p = net_probabilities(model, &win, ch, cw, cfg.flip, device);
+            for c in 0..k {
+                for y in 0..ch {
+                    for x in 0..cw {
+                        acc[c * nh * nw + (y0 + y) * nw + x0 + x] += p[c * ch * cw + y * cw + x];
+                    }
+                }
+            }
+            for y in 0..ch {
+                for x in 0..cw {
+                    count[(y0 + y) * nw + x0 + x] += 1.0;
+                }
+            }
+        }
+    }
+    let mut out = vec![0.0; k * h * w];
+    for c in 0..k {
+        for y in 0..h {
+            for x in 0..w {
+                let s = (y + pt) * nw + x + pl;
+                out[c * h * w + y * w + x] = acc[c * nh * nw + s] / count[s];
+            }
+        }
+    }
+    out
+}
+
+/// Class probabilities (K x H x W at the image's own size) under the protocol `cfg`.
+pub fn infer_probabilities(model: &Segmentor, image: &RgbImage, cfg: &InferenceConfig, device: &Device) -> Vec<f32> {
+    let (h0, w0) = (image.height() as usize, image.width() as usize);
+    let k = model.classes;
+    let src: Vec<f32> = image.as_raw().iter().map(|&v| v as f32).collect();
+    let mut total = vec![0.0f32; k * h0 * w0];
+    for &s in &cfg.scales {
+        let long = cfg.long_side.unwrap_or(h0.max(w0)) as f32 * s;
+        // semseg: the long side becomes `long`, the short side round(long / long0 * short0).
+        let (h, w) = if h0 >= w0 {
+            (long.round() as usize, (long / h0 as f32 * w0 as f32).round() as usize)
+        } else {
+            ((long / w0 as f32 * h0 as f32).round() as usize, long.round() as usize)
+        };
+        let (h, w) = (h.max(1), w.max(1));
+        let img = if (h, w) == (h0, w0) {
+            src.clone()
+        } else {
+            resize_bilinear(&src, w0, h0, w, h)
+        };
+        let p = if cfg.mode == "slide" {
+            slide_probabilities(model, &img, h, w, k, cfg, device)
+        } else {
+            net_probabilities(model, &img, h, w, cfg.flip, device)
+        };
+        let back = resize_planes(&p, k, h, w, h0, w0);
+        for (t, v) in total.iter_mut().zip(back) {
+            *t += v;
+        }
+    }
+    let n = cfg.scales.len() as f32;
+    total.iter_mut().for_each(|v| *v /= n);
+    total
+}
+
+/// Arg-max class per pixel of K x H x W probabilities.
+pub fn argmax_planes(p: &[f32], k: usize, h: usize, w: usize, device: &Device) -> Vec<u8> {
+    argmax_ids(Tensor::<4>::from_data(
+        TensorData::new(p.to_vec(), [1, k, h, w]),
+        device,
+    ))
+}
