@@ -11,7 +11,7 @@ use memseg_models::registry::REGISTRY;
 use memseg_models::{BuildOptions, Segmentor};
 use memseg_train::checkpoint;
 use memseg_train::data::open_splits;
-use memseg_train::evaluate::{argmax_ids, evaluate_with, probabilities};
+use memseg_train::evaluate::{argmax_ids, evaluate_with, probabilities_batch};
 use memseg_train::{Config, MiouConvention, Scores, visual};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -248,6 +248,9 @@ pub struct PredictArgs {
     /// Average with the mirrored image.
     #[arg(long)]
     pub flip: bool,
+    /// Images per forward pass (consecutive images of the same size are batched).
+    #[arg(long, default_value_t = 4)]
+    pub batch: usize,
 }
 
 fn collect_inputs(input: &Path) -> Result<Vec<PathBuf>> {
@@ -298,34 +301,61 @@ pub fn predict(a: PredictArgs) -> Result<()> {
     let (model, meta) = checkpoint::load(&a.checkpoint, &device)?;
     let palette = palette_of(&meta)?;
     let inputs = collect_inputs(&a.input)?;
-    let start = Instant::now();
-    for path in &inputs {
-        let img = read_rgb(path)?;
-        let (w, h) = (img.width() as usize, img.height() as usize);
-        let ex = memseg_data::augment::Example::from_rgb(&img, vec![0; w * h]);
-        let p = probabilities(&model, memseg_data::augment::normalize_chw(&ex), h, w, a.flip, &device);
-        let ids = argmax_ids(p);
-        let stem = path
-            .file_stem()
-            .map(|s| s.to_string_lossy().to_string())
-            .unwrap_or_else(|| "image".into());
-        let mask = visual::color_mask(&ids, w, h, &palette);
-        write_png_rgb(&a.out.join(format!("{stem}_mask.png")), &mask)?;
-        write_png_rgb(
-            &a.out.join(format!("{stem}_overlay.png")),
-            &visual::overlay(&img, &mask, 0.5),
-        )?;
-        atomic_write(
-            &a.out.join(format!("{stem}_ids.png")),
-            &encode_png_gray(w as u32, h as u32, &ids)?,
-        )?;
+    if a.batch == 0 {
+        bail!("--batch must be at least 1");
     }
+    let start = Instant::now();
+    let mut network_s = 0.0;
+    let pb = memseg_train::progress::bar(inputs.len() as u64, "predicting");
+    for chunk in inputs.chunks(a.batch) {
+        let images: Vec<(PathBuf, image::RgbImage)> = chunk
+            .iter()
+            .map(|p| read_rgb(p).map(|img| (p.clone(), img)))
+            .collect::<Result<_>>()?;
+        // Batch runs of consecutive images that share a size.
+        let mut k = 0;
+        while k < images.len() {
+            let (w, h) = images[k].1.dimensions();
+            let run = images[k..].iter().take_while(|(_, i)| i.dimensions() == (w, h)).count();
+            let (w, h) = (w as usize, h as usize);
+            let mut data = Vec::with_capacity(run * 3 * h * w);
+            for (_, img) in &images[k..k + run] {
+                let ex = memseg_data::augment::Example::from_rgb(img, vec![0; w * h]);
+                data.extend(memseg_data::augment::normalize_chw(&ex));
+            }
+            let t = Instant::now();
+            let ids = argmax_ids(probabilities_batch(&model, data, run, h, w, a.flip, &device));
+            network_s += t.elapsed().as_secs_f64();
+            for (n, (path, img)) in images[k..k + run].iter().enumerate() {
+                let ids = &ids[n * h * w..(n + 1) * h * w];
+                let stem = path
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().to_string())
+                    .unwrap_or_else(|| "image".into());
+                let mask = visual::color_mask(ids, w, h, &palette);
+                write_png_rgb(&a.out.join(format!("{stem}_mask.png")), &mask)?;
+                write_png_rgb(
+                    &a.out.join(format!("{stem}_overlay.png")),
+                    &visual::overlay(img, &mask, 0.5),
+                )?;
+                atomic_write(
+                    &a.out.join(format!("{stem}_ids.png")),
+                    &encode_png_gray(w as u32, h as u32, ids)?,
+                )?;
+                pb.inc(1);
+            }
+            k += run;
+        }
+    }
+    pb.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
     println!(
-        "{} images in {:.2}s ({:.2} frames/s, decode and PNG writing included); outputs in {}",
+        "{} images in {:.2}s: {:.2} frames/s end to end (decode and PNG writing included), {:.2} frames/s in the network (batch {}); outputs in {}",
         inputs.len(),
         secs,
         inputs.len() as f64 / secs.max(1e-9),
+        inputs.len() as f64 / network_s.max(1e-9),
+        a.batch,
         a.out.display()
     );
     Ok(())

@@ -325,3 +325,59 @@ fn memory_command_rejects_a_model_without_memory() {
         &["has no memory module"],
     );
 }
+
+#[test]
+fn batched_prediction_equals_one_image_at_a_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_tree(dir.path());
+    let run = dir.path().join("run");
+    let (ok, _, err) = memseg(&["train", "--config", &cfg, "--run", run.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let frames = dir.path().join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let src = image::open(
+        dir.path()
+            .join("data/RUGD_frames-with-annotations/test-00-dusk/test-00-dusk_00000.png"),
+    )
+    .unwrap()
+    .to_rgb8();
+    for (i, f) in ["a", "b", "c"].iter().enumerate() {
+        let mut img = src.clone();
+        img.put_pixel(i as u32, 0, image::Rgb([255, 0, 0]));
+        img.save(frames.join(format!("{f}.png"))).unwrap();
+    }
+    // A frame of another size between them.
+    image::imageops::crop_imm(&src, 0, 0, 40, 32)
+        .to_image()
+        .save(frames.join("b2.png"))
+        .unwrap();
+    let mut outputs = Vec::new();
+    for batch in ["1", "3"] {
+        let out = dir.path().join(format!("pred{batch}"));
+        let (ok, stdout, err) = memseg(&[
+            "predict",
+            "--checkpoint",
+            run.to_str().unwrap(),
+            "--input",
+            frames.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--batch",
+            batch,
+            "--flip",
+        ]);
+        assert!(ok, "{err}");
+        assert!(stdout.contains("4 images"), "{stdout}");
+        let ids: Vec<Vec<u8>> = ["a", "b", "b2", "c"]
+            .iter()
+            .map(|f| {
+                image::open(out.join(format!("{f}_ids.png")))
+                    .unwrap()
+                    .to_luma8()
+                    .into_raw()
+            })
+            .collect();
+        outputs.push(ids);
+    }
+    assert_eq!(outputs[0], outputs[1]);
+}

@@ -206,10 +206,24 @@ impl Memory {
     }
 
     /// Eval-mode read: G from F (Eq. 1-4). The items are not changed.
+    ///
+    /// Computed channel-first (B x D x N with N = h*w, then M F and M^T W as batched products),
+    /// which needs no transposed copies of the feature map; the training path works on N x D rows
+    /// because the write and the losses index positions. Both give the same G to float rounding.
     pub fn read(&self, features: Tensor<4>) -> Tensor<4> {
-        let dims = features.dims();
-        let (_, _, _, refined) = self.read_rows(features);
-        Self::unrows(refined, dims)
+        let [b, d, h, w] = features.dims();
+        let f = features.reshape([b, d, h * w]);
+        let norm = f.clone().powi_scalar(2).sum_dim(1).sqrt().clamp_min(1e-12);
+        let unit = f.clone() / norm;
+        let base = if self.options.normalize_query { unit.clone() } else { f };
+        let items = self.items.val().detach();
+        let k = items.dims()[0];
+        let scores = items.clone().unsqueeze::<3>().matmul(unit); // 1 x K x D @ B x D x N
+        let weights = softmax(scores, 1);
+        let read = items.transpose().unsqueeze::<3>().matmul(weights); // 1 x D x K @ B x K x N
+        let _ = k;
+        let refined = base + read * self.gamma.val().reshape([1, 1, 1]);
+        refined.reshape([b, d, h, w])
     }
 
     /// Index of the item each position addresses most (for analysis pictures), B x h x w.

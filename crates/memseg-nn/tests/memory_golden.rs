@@ -119,7 +119,8 @@ fn eval_read_leaves_items_alone_and_matches_training_output() {
     let read = to_vec(memory.read(f.clone()));
     let train = memory.forward_train(f);
     assert_eq!(to_vec(memory.items.val()), before);
-    assert_eq!(read, to_vec(train.features));
+    let train: Vec<f64> = to_vec(train.features).into_iter().map(f64::from).collect();
+    assert_close("eval read vs training read", &read, &train, 1e-6);
 }
 
 #[test]

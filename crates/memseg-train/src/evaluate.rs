@@ -19,16 +19,28 @@ pub fn probabilities(
     flip: bool,
     device: &Device,
 ) -> Tensor<4> {
-    let x = Tensor::<4>::from_data(TensorData::new(chw, [1, 3, height, width]), device);
+    probabilities_batch(model, chw, 1, height, width, flip, device)
+}
+
+/// Class probabilities (B x K x H x W) of B normalised CHW images of one size.
+pub fn probabilities_batch(
+    model: &Segmentor,
+    chw: Vec<f32>,
+    batch: usize,
+    height: usize,
+    width: usize,
+    flip: bool,
+    device: &Device,
+) -> Tensor<4> {
+    let x = Tensor::<4>::from_data(TensorData::new(chw, [batch, 3, height, width]), device);
     let p = softmax(model.forward(x.clone()), 1);
     if !flip {
         return p;
     }
-    let pf = softmax(model.forward(x.flip([3])), 1).flip([3]);
-    (p + pf).div_scalar(2.0)
+    (p + softmax(model.forward(x.flip([3])), 1).flip([3])).div_scalar(2.0)
 }
 
-/// Arg-max class per pixel of a 1 x K x H x W tensor.
+/// Arg-max class per pixel of a B x K x H x W tensor (B x H x W ids, batch-major).
 pub fn argmax_ids(p: Tensor<4>) -> Vec<u8> {
     let data = p.argmax(1).into_data();
     data.convert::<i64>()

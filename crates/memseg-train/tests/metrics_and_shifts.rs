@@ -26,6 +26,11 @@ fn confusion_matrix_scores_by_hand() {
     // Accuracy per class: 2/3, 1/2, 2/3; overall 5/8.
     assert!((cm.macc(MiouConvention::Present) - (2.0 / 3.0 + 0.5 + 2.0 / 3.0) / 3.0).abs() < 1e-12);
     assert!((cm.aacc() - 5.0 / 8.0).abs() < 1e-12);
+    // RELLIS-3D conventions: ground-truth class 0 is ignored (its 3 pixels go), row 0 scores 0.
+    // Left: gt 1 1 2 2 2 / pred 1 2 2 2 0 -> class 1: I=1, U=2+1-1=2 -> 0.5; class 2: I=2,
+    // U=3+3-2=4 -> 0.5; class 3 absent -> 0.
+    assert!((cm.miou(MiouConvention::Rellis19) - (0.5 + 0.5) / 4.0).abs() < 1e-12);
+    assert!((cm.miou(MiouConvention::Rellis18) - (0.5 + 0.5) / 3.0).abs() < 1e-12);
 }
 
 #[test]
