@@ -73,7 +73,7 @@ fn wrong_config_key_is_named() {
             "--run",
             dir.path().join("run").to_str().unwrap(),
         ],
-        &["cfg.toml", "epochz"],
+        &["cfg.toml", "epochz", "did you mean `epochs`?"],
     );
     let cfg = write_config(dir.path(), "[model]\nname = \"resnet99-os16-upsampling\"\n");
     assert_clean_failure(
@@ -97,7 +97,7 @@ fn wrong_config_key_is_named() {
             "--run",
             dir.path().join("run").to_str().unwrap(),
         ],
-        &["bacth_size"],
+        &["bacth_size", "did you mean `batch_size`?"],
     );
 }
 

@@ -209,8 +209,8 @@ impl EvalConfig {
 impl Config {
     /// Parses TOML; errors name the file and the offending key.
     pub fn from_toml(text: &str, origin: &Path) -> Result<Self> {
-        let cfg: Config =
-            toml::from_str(text).map_err(|e| anyhow::anyhow!("{}: {}", origin.display(), one_line(&e.to_string())))?;
+        let cfg: Config = toml::from_str(text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", origin.display(), with_suggestion(&one_line(&e.to_string()))))?;
         cfg.validate()
             .map_err(|e| anyhow::anyhow!("{}: {e}", origin.display()))?;
         Ok(cfg)
@@ -293,6 +293,38 @@ impl Config {
         }
         Ok(())
     }
+}
+
+/// serde names the unknown field and lists the valid ones; add the nearest valid one.
+fn with_suggestion(message: &str) -> String {
+    let Some(rest) = message.split("unknown field `").nth(1) else {
+        return message.to_string();
+    };
+    let Some(unknown) = rest.split('`').next() else {
+        return message.to_string();
+    };
+    let expected: Vec<&str> = rest
+        .split("expected ")
+        .nth(1)
+        .map(|e| e.split('`').skip(1).step_by(2).collect())
+        .unwrap_or_default();
+    match expected.iter().min_by_key(|k| edit_distance(unknown, k)) {
+        Some(best) if edit_distance(unknown, best) <= 3 => format!("{message} (did you mean `{best}`?)"),
+        _ => message.to_string(),
+    }
+}
+
+fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut prev: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut cur = vec![i + 1];
+        for (j, cb) in b.iter().enumerate() {
+            cur.push((prev[j] + usize::from(ca != *cb)).min(prev[j + 1] + 1).min(cur[j] + 1));
+        }
+        prev = cur;
+    }
+    prev[b.len()]
 }
 
 fn one_line(s: &str) -> String {
