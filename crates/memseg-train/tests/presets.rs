@@ -20,8 +20,14 @@ fn every_preset_parses() {
         .unwrap()
         .with_overrides(&["train.epochs=2".into(), "model.name=mobilenetv2-os16-upsampling".into()])
         .unwrap();
-    assert_eq!((cfg.train.epochs, cfg.model.name.as_str()), (2, "mobilenetv2-os16-upsampling"));
+    assert_eq!(
+        (cfg.train.epochs, cfg.model.name.as_str()),
+        (2, "mobilenetv2-os16-upsampling")
+    );
     // The official ResNet18-DeepLabv3 RUGD config: K = 20, compactness 0.01, gamma frozen.
     let d = Config::load(&dir.join("rugd-resnet18-deeplabv3-mem.toml")).unwrap();
-    assert_eq!((d.model.memory_items, d.train.compact_weight, d.model.train_gamma), (20, 0.01, false));
+    assert_eq!(
+        (d.model.memory_items, d.train.compact_weight, d.model.train_gamma),
+        (20, 0.01, false)
+    );
 }
