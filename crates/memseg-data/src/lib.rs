@@ -5,6 +5,7 @@ pub mod dataset;
 pub mod io;
 pub mod loader;
 pub mod palette;
+pub mod rugd;
 pub mod synth;
 
 pub use dataset::{Decoded, LabelEncoding, Sample, SegDataset};

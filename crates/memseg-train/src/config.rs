@@ -21,9 +21,12 @@ pub struct Config {
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct DataConfig {
-    /// `"synthetic"` (generated under `root` when missing) or `"rugd-list"` (a RUGD-layout tree
-    /// with "image label" list files and colour labels).
+    /// `"synthetic"` (generated under `root` when missing), `"rugd"` (the RUGD distribution
+    /// unpacked under `root`, split by sequence) or `"rugd-list"` (a RUGD-layout tree with
+    /// "image label" list files).
     pub dataset: String,
+    /// For `dataset = "rugd"`: `"standard"` or `"ganav"` (GA-Nav's lists swap val and test).
+    pub rugd_split: String,
     pub root: PathBuf,
     /// List files relative to `root`.
     pub train_list: PathBuf,
@@ -37,6 +40,7 @@ impl Default for DataConfig {
     fn default() -> Self {
         Self {
             dataset: "synthetic".into(),
+            rugd_split: "standard".into(),
             root: PathBuf::from("data/synthetic"),
             train_list: PathBuf::from("list/train.txt"),
             val_list: PathBuf::from("list/val.txt"),
@@ -285,10 +289,16 @@ impl Config {
             );
         }
         self.eval.inference().validate()?;
-        if !["synthetic", "rugd-list"].contains(&self.data.dataset.as_str()) {
+        if !["synthetic", "rugd", "rugd-list"].contains(&self.data.dataset.as_str()) {
             bail!(
-                "data.dataset = '{}': expected 'synthetic' or 'rugd-list'",
+                "data.dataset = '{}': expected 'synthetic', 'rugd' or 'rugd-list'",
                 self.data.dataset
+            );
+        }
+        if memseg_data::rugd::RugdSplit::parse(&self.data.rugd_split).is_none() {
+            bail!(
+                "data.rugd_split = '{}': expected 'standard' or 'ganav'",
+                self.data.rugd_split
             );
         }
         Ok(())

@@ -4,6 +4,7 @@ use crate::config::Config;
 use anyhow::{Result, bail};
 use memseg_data::dataset::{LabelEncoding, SegDataset};
 use memseg_data::palette::Palette;
+use memseg_data::rugd::{self, RugdSplit};
 use memseg_data::synth::{self, COLORMAP_FILE};
 
 pub struct Splits {
@@ -43,6 +44,22 @@ pub fn open_splits(cfg: &Config) -> Result<Splits> {
         );
     }
     let root = &cfg.data.root;
+    if cfg.data.dataset == "rugd" {
+        let variant = RugdSplit::parse(&cfg.data.rugd_split).expect("validated");
+        let split = |name: &str| -> Result<SegDataset> {
+            Ok(SegDataset {
+                root: root.clone(),
+                samples: rugd::samples(root, name, variant)?,
+                palette: palette.clone(),
+                encoding: LabelEncoding::Color,
+            })
+        };
+        return Ok(Splits {
+            train: split("train")?,
+            val: Some(split("val")?),
+            test: split("test")?,
+        });
+    }
     let open =
         |list: &std::path::Path| SegDataset::from_list(root, &root.join(list), palette.clone(), LabelEncoding::Color);
     let val_path = root.join(&cfg.data.val_list);
