@@ -78,6 +78,9 @@ fn base_config(a: &DemoArgs) -> Config {
     // The frames are small, so the paper's 0.5-2.0 scale range would crop mostly padding.
     cfg.train.scale_min = 0.75;
     cfg.train.scale_max = 1.5;
+    // The demo's reported figures were measured with scale, flip and crop only.
+    cfg.train.rotate_prob = 0.0;
+    cfg.train.blur_prob = 0.0;
     cfg.train.log_every = 20;
     cfg
 }
@@ -159,7 +162,7 @@ fn write_report(
     writeln!(
         md,
         "Model `{}` trained from scratch (no pretrained weights can be downloaded here) for {} epochs, batch {}, crop {:?}, \
-         SGD lr {} (heads x{}), poly 0.9, memory variant `{}`, K = {}. Evaluation: whole image, flip averaging {}. \
+         SGD lr {} (heads x{}), poly 0.9, augmentation: scale {}-{}, flip, crop (rotation and blur off), memory variant `{}`, K = {}. Evaluation: whole image, flip averaging {}. \
          mIoU convention: **{}**; the official 24-class mean (absent classes = 0) is shown beside it.\n",
         a.model,
         base.train.epochs,
@@ -167,6 +170,8 @@ fn write_report(
         base.train.crop,
         base.train.base_lr,
         base.train.head_lr_mult,
+        base.train.scale_min,
+        base.train.scale_max,
         base.model.memory_variant,
         base.model.memory_items,
         if base.eval.flip { "on" } else { "off" },

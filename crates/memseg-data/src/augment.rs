@@ -36,6 +36,11 @@ pub struct AugmentConfig {
     /// Random scale range (aspect ratio kept); [0.5, 2.0] in the paper's recipe.
     pub scale_min: f32,
     pub scale_max: f32,
+    /// Largest rotation in degrees (the official RandRotate: ±10°) and its probability (0.5).
+    pub rotate_max_deg: f32,
+    pub rotate_prob: f32,
+    /// Probability of the official 5x5 Gaussian blur (0.5).
+    pub blur_prob: f32,
     /// Probability of a horizontal flip.
     pub flip_prob: f32,
     /// Crop height and width.
@@ -47,6 +52,9 @@ impl Default for AugmentConfig {
         Self {
             scale_min: 0.5,
             scale_max: 2.0,
+            rotate_max_deg: 10.0,
+            rotate_prob: 0.5,
+            blur_prob: 0.5,
             flip_prob: 0.5,
             crop: [512, 512],
         }
@@ -173,7 +181,110 @@ pub fn crop_padded(ex: &Example, ch: usize, cw: usize, top: usize, left: usize) 
     out
 }
 
-/// The training pipeline: random scale, flip, random crop.
+/// Rotation by `degrees` (counter-clockwise, about the image centre, output the same size) as
+/// OpenCV's `warpAffine(getRotationMatrix2D((w/2, h/2), degrees, 1))`: the image bilinear with
+/// the mean outside, the label nearest with 255 outside.
+pub fn rotate(ex: &Example, degrees: f32, resample: ImageResample) -> Example {
+    let (w, h) = (ex.width, ex.height);
+    let (cx, cy) = (w as f32 / 2.0, h as f32 / 2.0);
+    let (s, c) = degrees.to_radians().sin_cos();
+    let mut out = Example {
+        width: w,
+        height: h,
+        pixels: vec![0.0; w * h * 3],
+        labels: vec![IGNORE; w * h],
+    };
+    for y in 0..h {
+        for x in 0..w {
+            // Inverse of the forward map [c s; -s c] about the centre.
+            let (dx, dy) = (x as f32 - cx, y as f32 - cy);
+            let (sx, sy) = (c * dx - s * dy + cx, s * dx + c * dy + cy);
+            let d = y * w + x;
+            let (nx, ny) = (sx.round(), sy.round());
+            if nx >= 0.0 && ny >= 0.0 && (nx as usize) < w && (ny as usize) < h {
+                out.labels[d] = ex.labels[ny as usize * w + nx as usize];
+            }
+            let px = match resample {
+                ImageResample::Nearest => {
+                    if nx >= 0.0 && ny >= 0.0 && (nx as usize) < w && (ny as usize) < h {
+                        let i = (ny as usize * w + nx as usize) * 3;
+                        [ex.pixels[i], ex.pixels[i + 1], ex.pixels[i + 2]]
+                    } else {
+                        MEAN
+                    }
+                }
+                ImageResample::Bilinear => {
+                    let (x0, y0) = (sx.floor(), sy.floor());
+                    let (tx, ty) = (sx - x0, sy - y0);
+                    let mut acc = [0.0f32; 3];
+                    for (ox, oy, wgt) in [
+                        (0.0, 0.0, (1.0 - tx) * (1.0 - ty)),
+                        (1.0, 0.0, tx * (1.0 - ty)),
+                        (0.0, 1.0, (1.0 - tx) * ty),
+                        (1.0, 1.0, tx * ty),
+                    ] {
+                        let (xx, yy) = (x0 + ox, y0 + oy);
+                        let v = if xx >= 0.0 && yy >= 0.0 && (xx as usize) < w && (yy as usize) < h {
+                            let i = (yy as usize * w + xx as usize) * 3;
+                            [ex.pixels[i], ex.pixels[i + 1], ex.pixels[i + 2]]
+                        } else {
+                            MEAN
+                        };
+                        for k in 0..3 {
+                            acc[k] += wgt * v[k];
+                        }
+                    }
+                    acc
+                }
+            };
+            out.pixels[d * 3..d * 3 + 3].copy_from_slice(&px);
+        }
+    }
+    out
+}
+
+/// OpenCV's `GaussianBlur(image, (5, 5), 0)`: the fixed binomial kernel [1 4 6 4 1] / 16 along
+/// each axis, borders reflected without repeating the edge (BORDER_REFLECT_101). Labels untouched.
+pub fn gaussian_blur5(ex: &Example) -> Example {
+    const K: [f32; 5] = [0.0625, 0.25, 0.375, 0.25, 0.0625];
+    let (w, h) = (ex.width, ex.height);
+    let reflect = |i: isize, n: usize| -> usize {
+        let n = n as isize;
+        if n == 1 {
+            return 0;
+        }
+        let mut i = i;
+        while i < 0 || i >= n {
+            i = if i < 0 { -i } else { 2 * (n - 1) - i };
+        }
+        i as usize
+    };
+    let mut tmp = vec![0.0; w * h * 3];
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..3 {
+                tmp[(y * w + x) * 3 + c] = (0..5)
+                    .map(|k| K[k] * ex.pixels[(y * w + reflect(x as isize + k as isize - 2, w)) * 3 + c])
+                    .sum();
+            }
+        }
+    }
+    let mut out = ex.clone();
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..3 {
+                out.pixels[(y * w + x) * 3 + c] = (0..5)
+                    .map(|k| K[k] * tmp[(reflect(y as isize + k as isize - 2, h) * w + x) * 3 + c])
+                    .sum();
+            }
+        }
+    }
+    out
+}
+
+/// The training pipeline in the official order: random scale, rotation, blur, flip, crop.
+/// A step whose probability is 0 draws no random number, so disabling it leaves the others'
+/// draws unchanged.
 pub fn train_augment(ex: &Example, cfg: &AugmentConfig, rng: &mut impl Rng) -> Example {
     train_augment_with(ex, cfg, rng, ImageResample::Bilinear)
 }
@@ -186,6 +297,14 @@ pub fn train_augment_with(ex: &Example, cfg: &AugmentConfig, rng: &mut impl Rng,
         cfg.scale_min
     };
     let mut out = scale_with(ex, s, resample);
+    if cfg.rotate_prob > 0.0 && rng.random::<f32>() < cfg.rotate_prob {
+        let angle = rng.random_range(-cfg.rotate_max_deg..=cfg.rotate_max_deg);
+        out = rotate(&out, angle, resample);
+    }
+    // Blur mixes neighbouring pixels, which the nearest-resampled alignment tests must not see.
+    if cfg.blur_prob > 0.0 && rng.random::<f32>() < cfg.blur_prob && resample == ImageResample::Bilinear {
+        out = gaussian_blur5(&out);
+    }
     if rng.random::<f32>() < cfg.flip_prob {
         out = hflip(&out);
     }

@@ -1,7 +1,8 @@
 //! Geometric augmentation keeps image and label aligned and labels in the class set.
 
 use memseg_data::augment::{
-    AugmentConfig, Example, ImageResample, crop_padded, hflip, resize_bilinear, scale, train_augment_with,
+    AugmentConfig, Example, ImageResample, crop_padded, gaussian_blur5, hflip, resize_bilinear, rotate, scale,
+    train_augment_with,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -48,11 +49,14 @@ fn flip_and_crop_keep_alignment() {
 #[test]
 fn random_pipeline_keeps_labels_on_their_pixels() {
     // With the image resampled nearest, every output pixel carries the coordinates of its source
-    // pixel, and its label must be that source pixel's label: scale, flip and crop stay aligned.
+    // pixel, and its label must be that source pixel's label: scale, rotation, flip and crop stay aligned.
     let ex = coded(40, 30);
     let cfg = AugmentConfig {
         scale_min: 0.5,
         scale_max: 2.0,
+        rotate_max_deg: 10.0,
+        rotate_prob: 0.5,
+        blur_prob: 0.5,
         flip_prob: 0.5,
         crop: [24, 36],
     };
@@ -90,4 +94,60 @@ fn bilinear_resize_reference_values() {
     assert_eq!(row0, vec![0.0, 0.25, 0.75, 1.0]);
     let col0: Vec<f32> = (0..4).map(|y| out[y * 4 * 3]).collect();
     assert_eq!(col0, vec![0.0, 0.5, 1.5, 2.0]);
+}
+
+#[test]
+fn rotation_keeps_alignment_and_pads_with_ignore() {
+    let ex = coded(31, 23);
+    assert_eq!(rotate(&ex, 0.0, ImageResample::Nearest), ex);
+    for deg in [-10.0f32, -3.5, 7.0, 10.0] {
+        let r = rotate(&ex, deg, ImageResample::Nearest);
+        let mut padded = 0;
+        for i in 0..r.labels.len() {
+            if r.labels[i] == 255 {
+                padded += 1;
+                continue;
+            }
+            let (x, y) = (r.pixels[i * 3] as usize, r.pixels[i * 3 + 1] as usize);
+            assert_eq!(r.labels[i], ex.labels[y * 31 + x], "{deg} degrees, pixel {i}");
+        }
+        assert!(padded > 0, "corners rotate out of the frame");
+    }
+    // Positive angles turn counter-clockwise (OpenCV), about (w/2, h/2): at 90 degrees the
+    // output's top middle shows the input's right middle.
+    let sq = coded(9, 9);
+    let r = rotate(&sq, 90.0, ImageResample::Nearest);
+    let i = 9 + 4;
+    assert_eq!((r.pixels[i * 3], r.pixels[i * 3 + 1]), (8.0, 4.0));
+}
+
+#[test]
+fn blur_matches_opencv_5x5() {
+    // A single bright pixel spreads as the outer product of [1 4 6 4 1] / 16.
+    let mut ex = Example {
+        width: 9,
+        height: 9,
+        pixels: vec![0.0; 243],
+        labels: vec![1; 81],
+    };
+    for c in 0..3 {
+        ex.pixels[(4 * 9 + 4) * 3 + c] = 256.0;
+    }
+    let b = gaussian_blur5(&ex);
+    let k = [1.0, 4.0, 6.0, 4.0, 1.0];
+    for dy in 0..5 {
+        for dx in 0..5 {
+            let v = b.pixels[((2 + dy) * 9 + 2 + dx) * 3];
+            assert!((v - k[dy] * k[dx]).abs() < 1e-4, "({dx},{dy}): {v}");
+        }
+    }
+    assert_eq!(b.labels, ex.labels);
+    // Reflect-101 border: a constant image stays constant.
+    let flat = Example {
+        width: 4,
+        height: 3,
+        pixels: vec![7.0; 36],
+        labels: vec![0; 12],
+    };
+    assert!(gaussian_blur5(&flat).pixels.iter().all(|&v| (v - 7.0).abs() < 1e-5));
 }

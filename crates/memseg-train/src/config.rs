@@ -107,6 +107,11 @@ pub struct TrainConfig {
     pub crop: [usize; 2],
     pub scale_min: f32,
     pub scale_max: f32,
+    /// Random rotation within ±rotate_max_deg with probability rotate_prob (official: 10°, 0.5).
+    pub rotate_max_deg: f32,
+    pub rotate_prob: f32,
+    /// Probability of the official 5x5 Gaussian blur (0.5).
+    pub blur_prob: f32,
     pub flip_prob: f32,
     pub base_lr: f64,
     /// Decoder, aux head and memory gamma learn at `head_lr_mult` x the backbone's rate.
@@ -134,6 +139,9 @@ impl Default for TrainConfig {
             crop: [512, 512],
             scale_min: 0.5,
             scale_max: 2.0,
+            rotate_max_deg: 10.0,
+            rotate_prob: 0.5,
+            blur_prob: 0.5,
             flip_prob: 0.5,
             base_lr: 0.01,
             head_lr_mult: 10.0,
@@ -156,6 +164,9 @@ impl TrainConfig {
         AugmentConfig {
             scale_min: self.scale_min,
             scale_max: self.scale_max,
+            rotate_max_deg: self.rotate_max_deg,
+            rotate_prob: self.rotate_prob,
+            blur_prob: self.blur_prob,
             flip_prob: self.flip_prob,
             crop: self.crop,
         }
@@ -269,6 +280,15 @@ impl Config {
         }
         if self.train.crop[0] < 16 || self.train.crop[1] < 16 {
             bail!("train.crop must be at least 16 x 16");
+        }
+        for (name, p) in [
+            ("rotate_prob", self.train.rotate_prob),
+            ("blur_prob", self.train.blur_prob),
+            ("flip_prob", self.train.flip_prob),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                bail!("train.{name} = {p}: expected a probability in [0, 1]");
+            }
         }
         if !(self.train.scale_min > 0.0 && self.train.scale_max >= self.train.scale_min) {
             bail!("train.scale_min must be > 0 and <= train.scale_max");
