@@ -33,9 +33,6 @@ pub struct DemoArgs {
     /// A much smaller run (a smoke test: minutes become seconds, figures become meaningless).
     #[arg(long)]
     pub quick: bool,
-    /// Overwrite earlier results in the output folder.
-    #[arg(long, default_value_t = true)]
-    pub force: bool,
 }
 
 struct RunResult {
@@ -101,7 +98,8 @@ pub fn run(a: DemoArgs) -> Result<()> {
             cfg.train.seed = seed;
             let run_dir = a.out.join("runs").join(format!("{arm}-seed{seed}"));
             tracing::info!("demo: training {arm} seed {seed}");
-            let r = trainer::train(&cfg, &run_dir, a.force)?;
+            // The demo owns its output folder and replaces earlier results in it.
+            let r = trainer::train(&cfg, &run_dir, true)?;
             let model = r.model.valid();
             let cm = evaluate(&model, &splits.test, cfg.eval.flip, &device)?;
             let val = match &splits.val {

@@ -381,3 +381,23 @@ fn batched_prediction_equals_one_image_at_a_time() {
     }
     assert_eq!(outputs[0], outputs[1]);
 }
+
+#[test]
+fn quick_demo_writes_the_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let (ok, stdout, err) = memseg(&["demo", "--quick", "--seeds", "1", "--out", out.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for needle in [
+        "| baseline | 0 |",
+        "| memory | 0 |",
+        "majority class",
+        "Memory minus baseline",
+        "prediction-0.png",
+    ] {
+        assert!(report.contains(needle), "report lacks {needle}");
+    }
+    assert!(out.join("prediction-0.png").exists() && out.join("loss.png").exists());
+    assert!(stdout.contains("report written"));
+}
