@@ -8,7 +8,9 @@ use image::{Rgb, RgbImage};
 use memseg_data::io::{atomic_write, read_rgb, write_png_rgb};
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_train::data::open_splits;
-use memseg_train::evaluate::evaluate_shifted;
+use memseg_train::evaluate::evaluate_with;
+use memseg_train::inference::InferenceConfig;
+use memseg_train::metrics::mean_sd;
 use memseg_train::shifts::ShiftKind;
 use memseg_train::{MiouConvention, checkpoint, plot};
 use std::path::PathBuf;
@@ -104,7 +106,7 @@ pub fn robustness(a: RobustnessArgs) -> Result<()> {
         for (path, model, meta) in &models {
             let mut values = Vec::new();
             for &s in &strengths {
-                let cm = evaluate_shifted(model, &ds, a.flip, Some((kind, s)), &device)?;
+                let cm = evaluate_with(model, &ds, &InferenceConfig::whole(a.flip), Some((kind, s)), &device)?;
                 values.push(100.0 * cm.miou(convention));
             }
             println!(
@@ -119,17 +121,7 @@ pub fn robustness(a: RobustnessArgs) -> Result<()> {
         for (k, arm) in arms.iter().enumerate() {
             let runs: Vec<&Vec<f64>> = results.iter().filter(|(m, _)| m == arm).map(|(_, v)| v).collect();
             let stats: Vec<(f64, f64)> = (0..strengths.len())
-                .map(|j| {
-                    let col: Vec<f64> = runs.iter().map(|v| v[j]).collect();
-                    let n = col.len() as f64;
-                    let m = col.iter().sum::<f64>() / n;
-                    let sd = if col.len() > 1 {
-                        (col.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
-                    } else {
-                        f64::NAN
-                    };
-                    (m, sd)
-                })
+                .map(|j| mean_sd(&runs.iter().map(|v| v[j]).collect::<Vec<_>>()))
                 .collect();
             if runs.len() > 1 {
                 println!(
@@ -254,9 +246,8 @@ pub fn memory(a: MemoryArgs) -> Result<()> {
     if let Some(path) = &a.image {
         let rgb = read_rgb(path)?;
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-        let ex = memseg_data::augment::Example::from_rgb(&rgb, vec![0; w * h]);
         let x = Tensor::<4>::from_data(
-            burn::tensor::TensorData::new(memseg_data::augment::normalize_chw(&ex), [1, 3, h, w]),
+            burn::tensor::TensorData::new(memseg_data::augment::normalize_rgb(&rgb), [1, 3, h, w]),
             &device,
         );
         let addr = model.addressing(x).expect("model has memory");

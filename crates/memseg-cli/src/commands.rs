@@ -11,7 +11,9 @@ use memseg_models::registry::REGISTRY;
 use memseg_models::{BuildOptions, Segmentor};
 use memseg_train::checkpoint;
 use memseg_train::data::open_splits;
-use memseg_train::evaluate::{argmax_ids, evaluate_with, probabilities_batch};
+use memseg_train::evaluate::evaluate_with;
+use memseg_train::inference::{argmax_ids, probabilities_batch};
+use memseg_train::metrics::mean_sd;
 use memseg_train::{Config, MiouConvention, Scores, visual};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -124,17 +126,6 @@ pub struct EvalArgs {
     /// checkpoints, a subfolder per checkpoint).
     #[arg(long)]
     pub out: Option<PathBuf>,
-}
-
-fn mean_sd(v: &[f64]) -> (f64, f64) {
-    let n = v.len() as f64;
-    let m = v.iter().sum::<f64>() / n;
-    let sd = if v.len() > 1 {
-        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
-    } else {
-        f64::NAN
-    };
-    (m, sd)
 }
 
 pub fn eval(a: EvalArgs) -> Result<()> {
@@ -320,8 +311,7 @@ pub fn predict(a: PredictArgs) -> Result<()> {
             let (w, h) = (w as usize, h as usize);
             let mut data = Vec::with_capacity(run * 3 * h * w);
             for (_, img) in &images[k..k + run] {
-                let ex = memseg_data::augment::Example::from_rgb(img, vec![0; w * h]);
-                data.extend(memseg_data::augment::normalize_chw(&ex));
+                data.extend(memseg_data::augment::normalize_rgb(img));
             }
             let t = Instant::now();
             let ids = argmax_ids(probabilities_batch(&model, data, run, h, w, a.flip, &device));

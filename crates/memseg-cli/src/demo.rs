@@ -9,8 +9,9 @@ use burn::module::Module;
 use burn::tensor::Device;
 use clap::Args;
 use memseg_data::io::{atomic_write, write_png_rgb};
-use memseg_train::data::open_splits;
+use memseg_train::data::{Splits, open_splits};
 use memseg_train::evaluate::{evaluate, majority_baseline, predict_sample};
+use memseg_train::metrics::mean_sd;
 use memseg_train::{Config, ConfusionMatrix, MiouConvention, Scores, checkpoint, plot, trainer, visual};
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -46,17 +47,6 @@ struct RunResult {
     item_similarity: Option<f64>,
 }
 
-fn mean_std(v: &[f64]) -> (f64, f64) {
-    let n = v.len().max(1) as f64;
-    let m = v.iter().sum::<f64>() / n;
-    let s = if v.len() > 1 {
-        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
-    } else {
-        f64::NAN
-    };
-    (m, s)
-}
-
 fn base_config(a: &DemoArgs) -> Config {
     let mut cfg = Config::default();
     cfg.data.root = a.out.join("data");
@@ -90,6 +80,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let splits = open_splits(&base)?;
     let (major, major_cm) = majority_baseline(&splits.train, &splits.test)?;
     let convention = MiouConvention::Present;
+    let names: Vec<String> = splits.train.palette.classes.iter().map(|c| c.name.clone()).collect();
     let mut results = Vec::new();
     for seed in 0..a.seeds as u64 {
         for (arm, name) in [("baseline", a.model.clone()), ("memory", format!("{}-mem", a.model))] {
@@ -106,7 +97,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
                 Some(v) => Some(Scores::from_matrix(
                     &evaluate(&model, v, cfg.eval.flip, &device)?,
                     convention,
-                    names(&base)?,
+                    names.clone(),
                 )),
                 None => None,
             };
@@ -117,7 +108,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             results.push(RunResult {
                 arm,
                 seed,
-                test: Scores::from_matrix(&cm, convention, names(&base)?),
+                test: Scores::from_matrix(&cm, convention, names.clone()),
                 test_official: cm.miou(MiouConvention::Official),
                 val,
                 seconds: r.seconds,
@@ -126,27 +117,27 @@ pub fn run(a: DemoArgs) -> Result<()> {
             });
         }
     }
-    write_report(&a, &base, &results, major, &major_cm, started.elapsed().as_secs_f64())
-}
-
-fn names(cfg: &Config) -> Result<Vec<String>> {
-    Ok(memseg_train::data::palette_for(cfg)?
-        .classes
-        .iter()
-        .map(|c| c.name.clone())
-        .collect())
+    write_report(
+        &a,
+        &base,
+        &splits,
+        &results,
+        major,
+        &major_cm,
+        started.elapsed().as_secs_f64(),
+    )
 }
 
 fn write_report(
     a: &DemoArgs,
     base: &Config,
+    splits: &Splits,
     results: &[RunResult],
     major: u8,
     major_cm: &ConfusionMatrix,
     total_s: f64,
 ) -> Result<()> {
-    let palette = memseg_train::data::palette_for(base)?;
-    let splits = open_splits(base)?;
+    let palette = &splits.train.palette;
     let device = Device::flex();
     let mut md = String::new();
     let s = &base.data.synth;
@@ -208,7 +199,7 @@ fn write_report(
     )?;
     let arm_stats = |arm: &str, f: &dyn Fn(&RunResult) -> Option<f64>| {
         let v: Vec<f64> = results.iter().filter(|r| r.arm == arm).filter_map(f).collect();
-        mean_std(&v)
+        mean_sd(&v)
     };
     writeln!(
         md,

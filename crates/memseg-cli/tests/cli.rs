@@ -130,6 +130,16 @@ fn tiny_tree(dir: &Path) -> String {
     )
 }
 
+/// [`tiny_tree`] plus one trained run of `model` in `dir/run`.
+fn tiny_run(dir: &Path, model: &str) -> std::path::PathBuf {
+    let cfg = tiny_tree(dir);
+    let run = dir.join("run");
+    let set = format!("model.name={model}");
+    let (ok, _, err) = memseg(&["train", "--config", &cfg, "--set", &set, "--run", run.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    run
+}
+
 fn label_path(dir: &Path) -> std::path::PathBuf {
     dir.join("data/RUGD_annotations/train-00-day/train-00-day_00000.png")
 }
@@ -236,18 +246,7 @@ fn train_eval_predict_round_trip() {
 #[test]
 fn robustness_memory_and_bench_on_a_tiny_run() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = tiny_tree(dir.path());
-    let run = dir.path().join("run");
-    let (ok, _, err) = memseg(&[
-        "train",
-        "--config",
-        &cfg,
-        "--set",
-        "model.name=mobilenetv2-os16-upsampling-mem",
-        "--run",
-        run.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
+    let run = tiny_run(dir.path(), "mobilenetv2-os16-upsampling-mem");
     let out = dir.path().join("rob");
     let (ok, stdout, err) = memseg(&[
         "robustness",
@@ -308,18 +307,7 @@ fn robustness_memory_and_bench_on_a_tiny_run() {
 #[test]
 fn memory_command_rejects_a_model_without_memory() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = tiny_tree(dir.path());
-    let run = dir.path().join("run");
-    let (ok, _, err) = memseg(&[
-        "train",
-        "--config",
-        &cfg,
-        "--set",
-        "model.name=mobilenetv2-os16-upsampling",
-        "--run",
-        run.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
+    let run = tiny_run(dir.path(), "mobilenetv2-os16-upsampling");
     assert_clean_failure(
         &["memory", "--checkpoint", run.to_str().unwrap()],
         &["has no memory module"],
@@ -329,10 +317,7 @@ fn memory_command_rejects_a_model_without_memory() {
 #[test]
 fn batched_prediction_equals_one_image_at_a_time() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = tiny_tree(dir.path());
-    let run = dir.path().join("run");
-    let (ok, _, err) = memseg(&["train", "--config", &cfg, "--run", run.to_str().unwrap()]);
-    assert!(ok, "{err}");
+    let run = tiny_run(dir.path(), "mobilenetv2-os16-upsampling-mem");
     let frames = dir.path().join("frames");
     std::fs::create_dir_all(&frames).unwrap();
     let src = image::open(

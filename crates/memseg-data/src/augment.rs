@@ -61,20 +61,26 @@ impl Default for AugmentConfig {
     }
 }
 
+/// For each of `dst` output positions along one axis: the two source positions and the weight
+/// of the second, with half-pixel centres (PyTorch `align_corners=False`, OpenCV INTER_LINEAR),
+/// no antialiasing.
+pub fn linear_taps(src: usize, dst: usize) -> Vec<(usize, usize, f32)> {
+    let scale = src as f32 / dst as f32;
+    (0..dst)
+        .map(|d| {
+            let f = ((d as f32 + 0.5) * scale - 0.5).max(0.0);
+            let i0 = (f as usize).min(src - 1);
+            (i0, (i0 + 1).min(src - 1), f - i0 as f32)
+        })
+        .collect()
+}
+
 /// Bilinear resize of an H x W x 3 image with half-pixel centres.
 pub fn resize_bilinear(src: &[f32], w: usize, h: usize, nw: usize, nh: usize) -> Vec<f32> {
     let mut out = vec![0.0; nw * nh * 3];
-    let (sx, sy) = (w as f32 / nw as f32, h as f32 / nh as f32);
-    for y in 0..nh {
-        let fy = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
-        let y0 = (fy as usize).min(h - 1);
-        let y1 = (y0 + 1).min(h - 1);
-        let ty = fy - y0 as f32;
-        for x in 0..nw {
-            let fx = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
-            let x0 = (fx as usize).min(w - 1);
-            let x1 = (x0 + 1).min(w - 1);
-            let tx = fx - x0 as f32;
+    let xs = linear_taps(w, nw);
+    for (y, &(y0, y1, ty)) in linear_taps(h, nh).iter().enumerate() {
+        for (x, &(x0, x1, tx)) in xs.iter().enumerate() {
             for c in 0..3 {
                 let p = |xx: usize, yy: usize| src[(yy * w + xx) * 3 + c];
                 let top = p(x0, y0) + (p(x1, y0) - p(x0, y0)) * tx;
@@ -194,6 +200,12 @@ pub fn rotate(ex: &Example, degrees: f32, resample: ImageResample) -> Example {
         pixels: vec![0.0; w * h * 3],
         labels: vec![IGNORE; w * h],
     };
+    // Source pixel index of (x, y) if it lies inside the image.
+    let inside = |x: f32, y: f32| {
+        (x >= 0.0 && y >= 0.0 && (x as usize) < w && (y as usize) < h).then(|| y as usize * w + x as usize)
+    };
+    let pixel =
+        |x: f32, y: f32| inside(x, y).map_or(MEAN, |i| [ex.pixels[3 * i], ex.pixels[3 * i + 1], ex.pixels[3 * i + 2]]);
     for y in 0..h {
         for x in 0..w {
             // Inverse of the forward map [c s; -s c] about the centre.
@@ -201,18 +213,11 @@ pub fn rotate(ex: &Example, degrees: f32, resample: ImageResample) -> Example {
             let (sx, sy) = (c * dx - s * dy + cx, s * dx + c * dy + cy);
             let d = y * w + x;
             let (nx, ny) = (sx.round(), sy.round());
-            if nx >= 0.0 && ny >= 0.0 && (nx as usize) < w && (ny as usize) < h {
-                out.labels[d] = ex.labels[ny as usize * w + nx as usize];
+            if let Some(i) = inside(nx, ny) {
+                out.labels[d] = ex.labels[i];
             }
             let px = match resample {
-                ImageResample::Nearest => {
-                    if nx >= 0.0 && ny >= 0.0 && (nx as usize) < w && (ny as usize) < h {
-                        let i = (ny as usize * w + nx as usize) * 3;
-                        [ex.pixels[i], ex.pixels[i + 1], ex.pixels[i + 2]]
-                    } else {
-                        MEAN
-                    }
-                }
+                ImageResample::Nearest => pixel(nx, ny),
                 ImageResample::Bilinear => {
                     let (x0, y0) = (sx.floor(), sy.floor());
                     let (tx, ty) = (sx - x0, sy - y0);
@@ -223,13 +228,7 @@ pub fn rotate(ex: &Example, degrees: f32, resample: ImageResample) -> Example {
                         (0.0, 1.0, (1.0 - tx) * ty),
                         (1.0, 1.0, tx * ty),
                     ] {
-                        let (xx, yy) = (x0 + ox, y0 + oy);
-                        let v = if xx >= 0.0 && yy >= 0.0 && (xx as usize) < w && (yy as usize) < h {
-                            let i = (yy as usize * w + xx as usize) * 3;
-                            [ex.pixels[i], ex.pixels[i + 1], ex.pixels[i + 2]]
-                        } else {
-                            MEAN
-                        };
+                        let v = pixel(x0 + ox, y0 + oy);
                         for k in 0..3 {
                             acc[k] += wgt * v[k];
                         }
@@ -316,12 +315,22 @@ pub fn train_augment_with(ex: &Example, cfg: &AugmentConfig, rng: &mut impl Rng,
 
 /// H x W x 3 on 0-255 to 3 x H x W normalised by the ImageNet mean and std.
 pub fn normalize_chw(ex: &Example) -> Vec<f32> {
-    let n = ex.width * ex.height;
+    normalize_hwc(&ex.pixels)
+}
+
+/// [`normalize_chw`] of interleaved H x W x 3 values on the 0-255 scale.
+pub fn normalize_hwc(pixels: &[f32]) -> Vec<f32> {
+    let n = pixels.len() / 3;
     let mut out = vec![0.0; 3 * n];
     for i in 0..n {
         for c in 0..3 {
-            out[c * n + i] = (ex.pixels[i * 3 + c] - MEAN[c]) / STD[c];
+            out[c * n + i] = (pixels[i * 3 + c] - MEAN[c]) / STD[c];
         }
     }
     out
+}
+
+/// [`normalize_chw`] of an 8-bit image.
+pub fn normalize_rgb(img: &image::RgbImage) -> Vec<f32> {
+    normalize_hwc(&img.as_raw().iter().map(|&v| v as f32).collect::<Vec<_>>())
 }

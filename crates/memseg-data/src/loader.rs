@@ -59,12 +59,6 @@ pub fn make_train_batch(
     Ok(stack(examples, indices.to_vec()))
 }
 
-/// Whole images without augmentation (evaluation), one batch per image.
-pub fn make_eval_example(ds: &SegDataset, i: usize) -> Result<Batch> {
-    let d = ds.load(i)?;
-    Ok(stack(vec![Example::from_rgb(&d.image, d.labels)], vec![i]))
-}
-
 fn stack(examples: Vec<Example>, indices: Vec<usize>) -> Batch {
     let (h, w) = (examples[0].height, examples[0].width);
     let mut images = Vec::with_capacity(examples.len() * 3 * h * w);

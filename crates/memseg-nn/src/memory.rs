@@ -217,11 +217,9 @@ impl Memory {
         let unit = f.clone() / norm;
         let base = if self.options.normalize_query { unit.clone() } else { f };
         let items = self.items.val().detach();
-        let k = items.dims()[0];
         let scores = items.clone().unsqueeze::<3>().matmul(unit); // 1 x K x D @ B x D x N
         let weights = softmax(scores, 1);
         let read = items.transpose().unsqueeze::<3>().matmul(weights); // 1 x D x K @ B x K x N
-        let _ = k;
         let refined = base + read * self.gamma.val().reshape([1, 1, 1]);
         refined.reshape([b, d, h, w])
     }

@@ -4,52 +4,9 @@ use crate::inference::{InferenceConfig, argmax_planes, infer_probabilities};
 use crate::metrics::ConfusionMatrix;
 use crate::shifts::ShiftKind;
 use anyhow::Result;
-use burn::tensor::activation::softmax;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::Device;
 use memseg_data::dataset::SegDataset;
 use memseg_models::Segmentor;
-
-/// Class probabilities (1 x K x H x W) of one normalised CHW image; with `flip`, the average of
-/// the image's and its mirror's softmax (the official evaluation).
-pub fn probabilities(
-    model: &Segmentor,
-    chw: Vec<f32>,
-    height: usize,
-    width: usize,
-    flip: bool,
-    device: &Device,
-) -> Tensor<4> {
-    probabilities_batch(model, chw, 1, height, width, flip, device)
-}
-
-/// Class probabilities (B x K x H x W) of B normalised CHW images of one size.
-pub fn probabilities_batch(
-    model: &Segmentor,
-    chw: Vec<f32>,
-    batch: usize,
-    height: usize,
-    width: usize,
-    flip: bool,
-    device: &Device,
-) -> Tensor<4> {
-    let x = Tensor::<4>::from_data(TensorData::new(chw, [batch, 3, height, width]), device);
-    let p = softmax(model.forward(x.clone()), 1);
-    if !flip {
-        return p;
-    }
-    (p + softmax(model.forward(x.flip([3])), 1).flip([3])).div_scalar(2.0)
-}
-
-/// Arg-max class per pixel of a B x K x H x W tensor (B x H x W ids, batch-major).
-pub fn argmax_ids(p: Tensor<4>) -> Vec<u8> {
-    let data = p.argmax(1).into_data();
-    data.convert::<i64>()
-        .try_to_vec::<i64>()
-        .expect("argmax gives integers")
-        .into_iter()
-        .map(|v| v as u8)
-        .collect()
-}
 
 /// Prediction for one dataset image at its native size, whole image with optional flip:
 /// (prediction, ground truth, H, W).
@@ -60,10 +17,7 @@ pub fn predict_sample(
     flip: bool,
     device: &Device,
 ) -> Result<(Vec<u8>, Vec<u8>, usize, usize)> {
-    let cfg = InferenceConfig {
-        flip,
-        ..InferenceConfig::default()
-    };
+    let cfg = InferenceConfig::whole(flip);
     predict_with(model, ds, i, &cfg, None, device)
 }
 
@@ -88,16 +42,7 @@ pub fn predict_with(
 
 /// Confusion matrix of `model` (in eval mode) over every image of `ds`, whole images.
 pub fn evaluate(model: &Segmentor, ds: &SegDataset, flip: bool, device: &Device) -> Result<ConfusionMatrix> {
-    evaluate_with(
-        model,
-        ds,
-        &InferenceConfig {
-            flip,
-            ..InferenceConfig::default()
-        },
-        None,
-        device,
-    )
+    evaluate_with(model, ds, &InferenceConfig::whole(flip), None, device)
 }
 
 /// Confusion matrix over every image of `ds` under a protocol and an optional shift.
@@ -117,26 +62,6 @@ pub fn evaluate_with(
     }
     pb.finish_and_clear();
     Ok(cm)
-}
-
-/// [`evaluate`] with every image under an illumination shift.
-pub fn evaluate_shifted(
-    model: &Segmentor,
-    ds: &SegDataset,
-    flip: bool,
-    shift: Option<(ShiftKind, f32)>,
-    device: &Device,
-) -> Result<ConfusionMatrix> {
-    evaluate_with(
-        model,
-        ds,
-        &InferenceConfig {
-            flip,
-            ..InferenceConfig::default()
-        },
-        shift,
-        device,
-    )
 }
 
 /// The majority-class baseline: predict the most frequent class of `train` everywhere, scored on

@@ -3,12 +3,11 @@
 //! windows, average the softmax with the mirrored image's, resize the probabilities back to the
 //! original size (bilinear, half-pixel centres), average over scales, then take the arg-max.
 
-use crate::evaluate::argmax_ids;
 use anyhow::{Result, bail};
 use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor, TensorData};
 use image::RgbImage;
-use memseg_data::augment::{MEAN, STD, resize_bilinear};
+use memseg_data::augment::{MEAN, linear_taps, normalize_hwc, resize_bilinear};
 use memseg_models::Segmentor;
 use serde::{Deserialize, Serialize};
 
@@ -44,6 +43,14 @@ impl Default for InferenceConfig {
 }
 
 impl InferenceConfig {
+    /// The whole image at native size, one scale, with or without flip averaging.
+    pub fn whole(flip: bool) -> Self {
+        Self {
+            flip,
+            ..Self::default()
+        }
+    }
+
     pub fn validate(&self) -> Result<()> {
         if self.scales.is_empty() || self.scales.iter().any(|s| !s.is_finite() || *s <= 0.0) {
             bail!("inference scales must be positive and at least one");
@@ -86,20 +93,9 @@ pub fn resize_planes(src: &[f32], k: usize, h: usize, w: usize, nh: usize, nw: u
     if (h, w) == (nh, nw) {
         return src.to_vec();
     }
-    let (sy, sx) = (h as f32 / nh as f32, w as f32 / nw as f32);
-    let xs: Vec<(usize, usize, f32)> = (0..nw)
-        .map(|x| {
-            let f = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
-            let x0 = (f as usize).min(w - 1);
-            (x0, (x0 + 1).min(w - 1), f - x0 as f32)
-        })
-        .collect();
+    let xs = linear_taps(w, nw);
     let mut out = vec![0.0; k * nh * nw];
-    for y in 0..nh {
-        let f = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
-        let y0 = (f as usize).min(h - 1);
-        let y1 = (y0 + 1).min(h - 1);
-        let ty = f - y0 as f32;
+    for (y, &(y0, y1, ty)) in linear_taps(h, nh).iter().enumerate() {
         for c in 0..k {
             let plane = &src[c * h * w..(c + 1) * h * w];
             for (x, &(x0, x1, tx)) in xs.iter().enumerate() {
@@ -112,21 +108,40 @@ pub fn resize_planes(src: &[f32], k: usize, h: usize, w: usize, nh: usize, nw: u
     out
 }
 
+/// Class probabilities (B x K x H x W) of B normalised CHW images of one size; with `flip`, the
+/// average of each image's and its mirror's softmax (the official evaluation).
+pub fn probabilities_batch(
+    model: &Segmentor,
+    chw: Vec<f32>,
+    batch: usize,
+    height: usize,
+    width: usize,
+    flip: bool,
+    device: &Device,
+) -> Tensor<4> {
+    let x = Tensor::<4>::from_data(TensorData::new(chw, [batch, 3, height, width]), device);
+    let p = softmax(model.forward(x.clone()), 1);
+    if !flip {
+        return p;
+    }
+    (p + softmax(model.forward(x.flip([3])), 1).flip([3])).div_scalar(2.0)
+}
+
+/// Arg-max class per pixel of a B x K x H x W tensor (B x H x W ids, batch-major).
+pub fn argmax_ids(p: Tensor<4>) -> Vec<u8> {
+    let data = p.argmax(1).into_data();
+    data.convert::<i64>()
+        .try_to_vec::<i64>()
+        .expect("argmax gives integers")
+        .into_iter()
+        .map(|v| v as u8)
+        .collect()
+}
+
 /// Softmax probabilities (K x h x w) of an H x W x 3 image on the 0-255 scale.
 fn net_probabilities(model: &Segmentor, hwc: &[f32], h: usize, w: usize, flip: bool, device: &Device) -> Vec<f32> {
-    let n = h * w;
-    let mut chw = vec![0.0; 3 * n];
-    for i in 0..n {
-        for c in 0..3 {
-            chw[c * n + i] = (hwc[i * 3 + c] - MEAN[c]) / STD[c];
-        }
-    }
-    let x = Tensor::<4>::from_data(TensorData::new(chw, [1, 3, h, w]), device);
-    let mut p = softmax(model.forward(x.clone()), 1);
-    if flip {
-        p = (p + softmax(model.forward(x.flip([3])), 1).flip([3])).div_scalar(2.0);
-    }
-    p.into_data()
+    probabilities_batch(model, normalize_hwc(hwc), 1, h, w, flip, device)
+        .into_data()
         .convert::<f32>()
         .try_to_vec::<f32>()
         .expect("f32 probabilities")

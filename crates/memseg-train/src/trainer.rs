@@ -269,7 +269,7 @@ pub fn train(cfg: &Config, run_dir: &Path, force: bool) -> Result<TrainResult> {
         "trained {iteration} iterations in {seconds:.1}s ({:.2} images/s); waited {wait_total:.1}s for data",
         (iteration * cfg.train.batch_size) as f64 / seconds.max(1e-9)
     );
-    let palette = data::palette_for(cfg)?;
+    let palette = &train.palette;
     let meta = CheckpointMeta {
         config: cfg.clone(),
         epoch: cfg.train.epochs,
