@@ -14,8 +14,11 @@ use memseg_train::data::open_splits;
 use memseg_train::evaluate::evaluate_with;
 use memseg_train::inference::{argmax_ids, probabilities_batch};
 use memseg_train::metrics::mean_sd;
+use memseg_train::trainer::TrainOptions;
 use memseg_train::{Config, MiouConvention, Scores, visual};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 #[derive(Args)]
@@ -68,31 +71,121 @@ pub fn synth(a: SynthArgs) -> Result<()> {
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// TOML config (presets in configs/).
-    #[arg(long)]
-    pub config: PathBuf,
+    /// TOML config (presets in configs/); not with --resume, which uses the run's own.
+    #[arg(long, required_unless_present = "resume")]
+    pub config: Option<PathBuf>,
     /// Override a key, e.g. --set train.epochs=2 (repeatable).
     #[arg(long = "set")]
     pub overrides: Vec<String>,
-    /// Run folder (config, metrics, curves, checkpoint).
-    #[arg(long)]
-    pub run: PathBuf,
+    /// Run folder (config, metrics, curves, checkpoints).
+    #[arg(long, required_unless_present = "resume")]
+    pub run: Option<PathBuf>,
+    /// Continue the run in this folder from its newest checkpoint, exactly.
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "run", "overrides", "force"])]
+    pub resume: Option<PathBuf>,
     /// Overwrite an existing run folder.
     #[arg(long)]
     pub force: bool,
+    /// Stop with a checkpoint once this many iterations are done in all (resume later).
+    #[arg(long, value_name = "N")]
+    pub stop_after: Option<usize>,
 }
 
 pub fn train(a: TrainArgs) -> Result<()> {
-    let cfg = Config::load(&a.config)?.with_overrides(&a.overrides)?;
-    let r = memseg_train::trainer::train(&cfg, &a.run, a.force)?;
+    let (cfg, run, resume) = match &a.resume {
+        Some(dir) => {
+            let path = dir.join("config.toml");
+            if !path.exists() {
+                bail!("{}: not a run folder (no config.toml)", dir.display());
+            }
+            (Config::load(&path)?, dir.clone(), true)
+        }
+        None => {
+            let config = a.config.as_ref().expect("clap requires --config");
+            (
+                Config::load(config)?.with_overrides(&a.overrides)?,
+                a.run.clone().expect("clap requires --run"),
+                false,
+            )
+        }
+    };
+    // Ctrl-C once: checkpoint after the current step and exit cleanly; twice: exit at once.
+    let stop = Arc::new(AtomicBool::new(false));
+    #[cfg(unix)]
+    {
+        signal_hook::flag::register_conditional_shutdown(signal_hook::consts::SIGINT, 130, stop.clone())?;
+        signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+        signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    }
+    let opts = TrainOptions {
+        force: a.force,
+        resume,
+        stop_after: a.stop_after,
+        stop: Some(stop),
+        batch_hook: None,
+    };
+    let r = memseg_train::trainer::train(&cfg, &run, &opts)?;
+    let best = r
+        .best_miou
+        .map(|m| format!(", best validation mIoU {:.2}", 100.0 * m))
+        .unwrap_or_default();
+    if r.finished {
+        println!(
+            "trained {} for {} iterations in {:.1}s, final loss {:.4}{best}; model in {}",
+            cfg.model.name,
+            r.iterations,
+            r.seconds,
+            r.final_loss,
+            r.run_dir.join(memseg_train::checkpoint::FINAL_DIR).display()
+        );
+    } else {
+        println!(
+            "stopped {} at iteration {}{best}; continue with: memseg train --resume {}",
+            cfg.model.name,
+            r.iterations,
+            r.run_dir.display()
+        );
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct RunsArgs {
+    /// A run folder, or a folder holding run folders (searched 3 levels deep).
+    #[arg(default_value = "runs")]
+    pub dir: PathBuf,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn runs(a: RunsArgs) -> Result<()> {
+    let runs = memseg_train::runs::list_runs(&a.dir, 3);
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&runs)?);
+        return Ok(());
+    }
+    if runs.is_empty() {
+        bail!("{}: no run folders here", a.dir.display());
+    }
     println!(
-        "trained {} for {} iterations in {:.1}s, final loss {:.4}; checkpoint in {}",
-        cfg.model.name,
-        r.iterations,
-        r.seconds,
-        r.final_loss,
-        r.run_dir.join("checkpoint").display()
+        "{:<40} {:<34} {:<13} {:>9} {:>9} {:>9} {:>9}",
+        "run", "model", "status", "epoch", "iter", "best mIoU", "loss"
     );
+    for r in runs {
+        println!(
+            "{:<40} {:<34} {:<13} {:>9} {:>9} {:>9} {:>9}",
+            r.dir.display().to_string(),
+            r.model,
+            r.status,
+            format!("{}/{}", r.epoch, r.epochs),
+            r.iteration,
+            r.best_miou
+                .map(|m| format!("{:.2}", 100.0 * m))
+                .unwrap_or_else(|| "-".into()),
+            r.last_loss.map(|l| format!("{l:.4}")).unwrap_or_else(|| "-".into()),
+        );
+    }
     Ok(())
 }
 

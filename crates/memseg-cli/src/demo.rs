@@ -90,7 +90,14 @@ pub fn run(a: DemoArgs) -> Result<()> {
             let run_dir = a.out.join("runs").join(format!("{arm}-seed{seed}"));
             tracing::info!("demo: training {arm} seed {seed}");
             // The demo owns its output folder and replaces earlier results in it.
-            let r = trainer::train(&cfg, &run_dir, true)?;
+            let r = trainer::train(
+                &cfg,
+                &run_dir,
+                &trainer::TrainOptions {
+                    force: true,
+                    ..Default::default()
+                },
+            )?;
             let model = r.model.valid();
             let cm = evaluate(&model, &splits.test, cfg.eval.flip, &device)?;
             let val = match &splits.val {

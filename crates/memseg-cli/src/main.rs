@@ -25,6 +25,8 @@ enum Command {
     Synth(commands::SynthArgs),
     /// Train a network from a TOML config.
     Train(commands::TrainArgs),
+    /// List run folders with their state and best validation mIoU.
+    Runs(commands::RunsArgs),
     /// Evaluate a checkpoint on a split: mIoU, mAcc, aAcc, per-class IoU.
     Eval(commands::EvalArgs),
     /// Write colour masks, overlays and id PNGs for an image, a folder or a list file.
@@ -58,6 +60,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Synth(a) => commands::synth(a),
         Command::Train(a) => commands::train(a),
+        Command::Runs(a) => commands::runs(a),
         Command::Eval(a) => commands::eval(a),
         Command::Predict(a) => commands::predict(a),
         Command::Stats(a) => commands::stats(a),

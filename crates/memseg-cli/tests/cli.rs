@@ -386,3 +386,125 @@ fn quick_demo_writes_the_report() {
     assert!(out.join("prediction-0.png").exists() && out.join("loss.png").exists());
     assert!(stdout.contains("report written"));
 }
+
+/// Ctrl-C during `memseg train` writes a checkpoint and exits cleanly; `--resume` finishes the
+/// run with the same per-iteration losses as an uninterrupted one; `memseg runs` lists both.
+#[cfg(unix)]
+#[test]
+fn ctrl_c_checkpoints_and_resume_matches_the_uninterrupted_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, err) = memseg(&[
+        "synth",
+        "--out",
+        dir.path().join("data").to_str().unwrap(),
+        "--width",
+        "48",
+        "--height",
+        "40",
+        "--train-sequences",
+        "1",
+        "--val-sequences",
+        "1",
+        "--test-sequences",
+        "1",
+        "--frames",
+        "4",
+    ]);
+    assert!(ok, "{err}");
+    let cfg = write_config(
+        dir.path(),
+        &format!(
+            "[data]\nroot = \"{}\"\n[model]\nname = \"mobilenetv2-os16-upsampling-mem\"\n[train]\nepochs = 30\nbatch_size = 2\ncrop = [32, 32]\nval_every = 10\n",
+            dir.path().join("data").display()
+        ),
+    );
+    let (straight, split) = (dir.path().join("runs/straight"), dir.path().join("runs/split"));
+    let (ok, _, err) = memseg(&["train", "--config", &cfg, "--run", straight.to_str().unwrap()]);
+    assert!(ok, "{err}");
+
+    let child = Command::new(env!("CARGO_BIN_EXE_memseg"))
+        .args(["train", "--config", &cfg, "--run", split.to_str().unwrap()])
+        .env("MEMSEG_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let metrics = split.join("metrics.jsonl");
+    let lines = || {
+        std::fs::read_to_string(&metrics)
+            .map(|t| t.lines().count())
+            .unwrap_or(0)
+    };
+    let t0 = std::time::Instant::now();
+    while lines() < 3 {
+        assert!(t0.elapsed().as_secs() < 120, "training did not start");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    // SAFETY: sending a signal to our own child process.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("memseg train --resume"), "{stdout}");
+    let stopped_at = lines();
+    assert!(stopped_at < 60, "the interrupt arrived after the run finished");
+
+    let (ok, listing, err) = memseg(&["runs", dir.path().join("runs").to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(
+        listing.lines().any(|l| l.contains("split") && l.contains("stopped")),
+        "{listing}"
+    );
+    assert!(
+        listing
+            .lines()
+            .any(|l| l.contains("straight") && l.contains("finished")),
+        "{listing}"
+    );
+
+    let (ok, out, err) = memseg(&["train", "--resume", split.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("trained"), "{out}");
+    let losses = |run: &Path| std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let strip = |t: String| -> Vec<(u64, f64)> {
+        t.lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                (v["iteration"].as_u64().unwrap(), v["loss"].as_f64().unwrap())
+            })
+            .collect()
+    };
+    assert_eq!(strip(losses(&straight)), strip(losses(&split)));
+    for f in [
+        "checkpoint/model.bpk",
+        "best/model.bpk",
+        "loss.png",
+        "lr.png",
+        "miou.png",
+        "validation.jsonl",
+    ] {
+        assert!(split.join(f).exists(), "{f} missing");
+    }
+}
+
+#[test]
+fn unwritable_run_folder_fails_before_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_tree(dir.path());
+    // A run folder below a regular file cannot be created, whoever runs the test.
+    std::fs::write(dir.path().join("file"), b"x").unwrap();
+    assert_clean_failure(
+        &[
+            "train",
+            "--config",
+            &cfg,
+            "--run",
+            dir.path().join("file/run").to_str().unwrap(),
+        ],
+        &["file/run", "cannot create run folder"],
+    );
+    assert_clean_failure(
+        &["train", "--resume", dir.path().to_str().unwrap()],
+        &["not a run folder"],
+    );
+}

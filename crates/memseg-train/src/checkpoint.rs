@@ -1,9 +1,16 @@
-//! Checkpoints: the model (weights, BN statistics and memory items) as a burnpack file, and a
-//! JSON file with everything needed to rebuild it. Both are written atomically.
+//! Checkpoints. A checkpoint is a folder: the model (weights, BN statistics and memory items) as
+//! a burnpack file, the optimiser state (momentum buffers) when training is to continue, and a
+//! JSON file with the configuration, the position in the schedule and the validation results.
+//! A folder is written under a temporary name and renamed into place, so a reader (or a resume
+//! after a crash) never sees half of one.
+//!
+//! A run folder holds `checkpoints/iter-NNNNNNNN/` (the last few training states),
+//! `best/` (the best model by validation mIoU) and `checkpoint/` (the final model).
 
 use crate::config::Config;
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use burn::module::Module;
+use burn::optim::ModuleOptimizer;
 use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device};
 use memseg_data::io::atomic_write;
@@ -12,18 +19,41 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 pub const MODEL_FILE: &str = "model.bpk";
+pub const OPTIMIZER_FILE: &str = "optimizer.bpk";
 pub const META_FILE: &str = "checkpoint.json";
+/// Subfolders of a run folder.
+pub const FINAL_DIR: &str = "checkpoint";
+pub const BEST_DIR: &str = "best";
+pub const STATES_DIR: &str = "checkpoints";
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct CheckpointMeta {
     pub config: Config,
+    /// The epoch in progress (equal to `train.epochs` once training finished).
     pub epoch: usize,
+    /// Iterations done in all.
     pub iteration: usize,
+    /// Batches of `epoch` already done (a resume skips them).
+    #[serde(default)]
+    pub batch_in_epoch: usize,
     pub class_names: Vec<String>,
     pub class_colors: Vec<[u8; 3]>,
+    /// mIoU of the latest validation at or before this point.
+    #[serde(default)]
+    pub val_miou: Option<f64>,
+    /// Best validation mIoU so far and the iteration it was reached at.
+    #[serde(default)]
+    pub best_miou: Option<f64>,
+    #[serde(default)]
+    pub best_iteration: Option<usize>,
+    /// Whether the run completed all its epochs.
+    #[serde(default)]
+    pub finished: bool,
 }
 
-/// Builds the network a config describes (fresh weights, seeded memory items).
+/// Builds the network a config describes (fresh weights, seeded memory items), with every
+/// parameter materialised: Burn initialises parameters lazily from the generator that also
+/// draws dropout masks, and a training run must not depend on when the first forward happens.
 pub fn build_model(cfg: &Config, device: &Device) -> Result<Segmentor> {
     let (spec, _) = lookup(&cfg.model.name).map_err(anyhow::Error::msg)?;
     let options = BuildOptions {
@@ -33,29 +63,110 @@ pub fn build_model(cfg: &Config, device: &Device) -> Result<Segmentor> {
         aux_head: cfg.model.aux_head,
         seed: cfg.train.seed,
     };
-    Ok(Segmentor::new(spec, &options, device))
+    let model = Segmentor::new(spec, &options, device);
+    model.visit(&mut Materialize);
+    Ok(model)
 }
 
-/// Writes `dir/model.bpk` and `dir/checkpoint.json`.
-pub fn save(dir: &Path, model: &Segmentor, meta: &CheckpointMeta) -> Result<()> {
+struct Materialize;
+
+impl burn::module::ModuleVisitor for Materialize {
+    fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<burn::tensor::Tensor<D>>) {
+        let _ = param.val();
+    }
+}
+
+fn write_files(dir: &Path, model: &Segmentor, optim: Option<&ModuleOptimizer>, meta: &CheckpointMeta) -> Result<()> {
     let bytes = model
         .valid()
         .into_record()
         .into_bytes()
         .context("serialising the model")?;
     atomic_write(&dir.join(MODEL_FILE), &bytes)?;
+    if let Some(o) = optim {
+        let bytes = o
+            .into_bytes()
+            .map_err(|e| anyhow::anyhow!("serialising the optimiser state: {e:?}"))?;
+        atomic_write(&dir.join(OPTIMIZER_FILE), &bytes)?;
+    }
     let json = serde_json::to_string_pretty(meta).context("checkpoint metadata to JSON")?;
     atomic_write(&dir.join(META_FILE), json.as_bytes())?;
     Ok(())
 }
 
-/// Where a checkpoint lives: a run folder (its `checkpoint/` subfolder) or a checkpoint folder.
+/// Writes a checkpoint folder `dir` (model, optimiser state if given, metadata) atomically: into
+/// a temporary sibling first, then renamed over `dir`.
+pub fn save_state(dir: &Path, model: &Segmentor, optim: Option<&ModuleOptimizer>, meta: &CheckpointMeta) -> Result<()> {
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    let name = dir
+        .file_name()
+        .with_context(|| format!("{}: not a folder path", dir.display()))?
+        .to_string_lossy()
+        .into_owned();
+    std::fs::create_dir_all(parent).with_context(|| format!("{}: cannot create folder", parent.display()))?;
+    let tmp = parent.join(format!(".{name}.tmp{}", std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).with_context(|| format!("{}: cannot remove", tmp.display()))?;
+    }
+    std::fs::create_dir(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+    write_files(&tmp, model, optim, meta)?;
+    let old = parent.join(format!(".{name}.old{}", std::process::id()));
+    if dir.exists() {
+        std::fs::rename(dir, &old).with_context(|| format!("{}: cannot move aside", dir.display()))?;
+    }
+    std::fs::rename(&tmp, dir).with_context(|| format!("{}: cannot move into place", dir.display()))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).ok();
+    }
+    Ok(())
+}
+
+/// Writes a model-only checkpoint (`dir/model.bpk` and `dir/checkpoint.json`).
+pub fn save(dir: &Path, model: &Segmentor, meta: &CheckpointMeta) -> Result<()> {
+    save_state(dir, model, None, meta)
+}
+
+/// The training-state folder of iteration `iteration` in a run folder.
+pub fn state_dir(run_dir: &Path, iteration: usize) -> PathBuf {
+    run_dir.join(STATES_DIR).join(format!("iter-{iteration:08}"))
+}
+
+/// The training states of a run folder, oldest first, as (iteration, folder).
+pub fn states(run_dir: &Path) -> Vec<(usize, PathBuf)> {
+    let mut out: Vec<(usize, PathBuf)> = std::fs::read_dir(run_dir.join(STATES_DIR))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let it = name.strip_prefix("iter-")?.parse().ok()?;
+            e.path().join(META_FILE).exists().then(|| (it, e.path()))
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+/// Removes all but the newest `keep` training states.
+pub fn prune_states(run_dir: &Path, keep: usize) -> Result<()> {
+    let all = states(run_dir);
+    for (_, dir) in all.iter().take(all.len().saturating_sub(keep.max(1))) {
+        std::fs::remove_dir_all(dir).with_context(|| format!("{}: cannot remove old checkpoint", dir.display()))?;
+    }
+    Ok(())
+}
+
+/// Where a checkpoint lives, given a checkpoint folder or a run folder: the run's final model,
+/// else its newest training state.
 pub fn resolve(path: &Path) -> PathBuf {
     if path.join(META_FILE).exists() {
-        path.to_path_buf()
-    } else {
-        path.join("checkpoint")
+        return path.to_path_buf();
     }
+    let fin = path.join(FINAL_DIR);
+    if fin.join(META_FILE).exists() {
+        return fin;
+    }
+    states(path).pop().map(|(_, d)| d).unwrap_or(fin)
 }
 
 pub fn load_meta(path: &Path) -> Result<CheckpointMeta> {
@@ -86,4 +197,26 @@ pub fn load(path: &Path, device: &Device) -> Result<(Segmentor, CheckpointMeta)>
             )
         })?;
     Ok((model, meta))
+}
+
+/// Loads a training state: the model, the optimiser with its momentum buffers, the metadata.
+/// Parameter ids travel with the model file, so the buffers find their parameters again.
+pub fn load_state(
+    dir: &Path,
+    device: &Device,
+    fresh: ModuleOptimizer,
+) -> Result<(Segmentor, ModuleOptimizer, CheckpointMeta)> {
+    let (model, meta) = load(dir, device)?;
+    let path = dir.join(OPTIMIZER_FILE);
+    if !path.exists() {
+        bail!(
+            "{}: no optimiser state here; a final or best model cannot be resumed, only a training state under {STATES_DIR}/",
+            dir.display()
+        );
+    }
+    let bytes = std::fs::read(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let optim = fresh
+        .from_bytes(Bytes::from_bytes_vec(bytes))
+        .map_err(|e| anyhow::anyhow!("{}: corrupt optimiser state ({e:?})", path.display()))?;
+    Ok((model, optim, meta))
 }

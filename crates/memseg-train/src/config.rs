@@ -124,6 +124,12 @@ pub struct TrainConfig {
     pub compact_weight: f64,
     /// Optional per-class weights of the cross entropy.
     pub class_weights: Option<Vec<f32>>,
+    /// Save a resumable training state every this many iterations (0: at each epoch end).
+    pub checkpoint_every: usize,
+    /// Training states kept in `checkpoints/` (older ones are deleted).
+    pub keep_last: usize,
+    /// Validate on the val split every this many epochs (0: never; the official code never does).
+    pub val_every: usize,
     pub seed: u64,
     /// Batches decoded ahead of the trainer.
     pub prefetch: usize,
@@ -152,6 +158,9 @@ impl Default for TrainConfig {
             triplet_weight: 0.05,
             compact_weight: 0.0,
             class_weights: None,
+            checkpoint_every: 0,
+            keep_last: 2,
+            val_every: 5,
             seed: 0,
             prefetch: 2,
             log_every: 10,

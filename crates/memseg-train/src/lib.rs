@@ -8,9 +8,12 @@ pub mod inference;
 pub mod metrics;
 pub mod plot;
 pub mod progress;
+pub mod runs;
 pub mod schedule;
 pub mod shifts;
+pub mod step;
 pub mod trainer;
+pub mod validate;
 pub mod visual;
 
 pub use config::Config;

@@ -131,17 +131,53 @@ pub fn line_chart(series: &[Series], width: u32, height: u32) -> RgbImage {
     img
 }
 
-/// Loss per iteration (total in blue, main CE in orange) from a run's metrics.jsonl.
-pub fn loss_curve(metrics: &Path, out: &Path) -> Result<()> {
-    let text = std::fs::read_to_string(metrics).with_context(|| format!("{}: cannot read", metrics.display()))?;
-    let mut total = Vec::new();
-    let mut main = Vec::new();
-    for line in text.lines() {
-        let v: serde_json::Value = serde_json::from_str(line)?;
-        let it = v["iteration"].as_f64().unwrap_or(0.0);
-        total.push((it, v["loss"].as_f64().unwrap_or(f64::NAN)));
-        main.push((it, v["main"].as_f64().unwrap_or(f64::NAN)));
-    }
-    let img = line_chart(&[(total, Rgb([31, 119, 180])), (main, Rgb([255, 127, 14]))], 640, 360);
-    memseg_data::io::write_png_rgb(out, &img)
+fn jsonl_values(path: &Path) -> Result<Vec<serde_json::Value>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).with_context(|| format!("{}: corrupt line", path.display())))
+        .collect()
 }
+
+fn series(values: &[serde_json::Value], x: &str, y: &str) -> Vec<(f64, f64)> {
+    values
+        .iter()
+        .map(|v| (v[x].as_f64().unwrap_or(0.0), v[y].as_f64().unwrap_or(f64::NAN)))
+        .collect()
+}
+
+/// The curves of a run folder: `loss.png` (total blue, main CE orange, aux green, triplet red, per
+/// iteration), `lr.png`, and `miou.png` (validation mIoU per iteration) once a validation ran.
+pub fn training_curves(run_dir: &Path) -> Result<()> {
+    let steps = jsonl_values(&run_dir.join(METRICS_FILE))?;
+    let loss = line_chart(
+        &[
+            (series(&steps, "iteration", "loss"), Rgb([31, 119, 180])),
+            (series(&steps, "iteration", "main"), Rgb([255, 127, 14])),
+            (series(&steps, "iteration", "aux"), Rgb([44, 160, 44])),
+            (series(&steps, "iteration", "triplet"), Rgb([214, 39, 40])),
+        ],
+        640,
+        360,
+    );
+    memseg_data::io::write_png_rgb(&run_dir.join("loss.png"), &loss)?;
+    let lr = line_chart(&[(series(&steps, "iteration", "lr"), Rgb([31, 119, 180]))], 640, 360);
+    memseg_data::io::write_png_rgb(&run_dir.join("lr.png"), &lr)?;
+    let val_path = run_dir.join(VALIDATION_FILE);
+    if val_path.exists() {
+        let val = jsonl_values(&val_path)?;
+        let miou: Vec<(f64, f64)> = series(&val, "iteration", "miou")
+            .into_iter()
+            .map(|(x, y)| (x, 100.0 * y))
+            .collect();
+        memseg_data::io::write_png_rgb(
+            &run_dir.join("miou.png"),
+            &line_chart(&[(miou, Rgb([31, 119, 180]))], 640, 360),
+        )?;
+    }
+    Ok(())
+}
+
+/// Per-iteration and per-validation logs of a run folder.
+pub const METRICS_FILE: &str = "metrics.jsonl";
+pub const VALIDATION_FILE: &str = "validation.jsonl";

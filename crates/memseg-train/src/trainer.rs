@@ -1,176 +1,207 @@
-//! The training loop: SGD with momentum and weight decay, poly LR per iteration, the backbone at
-//! the base rate and the heads (decoder, aux head, memory gamma) at `head_lr_mult` times it, main
-//! CE + aux CE + triplet + compactness, then the memory write with the items this step read.
+//! A training run: preflight checks, the epoch loop with a background loader, resumable
+//! training-state checkpoints (every N iterations or at epoch ends, the last few kept),
+//! validation every N epochs with the best model kept, curves, and a clean stop on request.
+//!
+//! Exact resumption: the sample order and augmentation are seeded by (seed, epoch, position),
+//! dropout by (seed, iteration) through a reseed before each step, and the checkpoint carries
+//! weights, BN statistics, memory items, momentum buffers and the schedule position; so N
+//! iterations, a stop, a resume and N more give the same weights as 2N straight.
 
-use crate::checkpoint::{self, CheckpointMeta};
+use crate::checkpoint::{self, BEST_DIR, CheckpointMeta, FINAL_DIR, STATES_DIR};
 use crate::config::Config;
 use crate::data::{self, Splits};
+use crate::plot::{self, METRICS_FILE, VALIDATION_FILE};
 use crate::schedule::poly_lr;
+pub use crate::step::{StepLog, batch_tensors, compute_loss, first_non_finite_gradient, optimizer, train_step};
+use crate::validate::{Validation, validate};
 use anyhow::{Context, Result, bail};
-use burn::optim::decay::WeightDecayConfig;
-use burn::optim::momentum::MomentumConfig;
-use burn::optim::{GradientsParams, ModuleOptimizer, SgdConfig};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use memseg_data::io::atomic_write;
 use memseg_data::loader::{Batch, TrainLoader, batches_per_epoch};
 use memseg_models::Segmentor;
-use memseg_nn::masked_cross_entropy;
-use serde::Serialize;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-/// Loss components of one iteration.
-#[derive(Clone, Debug, Serialize)]
-pub struct StepLog {
-    pub epoch: usize,
-    pub iteration: usize,
-    pub lr: f64,
-    pub loss: f64,
-    pub main: f64,
-    pub aux: f64,
-    pub triplet: f64,
-    pub compact: f64,
-    pub data_wait_s: f64,
-    pub step_s: f64,
-}
-
-/// SGD as the official recipe: momentum 0.9 with dampening 0 (Burn's default is 0.1), weight
-/// decay added to the gradient.
-pub fn optimizer(cfg: &Config) -> ModuleOptimizer {
-    SgdConfig::new()
-        .with_momentum(Some(MomentumConfig {
-            momentum: cfg.train.momentum,
-            dampening: 0.0,
-            nesterov: false,
-        }))
-        .with_weight_decay(
-            (cfg.train.weight_decay > 0.0).then(|| WeightDecayConfig::new(cfg.train.weight_decay as f32)),
-        )
-        .init()
-}
-
-/// Batch tensors on `device`.
-pub fn batch_tensors(batch: &Batch, device: &Device) -> (Tensor<4>, Tensor<3, Int>) {
-    let (b, h, w) = (batch.batch, batch.height, batch.width);
-    let x = Tensor::<4>::from_data(TensorData::new(batch.images.clone(), [b, 3, h, w]), device);
-    let labels: Vec<i64> = batch.labels.iter().map(|&v| v as i64).collect();
-    let y = Tensor::<3, Int>::from_data(TensorData::new(labels, [b, h, w]), device);
-    (x, y)
-}
-
-fn scalar(t: &Tensor<1>) -> f64 {
-    t.clone()
-        .into_data()
-        .convert::<f64>()
-        .try_to_vec::<f64>()
-        .expect("scalar")[0]
-}
-
-/// The training loss of one batch (main CE + aux_weight * aux CE + triplet_weight * triplet +
-/// compact_weight * compactness), its components [total, main, aux, triplet, compact] and the
-/// forward's outputs (the written items among them).
-pub fn compute_loss(
-    model: &Segmentor,
-    cfg: &Config,
-    batch: &Batch,
-    class_weights: Option<&Tensor<1>>,
-    device: &Device,
-) -> (Tensor<1>, [f64; 5], Option<Tensor<2>>) {
-    let (x, y) = batch_tensors(batch, device);
-    let out = model.forward_train(x);
-    let main = masked_cross_entropy(out.logits, y.clone(), class_weights);
-    let mut loss = main.clone();
-    let mut parts = [0.0; 5];
-    parts[1] = scalar(&main);
-    if let Some(a) = out.aux_logits {
-        let aux = masked_cross_entropy(a, y, class_weights);
-        parts[2] = scalar(&aux);
-        loss = loss + aux.mul_scalar(cfg.train.aux_weight);
-    }
-    if let Some(t) = out.triplet {
-        parts[3] = scalar(&t);
-        loss = loss + t.mul_scalar(cfg.train.triplet_weight);
-    }
-    if let Some(c) = out.compact {
-        parts[4] = scalar(&c);
-        if cfg.train.compact_weight != 0.0 {
-            loss = loss + c.mul_scalar(cfg.train.compact_weight);
-        }
-    }
-    parts[0] = scalar(&loss);
-    (loss, parts, out.new_items)
-}
-
-/// One optimisation step. Returns the new model and the loss components.
-pub fn train_step(
-    model: Segmentor,
-    optim: &mut ModuleOptimizer,
-    cfg: &Config,
-    batch: &Batch,
-    lr: f64,
-    class_weights: Option<&Tensor<1>>,
-    device: &Device,
-) -> Result<(Segmentor, [f64; 5])> {
-    let (loss, parts, new_items) = compute_loss(&model, cfg, batch, class_weights, device);
-    if !parts.iter().all(|v| v.is_finite()) {
-        bail!(
-            "non-finite loss (total {}, main {}, aux {}, triplet {}, compact {}) on samples {:?}; stopping, the last checkpoint is kept",
-            parts[0],
-            parts[1],
-            parts[2],
-            parts[3],
-            parts[4],
-            batch.indices
-        );
-    }
-    let mut grads = loss.backward();
-    let backbone = GradientsParams::from_module(&mut grads, &model.encoder);
-    let mut heads = GradientsParams::from_grads(grads, &model);
-    if let Some(m) = &model.memory
-        && !cfg.model.train_gamma
-    {
-        heads.remove::<1>(m.gamma.id);
-    }
-    let mut model = optim.step(lr, model, backbone);
-    model = optim.step(lr * cfg.train.head_lr_mult, model, heads);
-    if let (Some(m), Some(items)) = (model.memory.as_mut(), new_items) {
-        m.set_items(items);
-    }
-    Ok((model, parts))
+/// How a run starts and when it stops early.
+#[derive(Default)]
+pub struct TrainOptions {
+    /// Replace an existing run folder's checkpoints and logs.
+    pub force: bool,
+    /// Continue from the newest training state in the run folder.
+    pub resume: bool,
+    /// Stop, with a training-state checkpoint, once this many iterations are done in all.
+    pub stop_after: Option<usize>,
+    /// Raised from outside (Ctrl-C): checkpoint after the current step and return.
+    pub stop: Option<Arc<AtomicBool>>,
+    /// Called on every batch before its step, with the iteration (fault injection in tests).
+    #[allow(clippy::type_complexity)]
+    pub batch_hook: Option<Box<dyn Fn(usize, &mut Batch) + Send + Sync>>,
 }
 
 /// The outcome of [`train`].
 pub struct TrainResult {
     pub model: Segmentor,
     pub run_dir: PathBuf,
+    /// Iterations done in all (including those before a resume).
     pub iterations: usize,
+    /// Seconds of this invocation.
     pub seconds: f64,
     pub final_loss: f64,
+    /// Whether all epochs are done (false after a stop).
+    pub finished: bool,
+    pub best_miou: Option<f64>,
 }
 
-/// Trains from scratch as `cfg` says, writing `run_dir/{config.toml, metrics.jsonl, checkpoint/}`.
-pub fn train(cfg: &Config, run_dir: &Path, force: bool) -> Result<TrainResult> {
-    if run_dir.join("checkpoint").exists() && !force {
-        bail!(
-            "{}: run folder already holds a checkpoint; pass --force to overwrite it",
-            run_dir.display()
-        );
-    }
+/// The seed of the dropout masks of iteration `iteration`.
+fn step_seed(seed: u64, iteration: usize) -> u64 {
+    seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (iteration as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9)
+}
+
+/// Free bytes on the file system holding `path`.
+#[cfg(unix)]
+fn free_bytes(path: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
+    let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: `c` is a valid NUL-terminated path and `s` a writable statvfs.
+    let rc = unsafe { libc::statvfs(c.as_ptr(), &mut s) };
+    (rc == 0).then(|| s.f_bavail as u64 * s.f_frsize as u64)
+}
+
+#[cfg(not(unix))]
+fn free_bytes(_path: &Path) -> Option<u64> {
+    None
+}
+
+/// Bytes the checkpoints of a run need at most: `keep_last` training states (model and
+/// momentum), the best and the final model, plus room for logs and pictures.
+pub fn checkpoint_bytes_needed(model_params: usize, keep_last: usize) -> u64 {
+    let model = model_params as u64 * 4;
+    (keep_last.max(1) as u64 + 1) * 2 * model + 2 * model + (64 << 20)
+}
+
+/// Fails fast when the run folder cannot be created or written, or its disk cannot hold the
+/// checkpoints.
+pub fn preflight(run_dir: &Path, needed: u64) -> Result<()> {
     std::fs::create_dir_all(run_dir).with_context(|| format!("{}: cannot create run folder", run_dir.display()))?;
     let probe = run_dir.join(".write-test");
     std::fs::write(&probe, b"ok").with_context(|| format!("{}: run folder is not writable", run_dir.display()))?;
     std::fs::remove_file(&probe).ok();
-    memseg_data::io::atomic_write(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
-
-    let Splits { train, .. } = data::open_splits(cfg)?;
-    if train.num_classes() != cfg.model.classes {
+    if let Some(free) = free_bytes(run_dir)
+        && free < needed
+    {
         bail!(
-            "dataset has {} classes but model.classes = {}",
-            train.num_classes(),
-            cfg.model.classes
+            "{}: {} MB free, but the checkpoints of this run need about {} MB (train.keep_last states, best and final model); free space or lower train.keep_last",
+            run_dir.display(),
+            free >> 20,
+            needed >> 20
         );
     }
+    Ok(())
+}
+
+/// Keeps the JSONL lines whose `iteration` is below `limit` (a resume drops what came after
+/// its checkpoint), atomically.
+fn truncate_jsonl(path: &Path, limit: usize) -> Result<()> {
+    if !path.exists() {
+        return Ok(());
+    }
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["iteration"].as_u64())
+                .is_some_and(|i| (i as usize) < limit)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    atomic_write(path, kept.as_bytes())
+}
+
+fn append_jsonl(path: &Path) -> Result<std::fs::File> {
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("{}: cannot write", path.display()))
+}
+
+/// Everything needed to write a checkpoint's metadata.
+struct Position<'a> {
+    cfg: &'a Config,
+    names: Vec<String>,
+    colors: Vec<[u8; 3]>,
+    epoch: usize,
+    batch_in_epoch: usize,
+    iteration: usize,
+    val_miou: Option<f64>,
+    best: Option<(f64, usize)>,
+    finished: bool,
+}
+
+impl Position<'_> {
+    fn meta(&self) -> CheckpointMeta {
+        CheckpointMeta {
+            config: self.cfg.clone(),
+            epoch: self.epoch,
+            iteration: self.iteration,
+            batch_in_epoch: self.batch_in_epoch,
+            class_names: self.names.clone(),
+            class_colors: self.colors.clone(),
+            val_miou: self.val_miou,
+            best_miou: self.best.map(|b| b.0),
+            best_iteration: self.best.map(|b| b.1),
+            finished: self.finished,
+        }
+    }
+}
+
+/// Trains as `cfg` says into `run_dir`: `config.toml`, `metrics.jsonl` (every iteration),
+/// `validation.jsonl`, `loss.png`, `lr.png`, `miou.png`, `checkpoints/`, `best/`, `checkpoint/`.
+pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainResult> {
+    cfg.validate()?;
+    let has_results = [FINAL_DIR, STATES_DIR, BEST_DIR, METRICS_FILE]
+        .iter()
+        .any(|p| run_dir.join(p).exists());
+    let resume_from = if opts.resume {
+        let Some((_, dir)) = checkpoint::states(run_dir).pop() else {
+            bail!(
+                "{}: nothing to resume (no training state under {STATES_DIR}/)",
+                run_dir.display()
+            );
+        };
+        let meta = checkpoint::load_meta(&dir)?;
+        if meta.config != *cfg {
+            bail!(
+                "{}: the configuration differs from the run's config.toml; a resumed run keeps its configuration",
+                run_dir.display()
+            );
+        }
+        if meta.finished {
+            bail!(
+                "{}: the run already finished all {} epochs",
+                run_dir.display(),
+                cfg.train.epochs
+            );
+        }
+        Some(dir)
+    } else {
+        if has_results && !opts.force {
+            bail!(
+                "{}: run folder already holds results; pass --force to overwrite it, or --resume to continue it",
+                run_dir.display()
+            );
+        }
+        None
+    };
+
+    let Splits { train, val, .. } = data::open_splits(cfg)?;
     if train.len() < cfg.train.batch_size {
         bail!(
             "training split has {} images, fewer than batch_size = {}",
@@ -178,11 +209,41 @@ pub fn train(cfg: &Config, run_dir: &Path, force: bool) -> Result<TrainResult> {
             cfg.train.batch_size
         );
     }
-    let train = Arc::new(train);
     let device = Device::flex().autodiff();
     device.seed(cfg.train.seed);
-    let mut model = checkpoint::build_model(cfg, &device)?;
-    let mut optim = optimizer(cfg);
+    let fresh = checkpoint::build_model(cfg, &device)?;
+    preflight(
+        run_dir,
+        checkpoint_bytes_needed(fresh.num_params(), cfg.train.keep_last),
+    )?;
+    let (mut model, mut optim, start) = match &resume_from {
+        Some(dir) => {
+            let (m, o, meta) = checkpoint::load_state(dir, &device, optimizer(cfg))?;
+            tracing::info!(
+                "resuming {} from {} (epoch {}, iteration {})",
+                run_dir.display(),
+                dir.display(),
+                meta.epoch,
+                meta.iteration
+            );
+            (m, o, Some(meta))
+        }
+        None => {
+            if opts.force {
+                for d in [FINAL_DIR, STATES_DIR, BEST_DIR] {
+                    let p = run_dir.join(d);
+                    if p.exists() {
+                        std::fs::remove_dir_all(&p).with_context(|| format!("{}: cannot remove", p.display()))?;
+                    }
+                }
+                for f in [METRICS_FILE, VALIDATION_FILE] {
+                    std::fs::remove_file(run_dir.join(f)).ok();
+                }
+            }
+            atomic_write(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
+            (fresh, optimizer(cfg), None)
+        }
+    };
     let class_weights = cfg
         .train
         .class_weights
@@ -190,48 +251,98 @@ pub fn train(cfg: &Config, run_dir: &Path, force: bool) -> Result<TrainResult> {
         .map(|w| Tensor::<1>::from_data(TensorData::new(w.clone(), [w.len()]), &device));
     let per_epoch = batches_per_epoch(train.len(), cfg.train.batch_size);
     let total = per_epoch * cfg.train.epochs;
+    let mut pos = Position {
+        cfg,
+        names: train.palette.classes.iter().map(|c| c.name.clone()).collect(),
+        colors: train.palette.classes.iter().map(|c| c.color).collect(),
+        epoch: 0,
+        batch_in_epoch: 0,
+        iteration: 0,
+        val_miou: None,
+        best: None,
+        finished: false,
+    };
+    if let Some(m) = &start {
+        pos.epoch = m.epoch;
+        pos.batch_in_epoch = m.batch_in_epoch;
+        pos.iteration = m.iteration;
+        pos.val_miou = m.val_miou;
+        pos.best = m.best_miou.zip(m.best_iteration);
+        truncate_jsonl(&run_dir.join(METRICS_FILE), pos.iteration)?;
+        // A validation at the checkpoint's iteration came before it only at an epoch end.
+        let val_limit = pos.iteration + usize::from(pos.batch_in_epoch == 0);
+        truncate_jsonl(&run_dir.join(VALIDATION_FILE), val_limit)?;
+    }
+    if cfg.train.val_every > 0 && val.is_none() {
+        tracing::warn!(
+            "train.val_every = {} but the dataset has no val split: no validation",
+            cfg.train.val_every
+        );
+    }
     tracing::info!(
-        "training {} ({} trainable parameters) on {} images: {} epochs x {} iterations, batch {}, crop {:?}",
+        "training {} ({} trainable parameters) on {} images: {} epochs x {} iterations, batch {}, crop {:?}{}",
         cfg.model.name,
         model.num_trainable_params(),
         train.len(),
         cfg.train.epochs,
         per_epoch,
         cfg.train.batch_size,
-        cfg.train.crop
+        cfg.train.crop,
+        if pos.iteration > 0 {
+            format!(", from iteration {}", pos.iteration)
+        } else {
+            String::new()
+        }
     );
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .write(true)
-        .truncate(true)
-        .open(run_dir.join("metrics.jsonl"))
-        .with_context(|| format!("{}: cannot write metrics", run_dir.display()))?;
+    let mut log = append_jsonl(&run_dir.join(METRICS_FILE))?;
+    let train = Arc::new(train);
     let pb = crate::progress::bar(total as u64, "training");
-    let start = Instant::now();
-    let mut iteration = 0;
-    let mut final_loss = f64::NAN;
-    let mut wait_total = 0.0;
-    for epoch in 0..cfg.train.epochs {
+    pb.set_position(pos.iteration as u64);
+    let start_time = Instant::now();
+    let (mut final_loss, mut wait_total, mut done_here) = (f64::NAN, 0.0, 0usize);
+    let stop_requested = || opts.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst));
+    let save_state = |model: &Segmentor, optim: &burn::optim::ModuleOptimizer, pos: &Position| -> Result<()> {
+        checkpoint::save_state(
+            &checkpoint::state_dir(run_dir, pos.iteration),
+            model,
+            Some(optim),
+            &pos.meta(),
+        )?;
+        checkpoint::prune_states(run_dir, cfg.train.keep_last)
+    };
+    let mut stopped = false;
+    'epochs: while pos.epoch < cfg.train.epochs {
+        let epoch = pos.epoch;
         let loader = TrainLoader::spawn(
             train.clone(),
             cfg.train.augment(),
             cfg.train.batch_size,
             cfg.train.seed,
             epoch,
-            0,
+            pos.batch_in_epoch,
             cfg.train.prefetch,
         );
         loop {
+            if opts.stop_after.is_some_and(|n| pos.iteration >= n) || stop_requested() {
+                stopped = true;
+                break 'epochs;
+            }
             let t0 = Instant::now();
             let Some(batch) = loader.next_batch() else {
                 break;
             };
-            let batch = batch?;
+            let mut batch = batch?;
             let waited = t0.elapsed().as_secs_f64();
             wait_total += waited;
+            if let Some(hook) = &opts.batch_hook {
+                hook(pos.iteration, &mut batch);
+            }
+            let iteration = pos.iteration;
             let lr = poly_lr(cfg.train.base_lr, iteration, total, cfg.train.poly_power);
             let t1 = Instant::now();
-            let (m, parts) = train_step(model, &mut optim, cfg, &batch, lr, class_weights.as_ref(), &device)?;
+            device.seed(step_seed(cfg.train.seed, iteration));
+            let (m, parts) = train_step(model, &mut optim, cfg, &batch, lr, class_weights.as_ref(), &device)
+                .with_context(|| format!("iteration {iteration} (epoch {epoch})"))?;
             model = m;
             let entry = StepLog {
                 epoch,
@@ -247,9 +358,14 @@ pub fn train(cfg: &Config, run_dir: &Path, force: bool) -> Result<TrainResult> {
             };
             writeln!(log, "{}", serde_json::to_string(&entry)?).context("writing metrics.jsonl")?;
             final_loss = parts[0];
-            if iteration % cfg.train.log_every.max(1) == 0 {
+            pos.iteration += 1;
+            pos.batch_in_epoch += 1;
+            done_here += 1;
+            let elapsed = start_time.elapsed().as_secs_f64();
+            let rate = (done_here * cfg.train.batch_size) as f64 / elapsed.max(1e-9);
+            if iteration.is_multiple_of(cfg.train.log_every.max(1)) {
                 tracing::info!(
-                    "epoch {epoch} iter {iteration}/{total} lr {lr:.5} loss {:.4} (main {:.4} aux {:.4} triplet {:.4}) step {:.2}s data-wait {:.3}s",
+                    "epoch {epoch} iter {iteration}/{total} lr {lr:.5} loss {:.4} (main {:.4} aux {:.4} triplet {:.4}) step {:.2}s data-wait {:.3}s, {rate:.1} img/s",
                     parts[0],
                     parts[1],
                     parts[2],
@@ -258,34 +374,107 @@ pub fn train(cfg: &Config, run_dir: &Path, force: bool) -> Result<TrainResult> {
                     waited
                 );
             }
-            pb.set_message(format!("loss {:.3} lr {lr:.4}", parts[0]));
+            pb.set_message(format!(
+                "loss {:.3} (ce {:.3} aux {:.3} trip {:.3}) lr {lr:.4} {rate:.1} img/s",
+                parts[0], parts[1], parts[2], parts[3]
+            ));
             pb.inc(1);
-            iteration += 1;
+            if cfg.train.checkpoint_every > 0 && pos.iteration.is_multiple_of(cfg.train.checkpoint_every) {
+                save_state(&model, &optim, &pos)?;
+            }
+        }
+        // Epoch done.
+        pos.epoch += 1;
+        pos.batch_in_epoch = 0;
+        let last = pos.epoch == cfg.train.epochs;
+        if let Some(v) = val
+            .as_ref()
+            .filter(|_| cfg.train.val_every > 0 && (pos.epoch.is_multiple_of(cfg.train.val_every) || last))
+        {
+            pb.suspend(|| -> Result<()> {
+                let eval_model = model.valid();
+                let r = validate(&eval_model, v, cfg, pos.epoch, pos.iteration, &Device::flex())?;
+                report_validation(&r, &pos.names);
+                writeln!(
+                    append_jsonl(&run_dir.join(VALIDATION_FILE))?,
+                    "{}",
+                    serde_json::to_string(&r)?
+                )?;
+                pos.val_miou = Some(r.miou);
+                if pos.best.is_none_or(|(b, _)| r.miou > b) {
+                    pos.best = Some((r.miou, pos.iteration));
+                    let mut meta = pos.meta();
+                    meta.finished = last;
+                    checkpoint::save(&run_dir.join(BEST_DIR), &model, &meta)?;
+                }
+                Ok(())
+            })?;
+            plot::training_curves(run_dir).ok();
+        }
+        if cfg.train.checkpoint_every == 0 || last {
+            pos.finished = last;
+            save_state(&model, &optim, &pos)?;
         }
     }
     pb.finish_and_clear();
-    let seconds = start.elapsed().as_secs_f64();
+    log.flush().ok();
+    let seconds = start_time.elapsed().as_secs_f64();
     tracing::info!(
-        "trained {iteration} iterations in {seconds:.1}s ({:.2} images/s); waited {wait_total:.1}s for data",
-        (iteration * cfg.train.batch_size) as f64 / seconds.max(1e-9)
+        "{} {done_here} iterations in {seconds:.1}s ({:.2} images/s); waited {wait_total:.1}s for data",
+        if stopped { "stopped after" } else { "trained" },
+        (done_here * cfg.train.batch_size) as f64 / seconds.max(1e-9)
     );
-    let palette = &train.palette;
-    let meta = CheckpointMeta {
-        config: cfg.clone(),
-        epoch: cfg.train.epochs,
-        iteration,
-        class_names: palette.classes.iter().map(|c| c.name.clone()).collect(),
-        class_colors: palette.classes.iter().map(|c| c.color).collect(),
-    };
-    checkpoint::save(&run_dir.join("checkpoint"), &model, &meta)?;
-    plot::loss_curve(&run_dir.join("metrics.jsonl"), &run_dir.join("loss.png")).ok();
+    if stopped {
+        if checkpoint::states(run_dir).last().map(|s| s.0) != Some(pos.iteration) {
+            save_state(&model, &optim, &pos)?;
+        }
+        tracing::info!(
+            "checkpoint at iteration {} written; continue with `memseg train --resume {}`",
+            pos.iteration,
+            run_dir.display()
+        );
+    } else {
+        pos.finished = true;
+        checkpoint::save(&run_dir.join(FINAL_DIR), &model, &pos.meta())?;
+    }
+    plot::training_curves(run_dir).ok();
     Ok(TrainResult {
         model,
         run_dir: run_dir.to_path_buf(),
-        iterations: iteration,
+        iterations: pos.iteration,
         seconds,
         final_loss,
+        finished: !stopped,
+        best_miou: pos.best.map(|b| b.0),
     })
 }
 
-use crate::plot;
+fn report_validation(v: &Validation, names: &[String]) {
+    let mut memory = String::new();
+    if let (Some(s), Some(p)) = (v.item_similarity, &v.item_positions) {
+        let used = p.iter().filter(|&&n| n > 0).count();
+        memory = format!(
+            "; memory: mean pairwise item similarity {s:.3}, {used}/{} items addressed",
+            p.len()
+        );
+    }
+    let worst = v
+        .class_iou
+        .iter()
+        .zip(names)
+        .filter_map(|(iou, n)| iou.map(|i| (i, n)))
+        .min_by(|a, b| a.0.total_cmp(&b.0));
+    tracing::info!(
+        "validation after epoch {} (iteration {}): mIoU {:.2} ({}), mAcc {:.2}, aAcc {:.2}{}{memory} [{:.1}s]",
+        v.epoch,
+        v.iteration,
+        100.0 * v.miou,
+        v.convention,
+        100.0 * v.macc,
+        100.0 * v.aacc,
+        worst
+            .map(|(i, n)| format!(", lowest IoU {n} {:.1}", 100.0 * i))
+            .unwrap_or_default(),
+        v.seconds
+    );
+}

@@ -26,7 +26,7 @@ fn same_seed_same_losses_and_weights() {
     cfg.train.crop = [32, 32];
     cfg.train.seed = 5;
     let losses = |cfg: &Config, run: &str| -> (Vec<f64>, Vec<f32>) {
-        let r = trainer::train(cfg, &dir.path().join(run), false).unwrap();
+        let r = trainer::train(cfg, &dir.path().join(run), &Default::default()).unwrap();
         let log = std::fs::read_to_string(dir.path().join(run).join("metrics.jsonl")).unwrap();
         let l = log
             .lines()

@@ -29,6 +29,6 @@ fn trains_from_a_bare_rugd_root() {
     cfg.train.epochs = 1;
     cfg.train.batch_size = 4;
     cfg.train.crop = [32, 32];
-    let r = trainer::train(&cfg, &dir.path().join("run"), false).unwrap();
+    let r = trainer::train(&cfg, &dir.path().join("run"), &Default::default()).unwrap();
     assert_eq!(r.iterations, 3, "12 training sequences of one frame, batch 4");
 }

@@ -35,7 +35,7 @@ fn tiny_config(root: &std::path::Path, model: &str) -> Config {
 fn short_training_beats_twice_the_majority_class() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny_config(&dir.path().join("data"), "mobilenetv2-os16-upsampling-mem");
-    let r = trainer::train(&cfg, &dir.path().join("run"), false).unwrap();
+    let r = trainer::train(&cfg, &dir.path().join("run"), &Default::default()).unwrap();
     let splits = open_splits(&cfg).unwrap();
     let device = Device::flex();
     let model = r.model.valid();
@@ -90,11 +90,69 @@ fn run_folder_is_not_overwritten_without_force() {
     cfg.data.synth.frames_per_sequence = 8;
     cfg.train.epochs = 1;
     let run = dir.path().join("run");
-    trainer::train(&cfg, &run, false).unwrap();
-    let err = trainer::train(&cfg, &run, false)
+    trainer::train(&cfg, &run, &Default::default()).unwrap();
+    let err = trainer::train(&cfg, &run, &Default::default())
         .err()
         .expect("second run must refuse")
         .to_string();
     assert!(err.contains("--force"), "{err}");
-    trainer::train(&cfg, &run, true).unwrap();
+    let force = trainer::TrainOptions {
+        force: true,
+        ..Default::default()
+    };
+    trainer::train(&cfg, &run, &force).unwrap();
+}
+
+#[test]
+fn nan_in_a_batch_stops_the_run_and_keeps_the_last_good_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config(&dir.path().join("data"), "mobilenetv2-os16-upsampling-mem");
+    cfg.data.synth.train_sequences = 1;
+    cfg.train.epochs = 2;
+    cfg.train.checkpoint_every = 1;
+    cfg.train.val_every = 0;
+    let run = dir.path().join("run");
+    let opts = trainer::TrainOptions {
+        batch_hook: Some(Box::new(|iteration, batch| {
+            if iteration == 1 {
+                batch.images[5] = f32::NAN;
+            }
+        })),
+        ..Default::default()
+    };
+    let err = format!(
+        "{:#}",
+        trainer::train(&cfg, &run, &opts)
+            .err()
+            .expect("a NaN must stop the run")
+    );
+    assert!(err.contains("iteration 1") && err.contains("non-finite loss"), "{err}");
+    assert!(err.contains("last checkpoint is kept"), "{err}");
+    let states = checkpoint::states(&run);
+    assert_eq!(states.iter().map(|s| s.0).collect::<Vec<_>>(), vec![1]);
+    assert!(!run.join(checkpoint::FINAL_DIR).exists());
+    // The last good state resumes (and the NaN is gone without the hook).
+    let r = trainer::train(
+        &cfg,
+        &run,
+        &trainer::TrainOptions {
+            resume: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert!(r.finished && r.final_loss.is_finite());
+}
+
+#[test]
+fn a_disk_too_small_for_the_checkpoints_fails_fast() {
+    let dir = tempfile::tempdir().unwrap();
+    let err = trainer::preflight(dir.path(), u64::MAX).err().unwrap().to_string();
+    assert!(err.contains("MB free") && err.contains("keep_last"), "{err}");
+    trainer::preflight(dir.path(), 1).unwrap();
+    // Two states of model + momentum, best and final, and 64 MB for logs.
+    assert_eq!(
+        trainer::checkpoint_bytes_needed(1 << 20, 2),
+        (3 * 2 + 2) * 4 * (1 << 20) + (64 << 20)
+    );
 }

@@ -1,0 +1,184 @@
+//! One optimisation step of the recipe: main CE + aux CE + triplet + compactness, backward, the
+//! backbone at the base rate and the heads (decoder, aux head, memory gamma) at `head_lr_mult`
+//! times it (SGD with momentum and weight decay), then the memory write with the items this step
+//! read. Non-finite losses or gradients stop before any weight moves.
+
+use crate::config::Config;
+use anyhow::{Result, bail};
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::momentum::MomentumConfig;
+use burn::optim::{GradientsParams, ModuleOptimizer, SgdConfig};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use memseg_data::loader::Batch;
+use memseg_models::Segmentor;
+use memseg_nn::masked_cross_entropy;
+use serde::{Deserialize, Serialize};
+
+/// Loss components of one iteration.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct StepLog {
+    pub epoch: usize,
+    pub iteration: usize,
+    pub lr: f64,
+    pub loss: f64,
+    pub main: f64,
+    pub aux: f64,
+    pub triplet: f64,
+    pub compact: f64,
+    pub data_wait_s: f64,
+    pub step_s: f64,
+}
+
+/// SGD as the official recipe: momentum 0.9 with dampening 0 (Burn's default is 0.1), weight
+/// decay added to the gradient.
+pub fn optimizer(cfg: &Config) -> ModuleOptimizer {
+    SgdConfig::new()
+        .with_momentum(Some(MomentumConfig {
+            momentum: cfg.train.momentum,
+            dampening: 0.0,
+            nesterov: false,
+        }))
+        .with_weight_decay(
+            (cfg.train.weight_decay > 0.0).then(|| WeightDecayConfig::new(cfg.train.weight_decay as f32)),
+        )
+        .init()
+}
+
+/// Batch tensors on `device`.
+pub fn batch_tensors(batch: &Batch, device: &Device) -> (Tensor<4>, Tensor<3, Int>) {
+    let (b, h, w) = (batch.batch, batch.height, batch.width);
+    let x = Tensor::<4>::from_data(TensorData::new(batch.images.clone(), [b, 3, h, w]), device);
+    let labels: Vec<i64> = batch.labels.iter().map(|&v| v as i64).collect();
+    let y = Tensor::<3, Int>::from_data(TensorData::new(labels, [b, h, w]), device);
+    (x, y)
+}
+
+fn scalar(t: &Tensor<1>) -> f64 {
+    t.clone()
+        .into_data()
+        .convert::<f64>()
+        .try_to_vec::<f64>()
+        .expect("scalar")[0]
+}
+
+/// The training loss of one batch (main CE + aux_weight * aux CE + triplet_weight * triplet +
+/// compact_weight * compactness), its components [total, main, aux, triplet, compact] and the
+/// forward's outputs (the written items among them).
+pub fn compute_loss(
+    model: &Segmentor,
+    cfg: &Config,
+    batch: &Batch,
+    class_weights: Option<&Tensor<1>>,
+    device: &Device,
+) -> (Tensor<1>, [f64; 5], Option<Tensor<2>>) {
+    let (x, y) = batch_tensors(batch, device);
+    let out = model.forward_train(x);
+    let main = masked_cross_entropy(out.logits, y.clone(), class_weights);
+    let mut loss = main.clone();
+    let mut parts = [0.0; 5];
+    parts[1] = scalar(&main);
+    if let Some(a) = out.aux_logits {
+        let aux = masked_cross_entropy(a, y, class_weights);
+        parts[2] = scalar(&aux);
+        loss = loss + aux.mul_scalar(cfg.train.aux_weight);
+    }
+    if let Some(t) = out.triplet {
+        parts[3] = scalar(&t);
+        loss = loss + t.mul_scalar(cfg.train.triplet_weight);
+    }
+    if let Some(c) = out.compact {
+        parts[4] = scalar(&c);
+        if cfg.train.compact_weight != 0.0 {
+            loss = loss + c.mul_scalar(cfg.train.compact_weight);
+        }
+    }
+    parts[0] = scalar(&loss);
+    (loss, parts, out.new_items)
+}
+
+/// One optimisation step. Returns the new model and the loss components.
+pub fn train_step(
+    model: Segmentor,
+    optim: &mut ModuleOptimizer,
+    cfg: &Config,
+    batch: &Batch,
+    lr: f64,
+    class_weights: Option<&Tensor<1>>,
+    device: &Device,
+) -> Result<(Segmentor, [f64; 5])> {
+    let (loss, parts, new_items) = compute_loss(&model, cfg, batch, class_weights, device);
+    if !parts.iter().all(|v| v.is_finite()) {
+        bail!(
+            "non-finite loss (total {}, main {}, aux {}, triplet {}, compact {}) on samples {:?}; stopping, the last checkpoint is kept",
+            parts[0],
+            parts[1],
+            parts[2],
+            parts[3],
+            parts[4],
+            batch.indices
+        );
+    }
+    let mut grads = loss.backward();
+    let backbone = GradientsParams::from_module(&mut grads, &model.encoder);
+    let mut heads = GradientsParams::from_grads(grads, &model);
+    if let Some(m) = &model.memory
+        && !cfg.model.train_gamma
+    {
+        heads.remove::<1>(m.gamma.id);
+    }
+    if let Some(name) = first_non_finite_gradient(&model, &[&backbone, &heads]) {
+        bail!(
+            "non-finite gradient of {name} at a finite loss {:.6} on samples {:?}; stopping before the weights move, the last checkpoint is kept",
+            parts[0],
+            batch.indices
+        );
+    }
+    let mut model = optim.step(lr, model, backbone);
+    model = optim.step(lr * cfg.train.head_lr_mult, model, heads);
+    if let (Some(m), Some(items)) = (model.memory.as_mut(), new_items) {
+        m.set_items(items);
+    }
+    Ok((model, parts))
+}
+
+/// The first parameter (by module path) whose gradient holds a NaN or an infinity. One
+/// reduction per tensor and a single read-back: |g| summed is non-finite iff some entry is.
+pub fn first_non_finite_gradient(model: &Segmentor, grads: &[&GradientsParams]) -> Option<String> {
+    struct Sums<'a> {
+        grads: &'a [&'a GradientsParams],
+        path: Vec<String>,
+        names: Vec<String>,
+        sums: Vec<Tensor<1>>,
+    }
+    impl ModuleVisitor for Sums<'_> {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.iter().find_map(|g| g.get::<D>(param.id)) {
+                self.names.push(self.path.join("."));
+                self.sums.push(g.abs().sum());
+            }
+        }
+    }
+    let mut v = Sums {
+        grads,
+        path: Vec::new(),
+        names: Vec::new(),
+        sums: Vec::new(),
+    };
+    model.visit(&mut v);
+    if v.sums.is_empty() {
+        return None;
+    }
+    let all: Vec<f32> = Tensor::cat(v.sums, 0)
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .expect("f32 sums");
+    all.iter().position(|s| !s.is_finite()).map(|i| v.names[i].clone())
+}

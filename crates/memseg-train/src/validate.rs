@@ -1,0 +1,84 @@
+//! Validation during training: mIoU and per-class IoU on the val split under the configured
+//! protocol, and the memory statistics the paper discusses (mean pairwise cosine similarity of
+//! the items: 0.50 without the triplet loss, 0.19 with it; how many feature positions address
+//! each item).
+
+use crate::config::Config;
+use crate::evaluate::evaluate_with;
+use crate::metrics::MiouConvention;
+use anyhow::Result;
+use burn::tensor::{Device, Tensor, TensorData};
+use memseg_data::augment::normalize_rgb;
+use memseg_data::dataset::SegDataset;
+use memseg_models::Segmentor;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Validation {
+    /// Epochs completed when this validation ran.
+    pub epoch: usize,
+    /// Iterations completed when this validation ran.
+    pub iteration: usize,
+    pub convention: String,
+    pub miou: f64,
+    pub macc: f64,
+    pub aacc: f64,
+    /// IoU per class (null: the class is absent from ground truth and prediction).
+    pub class_iou: Vec<Option<f64>>,
+    /// Mean cosine similarity over all pairs of distinct items.
+    pub item_similarity: Option<f64>,
+    /// Encoder feature positions, over the whole split, whose top-1 item is each item.
+    pub item_positions: Option<Vec<u64>>,
+    pub seconds: f64,
+}
+
+/// Validates `model` (in eval mode, on `device`) over `ds`.
+pub fn validate(
+    model: &Segmentor,
+    ds: &SegDataset,
+    cfg: &Config,
+    epoch: usize,
+    iteration: usize,
+    device: &Device,
+) -> Result<Validation> {
+    let start = Instant::now();
+    let convention = MiouConvention::parse(&cfg.eval.miou).expect("validated config");
+    let cm = evaluate_with(model, ds, &cfg.eval.inference(), None, device)?;
+    let (item_similarity, item_positions) = match &model.memory {
+        Some(m) => {
+            let (mean, _) = memseg_nn::memory::item_similarity(&m.items.val());
+            (Some(mean), Some(item_usage(model, ds, m.num_items(), device)?))
+        }
+        None => (None, None),
+    };
+    Ok(Validation {
+        epoch,
+        iteration,
+        convention: cfg.eval.miou.clone(),
+        miou: cm.miou(convention),
+        macc: cm.macc(convention),
+        aacc: cm.aacc(),
+        class_iou: cm.iou(),
+        item_similarity,
+        item_positions,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// How many encoder positions address each item (top-1), over every image of `ds` at its
+/// native size.
+pub fn item_usage(model: &Segmentor, ds: &SegDataset, k: usize, device: &Device) -> Result<Vec<u64>> {
+    let mut counts = vec![0u64; k];
+    for i in 0..ds.len() {
+        let d = ds.load(i)?;
+        let (w, h) = (d.image.width() as usize, d.image.height() as usize);
+        let x = Tensor::<4>::from_data(TensorData::new(normalize_rgb(&d.image), [1, 3, h, w]), device);
+        if let Some(addr) = model.addressing(x) {
+            for id in addr.into_data().convert::<i64>().try_to_vec::<i64>().expect("int ids") {
+                counts[id as usize] += 1;
+            }
+        }
+    }
+    Ok(counts)
+}
