@@ -26,7 +26,9 @@ const VARIANTS: [&str; 13] = [
     "Down",
 ];
 
-fn canonical(path: &[String]) -> String {
+/// The PyTorch-style name of a module path: enum variant names dropped, BN's gamma/beta as
+/// weight/bias.
+pub fn canonical(path: &[String]) -> String {
     let kept: Vec<&str> = path
         .iter()
         .map(String::as_str)
@@ -97,7 +99,8 @@ impl ModuleMapper for FormulaMapper {
         let (id, tensor, mapper) = param.consume();
         let shape = tensor.dims();
         let values = formula_values(&name, &shape);
-        let t = Tensor::<D>::from_data(TensorData::new(values, shape), &tensor.device());
+        let t = Tensor::<D>::from_data(TensorData::new(values, shape), &tensor.device())
+            .set_require_grad(tensor.is_require_grad());
         Param::from_mapped_value(id, t, mapper)
     }
 }
@@ -107,13 +110,18 @@ pub fn fill_by_formula<M: Module>(module: M) -> M {
     module.map(&mut FormulaMapper { path: Vec::new() })
 }
 
-#[derive(Default)]
-struct NameCollector {
-    path: Vec<String>,
-    names: Vec<(String, Vec<usize>)>,
+/// Canonical names and shapes of every float tensor of `module`.
+pub fn tensor_names<M: Module>(module: &M) -> Vec<(String, Vec<usize>)> {
+    tensor_ids(module).into_iter().map(|(n, _, s)| (n, s)).collect()
 }
 
-impl ModuleVisitor for NameCollector {
+#[derive(Default)]
+struct IdCollector {
+    path: Vec<String>,
+    out: Vec<(String, burn::module::ParamId, Vec<usize>)>,
+}
+
+impl ModuleVisitor for IdCollector {
     fn enter_module(&mut self, name: &str, _container_type: &str) {
         self.path.push(name.to_string());
     }
@@ -123,14 +131,14 @@ impl ModuleVisitor for NameCollector {
     }
 
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        self.names
-            .push((canonical(&self.path), param.lazy_shape().dims::<D>().to_vec()));
+        self.out
+            .push((canonical(&self.path), param.id, param.lazy_shape().dims::<D>().to_vec()));
     }
 }
 
-/// Canonical names and shapes of every float tensor of `module`.
-pub fn tensor_names<M: Module>(module: &M) -> Vec<(String, Vec<usize>)> {
-    let mut c = NameCollector::default();
+/// Every float tensor of `module` as (canonical name, parameter id, shape), in visit order.
+pub fn tensor_ids<M: Module>(module: &M) -> Vec<(String, burn::module::ParamId, Vec<usize>)> {
+    let mut c = IdCollector::default();
     module.visit(&mut c);
-    c.names
+    c.out
 }

@@ -9,12 +9,17 @@ pub struct Agreement {
 }
 
 pub fn agreement(ours: &[f32], reference: &[f64]) -> Agreement {
+    agreement_f64(&ours.iter().map(|&v| v as f64).collect::<Vec<_>>(), reference)
+}
+
+/// [`agreement`] of a float64 computation.
+pub fn agreement_f64(ours: &[f64], reference: &[f64]) -> Agreement {
     assert_eq!(ours.len(), reference.len(), "tensor lengths differ");
     let mut diff2 = 0.0f64;
     let mut ref2 = 0.0f64;
     let mut max_abs = 0.0f64;
     for (&o, &r) in ours.iter().zip(reference) {
-        let d = o as f64 - r;
+        let d = o - r;
         diff2 += d * d;
         ref2 += r * r;
         max_abs = max_abs.max(d.abs());

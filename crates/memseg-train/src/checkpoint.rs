@@ -220,3 +220,34 @@ pub fn load_state(
         .map_err(|e| anyhow::anyhow!("{}: corrupt optimiser state ({e:?})", path.display()))?;
     Ok((model, optim, meta))
 }
+
+/// One tensor of a burnpack file: name, parameter id, values.
+pub type PackTensor = (String, Option<u64>, Vec<f64>);
+
+/// The tensors of a burnpack file (a model or an optimiser state) as (name, parameter id,
+/// values). Optimiser tensors are named `<param id>.<buffer>`, e.g. the momentum buffers.
+pub fn pack_tensors(bytes: Vec<u8>) -> Result<Vec<PackTensor>> {
+    let reader = burn_pack::Reader::from_bytes(Bytes::from_bytes_vec(bytes))
+        .map_err(|e| anyhow::anyhow!("not a burnpack file ({e:?})"))?;
+    let tensors = reader
+        .into_tensors()
+        .map_err(|e| anyhow::anyhow!("corrupt burnpack file ({e:?})"))?;
+    tensors
+        .into_iter()
+        .map(|t| {
+            let (name, dtype, _, id, bytes) = t.into_parts().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            let values = match dtype {
+                burn::tensor::DType::F32 => bytes
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64)
+                    .collect(),
+                burn::tensor::DType::F64 => bytes
+                    .chunks_exact(8)
+                    .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+                    .collect(),
+                other => bail!("{name}: expected f32 or f64 values, found {other:?}"),
+            };
+            Ok((name, id, values))
+        })
+        .collect()
+}

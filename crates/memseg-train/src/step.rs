@@ -97,17 +97,28 @@ pub fn compute_loss(
     (loss, parts, out.new_items)
 }
 
-/// One optimisation step. Returns the new model and the loss components.
-pub fn train_step(
-    model: Segmentor,
-    optim: &mut ModuleOptimizer,
+/// The gradients of one step, split into the parameter groups, with the loss components and
+/// the items the memory wrote.
+pub struct StepGradients {
+    /// Encoder parameters (base learning rate).
+    pub backbone: GradientsParams,
+    /// Decoder, aux head and (when trained) gamma (`head_lr_mult` x the rate).
+    pub heads: GradientsParams,
+    /// [total, main, aux, triplet, compact].
+    pub parts: [f64; 5],
+    pub new_items: Option<Tensor<2>>,
+}
+
+/// Forward, loss and backward of one batch; fails on a non-finite loss or gradient before any
+/// weight moves.
+pub fn gradients(
+    model: &Segmentor,
     cfg: &Config,
     batch: &Batch,
-    lr: f64,
     class_weights: Option<&Tensor<1>>,
     device: &Device,
-) -> Result<(Segmentor, [f64; 5])> {
-    let (loss, parts, new_items) = compute_loss(&model, cfg, batch, class_weights, device);
+) -> Result<StepGradients> {
+    let (loss, parts, new_items) = compute_loss(model, cfg, batch, class_weights, device);
     if !parts.iter().all(|v| v.is_finite()) {
         bail!(
             "non-finite loss (total {}, main {}, aux {}, triplet {}, compact {}) on samples {:?}; stopping, the last checkpoint is kept",
@@ -121,25 +132,56 @@ pub fn train_step(
     }
     let mut grads = loss.backward();
     let backbone = GradientsParams::from_module(&mut grads, &model.encoder);
-    let mut heads = GradientsParams::from_grads(grads, &model);
+    let mut heads = GradientsParams::from_grads(grads, model);
     if let Some(m) = &model.memory
         && !cfg.model.train_gamma
     {
         heads.remove::<1>(m.gamma.id);
     }
-    if let Some(name) = first_non_finite_gradient(&model, &[&backbone, &heads]) {
+    if let Some(name) = first_non_finite_gradient(model, &[&backbone, &heads]) {
         bail!(
             "non-finite gradient of {name} at a finite loss {:.6} on samples {:?}; stopping before the weights move, the last checkpoint is kept",
             parts[0],
             batch.indices
         );
     }
-    let mut model = optim.step(lr, model, backbone);
-    model = optim.step(lr * cfg.train.head_lr_mult, model, heads);
-    if let (Some(m), Some(items)) = (model.memory.as_mut(), new_items) {
+    Ok(StepGradients {
+        backbone,
+        heads,
+        parts,
+        new_items,
+    })
+}
+
+/// The SGD update of both groups at the backbone rate `lr`, then the memory write.
+pub fn apply_gradients(
+    model: Segmentor,
+    optim: &mut ModuleOptimizer,
+    cfg: &Config,
+    grads: StepGradients,
+    lr: f64,
+) -> Segmentor {
+    let mut model = optim.step(lr, model, grads.backbone);
+    model = optim.step(lr * cfg.train.head_lr_mult, model, grads.heads);
+    if let (Some(m), Some(items)) = (model.memory.as_mut(), grads.new_items) {
         m.set_items(items);
     }
-    Ok((model, parts))
+    model
+}
+
+/// One optimisation step. Returns the new model and the loss components.
+pub fn train_step(
+    model: Segmentor,
+    optim: &mut ModuleOptimizer,
+    cfg: &Config,
+    batch: &Batch,
+    lr: f64,
+    class_weights: Option<&Tensor<1>>,
+    device: &Device,
+) -> Result<(Segmentor, [f64; 5])> {
+    let grads = gradients(&model, cfg, batch, class_weights, device)?;
+    let parts = grads.parts;
+    Ok((apply_gradients(model, optim, cfg, grads, lr), parts))
 }
 
 /// The first parameter (by module path) whose gradient holds a NaN or an infinity. One

@@ -33,43 +33,27 @@ fn config(root: &Path) -> Config {
     cfg
 }
 
-fn f32s(bytes: &[u8]) -> Vec<f32> {
-    bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-        .collect()
-}
-
-/// Every tensor of a training state by name: `model/<path>` and `optim/<param path>/<state>`
+/// Every tensor of a training state by name: `model/<path>` and `optim/<param path>/<buffer>`
 /// (the optimiser file keys its buffers by parameter id; the model file maps ids to paths).
-fn state(dir: &Path) -> BTreeMap<String, Vec<f32>> {
+fn state(dir: &Path) -> BTreeMap<String, Vec<f64>> {
+    let read = |f: &str| checkpoint::pack_tensors(std::fs::read(dir.join(f)).unwrap()).unwrap();
     let mut out = BTreeMap::new();
     let mut paths = BTreeMap::new();
-    for t in burn_pack::Reader::from_file(dir.join(MODEL_FILE))
-        .unwrap()
-        .into_tensors()
-        .unwrap()
-    {
-        let (name, _, _, id, bytes) = t.into_parts().unwrap();
+    for (name, id, values) in read(MODEL_FILE) {
         if let Some(id) = id {
             paths.insert(id, name.clone());
         }
-        out.insert(format!("model/{name}"), f32s(&bytes));
+        out.insert(format!("model/{name}"), values);
     }
-    for t in burn_pack::Reader::from_file(dir.join(OPTIMIZER_FILE))
-        .unwrap()
-        .into_tensors()
-        .unwrap()
-    {
-        let (name, _, _, id, bytes) = t.into_parts().unwrap();
+    for (name, id, values) in read(OPTIMIZER_FILE) {
         let id = id.expect("optimiser tensors carry their parameter id");
         let (_, key) = name.split_once('.').unwrap();
-        out.insert(format!("optim/{}/{key}", paths[&id]), f32s(&bytes));
+        out.insert(format!("optim/{}/{key}", paths[&id]), values);
     }
     out
 }
 
-fn assert_same(what: &str, a: &BTreeMap<String, Vec<f32>>, b: &BTreeMap<String, Vec<f32>>) {
+fn assert_same(what: &str, a: &BTreeMap<String, Vec<f64>>, b: &BTreeMap<String, Vec<f64>>) {
     assert_eq!(
         a.keys().collect::<Vec<_>>(),
         b.keys().collect::<Vec<_>>(),
@@ -77,15 +61,15 @@ fn assert_same(what: &str, a: &BTreeMap<String, Vec<f32>>, b: &BTreeMap<String, 
     );
     let mut worst = 0.0f64;
     for (name, x) in a {
-        let y: Vec<f64> = b[name].iter().map(|&v| v as f64).collect();
-        let c = memseg_nn::compare::agreement(x, &y);
+        let x: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+        let c = memseg_nn::compare::agreement(&x, &b[name]);
         assert!(c.relative <= 1e-6, "{what}: {name} differs: {c:?}");
         worst = worst.max(c.relative);
     }
     eprintln!("{what}: {} tensors, largest relative difference {worst:.2e}", a.len());
 }
 
-fn delta(a: &BTreeMap<String, Vec<f32>>, b: &BTreeMap<String, Vec<f32>>) -> BTreeMap<String, Vec<f32>> {
+fn delta(a: &BTreeMap<String, Vec<f64>>, b: &BTreeMap<String, Vec<f64>>) -> BTreeMap<String, Vec<f64>> {
     a.iter()
         .filter(|(n, _)| n.starts_with("model/"))
         .map(|(n, x)| (n.clone(), x.iter().zip(&b[n]).map(|(p, q)| p - q).collect()))
