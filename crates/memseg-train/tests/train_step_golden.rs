@@ -179,7 +179,7 @@ fn two_steps_match_pytorch() {
     let mut worst: BTreeMap<&str, (f64, String)> = BTreeMap::new();
     let mut failures = Vec::new();
     let mut note = |what: &'static str, name: &str, rel: f64| {
-        if !(rel <= TOL) {
+        if rel.is_nan() || rel > TOL {
             failures.push(format!("{what} of {name}: relative difference {rel:.3e} > {TOL:e}"));
         }
         let e = worst.entry(what).or_insert((0.0, String::new()));
