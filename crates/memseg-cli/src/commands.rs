@@ -98,7 +98,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
             if !path.exists() {
                 bail!("{}: not a run folder (no config.toml)", dir.display());
             }
-            (Config::load(&path)?, dir.clone(), true)
+            (Config::load_resolved(&path)?, dir.clone(), true)
         }
         None => {
             let config = a.config.as_ref().expect("clap requires --config");

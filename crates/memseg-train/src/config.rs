@@ -8,13 +8,28 @@ use memseg_nn::memory::MemoryOptions;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
+    /// `"official"` (default: the values as written, which the presets copy from the official
+    /// code) or `"paper"`: the paper's recipe applied over them (see [`Config::apply_variant`]).
+    pub variant: String,
     pub data: DataConfig,
     pub model: ModelConfig,
     pub train: TrainConfig,
     pub eval: EvalConfig,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            variant: "official".into(),
+            data: DataConfig::default(),
+            model: ModelConfig::default(),
+            train: TrainConfig::default(),
+            eval: EvalConfig::default(),
+        }
+    }
 }
 
 /// Which dataset and where.
@@ -240,17 +255,64 @@ impl Config {
         Ok(cfg)
     }
 
+    /// Reads a config file and applies its `variant`.
     pub fn load(path: &Path) -> Result<Self> {
+        let mut cfg = Self::load_resolved(path)?;
+        cfg.apply_variant()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Ok(cfg)
+    }
+
+    /// Reads a resolved config (a run folder's `config.toml`) as written: its variant was
+    /// applied when the run started.
+    pub fn load_resolved(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read config", path.display()))?;
         Self::from_toml(&text, path)
+    }
+
+    /// `variant = "paper"`: the paper's recipe over the official one. Loss = CE + beta * triplet
+    /// (Eq. 12: no aux head, no compactness), gamma trained, the memory equations of the paper,
+    /// K = number of classes (Fig. 5: 24 on RUGD), batch 8 for every network (HRNet's official
+    /// config uses 6). Everything else (SGD, poly LR, 10x heads, epochs, crop) is the same in both.
+    pub fn apply_variant(&mut self) -> Result<()> {
+        match self.variant.as_str() {
+            "official" => {}
+            "paper" => {
+                self.model.memory_variant = "paper".into();
+                self.model.memory = None;
+                self.model.train_gamma = true;
+                self.model.aux_head = false;
+                self.model.memory_items = self.model.classes;
+                self.train.aux_weight = 0.0;
+                self.train.compact_weight = 0.0;
+                self.train.batch_size = 8;
+            }
+            other => bail!("variant = '{other}': expected 'official' or 'paper'"),
+        }
+        self.validate()
     }
 
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("config serialises")
     }
 
-    /// Applies `key=value` overrides (dotted keys, TOML values; bare words are strings).
+    /// Applies `key=value` overrides (dotted keys, TOML values; bare words are strings). A
+    /// `variant` override applies that variant first; the other overrides win over it.
     pub fn with_overrides(&self, overrides: &[String]) -> Result<Self> {
+        let (variant, rest): (Vec<String>, Vec<String>) = overrides
+            .iter()
+            .cloned()
+            .partition(|o| o.split_once('=').is_some_and(|(k, _)| k.trim() == "variant"));
+        if variant.is_empty() {
+            return self.merge_overrides(overrides);
+        }
+        let mut cfg = self.merge_overrides(&variant)?;
+        cfg.apply_variant()
+            .map_err(|e| anyhow::anyhow!("--set {}: {e}", variant.join(" ")))?;
+        cfg.merge_overrides(&rest)
+    }
+
+    fn merge_overrides(&self, overrides: &[String]) -> Result<Self> {
         let mut value = toml::Value::try_from(self).context("config to TOML")?;
         for o in overrides {
             let (key, raw) = o
@@ -318,6 +380,9 @@ impl Config {
             );
         }
         self.eval.inference().validate()?;
+        if !["official", "paper"].contains(&self.variant.as_str()) {
+            bail!("variant = '{}': expected 'official' or 'paper'", self.variant);
+        }
         if !["synthetic", "rugd", "rugd-list"].contains(&self.data.dataset.as_str()) {
             bail!(
                 "data.dataset = '{}': expected 'synthetic', 'rugd' or 'rugd-list'",

@@ -42,9 +42,7 @@ fn summarize(dir: &Path) -> RunSummary {
         .pop()
         .and_then(|(_, d)| checkpoint::load_meta(&d).ok());
     let best_meta = checkpoint::load_meta(&dir.join(BEST_DIR)).ok();
-    let cfg = std::fs::read_to_string(dir.join("config.toml"))
-        .ok()
-        .and_then(|t| crate::Config::from_toml(&t, &dir.join("config.toml")).ok());
+    let cfg = crate::Config::load_resolved(&dir.join("config.toml")).ok();
     let meta = final_meta.as_ref().or(state_meta.as_ref());
     let status = match (&final_meta, &state_meta) {
         (Some(_), _) => "finished",

@@ -1,13 +1,18 @@
-//! Every preset in configs/ parses and validates, and the README's override example applies.
+//! Every preset in configs/ parses and validates; every row of the paper's Table I has its
+//! baseline and memory preset copying the official config; the paper's recipe is one override
+//! away; and the README's override example applies.
 
 use memseg_train::Config;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+fn dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs")
+}
 
 #[test]
 fn every_preset_parses() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
     let mut n = 0;
-    for entry in std::fs::read_dir(&dir).unwrap() {
+    for entry in std::fs::read_dir(dir()).unwrap() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "toml") {
             let cfg = Config::load(&path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
@@ -15,8 +20,8 @@ fn every_preset_parses() {
             n += 1;
         }
     }
-    assert!(n >= 4, "expected the presets, found {n}");
-    let cfg = Config::load(&dir.join("synthetic-mobilenetv2-mem.toml"))
+    assert!(n >= 17, "expected the presets, found {n}");
+    let cfg = Config::load(&dir().join("synthetic-mobilenetv2-mem.toml"))
         .unwrap()
         .with_overrides(&["train.epochs=2".into(), "model.name=mobilenetv2-os16-upsampling".into()])
         .unwrap();
@@ -24,10 +29,79 @@ fn every_preset_parses() {
         (cfg.train.epochs, cfg.model.name.as_str()),
         (2, "mobilenetv2-os16-upsampling")
     );
-    // The official ResNet18-DeepLabv3 RUGD config: K = 20, compactness 0.01, gamma frozen.
-    let d = Config::load(&dir.join("rugd-resnet18-deeplabv3-mem.toml")).unwrap();
+}
+
+#[test]
+fn table_one_rows_copy_the_official_configs() {
+    let load = |f: &str| Config::load(&dir().join(f)).unwrap_or_else(|e| panic!("{f}: {e:#}"));
+    for (stem, model) in [
+        ("mobilenetv2-upsampling", "mobilenetv2-os16-upsampling"),
+        ("resnet18-upsampling", "resnet18-os16-upsampling"),
+        ("hrnetv2w48-upsampling", "hrnetv2w48-os4-upsampling"),
+        ("resnet18-pspnet", "resnet18-os16-pspnet"),
+        ("resnet18-deeplabv3", "resnet18-os16-deeplabv3"),
+        ("resnet18-danet", "resnet18-os16-danet"),
+        ("resnet18-os8-deeplabv3", "resnet18-os8-deeplabv3"),
+        ("resnet50-os8-deeplabv3", "resnet50-os8-deeplabv3"),
+    ] {
+        let mem = load(&format!("rugd-{stem}-mem.toml"));
+        assert_eq!(mem.model.name, format!("{model}-mem"));
+        let base = load(&format!("rugd-{stem}.toml"));
+        assert!(!base.model.name.ends_with("-mem"));
+        for c in [&mem, &base] {
+            assert_eq!(
+                (c.data.dataset.as_str(), c.model.classes, c.train.epochs),
+                ("rugd", 24, 150)
+            );
+            assert_eq!(
+                (c.train.crop, c.eval.long_side, c.eval.flip),
+                ([512, 512], Some(688), true)
+            );
+        }
+        // Gamma trains only where the official config puts the memory in an optimiser group.
+        assert_eq!(mem.model.train_gamma, stem == "resnet18-pspnet", "{stem}");
+        let official_k = if stem == "resnet18-deeplabv3" { 20 } else { 24 };
+        assert_eq!(mem.model.memory_items, official_k, "{stem}");
+        assert_eq!(mem.train.batch_size, if stem.starts_with("hrnet") { 6 } else { 8 });
+    }
+    // The official ResNet18-DeepLabv3 configs: memory at OS 16 with compactness 0.01, the
+    // baseline at OS 8.
+    let d = load("rugd-resnet18-deeplabv3-mem.toml");
+    assert_eq!(d.train.compact_weight, 0.01);
     assert_eq!(
-        (d.model.memory_items, d.train.compact_weight, d.model.train_gamma),
-        (20, 0.01, false)
+        load("rugd-resnet18-deeplabv3.toml").model.name,
+        "resnet18-os8-deeplabv3"
     );
+    assert!(!load("rugd-hrnetv2w48-upsampling-mem.toml").model.aux_head);
+}
+
+#[test]
+fn the_paper_recipe_is_one_override_away_and_explicit_overrides_win() {
+    let d = Config::load(&dir().join("rugd-resnet18-deeplabv3-mem.toml")).unwrap();
+    let p = d.with_overrides(&["variant=paper".into()]).unwrap();
+    assert_eq!(p.variant, "paper");
+    assert_eq!(
+        (
+            p.model.memory_variant.as_str(),
+            p.model.train_gamma,
+            p.model.aux_head,
+            p.model.memory_items
+        ),
+        ("paper", true, false, 24)
+    );
+    assert_eq!(
+        (p.train.aux_weight, p.train.compact_weight, p.train.triplet_weight),
+        (0.0, 0.0, 0.05)
+    );
+    let q = d
+        .with_overrides(&["train.aux_weight=0.2".into(), "variant=paper".into()])
+        .unwrap();
+    assert_eq!(q.train.aux_weight, 0.2, "an explicit --set wins over the variant");
+    let h = Config::load(&dir().join("rugd-hrnetv2w48-upsampling-mem.toml"))
+        .unwrap()
+        .with_overrides(&["variant=paper".into()])
+        .unwrap();
+    assert_eq!(h.train.batch_size, 8);
+    let err = d.with_overrides(&["variant=papr".into()]).err().unwrap().to_string();
+    assert!(err.contains("expected 'official' or 'paper'"), "{err}");
 }
