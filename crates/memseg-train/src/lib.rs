@@ -12,6 +12,7 @@ pub mod runs;
 pub mod schedule;
 pub mod shifts;
 pub mod step;
+pub mod tensorboard;
 pub mod trainer;
 pub mod validate;
 pub mod visual;
