@@ -3,6 +3,7 @@
 //! INTER_LINEAR), labels nearest, so every label stays a class id or 255.
 
 use crate::palette::IGNORE;
+use crate::photometric::PhotometricConfig;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -45,6 +46,8 @@ pub struct AugmentConfig {
     pub flip_prob: f32,
     /// Crop height and width.
     pub crop: [usize; 2],
+    /// Optional photometric jitter after the geometric steps (off by default).
+    pub photometric: PhotometricConfig,
 }
 
 impl Default for AugmentConfig {
@@ -57,6 +60,7 @@ impl Default for AugmentConfig {
             blur_prob: 0.5,
             flip_prob: 0.5,
             crop: [512, 512],
+            photometric: PhotometricConfig::default(),
         }
     }
 }
@@ -281,8 +285,9 @@ pub fn gaussian_blur5(ex: &Example) -> Example {
     out
 }
 
-/// The training pipeline in the official order: random scale, rotation, blur, flip, crop.
-/// A step whose probability is 0 draws no random number, so disabling it leaves the others'
+/// The training pipeline in the official order: random scale, rotation, blur, flip, crop, then
+/// the optional photometric steps (gamma, brightness, contrast, temperature; labels untouched,
+/// padding included as it is part of the network input). A step whose probability is 0 draws no random number, so disabling it leaves the others'
 /// draws unchanged.
 pub fn train_augment(ex: &Example, cfg: &AugmentConfig, rng: &mut impl Rng) -> Example {
     train_augment_with(ex, cfg, rng, ImageResample::Bilinear)
@@ -310,7 +315,9 @@ pub fn train_augment_with(ex: &Example, cfg: &AugmentConfig, rng: &mut impl Rng,
     let [ch, cw] = cfg.crop;
     let top = rng.random_range(0..=out.height.max(ch) - ch);
     let left = rng.random_range(0..=out.width.max(cw) - cw);
-    crop_padded(&out, ch, cw, top, left)
+    let mut out = crop_padded(&out, ch, cw, top, left);
+    cfg.photometric.apply(&mut out.pixels, rng);
+    out
 }
 
 /// H x W x 3 on 0-255 to 3 x H x W normalised by the ImageNet mean and std.

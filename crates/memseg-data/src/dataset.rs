@@ -1,10 +1,13 @@
-//! Datasets as lists of (image, label) pairs, with labels as RUGD-style colour PNGs or id PNGs.
+//! Datasets as lists of (image, label) pairs, with labels as RUGD-style colour PNGs, train-id
+//! PNGs or raw-id PNGs mapped through a table (RELLIS-3D).
 
 use crate::io::{RawLabel, read_label, read_rgb};
 use crate::palette::{IGNORE, Palette};
 use anyhow::{Context, Result, bail};
 use image::RgbImage;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Sample {
@@ -13,12 +16,103 @@ pub struct Sample {
 }
 
 /// How label files encode classes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub enum LabelEncoding {
     /// RGB colours matched exactly against the palette (RUGD's annotations).
     Color,
     /// 8-bit train ids, 255 = ignore.
     Ids,
+    /// 8-bit raw ids turned into train ids by a table (RELLIS-3D's `label_id` PNGs, id masks of
+    /// a folder dataset).
+    Remap(Arc<IdMap>),
+}
+
+/// A table from the values stored in single-channel label files to train ids (or [`IGNORE`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct IdMap {
+    /// Named in errors, e.g. "RELLIS-3D 'memseg'".
+    pub name: String,
+    /// `table[raw]`: the train id or [`IGNORE`]; `None` for a value outside the mapping.
+    pub table: Vec<Option<u8>>,
+    /// Map values outside the mapping to [`IGNORE`] instead of failing.
+    pub unknown_to_ignore: bool,
+}
+
+impl IdMap {
+    /// A mapping from (raw, train id) pairs; every other raw value is unknown.
+    pub fn new(name: &str, pairs: &[(u8, u8)]) -> Self {
+        let mut table = vec![None; 256];
+        for &(raw, tid) in pairs {
+            table[raw as usize] = Some(tid);
+        }
+        Self {
+            name: name.to_string(),
+            table,
+            unknown_to_ignore: false,
+        }
+    }
+
+    /// The train id of a stored value; `None` if it is outside the mapping and not forced to ignore.
+    pub fn map(&self, raw: u8) -> Option<u8> {
+        self.table[raw as usize].or(self.unknown_to_ignore.then_some(IGNORE))
+    }
+}
+
+/// A stored label value: a colour (colour masks) or a single-channel value.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum LabelValue {
+    Color([u8; 3]),
+    Id(u8),
+}
+
+impl std::fmt::Display for LabelValue {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LabelValue::Color(c) => write!(f, "colour ({}, {}, {})", c[0], c[1], c[2]),
+            LabelValue::Id(v) => write!(f, "id {v}"),
+        }
+    }
+}
+
+/// A label value outside the class table: how many pixels of one file hold it, and the first.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Unknown {
+    pub value: LabelValue,
+    pub pixels: usize,
+    pub first: (u32, u32),
+}
+
+/// A label file turned into train ids; unknown values are [`IGNORE`] in `ids` and listed in
+/// `unknown` in order of first appearance.
+#[derive(Clone, Debug)]
+pub struct LabelDecode {
+    pub width: u32,
+    pub height: u32,
+    pub ids: Vec<u8>,
+    pub unknown: Vec<Unknown>,
+}
+
+/// Tallies unknown values in order of first appearance.
+#[derive(Default)]
+struct UnknownTally {
+    list: Vec<Unknown>,
+    index: HashMap<LabelValue, usize>,
+}
+
+impl UnknownTally {
+    fn add(&mut self, value: LabelValue, x: u32, y: u32) {
+        match self.index.get(&value) {
+            Some(&i) => self.list[i].pixels += 1,
+            None => {
+                self.index.insert(value, self.list.len());
+                self.list.push(Unknown {
+                    value,
+                    pixels: 1,
+                    first: (x, y),
+                });
+            }
+        }
+    }
 }
 
 /// One decoded pair: RGB image and one train id per pixel.
@@ -60,36 +154,86 @@ pub fn read_list(root: &Path, list: &Path) -> Result<Vec<Sample>> {
     Ok(out)
 }
 
-/// Colour label image to train ids by exact palette match. Unknown colours are an error naming
-/// the file, the colour, its pixel count and its first position.
-pub fn colors_to_ids(path: &Path, img: &RgbImage, palette: &Palette) -> Result<Vec<u8>> {
+/// Colour label image to train ids by exact palette match; unknown colours become [`IGNORE`]
+/// and are listed.
+pub fn decode_colors(img: &RgbImage, palette: &Palette) -> LabelDecode {
     let mut ids = Vec::with_capacity((img.width() * img.height()) as usize);
-    let mut unknown: Option<([u8; 3], usize, (u32, u32))> = None;
-    let mut unknown_total = 0usize;
+    let mut tally = UnknownTally::default();
+    // Labels are large flat regions: remember the last colour looked up.
+    let mut last: Option<([u8; 3], Option<u8>)> = None;
     for (x, y, p) in img.enumerate_pixels() {
-        match palette.id_of(p.0) {
+        let id = match last {
+            Some((c, id)) if c == p.0 => id,
+            _ => {
+                let id = palette.id_of(p.0);
+                last = Some((p.0, id));
+                id
+            }
+        };
+        match id {
             Some(id) => ids.push(id),
             None => {
-                unknown_total += 1;
-                match &mut unknown {
-                    Some((c, n, _)) if *c == p.0 => *n += 1,
-                    None => unknown = Some((p.0, 1, (x, y))),
-                    _ => {}
-                }
+                tally.add(LabelValue::Color(p.0), x, y);
                 ids.push(IGNORE);
             }
         }
     }
-    if let Some((c, n, (x, y))) = unknown {
+    LabelDecode {
+        width: img.width(),
+        height: img.height(),
+        ids,
+        unknown: tally.list,
+    }
+}
+
+/// Single-channel values to train ids through `map` (`None`: values are train ids already, valid
+/// below `classes` or 255); others become [`IGNORE`] and are listed.
+pub fn decode_ids(width: u32, height: u32, raw: Vec<u8>, classes: usize, map: Option<&IdMap>) -> LabelDecode {
+    let mut tally = UnknownTally::default();
+    let mut ids = raw;
+    for (i, v) in ids.iter_mut().enumerate() {
+        let mapped = match map {
+            Some(m) => m.map(*v),
+            None => ((*v as usize) < classes || *v == IGNORE).then_some(*v),
+        };
+        match mapped {
+            Some(t) => *v = t,
+            None => {
+                tally.add(LabelValue::Id(*v), i as u32 % width.max(1), i as u32 / width.max(1));
+                *v = IGNORE;
+            }
+        }
+    }
+    LabelDecode {
+        width,
+        height,
+        ids,
+        unknown: tally.list,
+    }
+}
+
+/// The error for the unknown values of a decoded label file, if any.
+pub fn unknown_error(path: &Path, unknown: &[Unknown], table: &str) -> Result<()> {
+    if let Some(u) = unknown.first() {
+        let total: usize = unknown.iter().map(|u| u.pixels).sum();
         bail!(
-            "{}: colour ({}, {}, {}) is not in the palette ({n} pixels, first at x={x}, y={y}; {unknown_total} unknown pixels in all)",
+            "{}: {} is not in {table} ({} pixels, first at x={}, y={}; {total} unknown pixels in all)",
             path.display(),
-            c[0],
-            c[1],
-            c[2]
+            u.value,
+            u.pixels,
+            u.first.0,
+            u.first.1
         );
     }
-    Ok(ids)
+    Ok(())
+}
+
+/// Colour label image to train ids by exact palette match. Unknown colours are an error naming
+/// the file, the colour, its pixel count and its first position.
+pub fn colors_to_ids(path: &Path, img: &RgbImage, palette: &Palette) -> Result<Vec<u8>> {
+    let d = decode_colors(img, palette);
+    unknown_error(path, &d.unknown, "the palette")?;
+    Ok(d.ids)
 }
 
 impl SegDataset {
@@ -115,39 +259,45 @@ impl SegDataset {
         self.palette.num_classes()
     }
 
+    /// What a label file's values are checked against, for messages.
+    pub fn table_name(&self) -> String {
+        match &self.encoding {
+            LabelEncoding::Color => "the palette".into(),
+            LabelEncoding::Ids => format!("the train ids 0..{} or 255", self.num_classes().saturating_sub(1)),
+            LabelEncoding::Remap(m) => format!("the {} id mapping", m.name),
+        }
+    }
+
+    /// Decodes a label file as this dataset's encoding says. An error when the file's kind
+    /// (colour or single-channel) is the wrong one; unknown values are listed, not an error.
+    pub fn decode_label(&self, path: &Path, raw: RawLabel) -> Result<LabelDecode> {
+        Ok(match (raw, &self.encoding) {
+            (RawLabel::Color(c), LabelEncoding::Color) => decode_colors(&c, &self.palette),
+            (RawLabel::Color(_), _) => bail!(
+                "{}: expected a single-channel id PNG, found a colour image",
+                path.display()
+            ),
+            (RawLabel::Ids { .. }, LabelEncoding::Color) => bail!(
+                "{}: expected a colour label PNG, found a single-channel image",
+                path.display()
+            ),
+            (RawLabel::Ids { width, height, ids }, LabelEncoding::Ids) => {
+                decode_ids(width, height, ids, self.num_classes(), None)
+            }
+            (RawLabel::Ids { width, height, ids }, LabelEncoding::Remap(m)) => {
+                decode_ids(width, height, ids, self.num_classes(), Some(m))
+            }
+        })
+    }
+
     /// Decodes sample `i`, checking that image and label agree in size and that every label
     /// value is a known class or ignore.
     pub fn load(&self, i: usize) -> Result<Decoded> {
         let s = &self.samples[i];
         let image = read_rgb(&s.image)?;
-        let (lw, lh, labels) = match read_label(&s.label)? {
-            RawLabel::Color(c) => {
-                if self.encoding == LabelEncoding::Ids {
-                    bail!(
-                        "{}: expected a single-channel id PNG, found a colour image",
-                        s.label.display()
-                    );
-                }
-                (c.width(), c.height(), colors_to_ids(&s.label, &c, &self.palette)?)
-            }
-            RawLabel::Ids { width, height, ids } => {
-                if self.encoding == LabelEncoding::Color {
-                    bail!(
-                        "{}: expected a colour label PNG, found a single-channel image",
-                        s.label.display()
-                    );
-                }
-                let k = self.num_classes() as u8;
-                if let Some(bad) = ids.iter().find(|&&v| v >= k && v != IGNORE) {
-                    bail!(
-                        "{}: label id {bad} is outside 0..{} and not 255",
-                        s.label.display(),
-                        k - 1
-                    );
-                }
-                (width, height, ids)
-            }
-        };
+        let d = self.decode_label(&s.label, read_label(&s.label)?)?;
+        unknown_error(&s.label, &d.unknown, &self.table_name())?;
+        let (lw, lh) = (d.width, d.height);
         if (lw, lh) != image.dimensions() {
             bail!(
                 "{}: label is {lw}x{lh} but its image {} is {}x{}",
@@ -157,6 +307,6 @@ impl SegDataset {
                 image.height()
             );
         }
-        Ok(Decoded { image, labels })
+        Ok(Decoded { image, labels: d.ids })
     }
 }

@@ -1,12 +1,16 @@
-//! Datasets, palettes, the synthetic off-road generator, augmentation and batch loading.
+//! Datasets (synthetic, RUGD, RELLIS-3D, a folder of one's own), palettes, the synthetic off-road generator, augmentation and batch loading.
 
 pub mod augment;
+pub mod check;
 pub mod dataset;
+pub mod folder;
 pub mod io;
 pub mod loader;
 pub mod palette;
+pub mod photometric;
+pub mod rellis;
 pub mod rugd;
 pub mod synth;
 
-pub use dataset::{Decoded, LabelEncoding, Sample, SegDataset};
+pub use dataset::{Decoded, IdMap, LabelEncoding, Sample, SegDataset};
 pub use palette::{ClassInfo, IGNORE, Palette};

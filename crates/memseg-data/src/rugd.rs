@@ -3,7 +3,7 @@
 
 use crate::dataset::Sample;
 use crate::synth::{FRAMES_DIR, LABELS_DIR};
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use std::path::Path;
 
 /// The sequence split most loaders use (reference.md section 2): 4,779 / 733 / 1,924 frames.
@@ -40,37 +40,63 @@ impl RugdSplit {
     }
 }
 
-/// Every (frame, label) pair of `split`. A missing sequence folder or a frame without its label
-/// is an error naming the path.
-pub fn samples(root: &Path, split: &str, variant: RugdSplit) -> Result<Vec<Sample>> {
-    let mut out = Vec::new();
-    for seq in variant.sequences(split)? {
-        let frames = root.join(FRAMES_DIR).join(seq);
-        let labels = root.join(LABELS_DIR).join(seq);
-        let mut names: Vec<String> = std::fs::read_dir(&frames)
-            .with_context(|| format!("{}: RUGD sequence folder missing or unreadable", frames.display()))?
+/// Every (frame, label) pair of `split`, and the faults found while listing them (a missing
+/// sequence folder, a frame without its label, a label without its frame), not stopping at the first.
+pub fn scan(root: &Path, split: &str, variant: RugdSplit) -> Result<(Vec<Sample>, Vec<String>)> {
+    let (mut out, mut faults) = (Vec::new(), Vec::new());
+    let listing = |dir: &Path| -> Result<Vec<String>> {
+        let mut names: Vec<String> = std::fs::read_dir(dir)?
             .filter_map(|e| e.ok())
             .map(|e| e.file_name().to_string_lossy().into_owned())
             .filter(|n| n.ends_with(".png") || n.ends_with(".jpg"))
             .collect();
         names.sort();
+        Ok(names)
+    };
+    for seq in variant.sequences(split)? {
+        let frames = root.join(FRAMES_DIR).join(seq);
+        let labels = root.join(LABELS_DIR).join(seq);
+        let Ok(names) = listing(&frames) else {
+            faults.push(format!("{}: RUGD sequence folder missing or unreadable", frames.display()));
+            continue;
+        };
         if names.is_empty() {
-            bail!("{}: RUGD sequence folder holds no frames", frames.display());
+            faults.push(format!("{}: RUGD sequence folder holds no frames", frames.display()));
         }
-        for n in names {
-            let label = labels.join(Path::new(&n).with_extension("png"));
+        for n in &names {
+            let label = labels.join(Path::new(n).with_extension("png"));
             if !label.exists() {
-                bail!(
+                faults.push(format!(
                     "{}: frame has no label (expected {})",
-                    frames.join(&n).display(),
+                    frames.join(n).display(),
                     label.display()
-                );
+                ));
+                continue;
             }
             out.push(Sample {
-                image: frames.join(&n),
+                image: frames.join(n),
                 label,
             });
         }
+        for l in listing(&labels).unwrap_or_default() {
+            let stem = Path::new(&l).file_stem().unwrap_or_default();
+            if !names.iter().any(|n| Path::new(n).file_stem() == Some(stem)) {
+                faults.push(format!("{}: label has no frame", labels.join(&l).display()));
+            }
+        }
+    }
+    Ok((out, faults))
+}
+
+/// Every (frame, label) pair of `split`. A missing sequence folder or a frame without its label
+/// is an error naming the path.
+pub fn samples(root: &Path, split: &str, variant: RugdSplit) -> Result<Vec<Sample>> {
+    let (out, faults) = scan(root, split, variant)?;
+    if let Some(f) = faults.first() {
+        if faults.len() > 1 {
+            bail!("{f} (and {} more faults; `memseg data check` lists them all)", faults.len() - 1);
+        }
+        bail!("{f}");
     }
     Ok(out)
 }

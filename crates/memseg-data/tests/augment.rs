@@ -59,6 +59,7 @@ fn random_pipeline_keeps_labels_on_their_pixels() {
         blur_prob: 0.5,
         flip_prob: 0.5,
         crop: [24, 36],
+        ..Default::default()
     };
     let mut checked = 0;
     for seed in 0..50 {

@@ -3,6 +3,7 @@
 use crate::inference::InferenceConfig;
 use anyhow::{Context, Result, bail};
 use memseg_data::augment::AugmentConfig;
+use memseg_data::photometric::PhotometricConfig;
 use memseg_data::synth::SynthConfig;
 use memseg_nn::memory::MemoryOptions;
 use serde::{Deserialize, Serialize};
@@ -22,8 +23,9 @@ pub struct Config {
 #[serde(deny_unknown_fields, default)]
 pub struct DataConfig {
     /// `"synthetic"` (generated under `root` when missing), `"rugd"` (the RUGD distribution
-    /// unpacked under `root`, split by sequence) or `"rugd-list"` (a RUGD-layout tree with
-    /// "image label" list files).
+    /// unpacked under `root`, split by sequence), `"rugd-list"` (a RUGD-layout tree with
+    /// "image label" list files), `"rellis"` (RELLIS-3D under `root`, split by its `.lst` files)
+    /// or `"folder"` (`images/` and `masks/` under `root` with a class file).
     pub dataset: String,
     /// For `dataset = "rugd"`: `"standard"` or `"ganav"` (GA-Nav's lists swap val and test).
     pub rugd_split: String,
@@ -34,6 +36,17 @@ pub struct DataConfig {
     pub test_list: PathBuf,
     /// Generator settings for `dataset = "synthetic"`.
     pub synth: SynthConfig,
+    /// For `dataset = "rellis"`: `"memseg"` (MemSeg's table, void -> ignore) or `"benchmark"`
+    /// (the RELLIS benchmark's: void and dirt merged into class 0 and ignored; see docs/datasets.md).
+    pub rellis_mapping: String,
+    /// For `dataset = "rellis"`: reproduce the official evaluation quirk, void scored as dirt in
+    /// val and test (training still ignores void). Off by default.
+    pub rellis_eval_void_as_dirt: bool,
+    /// Map label ids outside the mapping (RELLIS raw ids, folder id masks) to ignore instead of
+    /// failing.
+    pub unknown_ids_to_ignore: bool,
+    /// For `dataset = "folder"`: the class file (TOML), relative to `root` unless absolute.
+    pub classes_file: PathBuf,
 }
 
 impl Default for DataConfig {
@@ -46,6 +59,10 @@ impl Default for DataConfig {
             val_list: PathBuf::from("list/val.txt"),
             test_list: PathBuf::from("list/test.txt"),
             synth: SynthConfig::default(),
+            rellis_mapping: "memseg".into(),
+            rellis_eval_void_as_dirt: false,
+            unknown_ids_to_ignore: false,
+            classes_file: PathBuf::from("classes.toml"),
         }
     }
 }
@@ -129,6 +146,8 @@ pub struct TrainConfig {
     pub prefetch: usize,
     /// Log a line every this many iterations.
     pub log_every: usize,
+    /// Optional photometric augmentation (gamma, brightness, contrast, temperature), off by default.
+    pub photometric: PhotometricConfig,
 }
 
 impl Default for TrainConfig {
@@ -155,6 +174,7 @@ impl Default for TrainConfig {
             seed: 0,
             prefetch: 2,
             log_every: 10,
+            photometric: PhotometricConfig::default(),
         }
     }
 }
@@ -169,6 +189,7 @@ impl TrainConfig {
             blur_prob: self.blur_prob,
             flip_prob: self.flip_prob,
             crop: self.crop,
+            photometric: self.photometric.clone(),
         }
     }
 }
@@ -309,11 +330,50 @@ impl Config {
             );
         }
         self.eval.inference().validate()?;
-        if !["synthetic", "rugd", "rugd-list"].contains(&self.data.dataset.as_str()) {
+        if !["synthetic", "rugd", "rugd-list", "rellis", "folder"].contains(&self.data.dataset.as_str()) {
             bail!(
-                "data.dataset = '{}': expected 'synthetic', 'rugd' or 'rugd-list'",
+                "data.dataset = '{}': expected 'synthetic', 'rugd', 'rugd-list', 'rellis' or 'folder'",
                 self.data.dataset
             );
+        }
+        self.train
+            .photometric
+            .validate("train.photometric")
+            .map_err(anyhow::Error::msg)?;
+        let mapping = memseg_data::rellis::RellisMapping::parse(&self.data.rellis_mapping).with_context(|| {
+            format!(
+                "data.rellis_mapping = '{}': expected 'memseg' or 'benchmark'",
+                self.data.rellis_mapping
+            )
+        })?;
+        let defaults = DataConfig::default();
+        if self.data.dataset != "rellis" {
+            if self.data.rellis_mapping != defaults.rellis_mapping {
+                bail!("data.rellis_mapping applies to dataset = 'rellis' only");
+            }
+            if self.data.rellis_eval_void_as_dirt {
+                bail!("data.rellis_eval_void_as_dirt applies to dataset = 'rellis' only");
+            }
+        } else {
+            if self.data.rellis_eval_void_as_dirt && mapping != memseg_data::rellis::RellisMapping::Memseg {
+                bail!(
+                    "data.rellis_eval_void_as_dirt reproduces MemSeg's evaluation and applies to rellis_mapping = 'memseg' only"
+                );
+            }
+            if self.model.classes != memseg_data::rellis::CLASSES.len() {
+                bail!(
+                    "data.dataset = 'rellis' has {} classes but model.classes = {}: set model.classes = {}",
+                    memseg_data::rellis::CLASSES.len(),
+                    self.model.classes,
+                    memseg_data::rellis::CLASSES.len()
+                );
+            }
+        }
+        if self.data.dataset != "folder" && self.data.classes_file != defaults.classes_file {
+            bail!("data.classes_file applies to dataset = 'folder' only");
+        }
+        if self.data.unknown_ids_to_ignore && !["rellis", "folder"].contains(&self.data.dataset.as_str()) {
+            bail!("data.unknown_ids_to_ignore applies to dataset = 'rellis' or 'folder' (id labels) only");
         }
         if memseg_data::rugd::RugdSplit::parse(&self.data.rugd_split).is_none() {
             bail!(
