@@ -2,6 +2,7 @@
 
 mod analysis;
 mod commands;
+mod data_cmd;
 mod demo;
 
 use clap::{Parser, Subcommand};
@@ -39,6 +40,8 @@ enum Command {
     Memory(analysis::MemoryArgs),
     /// Inference latency (median, p90), frames per second and peak memory, with and without memory.
     Bench(analysis::BenchArgs),
+    /// Datasets: check every pair, convert labels between colours and ids, loader throughput.
+    Data(data_cmd::DataArgs),
 }
 
 fn main() -> ExitCode {
@@ -65,6 +68,7 @@ fn main() -> ExitCode {
         Command::Robustness(a) => analysis::robustness(a),
         Command::Memory(a) => analysis::memory(a),
         Command::Bench(a) => analysis::bench(a),
+        Command::Data(a) => data_cmd::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

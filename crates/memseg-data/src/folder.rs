@@ -68,7 +68,8 @@ fn generated_color(i: usize) -> [u8; 3] {
 
 impl ClassFile {
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read class file", path.display()))?;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("{}: cannot read class file", path.display()))?;
         Self::parse(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
     }
 
@@ -159,8 +160,9 @@ impl ClassFile {
 
 /// FNV-1a over the stem's bytes.
 fn stem_hash(stem: &str) -> u64 {
-    stem.bytes()
-        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    stem.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
 }
 
 /// The hash split of a stem: "train" (remainder 0-7 of 10), "val" (8) or "test" (9).
@@ -174,7 +176,9 @@ pub fn hash_split(stem: &str) -> &'static str {
 
 /// Whether the root has list files (then they define the split).
 pub fn has_lists(root: &Path) -> bool {
-    ["train", "val", "test"].iter().any(|s| root.join(format!("{s}.txt")).is_file())
+    ["train", "val", "test"]
+        .iter()
+        .any(|s| root.join(format!("{s}.txt")).is_file())
 }
 
 fn stems_in(dir: &Path, exts: &[&str]) -> Result<Vec<(String, String)>> {
@@ -231,7 +235,10 @@ pub fn scan(root: &Path, split: &str) -> Result<Option<(Vec<Sample>, Vec<String>
         s.dedup();
         for (m, ext) in &masks {
             if hash_split(m) == split && !images.iter().any(|(s, _)| s == m) {
-                faults.push(format!("{}: mask has no image", masks_dir.join(format!("{m}.{ext}")).display()));
+                faults.push(format!(
+                    "{}: mask has no image",
+                    masks_dir.join(format!("{m}.{ext}")).display()
+                ));
             }
         }
         s
@@ -265,7 +272,11 @@ pub fn scan(root: &Path, split: &str) -> Result<Option<(Vec<Sample>, Vec<String>
                     masks_dir.join(format!("{stem}.{ext}")).display()
                 ));
             } else {
-                faults.push(format!("{}: image has no mask (expected {})", image.display(), mask.display()));
+                faults.push(format!(
+                    "{}: image has no mask (expected {})",
+                    image.display(),
+                    mask.display()
+                ));
             }
             continue;
         }
@@ -281,7 +292,10 @@ pub fn samples(root: &Path, split: &str) -> Result<Option<Vec<Sample>>> {
     };
     if let Some(f) = faults.first() {
         if faults.len() > 1 {
-            bail!("{f} (and {} more faults; `memseg data check` lists them all)", faults.len() - 1);
+            bail!(
+                "{f} (and {} more faults; `memseg data check` lists them all)",
+                faults.len() - 1
+            );
         }
         bail!("{f}");
     }

@@ -94,16 +94,38 @@ impl TrainLoader {
         skip_batches: usize,
         prefetch: usize,
     ) -> Self {
+        Self::spawn_in(None, ds, aug, batch_size, seed, epoch, skip_batches, prefetch)
+    }
+
+    /// [`TrainLoader::spawn`] with the decoding and augmentation run on `pool` (rayon's global
+    /// pool when `None`), e.g. to measure throughput per thread count.
+    #[allow(clippy::too_many_arguments)]
+    pub fn spawn_in(
+        pool: Option<Arc<rayon::ThreadPool>>,
+        ds: Arc<SegDataset>,
+        aug: AugmentConfig,
+        batch_size: usize,
+        seed: u64,
+        epoch: usize,
+        skip_batches: usize,
+        prefetch: usize,
+    ) -> Self {
         let (tx, rx) = sync_channel(prefetch.max(1));
         std::thread::spawn(move || {
-            let order = epoch_order(ds.len(), seed, epoch);
-            // Drop the last incomplete batch, as the official loader (drop_last=True).
-            for (b, chunk) in order.chunks_exact(batch_size).enumerate().skip(skip_batches) {
-                let batch = make_train_batch(&ds, chunk, &aug, seed, epoch, b * batch_size);
-                let failed = batch.is_err();
-                if tx.send(batch).is_err() || failed {
-                    return;
+            let produce = || {
+                let order = epoch_order(ds.len(), seed, epoch);
+                // Drop the last incomplete batch, as the official loader (drop_last=True).
+                for (b, chunk) in order.chunks_exact(batch_size).enumerate().skip(skip_batches) {
+                    let batch = make_train_batch(&ds, chunk, &aug, seed, epoch, b * batch_size);
+                    let failed = batch.is_err();
+                    if tx.send(batch).is_err() || failed {
+                        return;
+                    }
                 }
+            };
+            match &pool {
+                Some(p) => p.install(produce),
+                None => produce(),
             }
         });
         Self { rx }

@@ -165,7 +165,9 @@ impl PhotometricConfig {
             }
             let [lo, hi] = j.range;
             if !(lo <= hi) {
-                return Err(format!("{key}.range = [{lo}, {hi}]: the first value must not exceed the second"));
+                return Err(format!(
+                    "{key}.range = [{lo}, {hi}]: the first value must not exceed the second"
+                ));
             }
             if !kind.valid_strength(lo) || !kind.valid_strength(hi) {
                 let allowed = match kind {

@@ -79,7 +79,9 @@ pub fn id_map(mapping: RellisMapping, void_as_dirt: bool, unknown_to_ignore: boo
         RellisMapping::Memseg => pairs.push((VOID, if void_as_dirt { 0 } else { IGNORE })),
         RellisMapping::Benchmark => {
             if void_as_dirt {
-                bail!("scoring void as dirt is a quirk of MemSeg's evaluation: it applies to the 'memseg' RELLIS mapping only");
+                bail!(
+                    "scoring void as dirt is a quirk of MemSeg's evaluation: it applies to the 'memseg' RELLIS mapping only"
+                );
             }
             pairs.retain(|&(raw, _)| raw != 1);
             pairs.extend([(VOID, IGNORE), (1, IGNORE), (29, 1), (30, 1), (32, 4)]);
@@ -215,7 +217,10 @@ pub fn scan(root: &Path, split: &str) -> Result<(Vec<Sample>, Vec<String>)> {
             .collect();
         names.sort();
         for n in names {
-            let stem = Path::new(&n).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            let stem = Path::new(&n)
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
             let Some(f) = frame_number(&stem) else {
                 faults.push(format!(
                     "{}: cannot tell the frame number (expected 'frameNNNNNN-...')",
@@ -257,7 +262,10 @@ pub fn samples(root: &Path, split: &str) -> Result<Vec<Sample>> {
     let (out, faults) = scan(root, split)?;
     if let Some(f) = faults.first() {
         if faults.len() > 1 {
-            bail!("{f} (and {} more faults; `memseg data check` lists them all)", faults.len() - 1);
+            bail!(
+                "{f} (and {} more faults; `memseg data check` lists them all)",
+                faults.len() - 1
+            );
         }
         bail!("{f}");
     }

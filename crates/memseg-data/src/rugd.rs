@@ -57,7 +57,10 @@ pub fn scan(root: &Path, split: &str, variant: RugdSplit) -> Result<(Vec<Sample>
         let frames = root.join(FRAMES_DIR).join(seq);
         let labels = root.join(LABELS_DIR).join(seq);
         let Ok(names) = listing(&frames) else {
-            faults.push(format!("{}: RUGD sequence folder missing or unreadable", frames.display()));
+            faults.push(format!(
+                "{}: RUGD sequence folder missing or unreadable",
+                frames.display()
+            ));
             continue;
         };
         if names.is_empty() {
@@ -94,7 +97,10 @@ pub fn samples(root: &Path, split: &str, variant: RugdSplit) -> Result<Vec<Sampl
     let (out, faults) = scan(root, split, variant)?;
     if let Some(f) = faults.first() {
         if faults.len() > 1 {
-            bail!("{f} (and {} more faults; `memseg data check` lists them all)", faults.len() - 1);
+            bail!(
+                "{f} (and {} more faults; `memseg data check` lists them all)",
+                faults.len() - 1
+            );
         }
         bail!("{f}");
     }

@@ -2,8 +2,9 @@
 
 use memseg_data::augment::{
     AugmentConfig, Example, ImageResample, crop_padded, gaussian_blur5, hflip, resize_bilinear, rotate, scale,
-    train_augment_with,
+    train_augment, train_augment_with,
 };
+use memseg_data::photometric::{Jitter, PhotometricConfig, ShiftKind};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -151,4 +152,135 @@ fn blur_matches_opencv_5x5() {
         labels: vec![0; 12],
     };
     assert!(gaussian_blur5(&flat).pixels.iter().all(|&v| (v - 7.0).abs() < 1e-5));
+}
+
+/// Every photometric step always on, strengths over their whole ranges.
+fn photometric_on() -> PhotometricConfig {
+    let on = |lo, hi| Jitter {
+        prob: 1.0,
+        range: [lo, hi],
+    };
+    PhotometricConfig {
+        gamma: on(0.4, 2.5),
+        brightness: on(0.35, 2.2),
+        contrast: on(0.3, 2.0),
+        temperature: on(-0.3, 0.3),
+    }
+}
+
+/// A textured 8-bit image and a label of 5 classes with some ignore.
+fn textured(w: u32, h: u32) -> (image::RgbImage, Vec<u8>) {
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([(x * 37 + y * 11) as u8, (x * 5 + y * 53) as u8, (x * y + 17) as u8])
+    });
+    let labels = (0..w * h)
+        .map(|i| if i % 13 == 0 { 255 } else { (i % 5) as u8 })
+        .collect();
+    (img, labels)
+}
+
+#[test]
+fn labels_stay_in_the_class_set_under_the_full_pipeline_with_photometric() {
+    let (img, labels) = textured(37, 29);
+    let ex = Example::from_rgb(&img, labels);
+    let cfg = AugmentConfig {
+        crop: [32, 48],
+        photometric: photometric_on(),
+        ..Default::default()
+    };
+    for seed in 0..40 {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let out = train_augment(&ex, &cfg, &mut rng);
+        assert_eq!((out.height, out.width), (32, 48));
+        assert!(out.labels.iter().all(|&l| l < 5 || l == 255), "seed {seed}");
+        assert!(out.pixels.iter().all(|&v| (0.0..=255.0).contains(&v)), "seed {seed}");
+    }
+}
+
+#[test]
+fn photometric_leaves_labels_alone_and_matches_the_robustness_shift() {
+    let (img, labels) = textured(20, 16);
+    let ex = Example::from_rgb(&img, labels.clone());
+    // No geometry: scale 1, no rotation, blur or flip, crop = image.
+    let still = AugmentConfig {
+        scale_min: 1.0,
+        scale_max: 1.0,
+        rotate_prob: 0.0,
+        blur_prob: 0.0,
+        flip_prob: 0.0,
+        crop: [16, 20],
+        ..Default::default()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    assert_eq!(train_augment(&ex, &still, &mut rng), ex);
+    for kind in ShiftKind::ALL {
+        for s in kind.default_strengths() {
+            let mut p = PhotometricConfig::default();
+            let j = Jitter {
+                prob: 1.0,
+                range: [s, s],
+            };
+            match kind {
+                ShiftKind::Gamma => p.gamma = j,
+                ShiftKind::Brightness => p.brightness = j,
+                ShiftKind::Contrast => p.contrast = j,
+                ShiftKind::Temperature => p.temperature = j,
+            }
+            let cfg = AugmentConfig {
+                photometric: p,
+                ..still.clone()
+            };
+            let out = train_augment(&ex, &cfg, &mut ChaCha8Rng::seed_from_u64(5));
+            assert_eq!(out.labels, labels, "{kind:?} {s}");
+            let mut shifted = img.clone();
+            kind.apply(&mut shifted, s);
+            for (a, b) in out.pixels.iter().zip(shifted.as_raw()) {
+                assert!((a - *b as f32).abs() <= 0.5 + 1e-3, "{kind:?} {s}: {a} vs {b}");
+            }
+            if s != kind.neutral() {
+                assert!(out.pixels != ex.pixels, "{kind:?} {s} changes the image");
+            }
+        }
+    }
+}
+
+#[test]
+fn photometric_off_draws_nothing_and_bad_ranges_are_named() {
+    let (img, labels) = textured(30, 30);
+    let ex = Example::from_rgb(&img, labels);
+    let cfg = AugmentConfig {
+        crop: [16, 16],
+        ..Default::default()
+    };
+    // The generator's state after the pipeline: disabled photometric steps (whatever their
+    // ranges) draw nothing, an enabled one does.
+    let next_draw = |cfg: &AugmentConfig| {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let out = train_augment(&ex, cfg, &mut rng);
+        (out, rand::Rng::random::<u64>(&mut rng))
+    };
+    let mut off = cfg.clone();
+    off.photometric.gamma.range = [0.1, 3.0];
+    off.photometric.temperature.range = [-0.9, 0.9];
+    assert_eq!(next_draw(&cfg), next_draw(&off));
+    let mut on = cfg.clone();
+    on.photometric.contrast.prob = 1.0;
+    let (a, da) = next_draw(&cfg);
+    let (b, db) = next_draw(&on);
+    assert_eq!(a.labels, b.labels);
+    assert!(da != db && a.pixels != b.pixels);
+    let mut p = photometric_on();
+    p.validate("train.photometric").unwrap();
+    p.gamma.range = [2.0, 1.0];
+    assert!(
+        p.validate("train.photometric")
+            .unwrap_err()
+            .contains("train.photometric.gamma.range")
+    );
+    let mut p = photometric_on();
+    p.temperature.prob = 1.5;
+    assert!(p.validate("x").unwrap_err().contains("x.temperature.prob = 1.5"));
+    let mut p = photometric_on();
+    p.gamma.range = [0.0, 1.0];
+    assert!(p.validate("x").unwrap_err().contains("> 0"));
 }

@@ -1,0 +1,476 @@
+//! `memseg data`: check a dataset, convert label PNGs between colours and ids, and measure the
+//! training loader's throughput.
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use memseg_data::augment::AugmentConfig;
+use memseg_data::check::{check_split, class_weights_toml, enet_class_weights};
+use memseg_data::dataset::{LabelEncoding, Sample, SegDataset, colors_to_ids};
+use memseg_data::folder::ClassFile;
+use memseg_data::io::{RawLabel, atomic_write, encode_png_gray, read_label, write_png_rgb};
+use memseg_data::loader::TrainLoader;
+use memseg_data::palette::{IGNORE, Palette};
+use memseg_data::rellis::{self, RellisMapping};
+use memseg_data::synth::{Lighting, render_frame};
+use memseg_train::Config;
+use memseg_train::data::{palette_for, scan_splits};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(Args)]
+pub struct DataArgs {
+    #[command(subcommand)]
+    pub command: DataCommand,
+}
+
+#[derive(Subcommand)]
+pub enum DataCommand {
+    /// Read every pair of every split: list all faults, class pixel frequencies and suggested class weights.
+    Check(CheckArgs),
+    /// Convert label PNGs from colours to train ids or back (a file or every PNG under a folder).
+    Convert(ConvertArgs),
+    /// Images per second through the training loader (decode, augmentation, normalisation).
+    Bench(BenchDataArgs),
+}
+
+pub fn run(a: DataArgs) -> Result<()> {
+    match a.command {
+        DataCommand::Check(a) => check(a),
+        DataCommand::Convert(a) => convert(a),
+        DataCommand::Bench(a) => bench(a),
+    }
+}
+
+/// Which dataset, from a config or from the command line.
+#[derive(Args)]
+pub struct DatasetArgs {
+    /// A TOML config whose [data] section names the dataset.
+    #[arg(long, conflicts_with_all = ["dataset", "root"])]
+    pub config: Option<PathBuf>,
+    /// Override a config key (repeatable), e.g. --set data.root=/data/rugd.
+    #[arg(long = "set", requires = "config")]
+    pub overrides: Vec<String>,
+    /// Without --config: rugd, rellis or folder.
+    #[arg(long, requires = "root")]
+    pub dataset: Option<String>,
+    /// Without --config: the dataset root.
+    #[arg(long)]
+    pub root: Option<PathBuf>,
+    /// Folder dataset: the class file (default: classes.toml in the root).
+    #[arg(long)]
+    pub classes: Option<PathBuf>,
+    /// RELLIS-3D: memseg or benchmark.
+    #[arg(long)]
+    pub rellis_mapping: Option<String>,
+}
+
+impl DatasetArgs {
+    fn config(&self) -> Result<Config> {
+        if let Some(p) = &self.config {
+            return Config::load(p)?.with_overrides(&self.overrides);
+        }
+        let (Some(dataset), Some(root)) = (&self.dataset, &self.root) else {
+            bail!("give --config CFG, or --dataset rugd|rellis|folder with --root DIR");
+        };
+        if !["rugd", "rellis", "folder"].contains(&dataset.as_str()) {
+            bail!("--dataset {dataset}: expected rugd, rellis or folder (other kinds through --config)");
+        }
+        let mut cfg = Config::default();
+        cfg.data.dataset = dataset.clone();
+        cfg.data.root = root.clone();
+        if let Some(c) = &self.classes {
+            cfg.data.classes_file = std::path::absolute(c).with_context(|| format!("{}: bad path", c.display()))?;
+        }
+        if let Some(m) = &self.rellis_mapping {
+            cfg.data.rellis_mapping = m.clone();
+        }
+        if dataset == "rellis" {
+            cfg.model.classes = rellis::CLASSES.len();
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+#[derive(Args)]
+pub struct CheckArgs {
+    #[command(flatten)]
+    pub dataset: DatasetArgs,
+}
+
+pub fn check(a: CheckArgs) -> Result<()> {
+    let cfg = a.dataset.config()?;
+    let splits = scan_splits(&cfg)?;
+    let mut faults = 0usize;
+    let mut reports = Vec::new();
+    for s in splits {
+        let t = Instant::now();
+        let r = check_split(s.name, &s.dataset, s.faults);
+        let all = r.all_faults(&s.dataset.table_name());
+        println!(
+            "{}: {} pairs, {} without fault, {} faults ({:.1} s)",
+            r.name,
+            r.pairs,
+            r.good_pairs,
+            all.len(),
+            t.elapsed().as_secs_f64()
+        );
+        for f in &all {
+            println!("  fault: {f}");
+        }
+        faults += all.len();
+        reports.push((r, s.dataset.palette.clone()));
+    }
+    let Some((_, palette)) = reports.first() else {
+        bail!("{}: no split found", cfg.data.root.display());
+    };
+    let palette = palette.clone();
+    println!("\nclass pixel frequencies (fraction of the labelled pixels of each split):");
+    print!("{:<3} {:<26}", "id", "class");
+    for (r, _) in &reports {
+        print!(" {:>9}", r.name);
+    }
+    println!();
+    let freqs: Vec<Vec<f64>> = reports.iter().map(|(r, _)| r.frequencies()).collect();
+    for (c, info) in palette.classes.iter().enumerate() {
+        print!("{c:<3} {:<26}", info.name);
+        for f in &freqs {
+            print!(" {:>8.4}%", 100.0 * f[c]);
+        }
+        println!();
+    }
+    print!("{:<30}", "ignored pixels (255)");
+    for (r, _) in &reports {
+        print!(" {:>9}", r.ignored);
+    }
+    println!();
+    let (basis, _) = reports.iter().find(|(r, _)| r.name == "train").unwrap_or(&reports[0]);
+    let weights = enet_class_weights(&basis.pixels);
+    let empty: Vec<&str> = palette
+        .classes
+        .iter()
+        .zip(&basis.pixels)
+        .filter(|(_, n)| **n == 0)
+        .map(|(c, _)| c.name.as_str())
+        .collect();
+    println!(
+        "\nsuggested class weights (ENet: 1 / ln(1.02 + p), p = class pixels / labelled pixels of the {} split), for [train]:",
+        basis.name
+    );
+    println!("{}", class_weights_toml(&weights));
+    if !empty.is_empty() {
+        println!(
+            "(no pixels in {}: {}; their weight is the bound 1/ln(1.02) and has no effect)",
+            basis.name,
+            empty.join(", ")
+        );
+    }
+    if faults > 0 {
+        bail!("{faults} faults in {} (listed above)", cfg.data.root.display());
+    }
+    println!("no faults");
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct ConvertArgs {
+    /// `ids` (colour PNGs to train-id PNGs) or `colors` (train-id PNGs to colour PNGs).
+    #[arg(long)]
+    pub to: String,
+    /// A label PNG or a folder (every PNG under it, recursively).
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Output folder (the input's relative paths are kept).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The class table: rugd, rellis or rellis-benchmark (ignored with --classes or --config).
+    #[arg(long, default_value = "rugd")]
+    pub palette: String,
+    /// A folder-dataset class file giving the class table.
+    #[arg(long)]
+    pub classes: Option<PathBuf>,
+    /// A config whose dataset gives the class table.
+    #[arg(long, conflicts_with = "classes")]
+    pub config: Option<PathBuf>,
+}
+
+fn pngs_under(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("{}: cannot read folder", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    entries.sort();
+    for p in entries {
+        if p.is_dir() {
+            pngs_under(&p, out)?;
+        } else if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")) {
+            out.push(p);
+        }
+    }
+    Ok(())
+}
+
+fn convert_one(src: &Path, dst: &Path, to_ids: bool, palette: &Palette) -> Result<()> {
+    match (read_label(src)?, to_ids) {
+        (RawLabel::Color(img), true) => {
+            let ids = colors_to_ids(src, &img, palette)?;
+            atomic_write(dst, &encode_png_gray(img.width(), img.height(), &ids)?)
+        }
+        (RawLabel::Ids { width, height, ids }, false) => {
+            let k = palette.num_classes();
+            let void = palette.void_colors.first().copied().unwrap_or([0, 0, 0]);
+            let mut img = image::RgbImage::new(width, height);
+            for (i, (p, &v)) in img.pixels_mut().zip(&ids).enumerate() {
+                p.0 = if v == IGNORE {
+                    void
+                } else if (v as usize) < k {
+                    palette.color_of(v)
+                } else {
+                    bail!(
+                        "{}: id {v} at x={}, y={} is not a train id (0..{} or 255)",
+                        src.display(),
+                        i as u32 % width,
+                        i as u32 / width,
+                        k - 1
+                    );
+                };
+            }
+            write_png_rgb(dst, &img)
+        }
+        (RawLabel::Ids { .. }, true) => bail!("{}: already a single-channel id image", src.display()),
+        (RawLabel::Color(_), false) => bail!(
+            "{}: a colour image; --to colors expects single-channel train-id PNGs",
+            src.display()
+        ),
+    }
+}
+
+pub fn convert(a: ConvertArgs) -> Result<()> {
+    let to_ids = match a.to.as_str() {
+        "ids" => true,
+        "colors" | "colours" => false,
+        other => bail!("--to {other}: expected ids or colors"),
+    };
+    let palette = if let Some(c) = &a.config {
+        palette_for(&Config::load(c)?)?
+    } else if let Some(c) = &a.classes {
+        ClassFile::load(c)?.palette
+    } else {
+        match a.palette.as_str() {
+            "rugd" => Palette::rugd(),
+            "rellis" => rellis::palette(RellisMapping::Memseg),
+            "rellis-benchmark" => rellis::palette(RellisMapping::Benchmark),
+            other => bail!("--palette {other}: expected rugd, rellis or rellis-benchmark"),
+        }
+    };
+    let files: Vec<(PathBuf, PathBuf)> = if a.input.is_dir() {
+        let mut v = Vec::new();
+        pngs_under(&a.input, &mut v)?;
+        v.into_iter()
+            .map(|p| {
+                let rel = p.strip_prefix(&a.input).expect("under input").to_path_buf();
+                (p, a.out.join(rel))
+            })
+            .collect()
+    } else if a.input.is_file() {
+        let name = a
+            .input
+            .file_name()
+            .with_context(|| format!("{}: not a file", a.input.display()))?;
+        vec![(a.input.clone(), a.out.join(Path::new(name).with_extension("png")))]
+    } else {
+        bail!("{}: no such file or folder", a.input.display());
+    };
+    if files.is_empty() {
+        bail!("{}: no PNG files", a.input.display());
+    }
+    let mut failed = Vec::new();
+    for (src, dst) in &files {
+        if let Err(e) = convert_one(src, dst, to_ids, &palette) {
+            println!("  failed: {e:#}");
+            failed.push(src);
+        }
+    }
+    println!(
+        "converted {} of {} label files to {} under {}",
+        files.len() - failed.len(),
+        files.len(),
+        if to_ids { "train ids" } else { "colours" },
+        a.out.display()
+    );
+    if let Some(first) = failed.first() {
+        bail!("{} files failed, the first {}", failed.len(), first.display());
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct BenchDataArgs {
+    /// Frames generated per size.
+    #[arg(long, default_value_t = 16)]
+    pub frames: usize,
+    #[arg(long, default_value_t = 4)]
+    pub batch: usize,
+    /// The thread count besides 1 (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Crop (square).
+    #[arg(long, default_value_t = 512)]
+    pub crop: usize,
+    /// Print the rows as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(serde::Serialize)]
+struct BenchRow {
+    layout: String,
+    width: usize,
+    height: usize,
+    threads: usize,
+    images: usize,
+    seconds: f64,
+    images_per_s: f64,
+}
+
+/// Writes `n` generated frames in the RUGD layout (PNG images, colour labels) or the RELLIS one
+/// (JPEG images, raw-id labels) and returns the dataset over them.
+fn bench_tree(dir: &Path, rellis_layout: bool, w: usize, h: usize, n: usize) -> Result<SegDataset> {
+    let rugd = Palette::rugd();
+    let light = Lighting {
+        exposure: 1.0,
+        gamma: 1.0,
+        temperature: 0.0,
+        shadow_prob: 0.3,
+        shadow_strength: 0.5,
+        bad_exposure_prob: 0.0,
+    };
+    // RUGD train id -> RELLIS raw id of the same name (dirt when RELLIS has no such class).
+    let raw_of: Vec<u8> = rugd
+        .classes
+        .iter()
+        .map(|c| rellis::CLASSES.iter().find(|r| r.2 == c.name).map_or(1, |r| r.0))
+        .collect();
+    let mut samples = Vec::new();
+    for f in 0..n {
+        let (img, ids) = render_frame(&rugd, 7, f, n, w, h, &light);
+        let stem = format!("frame{f:06}-0");
+        let (image, label) = if rellis_layout {
+            let seq = dir.join("00000");
+            let image = seq.join(rellis::IMAGE_DIR).join(format!("{stem}.jpg"));
+            let mut jpg = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpg, 90)
+                .encode_image(&img)
+                .context("JPEG encoding failed")?;
+            atomic_write(&image, &jpg)?;
+            let raw: Vec<u8> = ids
+                .iter()
+                .map(|&t| if t == IGNORE { rellis::VOID } else { raw_of[t as usize] })
+                .collect();
+            let label = seq.join(rellis::LABEL_DIR).join(format!("{stem}.png"));
+            atomic_write(&label, &encode_png_gray(w as u32, h as u32, &raw)?)?;
+            (image, label)
+        } else {
+            let image = dir.join("frames").join(format!("{stem}.png"));
+            write_png_rgb(&image, &img)?;
+            let mut color = image::RgbImage::new(w as u32, h as u32);
+            for (p, &t) in color.pixels_mut().zip(&ids) {
+                p.0 = rugd.color_of(t);
+            }
+            let label = dir.join("labels").join(format!("{stem}.png"));
+            write_png_rgb(&label, &color)?;
+            (image, label)
+        };
+        samples.push(Sample { image, label });
+    }
+    let (palette, encoding) = if rellis_layout {
+        (
+            rellis::palette(RellisMapping::Memseg),
+            LabelEncoding::Remap(Arc::new(rellis::id_map(RellisMapping::Memseg, false, false)?)),
+        )
+    } else {
+        (rugd, LabelEncoding::Color)
+    };
+    Ok(SegDataset {
+        root: dir.to_path_buf(),
+        samples,
+        palette,
+        encoding,
+    })
+}
+
+pub fn bench(a: BenchDataArgs) -> Result<()> {
+    if a.frames < a.batch || a.batch == 0 {
+        bail!("--frames must be at least --batch (and --batch at least 1)");
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut counts = vec![1, a.threads.unwrap_or(cores).max(1)];
+    counts.dedup();
+    let tmp = std::env::temp_dir().join(format!("memseg-bench-data-{}", std::process::id()));
+    let aug = AugmentConfig {
+        crop: [a.crop, a.crop],
+        ..AugmentConfig::default()
+    };
+    let mut rows = Vec::new();
+    let result = (|| -> Result<()> {
+        for (layout, rellis_layout, w, h) in [("RUGD", false, 688, 550), ("RELLIS-3D", true, 1920, 1200)] {
+            let ds = Arc::new(bench_tree(&tmp.join(layout), rellis_layout, w, h, a.frames)?);
+            // One untimed pass: the files are in the page cache and every pair is known to load.
+            for i in 0..ds.len() {
+                ds.load(i)?;
+            }
+            for &threads in &counts {
+                let pool = Arc::new(
+                    rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .context("cannot start the thread pool")?,
+                );
+                let t = Instant::now();
+                let loader = TrainLoader::spawn_in(Some(pool), ds.clone(), aug.clone(), a.batch, 0, 0, 0, 2);
+                let mut images = 0;
+                while let Some(b) = loader.next_batch() {
+                    images += b?.batch;
+                }
+                let seconds = t.elapsed().as_secs_f64();
+                rows.push(BenchRow {
+                    layout: layout.into(),
+                    width: w,
+                    height: h,
+                    threads,
+                    images,
+                    seconds,
+                    images_per_s: images as f64 / seconds,
+                });
+            }
+        }
+        Ok(())
+    })();
+    std::fs::remove_dir_all(&tmp).ok();
+    result?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    println!(
+        "training loader: decode + scale/rotate/blur/flip/crop {}x{} + normalise, batch {}, {} cores",
+        a.crop, a.crop, a.batch, cores
+    );
+    println!(
+        "{:<10} {:>10} {:>8} {:>7} {:>9} {:>9}",
+        "layout", "size", "threads", "images", "seconds", "images/s"
+    );
+    for r in &rows {
+        println!(
+            "{:<10} {:>10} {:>8} {:>7} {:>9.2} {:>9.2}",
+            r.layout,
+            format!("{}x{}", r.width, r.height),
+            r.threads,
+            r.images,
+            r.seconds,
+            r.images_per_s
+        );
+    }
+    Ok(())
+}
