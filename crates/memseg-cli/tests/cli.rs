@@ -386,3 +386,318 @@ fn quick_demo_writes_the_report() {
     assert!(out.join("prediction-0.png").exists() && out.join("loss.png").exists());
     assert!(stdout.contains("report written"));
 }
+
+/// The RUGD distribution layout, one 8 x 6 frame in each of the 18 sequences, labels painted
+/// with two RUGD colours (grass, sky) and void.
+fn rugd_tree(root: &Path) {
+    const SEQS: [&str; 18] = [
+        "park-2", "trail", "trail-3", "trail-4", "trail-6", "trail-9", "trail-10", "trail-11", "trail-12", "trail-14",
+        "trail-15", "village", "park-8", "trail-5", "creek", "park-1", "trail-7", "trail-13",
+    ];
+    for seq in SEQS {
+        let name = format!("{seq}_00000.png");
+        let fd = root.join("RUGD_frames-with-annotations").join(seq);
+        let ld = root.join("RUGD_annotations").join(seq);
+        std::fs::create_dir_all(&fd).unwrap();
+        std::fs::create_dir_all(&ld).unwrap();
+        image::RgbImage::from_fn(8, 6, |x, y| image::Rgb([x as u8 * 20, y as u8 * 30, 90]))
+            .save(fd.join(&name))
+            .unwrap();
+        image::RgbImage::from_fn(8, 6, |x, _| {
+            image::Rgb(match x {
+                0..=3 => [0, 102, 0],
+                4..=6 => [0, 0, 255],
+                _ => [0, 0, 0],
+            })
+        })
+        .save(ld.join(&name))
+        .unwrap();
+    }
+}
+
+#[test]
+fn data_check_names_every_planted_fault_and_suggests_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("RUGD");
+    rugd_tree(&root);
+    let root_s = root.to_str().unwrap();
+    let (ok, out, err) = memseg(&["data", "check", "--dataset", "rugd", "--root", root_s]);
+    assert!(ok, "{err}\n{out}");
+    assert!(
+        out.contains("no faults") && out.contains("train: 12 pairs, 12 without fault"),
+        "{out}"
+    );
+    // grass 4/7 and sky 3/7 of the labelled pixels; the rest have none.
+    let line = out.lines().find(|l| l.starts_with("class_weights = [")).unwrap();
+    let grass = 1.0 / (1.02f64 + 4.0 / 7.0).ln();
+    assert!(line.contains(&format!(", {grass:.4}, ")), "{line}");
+    assert!(
+        out.lines()
+            .any(|l| l.starts_with("2   grass") && l.contains("57.1429%")),
+        "{out}"
+    );
+    // The suggested line is one train.class_weights accepts.
+    let cfg = write_config(
+        dir.path(),
+        &format!("[data]\ndataset = \"rugd\"\nroot = \"{root_s}\"\n[train]\n{line}\n"),
+    );
+    let (ok, _, err) = memseg(&["data", "check", "--config", &cfg]);
+    assert!(ok, "{err}");
+
+    // Plant faults: a wrong colour (twice, in two files), a missing label, a size mismatch, a
+    // corrupt image, a label without its frame.
+    let lab = |seq: &str| root.join("RUGD_annotations").join(seq).join(format!("{seq}_00000.png"));
+    let frame = |seq: &str| {
+        root.join("RUGD_frames-with-annotations")
+            .join(seq)
+            .join(format!("{seq}_00000.png"))
+    };
+    for seq in ["trail-3", "trail-9"] {
+        let mut img = image::open(lab(seq)).unwrap().to_rgb8();
+        img.put_pixel(2, 1, image::Rgb([1, 2, 3]));
+        img.save(lab(seq)).unwrap();
+    }
+    std::fs::remove_file(lab("creek")).unwrap();
+    image::RgbImage::new(5, 6).save(frame("park-8")).unwrap();
+    std::fs::write(frame("village"), b"\x89PNG not really").unwrap();
+    image::RgbImage::new(8, 6)
+        .save(root.join("RUGD_annotations/trail-7/trail-7_00005.png"))
+        .unwrap();
+    let (ok, out, err) = memseg(&["data", "check", "--dataset", "rugd", "--root", root_s]);
+    assert!(!ok, "planted faults must fail the check:\n{out}");
+    assert!(!err.contains("panicked"), "{err}");
+    let faults: Vec<&str> = out.lines().filter(|l| l.trim_start().starts_with("fault:")).collect();
+    assert_eq!(faults.len(), 5, "{out}");
+    for needle in [
+        "trail-3_00000.png: colour (1, 2, 3) is not in the palette: 2 pixels in 2 files of train",
+        "creek_00000.png: frame has no label",
+        "park-8_00000.png: label is 8x6 but its image",
+        "village_00000.png: not a readable image",
+        "trail-7_00005.png: label has no frame",
+    ] {
+        assert!(
+            faults.iter().any(|f| f.contains(needle)),
+            "no fault '{needle}' in\n{out}"
+        );
+    }
+    assert!(err.contains("5 faults"), "{err}");
+    // Frequencies are still printed for what could be read.
+    assert!(out.contains("class pixel frequencies"), "{out}");
+}
+
+#[test]
+fn data_convert_round_trips_colours_and_ids() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("RUGD");
+    rugd_tree(&root);
+    let (ids, back) = (dir.path().join("ids"), dir.path().join("back"));
+    let labels = root.join("RUGD_annotations");
+    let (ok, out, err) = memseg(&[
+        "data",
+        "convert",
+        "--to",
+        "ids",
+        "--input",
+        labels.to_str().unwrap(),
+        "--out",
+        ids.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("converted 18 of 18"), "{out}");
+    let id_img = image::open(ids.join("creek/creek_00000.png")).unwrap();
+    assert_eq!(id_img.color(), image::ColorType::L8);
+    assert_eq!(&id_img.to_luma8().into_raw()[..8], &[2, 2, 2, 2, 6, 6, 6, 255]);
+    let (ok, _, err) = memseg(&[
+        "data",
+        "convert",
+        "--to",
+        "colors",
+        "--input",
+        ids.to_str().unwrap(),
+        "--out",
+        back.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    for seq in ["creek", "trail-13", "village"] {
+        let rel = format!("{seq}/{seq}_00000.png");
+        let a = image::open(labels.join(&rel)).unwrap().to_rgb8();
+        let b = image::open(back.join(&rel)).unwrap().to_rgb8();
+        assert_eq!(a, b, "{rel}");
+    }
+    // A colour outside the palette is named with its file; the other files still convert.
+    let bad = labels.join("park-1/park-1_00000.png");
+    image::RgbImage::from_pixel(8, 6, image::Rgb([9, 9, 9]))
+        .save(&bad)
+        .unwrap();
+    let out_dir = dir.path().join("ids2");
+    let args = [
+        "data",
+        "convert",
+        "--to",
+        "ids",
+        "--input",
+        labels.to_str().unwrap(),
+        "--out",
+        out_dir.to_str().unwrap(),
+    ];
+    let (ok, out, _) = memseg(&args);
+    assert!(
+        !ok && out.contains("park-1_00000.png: colour (9, 9, 9)") && out.contains("converted 17 of 18"),
+        "{out}"
+    );
+    assert_clean_failure(&args, &["1 files failed", "park-1_00000.png"]);
+}
+
+/// A RELLIS-3D tree (`Rellis-3D/<seq>/pylon_camera_node{,_label_id}/`, `Rellis_3D_list/*.lst`)
+/// of one 48 x 40 frame per split; labels hold void, dirt, grass, tree and sky raw ids.
+fn rellis_tree(root: &Path) {
+    let lists = root.join("Rellis_3D_list");
+    std::fs::create_dir_all(&lists).unwrap();
+    for (split, seq, n) in [("train", "00000", 400), ("val", "00001", 1100), ("test", "00002", 3000)] {
+        let stem = format!("frame{n:06}-1581624652_750");
+        let img = format!("{seq}/pylon_camera_node/{stem}.jpg");
+        let lab = format!("{seq}/pylon_camera_node_label_id/{stem}.png");
+        let base = root.join("Rellis-3D");
+        std::fs::create_dir_all(base.join(&img).parent().unwrap()).unwrap();
+        std::fs::create_dir_all(base.join(&lab).parent().unwrap()).unwrap();
+        let raw = |y: u32| [7u8, 4, 3, 1, 0][(y / 8) as usize];
+        image::RgbImage::from_fn(48, 40, |x, y| image::Rgb([raw(y) * 30, 100 + x as u8, 50]))
+            .save(base.join(&img))
+            .unwrap();
+        image::GrayImage::from_fn(48, 40, |_, y| image::Luma([raw(y)]))
+            .save(base.join(&lab))
+            .unwrap();
+        std::fs::write(lists.join(format!("{split}.lst")), format!("{img} {lab}\n")).unwrap();
+    }
+}
+
+#[test]
+fn rellis_trains_and_evaluates_with_only_root_set() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("rellis");
+    rellis_tree(&root);
+    let body = format!(
+        "[data]\ndataset = \"rellis\"\nroot = \"{}\"\n[model]\nclasses = 19\n[train]\nepochs = 1\nbatch_size = 1\ncrop = [32, 32]\n",
+        root.display()
+    );
+    let cfg = write_config(dir.path(), &body);
+    let run = dir.path().join("run");
+    let (ok, out, err) = memseg(&["train", "--config", &cfg, "--run", run.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("checkpoint"), "{out}");
+    let (ok, out, err) = memseg(&["eval", "--checkpoint", run.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("mIoU") && out.contains("rubble"), "{out}");
+    let (ok, out, err) = memseg(&["data", "check", "--dataset", "rellis", "--root", root.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(
+        out.lines().any(|l| l.starts_with("0   dirt") && l.contains("25.0000%")),
+        "{out}"
+    );
+    // A raw id outside the table is named with its file; the option maps it to ignore.
+    let lab = root.join("Rellis-3D/00000/pylon_camera_node_label_id/frame000400-1581624652_750.png");
+    let mut g = image::open(&lab).unwrap().to_luma8();
+    g.put_pixel(5, 6, image::Luma([2]));
+    g.save(&lab).unwrap();
+    let run2 = dir.path().join("run2");
+    assert_clean_failure(
+        &["train", "--config", &cfg, "--run", run2.to_str().unwrap()],
+        &["frame000400-1581624652_750.png", "id 2", "x=5, y=6"],
+    );
+    let (ok, _, err) = memseg(&[
+        "data",
+        "check",
+        "--config",
+        &cfg,
+        "--set",
+        "data.unknown_ids_to_ignore=true",
+    ]);
+    assert!(ok, "{err}");
+    // Wrong values are rejected by name.
+    let bad = write_config(dir.path(), &format!("{body}\n"));
+    for (set, needle) in [
+        ("data.rellis_mapping=official", "expected 'memseg' or 'benchmark'"),
+        ("model.classes=24", "set model.classes = 19"),
+        (
+            "data.dataset=rellys",
+            "expected 'synthetic', 'rugd', 'rugd-list', 'rellis' or 'folder'",
+        ),
+    ] {
+        assert_clean_failure(
+            &["train", "--config", &bad, "--set", set, "--run", run2.to_str().unwrap()],
+            &[needle],
+        );
+    }
+    assert_clean_failure(
+        &[
+            "train",
+            "--config",
+            &bad,
+            "--set",
+            "data.rellis_mapping=benchmark",
+            "--set",
+            "data.rellis_eval_void_as_dirt=true",
+            "--run",
+            run2.to_str().unwrap(),
+        ],
+        &["rellis_eval_void_as_dirt", "'memseg' only"],
+    );
+}
+
+#[test]
+fn folder_dataset_trains_with_root_and_class_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("mine");
+    std::fs::create_dir_all(root.join("images")).unwrap();
+    std::fs::create_dir_all(root.join("masks")).unwrap();
+    std::fs::write(
+        root.join("classes.toml"),
+        "mask = \"colors\"\nignore_colors = [[0, 0, 0]]\n[[classes]]\nname = \"path\"\ncolor = [200, 200, 0]\n[[classes]]\nname = \"wall\"\ncolor = [0, 0, 200]\n",
+    )
+    .unwrap();
+    for s in ["a", "b", "c"] {
+        image::RgbImage::from_fn(40, 32, |x, _| {
+            image::Rgb(if x < 20 { [180, 170, 20] } else { [20, 30, 160] })
+        })
+        .save(root.join(format!("images/{s}.jpg")))
+        .unwrap();
+        image::RgbImage::from_fn(40, 32, |x, y| {
+            image::Rgb(match (x < 20, y == 0) {
+                (_, true) => [0, 0, 0],
+                (true, _) => [200, 200, 0],
+                _ => [0, 0, 200],
+            })
+        })
+        .save(root.join(format!("masks/{s}.png")))
+        .unwrap();
+    }
+    std::fs::write(root.join("train.txt"), "a\nb\n").unwrap();
+    std::fs::write(root.join("test.txt"), "c\n").unwrap();
+    let cfg = write_config(
+        dir.path(),
+        &format!(
+            "[data]\ndataset = \"folder\"\nroot = \"{}\"\n[model]\nclasses = 2\n[train]\nepochs = 1\nbatch_size = 1\ncrop = [32, 32]\n",
+            root.display()
+        ),
+    );
+    let run = dir.path().join("run");
+    let (ok, out, err) = memseg(&["train", "--config", &cfg, "--run", run.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("checkpoint"), "{out}");
+    let (ok, out, err) = memseg(&["eval", "--checkpoint", run.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("wall"), "{out}");
+    // A JPEG mask is refused with the reason.
+    std::fs::remove_file(root.join("masks/c.png")).unwrap();
+    image::RgbImage::new(40, 32).save(root.join("masks/c.jpg")).unwrap();
+    assert_clean_failure(
+        &[
+            "train",
+            "--config",
+            &cfg,
+            "--run",
+            dir.path().join("run2").to_str().unwrap(),
+        ],
+        &["masks/c.jpg", "JPEG masks are lossy"],
+    );
+}
