@@ -307,10 +307,11 @@ pub fn convert(a: ConvertArgs) -> Result<()> {
 
 #[derive(Args)]
 pub struct BenchDataArgs {
-    /// Frames generated per size.
-    #[arg(long, default_value_t = 16)]
+    /// Frames generated per size (one epoch over them is timed).
+    #[arg(long, default_value_t = 32)]
     pub frames: usize,
-    #[arg(long, default_value_t = 4)]
+    /// Batch size (the official recipe's 8).
+    #[arg(long, default_value_t = 8)]
     pub batch: usize,
     /// The thread count besides 1 (default: all cores).
     #[arg(long)]
@@ -332,6 +333,23 @@ struct BenchRow {
     images: usize,
     seconds: f64,
     images_per_s: f64,
+    /// Process CPU time over wall time during the run (Linux), e.g. 1.9 with two busy cores.
+    cpu_utilisation: Option<f64>,
+}
+
+/// User plus system CPU seconds of this process so far (Linux `/proc/self/stat`).
+fn cpu_seconds() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are the 14th and 15th.
+    let rest = s.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    #[cfg(unix)]
+    // SAFETY: sysconf has no preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    #[cfg(not(unix))]
+    let hz = 100.0;
+    (hz > 0.0).then(|| ticks / hz)
 }
 
 /// Writes `n` generated frames in the RUGD layout (PNG images, colour labels) or the RELLIS one
@@ -427,6 +445,7 @@ pub fn bench(a: BenchDataArgs) -> Result<()> {
                         .build()
                         .context("cannot start the thread pool")?,
                 );
+                let cpu0 = cpu_seconds();
                 let t = Instant::now();
                 let loader = TrainLoader::spawn_in(Some(pool), ds.clone(), aug.clone(), a.batch, 0, 0, 0, 2);
                 let mut images = 0;
@@ -434,6 +453,7 @@ pub fn bench(a: BenchDataArgs) -> Result<()> {
                     images += b?.batch;
                 }
                 let seconds = t.elapsed().as_secs_f64();
+                let cpu_utilisation = cpu0.zip(cpu_seconds()).map(|(a, b)| (b - a) / seconds);
                 rows.push(BenchRow {
                     layout: layout.into(),
                     width: w,
@@ -442,6 +462,7 @@ pub fn bench(a: BenchDataArgs) -> Result<()> {
                     images,
                     seconds,
                     images_per_s: images as f64 / seconds,
+                    cpu_utilisation,
                 });
             }
         }
@@ -458,18 +479,19 @@ pub fn bench(a: BenchDataArgs) -> Result<()> {
         a.crop, a.crop, a.batch, cores
     );
     println!(
-        "{:<10} {:>10} {:>8} {:>7} {:>9} {:>9}",
-        "layout", "size", "threads", "images", "seconds", "images/s"
+        "{:<10} {:>10} {:>8} {:>7} {:>9} {:>9} {:>9}",
+        "layout", "size", "threads", "images", "seconds", "images/s", "cpu/wall"
     );
     for r in &rows {
         println!(
-            "{:<10} {:>10} {:>8} {:>7} {:>9.2} {:>9.2}",
+            "{:<10} {:>10} {:>8} {:>7} {:>9.2} {:>9.2} {:>9}",
             r.layout,
             format!("{}x{}", r.width, r.height),
             r.threads,
             r.images,
             r.seconds,
-            r.images_per_s
+            r.images_per_s,
+            r.cpu_utilisation.map_or("-".into(), |u| format!("{u:.2}"))
         );
     }
     Ok(())

@@ -701,3 +701,44 @@ fn folder_dataset_trains_with_root_and_class_file() {
         &["masks/c.jpg", "JPEG masks are lossy"],
     );
 }
+
+#[test]
+fn data_bench_reports_images_per_second_for_both_sizes_and_thread_counts() {
+    let (ok, out, err) = memseg(&[
+        "data",
+        "bench",
+        "--frames",
+        "2",
+        "--batch",
+        "1",
+        "--threads",
+        "2",
+        "--crop",
+        "64",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let rows: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 4, "{out}");
+    for (r, (layout, w, threads)) in rows.iter().zip([
+        ("RUGD", 688, 1),
+        ("RUGD", 688, 2),
+        ("RELLIS-3D", 1920, 1),
+        ("RELLIS-3D", 1920, 2),
+    ]) {
+        assert_eq!(
+            (r["layout"].as_str().unwrap(), r["width"].as_u64().unwrap()),
+            (layout, w)
+        );
+        assert_eq!(
+            (r["threads"].as_u64().unwrap(), r["images"].as_u64().unwrap()),
+            (threads, 2)
+        );
+        assert!(r["images_per_s"].as_f64().unwrap() > 0.0);
+    }
+    assert_clean_failure(
+        &["data", "bench", "--frames", "1", "--batch", "4"],
+        &["--frames must be at least --batch"],
+    );
+}

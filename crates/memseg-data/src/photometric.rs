@@ -164,11 +164,6 @@ impl PhotometricConfig {
                 return Err(format!("{key}.prob = {}: expected a probability in [0, 1]", j.prob));
             }
             let [lo, hi] = j.range;
-            if !(lo <= hi) {
-                return Err(format!(
-                    "{key}.range = [{lo}, {hi}]: the first value must not exceed the second"
-                ));
-            }
             if !kind.valid_strength(lo) || !kind.valid_strength(hi) {
                 let allowed = match kind {
                     ShiftKind::Gamma => "> 0",
@@ -176,6 +171,11 @@ impl PhotometricConfig {
                     ShiftKind::Temperature => "in [-1, 1]",
                 };
                 return Err(format!("{key}.range = [{lo}, {hi}]: strengths must be {allowed}"));
+            }
+            if lo > hi {
+                return Err(format!(
+                    "{key}.range = [{lo}, {hi}]: the first value must not exceed the second"
+                ));
             }
         }
         Ok(())
