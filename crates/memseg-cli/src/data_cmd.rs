@@ -5,7 +5,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use memseg_data::augment::AugmentConfig;
 use memseg_data::check::{check_split, class_weights_toml, enet_class_weights};
-use memseg_data::dataset::{LabelEncoding, Sample, SegDataset, colors_to_ids};
+use memseg_data::dataset::{IdMap, LabelEncoding, Sample, SegDataset, colors_to_ids, decode_ids, unknown_error};
 use memseg_data::folder::ClassFile;
 use memseg_data::io::{RawLabel, atomic_write, encode_png_gray, read_label, write_png_rgb};
 use memseg_data::loader::TrainLoader;
@@ -126,7 +126,7 @@ pub fn check(a: CheckArgs) -> Result<()> {
         bail!("{}: no split found", cfg.data.root.display());
     };
     let palette = palette.clone();
-    println!("\nclass pixel frequencies (fraction of the labelled pixels of each split):");
+    println!("\nclass pixel frequencies (percent of the labelled pixels of each split):");
     print!("{:<3} {:<26}", "id", "class");
     for (r, _) in &reports {
         print!(" {:>9}", r.name);
@@ -193,6 +193,10 @@ pub struct ConvertArgs {
     /// A config whose dataset gives the class table.
     #[arg(long, conflicts_with = "classes")]
     pub config: Option<PathBuf>,
+    /// The inputs are RELLIS-3D raw-id PNGs, mapped by the table of --palette (rellis: MemSeg's,
+    /// rellis-benchmark: the benchmark's) to train ids or colours.
+    #[arg(long, conflicts_with_all = ["classes", "config"])]
+    pub rellis_raw: bool,
 }
 
 fn pngs_under(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
@@ -211,39 +215,50 @@ fn pngs_under(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
     Ok(())
 }
 
-fn convert_one(src: &Path, dst: &Path, to_ids: bool, palette: &Palette) -> Result<()> {
-    match (read_label(src)?, to_ids) {
-        (RawLabel::Color(img), true) => {
+fn convert_one(src: &Path, dst: &Path, to_ids: bool, palette: &Palette, raw: Option<&IdMap>) -> Result<()> {
+    let k = palette.num_classes();
+    let (width, height, ids) = match (read_label(src)?, raw) {
+        (RawLabel::Ids { width, height, ids }, Some(m)) => {
+            let d = decode_ids(width, height, ids, k, Some(m));
+            unknown_error(src, &d.unknown, &format!("the {} id mapping", m.name))?;
+            (width, height, d.ids)
+        }
+        (RawLabel::Color(_), Some(_)) => bail!(
+            "{}: a colour image; --rellis-raw expects RELLIS-3D raw-id PNGs (pylon_camera_node_label_id)",
+            src.display()
+        ),
+        (RawLabel::Color(img), None) if to_ids => {
             let ids = colors_to_ids(src, &img, palette)?;
-            atomic_write(dst, &encode_png_gray(img.width(), img.height(), &ids)?)
+            (img.width(), img.height(), ids)
         }
-        (RawLabel::Ids { width, height, ids }, false) => {
-            let k = palette.num_classes();
-            let void = palette.void_colors.first().copied().unwrap_or([0, 0, 0]);
-            let mut img = image::RgbImage::new(width, height);
-            for (i, (p, &v)) in img.pixels_mut().zip(&ids).enumerate() {
-                p.0 = if v == IGNORE {
-                    void
-                } else if (v as usize) < k {
-                    palette.color_of(v)
-                } else {
-                    bail!(
-                        "{}: id {v} at x={}, y={} is not a train id (0..{} or 255)",
-                        src.display(),
-                        i as u32 % width,
-                        i as u32 / width,
-                        k - 1
-                    );
-                };
-            }
-            write_png_rgb(dst, &img)
-        }
-        (RawLabel::Ids { .. }, true) => bail!("{}: already a single-channel id image", src.display()),
-        (RawLabel::Color(_), false) => bail!(
+        (RawLabel::Color(_), None) => bail!(
             "{}: a colour image; --to colors expects single-channel train-id PNGs",
             src.display()
         ),
+        (RawLabel::Ids { .. }, None) if to_ids => bail!("{}: already a single-channel id image", src.display()),
+        (RawLabel::Ids { width, height, ids }, None) => {
+            if let Some(i) = ids.iter().position(|&v| v as usize >= k && v != IGNORE) {
+                bail!(
+                    "{}: id {} at x={}, y={} is not a train id (0..{} or 255)",
+                    src.display(),
+                    ids[i],
+                    i as u32 % width,
+                    i as u32 / width,
+                    k - 1
+                );
+            }
+            (width, height, ids)
+        }
+    };
+    if to_ids {
+        return atomic_write(dst, &encode_png_gray(width, height, &ids)?);
     }
+    let void = palette.void_colors.first().copied().unwrap_or([0, 0, 0]);
+    let mut img = image::RgbImage::new(width, height);
+    for (p, &v) in img.pixels_mut().zip(&ids) {
+        p.0 = if v == IGNORE { void } else { palette.color_of(v) };
+    }
+    write_png_rgb(dst, &img)
 }
 
 pub fn convert(a: ConvertArgs) -> Result<()> {
@@ -263,6 +278,16 @@ pub fn convert(a: ConvertArgs) -> Result<()> {
             "rellis-benchmark" => rellis::palette(RellisMapping::Benchmark),
             other => bail!("--palette {other}: expected rugd, rellis or rellis-benchmark"),
         }
+    };
+    let raw = if a.rellis_raw {
+        let mapping = match a.palette.as_str() {
+            "rellis" => RellisMapping::Memseg,
+            "rellis-benchmark" => RellisMapping::Benchmark,
+            other => bail!("--rellis-raw needs --palette rellis or rellis-benchmark, not {other}"),
+        };
+        Some(rellis::id_map(mapping, false, false)?)
+    } else {
+        None
     };
     let files: Vec<(PathBuf, PathBuf)> = if a.input.is_dir() {
         let mut v = Vec::new();
@@ -287,7 +312,7 @@ pub fn convert(a: ConvertArgs) -> Result<()> {
     }
     let mut failed = Vec::new();
     for (src, dst) in &files {
-        if let Err(e) = convert_one(src, dst, to_ids, &palette) {
+        if let Err(e) = convert_one(src, dst, to_ids, &palette, raw.as_ref()) {
             println!("  failed: {e:#}");
             failed.push(src);
         }

@@ -594,6 +594,34 @@ fn rellis_trains_and_evaluates_with_only_root_set() {
         out.lines().any(|l| l.starts_with("0   dirt") && l.contains("25.0000%")),
         "{out}"
     );
+    // Raw ids convert to train ids and to colours through the mapping.
+    let ids = dir.path().join("ids");
+    let raw_dir = root.join("Rellis-3D/00000/pylon_camera_node_label_id");
+    for (to, out) in [("ids", &ids), ("colors", &dir.path().join("colours"))] {
+        let (ok, _, err) = memseg(&[
+            "data",
+            "convert",
+            "--rellis-raw",
+            "--palette",
+            "rellis",
+            "--to",
+            to,
+            "--input",
+            raw_dir.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(ok, "{err}");
+    }
+    let g = image::open(ids.join("frame000400-1581624652_750.png"))
+        .unwrap()
+        .to_luma8();
+    let col: Vec<u8> = (0..5).map(|r| g.get_pixel(0, r * 8).0[0]).collect();
+    assert_eq!(col, vec![5, 2, 1, 0, 255]);
+    let c = image::open(dir.path().join("colours/frame000400-1581624652_750.png"))
+        .unwrap()
+        .to_rgb8();
+    assert_eq!((c.get_pixel(0, 0).0, c.get_pixel(0, 39).0), ([0, 0, 255], [0, 0, 0]));
     // A raw id outside the table is named with its file; the option maps it to ignore.
     let lab = root.join("Rellis-3D/00000/pylon_camera_node_label_id/frame000400-1581624652_750.png");
     let mut g = image::open(&lab).unwrap().to_luma8();

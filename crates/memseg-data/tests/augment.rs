@@ -5,7 +5,7 @@ use memseg_data::augment::{
     train_augment, train_augment_with,
 };
 use memseg_data::photometric::{Jitter, PhotometricConfig, ShiftKind};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// An image whose pixels encode their own coordinates, and a label equal to a coordinate code.
@@ -181,19 +181,42 @@ fn textured(w: u32, h: u32) -> (image::RgbImage, Vec<u8>) {
 
 #[test]
 fn labels_stay_in_the_class_set_under_the_full_pipeline_with_photometric() {
-    let (img, labels) = textured(37, 29);
-    let ex = Example::from_rgb(&img, labels);
-    let cfg = AugmentConfig {
-        crop: [32, 48],
-        photometric: photometric_on(),
-        ..Default::default()
-    };
-    for seed in 0..40 {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    // Random sizes, class counts, crops and pipelines: every output label is a class or 255,
+    // every pixel on the 0-255 scale.
+    let mut meta = ChaCha8Rng::seed_from_u64(77);
+    let mut photometric = photometric_on();
+    for j in [
+        &mut photometric.gamma,
+        &mut photometric.brightness,
+        &mut photometric.contrast,
+        &mut photometric.temperature,
+    ] {
+        j.prob = 0.7;
+    }
+    for case in 0..60 {
+        let (w, h) = (meta.random_range(3..70u32), meta.random_range(3..70u32));
+        let k = meta.random_range(1..30u8);
+        let (img, _) = textured(w, h);
+        let labels: Vec<u8> = (0..w * h)
+            .map(|_| {
+                if meta.random::<f32>() < 0.1 {
+                    255
+                } else {
+                    meta.random_range(0..k)
+                }
+            })
+            .collect();
+        let ex = Example::from_rgb(&img, labels);
+        let cfg = AugmentConfig {
+            crop: [meta.random_range(8..64), meta.random_range(8..64)],
+            photometric: photometric.clone(),
+            ..Default::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(case);
         let out = train_augment(&ex, &cfg, &mut rng);
-        assert_eq!((out.height, out.width), (32, 48));
-        assert!(out.labels.iter().all(|&l| l < 5 || l == 255), "seed {seed}");
-        assert!(out.pixels.iter().all(|&v| (0.0..=255.0).contains(&v)), "seed {seed}");
+        assert_eq!([out.height, out.width], cfg.crop);
+        assert!(out.labels.iter().all(|&l| l < k || l == 255), "case {case}");
+        assert!(out.pixels.iter().all(|&v| (0.0..=255.0).contains(&v)), "case {case}");
     }
 }
 
@@ -257,7 +280,7 @@ fn photometric_off_draws_nothing_and_bad_ranges_are_named() {
     let next_draw = |cfg: &AugmentConfig| {
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         let out = train_augment(&ex, cfg, &mut rng);
-        (out, rand::Rng::random::<u64>(&mut rng))
+        (out, rng.random::<u64>())
     };
     let mut off = cfg.clone();
     off.photometric.gamma.range = [0.1, 3.0];
