@@ -126,6 +126,17 @@ pub fn check(a: CheckArgs) -> Result<()> {
         bail!("{}: no split found", cfg.data.root.display());
     };
     let palette = palette.clone();
+    if let Some(path) = &a.dataset.config
+        && palette.num_classes() != cfg.model.classes
+    {
+        println!(
+            "  fault: {}: model.classes = {} but the dataset's class table has {} classes",
+            path.display(),
+            cfg.model.classes,
+            palette.num_classes()
+        );
+        faults += 1;
+    }
     println!("\nclass pixel frequencies (percent of the labelled pixels of each split):");
     print!("{:<3} {:<26}", "id", "class");
     for (r, _) in &reports {

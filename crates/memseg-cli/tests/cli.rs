@@ -443,6 +443,16 @@ fn data_check_names_every_planted_fault_and_suggests_weights() {
     );
     let (ok, _, err) = memseg(&["data", "check", "--config", &cfg]);
     assert!(ok, "{err}");
+    // A config whose class count does not match the dataset is a fault too.
+    let cfg19 = write_config(
+        dir.path(),
+        &format!("[data]\ndataset = \"rugd\"\nroot = \"{root_s}\"\n[model]\nclasses = 19\n"),
+    );
+    let (ok, out, _) = memseg(&["data", "check", "--config", &cfg19]);
+    assert!(
+        !ok && out.contains("model.classes = 19 but the dataset's class table has 24 classes"),
+        "{out}"
+    );
 
     // Plant faults: a wrong colour (twice, in two files), a missing label, a size mismatch, a
     // corrupt image, a label without its frame.

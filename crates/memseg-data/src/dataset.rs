@@ -54,7 +54,11 @@ impl IdMap {
 
     /// The train id of a stored value; `None` if it is outside the mapping and not forced to ignore.
     pub fn map(&self, raw: u8) -> Option<u8> {
-        self.table[raw as usize].or(self.unknown_to_ignore.then_some(IGNORE))
+        self.table
+            .get(raw as usize)
+            .copied()
+            .flatten()
+            .or(self.unknown_to_ignore.then_some(IGNORE))
     }
 }
 

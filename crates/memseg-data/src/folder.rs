@@ -23,6 +23,7 @@ use crate::dataset::{IdMap, LabelEncoding, Sample};
 use crate::palette::{ClassInfo, IGNORE, Palette};
 use anyhow::{Context, Result, bail};
 use serde::Deserialize;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -181,18 +182,23 @@ pub fn has_lists(root: &Path) -> bool {
         .any(|s| root.join(format!("{s}.txt")).is_file())
 }
 
-fn stems_in(dir: &Path, exts: &[&str]) -> Result<Vec<(String, String)>> {
+/// Stem -> extensions of the image files in `dir` (sorted).
+fn stems_in(dir: &Path) -> Result<BTreeMap<String, Vec<String>>> {
     let rd = std::fs::read_dir(dir).with_context(|| format!("{}: folder missing or unreadable", dir.display()))?;
-    let mut out: Vec<(String, String)> = rd
-        .filter_map(|e| e.ok())
-        .filter_map(|e| {
-            let p = e.path();
-            let ext = p.extension()?.to_string_lossy().into_owned();
-            let stem = p.file_stem()?.to_string_lossy().into_owned();
-            exts.contains(&ext.as_str()).then_some((stem, ext))
-        })
-        .collect();
-    out.sort();
+    let mut out: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    for e in rd.filter_map(|e| e.ok()) {
+        let p = e.path();
+        let (Some(ext), Some(stem)) = (p.extension(), p.file_stem()) else {
+            continue;
+        };
+        let ext = ext.to_string_lossy().into_owned();
+        if IMAGE_EXTENSIONS.contains(&ext.as_str()) {
+            out.entry(stem.to_string_lossy().into_owned()).or_default().push(ext);
+        }
+    }
+    for exts in out.values_mut() {
+        exts.sort();
+    }
     Ok(out)
 }
 
@@ -205,8 +211,8 @@ pub fn scan(root: &Path, split: &str) -> Result<Option<(Vec<Sample>, Vec<String>
     }
     let images_dir = root.join(IMAGES_DIR);
     let masks_dir = root.join(MASKS_DIR);
-    let images = stems_in(&images_dir, &IMAGE_EXTENSIONS)?;
-    let masks = stems_in(&masks_dir, &IMAGE_EXTENSIONS)?;
+    let images = stems_in(&images_dir)?;
+    let masks = stems_in(&masks_dir)?;
     let mut faults = Vec::new();
     let stems: Vec<String> = if has_lists(root) {
         let list = root.join(format!("{split}.txt"));
@@ -227,46 +233,42 @@ pub fn scan(root: &Path, split: &str) -> Result<Option<(Vec<Sample>, Vec<String>
             .map(String::from)
             .collect()
     } else {
-        let mut s: Vec<String> = images
-            .iter()
-            .map(|(s, _)| s.clone())
-            .filter(|s| hash_split(s) == split)
-            .collect();
-        s.dedup();
-        for (m, ext) in &masks {
-            if hash_split(m) == split && !images.iter().any(|(s, _)| s == m) {
+        for (m, exts) in &masks {
+            if hash_split(m) == split && !images.contains_key(m) {
                 faults.push(format!(
                     "{}: mask has no image",
-                    masks_dir.join(format!("{m}.{ext}")).display()
+                    masks_dir.join(format!("{m}.{}", exts[0])).display()
                 ));
             }
         }
-        s
+        images.keys().filter(|s| hash_split(s) == split).cloned().collect()
     };
     let mut out = Vec::new();
     for stem in stems {
-        let found: Vec<&(String, String)> = images.iter().filter(|(s, _)| *s == stem).collect();
-        let image = match found.as_slice() {
-            [] => {
+        let image = match images.get(&stem).map(Vec::as_slice) {
+            None | Some([]) => {
                 faults.push(format!(
                     "{}: no image for '{stem}' (expected {stem}.png or {stem}.jpg)",
                     images_dir.display()
                 ));
                 continue;
             }
-            [one] => images_dir.join(format!("{stem}.{}", one.1)),
-            many => {
+            Some([ext]) => images_dir.join(format!("{stem}.{ext}")),
+            Some(many) => {
                 faults.push(format!(
                     "{}: several images for '{stem}' ({})",
                     images_dir.display(),
-                    many.iter().map(|(_, e)| e.as_str()).collect::<Vec<_>>().join(", ")
+                    many.join(", ")
                 ));
                 continue;
             }
         };
         let mask = masks_dir.join(format!("{stem}.png"));
         if !mask.is_file() {
-            if let Some((_, ext)) = masks.iter().find(|(s, e)| *s == stem && !e.eq_ignore_ascii_case("png")) {
+            let lossy = masks
+                .get(&stem)
+                .and_then(|exts| exts.iter().find(|e| !e.eq_ignore_ascii_case("png")));
+            if let Some(ext) = lossy {
                 faults.push(format!(
                     "{}: JPEG masks are lossy (colours and ids change); store masks as PNG",
                     masks_dir.join(format!("{stem}.{ext}")).display()

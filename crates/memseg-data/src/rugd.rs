@@ -81,9 +81,10 @@ pub fn scan(root: &Path, split: &str, variant: RugdSplit) -> Result<(Vec<Sample>
                 label,
             });
         }
+        let stems: std::collections::HashSet<&std::ffi::OsStr> =
+            names.iter().filter_map(|n| Path::new(n).file_stem()).collect();
         for l in listing(&labels).unwrap_or_default() {
-            let stem = Path::new(&l).file_stem().unwrap_or_default();
-            if !names.iter().any(|n| Path::new(n).file_stem() == Some(stem)) {
+            if !stems.contains(Path::new(&l).file_stem().unwrap_or_default()) {
                 faults.push(format!("{}: label has no frame", labels.join(&l).display()));
             }
         }
