@@ -95,6 +95,9 @@ pub struct ModelConfig {
     pub memory_variant: String,
     /// Individual overrides of the variant's switches (see docs/fidelity.md).
     pub memory: Option<MemoryOptions>,
+    /// Warm-start the memory items from another run (a run or checkpoint folder), as the official
+    /// RELLIS PSPNet/DANet configs do with `mem_root`.
+    pub memory_init: Option<PathBuf>,
     /// Whether gamma is updated by the optimiser (the official DeepLabv3 configs leave it out).
     pub train_gamma: bool,
     /// Build the auxiliary head (weight `train.aux_weight`).
@@ -109,6 +112,7 @@ impl Default for ModelConfig {
             memory_items: 24,
             memory_variant: "official".into(),
             memory: None,
+            memory_init: None,
             train_gamma: false,
             aux_head: true,
         }

@@ -132,6 +132,86 @@ fn append_jsonl(path: &Path) -> Result<std::fs::File> {
         .with_context(|| format!("{}: cannot write", path.display()))
 }
 
+/// UTC date and time of a Unix timestamp, `YYYY-MM-DD hh:mm:ss` (civil-from-days).
+fn utc(secs: u64) -> String {
+    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02}",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}
+
+/// `train.log` of a run folder: what was loaded, resumed, validated, saved and why it stopped,
+/// one timestamped line each (also logged through tracing).
+pub struct RunLog {
+    file: std::fs::File,
+}
+
+impl RunLog {
+    pub fn open(run_dir: &Path) -> Result<Self> {
+        Ok(Self {
+            file: append_jsonl(&run_dir.join(RUN_LOG_FILE))?,
+        })
+    }
+
+    pub fn info(&mut self, msg: &str) {
+        tracing::info!("{msg}");
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        let _ = writeln!(self.file, "{} UTC  {msg}", utc(now));
+    }
+}
+
+pub const RUN_LOG_FILE: &str = "train.log";
+
+/// Installs the items of another run's memory (`model.memory_init`) into a fresh model.
+fn warm_start_memory(model: &mut Segmentor, path: &Path, device: &Device) -> Result<String> {
+    let Some(mem) = model.memory.as_mut() else {
+        bail!("model.memory_init = {}: the model has no memory module", path.display());
+    };
+    let (other, meta) = checkpoint::load(path, device)
+        .with_context(|| format!("model.memory_init = {}: cannot load its items", path.display()))?;
+    let Some(items) = other.memory.map(|m| m.items.val()) else {
+        bail!(
+            "model.memory_init = {}: model '{}' there has no memory",
+            path.display(),
+            meta.config.model.name
+        );
+    };
+    let (want, got) = ([mem.num_items(), mem.dim()], items.dims());
+    if want != got {
+        bail!(
+            "model.memory_init = {}: items are {}x{}, this model needs {}x{}",
+            path.display(),
+            got[0],
+            got[1],
+            want[0],
+            want[1]
+        );
+    }
+    mem.set_items(items);
+    Ok(format!(
+        "memory items ({}x{}) warm-started from {} (iteration {})",
+        want[0],
+        want[1],
+        checkpoint::resolve(path).display(),
+        meta.iteration
+    ))
+}
+
 /// Everything needed to write a checkpoint's metadata.
 struct Position<'a> {
     cfg: &'a Config,
@@ -216,17 +296,17 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         run_dir,
         checkpoint_bytes_needed(fresh.num_params(), cfg.train.keep_last),
     )?;
-    let (mut model, mut optim, start) = match &resume_from {
+    let (mut model, mut optim, start, notes) = match &resume_from {
         Some(dir) => {
             let (m, o, meta) = checkpoint::load_state(dir, &device, optimizer(cfg))?;
-            tracing::info!(
-                "resuming {} from {} (epoch {}, iteration {})",
+            let note = format!(
+                "resuming {} from {} (epoch {}, iteration {}): weights, BN statistics, memory items, momentum buffers",
                 run_dir.display(),
                 dir.display(),
                 meta.epoch,
                 meta.iteration
             );
-            (m, o, Some(meta))
+            (m, o, Some(meta), vec![note])
         }
         None => {
             if opts.force {
@@ -239,11 +319,26 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
                 for f in [METRICS_FILE, VALIDATION_FILE] {
                     std::fs::remove_file(run_dir.join(f)).ok();
                 }
+                for e in std::fs::read_dir(run_dir).into_iter().flatten().flatten() {
+                    if e.file_name().to_string_lossy().starts_with("events.out.tfevents.") {
+                        std::fs::remove_file(e.path()).ok();
+                    }
+                }
             }
+            std::fs::remove_file(run_dir.join(RUN_LOG_FILE)).ok();
             atomic_write(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
-            (fresh, optimizer(cfg), None)
+            let mut fresh = fresh;
+            let mut notes = Vec::new();
+            if let Some(p) = &cfg.model.memory_init {
+                notes.push(warm_start_memory(&mut fresh, p, &device)?);
+            }
+            (fresh, optimizer(cfg), None, notes)
         }
     };
+    let mut runlog = RunLog::open(run_dir)?;
+    for n in &notes {
+        runlog.info(n);
+    }
     let class_weights = cfg
         .train
         .class_weights
@@ -279,7 +374,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
             cfg.train.val_every
         );
     }
-    tracing::info!(
+    runlog.info(&format!(
         "training {} ({} trainable parameters) on {} images: {} epochs x {} iterations, batch {}, crop {:?}{}",
         cfg.model.name,
         model.num_trainable_params(),
@@ -293,7 +388,8 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         } else {
             String::new()
         }
-    );
+    ));
+    let mut events = crate::tensorboard::EventWriter::create(run_dir)?;
     let mut log = append_jsonl(&run_dir.join(METRICS_FILE))?;
     let train = Arc::new(train);
     let pb = crate::progress::bar(total as u64, "training");
@@ -341,8 +437,14 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
             let lr = poly_lr(cfg.train.base_lr, iteration, total, cfg.train.poly_power);
             let t1 = Instant::now();
             device.seed(step_seed(cfg.train.seed, iteration));
-            let (m, parts) = train_step(model, &mut optim, cfg, &batch, lr, class_weights.as_ref(), &device)
-                .with_context(|| format!("iteration {iteration} (epoch {epoch})"))?;
+            let (m, parts) = match train_step(model, &mut optim, cfg, &batch, lr, class_weights.as_ref(), &device) {
+                Ok(v) => v,
+                Err(e) => {
+                    let e = e.context(format!("iteration {iteration} (epoch {epoch})"));
+                    runlog.info(&format!("stopped: {e:#}"));
+                    return Err(e);
+                }
+            };
             model = m;
             let entry = StepLog {
                 epoch,
@@ -357,6 +459,19 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
                 step_s: t1.elapsed().as_secs_f64(),
             };
             writeln!(log, "{}", serde_json::to_string(&entry)?).context("writing metrics.jsonl")?;
+            events.scalars(
+                iteration,
+                &[
+                    ("loss/total", parts[0] as f32),
+                    ("loss/main", parts[1] as f32),
+                    ("loss/aux", parts[2] as f32),
+                    ("loss/triplet", parts[3] as f32),
+                    ("loss/compact", parts[4] as f32),
+                    ("lr", lr as f32),
+                    ("time/step_s", entry.step_s as f32),
+                    ("time/data_wait_s", waited as f32),
+                ],
+            )?;
             final_loss = parts[0];
             pos.iteration += 1;
             pos.batch_in_epoch += 1;
@@ -394,7 +509,18 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
             pb.suspend(|| -> Result<()> {
                 let eval_model = model.valid();
                 let r = validate(&eval_model, v, cfg, pos.epoch, pos.iteration, &Device::flex())?;
-                report_validation(&r, &pos.names);
+                runlog.info(&describe_validation(&r, &pos.names));
+                let mut scalars = vec![
+                    ("val/miou", r.miou as f32),
+                    ("val/macc", r.macc as f32),
+                    ("val/aacc", r.aacc as f32),
+                ];
+                if let (Some(sim), Some(p)) = (r.item_similarity, &r.item_positions) {
+                    scalars.push(("memory/item_similarity", sim as f32));
+                    scalars.push(("memory/items_addressed", p.iter().filter(|&&n| n > 0).count() as f32));
+                }
+                events.scalars(pos.iteration, &scalars)?;
+                events.flush()?;
                 writeln!(
                     append_jsonl(&run_dir.join(VALIDATION_FILE))?,
                     "{}",
@@ -406,6 +532,10 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
                     let mut meta = pos.meta();
                     meta.finished = last;
                     checkpoint::save(&run_dir.join(BEST_DIR), &model, &meta)?;
+                    runlog.info(&format!(
+                        "new best validation mIoU {:.2}: model saved to {BEST_DIR}/",
+                        100.0 * r.miou
+                    ));
                 }
                 Ok(())
             })?;
@@ -418,24 +548,27 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
     }
     pb.finish_and_clear();
     log.flush().ok();
+    events.flush()?;
     let seconds = start_time.elapsed().as_secs_f64();
-    tracing::info!(
-        "{} {done_here} iterations in {seconds:.1}s ({:.2} images/s); waited {wait_total:.1}s for data",
+    runlog.info(&format!(
+        "{} {done_here} iterations in {seconds:.1}s ({:.2} images/s); waited {wait_total:.1}s for data ({:.0}% of the time)",
         if stopped { "stopped after" } else { "trained" },
-        (done_here * cfg.train.batch_size) as f64 / seconds.max(1e-9)
-    );
+        (done_here * cfg.train.batch_size) as f64 / seconds.max(1e-9),
+        100.0 * wait_total / seconds.max(1e-9)
+    ));
     if stopped {
         if checkpoint::states(run_dir).last().map(|s| s.0) != Some(pos.iteration) {
             save_state(&model, &optim, &pos)?;
         }
-        tracing::info!(
+        runlog.info(&format!(
             "checkpoint at iteration {} written; continue with `memseg train --resume {}`",
             pos.iteration,
             run_dir.display()
-        );
+        ));
     } else {
         pos.finished = true;
         checkpoint::save(&run_dir.join(FINAL_DIR), &model, &pos.meta())?;
+        runlog.info(&format!("final model saved to {FINAL_DIR}/"));
     }
     plot::training_curves(run_dir).ok();
     Ok(TrainResult {
@@ -449,7 +582,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
     })
 }
 
-fn report_validation(v: &Validation, names: &[String]) {
+fn describe_validation(v: &Validation, names: &[String]) -> String {
     let mut memory = String::new();
     if let (Some(s), Some(p)) = (v.item_similarity, &v.item_positions) {
         let used = p.iter().filter(|&&n| n > 0).count();
@@ -464,7 +597,7 @@ fn report_validation(v: &Validation, names: &[String]) {
         .zip(names)
         .filter_map(|(iou, n)| iou.map(|i| (i, n)))
         .min_by(|a, b| a.0.total_cmp(&b.0));
-    tracing::info!(
+    format!(
         "validation after epoch {} (iteration {}): mIoU {:.2} ({}), mAcc {:.2}, aAcc {:.2}{}{memory} [{:.1}s]",
         v.epoch,
         v.iteration,
@@ -476,5 +609,15 @@ fn report_validation(v: &Validation, names: &[String]) {
             .map(|(i, n)| format!(", lowest IoU {n} {:.1}", 100.0 * i))
             .unwrap_or_default(),
         v.seconds
-    );
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn utc_dates() {
+        assert_eq!(super::utc(0), "1970-01-01 00:00:00");
+        assert_eq!(super::utc(951_782_400), "2000-02-29 00:00:00");
+        assert_eq!(super::utc(1_796_980_000), "2026-12-11 09:06:40");
+    }
 }

@@ -146,6 +146,28 @@ fn stop_mid_epoch_and_resume_matches_the_straight_run() {
     ] {
         assert!(split.join(f).exists(), "{f} missing");
     }
+    // The run log tells the story; TensorBoard has every iteration once over both invocations.
+    let log = std::fs::read_to_string(split.join("train.log")).unwrap();
+    for needle in [
+        "training mobilenetv2-os16-upsampling-mem",
+        "stopped after 3 iterations",
+        "resuming",
+        "validation after epoch 3",
+        "final model saved",
+    ] {
+        assert!(log.contains(needle), "train.log lacks '{needle}':\n{log}");
+    }
+    let mut steps: Vec<i64> = std::fs::read_dir(&split)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with("events.out.tfevents."))
+        .flat_map(|e| memseg_train::tensorboard::read_scalars(&e.path()).unwrap())
+        .filter(|(_, tag, _)| tag == "loss/total")
+        .map(|(step, _, _)| step)
+        .collect();
+    steps.sort();
+    assert_eq!(steps, vec![0, 1, 2, 3, 4, 5]);
+
     // keep_last = 10 keeps all 6 states; a finished run refuses to resume.
     assert_eq!(checkpoint::states(&split).len(), 6);
     let err = trainer::train(

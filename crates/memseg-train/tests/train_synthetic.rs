@@ -156,3 +156,40 @@ fn a_disk_too_small_for_the_checkpoints_fails_fast() {
         (3 * 2 + 2) * 4 * (1 << 20) + (64 << 20)
     );
 }
+
+#[test]
+fn memory_items_warm_start_from_another_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config(&dir.path().join("data"), "mobilenetv2-os16-upsampling-mem");
+    cfg.data.synth.train_sequences = 1;
+    cfg.train.epochs = 1;
+    cfg.train.val_every = 0;
+    let donor = dir.path().join("donor");
+    let d = trainer::train(&cfg, &donor, &Default::default()).unwrap();
+    let items = |m: &memseg_models::Segmentor| m.memory.as_ref().unwrap().items.val().into_data();
+    let mut warm = cfg.clone();
+    warm.train.seed = 9;
+    warm.model.memory_init = Some(donor.clone());
+    let run = dir.path().join("warm");
+    let stop_now = trainer::TrainOptions {
+        stop_after: Some(0),
+        ..Default::default()
+    };
+    trainer::train(&warm, &run, &stop_now).unwrap();
+    let (m, _) = checkpoint::load(&checkpoint::state_dir(&run, 0), &burn::tensor::Device::flex()).unwrap();
+    assert_eq!(
+        items(&m),
+        items(&d.model.valid()),
+        "the warm start installs the donor's items"
+    );
+    let log = std::fs::read_to_string(run.join("train.log")).unwrap();
+    assert!(log.contains("memory items (24x320) warm-started from"), "{log}");
+    // A donor with another number of items is refused by shape.
+    let mut bad = warm.clone();
+    bad.model.memory_items = 12;
+    let err = format!(
+        "{:#}",
+        trainer::train(&bad, &dir.path().join("bad"), &stop_now).err().unwrap()
+    );
+    assert!(err.contains("items are 24x320, this model needs 12x320"), "{err}");
+}
