@@ -20,7 +20,7 @@ fn every_preset_parses() {
             n += 1;
         }
     }
-    assert!(n >= 17, "expected the presets, found {n}");
+    assert!(n >= 31, "expected the presets, found {n}");
     let cfg = Config::load(&dir().join("synthetic-mobilenetv2-mem.toml"))
         .unwrap()
         .with_overrides(&["train.epochs=2".into(), "model.name=mobilenetv2-os16-upsampling".into()])
@@ -104,4 +104,41 @@ fn the_paper_recipe_is_one_override_away_and_explicit_overrides_win() {
     assert_eq!(h.train.batch_size, 8);
     let err = d.with_overrides(&["variant=papr".into()]).err().unwrap().to_string();
     assert!(err.contains("expected 'official' or 'paper'"), "{err}");
+}
+
+#[test]
+fn table_two_rows_copy_the_official_rellis_configs() {
+    let load = |f: &str| Config::load(&dir().join(f)).unwrap_or_else(|e| panic!("{f}: {e:#}"));
+    for stem in [
+        "mobilenetv2-upsampling",
+        "mobilenetv2-deeplabv3",
+        "resnet18-pspnet",
+        "resnet18-danet",
+        "resnet18-deeplabv3",
+        "resnet18-os8-deeplabv3",
+        "resnet50-os8-deeplabv3",
+    ] {
+        let (base, mem) = (
+            load(&format!("rellis-{stem}.toml")),
+            load(&format!("rellis-{stem}-mem.toml")),
+        );
+        assert_eq!(mem.model.name, format!("{}-mem", base.model.name));
+        for c in [&base, &mem] {
+            assert_eq!((c.data.dataset.as_str(), c.model.classes), ("rellis", 19));
+            assert_eq!((c.train.crop, c.eval.long_side), ([640, 640], Some(960)));
+        }
+        let k = if ["resnet50-os8-deeplabv3", "mobilenetv2-upsampling"].contains(&stem) {
+            20
+        } else {
+            19
+        };
+        assert_eq!(mem.model.memory_items, k, "{stem}");
+        assert_eq!(
+            mem.model.memory_init.is_some(),
+            ["resnet18-pspnet", "resnet18-danet"].contains(&stem),
+            "{stem}"
+        );
+        let epochs = if stem == "resnet50-os8-deeplabv3" { 150 } else { 200 };
+        assert_eq!((base.train.epochs, mem.train.epochs), (epochs, 200), "{stem}");
+    }
 }
