@@ -1,0 +1,293 @@
+//! Convolutions with BatchNorm folded in and the activation applied in the same pass as the
+//! bias: general ones as im2col (in bounded row tiles) + GEMM against weights packed once, 1x1
+//! stride-1 ones as a GEMM straight on the NHWC input, depthwise ones by a direct kernel over
+//! contiguous channels. Taps that fall in the padding are never multiplied: im2col writes zeros
+//! only where a tap is out of bounds, and a dilated tap that is out of bounds for the whole tile
+//! is dropped from its GEMM.
+
+use crate::tensor::Feat;
+use rayon::prelude::*;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Act {
+    None,
+    Relu,
+    Relu6,
+}
+
+impl Act {
+    #[inline]
+    fn apply(self, v: f32) -> f32 {
+        match self {
+            Act::None => v,
+            Act::Relu => v.max(0.0),
+            Act::Relu6 => v.clamp(0.0, 6.0),
+        }
+    }
+}
+
+/// A frozen convolution.
+#[derive(Clone, Debug)]
+pub struct Conv {
+    pub cin: usize,
+    pub cout: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub dilation: usize,
+    pub pad: usize,
+    pub depthwise: bool,
+    /// General: `[tap][cin][cout]` (K x cout, tap = ky*k + kx). Depthwise: `[tap][c]`.
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+    pub act: Act,
+}
+
+/// Rows of im2col per GEMM tile: bounds the column buffer to about 4 MB.
+fn tile_rows(k: usize) -> usize {
+    ((1 << 20) / k.max(1)).clamp(64, 8192)
+}
+
+impl Conv {
+    /// Packs PyTorch/Burn-layout weights `[cout, cin/groups, k, k]` with an optional per-channel
+    /// affine (the folded BatchNorm: `w * scale`, `bias * scale + shift`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        w_oihw: &[f32],
+        bias: Option<&[f32]>,
+        (cout, cin, k): (usize, usize, usize),
+        groups: usize,
+        stride: usize,
+        dilation: usize,
+        pad: usize,
+        affine: Option<(&[f32], &[f32])>,
+        act: Act,
+    ) -> Self {
+        let depthwise = groups > 1;
+        assert!(
+            groups == 1 || (groups == cin && groups == cout),
+            "only plain and depthwise convolutions"
+        );
+        let ones = vec![1.0; cout];
+        let zeros = vec![0.0; cout];
+        let (scale, shift) = affine.unwrap_or((&ones, &zeros));
+        let per_out = if depthwise { 1 } else { cin };
+        let taps = k * k;
+        let mut weight = vec![0.0; taps * per_out * cout];
+        for co in 0..cout {
+            for ci in 0..per_out {
+                for t in 0..taps {
+                    let v = w_oihw[(co * per_out + ci) * taps + t] * scale[co];
+                    let dst = if depthwise {
+                        t * cout + co
+                    } else {
+                        (t * cin + ci) * cout + co
+                    };
+                    weight[dst] = v;
+                }
+            }
+        }
+        let bias = (0..cout)
+            .map(|co| bias.map_or(0.0, |b| b[co]) * scale[co] + shift[co])
+            .collect();
+        Self {
+            cin,
+            cout,
+            k,
+            stride,
+            dilation,
+            pad,
+            depthwise,
+            weight,
+            bias,
+            act,
+        }
+    }
+
+    pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
+        let span = self.dilation * (self.k - 1) + 1;
+        (
+            (h + 2 * self.pad - span) / self.stride + 1,
+            (w + 2 * self.pad - span) / self.stride + 1,
+        )
+    }
+
+    pub fn forward(&self, x: &Feat) -> Feat {
+        assert_eq!(x.c, self.cin, "conv input channels");
+        if self.depthwise {
+            self.forward_depthwise(x)
+        } else if self.k == 1 && self.stride == 1 && self.pad == 0 {
+            let mut out = Feat::zeros(x.n, x.h, x.w, self.cout);
+            gemm_rows(&x.data, x.pixels(), self.cin, &self.weight, self.cout, &mut out.data);
+            self.epilogue(&mut out.data);
+            out
+        } else {
+            self.forward_im2col(x)
+        }
+    }
+
+    fn epilogue(&self, rows: &mut [f32]) {
+        let (bias, act, c) = (&self.bias, self.act, self.cout);
+        rows.par_chunks_mut(c * 64).for_each(|chunk| {
+            for px in chunk.chunks_exact_mut(c) {
+                for (v, b) in px.iter_mut().zip(bias) {
+                    *v = act.apply(*v + b);
+                }
+            }
+        });
+    }
+
+    fn forward_im2col(&self, x: &Feat) -> Feat {
+        let (oh, ow) = self.out_size(x.h, x.w);
+        let mut out = Feat::zeros(x.n, oh, ow, self.cout);
+        let rows = x.n * oh * ow;
+        let taps = self.k * self.k;
+        let tile = tile_rows(taps * self.cin);
+        let mut col = vec![0.0f32; tile * taps * self.cin];
+        let mut start = 0;
+        while start < rows {
+            let m = tile.min(rows - start);
+            // Taps in bounds for at least one row of this tile; the others only meet padding.
+            let live: Vec<usize> = (0..taps).filter(|&t| self.tap_live(x, oh, ow, start, m, t)).collect();
+            let kk = live.len() * self.cin;
+            let col = &mut col[..m * kk];
+            col.par_chunks_mut(kk).enumerate().for_each(|(r, dst)| {
+                let row = start + r;
+                let (b, rem) = (row / (oh * ow), row % (oh * ow));
+                let (oy, ox) = (rem / ow, rem % ow);
+                for (j, &t) in live.iter().enumerate() {
+                    let (iy, ix) = self.source(oy, ox, t);
+                    let d = &mut dst[j * self.cin..(j + 1) * self.cin];
+                    if iy >= 0 && ix >= 0 && (iy as usize) < x.h && (ix as usize) < x.w {
+                        let s = ((b * x.h + iy as usize) * x.w + ix as usize) * x.c;
+                        d.copy_from_slice(&x.data[s..s + x.c]);
+                    } else {
+                        d.fill(0.0);
+                    }
+                }
+            });
+            let dst = &mut out.data[start * self.cout..(start + m) * self.cout];
+            if live.len() == taps {
+                gemm_rows(col, m, kk, &self.weight, self.cout, dst);
+            } else {
+                let w: Vec<f32> = live
+                    .iter()
+                    .flat_map(|&t| {
+                        self.weight[t * self.cin * self.cout..(t + 1) * self.cin * self.cout]
+                            .iter()
+                            .copied()
+                    })
+                    .collect();
+                gemm_rows(col, m, kk, &w, self.cout, dst);
+            }
+            self.epilogue(dst);
+            start += m;
+        }
+        out
+    }
+
+    /// Input position of tap `t` for output pixel (oy, ox), before bounds checks.
+    #[inline]
+    fn source(&self, oy: usize, ox: usize, t: usize) -> (isize, isize) {
+        let (ky, kx) = (t / self.k, t % self.k);
+        (
+            (oy * self.stride + ky * self.dilation) as isize - self.pad as isize,
+            (ox * self.stride + kx * self.dilation) as isize - self.pad as isize,
+        )
+    }
+
+    /// Whether tap `t` reads inside the image for any output row in [start, start + m).
+    fn tap_live(&self, x: &Feat, oh: usize, ow: usize, start: usize, m: usize, t: usize) -> bool {
+        let (ky, kx) = (t / self.k, t % self.k);
+        let in_y = |oy: usize| {
+            let iy = (oy * self.stride + ky * self.dilation) as isize - self.pad as isize;
+            iy >= 0 && (iy as usize) < x.h
+        };
+        let in_x = (0..ow).any(|ox| {
+            let ix = (ox * self.stride + kx * self.dilation) as isize - self.pad as isize;
+            ix >= 0 && (ix as usize) < x.w
+        });
+        if !in_x {
+            return false;
+        }
+        let (first, last) = (start % (oh * ow) / ow, (start + m - 1) % (oh * ow) / ow);
+        // A tile spanning images covers all rows of some image.
+        if (start + m - 1) / (oh * ow) != start / (oh * ow) || last < first {
+            return (0..oh).any(in_y);
+        }
+        (first..=last).any(in_y)
+    }
+
+    fn forward_depthwise(&self, x: &Feat) -> Feat {
+        let (oh, ow) = self.out_size(x.h, x.w);
+        let c = self.cout;
+        let mut out = Feat::zeros(x.n, oh, ow, c);
+        out.data.par_chunks_mut(ow * c).enumerate().for_each(|(row, dst)| {
+            let (b, oy) = (row / oh, row % oh);
+            for ox in 0..ow {
+                let acc = &mut dst[ox * c..(ox + 1) * c];
+                acc.copy_from_slice(&self.bias);
+                for t in 0..self.k * self.k {
+                    let (iy, ix) = self.source(oy, ox, t);
+                    if iy < 0 || ix < 0 || iy as usize >= x.h || ix as usize >= x.w {
+                        continue;
+                    }
+                    let s = ((b * x.h + iy as usize) * x.w + ix as usize) * c;
+                    let src = &x.data[s..s + c];
+                    let w = &self.weight[t * c..(t + 1) * c];
+                    for ((a, v), k) in acc.iter_mut().zip(src).zip(w) {
+                        *a += v * k;
+                    }
+                }
+                for a in acc.iter_mut() {
+                    *a = self.act.apply(*a);
+                }
+            }
+        });
+        out
+    }
+}
+
+/// `dst[m x n] = lhs[m x k] * rhs[k x n]`, all row-major.
+pub fn gemm_rows(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, dst: &mut [f32]) {
+    assert!(
+        lhs.len() >= m * k && rhs.len() >= k * n && dst.len() >= m * n,
+        "gemm operand sizes"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        dst[..m * n].fill(0.0);
+        return;
+    }
+    let threads = if m * n * k >= 1 << 18 {
+        gemm::Parallelism::Rayon(rayon::current_num_threads())
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the slices hold at least the m x k, k x n and m x n row-major matrices described
+    // by the strides, checked above; dst does not alias the inputs (distinct borrows).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            1,
+            k as isize,
+            rhs.as_ptr(),
+            1,
+            n as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            threads,
+        );
+    }
+}

@@ -1,0 +1,11 @@
+//! memseg's dedicated CPU inference runtime: a frozen network compiled once (BatchNorm folded
+//! into the convolutions, weights packed for the GEMM, memory items baked in) and run on NHWC
+//! maps, with the final upsampling fused into the argmax.
+
+pub mod conv;
+pub mod model;
+pub mod ops;
+pub mod tensor;
+
+pub use model::FastModel;
+pub use tensor::Feat;

@@ -1,0 +1,543 @@
+//! A frozen memseg network compiled from its Burn module: every ConvBn becomes one [`Conv`] with
+//! the BatchNorm folded in, the memory items and gamma become constants, and the forward pass
+//! mirrors the Burn one operator for operator, on NHWC maps.
+
+use crate::conv::{Act, Conv};
+use crate::ops::{self, MemoryRead};
+use crate::tensor::Feat;
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2d;
+use burn::tensor::Tensor;
+use memseg_models::Segmentor;
+use memseg_models::heads::{ClassifierBlock, Decoder};
+use memseg_models::hrnet::{FusePath, HrNet};
+use memseg_models::layers::{Activation, ConvBn};
+use memseg_models::resnet::{Block, ResNet};
+use memseg_models::segmentor::Encoder;
+use memseg_models::segmentor::LOGIT_ALIGN_CORNERS;
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 tensor")
+}
+
+fn compile_conv(c: &Conv2d, affine: Option<(&[f32], &[f32])>, act: Act) -> Conv {
+    let w = c.weight.val();
+    let [cout, per_group, kh, kw] = w.dims();
+    assert_eq!(kh, kw, "square kernels only");
+    let pad = match &c.padding {
+        PaddingConfig2d::Explicit(top, ..) => *top,
+        _ => c.dilation[0] * (kh - 1) / 2,
+    };
+    let bias = c.bias.as_ref().map(|b| values(b.val()));
+    Conv::new(
+        &values(w),
+        bias.as_deref(),
+        (cout, per_group * c.groups, kh),
+        c.groups,
+        c.stride[0],
+        c.dilation[0],
+        pad,
+        affine,
+        act,
+    )
+}
+
+fn act_of(a: Activation) -> Act {
+    match a {
+        Activation::None => Act::None,
+        Activation::Relu => Act::Relu,
+        Activation::Relu6 => Act::Relu6,
+    }
+}
+
+/// ConvBn with the BatchNorm (eval mode: running statistics) folded into the convolution.
+fn compile_convbn(cb: &ConvBn) -> Conv {
+    let bn = &cb.bn;
+    let (gamma, beta) = (values(bn.gamma.val()), values(bn.beta.val()));
+    let (mean, var) = (values(bn.running_mean.value()), values(bn.running_var.value()));
+    let scale: Vec<f32> = gamma
+        .iter()
+        .zip(&var)
+        .map(|(g, v)| g / (v + bn.epsilon as f32).sqrt())
+        .collect();
+    let shift: Vec<f32> = beta
+        .iter()
+        .zip(&mean)
+        .zip(&scale)
+        .map(|((b, m), s)| b - m * s)
+        .collect();
+    compile_conv(&cb.conv, Some((&scale, &shift)), act_of(cb.activation))
+}
+
+enum FastBlock {
+    Basic {
+        conv1: Conv,
+        conv2: Conv,
+        downsample: Option<Conv>,
+    },
+    Bottleneck {
+        conv1: Conv,
+        conv2: Conv,
+        conv3: Conv,
+        downsample: Option<Conv>,
+    },
+}
+
+impl FastBlock {
+    fn new(b: &Block) -> Self {
+        match b {
+            Block::Basic(b) => FastBlock::Basic {
+                conv1: compile_convbn(&b.conv1),
+                conv2: compile_convbn(&b.conv2),
+                downsample: b.downsample.as_ref().map(compile_convbn),
+            },
+            Block::Bottleneck(b) => FastBlock::Bottleneck {
+                conv1: compile_convbn(&b.conv1),
+                conv2: compile_convbn(&b.conv2),
+                conv3: compile_convbn(&b.conv3),
+                downsample: b.downsample.as_ref().map(compile_convbn),
+            },
+        }
+    }
+
+    fn forward(&self, x: Feat) -> Feat {
+        let (mut y, downsample) = match self {
+            FastBlock::Basic {
+                conv1,
+                conv2,
+                downsample,
+            } => (conv2.forward(&conv1.forward(&x)), downsample),
+            FastBlock::Bottleneck {
+                conv1,
+                conv2,
+                conv3,
+                downsample,
+            } => (conv3.forward(&conv2.forward(&conv1.forward(&x))), downsample),
+        };
+        match downsample {
+            Some(d) => y.add_assign(&d.forward(&x)),
+            None => y.add_assign(&x),
+        }
+        y.relu();
+        y
+    }
+}
+
+fn run_blocks(blocks: &[FastBlock], mut x: Feat) -> Feat {
+    for b in blocks {
+        x = b.forward(x);
+    }
+    x
+}
+
+struct FastResNet {
+    stem: Vec<Conv>,
+    stages: [Vec<FastBlock>; 4],
+}
+
+struct FastInvertedResidual {
+    expand: Option<Conv>,
+    depthwise: Conv,
+    project: Conv,
+    residual: bool,
+}
+
+enum FastFuse {
+    Identity,
+    Up(Conv),
+    Down(Vec<Conv>),
+}
+
+struct FastHrModule {
+    branches: Vec<Vec<FastBlock>>,
+    fuse: Vec<Vec<FastFuse>>,
+}
+
+struct FastHrNet {
+    stem: Vec<Conv>,
+    layer1: Vec<FastBlock>,
+    transitions: Vec<Vec<Option<Conv>>>,
+    stages: Vec<Vec<FastHrModule>>,
+}
+
+#[allow(clippy::large_enum_variant)]
+enum FastEncoder {
+    ResNet(FastResNet),
+    MobileNetV2 {
+        stem: Conv,
+        blocks: Vec<FastInvertedResidual>,
+    },
+    HrNet(FastHrNet),
+}
+
+struct FastClassifier {
+    conv: Conv,
+    classifier: Conv,
+}
+
+impl FastClassifier {
+    fn new(c: &ClassifierBlock) -> Self {
+        Self {
+            conv: compile_convbn(&c.conv),
+            classifier: compile_conv(&c.classifier, None, Act::None),
+        }
+    }
+
+    fn forward(&self, x: &Feat) -> Feat {
+        self.classifier.forward(&self.conv.forward(x))
+    }
+}
+
+// One decoder per model, built once: boxing the larger variants would buy nothing.
+#[allow(clippy::large_enum_variant)]
+enum FastDecoder {
+    Classifier(FastClassifier),
+    DeepLabV3 {
+        branch1x1: Conv,
+        atrous: Vec<Conv>,
+        pooling: Conv,
+        project: Conv,
+        cls: FastClassifier,
+    },
+    PspNet {
+        stages: Vec<(usize, Conv)>,
+        cls: FastClassifier,
+    },
+    DaNet {
+        reduce_position: Conv,
+        reduce_channel: Conv,
+        query: Conv,
+        key: Conv,
+        value: Conv,
+        position_gamma: f32,
+        channel_gamma: f32,
+        after_position: Conv,
+        after_channel: Conv,
+        classifier: Conv,
+    },
+    Pointwise {
+        conv: Conv,
+        classifier: Conv,
+    },
+}
+
+/// A compiled network: weights in, mask out.
+pub struct FastModel {
+    encoder: FastEncoder,
+    memory: Option<MemoryRead>,
+    decoder: FastDecoder,
+    pub classes: usize,
+}
+
+fn scalar(p: &burn::module::Param<Tensor<1>>) -> f32 {
+    values(p.val())[0]
+}
+
+impl FastModel {
+    /// Compiles a Burn model (its eval-mode behaviour: BN running statistics, no dropout).
+    pub fn compile(model: &Segmentor) -> Self {
+        let encoder = match &model.encoder {
+            Encoder::ResNet(r) => FastEncoder::ResNet(compile_resnet(r)),
+            Encoder::MobileNetV2(m) => FastEncoder::MobileNetV2 {
+                stem: compile_convbn(&m.stem),
+                blocks: m
+                    .blocks
+                    .iter()
+                    .map(|b| FastInvertedResidual {
+                        expand: b.expand.as_ref().map(compile_convbn),
+                        depthwise: compile_convbn(&b.depthwise),
+                        project: compile_convbn(&b.project),
+                        residual: b.residual,
+                    })
+                    .collect(),
+            },
+            Encoder::HrNet(h) => FastEncoder::HrNet(compile_hrnet(h)),
+        };
+        let memory = model.memory.as_ref().map(|m| {
+            let items = m.items.val();
+            let [k, d] = items.dims();
+            MemoryRead::new(values(items), k, d, scalar(&m.gamma), m.options.normalize_query)
+        });
+        let decoder = match &model.decoder {
+            Decoder::Upsampling(c) => FastDecoder::Classifier(FastClassifier::new(c)),
+            Decoder::DeepLabV3(d) => FastDecoder::DeepLabV3 {
+                branch1x1: compile_convbn(&d.aspp.branch1x1),
+                atrous: d.aspp.atrous.iter().map(compile_convbn).collect(),
+                pooling: compile_convbn(&d.aspp.pooling),
+                project: compile_convbn(&d.aspp.project),
+                cls: FastClassifier::new(&d.cls),
+            },
+            Decoder::PspNet(p) => FastDecoder::PspNet {
+                stages: p
+                    .bins
+                    .iter()
+                    .copied()
+                    .zip(p.stages.iter().map(compile_convbn))
+                    .collect(),
+                cls: FastClassifier::new(&p.cls),
+            },
+            Decoder::DaNet(d) => FastDecoder::DaNet {
+                reduce_position: compile_convbn(&d.reduce_position),
+                reduce_channel: compile_convbn(&d.reduce_channel),
+                query: compile_conv(&d.position.query, None, Act::None),
+                key: compile_conv(&d.position.key, None, Act::None),
+                value: compile_conv(&d.position.value, None, Act::None),
+                position_gamma: scalar(&d.position.gamma),
+                channel_gamma: scalar(&d.channel.gamma),
+                after_position: compile_convbn(&d.after_position),
+                after_channel: compile_convbn(&d.after_channel),
+                classifier: compile_conv(&d.classifier, None, Act::None),
+            },
+            Decoder::Pointwise(p) => FastDecoder::Pointwise {
+                conv: compile_convbn(&p.conv),
+                classifier: compile_conv(&p.classifier, None, Act::None),
+            },
+        };
+        Self {
+            encoder,
+            memory,
+            decoder,
+            classes: model.classes,
+        }
+    }
+
+    /// Logits at feature resolution (before the final upsampling), NHWC.
+    pub fn decoder_logits(&self, x: &Feat) -> Feat {
+        let f = self.encode(x);
+        let g = match &self.memory {
+            Some(m) => m.forward(&f),
+            None => f,
+        };
+        self.decode(&g)
+    }
+
+    /// Logits at the input size, NHWC (the Burn model's `forward`).
+    pub fn logits(&self, x: &Feat) -> Feat {
+        let d = self.decoder_logits(x);
+        ops::resize_bilinear(&d, x.h, x.w, LOGIT_ALIGN_CORNERS)
+    }
+
+    /// The mask: the final upsampling fused with the argmax.
+    pub fn predict(&self, x: &Feat) -> Vec<u8> {
+        let d = self.decoder_logits(x);
+        ops::resize_argmax(&d, x.h, x.w, LOGIT_ALIGN_CORNERS)
+    }
+
+    fn encode(&self, x: &Feat) -> Feat {
+        match &self.encoder {
+            FastEncoder::ResNet(r) => {
+                let mut x = r.stem[0].forward(x);
+                for s in &r.stem[1..] {
+                    x = s.forward(&x);
+                }
+                let mut x = ops::max_pool_3x3_s2(&x);
+                for stage in &r.stages {
+                    x = run_blocks(stage, x);
+                }
+                x
+            }
+            FastEncoder::MobileNetV2 { stem, blocks } => {
+                let mut x = stem.forward(x);
+                for b in blocks {
+                    let y = match &b.expand {
+                        Some(e) => b.depthwise.forward(&e.forward(&x)),
+                        None => b.depthwise.forward(&x),
+                    };
+                    let mut y = b.project.forward(&y);
+                    if b.residual {
+                        y.add_assign(&x);
+                    }
+                    x = y;
+                }
+                x
+            }
+            FastEncoder::HrNet(h) => hrnet_forward(h, x),
+        }
+    }
+
+    fn decode(&self, x: &Feat) -> Feat {
+        match &self.decoder {
+            FastDecoder::Classifier(c) => c.forward(x),
+            FastDecoder::DeepLabV3 {
+                branch1x1,
+                atrous,
+                pooling,
+                project,
+                cls,
+            } => {
+                let mut parts = vec![branch1x1.forward(x)];
+                parts.extend(atrous.iter().map(|a| a.forward(x)));
+                let pooled = pooling.forward(&ops::adaptive_avg_pool(x, 1));
+                parts.push(ops::resize_bilinear(&pooled, x.h, x.w, true));
+                let refs: Vec<&Feat> = parts.iter().collect();
+                cls.forward(&project.forward(&Feat::concat(&refs)))
+            }
+            FastDecoder::PspNet { stages, cls } => {
+                let mut parts = vec![x.clone()];
+                for (bins, conv) in stages {
+                    let pooled = conv.forward(&ops::adaptive_avg_pool(x, *bins));
+                    parts.push(ops::resize_bilinear(&pooled, x.h, x.w, true));
+                }
+                let refs: Vec<&Feat> = parts.iter().collect();
+                cls.forward(&Feat::concat(&refs))
+            }
+            FastDecoder::DaNet {
+                reduce_position,
+                reduce_channel,
+                query,
+                key,
+                value,
+                position_gamma,
+                channel_gamma,
+                after_position,
+                after_channel,
+                classifier,
+            } => {
+                let p = reduce_position.forward(x);
+                let pa = ops::position_attention(
+                    &query.forward(&p),
+                    &key.forward(&p),
+                    &value.forward(&p),
+                    &p,
+                    *position_gamma,
+                );
+                let mut sa = after_position.forward(&pa);
+                let c = reduce_channel.forward(x);
+                let sc = after_channel.forward(&ops::channel_attention(&c, *channel_gamma));
+                sa.add_assign(&sc);
+                classifier.forward(&sa)
+            }
+            FastDecoder::Pointwise { conv, classifier } => classifier.forward(&conv.forward(x)),
+        }
+    }
+}
+
+fn compile_resnet(r: &ResNet) -> FastResNet {
+    let stage = |s: &memseg_models::resnet::Stage| s.blocks.iter().map(FastBlock::new).collect();
+    FastResNet {
+        stem: r.stem.iter().map(compile_convbn).collect(),
+        stages: [stage(&r.layer1), stage(&r.layer2), stage(&r.layer3), stage(&r.layer4)],
+    }
+}
+
+fn compile_hrnet(h: &HrNet) -> FastHrNet {
+    FastHrNet {
+        stem: h.stem.iter().map(compile_convbn).collect(),
+        layer1: h.layer1.iter().map(FastBlock::new).collect(),
+        transitions: h
+            .transitions
+            .iter()
+            .map(|t| t.paths.iter().map(|p| p.as_ref().map(compile_convbn)).collect())
+            .collect(),
+        stages: h
+            .stages
+            .iter()
+            .map(|stage| {
+                stage
+                    .iter()
+                    .map(|m| FastHrModule {
+                        branches: m
+                            .branches
+                            .iter()
+                            .map(|b| b.iter().map(FastBlock::new).collect())
+                            .collect(),
+                        fuse: m
+                            .fuse
+                            .iter()
+                            .map(|paths| {
+                                paths
+                                    .iter()
+                                    .map(|p| match p {
+                                        None => FastFuse::Identity,
+                                        Some(FusePath::Up(c)) => FastFuse::Up(compile_convbn(c)),
+                                        Some(FusePath::Down(steps)) => {
+                                            FastFuse::Down(steps.iter().map(compile_convbn).collect())
+                                        }
+                                    })
+                                    .collect()
+                            })
+                            .collect(),
+                    })
+                    .collect()
+            })
+            .collect(),
+    }
+}
+
+fn hrnet_forward(h: &FastHrNet, x: &Feat) -> Feat {
+    let align = memseg_models::hrnet::ALIGN_CORNERS;
+    let mut x = h.stem[0].forward(x);
+    for s in &h.stem[1..] {
+        x = s.forward(&x);
+    }
+    let mut xs = vec![run_blocks(&h.layer1, x)];
+    for (t, stage) in h.transitions.iter().zip(&h.stages) {
+        let last = xs.last().expect("a branch").clone();
+        xs = t
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let input = if i < xs.len() { &xs[i] } else { &last };
+                match p {
+                    Some(c) => c.forward(input),
+                    None => input.clone(),
+                }
+            })
+            .collect();
+        for m in stage {
+            let ys: Vec<Feat> = m
+                .branches
+                .iter()
+                .zip(std::mem::take(&mut xs))
+                .map(|(b, x)| run_blocks(b, x))
+                .collect();
+            if ys.len() == 1 {
+                xs = ys;
+                continue;
+            }
+            xs = m
+                .fuse
+                .iter()
+                .enumerate()
+                .map(|(to, paths)| {
+                    let (th, tw) = (ys[to].h, ys[to].w);
+                    let mut sum: Option<Feat> = None;
+                    for (from, path) in paths.iter().enumerate() {
+                        let y = match path {
+                            FastFuse::Identity => ys[from].clone(),
+                            FastFuse::Up(c) => ops::resize_bilinear(&c.forward(&ys[from]), th, tw, align),
+                            FastFuse::Down(steps) => {
+                                let mut y = steps[0].forward(&ys[from]);
+                                for s in &steps[1..] {
+                                    y = s.forward(&y);
+                                }
+                                y
+                            }
+                        };
+                        match &mut sum {
+                            Some(s) => s.add_assign(&y),
+                            None => sum = Some(y),
+                        }
+                    }
+                    let mut s = sum.expect("at least one branch");
+                    s.relu();
+                    s
+                })
+                .collect();
+        }
+    }
+    let (h0, w0) = (xs[0].h, xs[0].w);
+    let ups: Vec<Feat> = xs
+        .iter()
+        .enumerate()
+        .map(|(i, x)| {
+            if i == 0 {
+                x.clone()
+            } else {
+                ops::resize_bilinear(x, h0, w0, align)
+            }
+        })
+        .collect();
+    let refs: Vec<&Feat> = ups.iter().collect();
+    Feat::concat(&refs)
+}

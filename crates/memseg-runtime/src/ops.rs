@@ -1,0 +1,272 @@
+//! The non-convolution operators, on NHWC maps: max pooling, average pooling, bilinear resizing
+//! (and the final resize fused with the argmax), DANet's two attentions, the memory read.
+
+use crate::conv::gemm_rows;
+use crate::tensor::Feat;
+use rayon::prelude::*;
+
+/// 3x3 max pooling, stride 2, padding 1 (the ResNet stem's), padding never wins.
+pub fn max_pool_3x3_s2(x: &Feat) -> Feat {
+    let (oh, ow) = ((x.h + 2 - 3) / 2 + 1, (x.w + 2 - 3) / 2 + 1);
+    let c = x.c;
+    let mut out = Feat::zeros(x.n, oh, ow, c);
+    out.data.par_chunks_mut(ow * c).enumerate().for_each(|(row, dst)| {
+        let (b, oy) = (row / oh, row % oh);
+        for ox in 0..ow {
+            let acc = &mut dst[ox * c..(ox + 1) * c];
+            acc.fill(f32::NEG_INFINITY);
+            for dy in 0..3 {
+                let iy = (oy * 2 + dy) as isize - 1;
+                if iy < 0 || iy as usize >= x.h {
+                    continue;
+                }
+                for dx in 0..3 {
+                    let ix = (ox * 2 + dx) as isize - 1;
+                    if ix < 0 || ix as usize >= x.w {
+                        continue;
+                    }
+                    let s = ((b * x.h + iy as usize) * x.w + ix as usize) * c;
+                    for (a, v) in acc.iter_mut().zip(&x.data[s..s + c]) {
+                        *a = a.max(*v);
+                    }
+                }
+            }
+        }
+    });
+    out
+}
+
+/// Adaptive average pooling to `bins x bins` (PyTorch's bin edges: floor(i*H/b), ceil((i+1)*H/b)).
+pub fn adaptive_avg_pool(x: &Feat, bins: usize) -> Feat {
+    let c = x.c;
+    let mut out = Feat::zeros(x.n, bins, bins, c);
+    for b in 0..x.n {
+        for by in 0..bins {
+            let (y0, y1) = (by * x.h / bins, ((by + 1) * x.h).div_ceil(bins));
+            for bx in 0..bins {
+                let (x0, x1) = (bx * x.w / bins, ((bx + 1) * x.w).div_ceil(bins));
+                let dst = &mut out.data[((b * bins + by) * bins + bx) * c..((b * bins + by) * bins + bx + 1) * c];
+                for iy in y0..y1 {
+                    for ix in x0..x1 {
+                        let s = ((b * x.h + iy) * x.w + ix) * c;
+                        for (a, v) in dst.iter_mut().zip(&x.data[s..s + c]) {
+                            *a += v;
+                        }
+                    }
+                }
+                let inv = 1.0 / ((y1 - y0) * (x1 - x0)) as f32;
+                for a in dst.iter_mut() {
+                    *a *= inv;
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Source taps of bilinear resizing along one axis: (i0, i1, weight of i1), as PyTorch and Burn
+/// compute them (align_corners = false: half-pixel centres clamped at 0).
+pub fn taps(input: usize, output: usize, align_corners: bool) -> Vec<(usize, usize, f32)> {
+    (0..output)
+        .map(|o| {
+            let src = if align_corners {
+                if output > 1 {
+                    o as f64 * (input - 1) as f64 / (output - 1) as f64
+                } else {
+                    0.0
+                }
+            } else {
+                ((o as f64 + 0.5) * input as f64 / output as f64 - 0.5).max(0.0)
+            };
+            let i0 = (src.floor() as usize).min(input - 1);
+            let i1 = (i0 + 1).min(input - 1);
+            (i0, i1, (src - i0 as f64) as f32)
+        })
+        .collect()
+}
+
+pub fn resize_bilinear(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> Feat {
+    if (oh, ow) == (x.h, x.w) {
+        return x.clone();
+    }
+    let (ty, tx) = (taps(x.h, oh, align_corners), taps(x.w, ow, align_corners));
+    let c = x.c;
+    let mut out = Feat::zeros(x.n, oh, ow, c);
+    out.data.par_chunks_mut(ow * c).enumerate().for_each(|(row, dst)| {
+        let (b, oy) = (row / oh, row % oh);
+        let (y0, y1, fy) = ty[oy];
+        let r0 = &x.data[(b * x.h + y0) * x.w * c..(b * x.h + y0 + 1) * x.w * c];
+        let r1 = &x.data[(b * x.h + y1) * x.w * c..(b * x.h + y1 + 1) * x.w * c];
+        for (ox, &(x0, x1, fx)) in tx.iter().enumerate() {
+            let d = &mut dst[ox * c..(ox + 1) * c];
+            let (a, bb) = (&r0[x0 * c..(x0 + 1) * c], &r0[x1 * c..(x1 + 1) * c]);
+            let (cc, dd) = (&r1[x0 * c..(x0 + 1) * c], &r1[x1 * c..(x1 + 1) * c]);
+            for k in 0..c {
+                let top = a[k] + (bb[k] - a[k]) * fx;
+                let bot = cc[k] + (dd[k] - cc[k]) * fx;
+                d[k] = top + (bot - top) * fy;
+            }
+        }
+    });
+    out
+}
+
+/// The final bilinear resize of the logits fused with the argmax: full-size logits are never
+/// stored. Returns one class id per pixel, row-major per image.
+pub fn resize_argmax(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> Vec<u8> {
+    let (ty, tx) = (taps(x.h, oh, align_corners), taps(x.w, ow, align_corners));
+    let c = x.c;
+    let mut out = vec![0u8; x.n * oh * ow];
+    out.par_chunks_mut(ow).enumerate().for_each(|(row, dst)| {
+        let (b, oy) = (row / oh, row % oh);
+        let (y0, y1, fy) = ty[oy];
+        let r0 = &x.data[(b * x.h + y0) * x.w * c..(b * x.h + y0 + 1) * x.w * c];
+        let r1 = &x.data[(b * x.h + y1) * x.w * c..(b * x.h + y1 + 1) * x.w * c];
+        for (ox, &(x0, x1, fx)) in tx.iter().enumerate() {
+            let (mut best, mut arg) = (f32::NEG_INFINITY, 0usize);
+            for k in 0..c {
+                let top = r0[x0 * c + k] + (r0[x1 * c + k] - r0[x0 * c + k]) * fx;
+                let bot = r1[x0 * c + k] + (r1[x1 * c + k] - r1[x0 * c + k]) * fx;
+                let v = top + (bot - top) * fy;
+                if v > best {
+                    best = v;
+                    arg = k;
+                }
+            }
+            dst[ox] = arg as u8;
+        }
+    });
+    out
+}
+
+/// Softmax of each row of a row-major matrix, in place.
+pub fn softmax_rows(m: &mut [f32], cols: usize) {
+    m.par_chunks_mut(cols).for_each(|row| {
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0;
+        for v in row.iter_mut() {
+            *v = (*v - max).exp();
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        for v in row.iter_mut() {
+            *v *= inv;
+        }
+    });
+}
+
+/// Transpose of a row-major `rows x cols` matrix.
+pub fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0.0; m.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = m[r * cols + c];
+        }
+    }
+    t
+}
+
+/// DANet's position attention, given the query, key and value maps of `x`:
+/// out = gamma * V softmax(Q^T K)^T + x, per image.
+pub fn position_attention(q: &Feat, k: &Feat, v: &Feat, x: &Feat, gamma: f32) -> Feat {
+    let n = x.h * x.w;
+    let mut out = x.clone();
+    for b in 0..x.n {
+        let (qs, ks) = (
+            &q.data[b * n * q.c..(b + 1) * n * q.c],
+            &k.data[b * n * k.c..(b + 1) * n * k.c],
+        );
+        let kt = transpose(ks, n, k.c);
+        let mut att = vec![0.0; n * n];
+        gemm_rows(qs, n, q.c, &kt, n, &mut att);
+        softmax_rows(&mut att, n);
+        let mut o = vec![0.0; n * v.c];
+        gemm_rows(&att, n, n, &v.data[b * n * v.c..(b + 1) * n * v.c], v.c, &mut o);
+        for (d, s) in out.data[b * n * x.c..(b + 1) * n * x.c].iter_mut().zip(&o) {
+            *d += gamma * s;
+        }
+    }
+    out
+}
+
+/// DANet's channel attention: energy = X^T X (C x C), softmax(max - energy), out = gamma * X att^T + x.
+pub fn channel_attention(x: &Feat, gamma: f32) -> Feat {
+    let (n, c) = (x.h * x.w, x.c);
+    let mut out = x.clone();
+    for b in 0..x.n {
+        let xs = &x.data[b * n * c..(b + 1) * n * c];
+        let xt = transpose(xs, n, c);
+        let mut energy = vec![0.0; c * c];
+        gemm_rows(&xt, c, n, xs, c, &mut energy);
+        for row in energy.chunks_exact_mut(c) {
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            for v in row.iter_mut() {
+                *v = max - *v;
+            }
+        }
+        softmax_rows(&mut energy, c);
+        let att_t = transpose(&energy, c, c);
+        let mut o = vec![0.0; n * c];
+        gemm_rows(xs, n, c, &att_t, c, &mut o);
+        for (d, s) in out.data[b * n * c..(b + 1) * n * c].iter_mut().zip(&o) {
+            *d += gamma * s;
+        }
+    }
+    out
+}
+
+/// The memory read with the items baked in: G = base + gamma * softmax(unit(F) M^T) M, base =
+/// unit(F) when the query is normalised (the official code), F otherwise.
+#[derive(Clone, Debug)]
+pub struct MemoryRead {
+    /// K x D, row-major.
+    pub items: Vec<f32>,
+    /// D x K: the transposed items for the similarity product.
+    pub items_t: Vec<f32>,
+    pub k: usize,
+    pub d: usize,
+    pub gamma: f32,
+    pub normalize_query: bool,
+}
+
+impl MemoryRead {
+    pub fn new(items: Vec<f32>, k: usize, d: usize, gamma: f32, normalize_query: bool) -> Self {
+        let items_t = transpose(&items, k, d);
+        Self {
+            items,
+            items_t,
+            k,
+            d,
+            gamma,
+            normalize_query,
+        }
+    }
+
+    pub fn forward(&self, f: &Feat) -> Feat {
+        assert_eq!(f.c, self.d, "memory dimension");
+        let rows = f.pixels();
+        let mut unit = f.data.clone();
+        unit.par_chunks_mut(self.d).for_each(|px| {
+            let norm = px.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            for v in px.iter_mut() {
+                *v /= norm;
+            }
+        });
+        let mut scores = vec![0.0; rows * self.k];
+        gemm_rows(&unit, rows, self.d, &self.items_t, self.k, &mut scores);
+        softmax_rows(&mut scores, self.k);
+        let mut read = vec![0.0; rows * self.d];
+        gemm_rows(&scores, rows, self.k, &self.items, self.d, &mut read);
+        let mut out = Feat {
+            n: f.n,
+            h: f.h,
+            w: f.w,
+            c: f.c,
+            data: if self.normalize_query { unit } else { f.data.clone() },
+        };
+        for (o, r) in out.data.iter_mut().zip(&read) {
+            *o += self.gamma * r;
+        }
+        out
+    }
+}

@@ -1,0 +1,77 @@
+//! For every registry entry, the runtime's logits equal the Burn forward pass in eval mode to
+//! 1e-3 relative per tensor (weights from the shared formula, so BatchNorm statistics, biases,
+//! gamma and the memory items are all non-trivial), and its fused resize + argmax gives the
+//! argmax of those logits.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use memseg_models::formula::fill_by_formula;
+use memseg_models::registry::all_names;
+use memseg_models::{BuildOptions, Segmentor, lookup};
+use memseg_nn::compare::agreement;
+use memseg_runtime::{FastModel, Feat};
+
+const TOL: f64 = 1e-3;
+
+fn input(n: usize, h: usize, w: usize) -> Vec<f32> {
+    (0..n * 3 * h * w)
+        .map(|i| (i as f32 * 0.11 + 0.3).sin() + 0.5 * (i as f32 * 0.07).cos())
+        .collect()
+}
+
+fn check(name: &str, n: usize, h: usize, w: usize) -> f64 {
+    let device = Device::flex();
+    let (spec, _) = lookup(name).unwrap();
+    let mut options = BuildOptions::new(5);
+    options.memory_items = 6;
+    let model = fill_by_formula(Segmentor::new(spec, &options, &device));
+    let x = input(n, h, w);
+    let burn_logits: Vec<f32> = model
+        .forward(Tensor::<4>::from_data(
+            TensorData::new(x.clone(), [n, 3, h, w]),
+            &device,
+        ))
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .unwrap();
+    let fast = FastModel::compile(&model);
+    let feat = Feat::from_nchw(n, 3, h, w, &x);
+    let ours = fast.logits(&feat);
+    let ours_nchw = ours.to_nchw();
+    let reference: Vec<f64> = burn_logits.iter().map(|&v| v as f64).collect();
+    let a = agreement(&ours_nchw, &reference);
+    assert!(a.relative <= TOL, "{name}: logits differ from Burn's: {a:?}");
+    // The fused argmax is the argmax of the logits (up to exact ties).
+    let mask = fast.predict(&feat);
+    let k = fast.classes;
+    let agree = mask
+        .iter()
+        .enumerate()
+        .filter(|&(p, &m)| {
+            let px = &ours.data[p * k..(p + 1) * k];
+            let best = px.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            px[m as usize] == best
+        })
+        .count();
+    assert_eq!(agree, mask.len(), "{name}: fused argmax disagrees with the logits");
+    a.relative
+}
+
+#[test]
+fn every_registry_entry_matches_burn() {
+    let mut worst = (0.0, String::new());
+    for name in all_names() {
+        let rel = check(&name, 1, 33, 45);
+        eprintln!("{name}: relative difference {rel:.2e}");
+        if rel > worst.0 {
+            worst = (rel, name);
+        }
+    }
+    eprintln!("largest: {:.2e} ({})", worst.0, worst.1);
+}
+
+#[test]
+fn batches_of_two_match_burn() {
+    check("resnet18-os8-deeplabv3-mem", 2, 40, 36);
+    check("mobilenetv2-os16-upsampling-mem", 2, 40, 36);
+}
