@@ -9,11 +9,11 @@ use memseg_data::io::{atomic_write, read_rgb, write_png_rgb};
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_train::data::open_splits;
 use memseg_train::evaluate::evaluate_with;
-use memseg_train::inference::InferenceConfig;
+use memseg_train::inference::{InferenceConfig, Net};
 use memseg_train::metrics::mean_sd;
 use memseg_train::shifts::ShiftKind;
 use memseg_train::{MiouConvention, checkpoint, plot};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 #[derive(Args)]
@@ -33,6 +33,9 @@ pub struct RobustnessArgs {
     /// Average with the mirrored image.
     #[arg(long)]
     pub flip: bool,
+    /// `fast` (memseg's CPU runtime) or `burn`.
+    #[arg(long, default_value = "fast")]
+    pub engine: String,
     #[arg(long, default_value = "out/robustness")]
     pub out: PathBuf,
 }
@@ -104,9 +107,10 @@ pub fn robustness(a: RobustnessArgs) -> Result<()> {
         let mut per_model = serde_json::Map::new();
         let mut results: Vec<(String, Vec<f64>)> = Vec::new();
         for (path, model, meta) in &models {
+            let net = Net::new(model, &a.engine)?;
             let mut values = Vec::new();
             for &s in &strengths {
-                let cm = evaluate_with(model, &ds, &InferenceConfig::whole(a.flip), Some((kind, s)), &device)?;
+                let cm = evaluate_with(&net, &ds, &InferenceConfig::whole(a.flip), Some((kind, s)), &device)?;
                 values.push(100.0 * cm.miou(convention));
             }
             println!(
@@ -288,6 +292,15 @@ pub struct BenchArgs {
     /// Input HxW.
     #[arg(long, default_value = "688x512")]
     pub input: String,
+    /// `burn` (Burn Flex), `fast` (memseg's runtime) or `both`.
+    #[arg(long, default_value = "both")]
+    pub engine: String,
+    /// Also time PyTorch (tools/reference/bench_pytorch.py, fp32 NCHW and channels_last, bf16
+    /// autocast) in the same run, with this Python (default: $MEMSEG_PYTHON or /work/venv/bin/python).
+    #[arg(long)]
+    pub vs_pytorch: bool,
+    #[arg(long)]
+    pub python: Option<PathBuf>,
     #[arg(long, default_value_t = 2)]
     pub warmup: usize,
     #[arg(long, default_value_t = 7)]
@@ -310,6 +323,21 @@ fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
+fn timings(warmup: usize, iters: usize, mut run: impl FnMut()) -> (f64, f64) {
+    let mut times = Vec::new();
+    for i in 0..warmup + iters {
+        let t = Instant::now();
+        run();
+        if i >= warmup {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    times.sort_by(|p, q| p.total_cmp(q));
+    let median = times[times.len() / 2];
+    let p90 = times[((times.len() as f64 * 0.9).ceil() as usize).min(times.len()) - 1];
+    (median, p90)
+}
+
 pub fn bench(a: BenchArgs) -> Result<()> {
     let (h, w) = {
         let (h, w) = a
@@ -321,70 +349,139 @@ pub fn bench(a: BenchArgs) -> Result<()> {
             w.trim().parse::<usize>().context("--input width")?,
         )
     };
+    let engines: Vec<&str> = match a.engine.as_str() {
+        "both" => vec!["burn", "fast"],
+        "burn" => vec!["burn"],
+        "fast" => vec!["fast"],
+        other => bail!("--engine {other}: expected burn, fast or both"),
+    };
     let base = a.model.strip_suffix("-mem").unwrap_or(&a.model).to_string();
     let device = Device::flex();
     let mut rows = Vec::new();
+    let threads = rayon::current_num_threads();
     for name in [base.clone(), format!("{base}-mem")] {
         let (spec, _) = lookup(&name).map_err(anyhow::Error::msg)?;
-        reset_peak_rss();
-        let model = Segmentor::new(spec, &BuildOptions::new(a.classes), &device).valid();
-        let x = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
-        let mut times = Vec::new();
-        for i in 0..a.warmup + a.iters {
-            let t = Instant::now();
-            let y = model.forward(x.clone());
-            let _ = y.into_data(); // wait for the result
-            if i >= a.warmup {
-                times.push(t.elapsed().as_secs_f64());
-            }
+        for &engine in &engines {
+            let model = Segmentor::new(spec, &BuildOptions::new(a.classes), &device).valid();
+            let gmacs = model.cost([h, w]).total() as f64 / 1e9;
+            let x = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
+            let (median, p90) = if engine == "burn" {
+                reset_peak_rss();
+                timings(a.warmup, a.iters, || {
+                    let _ = model.forward(x.clone()).into_data(); // wait for the result
+                })
+            } else {
+                let fast = memseg_runtime::FastModel::compile(&model);
+                let input = memseg_runtime::Feat::from_nchw(
+                    1,
+                    3,
+                    h,
+                    w,
+                    &x.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 input"),
+                );
+                drop(model);
+                reset_peak_rss();
+                timings(a.warmup, a.iters, || {
+                    let _ = fast.predict(&input);
+                })
+            };
+            rows.push(serde_json::json!({
+                "model": name, "engine": engine, "input": [h, w], "iterations": a.iters, "warmup": a.warmup,
+                "median_ms": median * 1e3, "p90_ms": p90 * 1e3, "fps": 1.0 / median,
+                "peak_rss_mb": peak_rss().map(|b| b as f64 / 1e6), "gmacs": gmacs, "threads": threads,
+            }));
         }
-        times.sort_by(|p, q| p.partial_cmp(q).unwrap());
-        let median = times[times.len() / 2];
-        let p90 = times[((times.len() as f64 * 0.9).ceil() as usize).min(times.len()) - 1];
-        rows.push(serde_json::json!({
-            "model": name, "input": [h, w], "iterations": a.iters, "warmup": a.warmup,
-            "median_ms": median * 1e3, "p90_ms": p90 * 1e3, "fps": 1.0 / median,
-            "peak_rss_mb": peak_rss().map(|b| b as f64 / 1e6),
-            "gmacs": model.cost([h, w]).total() as f64 / 1e9,
-            "threads": rayon::current_num_threads(),
-        }));
+    }
+    if a.vs_pytorch {
+        let python = a
+            .python
+            .clone()
+            .or_else(|| std::env::var_os("MEMSEG_PYTHON").map(PathBuf::from))
+            .unwrap_or_else(|| PathBuf::from("/work/venv/bin/python"));
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/reference/bench_pytorch.py");
+        for mode in ["nchw", "channels_last", "bf16"] {
+            let out = std::process::Command::new(&python)
+                .arg(&script)
+                .args([
+                    &base,
+                    &format!("{h}x{w}"),
+                    &a.warmup.to_string(),
+                    &a.iters.to_string(),
+                    mode,
+                ])
+                .env("THREADS", threads.to_string())
+                .output()
+                .with_context(|| format!("{}: cannot run PyTorch (--python)", python.display()))?;
+            if !out.status.success() {
+                bail!(
+                    "{}: PyTorch benchmark failed: {}",
+                    script.display(),
+                    String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("")
+                );
+            }
+            let mut v: serde_json::Value = serde_json::from_slice(&out.stdout)
+                .with_context(|| format!("{}: unreadable output", script.display()))?;
+            v["engine"] = serde_json::json!(format!("pytorch {mode}"));
+            rows.push(v);
+        }
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(());
     }
     println!(
-        "Burn Flex CPU, batch 1, 3x{h}x{w}, {} warm-up + {} timed forwards, {} threads",
-        a.warmup,
-        a.iters,
-        rayon::current_num_threads()
+        "CPU, batch 1, 3x{h}x{w}, {} warm-up + {} timed forwards, {threads} threads",
+        a.warmup, a.iters
     );
     println!(
-        "{:<34} {:>11} {:>9} {:>7} {:>14} {:>7}",
-        "model", "median (ms)", "p90 (ms)", "fps", "peak RSS (MB)", "GMAC"
+        "{:<34} {:<22} {:>11} {:>9} {:>7} {:>14}",
+        "model", "engine", "median (ms)", "p90 (ms)", "fps", "peak RSS (MB)"
     );
     for r in &rows {
+        let median = r["median_ms"].as_f64().unwrap_or(f64::NAN);
         println!(
-            "{:<34} {:>11.1} {:>9.1} {:>7.2} {:>14} {:>7.2}",
-            r["model"].as_str().unwrap(),
-            r["median_ms"].as_f64().unwrap(),
-            r["p90_ms"].as_f64().unwrap(),
-            r["fps"].as_f64().unwrap(),
+            "{:<34} {:<22} {:>11.1} {:>9.1} {:>7.2} {:>14}",
+            r["model"].as_str().unwrap_or("?"),
+            r["engine"].as_str().unwrap_or("?"),
+            median,
+            r["p90_ms"].as_f64().unwrap_or(f64::NAN),
+            1e3 / median,
             r["peak_rss_mb"]
                 .as_f64()
                 .map(|v| format!("{v:.0}"))
                 .unwrap_or_else(|| "-".into()),
-            r["gmacs"].as_f64().unwrap(),
         );
     }
-    let (t0, t1) = (
-        rows[0]["median_ms"].as_f64().unwrap(),
-        rows[1]["median_ms"].as_f64().unwrap(),
-    );
-    println!(
-        "memory adds {:+.1} ms ({:+.1}%) to the median latency",
-        t1 - t0,
-        100.0 * (t1 - t0) / t0
-    );
+    let find = |model: &str, engine: &str| {
+        rows.iter()
+            .find(|r| r["model"] == model && r["engine"] == engine)
+            .and_then(|r| r["median_ms"].as_f64())
+    };
+    for &engine in &engines {
+        if let (Some(t0), Some(t1)) = (find(&base, engine), find(&format!("{base}-mem"), engine)) {
+            println!(
+                "{engine}: memory adds {:+.1} ms ({:+.1}%) to the median latency",
+                t1 - t0,
+                100.0 * (t1 - t0) / t0
+            );
+        }
+    }
+    let torch_best = ["pytorch nchw", "pytorch channels_last"]
+        .iter()
+        .filter_map(|e| find(&base, e))
+        .fold(f64::INFINITY, f64::min);
+    if torch_best.is_finite() {
+        for &engine in &engines {
+            if let Some(t) = find(&base, engine) {
+                println!(
+                    "{engine} / PyTorch fp32 best: {:.2}x{}",
+                    t / torch_best,
+                    find(&base, "pytorch bf16")
+                        .map(|b| format!(" (/ bf16: {:.2}x)", t / b))
+                        .unwrap_or_default()
+                );
+            }
+        }
+    }
     Ok(())
 }

@@ -12,7 +12,7 @@ use memseg_models::{BuildOptions, Segmentor};
 use memseg_train::checkpoint;
 use memseg_train::data::open_splits;
 use memseg_train::evaluate::evaluate_with;
-use memseg_train::inference::{argmax_ids, probabilities_batch};
+use memseg_train::inference::{Net, argmax_ids, probabilities_batch};
 use memseg_train::metrics::mean_sd;
 use memseg_train::trainer::TrainOptions;
 use memseg_train::{Config, MiouConvention, Scores, visual};
@@ -219,6 +219,9 @@ pub struct EvalArgs {
     /// checkpoints, a subfolder per checkpoint).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// `fast` (memseg's CPU runtime) or `burn` (Burn's forward, to compare).
+    #[arg(long, default_value = "fast")]
+    pub engine: String,
 }
 
 pub fn eval(a: EvalArgs) -> Result<()> {
@@ -252,7 +255,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             icfg.stride_rate = r;
         }
         icfg.validate()?;
-        let cm = evaluate_with(&model, &ds, &icfg, None, &device)?;
+        let cm = evaluate_with(&Net::new(&model, &a.engine)?, &ds, &icfg, None, &device)?;
         let scores = Scores::from_matrix(&cm, convention, meta.class_names.clone());
         println!(
             "{} ({}) on {} ({} images); {}; mIoU convention: {}",
@@ -335,6 +338,9 @@ pub struct PredictArgs {
     /// Images per forward pass (consecutive images of the same size are batched).
     #[arg(long, default_value_t = 4)]
     pub batch: usize,
+    /// `fast` (memseg's CPU runtime: final upsampling fused with the argmax) or `burn`.
+    #[arg(long, default_value = "fast")]
+    pub engine: String,
 }
 
 fn collect_inputs(input: &Path) -> Result<Vec<PathBuf>> {
@@ -383,6 +389,7 @@ pub fn palette_of(meta: &checkpoint::CheckpointMeta) -> Result<Palette> {
 pub fn predict(a: PredictArgs) -> Result<()> {
     let device = Device::flex();
     let (model, meta) = checkpoint::load(&a.checkpoint, &device)?;
+    let net = Net::new(&model, &a.engine)?;
     let palette = palette_of(&meta)?;
     let inputs = collect_inputs(&a.input)?;
     if a.batch == 0 {
@@ -407,7 +414,10 @@ pub fn predict(a: PredictArgs) -> Result<()> {
                 data.extend(memseg_data::augment::normalize_rgb(img));
             }
             let t = Instant::now();
-            let ids = argmax_ids(probabilities_batch(&model, data, run, h, w, a.flip, &device));
+            let ids = match &net {
+                Net::Fast(f) if !a.flip => f.predict(&memseg_runtime::Feat::from_nchw(run, 3, h, w, &data)),
+                _ => argmax_ids(probabilities_batch(&net, data, run, h, w, a.flip, &device)),
+            };
             network_s += t.elapsed().as_secs_f64();
             for (n, (path, img)) in images[k..k + run].iter().enumerate() {
                 let ids = &ids[n * h * w..(n + 1) * h * w];

@@ -902,3 +902,64 @@ fn unwritable_run_folder_fails_before_training() {
         &["not a run folder"],
     );
 }
+
+/// The fast runtime (the default engine) and Burn's forward give the same masks on the synthetic
+/// test frames of a trained run (at least 99.9% of pixels), and the same evaluation.
+#[test]
+fn fast_engine_agrees_with_burn_on_a_trained_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = tiny_run(dir.path(), "mobilenetv2-os16-upsampling-mem");
+    let frames = dir.path().join("data/RUGD_frames-with-annotations");
+    let test_dir = std::fs::read_dir(&frames)
+        .unwrap()
+        .flatten()
+        .find(|e| e.file_name().to_string_lossy().starts_with("test"))
+        .unwrap()
+        .path();
+    let mut masks = Vec::new();
+    for engine in ["fast", "burn"] {
+        let out = dir.path().join(format!("pred-{engine}"));
+        let (ok, _, err) = memseg(&[
+            "predict",
+            "--checkpoint",
+            run.to_str().unwrap(),
+            "--input",
+            test_dir.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--engine",
+            engine,
+        ]);
+        assert!(ok, "{err}");
+        let mut ids = Vec::new();
+        let mut files: Vec<_> = std::fs::read_dir(&out)
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.to_string_lossy().ends_with("_ids.png"))
+            .collect();
+        files.sort();
+        assert!(!files.is_empty());
+        for f in files {
+            ids.extend(image::open(f).unwrap().to_luma8().into_raw());
+        }
+        masks.push(ids);
+    }
+    let same = masks[0].iter().zip(&masks[1]).filter(|(a, b)| a == b).count();
+    assert!(
+        same as f64 >= 0.999 * masks[0].len() as f64,
+        "{same} of {} pixels agree",
+        masks[0].len()
+    );
+    let mut scores = Vec::new();
+    for engine in ["fast", "burn"] {
+        let (ok, out, err) = memseg(&["eval", "--checkpoint", run.to_str().unwrap(), "--engine", engine]);
+        assert!(ok, "{err}");
+        scores.push(out.lines().find(|l| l.contains("mIoU")).unwrap().to_string());
+    }
+    assert_eq!(scores[0], scores[1]);
+    assert_clean_failure(
+        &["eval", "--checkpoint", run.to_str().unwrap(), "--engine", "tpu"],
+        &["--engine tpu", "expected fast or burn"],
+    );
+}

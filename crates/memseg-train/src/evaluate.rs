@@ -1,17 +1,16 @@
 //! Inference on dataset images and evaluation over a split.
 
-use crate::inference::{InferenceConfig, argmax_planes, infer_probabilities};
+use crate::inference::{Engine, InferenceConfig, argmax_planes, infer_probabilities};
 use crate::metrics::ConfusionMatrix;
 use crate::shifts::ShiftKind;
 use anyhow::Result;
 use burn::tensor::Device;
 use memseg_data::dataset::SegDataset;
-use memseg_models::Segmentor;
 
 /// Prediction for one dataset image at its native size, whole image with optional flip:
 /// (prediction, ground truth, H, W).
 pub fn predict_sample(
-    model: &Segmentor,
+    model: &dyn Engine,
     ds: &SegDataset,
     i: usize,
     flip: bool,
@@ -24,7 +23,7 @@ pub fn predict_sample(
 /// Prediction for one dataset image under an inference protocol and an optional illumination
 /// shift (kind, strength), at the label's size.
 pub fn predict_with(
-    model: &Segmentor,
+    model: &dyn Engine,
     ds: &SegDataset,
     i: usize,
     cfg: &InferenceConfig,
@@ -37,17 +36,17 @@ pub fn predict_with(
     }
     let (h, w) = (d.image.height() as usize, d.image.width() as usize);
     let p = infer_probabilities(model, &d.image, cfg, device);
-    Ok((argmax_planes(&p, model.classes, h, w, device), d.labels, h, w))
+    Ok((argmax_planes(&p, model.classes(), h, w, device), d.labels, h, w))
 }
 
 /// Confusion matrix of `model` (in eval mode) over every image of `ds`, whole images.
-pub fn evaluate(model: &Segmentor, ds: &SegDataset, flip: bool, device: &Device) -> Result<ConfusionMatrix> {
+pub fn evaluate(model: &dyn Engine, ds: &SegDataset, flip: bool, device: &Device) -> Result<ConfusionMatrix> {
     evaluate_with(model, ds, &InferenceConfig::whole(flip), None, device)
 }
 
 /// Confusion matrix over every image of `ds` under a protocol and an optional shift.
 pub fn evaluate_with(
-    model: &Segmentor,
+    model: &dyn Engine,
     ds: &SegDataset,
     cfg: &InferenceConfig,
     shift: Option<(ShiftKind, f32)>,

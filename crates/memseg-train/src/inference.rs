@@ -87,6 +87,70 @@ impl InferenceConfig {
     }
 }
 
+/// What runs the network: Burn's forward (`Segmentor`) or memseg's own runtime (`FastModel`,
+/// the default on the CPU). Both give logits at the input size, B x K x H x W.
+pub trait Engine {
+    fn classes(&self) -> usize;
+    fn logits(&self, x: Tensor<4>) -> Tensor<4>;
+}
+
+impl Engine for Segmentor {
+    fn classes(&self) -> usize {
+        self.classes
+    }
+
+    fn logits(&self, x: Tensor<4>) -> Tensor<4> {
+        self.forward(x)
+    }
+}
+
+impl Engine for memseg_runtime::FastModel {
+    fn classes(&self) -> usize {
+        self.classes
+    }
+
+    fn logits(&self, x: Tensor<4>) -> Tensor<4> {
+        let [n, c, h, w] = x.dims();
+        let device = x.device();
+        let values = x.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 input");
+        let out = memseg_runtime::FastModel::logits(self, &memseg_runtime::Feat::from_nchw(n, c, h, w, &values));
+        Tensor::from_data(TensorData::new(out.to_nchw(), [n, out.c, h, w]), &device)
+    }
+}
+
+/// The engine a command runs: `"fast"` (memseg's runtime, compiled from the model) or
+/// `"burn"` (the Burn module itself).
+pub enum Net<'a> {
+    Burn(&'a Segmentor),
+    Fast(Box<memseg_runtime::FastModel>),
+}
+
+impl<'a> Net<'a> {
+    pub fn new(model: &'a Segmentor, engine: &str) -> anyhow::Result<Self> {
+        match engine {
+            "fast" => Ok(Net::Fast(Box::new(memseg_runtime::FastModel::compile(model)))),
+            "burn" => Ok(Net::Burn(model)),
+            other => anyhow::bail!("--engine {other}: expected fast or burn"),
+        }
+    }
+}
+
+impl Engine for Net<'_> {
+    fn classes(&self) -> usize {
+        match self {
+            Net::Burn(m) => Engine::classes(*m),
+            Net::Fast(f) => Engine::classes(f.as_ref()),
+        }
+    }
+
+    fn logits(&self, x: Tensor<4>) -> Tensor<4> {
+        match self {
+            Net::Burn(m) => Engine::logits(*m, x),
+            Net::Fast(f) => Engine::logits(f.as_ref(), x),
+        }
+    }
+}
+
 /// Bilinear resize of K x H x W planes with half-pixel centres (PyTorch `align_corners=False`,
 /// OpenCV INTER_LINEAR), no antialiasing.
 pub fn resize_planes(src: &[f32], k: usize, h: usize, w: usize, nh: usize, nw: usize) -> Vec<f32> {
@@ -111,7 +175,7 @@ pub fn resize_planes(src: &[f32], k: usize, h: usize, w: usize, nh: usize, nw: u
 /// Class probabilities (B x K x H x W) of B normalised CHW images of one size; with `flip`, the
 /// average of each image's and its mirror's softmax (the official evaluation).
 pub fn probabilities_batch(
-    model: &Segmentor,
+    model: &dyn Engine,
     chw: Vec<f32>,
     batch: usize,
     height: usize,
@@ -120,11 +184,11 @@ pub fn probabilities_batch(
     device: &Device,
 ) -> Tensor<4> {
     let x = Tensor::<4>::from_data(TensorData::new(chw, [batch, 3, height, width]), device);
-    let p = softmax(model.forward(x.clone()), 1);
+    let p = softmax(model.logits(x.clone()), 1);
     if !flip {
         return p;
     }
-    (p + softmax(model.forward(x.flip([3])), 1).flip([3])).div_scalar(2.0)
+    (p + softmax(model.logits(x.flip([3])), 1).flip([3])).div_scalar(2.0)
 }
 
 /// Arg-max class per pixel of a B x K x H x W tensor (B x H x W ids, batch-major).
@@ -139,7 +203,7 @@ pub fn argmax_ids(p: Tensor<4>) -> Vec<u8> {
 }
 
 /// Softmax probabilities (K x h x w) of an H x W x 3 image on the 0-255 scale.
-fn net_probabilities(model: &Segmentor, hwc: &[f32], h: usize, w: usize, flip: bool, device: &Device) -> Vec<f32> {
+fn net_probabilities(model: &dyn Engine, hwc: &[f32], h: usize, w: usize, flip: bool, device: &Device) -> Vec<f32> {
     probabilities_batch(model, normalize_hwc(hwc), 1, h, w, flip, device)
         .into_data()
         .convert::<f32>()
@@ -151,7 +215,7 @@ fn net_probabilities(model: &Segmentor, hwc: &[f32], h: usize, w: usize, flip: b
 /// after), slide windows at ceil(crop * stride_rate) steps with the last window flush with the
 /// border, average overlapping probabilities, remove the padding.
 fn slide_probabilities(
-    model: &Segmentor,
+    model: &dyn Engine,
     hwc: &[f32],
     h: usize,
     w: usize,
@@ -221,9 +285,9 @@ fn slide_probabilities(
 }
 
 /// Class probabilities (K x H x W at the image's own size) under the protocol `cfg`.
-pub fn infer_probabilities(model: &Segmentor, image: &RgbImage, cfg: &InferenceConfig, device: &Device) -> Vec<f32> {
+pub fn infer_probabilities(model: &dyn Engine, image: &RgbImage, cfg: &InferenceConfig, device: &Device) -> Vec<f32> {
     let (h0, w0) = (image.height() as usize, image.width() as usize);
-    let k = model.classes;
+    let k = model.classes();
     let src: Vec<f32> = image.as_raw().iter().map(|&v| v as f32).collect();
     let mut total = vec![0.0f32; k * h0 * w0];
     for &s in &cfg.scales {
