@@ -381,9 +381,19 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 );
                 drop(model);
                 reset_peak_rss();
-                timings(a.warmup, a.iters, || {
+                let t = timings(a.warmup, a.iters, || {
                     let _ = fast.predict(&input);
-                })
+                });
+                let report = memseg_runtime::profile::take_report();
+                let runs = (a.warmup + a.iters) as f64;
+                for (kind, secs, calls) in report {
+                    eprintln!(
+                        "  {name} fast: {kind:<28} {:>8.1} ms/forward ({} calls)",
+                        1e3 * secs / runs,
+                        calls as f64 / runs
+                    );
+                }
+                t
             };
             rows.push(serde_json::json!({
                 "model": name, "engine": engine, "input": [h, w], "iterations": a.iters, "warmup": a.warmup,

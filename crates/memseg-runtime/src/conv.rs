@@ -42,6 +42,11 @@ pub struct Conv {
     pub act: Act,
 }
 
+/// Reductions up to this size take the row-chunk path ([`Conv::forward_row_chunks`]).
+const SMALL_K: usize = 1024;
+/// Output rows per chunk there.
+const ROW_CHUNK: usize = 256;
+
 /// Rows of im2col per GEMM tile: bounds the column buffer to about 4 MB.
 fn tile_rows(k: usize) -> usize {
     ((1 << 20) / k.max(1)).clamp(64, 8192)
@@ -112,14 +117,21 @@ impl Conv {
     }
 
     pub fn forward(&self, x: &Feat) -> Feat {
+        crate::profile::timed(
+            || {
+                let kind = if self.depthwise { "depthwise" } else { "conv" };
+                format!("{kind} {0}x{0} s{1} d{2}", self.k, self.stride, self.dilation)
+            },
+            || self.forward_untimed(x),
+        )
+    }
+
+    fn forward_untimed(&self, x: &Feat) -> Feat {
         assert_eq!(x.c, self.cin, "conv input channels");
         if self.depthwise {
             self.forward_depthwise(x)
-        } else if self.k == 1 && self.stride == 1 && self.pad == 0 {
-            let mut out = Feat::zeros(x.n, x.h, x.w, self.cout);
-            gemm_rows(&x.data, x.pixels(), self.cin, &self.weight, self.cout, &mut out.data);
-            self.epilogue(&mut out.data);
-            out
+        } else if self.k * self.k * self.cin <= SMALL_K {
+            self.forward_row_chunks(x)
         } else {
             self.forward_im2col(x)
         }
@@ -127,13 +139,85 @@ impl Conv {
 
     fn epilogue(&self, rows: &mut [f32]) {
         let (bias, act, c) = (&self.bias, self.act, self.cout);
-        rows.par_chunks_mut(c * 64).for_each(|chunk| {
-            for px in chunk.chunks_exact_mut(c) {
-                for (v, b) in px.iter_mut().zip(bias) {
-                    *v = act.apply(*v + b);
-                }
+        rows.par_chunks_mut(c * 64)
+            .for_each(|chunk| self.epilogue_serial(chunk, bias, act, c));
+    }
+
+    #[inline]
+    fn epilogue_serial(&self, chunk: &mut [f32], bias: &[f32], act: Act, c: usize) {
+        for px in chunk.chunks_exact_mut(c) {
+            for (v, b) in px.iter_mut().zip(bias) {
+                *v = act.apply(*v + b);
             }
-        });
+        }
+    }
+
+    /// Convolutions with a small reduction (1x1, the 3-channel stems, MobileNetV2's thin
+    /// layers) are memory-bound: each thread takes chunks of output rows and does im2col (when
+    /// needed), a serial GEMM and the bias/activation epilogue while the chunk is in cache, so
+    /// the output is written once. The output is never zero-filled: every element is written.
+    fn forward_row_chunks(&self, x: &Feat) -> Feat {
+        let (oh, ow) = self.out_size(x.h, x.w);
+        let rows = x.n * oh * ow;
+        let taps = self.k * self.k;
+        let kk = taps * self.cin;
+        let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
+        let c = self.cout;
+        let mut data: Vec<f32> = Vec::with_capacity(rows * c);
+        data.spare_capacity_mut()[..rows * c]
+            .par_chunks_mut(ROW_CHUNK * c)
+            .enumerate()
+            .for_each(|(i, dst)| {
+                let start = i * ROW_CHUNK;
+                let m = dst.len() / c;
+                let dst_ptr = dst.as_mut_ptr() as *mut f32;
+                if direct {
+                    gemm_raw(
+                        &x.data[start * kk..(start + m) * kk],
+                        m,
+                        kk,
+                        &self.weight,
+                        c,
+                        dst_ptr,
+                        false,
+                    );
+                } else {
+                    let mut col = vec![0.0f32; m * kk];
+                    for (r, d) in col.chunks_exact_mut(kk).enumerate() {
+                        self.im2col_row(x, oh, ow, start + r, (0..taps).collect::<Vec<_>>().as_slice(), d);
+                    }
+                    gemm_raw(&col, m, kk, &self.weight, c, dst_ptr, false);
+                }
+                // SAFETY: the GEMM above wrote all m x c elements of this chunk.
+                let out = unsafe { std::slice::from_raw_parts_mut(dst_ptr, m * c) };
+                self.epilogue_serial(out, &self.bias, self.act, c);
+            });
+        // SAFETY: every chunk of the first rows * c elements was written above.
+        unsafe { data.set_len(rows * c) };
+        Feat {
+            n: x.n,
+            h: oh,
+            w: ow,
+            c,
+            data,
+        }
+    }
+
+    /// One im2col row (output pixel `row`) over the taps `live`.
+    #[inline]
+    fn im2col_row(&self, x: &Feat, oh: usize, ow: usize, row: usize, live: &[usize], dst: &mut [f32]) {
+        let (b, rem) = (row / (oh * ow), row % (oh * ow));
+        let (oy, ox) = (rem / ow, rem % ow);
+        for (j, &t) in live.iter().enumerate() {
+            let (iy, ix) = self.source(oy, ox, t);
+            let d = &mut dst[j * self.cin..(j + 1) * self.cin];
+            if iy >= 0 && ix >= 0 && (iy as usize) < x.h && (ix as usize) < x.w {
+                let s = ((b * x.h + iy as usize) * x.w + ix as usize) * x.c;
+                d.copy_from_slice(&x.data[s..s + x.c]);
+            } else {
+                d.fill(0.0);
+            }
+        }
     }
 
     fn forward_im2col(&self, x: &Feat) -> Feat {
@@ -150,21 +234,9 @@ impl Conv {
             let live: Vec<usize> = (0..taps).filter(|&t| self.tap_live(x, oh, ow, start, m, t)).collect();
             let kk = live.len() * self.cin;
             let col = &mut col[..m * kk];
-            col.par_chunks_mut(kk).enumerate().for_each(|(r, dst)| {
-                let row = start + r;
-                let (b, rem) = (row / (oh * ow), row % (oh * ow));
-                let (oy, ox) = (rem / ow, rem % ow);
-                for (j, &t) in live.iter().enumerate() {
-                    let (iy, ix) = self.source(oy, ox, t);
-                    let d = &mut dst[j * self.cin..(j + 1) * self.cin];
-                    if iy >= 0 && ix >= 0 && (iy as usize) < x.h && (ix as usize) < x.w {
-                        let s = ((b * x.h + iy as usize) * x.w + ix as usize) * x.c;
-                        d.copy_from_slice(&x.data[s..s + x.c]);
-                    } else {
-                        d.fill(0.0);
-                    }
-                }
-            });
+            col.par_chunks_mut(kk)
+                .enumerate()
+                .for_each(|(r, dst)| self.im2col_row(x, oh, ow, start + r, &live, dst));
             let dst = &mut out.data[start * self.cout..(start + m) * self.cout];
             if live.len() == taps {
                 gemm_rows(col, m, kk, &self.weight, self.cout, dst);
@@ -249,30 +321,38 @@ impl Conv {
 
 /// `dst[m x n] = lhs[m x k] * rhs[k x n]`, all row-major.
 pub fn gemm_rows(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, dst: &mut [f32]) {
-    assert!(
-        lhs.len() >= m * k && rhs.len() >= k * n && dst.len() >= m * n,
-        "gemm operand sizes"
-    );
+    assert!(dst.len() >= m * n, "gemm destination size");
+    gemm_raw(lhs, m, k, rhs, n, dst.as_mut_ptr(), m * n * k >= 1 << 18);
+}
+
+/// [`gemm_rows`] into a raw destination of at least m x n elements (which may be uninitialised:
+/// every element is written), optionally on the rayon pool.
+fn gemm_raw(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, dst: *mut f32, parallel: bool) {
+    assert!(lhs.len() >= m * k && rhs.len() >= k * n, "gemm operand sizes");
     if m == 0 || n == 0 {
         return;
     }
     if k == 0 {
-        dst[..m * n].fill(0.0);
+        for i in 0..m * n {
+            // SAFETY: dst holds at least m x n elements (callers' contract).
+            unsafe { dst.add(i).write(0.0) };
+        }
         return;
     }
-    let threads = if m * n * k >= 1 << 18 {
+    let threads = if parallel {
         gemm::Parallelism::Rayon(rayon::current_num_threads())
     } else {
         gemm::Parallelism::None
     };
-    // SAFETY: the slices hold at least the m x k, k x n and m x n row-major matrices described
-    // by the strides, checked above; dst does not alias the inputs (distinct borrows).
+    // SAFETY: lhs and rhs hold the m x k and k x n row-major matrices (checked above), dst at
+    // least m x n elements that nothing else accesses during the call (callers' contract);
+    // read_dst = false, so dst is only written.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst,
             1,
             n as isize,
             false,

@@ -5,6 +5,7 @@
 pub mod conv;
 pub mod model;
 pub mod ops;
+pub mod profile;
 pub mod tensor;
 
 pub use model::FastModel;

@@ -236,6 +236,7 @@ fn scalar(p: &burn::module::Param<Tensor<1>>) -> f32 {
 impl FastModel {
     /// Compiles a Burn model (its eval-mode behaviour: BN running statistics, no dropout).
     pub fn compile(model: &Segmentor) -> Self {
+        keep_freed_memory();
         let encoder = match &model.encoder {
             Encoder::ResNet(r) => FastEncoder::ResNet(compile_resnet(r)),
             Encoder::MobileNetV2(m) => FastEncoder::MobileNetV2 {
@@ -305,7 +306,7 @@ impl FastModel {
     pub fn decoder_logits(&self, x: &Feat) -> Feat {
         let f = self.encode(x);
         let g = match &self.memory {
-            Some(m) => m.forward(&f),
+            Some(m) => crate::profile::timed(|| "memory read".into(), || m.forward(&f)),
             None => f,
         };
         self.decode(&g)
@@ -320,7 +321,10 @@ impl FastModel {
     /// The mask: the final upsampling fused with the argmax.
     pub fn predict(&self, x: &Feat) -> Vec<u8> {
         let d = self.decoder_logits(x);
-        ops::resize_argmax(&d, x.h, x.w, LOGIT_ALIGN_CORNERS)
+        crate::profile::timed(
+            || "final resize + argmax".into(),
+            || ops::resize_argmax(&d, x.h, x.w, LOGIT_ALIGN_CORNERS),
+        )
     }
 
     fn encode(&self, x: &Feat) -> Feat {
@@ -330,7 +334,7 @@ impl FastModel {
                 for s in &r.stem[1..] {
                     x = s.forward(&x);
                 }
-                let mut x = ops::max_pool_3x3_s2(&x);
+                let mut x = crate::profile::timed(|| "max pool".into(), || ops::max_pool_3x3_s2(&x));
                 for stage in &r.stages {
                     x = run_blocks(stage, x);
                 }
@@ -540,4 +544,22 @@ fn hrnet_forward(h: &FastHrNet, x: &Feat) -> Feat {
         .collect();
     let refs: Vec<&Feat> = ups.iter().collect();
     Feat::concat(&refs)
+}
+
+/// Each operator allocates its output map (tens of MB at 688x512). glibc hands such blocks back
+/// to the kernel on free and maps fresh zero pages on the next allocation, so every forward
+/// would pay a page fault per 4 KB it writes; keeping freed blocks in the heap lets the next
+/// forward reuse them.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            // SAFETY: mallopt only changes allocator thresholds; called once, before our buffers.
+            unsafe {
+                libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+                libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+            }
+        });
+    }
 }
