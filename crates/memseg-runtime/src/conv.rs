@@ -47,9 +47,10 @@ const SMALL_K: usize = 1024;
 /// Output rows per chunk there.
 const ROW_CHUNK: usize = 256;
 
-/// Rows of im2col per GEMM tile: bounds the column buffer to about 4 MB.
+/// Rows of im2col per GEMM tile: bounds the column buffer to about 32 MB (large tiles let the
+/// GEMM pack the weights once per tile and keep both threads busy).
 fn tile_rows(k: usize) -> usize {
-    ((1 << 20) / k.max(1)).clamp(64, 8192)
+    ((1 << 23) / k.max(1)).clamp(256, 16384)
 }
 
 impl Conv {
