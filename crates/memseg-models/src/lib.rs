@@ -4,12 +4,15 @@ pub mod cost;
 pub mod count;
 pub mod formula;
 pub mod heads;
+pub mod import;
 pub mod hrnet;
 pub mod layers;
+pub mod rawtensor;
 pub mod mobilenetv2;
 pub mod registry;
 pub mod resnet;
 pub mod segmentor;
 
+pub use import::{Format, ImportReport, apply_pretrained};
 pub use registry::{DecoderKind, EncoderKind, ModelSpec, REGISTRY, lookup};
 pub use segmentor::{BuildOptions, Segmentor, SegmentorTrainOutput};
