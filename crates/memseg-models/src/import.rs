@@ -759,6 +759,20 @@ pub fn translate(path: &Path, format: Option<Format>, decoder: DecoderKind) -> R
             sample(&keys)
         );
     }
+    // A file of another layout can share a few keys (`features.0.0.weight`): refuse when most of
+    // its tensors do not fit and its keys are recognisably another format.
+    if let Some(d) = detected
+        && d != format
+        && out.unused.len() > out.tensors.len()
+    {
+        bail!(
+            "{}: only {} of {} tensors fit the '{format}' layout; its keys look like the '{d}' format (first unused: {})",
+            path.display(),
+            out.tensors.len(),
+            out.tensors.len() + out.unused.len(),
+            sample(&out.unused)
+        );
+    }
     Ok(out)
 }
 
@@ -935,14 +949,23 @@ pub fn canonical_tensors<M: Module>(module: &M) -> Vec<(String, TensorData)> {
 /// Writes `module` as a safetensors file keyed by canonical (PyTorch-style) names, f32,
 /// with `metadata` in the header's `__metadata__`.
 pub fn write_safetensors<M: Module>(module: &M, out: &Path, metadata: &BTreeMap<String, String>) -> Result<usize> {
-    let tensors = canonical_tensors(module);
+    write_safetensors_tensors(&canonical_tensors(module), out, metadata)
+}
+
+/// Writes named tensors (converted to f32) as a safetensors file.
+pub fn write_safetensors_tensors(
+    tensors: &[(String, TensorData)],
+    out: &Path,
+    metadata: &BTreeMap<String, String>,
+) -> Result<usize> {
     let mut header = serde_json::Map::new();
     if !metadata.is_empty() {
         header.insert("__metadata__".into(), serde_json::to_value(metadata)?);
     }
     let mut offset = 0usize;
     let mut blobs: Vec<Vec<u8>> = Vec::new();
-    for (name, data) in &tensors {
+    for (name, data) in tensors {
+        let data = data.clone().convert::<f32>();
         let bytes = data.as_bytes().to_vec();
         let end = offset + bytes.len();
         header.insert(
