@@ -4,6 +4,7 @@ mod analysis;
 mod commands;
 mod data_cmd;
 mod demo;
+mod weights_cmd;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -44,6 +45,8 @@ enum Command {
     Bench(analysis::BenchArgs),
     /// Datasets: check every pair, convert labels between colours and ids, loader throughput.
     Data(data_cmd::DataArgs),
+    /// Pretrained weights: import torchvision / semseg / HRNet / official MemSeg / mmseg checkpoints, export to safetensors.
+    Weights(weights_cmd::WeightsArgs),
 }
 
 fn main() -> ExitCode {
@@ -72,6 +75,7 @@ fn main() -> ExitCode {
         Command::Memory(a) => analysis::memory(a),
         Command::Bench(a) => analysis::bench(a),
         Command::Data(a) => data_cmd::run(a),
+        Command::Weights(a) => weights_cmd::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -902,3 +902,55 @@ fn unwritable_run_folder_fails_before_training() {
         &["not a run folder"],
     );
 }
+
+#[test]
+fn weights_import_reports_and_names_a_wrong_format() {
+    let dir = tempfile::tempdir().unwrap();
+    let fixture = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../memseg-models/tests/fixtures/official_mobilenetv2_legacy.pth"
+    );
+    let out = dir.path().join("mv2.bpk");
+    let (ok, stdout, err) = memseg(&[
+        "weights",
+        "import",
+        "--format",
+        "official-mobilenetv2",
+        fixture,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(
+        stdout.contains("255 tensors applied, 0 missing, 0 shape-mismatched, 0 unused, 7 unused by design"),
+        "{stdout}"
+    );
+    assert!(out.exists());
+    assert_clean_failure(
+        &[
+            "weights",
+            "import",
+            "--format",
+            "torchvision-resnet18",
+            fixture,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &[
+            "official_mobilenetv2_legacy.pth",
+            "look like the 'official-mobilenetv2' format",
+        ],
+    );
+    assert_clean_failure(
+        &[
+            "weights",
+            "import",
+            "--format",
+            "caffe",
+            fixture,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &["unknown weights format 'caffe'"],
+    );
+}

@@ -210,20 +210,24 @@ pub fn read_file(path: &Path) -> Result<BTreeMap<String, PackTensor>> {
     if !path.is_file() {
         bail!("{}: no such file", path.display());
     }
-    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
     let tensors = match ext.as_str() {
         "safetensors" => SafetensorsStore::from_file(path)
             .get_all_tensors()
-            .map(|t| t.clone())
+            .cloned()
             .map_err(|e| anyhow::anyhow!("{}: not a readable safetensors file ({e})", path.display()))?,
         "bpk" => BurnpackStore::from_file(path)
             .get_all_tensors()
-            .map(|t| t.clone())
+            .cloned()
             .map_err(|e| anyhow::anyhow!("{}: not a readable burnpack file ({e})", path.display()))?,
         _ => PytorchStore::from_file(path)
             .map_indices_contiguous(false)
             .get_all_tensors()
-            .map(|t| t.clone())
+            .cloned()
             .map_err(|e| anyhow::anyhow!("{}: not a readable PyTorch file ({e})", path.display()))?,
     };
     if tensors.is_empty() {
@@ -282,7 +286,9 @@ fn conv_bn(prefix: &str, is_bn: bool, leaf: &str) -> Option<String> {
 /// memseg path `prefix`.
 fn residual_block(prefix: &str, rest: &[&str]) -> Option<String> {
     match rest {
-        [c, "weight"] if c.starts_with("conv") && c[4..].parse::<u8>().is_ok() => conv_bn(&format!("{prefix}.{c}"), false, "weight"),
+        [c, "weight"] if c.starts_with("conv") && c[4..].parse::<u8>().is_ok() => {
+            conv_bn(&format!("{prefix}.{c}"), false, "weight")
+        }
         [b, leaf] if b.starts_with("bn") && b[2..].parse::<u8>().is_ok() => {
             conv_bn(&format!("{prefix}.conv{}", &b[2..]), true, leaf)
         }
@@ -392,7 +398,13 @@ fn official_mobilenetv2(p: &[&str]) -> Target {
                 return Target::Unknown;
             }
             let roles: &[(&str, bool)] = if k == 1 {
-                &[("depthwise", false), ("depthwise", true), ("", false), ("project", false), ("project", true)]
+                &[
+                    ("depthwise", false),
+                    ("depthwise", true),
+                    ("", false),
+                    ("project", false),
+                    ("project", true),
+                ]
             } else {
                 &[
                     ("expand", false),
@@ -454,7 +466,12 @@ fn mmseg_mobilenetv2(p: &[&str]) -> Target {
 /// HRNet (HRNet-Image-Classification names, also mmsegmentation's HRNet backbone).
 fn hrnet(p: &[&str]) -> Target {
     let t = match p {
-        [h, ..] if matches!(*h, "incre_modules" | "incrs" | "downsamp_modules" | "final_layer" | "classifier") => {
+        [h, ..]
+            if matches!(
+                *h,
+                "incre_modules" | "incrs" | "downsamp_modules" | "final_layer" | "classifier"
+            ) =>
+        {
             return Target::Head;
         }
         ["conv1", leaf] => conv_bn("encoder.stem.0", false, leaf),
@@ -500,7 +517,9 @@ fn hrnet(p: &[&str]) -> Target {
                     match (from > to, tail) {
                         (true, ["0", leaf]) => conv_bn(&path, false, leaf),
                         (true, ["1", leaf]) => conv_bn(&path, true, leaf),
-                        (false, [k, "0", leaf]) => conv_bn(&format!("{path}.{}", k.parse::<usize>().ok()?), false, leaf),
+                        (false, [k, "0", leaf]) => {
+                            conv_bn(&format!("{path}.{}", k.parse::<usize>().ok()?), false, leaf)
+                        }
                         (false, [k, "1", leaf]) => conv_bn(&format!("{path}.{}", k.parse::<usize>().ok()?), true, leaf),
                         _ => None,
                     }
@@ -776,6 +795,9 @@ pub fn translate(path: &Path, format: Option<Format>, decoder: DecoderKind) -> R
     Ok(out)
 }
 
+/// (canonical name, shape in the file, shape in the model).
+pub type Mismatch = (String, Vec<usize>, Vec<usize>);
+
 struct Setter {
     path: Vec<String>,
     values: HashMap<String, TensorData>,
@@ -803,7 +825,8 @@ impl ModuleMapper for Setter {
             self.mismatched.push((name, data.shape().to_vec(), shape));
             return Param::from_mapped_value(id, tensor, mapper);
         }
-        let t = Tensor::<D>::from_data(data.convert::<f32>(), &tensor.device()).set_require_grad(tensor.is_require_grad());
+        let t =
+            Tensor::<D>::from_data(data.convert::<f32>(), &tensor.device()).set_require_grad(tensor.is_require_grad());
         self.applied.push(name);
         Param::from_mapped_value(id, t, mapper)
     }
@@ -811,10 +834,7 @@ impl ModuleMapper for Setter {
 
 /// Sets the model's tensors named in `values` (canonical names), keeping ids and require_grad.
 /// Returns the model, the applied names and the shape mismatches (left untouched).
-pub fn set_tensors<M: Module>(
-    module: M,
-    values: HashMap<String, TensorData>,
-) -> (M, Vec<String>, Vec<(String, Vec<usize>, Vec<usize>)>) {
+pub fn set_tensors<M: Module>(module: M, values: HashMap<String, TensorData>) -> (M, Vec<String>, Vec<Mismatch>) {
     let mut s = Setter {
         path: Vec::new(),
         values,
@@ -852,7 +872,8 @@ pub fn apply_pretrained(model: Segmentor, path: &Path, format: Option<&str>) -> 
             unused.push(key.clone());
             continue;
         }
-        let data = bridge::to_data(t).map_err(|e| anyhow::anyhow!("{}: cannot read tensor '{key}' ({e:?})", path.display()))?;
+        let data = bridge::to_data(t)
+            .map_err(|e| anyhow::anyhow!("{}: cannot read tensor '{key}' ({e:?})", path.display()))?;
         values.insert(name.clone(), data);
     }
     let (model, applied, mismatched) = set_tensors(model, values);
@@ -895,13 +916,17 @@ pub fn apply_pretrained(model: Segmentor, path: &Path, format: Option<&str>) -> 
     Ok((model, report))
 }
 
-/// Writes the tensors of `model` whose canonical names start with one of `prefixes` to a
-/// burnpack file keyed by canonical names (what `weights import --out` writes and
+/// Writes the tensors of `module` whose canonical names `keep` accepts to a burnpack file keyed by canonical names (what `weights import --out` writes and
 /// [`apply_pretrained`] with `format = None` reads).
-pub fn write_canonical_bpk<M: Module>(module: &M, prefixes: &[&str], out: &Path, source: &str) -> Result<usize> {
+pub fn write_canonical_bpk<M: Module>(
+    module: &M,
+    keep: impl Fn(&str) -> bool,
+    out: &Path,
+    source: &str,
+) -> Result<usize> {
     let tensors: Vec<PackTensor> = canonical_tensors(module)
         .into_iter()
-        .filter(|(n, _)| prefixes.iter().any(|p| n.starts_with(p)))
+        .filter(|(n, _)| keep(n))
         .map(|(n, d)| bridge::from_data(d, n, None))
         .collect();
     let count = tensors.len();
@@ -930,8 +955,10 @@ impl burn::module::ModuleVisitor for Gather {
     }
 
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        self.out
-            .push((crate::formula::canonical(&self.path), param.val().to_data().convert::<f32>()));
+        self.out.push((
+            crate::formula::canonical(&self.path),
+            param.val().to_data().convert::<f32>(),
+        ));
     }
 }
 

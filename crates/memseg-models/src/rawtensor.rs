@@ -93,8 +93,16 @@ impl<'a> Pickle<'a> {
                     memo.insert(k, stack.last().cloned().unwrap_or(V::None));
                 }
                 b'h' | b'j' => {
-                    let k = if op == b'h' { self.take(1)?[0] as u32 } else { self.u32()? };
-                    stack.push(memo.get(&k).cloned().ok_or_else(|| anyhow::anyhow!("pickle: bad memo {k}"))?);
+                    let k = if op == b'h' {
+                        self.take(1)?[0] as u32
+                    } else {
+                        self.u32()?
+                    };
+                    stack.push(
+                        memo.get(&k)
+                            .cloned()
+                            .ok_or_else(|| anyhow::anyhow!("pickle: bad memo {k}"))?,
+                    );
                 }
                 b'(' => stack.push(V::Mark),
                 b't' => {
@@ -347,6 +355,9 @@ pub fn read_raw_tensor(path: &Path) -> Result<(Vec<f32>, [usize; 2])> {
     let (meta, values) = read(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     match meta.size.as_slice() {
         [k, d] => Ok((values, [*k, *d])),
-        other => bail!("{}: memory items must be a 2-D tensor, found shape {other:?}", path.display()),
+        other => bail!(
+            "{}: memory items must be a 2-D tensor, found shape {other:?}",
+            path.display()
+        ),
     }
 }

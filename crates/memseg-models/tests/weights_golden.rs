@@ -34,7 +34,11 @@ fn floats(v: &Value) -> Vec<f64> {
 }
 
 fn dims(v: &Value) -> Vec<usize> {
-    v.as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).collect()
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_u64().unwrap() as usize)
+        .collect()
 }
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -107,20 +111,33 @@ fn check_layout(format: &str, path: Option<&Path>, heads: &[&str], expect_missin
     eprintln!("{report}");
     assert_eq!(report.missing, expect_missing, "{format}: missing");
     assert!(report.unused.is_empty(), "{format}: unused {:?}", report.unused);
-    assert!(report.mismatched.is_empty(), "{format}: mismatched {:?}", report.mismatched);
+    assert!(
+        report.mismatched.is_empty(),
+        "{format}: mismatched {:?}",
+        report.mismatched
+    );
     let unexpected: Vec<&String> = report
         .unused_heads
         .iter()
         .filter(|k| !heads.iter().any(|h| k.starts_with(h)))
         .collect();
     assert!(unexpected.is_empty(), "{format}: heads {unexpected:?}");
-    assert_eq!(report.unused_heads.is_empty(), heads.is_empty(), "{format}: heads {:?}", report.unused_heads);
+    assert_eq!(
+        report.unused_heads.is_empty(),
+        heads.is_empty(),
+        "{format}: heads {:?}",
+        report.unused_heads
+    );
     let keys = layout["keys"].as_array().unwrap();
     let mapped = keys
         .iter()
         .filter(|e| !e[0].as_str().unwrap().ends_with("num_batches_tracked"))
         .count();
-    assert_eq!(report.applied.len() + report.unused_heads.len(), mapped, "{format}: every file tensor accounted for");
+    assert_eq!(
+        report.applied.len() + report.unused_heads.len(),
+        mapped,
+        "{format}: every file tensor accounted for"
+    );
 
     let x = input(&fx, &device);
     if let Some(items) = layout.get("memory_items") {
@@ -133,12 +150,27 @@ fn check_layout(format: &str, path: Option<&Path>, heads: &[&str], expect_missin
         model = m.no_grad();
         let logits = model.forward(x);
         assert_eq!(logits.dims().to_vec(), dims(&layout["features_shape"]));
-        assert_close(&format!("{format} logits"), &values_of(logits), &floats(&layout["features"]), TOL);
+        assert_close(
+            &format!("{format} logits"),
+            &values_of(logits),
+            &floats(&layout["features"]),
+            TOL,
+        );
     } else {
         let (aux, features) = model.encoder.forward(x);
         assert_eq!(features.dims().to_vec(), dims(&layout["features_shape"]));
-        assert_close(&format!("{format} aux input"), &values_of(aux), &floats(&layout["aux"]), TOL);
-        assert_close(&format!("{format} features"), &values_of(features), &floats(&layout["features"]), TOL);
+        assert_close(
+            &format!("{format} aux input"),
+            &values_of(aux),
+            &floats(&layout["aux"]),
+            TOL,
+        );
+        assert_close(
+            &format!("{format} features"),
+            &values_of(features),
+            &floats(&layout["features"]),
+            TOL,
+        );
     }
 }
 
@@ -173,7 +205,7 @@ fn hrnetv2_w48_imagenet() {
 
 #[test]
 fn memseg_official_checkpoint() {
-        // The official code keeps the memory items out of the state dict (memory_{epoch}.pt).
+    // The official code keeps the memory items out of the state dict (memory_{epoch}.pt).
     check_layout("memseg-official", None, &[], &["memory.items"]);
 }
 
@@ -181,7 +213,12 @@ fn memseg_official_checkpoint() {
 #[test]
 fn official_mobilenetv2_legacy_file() {
     let path = fixtures().join("official_mobilenetv2_legacy.pth");
-    check_layout("official-mobilenetv2", Some(&path), &["features.18.", "classifier."], &[]);
+    check_layout(
+        "official-mobilenetv2",
+        Some(&path),
+        &["features.18.", "classifier."],
+        &[],
+    );
 }
 
 #[test]
@@ -204,7 +241,10 @@ fn format_is_detected_and_wrong_formats_are_named() {
     let err = apply_pretrained(model, &path, Some("hrnetv2-w48-imagenet"))
         .unwrap_err()
         .to_string();
-    assert!(err.contains("no tensor matches the 'hrnetv2-w48-imagenet' layout"), "{err}");
+    assert!(
+        err.contains("no tensor matches the 'hrnetv2-w48-imagenet' layout"),
+        "{err}"
+    );
 
     let model = build("resnet18-os16-upsampling", 5, 5, &device);
     let err = apply_pretrained(model, &path, Some("official-mobilenetv2"))
@@ -301,5 +341,32 @@ fn memory_items_from_bare_tensors_and_safetensors() {
     let t = || TensorData::new(vec![0.5f32; 6], [2, 3]);
     write_safetensors_tensors(&[("a".into(), t()), ("b".into(), t())], &two, &BTreeMap::new()).unwrap();
     let err = read_memory_items(&two).unwrap_err().to_string();
-    assert!(err.contains("two.safetensors") && err.contains("found 2 2-D tensors"), "{err}");
+    assert!(
+        err.contains("two.safetensors") && err.contains("found 2 2-D tensors"),
+        "{err}"
+    );
+}
+
+/// `weights import --out` writes a canonical-name burnpack; applying it (format None) gives the
+/// same encoder as importing the PyTorch file directly.
+#[test]
+fn imported_burnpack_applies_like_the_source_file() {
+    let device = Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let path = fixtures().join("official_mobilenetv2_legacy.pth");
+    let model = build("mobilenetv2-os16-upsampling", 5, 5, &device);
+    let (model, report) = apply_pretrained(model, &path, Some("official-mobilenetv2")).unwrap();
+    let out = dir.path().join("mv2.bpk");
+    let applied: std::collections::HashSet<String> = report.applied.iter().cloned().collect();
+    let n = memseg_models::import::write_canonical_bpk(&model, |k| applied.contains(k), &out, "test").unwrap();
+    assert_eq!(n, report.applied.len());
+    let fresh = build("mobilenetv2-os16-upsampling", 5, 5, &device);
+    let (fresh, again) = apply_pretrained(fresh, &out, None).unwrap();
+    assert_eq!(again.format, "memseg");
+    assert!(again.is_complete(), "{again}");
+    assert_eq!(again.applied.len(), n);
+    let x = Tensor::<4>::ones([1, 3, 32, 32], &device);
+    let (_, a) = model.encoder.forward(x.clone());
+    let (_, b) = fresh.encoder.forward(x);
+    assert_eq!(values(a), values(b));
 }

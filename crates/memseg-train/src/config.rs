@@ -99,6 +99,11 @@ pub struct ModelConfig {
     pub train_gamma: bool,
     /// Build the auxiliary head (weight `train.aux_weight`).
     pub aux_head: bool,
+    /// Pretrained weights applied after the model is built (docs/weights.md): a file written by
+    /// `memseg weights import`, or a PyTorch / safetensors checkpoint named by `pretrained_format`.
+    pub pretrained: Option<PathBuf>,
+    /// The layout of `pretrained` (`memseg weights formats`); unset: a memseg file or detected.
+    pub pretrained_format: Option<String>,
 }
 
 impl Default for ModelConfig {
@@ -111,6 +116,8 @@ impl Default for ModelConfig {
             memory: None,
             train_gamma: false,
             aux_head: true,
+            pretrained: None,
+            pretrained_format: None,
         }
     }
 }
@@ -367,6 +374,9 @@ impl Config {
             bail!("model.classes must be at least 1");
         }
         self.model.memory_options()?;
+        if let Some(f) = &self.model.pretrained_format {
+            memseg_models::Format::parse(f).map_err(|e| anyhow::anyhow!("model.pretrained_format: {e}"))?;
+        }
         if self.train.batch_size == 0 {
             bail!("train.batch_size must be at least 1");
         }
