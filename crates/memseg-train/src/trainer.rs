@@ -182,14 +182,29 @@ fn warm_start_memory(model: &mut Segmentor, path: &Path, device: &Device) -> Res
     let Some(mem) = model.memory.as_mut() else {
         bail!("model.memory_init = {}: the model has no memory module", path.display());
     };
-    let (other, meta) = checkpoint::load(path, device)
-        .with_context(|| format!("model.memory_init = {}: cannot load its items", path.display()))?;
-    let Some(items) = other.memory.map(|m| m.items.val()) else {
-        bail!(
-            "model.memory_init = {}: model '{}' there has no memory",
-            path.display(),
-            meta.config.model.name
-        );
+    // A run or checkpoint folder, or an items file (the official `memory_{epoch}.pt`, a
+    // safetensors file with one K x D tensor).
+    let (items, source) = if path.is_dir() {
+        let (other, meta) = checkpoint::load(path, device)
+            .with_context(|| format!("model.memory_init = {}: cannot load its items", path.display()))?;
+        let Some(items) = other.memory.map(|m| m.items.val()) else {
+            bail!(
+                "model.memory_init = {}: model '{}' there has no memory",
+                path.display(),
+                meta.config.model.name
+            );
+        };
+        (
+            items,
+            format!("{} (iteration {})", checkpoint::resolve(path).display(), meta.iteration),
+        )
+    } else {
+        let (values, [k, d]) = memseg_models::import::read_memory_items(path)
+            .with_context(|| format!("model.memory_init = {}", path.display()))?;
+        (
+            Tensor::<2>::from_data(TensorData::new(values, [k, d]), device),
+            path.display().to_string(),
+        )
     };
     let (want, got) = ([mem.num_items(), mem.dim()], items.dims());
     if want != got {
@@ -204,11 +219,8 @@ fn warm_start_memory(model: &mut Segmentor, path: &Path, device: &Device) -> Res
     }
     mem.set_items(items);
     Ok(format!(
-        "memory items ({}x{}) warm-started from {} (iteration {})",
-        want[0],
-        want[1],
-        checkpoint::resolve(path).display(),
-        meta.iteration
+        "memory items ({}x{}) warm-started from {source}",
+        want[0], want[1]
     ))
 }
 
@@ -329,6 +341,13 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
             atomic_write(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
             let mut fresh = fresh;
             let mut notes = Vec::new();
+            if let Some(p) = &cfg.model.pretrained {
+                let (m, report) =
+                    memseg_models::import::apply_pretrained(fresh, p, cfg.model.pretrained_format.as_deref())
+                        .with_context(|| format!("model.pretrained = {}", p.display()))?;
+                fresh = m;
+                notes.push(format!("pretrained weights: {report}"));
+            }
             if let Some(p) = &cfg.model.memory_init {
                 notes.push(warm_start_memory(&mut fresh, p, &device)?);
             }

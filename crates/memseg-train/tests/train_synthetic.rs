@@ -193,3 +193,56 @@ fn memory_items_warm_start_from_another_run() {
     );
     assert!(err.contains("items are 24x320, this model needs 12x320"), "{err}");
 }
+
+#[test]
+fn training_starts_from_imported_imagenet_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../memseg-models/tests/fixtures");
+    let mut cfg = tiny_config(&dir.path().join("data"), "mobilenetv2-os16-upsampling");
+    cfg.data.synth.train_sequences = 1;
+    cfg.train.val_every = 0;
+    // The official MemSeg MobileNetV2 weights layout, in PyTorch's legacy (pre-1.6) format.
+    cfg.model.pretrained = Some(fixtures.join("official_mobilenetv2_legacy.pth"));
+    cfg.model.pretrained_format = Some("official-mobilenetv2".into());
+    let run = dir.path().join("run");
+    let stop_now = trainer::TrainOptions {
+        stop_after: Some(0),
+        ..Default::default()
+    };
+    trainer::train(&cfg, &run, &stop_now).unwrap();
+    let log = std::fs::read_to_string(run.join("train.log")).unwrap();
+    assert!(
+        log.contains("pretrained weights:") && log.contains("0 missing"),
+        "{log}"
+    );
+    // The stem weights are the file's, not a fresh initialisation.
+    let (m, _) = checkpoint::load(&checkpoint::state_dir(&run, 0), &burn::tensor::Device::flex()).unwrap();
+    let (file, _) = memseg_models::import::apply_pretrained(
+        checkpoint::build_model(&cfg, &burn::tensor::Device::flex()).unwrap(),
+        cfg.model.pretrained.as_ref().unwrap(),
+        Some("official-mobilenetv2"),
+    )
+    .unwrap();
+    let stem = |m: &memseg_models::Segmentor| match &m.encoder {
+        memseg_models::segmentor::Encoder::MobileNetV2(e) => e.stem.conv.weight.val().into_data(),
+        _ => unreachable!(),
+    };
+    assert_eq!(stem(&m), stem(&file));
+    // A wrong layout is refused by name.
+    let mut bad = cfg.clone();
+    bad.model.pretrained_format = Some("torchvision-resnet18".into());
+    let err = format!(
+        "{:#}",
+        trainer::train(&bad, &dir.path().join("bad"), &stop_now).err().unwrap()
+    );
+    assert!(err.contains("model.pretrained"), "{err}");
+    // An official `memory_{epoch}.pt` (a bare torch.save tensor) is read and checked by shape.
+    let mut mem = cfg.clone();
+    mem.model.name = "mobilenetv2-os16-upsampling-mem".into();
+    mem.model.memory_init = Some(fixtures.join("memory_raw_zip.pt"));
+    let err = format!(
+        "{:#}",
+        trainer::train(&mem, &dir.path().join("mem"), &stop_now).err().unwrap()
+    );
+    assert!(err.contains("items are 4x6, this model needs 24x320"), "{err}");
+}
