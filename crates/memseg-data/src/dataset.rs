@@ -136,6 +136,11 @@ pub struct SegDataset {
 
 /// Reads a list file of "image label" lines relative to `root`. Errors name the list and line.
 pub fn read_list(root: &Path, list: &Path) -> Result<Vec<Sample>> {
+    read_list_with(list, |p| root.join(p))
+}
+
+/// Reads a list file of "image label" lines, each path placed by `resolve`.
+pub fn read_list_with(list: &Path, resolve: impl Fn(&str) -> PathBuf) -> Result<Vec<Sample>> {
     let text = std::fs::read_to_string(list).with_context(|| format!("{}: cannot read list file", list.display()))?;
     let mut out = Vec::new();
     for (n, line) in text.lines().enumerate() {
@@ -148,14 +153,28 @@ pub fn read_list(root: &Path, list: &Path) -> Result<Vec<Sample>> {
             bail!("{}:{}: expected 'image label', found '{line}'", list.display(), n + 1);
         }
         out.push(Sample {
-            image: root.join(parts[0]),
-            label: root.join(parts[1]),
+            image: resolve(parts[0]),
+            label: resolve(parts[1]),
         });
     }
     if out.is_empty() {
         bail!("{}: list file has no entries", list.display());
     }
     Ok(out)
+}
+
+/// The samples of a listing, or its first fault as the error (`memseg data check` lists all).
+pub fn fail_on_faults(samples: Vec<Sample>, faults: &[String]) -> Result<Vec<Sample>> {
+    if let Some(f) = faults.first() {
+        if faults.len() > 1 {
+            bail!(
+                "{f} (and {} more faults; `memseg data check` lists them all)",
+                faults.len() - 1
+            );
+        }
+        bail!("{f}");
+    }
+    Ok(samples)
 }
 
 /// Colour label image to train ids by exact palette match; unknown colours become [`IGNORE`]

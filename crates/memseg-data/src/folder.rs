@@ -292,16 +292,7 @@ pub fn samples(root: &Path, split: &str) -> Result<Option<Vec<Sample>>> {
     let Some((out, faults)) = scan(root, split)? else {
         return Ok(None);
     };
-    if let Some(f) = faults.first() {
-        if faults.len() > 1 {
-            bail!(
-                "{f} (and {} more faults; `memseg data check` lists them all)",
-                faults.len() - 1
-            );
-        }
-        bail!("{f}");
-    }
-    Ok(Some(out))
+    crate::dataset::fail_on_faults(out, &faults).map(Some)
 }
 
 /// The class file of a folder dataset: `classes_file` relative to `root` unless absolute.

@@ -7,7 +7,7 @@
 
 use crate::dataset::{IdMap, Sample};
 use crate::palette::{ClassInfo, IGNORE, Palette};
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use std::path::{Path, PathBuf};
 
 /// The folder the distribution unpacks to; `root` may be it or the folder holding it.
@@ -134,31 +134,11 @@ pub fn find_list(root: &Path, split: &str) -> Option<PathBuf> {
 /// Reads a `.lst` file: "image label" per line, relative to the data folder (a leading
 /// `Rellis-3D/` is accepted too). Errors name the list and line.
 pub fn read_lst(root: &Path, list: &Path) -> Result<Vec<Sample>> {
-    let text = std::fs::read_to_string(list).with_context(|| format!("{}: cannot read list file", list.display()))?;
     let base = data_dir(root);
-    let resolve = |p: &str| {
+    crate::dataset::read_list_with(list, |p| {
         let rel = Path::new(p);
         base.join(rel.strip_prefix(DATA_DIR).unwrap_or(rel))
-    };
-    let mut out = Vec::new();
-    for (n, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let parts: Vec<&str> = line.split_whitespace().collect();
-        if parts.len() != 2 {
-            bail!("{}:{}: expected 'image label', found '{line}'", list.display(), n + 1);
-        }
-        out.push(Sample {
-            image: resolve(parts[0]),
-            label: resolve(parts[1]),
-        });
-    }
-    if out.is_empty() {
-        bail!("{}: list file has no entries", list.display());
-    }
-    Ok(out)
+    })
 }
 
 /// The official split as frame ranges (reference.md section 2), used when no `.lst` file is
@@ -260,14 +240,5 @@ pub fn scan(root: &Path, split: &str) -> Result<(Vec<Sample>, Vec<String>)> {
 /// The pairs of `split`; the first listing fault is an error.
 pub fn samples(root: &Path, split: &str) -> Result<Vec<Sample>> {
     let (out, faults) = scan(root, split)?;
-    if let Some(f) = faults.first() {
-        if faults.len() > 1 {
-            bail!(
-                "{f} (and {} more faults; `memseg data check` lists them all)",
-                faults.len() - 1
-            );
-        }
-        bail!("{f}");
-    }
-    Ok(out)
+    crate::dataset::fail_on_faults(out, &faults)
 }

@@ -96,14 +96,5 @@ pub fn scan(root: &Path, split: &str, variant: RugdSplit) -> Result<(Vec<Sample>
 /// is an error naming the path.
 pub fn samples(root: &Path, split: &str, variant: RugdSplit) -> Result<Vec<Sample>> {
     let (out, faults) = scan(root, split, variant)?;
-    if let Some(f) = faults.first() {
-        if faults.len() > 1 {
-            bail!(
-                "{f} (and {} more faults; `memseg data check` lists them all)",
-                faults.len() - 1
-            );
-        }
-        bail!("{f}");
-    }
-    Ok(out)
+    crate::dataset::fail_on_faults(out, &faults)
 }

@@ -44,8 +44,11 @@ pub struct Conv {
 
 /// Reductions up to this size take the row-chunk path ([`Conv::forward_row_chunks`]).
 const SMALL_K: usize = 1024;
-/// Output rows per chunk there.
-const ROW_CHUNK: usize = 256;
+/// Output rows per chunk there: at most about 2 MB of im2col and 1 MB of output per thread (so
+/// the epilogue finds the chunk in cache), between 64 and 4096 rows.
+fn row_chunk(k: usize, cout: usize) -> usize {
+    ((1 << 19) / k.max(1)).min((1 << 18) / cout.max(1)).clamp(64, 4096)
+}
 
 /// Rows of im2col per GEMM tile: bounds the column buffer to about 32 MB (large tiles let the
 /// GEMM pack the weights once per tile and keep both threads busy).
@@ -164,12 +167,13 @@ impl Conv {
         let kk = taps * self.cin;
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
         let c = self.cout;
+        let chunk = row_chunk(kk, c);
         let mut data: Vec<f32> = Vec::with_capacity(rows * c);
         data.spare_capacity_mut()[..rows * c]
-            .par_chunks_mut(ROW_CHUNK * c)
+            .par_chunks_mut(chunk * c)
             .enumerate()
             .for_each(|(i, dst)| {
-                let start = i * ROW_CHUNK;
+                let start = i * chunk;
                 let m = dst.len() / c;
                 let dst_ptr = dst.as_mut_ptr() as *mut f32;
                 if direct {
