@@ -299,9 +299,22 @@ fn robustness_memory_and_bench_on_a_tiny_run() {
     ]);
     assert!(ok, "{err}");
     let rows: serde_json::Value = serde_json::from_str(&stdout).unwrap();
-    assert_eq!(rows.as_array().unwrap().len(), 2);
-    assert!(rows[1]["model"].as_str().unwrap().ends_with("-mem"));
-    assert!(rows[0]["median_ms"].as_f64().unwrap() > 0.0);
+    let rows = rows.as_array().unwrap();
+    // Without and with memory, each on Burn and on the fast runtime.
+    let seen: Vec<(bool, &str)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["model"].as_str().unwrap().ends_with("-mem"),
+                r["engine"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        seen,
+        vec![(false, "burn"), (false, "fast"), (true, "burn"), (true, "fast")]
+    );
+    assert!(rows.iter().all(|r| r["median_ms"].as_f64().unwrap() > 0.0));
 }
 
 #[test]

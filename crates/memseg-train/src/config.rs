@@ -280,8 +280,23 @@ impl EvalConfig {
 impl Config {
     /// Parses TOML; errors name the file and the offending key.
     pub fn from_toml(text: &str, origin: &Path) -> Result<Self> {
-        let cfg: Config = toml::from_str(text)
+        let mut cfg: Config = toml::from_str(text)
             .map_err(|e| anyhow::anyhow!("{}: {}", origin.display(), with_suggestion(&one_line(&e.to_string()))))?;
+        // RELLIS-3D has 19 classes: a config that names the dataset but leaves the class count
+        // (and K) at RUGD's defaults gets the dataset's.
+        if cfg.data.dataset == "rellis" {
+            let model = toml::from_str::<toml::Table>(text)
+                .ok()
+                .and_then(|t| t.get("model").and_then(|m| m.as_table()).cloned())
+                .unwrap_or_default();
+            let classes = memseg_data::rellis::CLASSES.len();
+            if !model.contains_key("classes") {
+                cfg.model.classes = classes;
+            }
+            if !model.contains_key("memory_items") {
+                cfg.model.memory_items = cfg.model.classes;
+            }
+        }
         cfg.validate()
             .map_err(|e| anyhow::anyhow!("{}: {e}", origin.display()))?;
         Ok(cfg)

@@ -66,9 +66,24 @@ fn rellis_splits_follow_mapping_and_compat_option() {
 }
 
 #[test]
+fn rellis_with_only_a_root_gets_its_19_classes() {
+    let cfg = Config::from_toml("[data]\ndataset = \"rellis\"\nroot = \"x\"\n", Path::new("t.toml")).unwrap();
+    assert_eq!((cfg.model.classes, cfg.model.memory_items), (19, 19));
+    let cfg = Config::from_toml(
+        "[data]\ndataset = \"rellis\"\n[model]\nmemory_items = 20\n",
+        Path::new("t.toml"),
+    )
+    .unwrap();
+    assert_eq!((cfg.model.classes, cfg.model.memory_items), (19, 20));
+}
+
+#[test]
 fn data_options_are_validated_by_name() {
     for (body, needle) in [
-        ("[data]\ndataset = \"rellis\"\n", "set model.classes = 19"),
+        (
+            "[data]\ndataset = \"rellis\"\n[model]\nclasses = 24\n",
+            "set model.classes = 19",
+        ),
         (
             "[data]\ndataset = \"rellis\"\nrellis_mapping = \"ganav\"\n[model]\nclasses = 19\n",
             "data.rellis_mapping = 'ganav'",
