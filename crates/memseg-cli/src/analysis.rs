@@ -295,6 +295,9 @@ pub struct BenchArgs {
     /// `burn` (Burn Flex), `fast` (memseg's runtime) or `both`.
     #[arg(long, default_value = "both")]
     pub engine: String,
+    /// `cpu` or `cuda[:N]` (Burn's CUDA backend, a build with `--features cuda`; Burn engine only).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
     /// Also time PyTorch (tools/reference/bench_pytorch.py, fp32 NCHW and channels_last, bf16
     /// autocast) in the same run, with this Python (default: $MEMSEG_PYTHON or /work/venv/bin/python).
     #[arg(long)]
@@ -349,14 +352,19 @@ pub fn bench(a: BenchArgs) -> Result<()> {
             w.trim().parse::<usize>().context("--input width")?,
         )
     };
-    let engines: Vec<&str> = match a.engine.as_str() {
-        "both" => vec!["burn", "fast"],
-        "burn" => vec!["burn"],
-        "fast" => vec!["fast"],
-        other => bail!("--engine {other}: expected burn, fast or both"),
+    let cpu = a.device.trim() == "cpu";
+    let engines: Vec<&str> = match (a.engine.as_str(), cpu) {
+        ("both", true) => vec!["burn", "fast"],
+        ("both", false) | ("burn", _) => vec!["burn"],
+        ("fast", true) => vec!["fast"],
+        ("fast", false) => bail!(
+            "--engine fast is memseg's CPU runtime; with --device {} use --engine burn",
+            a.device
+        ),
+        (other, _) => bail!("--engine {other}: expected burn, fast or both"),
     };
     let base = a.model.strip_suffix("-mem").unwrap_or(&a.model).to_string();
-    let device = Device::flex();
+    let device = crate::device::parse(&a.device)?;
     let mut rows = Vec::new();
     let threads = rayon::current_num_threads();
     for name in [base.clone(), format!("{base}-mem")] {

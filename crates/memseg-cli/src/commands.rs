@@ -89,6 +89,9 @@ pub struct TrainArgs {
     /// Stop with a checkpoint once this many iterations are done in all (resume later).
     #[arg(long, value_name = "N")]
     pub stop_after: Option<usize>,
+    /// `cpu` or `cuda[:N]` (a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }
 
 pub fn train(a: TrainArgs) -> Result<()> {
@@ -123,6 +126,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         stop_after: a.stop_after,
         stop: Some(stop),
         batch_hook: None,
+        device: Some(crate::device::parse(&a.device)?),
     };
     let r = memseg_train::trainer::train(&cfg, &run, &opts)?;
     let best = r
@@ -219,13 +223,17 @@ pub struct EvalArgs {
     /// checkpoints, a subfolder per checkpoint).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// `fast` (memseg's CPU runtime) or `burn` (Burn's forward, to compare).
-    #[arg(long, default_value = "fast")]
+    /// `auto` (memseg's fast runtime on the CPU, Burn on a GPU), `fast` or `burn` (to compare).
+    #[arg(long, default_value = "auto")]
     pub engine: String,
+    /// `cpu` or `cuda[:N]` (a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }
 
 pub fn eval(a: EvalArgs) -> Result<()> {
-    let device = Device::flex();
+    let device = crate::device::parse(&a.device)?;
+    let engine = crate::device::engine(&a.engine, &a.device)?;
     let mut groups: Vec<(String, Vec<f64>)> = Vec::new();
     for (n, ckpt) in a.checkpoints.iter().enumerate() {
         let (model, meta) = checkpoint::load(ckpt, &device)?;
@@ -255,7 +263,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             icfg.stride_rate = r;
         }
         icfg.validate()?;
-        let cm = evaluate_with(&Net::new(&model, &a.engine)?, &ds, &icfg, None, &device)?;
+        let cm = evaluate_with(&Net::new(&model, engine)?, &ds, &icfg, None, &device)?;
         let scores = Scores::from_matrix(&cm, convention, meta.class_names.clone());
         println!(
             "{} ({}) on {} ({} images); {}; mIoU convention: {}",
@@ -338,9 +346,13 @@ pub struct PredictArgs {
     /// Images per forward pass (consecutive images of the same size are batched).
     #[arg(long, default_value_t = 4)]
     pub batch: usize,
-    /// `fast` (memseg's CPU runtime: final upsampling fused with the argmax) or `burn`.
-    #[arg(long, default_value = "fast")]
+    /// `auto` (memseg's fast runtime on the CPU, its final upsampling fused with the argmax;
+    /// Burn on a GPU), `fast` or `burn`.
+    #[arg(long, default_value = "auto")]
     pub engine: String,
+    /// `cpu` or `cuda[:N]` (a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }
 
 fn collect_inputs(input: &Path) -> Result<Vec<PathBuf>> {
@@ -387,9 +399,9 @@ pub fn palette_of(meta: &checkpoint::CheckpointMeta) -> Result<Palette> {
 }
 
 pub fn predict(a: PredictArgs) -> Result<()> {
-    let device = Device::flex();
+    let device = crate::device::parse(&a.device)?;
     let (model, meta) = checkpoint::load(&a.checkpoint, &device)?;
-    let net = Net::new(&model, &a.engine)?;
+    let net = Net::new(&model, crate::device::engine(&a.engine, &a.device)?)?;
     let palette = palette_of(&meta)?;
     let inputs = collect_inputs(&a.input)?;
     if a.batch == 0 {

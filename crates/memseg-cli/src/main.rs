@@ -4,6 +4,7 @@ mod analysis;
 mod commands;
 mod data_cmd;
 mod demo;
+mod device;
 mod weights_cmd;
 
 use clap::{Parser, Subcommand};

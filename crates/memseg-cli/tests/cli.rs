@@ -973,7 +973,17 @@ fn fast_engine_agrees_with_burn_on_a_trained_run() {
     assert_eq!(scores[0], scores[1]);
     assert_clean_failure(
         &["eval", "--checkpoint", run.to_str().unwrap(), "--engine", "tpu"],
-        &["--engine tpu", "expected fast or burn"],
+        &["--engine tpu", "expected auto, fast or burn"],
+    );
+    // Without the `cuda` feature a GPU device is refused with the rebuild command.
+    #[cfg(not(feature = "cuda"))]
+    assert_clean_failure(
+        &["eval", "--checkpoint", run.to_str().unwrap(), "--device", "cuda:0"],
+        &["--device cuda:0", "--features cuda"],
+    );
+    assert_clean_failure(
+        &["eval", "--checkpoint", run.to_str().unwrap(), "--device", "tpu"],
+        &["--device tpu", "expected cpu or cuda[:N]"],
     );
 }
 

@@ -40,6 +40,8 @@ pub struct TrainOptions {
     /// Called on every batch before its step, with the iteration (fault injection in tests).
     #[allow(clippy::type_complexity)]
     pub batch_hook: Option<Box<dyn Fn(usize, &mut Batch) + Send + Sync>>,
+    /// Where to train (default: the CPU, Burn Flex); autodiff is added here.
+    pub device: Option<Device>,
 }
 
 /// The outcome of [`train`].
@@ -301,7 +303,8 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
             cfg.train.batch_size
         );
     }
-    let device = Device::flex().autodiff();
+    let base = opts.device.clone().unwrap_or_else(Device::flex);
+    let device = base.clone().autodiff();
     device.seed(cfg.train.seed);
     let fresh = checkpoint::build_model(cfg, &device)?;
     preflight(
@@ -527,7 +530,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         {
             pb.suspend(|| -> Result<()> {
                 let eval_model = model.valid();
-                let r = validate(&eval_model, v, cfg, pos.epoch, pos.iteration, &Device::flex())?;
+                let r = validate(&eval_model, v, cfg, pos.epoch, pos.iteration, &base)?;
                 runlog.info(&describe_validation(&r, &pos.names));
                 let mut scalars = vec![
                     ("val/miou", r.miou as f32),
