@@ -139,16 +139,18 @@ fn two_steps_match_pytorch() {
         .as_mut()
         .unwrap()
         .set_items(Tensor::from_data(TensorData::new(items0, [k, d]), &device));
-    let gamma = model
-        .memory
-        .as_ref()
-        .unwrap()
-        .gamma
-        .val()
-        .into_data()
-        .convert::<f64>()
-        .try_to_vec::<f64>()
-        .unwrap()[0];
+    let gamma_of = |m: &memseg_models::Segmentor| {
+        m.memory
+            .as_ref()
+            .unwrap()
+            .gamma
+            .val()
+            .into_data()
+            .convert::<f64>()
+            .try_to_vec::<f64>()
+            .unwrap()[0]
+    };
+    let gamma = gamma_of(&model);
     assert!((gamma - fx["gamma"].as_f64().unwrap()).abs() < 1e-7);
 
     // The parameter sets agree one to one (memory items and gamma are not torch parameters).
@@ -280,16 +282,7 @@ fn two_steps_match_pytorch() {
         );
     }
     // Gamma is in no optimiser group (the official configs): it has not moved.
-    let g1 = model
-        .memory
-        .as_ref()
-        .unwrap()
-        .gamma
-        .val()
-        .into_data()
-        .convert::<f64>()
-        .try_to_vec::<f64>()
-        .unwrap()[0];
+    let g1 = gamma_of(&model);
     assert_eq!(g1, gamma, "gamma moved although train_gamma = false");
     // BN statistics after both steps (the reference converted to Burn's biased variance).
     let w = weights(&model);
