@@ -61,6 +61,9 @@ fn base_config(a: &DemoArgs) -> Config {
     cfg.model.name = a.model.clone();
     cfg.train.epochs = if a.quick { 1 } else { a.epochs };
     cfg.train.batch_size = 8;
+    // The demo scores val and test itself after training (the timing in the README was measured
+    // that way); validating during training as well would only repeat that work.
+    cfg.train.val_every = 0;
     cfg.train.crop = if a.quick { [64, 64] } else { [112, 112] };
     // The frames are small, so the paper's 0.5-2.0 scale range would crop mostly padding.
     cfg.train.scale_min = 0.75;
