@@ -918,6 +918,139 @@ fn unwritable_run_folder_fails_before_training() {
 
 /// The fast runtime (the default engine) and Burn's forward give the same masks on the synthetic
 /// test frames of a trained run (at least 99.9% of pixels), and the same evaluation.
+/// `memseg export onnx --mask --raw-rgb` of a trained run, run by tract on the test frames' raw
+/// pixels, gives the masks `memseg predict` wrote.
+fn onnx_mask_matches_predict(dir: &Path, run: &Path, test_dir: &Path, predicted: &[u8]) {
+    use tract_onnx::prelude::*;
+    let file = dir.join("model.onnx");
+    let (ok, out, err) = memseg(&[
+        "export",
+        "onnx",
+        "--checkpoint",
+        run.to_str().unwrap(),
+        "--out",
+        file.to_str().unwrap(),
+        "--mask",
+        "--raw-rgb",
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("mask uint8 [batch, height, width]"), "{out}");
+    let plan = tract_onnx::onnx()
+        .model_for_path(&file)
+        .unwrap()
+        .with_input_fact(0, f32::fact([1, 3, 40, 48]).into())
+        .unwrap()
+        .into_optimized()
+        .unwrap()
+        .into_runnable()
+        .unwrap();
+    let mut images: Vec<_> = std::fs::read_dir(test_dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    images.sort();
+    let mut ids = Vec::new();
+    for path in images {
+        let rgb = image::open(&path).unwrap().to_rgb8();
+        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+        let mut planar = vec![0f32; 3 * h * w];
+        for (i, px) in rgb.pixels().enumerate() {
+            for c in 0..3 {
+                planar[c * h * w + i] = px[c] as f32;
+            }
+        }
+        let t = Tensor::from_shape(&[1, 3, h, w], &planar).unwrap();
+        let out = plan.run(tvec!(t.into())).unwrap();
+        ids.extend(out[0].to_plain_array_view::<u8>().unwrap().iter().copied());
+    }
+    assert_eq!(ids.len(), predicted.len());
+    let same = ids.iter().zip(predicted).filter(|(a, b)| a == b).count();
+    assert!(
+        same as f64 >= 0.999 * ids.len() as f64,
+        "ONNX mask: {same} of {} pixels agree with predict",
+        ids.len()
+    );
+    // --write-sample: tract on the sample input reproduces the sample output.
+    let sample = dir.join("fresh.onnx");
+    let (ok, _, err) = memseg(&[
+        "export",
+        "onnx",
+        "--model",
+        "mobilenetv2-os16-upsampling-mem",
+        "--out",
+        sample.to_str().unwrap(),
+        "--size",
+        "32x40",
+        "--batch",
+        "1",
+        "--write-sample",
+    ]);
+    assert!(ok, "{err}");
+    let read_npy = |suffix: &str| -> (Vec<usize>, Vec<f32>) {
+        let bytes = std::fs::read(format!("{}{suffix}", sample.display())).unwrap();
+        assert_eq!(&bytes[..8], b"\x93NUMPY\x01\x00");
+        let len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+        assert_eq!((10 + len) % 64, 0, "npy header alignment");
+        let header = std::str::from_utf8(&bytes[10..10 + len]).unwrap();
+        assert!(header.contains("'descr': '<f4'"), "{header}");
+        let shape_text = header.split("'shape': (").nth(1).unwrap().split(')').next().unwrap();
+        let shape: Vec<usize> = shape_text.split(',').filter_map(|d| d.trim().parse().ok()).collect();
+        let values = bytes[10 + len..]
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        (shape, values)
+    };
+    let (in_shape, x) = read_npy(".sample-input.npy");
+    let (out_shape, want) = read_npy(".sample-output.npy");
+    assert_eq!(in_shape, [1, 3, 32, 40]);
+    assert_eq!(out_shape, [1, 24, 32, 40]);
+    let plan = tract_onnx::onnx()
+        .model_for_path(&sample)
+        .unwrap()
+        .into_optimized()
+        .unwrap()
+        .into_runnable()
+        .unwrap();
+    let out = plan
+        .run(tvec!(Tensor::from_shape(&[1, 3, 32, 40], &x).unwrap().into()))
+        .unwrap();
+    let got: Vec<f32> = out[0].to_plain_array_view::<f32>().unwrap().iter().copied().collect();
+    let (diff, norm) = got.iter().zip(&want).fold((0.0f64, 0.0f64), |(d, n), (g, w)| {
+        (d + ((g - w) as f64).powi(2), n + (*w as f64).powi(2))
+    });
+    assert!(
+        (diff / norm).sqrt() < 1e-4,
+        "sample output: relative {:.2e}",
+        (diff / norm).sqrt()
+    );
+    assert_clean_failure(
+        &[
+            "export",
+            "onnx",
+            "--model",
+            "resnet18-os8-pspnet",
+            "--out",
+            file.to_str().unwrap(),
+        ],
+        &["PSPNet", "fixed input size"],
+    );
+    assert_clean_failure(
+        &[
+            "export",
+            "onnx",
+            "--model",
+            "resnet18-os8-upsampling",
+            "--out",
+            file.to_str().unwrap(),
+            "--size",
+            "12x40",
+        ],
+        &["--size 12x40", "at least 16"],
+    );
+}
+
 #[test]
 fn fast_engine_agrees_with_burn_on_a_trained_run() {
     let dir = tempfile::tempdir().unwrap();
@@ -964,6 +1097,7 @@ fn fast_engine_agrees_with_burn_on_a_trained_run() {
         "{same} of {} pixels agree",
         masks[0].len()
     );
+    onnx_mask_matches_predict(dir.path(), &run, &test_dir, &masks[0]);
     let mut scores = Vec::new();
     for engine in ["fast", "burn"] {
         let (ok, out, err) = memseg(&["eval", "--checkpoint", run.to_str().unwrap(), "--engine", engine]);

@@ -3,7 +3,9 @@
 //! maps, with the final upsampling fused into the argmax.
 
 pub mod conv;
+mod exec;
 pub mod model;
+pub mod onnx;
 pub mod ops;
 pub mod profile;
 pub mod tensor;

@@ -3,6 +3,7 @@
 //! mirrors the Burn one operator for operator, on NHWC maps.
 
 use crate::conv::{Act, Conv};
+use crate::exec::{Exec, Native};
 use crate::ops::{self, MemoryRead};
 use crate::tensor::Feat;
 use burn::nn::PaddingConfig2d;
@@ -100,32 +101,39 @@ impl FastBlock {
         }
     }
 
-    fn forward(&self, x: Feat) -> Feat {
-        let (mut y, downsample) = match self {
+    fn forward<E: Exec>(&self, e: &mut E, x: E::T) -> E::T {
+        let (y, downsample) = match self {
             FastBlock::Basic {
                 conv1,
                 conv2,
                 downsample,
-            } => (conv2.forward(&conv1.forward(&x)), downsample),
+            } => {
+                let h = e.conv(conv1, &x);
+                (e.conv(conv2, &h), downsample)
+            }
             FastBlock::Bottleneck {
                 conv1,
                 conv2,
                 conv3,
                 downsample,
-            } => (conv3.forward(&conv2.forward(&conv1.forward(&x))), downsample),
+            } => {
+                let h = e.conv(conv1, &x);
+                let h = e.conv(conv2, &h);
+                (e.conv(conv3, &h), downsample)
+            }
         };
-        match downsample {
-            Some(d) => y.add_assign(&d.forward(&x)),
-            None => y.add_assign(&x),
-        }
-        y.relu();
-        y
+        let skip = match downsample {
+            Some(d) => e.conv(d, &x),
+            None => x,
+        };
+        let y = e.add(y, &skip);
+        e.relu(y)
     }
 }
 
-fn run_blocks(blocks: &[FastBlock], mut x: Feat) -> Feat {
+fn run_blocks<E: Exec>(e: &mut E, blocks: &[FastBlock], mut x: E::T) -> E::T {
     for b in blocks {
-        x = b.forward(x);
+        x = b.forward(e, x);
     }
     x
 }
@@ -183,8 +191,9 @@ impl FastClassifier {
         }
     }
 
-    fn forward(&self, x: &Feat) -> Feat {
-        self.classifier.forward(&self.conv.forward(x))
+    fn forward<E: Exec>(&self, e: &mut E, x: &E::T) -> E::T {
+        let h = e.conv(&self.conv, x);
+        e.conv(&self.classifier, &h)
     }
 }
 
@@ -304,18 +313,12 @@ impl FastModel {
 
     /// Logits at feature resolution (before the final upsampling), NHWC.
     pub fn decoder_logits(&self, x: &Feat) -> Feat {
-        let f = self.encode(x);
-        let g = match &self.memory {
-            Some(m) => crate::profile::timed(|| "memory read".into(), || m.forward(&f)),
-            None => f,
-        };
-        self.decode(&g)
+        self.run_decoder_logits(&mut Native, x)
     }
 
     /// Logits at the input size, NHWC (the Burn model's `forward`).
     pub fn logits(&self, x: &Feat) -> Feat {
-        let d = self.decoder_logits(x);
-        ops::resize_bilinear(&d, x.h, x.w, LOGIT_ALIGN_CORNERS)
+        self.run_logits(&mut Native, x)
     }
 
     /// The mask: the final upsampling fused with the argmax.
@@ -327,41 +330,63 @@ impl FastModel {
         )
     }
 
-    fn encode(&self, x: &Feat) -> Feat {
+    pub(crate) fn run_logits<E: Exec>(&self, e: &mut E, x: &E::T) -> E::T {
+        let d = self.run_decoder_logits(e, x);
+        e.resize_like(&d, x, LOGIT_ALIGN_CORNERS)
+    }
+
+    pub(crate) fn run_decoder_logits<E: Exec>(&self, e: &mut E, x: &E::T) -> E::T {
+        let f = self.encode(e, x);
+        let g = match &self.memory {
+            Some(m) => e.memory_read(m, &f),
+            None => f,
+        };
+        self.decode(e, &g)
+    }
+
+    /// The decoder's name when the network can only be exported at a fixed input size.
+    pub fn needs_fixed_size(&self) -> Option<&'static str> {
+        match self.decoder {
+            FastDecoder::PspNet { .. } => Some("PSPNet (its pooling bins depend on the input size)"),
+            _ => None,
+        }
+    }
+
+    fn encode<E: Exec>(&self, e: &mut E, x: &E::T) -> E::T {
         match &self.encoder {
             FastEncoder::ResNet(r) => {
-                let mut x = r.stem[0].forward(x);
+                let mut x = e.conv(&r.stem[0], x);
                 for s in &r.stem[1..] {
-                    x = s.forward(&x);
+                    x = e.conv(s, &x);
                 }
-                let mut x = crate::profile::timed(|| "max pool".into(), || ops::max_pool_3x3_s2(&x));
+                let mut x = e.max_pool_3x3_s2(&x);
                 for stage in &r.stages {
-                    x = run_blocks(stage, x);
+                    x = run_blocks(e, stage, x);
                 }
                 x
             }
             FastEncoder::MobileNetV2 { stem, blocks } => {
-                let mut x = stem.forward(x);
+                let mut x = e.conv(stem, x);
                 for b in blocks {
                     let y = match &b.expand {
-                        Some(e) => b.depthwise.forward(&e.forward(&x)),
-                        None => b.depthwise.forward(&x),
+                        Some(expand) => {
+                            let h = e.conv(expand, &x);
+                            e.conv(&b.depthwise, &h)
+                        }
+                        None => e.conv(&b.depthwise, &x),
                     };
-                    let mut y = b.project.forward(&y);
-                    if b.residual {
-                        y.add_assign(&x);
-                    }
-                    x = y;
+                    let y = e.conv(&b.project, &y);
+                    x = if b.residual { e.add(y, &x) } else { y };
                 }
                 x
             }
-            FastEncoder::HrNet(h) => hrnet_forward(h, x),
+            FastEncoder::HrNet(h) => hrnet_forward(e, h, x),
         }
     }
 
-    fn decode(&self, x: &Feat) -> Feat {
+    fn decode<E: Exec>(&self, e: &mut E, x: &E::T) -> E::T {
         match &self.decoder {
-            FastDecoder::Classifier(c) => c.forward(x),
+            FastDecoder::Classifier(c) => c.forward(e, x),
             FastDecoder::DeepLabV3 {
                 branch1x1,
                 atrous,
@@ -369,21 +394,26 @@ impl FastModel {
                 project,
                 cls,
             } => {
-                let mut parts = vec![branch1x1.forward(x)];
-                parts.extend(atrous.iter().map(|a| a.forward(x)));
-                let pooled = pooling.forward(&ops::adaptive_avg_pool(x, 1));
-                parts.push(ops::resize_bilinear(&pooled, x.h, x.w, true));
-                let refs: Vec<&Feat> = parts.iter().collect();
-                cls.forward(&project.forward(&Feat::concat(&refs)))
+                let mut parts = vec![e.conv(branch1x1, x)];
+                for a in atrous {
+                    parts.push(e.conv(a, x));
+                }
+                let pooled = e.adaptive_avg_pool(x, 1);
+                let pooled = e.conv(pooling, &pooled);
+                parts.push(e.resize_like(&pooled, x, true));
+                let cat = e.concat(&parts);
+                let projected = e.conv(project, &cat);
+                cls.forward(e, &projected)
             }
             FastDecoder::PspNet { stages, cls } => {
                 let mut parts = vec![x.clone()];
                 for (bins, conv) in stages {
-                    let pooled = conv.forward(&ops::adaptive_avg_pool(x, *bins));
-                    parts.push(ops::resize_bilinear(&pooled, x.h, x.w, true));
+                    let pooled = e.adaptive_avg_pool(x, *bins);
+                    let pooled = e.conv(conv, &pooled);
+                    parts.push(e.resize_like(&pooled, x, true));
                 }
-                let refs: Vec<&Feat> = parts.iter().collect();
-                cls.forward(&Feat::concat(&refs))
+                let cat = e.concat(&parts);
+                cls.forward(e, &cat)
             }
             FastDecoder::DaNet {
                 reduce_position,
@@ -397,21 +427,20 @@ impl FastModel {
                 after_channel,
                 classifier,
             } => {
-                let p = reduce_position.forward(x);
-                let pa = ops::position_attention(
-                    &query.forward(&p),
-                    &key.forward(&p),
-                    &value.forward(&p),
-                    &p,
-                    *position_gamma,
-                );
-                let mut sa = after_position.forward(&pa);
-                let c = reduce_channel.forward(x);
-                let sc = after_channel.forward(&ops::channel_attention(&c, *channel_gamma));
-                sa.add_assign(&sc);
-                classifier.forward(&sa)
+                let p = e.conv(reduce_position, x);
+                let (q, k, v) = (e.conv(query, &p), e.conv(key, &p), e.conv(value, &p));
+                let pa = e.position_attention(&q, &k, &v, &p, *position_gamma);
+                let sa = e.conv(after_position, &pa);
+                let c = e.conv(reduce_channel, x);
+                let ca = e.channel_attention(&c, *channel_gamma);
+                let sc = e.conv(after_channel, &ca);
+                let sum = e.add(sa, &sc);
+                e.conv(classifier, &sum)
             }
-            FastDecoder::Pointwise { conv, classifier } => classifier.forward(&conv.forward(x)),
+            FastDecoder::Pointwise { conv, classifier } => {
+                let h = e.conv(conv, x);
+                e.conv(classifier, &h)
+            }
         }
     }
 }
@@ -468,13 +497,13 @@ fn compile_hrnet(h: &HrNet) -> FastHrNet {
     }
 }
 
-fn hrnet_forward(h: &FastHrNet, x: &Feat) -> Feat {
+fn hrnet_forward<E: Exec>(e: &mut E, h: &FastHrNet, x: &E::T) -> E::T {
     let align = memseg_models::hrnet::ALIGN_CORNERS;
-    let mut x = h.stem[0].forward(x);
+    let mut x = e.conv(&h.stem[0], x);
     for s in &h.stem[1..] {
-        x = s.forward(&x);
+        x = e.conv(s, &x);
     }
-    let mut xs = vec![run_blocks(&h.layer1, x)];
+    let mut xs = vec![run_blocks(e, &h.layer1, x)];
     for (t, stage) in h.transitions.iter().zip(&h.stages) {
         let last = xs.last().expect("a branch").clone();
         xs = t
@@ -483,17 +512,17 @@ fn hrnet_forward(h: &FastHrNet, x: &Feat) -> Feat {
             .map(|(i, p)| {
                 let input = if i < xs.len() { &xs[i] } else { &last };
                 match p {
-                    Some(c) => c.forward(input),
+                    Some(c) => e.conv(c, input),
                     None => input.clone(),
                 }
             })
             .collect();
         for m in stage {
-            let ys: Vec<Feat> = m
+            let ys: Vec<E::T> = m
                 .branches
                 .iter()
                 .zip(std::mem::take(&mut xs))
-                .map(|(b, x)| run_blocks(b, x))
+                .map(|(b, x)| run_blocks(e, b, x))
                 .collect();
             if ys.len() == 1 {
                 xs = ys;
@@ -504,46 +533,45 @@ fn hrnet_forward(h: &FastHrNet, x: &Feat) -> Feat {
                 .iter()
                 .enumerate()
                 .map(|(to, paths)| {
-                    let (th, tw) = (ys[to].h, ys[to].w);
-                    let mut sum: Option<Feat> = None;
+                    let mut sum: Option<E::T> = None;
                     for (from, path) in paths.iter().enumerate() {
                         let y = match path {
                             FastFuse::Identity => ys[from].clone(),
-                            FastFuse::Up(c) => ops::resize_bilinear(&c.forward(&ys[from]), th, tw, align),
+                            FastFuse::Up(c) => {
+                                let y = e.conv(c, &ys[from]);
+                                e.resize_like(&y, &ys[to], align)
+                            }
                             FastFuse::Down(steps) => {
-                                let mut y = steps[0].forward(&ys[from]);
+                                let mut y = e.conv(&steps[0], &ys[from]);
                                 for s in &steps[1..] {
-                                    y = s.forward(&y);
+                                    y = e.conv(s, &y);
                                 }
                                 y
                             }
                         };
-                        match &mut sum {
-                            Some(s) => s.add_assign(&y),
-                            None => sum = Some(y),
-                        }
+                        sum = Some(match sum {
+                            Some(s) => e.add(s, &y),
+                            None => y,
+                        });
                     }
-                    let mut s = sum.expect("at least one branch");
-                    s.relu();
-                    s
+                    let s = sum.expect("at least one branch");
+                    e.relu(s)
                 })
                 .collect();
         }
     }
-    let (h0, w0) = (xs[0].h, xs[0].w);
-    let ups: Vec<Feat> = xs
+    let ups: Vec<E::T> = xs
         .iter()
         .enumerate()
         .map(|(i, x)| {
             if i == 0 {
                 x.clone()
             } else {
-                ops::resize_bilinear(x, h0, w0, align)
+                e.resize_like(x, &xs[0], align)
             }
         })
         .collect();
-    let refs: Vec<&Feat> = ups.iter().collect();
-    Feat::concat(&refs)
+    e.concat(&ups)
 }
 
 /// Each operator allocates its output map (tens of MB at 688x512). glibc hands such blocks back

@@ -1,0 +1,76 @@
+//! The operator set the network's forward pass is written in, once: [`Native`] executes it on
+//! NHWC maps, the ONNX exporter records it as a graph. One definition of the network keeps the
+//! exported file and the runtime from drifting apart.
+
+use crate::conv::Conv;
+use crate::ops::{self, MemoryRead};
+use crate::tensor::Feat;
+
+pub(crate) trait Exec {
+    type T: Clone;
+    fn conv(&mut self, c: &Conv, x: &Self::T) -> Self::T;
+    /// `a + b`, elementwise.
+    fn add(&mut self, a: Self::T, b: &Self::T) -> Self::T;
+    fn relu(&mut self, x: Self::T) -> Self::T;
+    /// 3x3 max pooling, stride 2, padding 1.
+    fn max_pool_3x3_s2(&mut self, x: &Self::T) -> Self::T;
+    /// PyTorch's adaptive average pooling to `bins x bins`.
+    fn adaptive_avg_pool(&mut self, x: &Self::T, bins: usize) -> Self::T;
+    /// Bilinear resize of `x` to the spatial size of `like`.
+    fn resize_like(&mut self, x: &Self::T, like: &Self::T, align_corners: bool) -> Self::T;
+    /// Concatenation along the channels.
+    fn concat(&mut self, parts: &[Self::T]) -> Self::T;
+    fn position_attention(&mut self, q: &Self::T, k: &Self::T, v: &Self::T, x: &Self::T, gamma: f32) -> Self::T;
+    fn channel_attention(&mut self, x: &Self::T, gamma: f32) -> Self::T;
+    fn memory_read(&mut self, m: &MemoryRead, f: &Self::T) -> Self::T;
+}
+
+/// Runs the operators on NHWC maps.
+pub(crate) struct Native;
+
+impl Exec for Native {
+    type T = Feat;
+
+    fn conv(&mut self, c: &Conv, x: &Feat) -> Feat {
+        c.forward(x)
+    }
+
+    fn add(&mut self, mut a: Feat, b: &Feat) -> Feat {
+        a.add_assign(b);
+        a
+    }
+
+    fn relu(&mut self, mut x: Feat) -> Feat {
+        x.relu();
+        x
+    }
+
+    fn max_pool_3x3_s2(&mut self, x: &Feat) -> Feat {
+        crate::profile::timed(|| "max pool".into(), || ops::max_pool_3x3_s2(x))
+    }
+
+    fn adaptive_avg_pool(&mut self, x: &Feat, bins: usize) -> Feat {
+        ops::adaptive_avg_pool(x, bins)
+    }
+
+    fn resize_like(&mut self, x: &Feat, like: &Feat, align_corners: bool) -> Feat {
+        ops::resize_bilinear(x, like.h, like.w, align_corners)
+    }
+
+    fn concat(&mut self, parts: &[Feat]) -> Feat {
+        let refs: Vec<&Feat> = parts.iter().collect();
+        Feat::concat(&refs)
+    }
+
+    fn position_attention(&mut self, q: &Feat, k: &Feat, v: &Feat, x: &Feat, gamma: f32) -> Feat {
+        ops::position_attention(q, k, v, x, gamma)
+    }
+
+    fn channel_attention(&mut self, x: &Feat, gamma: f32) -> Feat {
+        ops::channel_attention(x, gamma)
+    }
+
+    fn memory_read(&mut self, m: &MemoryRead, f: &Feat) -> Feat {
+        crate::profile::timed(|| "memory read".into(), || m.forward(f))
+    }
+}

@@ -1,0 +1,447 @@
+//! ONNX export of a compiled network: the runtime's own forward pass ([`crate::exec::Exec`])
+//! recorded as an opset-17 graph, BatchNorm already folded and the memory items baked in as
+//! constants. Only standard operators are written (Conv, Relu, Clip, Add, MaxPool,
+//! GlobalAveragePool, MatMul, Resize, Concat, Reshape, Transpose, Softmax, ReduceL2, ReduceMax,
+//! ArgMax, Cast), so TensorRT, OpenVINO, ONNX Runtime and tract all read the file.
+
+mod proto;
+
+use crate::FastModel;
+use crate::conv::{Act, Conv};
+use crate::exec::Exec;
+use crate::ops::MemoryRead;
+use proto::Message;
+
+/// What the exported graph returns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OnnxOutput {
+    /// `logits`: float, N x classes x H x W.
+    Logits,
+    /// `mask`: uint8 class ids, N x H x W (argmax inside the graph).
+    Mask,
+}
+
+#[derive(Clone, Debug)]
+pub struct OnnxOptions {
+    /// A fixed input height and width; `None` leaves them symbolic (`height`, `width`).
+    pub size: Option<(usize, usize)>,
+    /// A fixed batch size; `None` leaves it symbolic (`batch`).
+    pub batch: Option<usize>,
+    pub output: OnnxOutput,
+    /// Take RGB in 0..255 and normalise inside the graph (x - mean) / std, instead of an input
+    /// already normalised as in training.
+    pub normalize: Option<([f32; 3], [f32; 3])>,
+    /// Extra `metadata_props` (key, value), e.g. class names and colours.
+    pub metadata: Vec<(String, String)>,
+}
+
+const OPSET: i64 = 17;
+/// ONNX IR version 8 goes with opsets up to 18.
+const IR_VERSION: i64 = 8;
+const FLOAT: i64 = 1;
+const UINT8: i64 = 2;
+const INT64: i64 = 7;
+
+/// A value of the graph: its name, channels, and spatial size when the input size is fixed.
+#[derive(Clone, Debug)]
+pub(crate) struct Value {
+    name: String,
+    channels: usize,
+    hw: Option<(usize, usize)>,
+}
+
+enum Attr<'a> {
+    Int(&'a str, i64),
+    Ints(&'a str, &'a [i64]),
+    Str(&'a str, &'a str),
+}
+
+fn attribute(a: &Attr) -> Message {
+    // AttributeProto: name 1, i 3, s 4, ints 8, type 20 (INT 2, STRING 3, INTS 7).
+    match a {
+        Attr::Int(n, v) => Message::new().string(1, n).int(3, *v).int(20, 2),
+        Attr::Str(n, v) => Message::new().string(1, n).bytes(4, v.as_bytes()).int(20, 3),
+        Attr::Ints(n, v) => Message::new().string(1, n).packed_ints(8, v).int(20, 7),
+    }
+}
+
+fn dims_i64(dims: &[usize]) -> Vec<i64> {
+    dims.iter().map(|&d| d as i64).collect()
+}
+
+/// Records operators as ONNX nodes.
+struct Recorder {
+    nodes: Vec<Message>,
+    initializers: Vec<Message>,
+    counter: usize,
+}
+
+impl Recorder {
+    fn fresh(&mut self, hint: &str) -> String {
+        self.counter += 1;
+        format!("{hint}_{}", self.counter)
+    }
+
+    fn tensor(&mut self, hint: &str, dims: &[usize], data_type: i64, raw: Vec<u8>) -> String {
+        let name = self.fresh(hint);
+        // TensorProto: dims 1, data_type 2, name 8, raw_data 9 (little-endian).
+        self.initializers.push(
+            Message::new()
+                .packed_ints(1, &dims_i64(dims))
+                .int(2, data_type)
+                .string(8, &name)
+                .bytes(9, &raw),
+        );
+        name
+    }
+
+    fn floats(&mut self, hint: &str, dims: &[usize], data: &[f32]) -> String {
+        assert_eq!(dims.iter().product::<usize>(), data.len(), "{hint}: shape and data");
+        self.tensor(hint, dims, FLOAT, data.iter().flat_map(|v| v.to_le_bytes()).collect())
+    }
+
+    fn ints(&mut self, hint: &str, data: &[i64]) -> String {
+        self.tensor(
+            hint,
+            &[data.len()],
+            INT64,
+            data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        )
+    }
+
+    fn scalar(&mut self, hint: &str, v: f32) -> String {
+        self.floats(hint, &[], &[v])
+    }
+
+    /// One node with one output; returns the output's name.
+    fn node(&mut self, op: &str, inputs: &[&str], attrs: &[Attr]) -> String {
+        let out = self.fresh(&op.to_lowercase());
+        self.node_named(op, inputs, attrs, &out);
+        out
+    }
+
+    fn node_named(&mut self, op: &str, inputs: &[&str], attrs: &[Attr], out: &str) {
+        // NodeProto: input 1, output 2, name 3, op_type 4, attribute 5.
+        let mut m = Message::new();
+        for i in inputs {
+            m = m.string(1, i);
+        }
+        m = m.string(2, out).string(3, out).string(4, op);
+        for a in attrs {
+            m = m.message(5, &attribute(a));
+        }
+        self.nodes.push(m);
+    }
+
+    fn value(&self, name: String, channels: usize, hw: Option<(usize, usize)>) -> Value {
+        Value { name, channels, hw }
+    }
+
+    /// Flattens N x C x H x W to N x C x (H*W).
+    fn flatten_spatial(&mut self, x: &Value) -> String {
+        let shape = self.ints("flat_shape", &[0, 0, -1]);
+        self.node("Reshape", &[&x.name, &shape], &[])
+    }
+
+    fn transpose_last(&mut self, x: &str) -> String {
+        self.node("Transpose", &[x], &[Attr::Ints("perm", &[0, 2, 1])])
+    }
+
+    /// `x + gamma * o`, with `o` (N x C x HW) reshaped back to the shape of `x`.
+    fn residual(&mut self, o: &str, x: &Value, gamma: f32) -> Value {
+        let shape = self.node("Shape", &[&x.name], &[]);
+        let o = self.node("Reshape", &[o, &shape], &[]);
+        let g = self.scalar("gamma", gamma);
+        let scaled = self.node("Mul", &[&o, &g], &[]);
+        let out = self.node("Add", &[&x.name, &scaled], &[]);
+        self.value(out, x.channels, x.hw)
+    }
+
+    /// `H x W` matrix rows of PyTorch's adaptive average pooling along one axis.
+    fn pooling_matrix(len: usize, bins: usize) -> Vec<f32> {
+        let mut m = vec![0.0; bins * len];
+        for b in 0..bins {
+            let (lo, hi) = (b * len / bins, ((b + 1) * len).div_ceil(bins));
+            for i in lo..hi {
+                m[b * len + i] = 1.0 / (hi - lo) as f32;
+            }
+        }
+        m
+    }
+}
+
+/// The OIHW weights of a compiled convolution (it stores them as `[tap][cin][cout]`, or
+/// `[tap][c]` when depthwise).
+fn oihw(c: &Conv) -> (Vec<f32>, [usize; 4]) {
+    let taps = c.k * c.k;
+    let per_out = if c.depthwise { 1 } else { c.cin };
+    let mut w = vec![0.0; c.cout * per_out * taps];
+    for co in 0..c.cout {
+        for ci in 0..per_out {
+            for t in 0..taps {
+                let src = if c.depthwise {
+                    t * c.cout + co
+                } else {
+                    (t * c.cin + ci) * c.cout + co
+                };
+                w[(co * per_out + ci) * taps + t] = c.weight[src];
+            }
+        }
+    }
+    (w, [c.cout, per_out, c.k, c.k])
+}
+
+impl Exec for Recorder {
+    type T = Value;
+
+    fn conv(&mut self, c: &Conv, x: &Value) -> Value {
+        let (w, dims) = oihw(c);
+        let w = self.floats("weight", &dims, &w);
+        let b = self.floats("bias", &[c.cout], &c.bias);
+        let (k, s, d, p) = (c.k as i64, c.stride as i64, c.dilation as i64, c.pad as i64);
+        let group = if c.depthwise { c.cout as i64 } else { 1 };
+        let y = self.node(
+            "Conv",
+            &[&x.name, &w, &b],
+            &[
+                Attr::Ints("kernel_shape", &[k, k]),
+                Attr::Ints("strides", &[s, s]),
+                Attr::Ints("dilations", &[d, d]),
+                Attr::Ints("pads", &[p, p, p, p]),
+                Attr::Int("group", group),
+            ],
+        );
+        let y = match c.act {
+            Act::None => y,
+            Act::Relu => self.node("Relu", &[&y], &[]),
+            Act::Relu6 => {
+                let (lo, hi) = (self.scalar("zero", 0.0), self.scalar("six", 6.0));
+                self.node("Clip", &[&y, &lo, &hi], &[])
+            }
+        };
+        self.value(y, c.cout, x.hw.map(|(h, w)| c.out_size(h, w)))
+    }
+
+    fn add(&mut self, a: Value, b: &Value) -> Value {
+        let y = self.node("Add", &[&a.name, &b.name], &[]);
+        self.value(y, a.channels, a.hw)
+    }
+
+    fn relu(&mut self, x: Value) -> Value {
+        let y = self.node("Relu", &[&x.name], &[]);
+        self.value(y, x.channels, x.hw)
+    }
+
+    fn max_pool_3x3_s2(&mut self, x: &Value) -> Value {
+        let y = self.node(
+            "MaxPool",
+            &[&x.name],
+            &[
+                Attr::Ints("kernel_shape", &[3, 3]),
+                Attr::Ints("strides", &[2, 2]),
+                Attr::Ints("pads", &[1, 1, 1, 1]),
+            ],
+        );
+        self.value(y, x.channels, x.hw.map(|(h, w)| ((h - 1) / 2 + 1, (w - 1) / 2 + 1)))
+    }
+
+    fn adaptive_avg_pool(&mut self, x: &Value, bins: usize) -> Value {
+        if bins == 1 {
+            let y = self.node("GlobalAveragePool", &[&x.name], &[]);
+            return self.value(y, x.channels, Some((1, 1)));
+        }
+        // Uneven bins (PyTorch's floor/ceil edges) are no single AveragePool: pool each axis
+        // by a constant matrix instead, P_h x X x P_w^T.
+        let (h, w) =
+            x.hw.expect("adaptive pooling needs a fixed input size (checked before export)");
+        let ph = Self::pooling_matrix(h, bins);
+        let pw = Self::pooling_matrix(w, bins);
+        let mut pw_t = vec![0.0; w * bins];
+        for b in 0..bins {
+            for i in 0..w {
+                pw_t[i * bins + b] = pw[b * w + i];
+            }
+        }
+        let ph = self.floats("pool_rows", &[bins, h], &ph);
+        let pw_t = self.floats("pool_cols", &[w, bins], &pw_t);
+        let rows = self.node("MatMul", &[&ph, &x.name], &[]);
+        let y = self.node("MatMul", &[&rows, &pw_t], &[]);
+        self.value(y, x.channels, Some((bins, bins)))
+    }
+
+    fn resize_like(&mut self, x: &Value, like: &Value, align_corners: bool) -> Value {
+        if x.hw.is_some() && x.hw == like.hw {
+            return x.clone();
+        }
+        let (s0, s2, s4) = (self.ints("at0", &[0]), self.ints("at2", &[2]), self.ints("at4", &[4]));
+        let x_shape = self.node("Shape", &[&x.name], &[]);
+        let like_shape = self.node("Shape", &[&like.name], &[]);
+        let nc = self.node("Slice", &[&x_shape, &s0, &s2], &[]);
+        let hw = self.node("Slice", &[&like_shape, &s2, &s4], &[]);
+        let sizes = self.node("Concat", &[&nc, &hw], &[Attr::Int("axis", 0)]);
+        // PyTorch's align_corners = false is ONNX's half_pixel (edge taps clamp in both).
+        let mode = if align_corners { "align_corners" } else { "half_pixel" };
+        let y = self.node(
+            "Resize",
+            &[&x.name, "", "", &sizes],
+            &[
+                Attr::Str("mode", "linear"),
+                Attr::Str("coordinate_transformation_mode", mode),
+            ],
+        );
+        self.value(y, x.channels, like.hw)
+    }
+
+    fn concat(&mut self, parts: &[Value]) -> Value {
+        let names: Vec<&str> = parts.iter().map(|p| p.name.as_str()).collect();
+        let y = self.node("Concat", &names, &[Attr::Int("axis", 1)]);
+        self.value(y, parts.iter().map(|p| p.channels).sum(), parts[0].hw)
+    }
+
+    fn position_attention(&mut self, q: &Value, k: &Value, v: &Value, x: &Value, gamma: f32) -> Value {
+        // energy = Q^T K (N x HW x HW), softmax over keys, out = V att^T.
+        let qf = self.flatten_spatial(q);
+        let qt = self.transpose_last(&qf);
+        let kf = self.flatten_spatial(k);
+        let energy = self.node("MatMul", &[&qt, &kf], &[]);
+        let att = self.node("Softmax", &[&energy], &[Attr::Int("axis", -1)]);
+        let att_t = self.transpose_last(&att);
+        let vf = self.flatten_spatial(v);
+        let o = self.node("MatMul", &[&vf, &att_t], &[]);
+        self.residual(&o, x, gamma)
+    }
+
+    fn channel_attention(&mut self, x: &Value, gamma: f32) -> Value {
+        // energy = X X^T (N x C x C), softmax(max - energy), out = att X.
+        let xf = self.flatten_spatial(x);
+        let xt = self.transpose_last(&xf);
+        let energy = self.node("MatMul", &[&xf, &xt], &[]);
+        let max = self.node(
+            "ReduceMax",
+            &[&energy],
+            &[Attr::Ints("axes", &[-1]), Attr::Int("keepdims", 1)],
+        );
+        let flipped = self.node("Sub", &[&max, &energy], &[]);
+        let att = self.node("Softmax", &[&flipped], &[Attr::Int("axis", -1)]);
+        let o = self.node("MatMul", &[&att, &xf], &[]);
+        self.residual(&o, x, gamma)
+    }
+
+    fn memory_read(&mut self, m: &MemoryRead, f: &Value) -> Value {
+        // Cosine similarities and the weighted sum of items are 1x1 convolutions with the items
+        // as weights; gamma is folded into the second.
+        let norm = self.node(
+            "ReduceL2",
+            &[&f.name],
+            &[Attr::Ints("axes", &[1]), Attr::Int("keepdims", 1)],
+        );
+        let eps = self.scalar("eps", 1e-12);
+        let norm = self.node("Max", &[&norm, &eps], &[]);
+        let unit = self.node("Div", &[&f.name, &norm], &[]);
+        let items = self.floats("memory_items", &[m.k, m.d, 1, 1], &m.items);
+        let scores = self.node("Conv", &[&unit, &items], &[Attr::Ints("kernel_shape", &[1, 1])]);
+        let weights = self.node("Softmax", &[&scores], &[Attr::Int("axis", 1)]);
+        let scaled: Vec<f32> = m.items_t.iter().map(|v| v * m.gamma).collect();
+        let items_t = self.floats("memory_items_t", &[m.d, m.k, 1, 1], &scaled);
+        let read = self.node("Conv", &[&weights, &items_t], &[Attr::Ints("kernel_shape", &[1, 1])]);
+        let base = if m.normalize_query { unit } else { f.name.clone() };
+        let y = self.node("Add", &[&base, &read], &[]);
+        self.value(y, f.channels, f.hw)
+    }
+}
+
+fn value_info(name: &str, elem_type: i64, dims: &[Result<usize, &str>]) -> Message {
+    // ValueInfoProto{name 1, type 2}, TypeProto{tensor_type 1}, Tensor{elem_type 1, shape 2},
+    // TensorShapeProto{dim 1}, Dimension{dim_value 1, dim_param 2}.
+    let mut shape = Message::new();
+    for d in dims {
+        let dim = match d {
+            Ok(v) => Message::new().int(1, *v as i64),
+            Err(p) => Message::new().string(2, p),
+        };
+        shape = shape.message(1, &dim);
+    }
+    let tensor = Message::new().int(1, elem_type).message(2, &shape);
+    Message::new()
+        .string(1, name)
+        .message(2, &Message::new().message(1, &tensor))
+}
+
+impl FastModel {
+    /// The network as an ONNX file (bytes): input `image` (N x 3 x H x W, float), output
+    /// `logits` or `mask` (see [`OnnxOutput`]).
+    pub fn to_onnx(&self, options: &OnnxOptions) -> Result<Vec<u8>, String> {
+        if let (Some(what), None) = (self.needs_fixed_size(), options.size) {
+            return Err(format!("{what} exports only at a fixed input size: give one"));
+        }
+        let mut r = Recorder {
+            nodes: Vec::new(),
+            initializers: Vec::new(),
+            counter: 0,
+        };
+        let input = "image";
+        let mut x = r.value(input.to_string(), 3, options.size);
+        if let Some((mean, std)) = options.normalize {
+            let mean = r.floats("mean", &[1, 3, 1, 1], &mean);
+            let inv: Vec<f32> = std.iter().map(|s| 1.0 / s).collect();
+            let inv = r.floats("inv_std", &[1, 3, 1, 1], &inv);
+            let centred = r.node("Sub", &[input, &mean], &[]);
+            x.name = r.node("Mul", &[&centred, &inv], &[]);
+        }
+        let logits = self.run_logits(&mut r, &x);
+        let batch = options.batch.ok_or("batch");
+        let (h, w) = match options.size {
+            Some((h, w)) => (Ok(h), Ok(w)),
+            None => (Err("height"), Err("width")),
+        };
+        let output = match options.output {
+            OnnxOutput::Logits => {
+                r.node_named("Identity", &[&logits.name], &[], "logits");
+                value_info("logits", FLOAT, &[batch, Ok(self.classes), h, w])
+            }
+            OnnxOutput::Mask => {
+                let ids = r.node(
+                    "ArgMax",
+                    &[&logits.name],
+                    &[Attr::Int("axis", 1), Attr::Int("keepdims", 0)],
+                );
+                r.node_named("Cast", &[&ids], &[Attr::Int("to", UINT8)], "mask");
+                value_info("mask", UINT8, &[batch, h, w])
+            }
+        };
+        // GraphProto: node 1, name 2, initializer 5, input 11, output 12.
+        let mut graph = Message::new();
+        for n in &r.nodes {
+            graph = graph.message(1, n);
+        }
+        graph = graph.string(2, "memseg");
+        for t in &r.initializers {
+            graph = graph.message(5, t);
+        }
+        graph = graph
+            .message(11, &value_info(input, FLOAT, &[batch, Ok(3), h, w]))
+            .message(12, &output);
+        let opset = Message::new().string(1, "").int(2, OPSET);
+        let meta = |k: &str, v: &str| Message::new().string(1, k).string(2, v);
+        let input_note = match options.normalize {
+            Some(_) => "RGB, 0..255, normalised inside the graph",
+            None => "RGB normalised as in training: (x - mean) / std per channel, x in 0..255",
+        };
+        // ModelProto: ir_version 1, producer_name 2, producer_version 3, doc_string 6, graph 7,
+        // opset_import 8, metadata_props 14 (StringStringEntryProto: key 1, value 2).
+        let model = Message::new()
+            .int(1, IR_VERSION)
+            .string(2, "memseg")
+            .string(3, env!("CARGO_PKG_VERSION"))
+            .string(6, "memseg segmentation network (memory items baked in)")
+            .message(7, &graph)
+            .message(8, &opset)
+            .message(14, &meta("classes", &self.classes.to_string()))
+            .message(14, &meta("input", input_note));
+        let model = options
+            .metadata
+            .iter()
+            .fold(model, |m, (k, v)| m.message(14, &meta(k, v)));
+        Ok(model.0)
+    }
+}
