@@ -15,8 +15,33 @@ official MobileNetV2 is stored whole, with seeded random weights and BN statisti
 legacy (pre-1.6) format, like the 2019 checkpoints. Two bare memory-item tensors
 (`torch.save(tensor)`, zip and legacy) test `read_memory_items`.
 
-Regenerate (torchvision only needed here, never in CI):
+mmsegmentation layouts (format `mmseg`): whole `EncoderDecoder`s built by mmseg 1.2.2 itself
+(`mmseg.registry.MODELS`, BN instead of SyncBN), so the keys carry `backbone.`, `decode_head.`
+and `auxiliary_head.` as a real mmseg checkpoint does; every tensor, heads included, is filled
+by the formula. The features are mmseg's own forward (`EncoderDecoder.extract_feat`):
+- `mmseg-resnetv1c50`: ResNetV1c depth 50 with `stem_channels=128` (the 3->64->64->128 deep stem
+  of memseg's `resnet50`), `dilations=(1,1,2,4), strides=(1,2,1,1)` (OS8) and
+  `contract_dilation=False` (memseg dilates every block of a stage); ASPPHead + FCNHead aux as
+  deeplabv3_r50-d8. Features: layer3 (aux) and layer4 outputs.
+- `mmseg-resnetv1c50-stem64`: the same with mmseg's default `stem_channels=64` (the
+  open-mmlab resnet50_v1c layout); keys only, for the documented stem shape mismatches.
+- `mmseg-mobilenetv2`: MobileNetV2 with deeplabv3_m-v2-d8's `strides=(1,2,2,1,1,1,1)`, its
+  depthwise dilations then set to memseg's (CSAIL) OS8 schedule: mmseg dilates only the first
+  block of a layer. Features: layer5 (block 13, aux) and layer7 outputs.
+- `mmseg-hrnetv2-w48`: HRNet with fcn_hr48's `extra`, FCNHead (resize_concat) as decode head;
+  features = the head's `_transform_inputs` of the four branches (720 channels at stride 4).
+  Its input is 1x3x29x32 (`input` in the entry): mmseg's fuse layers upsample by 2**(j-i) and
+  then resize, which equals memseg's direct resize only when each branch is exactly twice the
+  next, as here (at 25x29 the branches are 7x8 and 4x4).
+The script prints the model differences of mmseg's own settings against memseg (rel-L2).
+
+mmcv-lite has no compiled ops and mmseg 1.2.2 imports `mmcv.ops` at import time (point_sample,
+sigmoid_focal_loss), so `import_mmseg` puts a stub `mmcv.ops` in `sys.modules` first; none of
+the modules built here uses an op.
+
+Regenerate (torchvision and mmseg only needed here, never in CI):
   /work/venv/bin/pip install --no-deps torchvision==0.24.1
+  /work/venv/bin/pip install mmcv-lite==2.1.0 mmengine==0.10.7 mmsegmentation==1.2.2 ftfy regex
   /work/venv/bin/python tools/reference/weights_golden.py crates/memseg-models/tests/fixtures
 """
 import json
@@ -33,6 +58,7 @@ import torchvision  # noqa: E402
 from torchvision.models.resnet import BasicBlock, Bottleneck  # noqa: E402
 
 INPUT = (1, 3, 25, 29)
+HRNET_INPUT = (1, 3, 29, 32)  # the mmseg HRNet layout's, see the docstring
 CLASSES = 5
 
 
@@ -325,14 +351,116 @@ class OfficialDeeplabMem(nn.Module):
         return F.interpolate(pred, size=(h, w), mode="bilinear", align_corners=True)
 
 
+# ---- mmsegmentation 1.2.2: whole EncoderDecoders from mmseg's registry ----
+def import_mmseg():
+    """Imports mmseg with a stub `mmcv.ops` (mmcv-lite ships no compiled ops; mmseg imports a
+    few at import time, and nothing built here calls one)."""
+    import types
+
+    ops = types.ModuleType("mmcv.ops")
+
+    def missing(name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+
+        def f(*args, **kwargs):
+            raise RuntimeError(f"mmcv.ops.{name} needs mmcv's compiled ops (mmcv-lite has none)")
+        return f
+
+    ops.__getattr__ = missing
+    sys.modules["mmcv.ops"] = ops
+    import mmcv
+    mmcv.ops = ops
+    import mmengine
+    import mmseg
+    from mmseg.registry import MODELS
+    from mmseg.utils import register_all_modules
+    register_all_modules()
+    print(f"mmseg {mmseg.__version__}, mmcv {mmcv.__version__}, mmengine {mmengine.__version__}")
+    return MODELS
+
+
+MM_BN = dict(type="BN", requires_grad=True)
+
+
+def mm_aspp(cin, aux_cin):
+    """deeplabv3_r50-d8's heads (ASPPHead on the last output, FCNHead aux on the third)."""
+    return dict(
+        decode_head=dict(type="ASPPHead", in_channels=cin, in_index=3, channels=512, dilations=(1, 12, 24, 36),
+                         dropout_ratio=0.1, num_classes=CLASSES, norm_cfg=MM_BN, align_corners=False),
+        auxiliary_head=dict(type="FCNHead", in_channels=aux_cin, in_index=2, channels=256, num_convs=1,
+                            concat_input=False, dropout_ratio=0.1, num_classes=CLASSES, norm_cfg=MM_BN,
+                            align_corners=False))
+
+
+def mm_resnetv1c50(MODELS, stem_channels=128, contract_dilation=False):
+    bb = dict(type="ResNetV1c", depth=50, stem_channels=stem_channels, num_stages=4, out_indices=(0, 1, 2, 3),
+              dilations=(1, 1, 2, 4), strides=(1, 2, 1, 1), norm_cfg=MM_BN, norm_eval=False, style="pytorch",
+              contract_dilation=contract_dilation)
+    return MODELS.build(dict(type="EncoderDecoder", backbone=bb, **mm_aspp(2048, 1024))).eval()
+
+
+def mm_mobilenetv2(MODELS):
+    bb = dict(type="MobileNetV2", widen_factor=1.0, strides=(1, 2, 2, 1, 1, 1, 1), dilations=(1, 1, 1, 2, 2, 4, 4),
+              out_indices=(1, 2, 4, 6), norm_cfg=MM_BN)
+    heads = mm_aspp(320, 96)
+    heads["auxiliary_head"]["in_index"] = 2  # out_indices (1, 2, 4, 6): layer5, 96 channels
+    heads["decode_head"]["in_index"] = 3
+    return MODELS.build(dict(type="EncoderDecoder", backbone=bb, **heads)).eval()
+
+
+def mm_csail_dilation(seg, os_):
+    """memseg's (CSAIL) MobileNetV2 schedule, mobilenetv2.rs: from features[7] (and [14]) on,
+    dilation d7 (d14), the formerly strided block getting half of it."""
+    d7, d14 = {8: (2, 4), 16: (1, 2), 32: (1, 1)}[os_]
+    index = 1
+    bb = seg.backbone
+    for name in bb.layers:
+        for block in getattr(bb, name):
+            d = d14 if index >= 14 else d7 if index >= 7 else 1
+            if d > 1 and index in (7, 14):
+                d //= 2
+            dw = block.conv[-2].conv
+            assert dw.groups == dw.in_channels and (dw.stride == (1, 1) or d == 1)
+            dw.dilation, dw.padding = (d, d), (d, d)
+            index += 1
+
+
+def mm_hrnetv2_w48(MODELS):
+    extra = dict(
+        stage1=dict(num_modules=1, num_branches=1, block="BOTTLENECK", num_blocks=(4,), num_channels=(64,)),
+        stage2=dict(num_modules=1, num_branches=2, block="BASIC", num_blocks=(4, 4), num_channels=(48, 96)),
+        stage3=dict(num_modules=4, num_branches=3, block="BASIC", num_blocks=(4, 4, 4), num_channels=(48, 96, 192)),
+        stage4=dict(num_modules=3, num_branches=4, block="BASIC", num_blocks=(4, 4, 4, 4),
+                    num_channels=(48, 96, 192, 384)))
+    bb = dict(type="HRNet", norm_cfg=MM_BN, norm_eval=False, extra=extra)
+    head = dict(type="FCNHead", in_channels=[48, 96, 192, 384], in_index=(0, 1, 2, 3), channels=720,
+                input_transform="resize_concat", kernel_size=1, num_convs=1, concat_input=False, dropout_ratio=-1,
+                num_classes=CLASSES, norm_cfg=MM_BN, align_corners=False)
+    return MODELS.build(dict(type="EncoderDecoder", backbone=bb, decode_head=head)).eval()
+
+
+def mm_hrnet_features(seg, x):
+    f = seg.decode_head._transform_inputs(seg.extract_feat(x))
+    return f, f
+
+
+def rel(a, b):
+    return float((a - b).norm() / b.norm())
+
+
 def flat(t):
     return [float("%.9g" % v) for v in t.detach().reshape(-1).tolist()]
 
 
-def main(out_dir):
-    n = INPUT[0] * INPUT[1] * INPUT[2] * INPUT[3]
+def make_input(shape):
+    n = shape[0] * shape[1] * shape[2] * shape[3]
     i = torch.arange(n, dtype=torch.float64)
-    x = (torch.sin(0.13 * i + 0.2) + 0.5 * torch.cos(0.05 * i)).float().double().reshape(INPUT)
+    return (torch.sin(0.13 * i + 0.2) + 0.5 * torch.cos(0.05 * i)).float().double().reshape(shape)
+
+
+def main(out_dir):
+    x = make_input(INPUT)
     result = {"input": list(INPUT), "classes": CLASSES, "layouts": {}}
 
     def record(fmt, model_name, keys, aux, f, extra=None):
@@ -393,6 +521,47 @@ def main(out_dir):
         aux, f = mv2.encoder(x)
         keys = [[k, list(t.shape), False, k] for k, t in sd.items()]
         record("official-mobilenetv2", "mobilenetv2-os32", keys, aux, f, dict(file="official_mobilenetv2_legacy.pth"))
+
+    MODELS = import_mmseg()
+    with torch.no_grad():
+        seg = mm_resnetv1c50(MODELS)
+        keys = fill_formula(seg)
+        outs = seg.extract_feat(x)
+        record("mmseg-resnetv1c50", "resnet50-os8-deeplabv3", keys, outs[2], outs[3], dict(format="mmseg"))
+        contracted = mm_resnetv1c50(MODELS, contract_dilation=True)
+        contracted.load_state_dict(seg.state_dict())
+        c = contracted.extract_feat(x)
+        print(f"  model difference, mmseg contract_dilation=True (deeplabv3_r50-d8's setting): "
+              f"layer3 {rel(c[2], outs[2]):.3g}, layer4 {rel(c[3], outs[3]):.3g}")
+
+        seg = mm_resnetv1c50(MODELS, stem_channels=64)
+        keys = fill_formula(seg)
+        result["layouts"]["mmseg-resnetv1c50-stem64"] = dict(model="resnet50-os8-deeplabv3", format="mmseg", keys=keys)
+        print(f"mmseg-resnetv1c50-stem64: {len(keys)} keys (no features)")
+
+        seg = mm_mobilenetv2(MODELS)
+        keys = fill_formula(seg)
+        own = seg.extract_feat(x)
+        mm_csail_dilation(seg, 8)
+        outs = seg.extract_feat(x)
+        record("mmseg-mobilenetv2", "mobilenetv2-os8-deeplabv3", keys, outs[2], outs[3], dict(format="mmseg"))
+        print(f"  model difference, mmseg's own m-v2-d8 dilations (first block of a layer only): "
+              f"layer5 {rel(own[2], outs[2]):.3g}, layer7 {rel(own[3], outs[3]):.3g}")
+
+        seg = mm_hrnetv2_w48(MODELS)
+        keys = fill_formula(seg, damp="stage")
+        hx = make_input(HRNET_INPUT)
+        record("mmseg-hrnetv2-w48", "hrnetv2w48-os4-upsampling", keys, *mm_hrnet_features(seg, hx),
+               dict(format="mmseg", input=list(HRNET_INPUT)))
+        # At the common input the branches are 7x8, 4x4, 2x2, 1x1: mmseg's fuse (upsample by 2,
+        # then resize) and a direct resize, as memseg and HRNet-Semantic-Segmentation do, differ.
+        direct = HRNetIC().eval()
+        direct.load_state_dict({k[len("backbone."):]: v for k, v in seg.state_dict().items()
+                                if k.startswith("backbone.")})
+        f_mm, _ = mm_hrnet_features(seg, x)
+        f_direct, _ = direct(x)
+        print(f"  model difference at {list(INPUT)}, mmseg fuse vs direct resize: {rel(f_mm, f_direct):.3g}; "
+              f"at {list(HRNET_INPUT)}: {rel(mm_hrnet_features(seg, hx)[0], direct(hx)[0]):.3g}")
 
     # Bare memory items, as the official memory_{epoch}.pt.
     mem = F.normalize(torch.rand(4, 6, generator=torch.Generator().manual_seed(3)), dim=1).float()

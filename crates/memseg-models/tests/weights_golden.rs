@@ -5,12 +5,17 @@
 //! `apply_pretrained`, so key mapping, file reading and dilation are all checked: zero missing,
 //! zero unused (documented heads aside), zero shape mismatches, and the encoder features (or the
 //! logits of a whole official checkpoint) agree to 1e-5 relative per tensor. The official
-//! MobileNetV2 is a real file in PyTorch's legacy format.
+//! MobileNetV2 is a real file in PyTorch's legacy format. The `mmseg-*` layouts are whole
+//! mmsegmentation 1.2.2 `EncoderDecoder`s (`backbone.*`, `decode_head.*`, `auxiliary_head.*`)
+//! built by mmseg itself; an entry's `format` names the format it is imported as, and `input`
+//! its input shape where it is not the common one.
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use memseg_models::formula::{formula_values, tensor_ids};
-use memseg_models::import::{read_memory_items, set_tensors, write_safetensors, write_safetensors_tensors};
+use memseg_models::import::{
+    ImportReport, read_memory_items, set_tensors, write_safetensors, write_safetensors_tensors,
+};
 use memseg_models::registry::{DecoderKind, EncoderKind, ModelSpec};
 use memseg_models::{BuildOptions, Segmentor, apply_pretrained, lookup};
 use memseg_nn::compare::assert_close;
@@ -45,8 +50,9 @@ fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
 }
 
-fn input(fx: &Value, device: &Device) -> Tensor<4> {
-    let shape = dims(&fx["input"]);
+/// The fixed input, at the layout's own shape where it has one.
+fn input(fx: &Value, layout: &Value, device: &Device) -> Tensor<4> {
+    let shape = dims(layout.get("input").unwrap_or(&fx["input"]));
     let n: usize = shape.iter().product();
     let v: Vec<f32> = (0..n)
         .map(|i| ((0.13 * i as f64 + 0.2).sin() + 0.5 * (0.05 * i as f64).cos()) as f32)
@@ -92,11 +98,14 @@ fn formula_file(layout: &Value, dir: &Path) -> PathBuf {
     path
 }
 
-/// Imports `path` as `format` into the layout's model, checks the report (no missing, unused or
-/// mismatched tensors; exactly the expected heads unused) and the features.
-fn check_layout(format: &str, path: Option<&Path>, heads: &[&str], expect_missing: &[&str]) {
+/// Imports `path` as the layout's format (its `format` field, else its name) into the layout's
+/// model, checks the report (no missing, unused or mismatched tensors; exactly the expected heads
+/// unused) and the features.
+fn check_layout(name: &str, path: Option<&Path>, heads: &[&str], expect_missing: &[&str]) -> ImportReport {
     let fx = fixture();
-    let layout = &fx["layouts"][format];
+    let layout = &fx["layouts"][name];
+    assert!(layout.is_object(), "{name}: no such layout in the fixture");
+    let format = layout.get("format").and_then(Value::as_str).unwrap_or(name);
     let device = Device::flex();
     let dir = tempfile::tempdir().unwrap();
     let path = match path {
@@ -109,11 +118,11 @@ fn check_layout(format: &str, path: Option<&Path>, heads: &[&str], expect_missin
     let model = build(model_name, classes, memory_items, &device);
     let (mut model, report) = apply_pretrained(model, &path, Some(format)).unwrap();
     eprintln!("{report}");
-    assert_eq!(report.missing, expect_missing, "{format}: missing");
-    assert!(report.unused.is_empty(), "{format}: unused {:?}", report.unused);
+    assert_eq!(report.missing, expect_missing, "{name}: missing");
+    assert!(report.unused.is_empty(), "{name}: unused {:?}", report.unused);
     assert!(
         report.mismatched.is_empty(),
-        "{format}: mismatched {:?}",
+        "{name}: mismatched {:?}",
         report.mismatched
     );
     let unexpected: Vec<&String> = report
@@ -121,11 +130,11 @@ fn check_layout(format: &str, path: Option<&Path>, heads: &[&str], expect_missin
         .iter()
         .filter(|k| !heads.iter().any(|h| k.starts_with(h)))
         .collect();
-    assert!(unexpected.is_empty(), "{format}: heads {unexpected:?}");
+    assert!(unexpected.is_empty(), "{name}: heads {unexpected:?}");
     assert_eq!(
         report.unused_heads.is_empty(),
         heads.is_empty(),
-        "{format}: heads {:?}",
+        "{name}: heads {:?}",
         report.unused_heads
     );
     let keys = layout["keys"].as_array().unwrap();
@@ -136,10 +145,10 @@ fn check_layout(format: &str, path: Option<&Path>, heads: &[&str], expect_missin
     assert_eq!(
         report.applied.len() + report.unused_heads.len(),
         mapped,
-        "{format}: every file tensor accounted for"
+        "{name}: every file tensor accounted for"
     );
 
-    let x = input(&fx, &device);
+    let x = input(&fx, layout, &device);
     if let Some(items) = layout.get("memory_items") {
         let shape = dims(&layout["memory_shape"]);
         let items: Vec<f32> = floats(items).iter().map(|&v| v as f32).collect();
@@ -151,7 +160,7 @@ fn check_layout(format: &str, path: Option<&Path>, heads: &[&str], expect_missin
         let logits = model.forward(x);
         assert_eq!(logits.dims().to_vec(), dims(&layout["features_shape"]));
         assert_close(
-            &format!("{format} logits"),
+            &format!("{name} logits"),
             &values_of(logits),
             &floats(&layout["features"]),
             TOL,
@@ -160,18 +169,19 @@ fn check_layout(format: &str, path: Option<&Path>, heads: &[&str], expect_missin
         let (aux, features) = model.encoder.forward(x);
         assert_eq!(features.dims().to_vec(), dims(&layout["features_shape"]));
         assert_close(
-            &format!("{format} aux input"),
+            &format!("{name} aux input"),
             &values_of(aux),
             &floats(&layout["aux"]),
             TOL,
         );
         assert_close(
-            &format!("{format} features"),
+            &format!("{name} features"),
             &values_of(features),
             &floats(&layout["features"]),
             TOL,
         );
     }
+    report
 }
 
 fn values_of(t: Tensor<4>) -> Vec<f32> {
@@ -218,6 +228,116 @@ fn official_mobilenetv2_legacy_file() {
         Some(&path),
         &["features.18.", "classifier."],
         &[],
+    );
+}
+
+/// mmseg's decode and auxiliary heads are reported as heads, each of them, and not applied.
+fn assert_mmseg_heads(report: &ImportReport, heads: &[&str]) {
+    assert_eq!(report.format, "mmseg");
+    for h in heads {
+        assert!(
+            report.unused_heads.iter().any(|k| k.starts_with(h)),
+            "{h}* not reported as a head: {:?}",
+            report.unused_heads
+        );
+    }
+    assert!(
+        report.applied.iter().all(|n| n.starts_with("encoder.")),
+        "{:?}",
+        report.applied
+    );
+}
+
+/// mmseg ResNetV1c-50 (stem_channels=128, OS8 dilations, contract_dilation=False) with
+/// deeplabv3_r50-d8's ASPPHead and FCNHead into memseg's deep-stem resnet50.
+#[test]
+fn mmseg_resnetv1c50() {
+    let heads = ["decode_head.", "auxiliary_head."];
+    let report = check_layout("mmseg-resnetv1c50", None, &heads, &[]);
+    assert_mmseg_heads(&report, &heads);
+}
+
+/// mmseg MobileNetV2 (m-v2-d8 strides, memseg's OS8 dilations) with ASPPHead and FCNHead.
+#[test]
+fn mmseg_mobilenetv2() {
+    let heads = ["decode_head.", "auxiliary_head."];
+    let report = check_layout("mmseg-mobilenetv2", None, &heads, &[]);
+    assert_mmseg_heads(&report, &heads);
+}
+
+/// mmseg HRNet (fcn_hr48's W48) with its FCNHead; features = the head's resize_concat input.
+#[test]
+fn mmseg_hrnetv2_w48() {
+    let heads = ["decode_head."];
+    let report = check_layout("mmseg-hrnetv2-w48", None, &heads, &[]);
+    assert_mmseg_heads(&report, &heads);
+}
+
+/// mmseg's default ResNetV1c stem (3->32->32->64, the open-mmlab resnet50_v1c layout) does not
+/// fit memseg's resnet50 (3->64->64->128): exactly the stem, `layer1.0.conv1` and
+/// `layer1.0.downsample.0` are reported as shape-mismatched and left alone, everything else is
+/// applied. The format is detected from the keys.
+#[test]
+fn mmseg_resnetv1c50_default_stem_mismatches() {
+    let fx = fixture();
+    let layout = &fx["layouts"]["mmseg-resnetv1c50-stem64"];
+    let device = Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let path = formula_file(layout, dir.path());
+    let model = build(layout["model"].as_str().unwrap(), 5, 5, &device);
+    let (_, report) = apply_pretrained(model, &path, None).unwrap();
+    eprintln!("{report}");
+    assert_eq!(report.format, "mmseg");
+    assert!(report.missing.is_empty(), "missing {:?}", report.missing);
+    assert!(report.unused.is_empty(), "unused {:?}", report.unused);
+    assert_mmseg_heads(&report, &["decode_head.", "auxiliary_head."]);
+    let mut mismatched: Vec<(String, Vec<usize>, Vec<usize>)> = report.mismatched.clone();
+    mismatched.sort();
+    let cbn = |p: &str, c: usize, model: usize| {
+        ["bias", "running_mean", "running_var", "weight"]
+            .map(|leaf| (format!("encoder.{p}.bn.{leaf}"), vec![c], vec![model]))
+    };
+    let mut expected = vec![
+        (
+            "encoder.stem.0.conv.weight".to_string(),
+            vec![32, 3, 3, 3],
+            vec![64, 3, 3, 3],
+        ),
+        (
+            "encoder.stem.1.conv.weight".to_string(),
+            vec![32, 32, 3, 3],
+            vec![64, 64, 3, 3],
+        ),
+        (
+            "encoder.stem.2.conv.weight".to_string(),
+            vec![64, 32, 3, 3],
+            vec![128, 64, 3, 3],
+        ),
+        (
+            "encoder.layer1.blocks.0.conv1.conv.weight".to_string(),
+            vec![64, 64, 1, 1],
+            vec![64, 128, 1, 1],
+        ),
+        (
+            "encoder.layer1.blocks.0.downsample.conv.weight".to_string(),
+            vec![256, 64, 1, 1],
+            vec![256, 128, 1, 1],
+        ),
+    ];
+    expected.extend(cbn("stem.0", 32, 64));
+    expected.extend(cbn("stem.1", 32, 64));
+    expected.extend(cbn("stem.2", 64, 128));
+    expected.sort();
+    assert_eq!(mismatched, expected);
+    let mapped = layout["keys"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| !e[0].as_str().unwrap().ends_with("num_batches_tracked"))
+        .count();
+    assert_eq!(
+        report.applied.len() + report.mismatched.len() + report.unused_heads.len(),
+        mapped
     );
 }
 
