@@ -38,7 +38,7 @@ fn matches_burn(name: &str) -> f64 {
         ))
         .into_data()
         .convert::<f32>()
-        .to_vec::<f32>()
+        .try_to_vec::<f32>()
         .unwrap()
         .iter()
         .map(|&v| v as f64)
