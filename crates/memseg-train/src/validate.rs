@@ -5,6 +5,7 @@
 
 use crate::config::Config;
 use crate::evaluate::evaluate_with;
+use crate::inference::Net;
 use crate::metrics::MiouConvention;
 use anyhow::Result;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -44,7 +45,10 @@ pub fn validate(
 ) -> Result<Validation> {
     let start = Instant::now();
     let convention = MiouConvention::parse(&cfg.eval.miou).expect("validated config");
-    let cm = evaluate_with(model, ds, &cfg.eval.inference(), None, device)?;
+    // On the CPU, score with memseg's runtime (the engine `memseg eval` uses there, about 3x
+    // Burn's speed); elsewhere with the Burn model itself.
+    let engine = Net::new(model, if *device == Device::flex() { "fast" } else { "burn" })?;
+    let cm = evaluate_with(&engine, ds, &cfg.eval.inference(), None, device)?;
     let (item_similarity, item_positions) = match &model.memory {
         Some(m) => {
             let (mean, _) = memseg_nn::memory::item_similarity(&m.items.val());
