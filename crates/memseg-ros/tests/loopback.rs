@@ -1,0 +1,104 @@
+//! The node and a camera on two Zenoh sessions of this process, over loopback TCP, with a
+//! stand-in segmenter: header echo, the queue of one, bad frames, the counters.
+//! (crates/memseg-cli/tests/ros.rs runs the real binary as a second process.)
+
+use anyhow::Result;
+use image::RgbImage;
+use memseg_ros::RosContext;
+use memseg_ros::camera::Camera;
+use memseg_ros::msg::{Header, Time};
+use memseg_ros::node::{self, NodeOptions, Segmenter, image_message};
+use memseg_ros::session::loopback_pair;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Class = red channel / 64, after a pause that makes a burst pile up.
+struct Slow(Duration);
+
+impl Segmenter for Slow {
+    fn labels(&mut self, frame: &RgbImage) -> Result<Vec<u8>> {
+        std::thread::sleep(self.0);
+        Ok(frame.pixels().map(|p| p[0] / 64).collect())
+    }
+
+    fn overlay(&self, frame: &RgbImage, _labels: &[u8]) -> RgbImage {
+        frame.clone()
+    }
+}
+
+fn frame(n: i32) -> memseg_ros::Image {
+    let header = Header {
+        stamp: Time { sec: n, nanosec: 5 },
+        frame_id: format!("f{n}"),
+    };
+    let data: Vec<u8> = (0..8 * 4 * 3).map(|i| (i * 11 + n as usize * 3) as u8).collect();
+    image_message(&header, 8, 4, "rgb8", data)
+}
+
+#[test]
+fn node_answers_drops_stale_frames_and_counts_bad_ones() {
+    let (a, b) = loopback_pair().unwrap();
+    let (node_ctx, camera_ctx) = (RosContext::new(a, 7), RosContext::new(b, 7));
+    let camera = Camera::new(&camera_ctx, "/cam", "/seg").unwrap();
+    let stop = AtomicBool::new(false);
+    let opts = NodeOptions {
+        input: "/cam".into(),
+        output_prefix: "/seg".into(),
+        ..NodeOptions::default()
+    };
+    let mut seg = Slow(Duration::from_millis(30));
+    std::thread::scope(|s| {
+        let node = s.spawn(|| node::run(&node_ctx, &opts, &mut seg, &stop));
+        // Until the node's subscription is known here, frames go nowhere: resend.
+        let until = Instant::now() + Duration::from_secs(20);
+        let mut sent = 0;
+        let first = loop {
+            camera.images.publish(&frame(0)).unwrap();
+            sent += 1;
+            if let Some(r) = camera.labels(Duration::from_millis(500)) {
+                break r;
+            }
+            assert!(Instant::now() < until, "no answer");
+        };
+        assert_eq!(first.msg.header, frame(0).header);
+        let want: Vec<u8> = frame(0).data.chunks(3).map(|p| p[0] / 64).collect();
+        assert_eq!(first.msg.data, want);
+        let mut answers = 1;
+        while camera.labels(Duration::from_millis(300)).is_some() {
+            answers += 1;
+        }
+        let mut bad = frame(1);
+        bad.step = 1;
+        camera.images.publish(&bad).unwrap();
+        // Let the node take it alone (in the burst it could be replaced, i.e. dropped).
+        std::thread::sleep(Duration::from_millis(300));
+        for n in 2..22 {
+            camera.images.publish(&frame(n)).unwrap();
+        }
+        let later = 21;
+        let mut last = None;
+        while let Some(r) = camera.labels(Duration::from_secs(2)) {
+            answers += 1;
+            last = Some(r.msg.header.stamp.sec);
+        }
+        assert_eq!(last, Some(21), "the newest frame is always answered");
+        stop.store(true, Ordering::Relaxed);
+        let stats = node.join().unwrap().unwrap();
+        // Frames resent before the subscription was known may not have arrived; all later ones did.
+        assert!(
+            stats.received <= sent + later && stats.received > later,
+            "{}",
+            stats.summary()
+        );
+        assert_eq!(stats.processed, answers);
+        assert_eq!(stats.bad, 1);
+        assert_eq!(stats.received, stats.processed + stats.dropped + stats.bad);
+        assert!(stats.dropped >= 10, "{}", stats.summary());
+        assert_eq!(stats.latency_ms.len() as u64, stats.processed);
+        assert!(
+            stats.inference_ms.iter().all(|&t| t >= 30.0),
+            "{:?}",
+            stats.inference_ms
+        );
+    });
+}
