@@ -5,6 +5,7 @@ mod commands;
 mod data_cmd;
 mod demo;
 mod device;
+mod ros_cmd;
 mod weights_cmd;
 
 use clap::{Parser, Subcommand};
@@ -48,6 +49,8 @@ enum Command {
     Data(data_cmd::DataArgs),
     /// Pretrained weights: import torchvision / semseg / HRNet / official MemSeg / mmseg checkpoints, export to safetensors.
     Weights(weights_cmd::WeightsArgs),
+    /// ROS 2 segmentation node over Zenoh (rmw_zenoh conventions, no ROS install); --bench for its latency.
+    Ros(ros_cmd::RosArgs),
 }
 
 fn main() -> ExitCode {
@@ -77,6 +80,7 @@ fn main() -> ExitCode {
         Command::Bench(a) => analysis::bench(a),
         Command::Data(a) => data_cmd::run(a),
         Command::Weights(a) => weights_cmd::run(a),
+        Command::Ros(a) => ros_cmd::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
