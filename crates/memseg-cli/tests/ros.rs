@@ -196,7 +196,7 @@ fn node_round_trip_over_loopback_zenoh() {
         &[
             "/NN/%/%/segmenter".into(),
             format!("/MS/%/%/segmenter/%camera%image_raw/{image_type}/2::,1:,:,:,,"),
-            format!("/MP/%/%/segmenter/%memseg%labels/{image_type}/::,1:,:,:,,"),
+            format!("/MP/%/%/segmenter/%memseg%labels/{image_type}/::2,:,:,:,,"),
             format!("/MP/%/%/segmenter/%memseg%overlay/{image_type}/::,1:,:,:,,"),
             "/MP/%/%/segmenter/%memseg%latency_ms/std_msgs::msg::dds_::Float32_/RIHS01_7170d3d8f841f7be3172ce5f4f59f3a4d7f63b0447e8b33327601ad64d83d6e2/::,10:,:,:,,".into(),
         ],

@@ -145,14 +145,15 @@ fn drive(camera: &Camera<'_>, b: &BenchOptions) -> Result<(usize, Vec<f64>, f64)
     let mut round_trips = Vec::new();
     let start = Instant::now();
     let period = (b.fps > 0.0).then(|| Duration::from_secs_f64(1.0 / b.fps));
+    // True when labels came (a late warm-up frame's are not timed).
     let mut collect = |camera: &Camera<'_>, wait: Duration, sent_at: &HashMap<i32, Instant>| {
-        if let Some(r) = camera.labels(wait)
-            && let Some(t0) = sent_at.get(&r.msg.header.stamp.sec)
-        {
+        let Some(r) = camera.labels(wait) else {
+            return false;
+        };
+        if let Some(t0) = sent_at.get(&r.msg.header.stamp.sec) {
             round_trips.push(r.at.duration_since(*t0).as_secs_f64() * 1e3);
-            return true;
         }
-        false
+        true
     };
     for n in 0..b.frames {
         let msg = frame(first + n);

@@ -253,15 +253,17 @@ fn handle(
             labels.len()
         )));
     }
-    let overlay = out.overlay.as_ref().map(|_| seg.overlay(&frame, &labels));
     let publish = |r: Result<()>| {
         if let Err(e) = r {
             tracing::warn!("{e:#}");
         }
     };
-    publish(out.labels.publish(&image_message(&header, w, h, "mono8", labels)));
+    // The labels first: the overlay is for viewing and must not delay them.
+    let labels = image_message(&header, w, h, "mono8", labels);
+    publish(out.labels.publish(&labels));
     let latency_ms = arrived.elapsed().as_secs_f64() * 1e3;
-    if let (Some(p), Some(o)) = (&out.overlay, overlay) {
+    if let Some(p) = &out.overlay {
+        let o = seg.overlay(&frame, &labels.data);
         publish(p.publish(&image_message(&header, w, h, "rgb8", o.into_raw())));
     }
     publish(out.latency.publish(&Float32 {
@@ -274,7 +276,16 @@ fn handle(
 pub fn run(ctx: &RosContext, opts: &NodeOptions, seg: &mut dyn Segmenter, stop: &AtomicBool) -> Result<Stats> {
     let node = RosNode::new(ctx, &opts.namespace, &opts.name)?;
     let prefix = opts.output_prefix.trim_end_matches('/');
-    let labels = node.publisher::<Image>(&format!("{prefix}/labels"), Qos::reliable(1))?;
+    // The labels are the product: reliable keep-all, which rmw_zenoh maps to Zenoh's Block, so a
+    // congested link slows the node down (and it drops stale camera frames) instead of losing
+    // label maps on the way. The overlay and the latency are keep-last (Drop).
+    let labels = node.publisher::<Image>(
+        &format!("{prefix}/labels"),
+        Qos {
+            history: crate::rmw::History::KeepAll,
+            ..Qos::reliable(1)
+        },
+    )?;
     let overlay = if opts.overlay {
         Some(node.publisher::<Image>(&format!("{prefix}/overlay"), Qos::reliable(1))?)
     } else {
