@@ -386,3 +386,54 @@ fn node_round_trip_over_loopback_zenoh() {
         assert!(err.contains(reason), "no '{reason}' in the node's log:\n{err}");
     }
 }
+
+/// A model, a topic name or a Zenoh config that is wrong gives one error line and a non-zero
+/// exit before the node joins the graph.
+#[test]
+fn ros_refuses_bad_arguments_with_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = tiny_checkpoint(dir.path());
+    let missing_cfg = dir.path().join("missing.json5");
+    let cases: [(Vec<&str>, &[&str]); 4] = [
+        (
+            vec!["--run", "/nonexistent/run"],
+            &["/nonexistent/run", "no checkpoint"],
+        ),
+        (
+            vec!["--run", ckpt.to_str().unwrap(), "--input", "camera//image raw"],
+            &["not a valid ROS topic name"],
+        ),
+        (
+            vec![
+                "--run",
+                ckpt.to_str().unwrap(),
+                "--zenoh-config",
+                missing_cfg.to_str().unwrap(),
+            ],
+            &["missing.json5", "cannot read Zenoh config"],
+        ),
+        (
+            vec!["--run", ckpt.to_str().unwrap(), "--connect", "127.0.0.1:7447"],
+            &["expected a Zenoh endpoint"],
+        ),
+    ];
+    for (args, needles) in cases {
+        let out = Command::new(env!("CARGO_BIN_EXE_memseg"))
+            .arg("ros")
+            .args(&args)
+            .env_remove("ZENOH_SESSION_CONFIG_URI")
+            .env("MEMSEG_LOG", "error")
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        let line = err
+            .lines()
+            .find(|l| l.starts_with("error:"))
+            .unwrap_or_else(|| panic!("{args:?}: {err}"));
+        for n in needles {
+            assert!(line.contains(n), "{args:?}: '{line}' lacks '{n}'");
+        }
+    }
+}

@@ -45,7 +45,7 @@ impl BenchReport {
         };
         format!(
             "{}x{} rgb8 frames, {rate}: sent {}, labels back for {} ({:.1}%), {:.2} frames/s answered\n\
-             round trip camera -> labels: median {:.1} ms, p99 {:.1} ms\n\
+             round trip camera -> labels: median {} ms, p99 {} ms\n\
              node: {}",
             opts.width,
             opts.height,
@@ -53,8 +53,8 @@ impl BenchReport {
             self.answered,
             100.0 * self.answered as f64 / self.sent.max(1) as f64,
             self.answered as f64 / self.wall_s.max(1e-9),
-            quantile(&self.round_trip_ms, 0.5),
-            quantile(&self.round_trip_ms, 0.99),
+            node::ms(quantile(&self.round_trip_ms, 0.5)),
+            node::ms(quantile(&self.round_trip_ms, 0.99)),
             self.node.summary()
         )
     }

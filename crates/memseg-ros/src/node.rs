@@ -174,18 +174,23 @@ pub fn quantile(v: &[f64], q: f64) -> f64 {
     s[rank - 1]
 }
 
+/// Milliseconds with one decimal, `-` when there is no value.
+pub fn ms(v: f64) -> String {
+    if v.is_nan() { "-".into() } else { format!("{v:.1}") }
+}
+
 impl Stats {
     pub fn summary(&self) -> String {
         format!(
-            "frames: received {}, processed {}, dropped {} (stale), bad {}; latency (arrival to labels published) median {:.1} ms, p99 {:.1} ms; inference median {:.1} ms, p99 {:.1} ms",
+            "frames: received {}, processed {}, dropped {} (stale), bad {}; latency (arrival to labels published) median {} ms, p99 {} ms; inference median {} ms, p99 {} ms",
             self.received,
             self.processed,
             self.dropped,
             self.bad,
-            quantile(&self.latency_ms, 0.5),
-            quantile(&self.latency_ms, 0.99),
-            quantile(&self.inference_ms, 0.5),
-            quantile(&self.inference_ms, 0.99),
+            ms(quantile(&self.latency_ms, 0.5)),
+            ms(quantile(&self.latency_ms, 0.99)),
+            ms(quantile(&self.inference_ms, 0.5)),
+            ms(quantile(&self.inference_ms, 0.99)),
         )
     }
 }

@@ -102,3 +102,34 @@ fn node_answers_drops_stale_frames_and_counts_bad_ones() {
         );
     });
 }
+
+/// The node may start before the router (or camera) it connects to: Zenoh keeps retrying.
+#[test]
+fn node_started_before_its_peer_connects_when_the_peer_appears() {
+    use memseg_ros::session::{free_loopback_port, loopback_config, open_config};
+    let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
+    let node_session = open_config(loopback_config(std::slice::from_ref(&endpoint), &[]).unwrap(), "node").unwrap();
+    let node_ctx = RosContext::new(node_session, 0);
+    let stop = AtomicBool::new(false);
+    let opts = NodeOptions::default();
+    let mut seg = Slow(Duration::ZERO);
+    std::thread::scope(|s| {
+        let node = s.spawn(|| node::run(&node_ctx, &opts, &mut seg, &stop));
+        std::thread::sleep(Duration::from_millis(1500));
+        let camera_session =
+            open_config(loopback_config(&[], std::slice::from_ref(&endpoint)).unwrap(), "camera").unwrap();
+        let camera_ctx = RosContext::new(camera_session, 0);
+        let camera = Camera::new(&camera_ctx, &opts.input, &opts.output_prefix).unwrap();
+        let until = Instant::now() + Duration::from_secs(30);
+        let answered = loop {
+            camera.images.publish(&frame(1)).unwrap();
+            if let Some(r) = camera.labels(Duration::from_millis(500)) {
+                break r;
+            }
+            assert!(Instant::now() < until, "the node never connected");
+        };
+        assert_eq!(answered.msg.header, frame(1).header);
+        stop.store(true, Ordering::Relaxed);
+        node.join().unwrap().unwrap();
+    });
+}
