@@ -133,3 +133,43 @@ fn node_started_before_its_peer_connects_when_the_peer_appears() {
         node.join().unwrap().unwrap();
     });
 }
+
+/// `--compressed`: a PNG in a sensor_msgs/CompressedImage is decoded and segmented.
+#[test]
+fn compressed_input_is_decoded_and_answered() {
+    let (a, b) = loopback_pair().unwrap();
+    let (node_ctx, camera_ctx) = (RosContext::new(a, 0), RosContext::new(b, 0));
+    let opts = NodeOptions {
+        compressed: true,
+        ..NodeOptions::default()
+    };
+    let camera = Camera::new(&camera_ctx, &opts.input, &opts.output_prefix).unwrap();
+    let rgb = RgbImage::from_fn(16, 8, |x, y| image::Rgb([(x * 16) as u8, (y * 30) as u8, 9]));
+    let mut png = Vec::new();
+    rgb.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    let msg = memseg_ros::CompressedImage {
+        header: frame(3).header,
+        format: "png".into(),
+        data: png,
+    };
+    let stop = AtomicBool::new(false);
+    let mut seg = Slow(Duration::ZERO);
+    std::thread::scope(|s| {
+        let node = s.spawn(|| node::run(&node_ctx, &opts, &mut seg, &stop));
+        let until = Instant::now() + Duration::from_secs(20);
+        let r = loop {
+            camera.compressed.publish(&msg).unwrap();
+            if let Some(r) = camera.labels(Duration::from_millis(500)) {
+                break r;
+            }
+            assert!(Instant::now() < until, "no answer");
+        };
+        assert_eq!(r.msg.header, msg.header);
+        assert_eq!((r.msg.width, r.msg.height), (16, 8));
+        let want: Vec<u8> = rgb.pixels().map(|p| p[0] / 64).collect();
+        assert_eq!(r.msg.data, want);
+        stop.store(true, Ordering::Relaxed);
+        assert_eq!(node.join().unwrap().unwrap().bad, 0);
+    });
+}
