@@ -98,8 +98,16 @@ pub fn run(
     let stop = AtomicBool::new(false);
     std::thread::scope(|scope| {
         let node = scope.spawn(|| node::run(node_ctx, opts, seg, &stop));
+        // Stop the node even if driving the camera panics, or the scope would wait forever.
+        struct StopOnDrop<'a>(&'a AtomicBool);
+        impl Drop for StopOnDrop<'_> {
+            fn drop(&mut self) {
+                self.0.store(true, Ordering::Relaxed);
+            }
+        }
+        let guard = StopOnDrop(&stop);
         let result = drive(&camera, bench);
-        stop.store(true, Ordering::Relaxed);
+        drop(guard);
         let stats = node.join().map_err(|_| anyhow::anyhow!("the node thread panicked"))??;
         let (sent, round_trip_ms, wall_s) = result?;
         Ok(BenchReport {

@@ -48,6 +48,7 @@ fn node_answers_drops_stale_frames_and_counts_bad_ones() {
     };
     let mut seg = Slow(Duration::from_millis(30));
     std::thread::scope(|s| {
+        let _guard = StopOnDrop(&stop);
         let node = s.spawn(|| node::run(&node_ctx, &opts, &mut seg, &stop));
         // Until the node's subscription is known here, frames go nowhere: resend.
         let until = Instant::now() + Duration::from_secs(20);
@@ -114,6 +115,7 @@ fn node_started_before_its_peer_connects_when_the_peer_appears() {
     let opts = NodeOptions::default();
     let mut seg = Slow(Duration::ZERO);
     std::thread::scope(|s| {
+        let _guard = StopOnDrop(&stop);
         let node = s.spawn(|| node::run(&node_ctx, &opts, &mut seg, &stop));
         std::thread::sleep(Duration::from_millis(1500));
         let camera_session =
@@ -156,6 +158,7 @@ fn compressed_input_is_decoded_and_answered() {
     let stop = AtomicBool::new(false);
     let mut seg = Slow(Duration::ZERO);
     std::thread::scope(|s| {
+        let _guard = StopOnDrop(&stop);
         let node = s.spawn(|| node::run(&node_ctx, &opts, &mut seg, &stop));
         let until = Instant::now() + Duration::from_secs(20);
         let r = loop {
@@ -172,4 +175,78 @@ fn compressed_input_is_decoded_and_answered() {
         stop.store(true, Ordering::Relaxed);
         assert_eq!(node.join().unwrap().unwrap().bad, 0);
     });
+}
+
+/// Sets the flag when dropped, so that a failing assertion does not leave the node thread of
+/// a `thread::scope` running (and the test hanging).
+struct StopOnDrop<'a>(&'a AtomicBool);
+
+impl Drop for StopOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
+/// Whether the node, opened with `node_cfg`, answers a camera configured as rmw_zenoh's default
+/// session is (a peer that gossips to the router, multicast off), both connected to a router.
+fn answers_through_a_router(node_cfg: impl Fn(&str) -> zenoh::Config, wait: Duration) -> bool {
+    use memseg_ros::session::{free_loopback_port, open_config};
+    let router_ep = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
+    let json = |s: String| zenoh::Config::from_json5(&s).unwrap();
+    let _router = open_config(
+        json(format!(
+            r#"{{ mode: "router", listen: {{ endpoints: ["{router_ep}"] }}, connect: {{ endpoints: [] }},
+                 scouting: {{ multicast: {{ enabled: false }} }} }}"#
+        )),
+        "router",
+    )
+    .unwrap();
+    let camera_cfg = json(format!(
+        r#"{{ mode: "peer", connect: {{ endpoints: ["{router_ep}"] }}, listen: {{ endpoints: ["tcp/127.0.0.1:0"] }},
+             scouting: {{ multicast: {{ enabled: false }}, gossip: {{ enabled: true, target: {{ peer: ["router"] }} }} }} }}"#
+    ));
+    let camera_ctx = RosContext::new(open_config(camera_cfg, "camera").unwrap(), 0);
+    let opts = NodeOptions::default();
+    let camera = Camera::new(&camera_ctx, &opts.input, &opts.output_prefix).unwrap();
+    let node_ctx = RosContext::new(open_config(node_cfg(&router_ep), "node").unwrap(), 0);
+    let stop = AtomicBool::new(false);
+    let mut seg = Slow(Duration::ZERO);
+    std::thread::scope(|s| {
+        let _guard = StopOnDrop(&stop);
+        s.spawn(|| node::run(&node_ctx, &opts, &mut seg, &stop).unwrap());
+        let until = Instant::now() + wait;
+        while Instant::now() < until {
+            camera.images.publish(&frame(10)).unwrap();
+            if camera
+                .labels(Duration::from_millis(500))
+                .is_some_and(|r| r.msg.header == frame(10).header)
+            {
+                return true;
+            }
+        }
+        false
+    })
+}
+
+/// Beside `rmw_zenohd`: a client node reaches rmw_zenoh-like peers through the router; the
+/// built-in config (a peer without gossip) does not, which is why docs/deployment.md says to
+/// use a client config there.
+#[test]
+fn through_a_router_a_client_node_answers_and_a_gossipless_peer_does_not() {
+    let client = |ep: &str| {
+        zenoh::Config::from_json5(&format!(
+            r#"{{ mode: "client", connect: {{ endpoints: ["{ep}"] }}, scouting: {{ multicast: {{ enabled: false }} }} }}"#
+        ))
+        .unwrap()
+    };
+    assert!(answers_through_a_router(client, Duration::from_secs(20)), "client node");
+    let builtin =
+        |ep: &str| memseg_ros::session::loopback_config(&[ep.to_string()], &["tcp/127.0.0.1:0".into()]).unwrap();
+    // A client does not open at all while its router is unreachable (Zenoh's client default).
+    let dead = format!("tcp/127.0.0.1:{}", memseg_ros::session::free_loopback_port().unwrap());
+    assert!(memseg_ros::session::open_config(client(&dead), "client").is_err());
+    assert!(
+        !answers_through_a_router(builtin, Duration::from_secs(4)),
+        "the gossip-less peer now works through a router: update the docs"
+    );
 }
