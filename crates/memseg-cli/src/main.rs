@@ -6,6 +6,7 @@ mod data_cmd;
 mod demo;
 mod device;
 mod export_cmd;
+mod ros_cmd;
 mod weights_cmd;
 
 use clap::{Parser, Subcommand};
@@ -51,6 +52,8 @@ enum Command {
     Weights(weights_cmd::WeightsArgs),
     /// Deployment formats: ONNX (for TensorRT, OpenVINO, ONNX Runtime, tract).
     Export(export_cmd::ExportArgs),
+    /// ROS 2 segmentation node over Zenoh (rmw_zenoh conventions, no ROS install); --bench for its latency.
+    Ros(ros_cmd::RosArgs),
 }
 
 fn main() -> ExitCode {
@@ -81,6 +84,7 @@ fn main() -> ExitCode {
         Command::Data(a) => data_cmd::run(a),
         Command::Weights(a) => weights_cmd::run(a),
         Command::Export(a) => export_cmd::run(a),
+        Command::Ros(a) => ros_cmd::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
