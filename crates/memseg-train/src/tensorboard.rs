@@ -85,12 +85,18 @@ impl EventWriter {
     /// A new event file in `dir` (one per training invocation, as TensorBoard expects).
     pub fn create(dir: &Path) -> Result<Self> {
         let t = now();
-        let path = dir.join(format!(
-            "events.out.tfevents.{}.memseg.{}",
-            t as u64,
-            std::process::id()
-        ));
-        let file = std::fs::File::create(&path).with_context(|| format!("{}: cannot create", path.display()))?;
+        // Two invocations in one process within one second (a stop and a resume) would share
+        // a name, and truncating would lose the first one's scalars: never reuse a file.
+        let stem = format!("events.out.tfevents.{}.memseg.{}", t as u64, std::process::id());
+        let mut n = 0usize;
+        let (file, path) = loop {
+            let path = dir.join(if n == 0 { stem.clone() } else { format!("{stem}.{n}") });
+            match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
+                Ok(f) => break (f, path),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => n += 1,
+                Err(e) => return Err(e).with_context(|| format!("{}: cannot create", path.display())),
+            }
+        };
         let mut w = Self { file, path };
         let header = event(t, 0, |e| field_bytes(3, b"brain.Event:2", e));
         w.record(&header)?;
@@ -247,5 +253,27 @@ mod tests {
         bytes[n - 6] ^= 1;
         std::fs::write(&w.path, bytes).unwrap();
         assert!(read_scalars(&w.path).is_err());
+    }
+
+    #[test]
+    fn writers_opened_in_one_second_keep_separate_files() {
+        // A stop and a resume in one process can open two writers within a second.
+        let dir = tempfile::tempdir().unwrap();
+        let writers: Vec<EventWriter> = (0..3)
+            .map(|i| {
+                let mut w = EventWriter::create(dir.path()).unwrap();
+                w.scalars(i, &[("loss/total", i as f32)]).unwrap();
+                w.flush().unwrap();
+                w
+            })
+            .collect();
+        let paths: std::collections::BTreeSet<_> = writers.iter().map(|w| w.path.clone()).collect();
+        assert_eq!(paths.len(), 3);
+        for (i, w) in writers.iter().enumerate() {
+            assert_eq!(
+                read_scalars(&w.path).unwrap(),
+                vec![(i as i64, "loss/total".into(), i as f32)]
+            );
+        }
     }
 }
