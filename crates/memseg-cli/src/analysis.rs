@@ -342,16 +342,7 @@ fn timings(warmup: usize, iters: usize, mut run: impl FnMut()) -> (f64, f64) {
 }
 
 pub fn bench(a: BenchArgs) -> Result<()> {
-    let (h, w) = {
-        let (h, w) = a
-            .input
-            .split_once(['x', 'X'])
-            .with_context(|| format!("--input {}: expected HxW", a.input))?;
-        (
-            h.trim().parse::<usize>().context("--input height")?,
-            w.trim().parse::<usize>().context("--input width")?,
-        )
-    };
+    let [h, w] = crate::commands::parse_hw("--input", &a.input)?;
     let cpu = a.device.trim() == "cpu";
     let engines: Vec<&str> = match (a.engine.as_str(), cpu) {
         ("both", true) => vec!["burn", "fast"],

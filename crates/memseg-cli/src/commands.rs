@@ -257,7 +257,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         }
         if let Some(s) = &a.slide {
             icfg.mode = "slide".into();
-            icfg.crop = parse_hw(s)?;
+            icfg.crop = parse_hw("--slide", s)?;
         }
         if let Some(r) = a.stride_rate {
             icfg.stride_rate = r;
@@ -489,14 +489,13 @@ pub struct StatsArgs {
     pub json: bool,
 }
 
-fn parse_hw(s: &str) -> Result<[usize; 2]> {
-    let (h, w) = s
-        .split_once(['x', 'X'])
-        .with_context(|| format!("--input {s}: expected HxW, e.g. 688x512"))?;
+/// An `HxW` size flag (`550x688`); both sides at least 16, the smallest input every network
+/// down-samples cleanly. `flag` names the option in the error.
+pub fn parse_hw(flag: &str, s: &str) -> Result<[usize; 2]> {
     let p = |v: &str| v.trim().parse::<usize>().ok().filter(|&n| n >= 16);
-    match (p(h), p(w)) {
-        (Some(h), Some(w)) => Ok([h, w]),
-        _ => bail!("--input {s}: expected HxW with both at least 16"),
+    match s.split_once(['x', 'X']).map(|(h, w)| (p(h), p(w))) {
+        Some((Some(h), Some(w))) => Ok([h, w]),
+        _ => bail!("{flag} {s}: expected HxW, e.g. 550x688, both at least 16"),
     }
 }
 
@@ -515,7 +514,7 @@ fn opt2(v: Option<f64>) -> String {
 
 pub fn stats(a: StatsArgs) -> Result<()> {
     let device = Device::flex();
-    let hw = parse_hw(&a.input)?;
+    let hw = parse_hw("--input", &a.input)?;
     let build = |spec: memseg_models::ModelSpec| {
         let mut o = BuildOptions::new(a.classes);
         o.memory_items = a.items;

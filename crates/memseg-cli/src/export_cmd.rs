@@ -1,7 +1,7 @@
 //! `memseg export onnx`: a trained network (or a freshly initialised registry entry, for
 //! latency tests) as an ONNX file (docs/deployment.md).
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use burn::tensor::Device;
 use clap::{Args, Subcommand};
 use memseg_data::augment::{MEAN, STD};
@@ -119,15 +119,6 @@ fn write_sample(a: &OnnxArgs, fast: &FastModel, options: &OnnxOptions) -> Result
     Ok(())
 }
 
-fn parse_size(s: &str) -> Result<(usize, usize)> {
-    let bad = || format!("--size {s}: expected HxW, e.g. 550x688, both at least 16");
-    let (h, w) = s.split_once(['x', 'X']).with_context(bad)?;
-    match (h.trim().parse::<usize>(), w.trim().parse::<usize>()) {
-        (Ok(h), Ok(w)) if h >= 16 && w >= 16 => Ok((h, w)),
-        _ => bail!(bad()),
-    }
-}
-
 pub fn run(a: ExportArgs) -> Result<()> {
     match a.command {
         ExportCommand::Onnx(a) => onnx(a),
@@ -167,7 +158,11 @@ fn onnx(a: OnnxArgs) -> Result<()> {
         bail!("--batch must be at least 1");
     }
     let options = OnnxOptions {
-        size: a.size.as_deref().map(parse_size).transpose()?,
+        size: a
+            .size
+            .as_deref()
+            .map(|s| crate::commands::parse_hw("--size", s).map(|[h, w]| (h, w)))
+            .transpose()?,
         batch: a.batch,
         output: if a.mask { OnnxOutput::Mask } else { OnnxOutput::Logits },
         normalize: a.raw_rgb.then_some((MEAN, STD)),

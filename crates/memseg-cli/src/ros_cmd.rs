@@ -1,7 +1,7 @@
 //! `memseg ros`: the segmentation node for ROS 2 over rmw_zenoh's conventions, with no ROS
 //! install (crates/memseg-ros, docs/deployment.md), and `--bench`, its latency report.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use burn::tensor::Device;
 use clap::Args;
 use image::RgbImage;
@@ -132,17 +132,6 @@ fn load_segmenter(a: &RosArgs) -> Result<FastSegmenter> {
     })
 }
 
-fn parse_size(s: &str) -> Result<(u32, u32)> {
-    let (h, w) = s
-        .split_once(['x', 'X'])
-        .with_context(|| format!("--bench-size {s}: expected HxW, e.g. 550x688"))?;
-    let p = |v: &str| v.trim().parse::<u32>().ok().filter(|&n| n >= 16);
-    match (p(h), p(w)) {
-        (Some(h), Some(w)) => Ok((h, w)),
-        _ => bail!("--bench-size {s}: expected HxW with both at least 16"),
-    }
-}
-
 fn domain(a: &RosArgs) -> Result<u32> {
     match (a.domain, std::env::var("ROS_DOMAIN_ID")) {
         (Some(d), _) => Ok(d),
@@ -175,7 +164,7 @@ pub fn run(a: RosArgs) -> Result<()> {
         if a.compressed {
             bail!("--bench sends raw rgb8 Images; drop --compressed");
         }
-        let (height, width) = parse_size(&a.bench_size)?;
+        let [height, width] = crate::commands::parse_hw("--bench-size", &a.bench_size)?.map(|v| v as u32);
         let mut seg = load_segmenter(&a)?;
         return bench(&opts, &mut seg, domain, frames, width, height, &a);
     }

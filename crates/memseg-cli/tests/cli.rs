@@ -1049,6 +1049,12 @@ fn onnx_mask_matches_predict(dir: &Path, run: &Path, test_dir: &Path, predicted:
         ],
         &["--size 12x40", "at least 16"],
     );
+    // Every HxW flag shares one parser and names itself in the error.
+    assert_clean_failure(
+        &["bench", "--model", "resnet18-os8-upsampling", "--input", "64by64"],
+        &["--input 64by64", "expected HxW"],
+    );
+    assert_clean_failure(&["stats", "--input", "688x8"], &["--input 688x8", "at least 16"]);
 }
 
 #[test]
