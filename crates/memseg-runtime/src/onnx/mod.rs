@@ -74,6 +74,8 @@ struct Recorder {
     nodes: Vec<Message>,
     initializers: Vec<Message>,
     counter: usize,
+    /// Small constants every use can share (shapes, slice bounds, clip limits), by key.
+    shared: std::collections::HashMap<&'static str, String>,
 }
 
 impl Recorder {
@@ -113,6 +115,17 @@ impl Recorder {
         self.floats(hint, &[], &[v])
     }
 
+    /// One initializer per `key` for the whole graph, made on first use; the key names the
+    /// value, so every caller of a key must ask for the same constant.
+    fn shared(&mut self, key: &'static str, make: impl FnOnce(&mut Self, &str) -> String) -> String {
+        if let Some(name) = self.shared.get(key) {
+            return name.clone();
+        }
+        let name = make(self, key);
+        self.shared.insert(key, name.clone());
+        name
+    }
+
     /// One node with one output; returns the output's name.
     fn node(&mut self, op: &str, inputs: &[&str], attrs: &[Attr]) -> String {
         let out = self.fresh(&op.to_lowercase());
@@ -139,7 +152,7 @@ impl Recorder {
 
     /// Flattens N x C x H x W to N x C x (H*W).
     fn flatten_spatial(&mut self, x: &Value) -> String {
-        let shape = self.ints("flat_shape", &[0, 0, -1]);
+        let shape = self.shared("flat_shape", |r, k| r.ints(k, &[0, 0, -1]));
         self.node("Reshape", &[&x.name, &shape], &[])
     }
 
@@ -215,7 +228,8 @@ impl Exec for Recorder {
             Act::None => y,
             Act::Relu => self.node("Relu", &[&y], &[]),
             Act::Relu6 => {
-                let (lo, hi) = (self.scalar("zero", 0.0), self.scalar("six", 6.0));
+                let lo = self.shared("zero", |r, k| r.scalar(k, 0.0));
+                let hi = self.shared("six", |r, k| r.scalar(k, 6.0));
                 self.node("Clip", &[&y, &lo, &hi], &[])
             }
         };
@@ -273,7 +287,9 @@ impl Exec for Recorder {
         if x.hw.is_some() && x.hw == like.hw {
             return x.clone();
         }
-        let (s0, s2, s4) = (self.ints("at0", &[0]), self.ints("at2", &[2]), self.ints("at4", &[4]));
+        let s0 = self.shared("at0", |r, k| r.ints(k, &[0]));
+        let s2 = self.shared("at2", |r, k| r.ints(k, &[2]));
+        let s4 = self.shared("at4", |r, k| r.ints(k, &[4]));
         let x_shape = self.node("Shape", &[&x.name], &[]);
         let like_shape = self.node("Shape", &[&like.name], &[]);
         let nc = self.node("Slice", &[&x_shape, &s0, &s2], &[]);
@@ -335,7 +351,7 @@ impl Exec for Recorder {
             &[&f.name],
             &[Attr::Ints("axes", &[1]), Attr::Int("keepdims", 1)],
         );
-        let eps = self.scalar("eps", 1e-12);
+        let eps = self.shared("eps", |r, k| r.scalar(k, 1e-12));
         let norm = self.node("Max", &[&norm, &eps], &[]);
         let unit = self.node("Div", &[&f.name, &norm], &[]);
         let items = self.floats("memory_items", &[m.k, m.d, 1, 1], &m.items);
@@ -378,6 +394,7 @@ impl FastModel {
             nodes: Vec::new(),
             initializers: Vec::new(),
             counter: 0,
+            shared: Default::default(),
         };
         let input = "image";
         let mut x = r.value(input.to_string(), 3, options.size);
