@@ -8,7 +8,7 @@ use memseg_data::augment::{MEAN, STD};
 use memseg_data::io::atomic_write;
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_runtime::onnx::{OnnxOptions, OnnxOutput};
-use memseg_runtime::{FastModel, Feat};
+use memseg_runtime::{FastModel, Feat, WinogradPolicy};
 use memseg_train::checkpoint;
 use std::path::PathBuf;
 
@@ -168,7 +168,8 @@ fn onnx(a: OnnxArgs) -> Result<()> {
         normalize: a.raw_rgb.then_some((MEAN, STD)),
         metadata,
     };
-    let fast = FastModel::compile(&model);
+    // The file holds the weights as trained: no Winograd transform.
+    let fast = FastModel::compile_with(&model, WinogradPolicy::Off);
     let bytes = fast.to_onnx(&options).map_err(anyhow::Error::msg)?;
     atomic_write(&a.out, &bytes)?;
     if a.write_sample {

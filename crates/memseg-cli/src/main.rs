@@ -70,6 +70,12 @@ fn main() -> ExitCode {
         .with_target(false)
         .init();
     let cli = Cli::parse();
+    // The fast runtime reads its Winograd policy when it compiles a model: refuse a bad value
+    // here, before any work, rather than deep inside a command.
+    if let Err(e) = memseg_runtime::WinogradPolicy::from_env() {
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
     let result = match cli.command {
         Command::Synth(a) => commands::synth(a),
         Command::Train(a) => commands::train(a),

@@ -6,6 +6,7 @@
 //! is dropped from its GEMM.
 
 use crate::tensor::Feat;
+use crate::winograd::{Tile, Winograd};
 use rayon::prelude::*;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -17,7 +18,7 @@ pub enum Act {
 
 impl Act {
     #[inline]
-    fn apply(self, v: f32) -> f32 {
+    pub(crate) fn apply(self, v: f32) -> f32 {
         match self {
             Act::None => v,
             Act::Relu => v.max(0.0),
@@ -36,11 +37,71 @@ pub struct Conv {
     pub dilation: usize,
     pub pad: usize,
     pub depthwise: bool,
-    /// General: `[tap][cin][cout]` (K x cout, tap = ky*k + kx). Depthwise: `[tap][c]`.
+    /// General: `[tap][cin][cout]` (K x cout, tap = ky*k + kx). Depthwise: `[tap][c]`. Empty
+    /// where `winograd` holds the weights instead.
     pub weight: Vec<f32>,
     pub bias: Vec<f32>,
     pub act: Act,
+    /// Stride-1 3x3 convolutions: the weights in the Winograd domain as well.
+    pub winograd: Option<Winograd>,
 }
+
+/// Which stride-1 3x3 convolutions run as Winograd F(m x m, 3 x 3) (the others use im2col).
+/// A convolution compiled as Winograd keeps only its transformed weights.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WinogradPolicy {
+    /// F(4x4) up to 256 x 256 channels and F(2x2) above: the speed of F(4x4) where its 4x
+    /// weight memory is small, 1.78x where it would be large.
+    Auto,
+    /// F(4x4) for every eligible convolution: the fastest, and the most memory.
+    F4,
+    /// F(2x2) for every eligible convolution.
+    F2,
+    /// None: im2col everywhere, weights as trained (what the ONNX exporter needs).
+    Off,
+}
+
+impl WinogradPolicy {
+    /// `MEMSEG_WINOGRAD` = `auto` (the default), `f4`, `f2` or `off`.
+    pub fn from_env() -> Result<Self, String> {
+        match std::env::var("MEMSEG_WINOGRAD").as_deref() {
+            Err(_) | Ok("auto") => Ok(Self::Auto),
+            Ok("f4") => Ok(Self::F4),
+            Ok("f2") => Ok(Self::F2),
+            Ok("off") => Ok(Self::Off),
+            Ok(other) => Err(format!("MEMSEG_WINOGRAD={other}: expected auto, f4, f2 or off")),
+        }
+    }
+
+    fn tile(self, cin: usize, cout: usize) -> Option<Tile> {
+        match self {
+            Self::Auto if cin * cout > 256 * 256 => Some(Tile::F2),
+            Self::Auto | Self::F4 => Some(Tile::F4),
+            Self::F2 => Some(Tile::F2),
+            Self::Off => None,
+        }
+    }
+}
+
+thread_local! {
+    /// The policy of the model being compiled on this thread (see [`compiling_with`]).
+    static POLICY: std::cell::Cell<WinogradPolicy> = const { std::cell::Cell::new(WinogradPolicy::Off) };
+}
+
+/// Runs `f` (a model's compilation) with every [`Conv::new`] in it following `policy`.
+pub(crate) fn compiling_with<T>(policy: WinogradPolicy, f: impl FnOnce() -> T) -> T {
+    let before = POLICY.with(|p| p.replace(policy));
+    let out = f();
+    POLICY.with(|p| p.set(before));
+    out
+}
+
+/// Convolutions thinner than this stay on im2col: their transforms would cost more than the
+/// multiplies they save.
+const WINOGRAD_MIN_CHANNELS: usize = 32;
+/// Dilations above this leave sub-grids too short for whole tiles on typical maps (the ASPP's
+/// 12 and 18 on a 43x32 map), where dropping padded taps from the GEMM saves more.
+const WINOGRAD_MAX_DILATION: usize = 6;
 
 /// Reductions up to this size take the row-chunk path ([`Conv::forward_row_chunks`]).
 const SMALL_K: usize = 1024;
@@ -50,10 +111,10 @@ fn row_chunk(k: usize, cout: usize) -> usize {
     ((1 << 19) / k.max(1)).min((1 << 18) / cout.max(1)).clamp(64, 4096)
 }
 
-/// Rows of im2col per GEMM tile: bounds the column buffer to about 32 MB (large tiles let the
-/// GEMM pack the weights once per tile and keep both threads busy).
+/// Rows of im2col per GEMM tile: bounds the column buffer to about 8 MB (tiles of a few hundred
+/// rows still let the GEMM pack the weights once per tile and keep both threads busy).
 fn tile_rows(k: usize) -> usize {
-    ((1 << 23) / k.max(1)).clamp(256, 16384)
+    ((1 << 21) / k.max(1)).clamp(256, 16384)
 }
 
 impl Conv {
@@ -98,6 +159,20 @@ impl Conv {
         let bias = (0..cout)
             .map(|co| bias.map_or(0.0, |b| b[co]) * scale[co] + shift[co])
             .collect();
+        let winograd = POLICY
+            .with(|p| p.get())
+            .tile(cin, cout)
+            .filter(|_| {
+                k == 3
+                    && stride == 1
+                    && !depthwise
+                    && dilation <= WINOGRAD_MAX_DILATION
+                    && cin.min(cout) >= WINOGRAD_MIN_CHANNELS
+            })
+            .map(|t| Winograd::new(&weight, cin, cout, t));
+        // The transformed weights replace the plain ones: keeping both would cost their memory
+        // twice for nothing (the export compiles with `WinogradPolicy::Off`).
+        let weight = if winograd.is_some() { Vec::new() } else { weight };
         Self {
             cin,
             cout,
@@ -109,6 +184,7 @@ impl Conv {
             weight,
             bias,
             act,
+            winograd,
         }
     }
 
@@ -124,7 +200,8 @@ impl Conv {
         crate::profile::timed(
             || {
                 let kind = if self.depthwise { "depthwise" } else { "conv" };
-                format!("{kind} {0}x{0} s{1} d{2}", self.k, self.stride, self.dilation)
+                let wino = if self.winograd.is_some() { " winograd" } else { "" };
+                format!("{kind} {0}x{0} s{1} d{2}{wino}", self.k, self.stride, self.dilation)
             },
             || self.forward_untimed(x),
         )
@@ -132,7 +209,9 @@ impl Conv {
 
     fn forward_untimed(&self, x: &Feat) -> Feat {
         assert_eq!(x.c, self.cin, "conv input channels");
-        if self.depthwise {
+        if let Some(w) = &self.winograd {
+            w.forward(x, self.dilation, self.pad, &self.bias, self.act)
+        } else if self.depthwise {
             self.forward_depthwise(x)
         } else if self.k * self.k * self.cin <= SMALL_K {
             self.forward_row_chunks(x)
@@ -230,7 +309,7 @@ impl Conv {
         let mut out = Feat::zeros(x.n, oh, ow, self.cout);
         let rows = x.n * oh * ow;
         let taps = self.k * self.k;
-        let tile = tile_rows(taps * self.cin);
+        let tile = tile_rows(taps * self.cin).min(rows);
         let mut col = vec![0.0f32; tile * taps * self.cin];
         let mut start = 0;
         while start < rows {

@@ -9,6 +9,8 @@ pub mod onnx;
 pub mod ops;
 pub mod profile;
 pub mod tensor;
+pub mod winograd;
 
+pub use conv::WinogradPolicy;
 pub use model::FastModel;
 pub use tensor::Feat;

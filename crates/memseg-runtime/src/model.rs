@@ -2,7 +2,7 @@
 //! the BatchNorm folded in, the memory items and gamma become constants, and the forward pass
 //! mirrors the Burn one operator for operator, on NHWC maps.
 
-use crate::conv::{Act, Conv};
+use crate::conv::{Act, Conv, WinogradPolicy};
 use crate::exec::{Exec, Native};
 use crate::ops::{self, MemoryRead};
 use crate::tensor::Feat;
@@ -243,8 +243,20 @@ fn scalar(p: &burn::module::Param<Tensor<1>>) -> f32 {
 }
 
 impl FastModel {
-    /// Compiles a Burn model (its eval-mode behaviour: BN running statistics, no dropout).
+    /// Compiles a Burn model (its eval-mode behaviour: BN running statistics, no dropout), with
+    /// the Winograd policy of `MEMSEG_WINOGRAD` ([`WinogradPolicy::from_env`]; an unknown
+    /// value panics with the accepted ones: check it with `from_env` first where that matters).
     pub fn compile(model: &Segmentor) -> Self {
+        let policy = WinogradPolicy::from_env().unwrap_or_else(|e| panic!("{e}"));
+        Self::compile_with(model, policy)
+    }
+
+    /// [`FastModel::compile`] with an explicit Winograd policy (`Off` for the ONNX exporter).
+    pub fn compile_with(model: &Segmentor, policy: WinogradPolicy) -> Self {
+        crate::conv::compiling_with(policy, || Self::compile_now(model))
+    }
+
+    fn compile_now(model: &Segmentor) -> Self {
         keep_freed_memory();
         let encoder = match &model.encoder {
             Encoder::ResNet(r) => FastEncoder::ResNet(compile_resnet(r)),
@@ -587,6 +599,7 @@ fn keep_freed_memory() {
             unsafe {
                 libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
                 libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+                libc::mallopt(libc::M_ARENA_MAX, 1);
             }
         });
     }

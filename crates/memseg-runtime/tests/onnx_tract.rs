@@ -8,7 +8,7 @@ use memseg_models::registry::all_names;
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_nn::compare::agreement;
 use memseg_runtime::onnx::{OnnxOptions, OnnxOutput};
-use memseg_runtime::{FastModel, Feat};
+use memseg_runtime::{FastModel, Feat, WinogradPolicy};
 use tract_onnx::prelude::*;
 
 const TOL: f64 = 1e-4;
@@ -24,7 +24,10 @@ fn compiled(name: &str) -> FastModel {
     let (spec, _) = lookup(name).unwrap();
     let mut options = BuildOptions::new(5);
     options.memory_items = 6;
-    FastModel::compile(&fill_by_formula(Segmentor::new(spec, &options, &device)))
+    FastModel::compile_with(
+        &fill_by_formula(Segmentor::new(spec, &options, &device)),
+        WinogradPolicy::Off,
+    )
 }
 
 fn options(size: Option<(usize, usize)>, output: OnnxOutput) -> OnnxOptions {
@@ -102,6 +105,16 @@ fn symbolic_sizes_run_at_other_sizes_and_batches() {
             logits_agree(name, &fast, &bytes, shape);
         }
     }
+}
+
+#[test]
+fn winograd_weights_are_not_exported() {
+    let (spec, _) = lookup("resnet18-os8-upsampling").unwrap();
+    let device = Device::flex();
+    let model = fill_by_formula(Segmentor::new(spec, &BuildOptions::new(5), &device));
+    let fast = FastModel::compile_with(&model, WinogradPolicy::F4);
+    let err = fast.to_onnx(&options(None, OnnxOutput::Logits)).unwrap_err();
+    assert!(err.contains("Winograd") && err.contains("WinogradPolicy::Off"), "{err}");
 }
 
 #[test]

@@ -76,6 +76,8 @@ struct Recorder {
     counter: usize,
     /// Small constants every use can share (shapes, slice bounds, clip limits), by key.
     shared: std::collections::HashMap<&'static str, String>,
+    /// Convolutions met that hold only Winograd-domain weights (the file cannot be written).
+    winograd_convs: usize,
 }
 
 impl Recorder {
@@ -208,6 +210,10 @@ impl Exec for Recorder {
     type T = Value;
 
     fn conv(&mut self, c: &Conv, x: &Value) -> Value {
+        if c.weight.is_empty() {
+            self.winograd_convs += 1;
+            return self.value(x.name.clone(), c.cout, x.hw.map(|(h, w)| c.out_size(h, w)));
+        }
         let (w, dims) = oihw(c);
         let w = self.floats("weight", &dims, &w);
         let b = self.floats("bias", &[c.cout], &c.bias);
@@ -395,6 +401,7 @@ impl FastModel {
             initializers: Vec::new(),
             counter: 0,
             shared: Default::default(),
+            winograd_convs: 0,
         };
         let input = "image";
         let mut x = r.value(input.to_string(), 3, options.size);
@@ -406,6 +413,13 @@ impl FastModel {
             x.name = r.node("Mul", &[&centred, &inv], &[]);
         }
         let logits = self.run_logits(&mut r, &x);
+        if r.winograd_convs > 0 {
+            return Err(format!(
+                "{} convolutions were compiled as Winograd (only their transformed weights are kept): \
+                 compile with FastModel::compile_with(model, WinogradPolicy::Off) to export",
+                r.winograd_convs
+            ));
+        }
         let batch = options.batch.ok_or("batch");
         let (h, w) = match options.size {
             Some((h, w)) => (Ok(h), Ok(w)),

@@ -1,0 +1,506 @@
+//! Winograd minimal filtering F(m x m, 3 x 3) (Lavin & Gray, 2016) for stride-1 3x3
+//! convolutions, dilated ones included: a dilated convolution is an ordinary one on each of the
+//! d x d interleaved sub-grids of the map, so a tile's taps are simply `d` pixels apart.
+//!
+//! Per block of output tiles: the input transform `V = Bᵀ d B` (tile by tile, channels in
+//! vector-wide runs), one GEMM per transform point, `M_ξν = V_ξν · U_ξν` with `U = G g Gᵀ`
+//! computed once at compile time, and the output transform `Y = Aᵀ M A` fused with the bias and
+//! the activation. F(4x4) needs 36 multiplies per 16 outputs instead of 144 (4x fewer), F(2x2)
+//! 16 per 4 instead of 36 (2.25x fewer); their weights take 36/9 = 4x and 16/9 = 1.78x the
+//! memory of the plain ones.
+
+// The transforms index several small arrays by the same (point, channel) pair; index loops keep
+// that visible, and the vectoriser handles them.
+#![allow(clippy::needless_range_loop)]
+
+use crate::conv::Act;
+use crate::tensor::Feat;
+use rayon::prelude::*;
+
+/// Output tile side: 2 (α = 4 input points) or 4 (α = 6).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Tile {
+    F2,
+    F4,
+}
+
+impl Tile {
+    pub fn m(self) -> usize {
+        match self {
+            Tile::F2 => 2,
+            Tile::F4 => 4,
+        }
+    }
+
+    pub fn alpha(self) -> usize {
+        self.m() + 2
+    }
+
+    /// G (α x 3): the kernel transform's rows.
+    fn g(self) -> &'static [[f64; 3]] {
+        const F2: [[f64; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]];
+        const F4: [[f64; 3]; 6] = [
+            [1.0 / 4.0, 0.0, 0.0],
+            [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+            [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+            [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+            [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+            [0.0, 0.0, 1.0],
+        ];
+        match self {
+            Tile::F2 => &F2,
+            Tile::F4 => &F4,
+        }
+    }
+}
+
+/// `Bᵀ d` along one axis (F(2,3)).
+#[inline(always)]
+fn bt4(d: [f32; 4]) -> [f32; 4] {
+    [d[0] - d[2], d[1] + d[2], d[2] - d[1], d[1] - d[3]]
+}
+
+/// `Aᵀ m` along one axis (F(2,3)).
+#[inline(always)]
+fn at4(m: [f32; 4]) -> [f32; 2] {
+    [m[0] + m[1] + m[2], m[1] - m[2] - m[3]]
+}
+
+/// `Bᵀ d` along one axis (F(4,3)).
+#[inline(always)]
+fn bt6(d: [f32; 6]) -> [f32; 6] {
+    let (a, b) = (d[4] - 4.0 * d[2], d[3] - 4.0 * d[1]);
+    let (c, e) = (d[4] - d[2], 2.0 * (d[3] - d[1]));
+    [
+        4.0 * d[0] - 5.0 * d[2] + d[4],
+        a + b,
+        a - b,
+        c + e,
+        c - e,
+        4.0 * d[1] - 5.0 * d[3] + d[5],
+    ]
+}
+
+/// `Aᵀ m` along one axis (F(4,3)).
+#[inline(always)]
+fn at6(m: [f32; 6]) -> [f32; 4] {
+    let (s12, d12) = (m[1] + m[2], m[1] - m[2]);
+    let (s34, d34) = (m[3] + m[4], m[3] - m[4]);
+    [
+        m[0] + s12 + s34,
+        d12 + 2.0 * d34,
+        s12 + 4.0 * s34,
+        d12 + 8.0 * d34 + m[5],
+    ]
+}
+
+/// Channels per inner block: one AVX-512 vector (the loops over it vectorise).
+const CB: usize = 16;
+
+/// A 3x3 convolution's weights in the Winograd domain.
+#[derive(Clone, Debug)]
+pub struct Winograd {
+    pub tile: Tile,
+    cin: usize,
+    cout: usize,
+    /// `[ξ·α + ν][cin][cout]`: the right-hand side of the GEMM of each transform point.
+    u: Vec<f32>,
+}
+
+/// Where one tile sits: image, and the output position of its first element.
+#[derive(Clone, Copy)]
+struct TileAt {
+    b: usize,
+    oy: usize,
+    ox: usize,
+}
+
+impl Winograd {
+    /// From weights packed `[tap][cin][cout]` (tap = ky·3 + kx), BatchNorm already folded.
+    pub fn new(weight: &[f32], cin: usize, cout: usize, tile: Tile) -> Self {
+        assert_eq!(weight.len(), 9 * cin * cout, "3x3 weights");
+        let (a, g) = (tile.alpha(), tile.g());
+        let mut u = vec![0.0f32; a * a * cin * cout];
+        u.par_chunks_mut(cin * cout).enumerate().for_each(|(p, dst)| {
+            let (xi, nu) = (p / a, p % a);
+            for (i, d) in dst.iter_mut().enumerate() {
+                let mut s = 0.0f64;
+                for ky in 0..3 {
+                    for kx in 0..3 {
+                        s += g[xi][ky] * g[nu][kx] * weight[(ky * 3 + kx) * cin * cout + i] as f64;
+                    }
+                }
+                *d = s as f32;
+            }
+        });
+        Self { tile, cin, cout, u }
+    }
+
+    /// Bytes of the transformed weights.
+    pub fn bytes(&self) -> usize {
+        self.u.len() * 4
+    }
+
+    /// The tile origins covering an `oh x ow` output at dilation `d`: per sub-grid phase, tiles
+    /// of m x m sub-grid points.
+    fn tiles(&self, n: usize, oh: usize, ow: usize, d: usize) -> Vec<TileAt> {
+        let m = self.tile.m();
+        let starts = |len: usize| -> Vec<usize> {
+            (0..d.min(len))
+                .flat_map(|phase| {
+                    let points = (len - phase).div_ceil(d);
+                    (0..points.div_ceil(m)).map(move |t| phase + d * m * t)
+                })
+                .collect()
+        };
+        let (ys, xs) = (starts(oh), starts(ow));
+        let mut out = Vec::with_capacity(n * ys.len() * xs.len());
+        for b in 0..n {
+            for &oy in &ys {
+                for &ox in &xs {
+                    out.push(TileAt { b, oy, ox });
+                }
+            }
+        }
+        out
+    }
+
+    /// The convolution (stride 1, dilation `d`, padding `pad`) with `bias` and `act` applied.
+    pub fn forward(&self, x: &Feat, d: usize, pad: usize, bias: &[f32], act: Act) -> Feat {
+        assert_eq!(x.c, self.cin, "winograd input channels");
+        let (oh, ow) = (x.h + 2 * pad - 2 * d, x.w + 2 * pad - 2 * d);
+        let tiles = self.tiles(x.n, oh, ow, d);
+        let (a, cin, cout) = (self.tile.alpha(), self.cin, self.cout);
+        let points = a * a;
+        // Tiles per block: V and M of a block take at most about 8 MB each.
+        let block = ((1usize << 21) / (points * cin.max(cout))).max(16);
+        let mut v = vec![0.0f32; block.min(tiles.len()) * points * cin];
+        let mut mm = vec![0.0f32; block.min(tiles.len()) * points * cout];
+        let mut out: Vec<f32> = Vec::with_capacity(x.n * oh * ow * cout);
+        let out_ptr = SendPtr(out.as_mut_ptr());
+        for chunk in tiles.chunks(block) {
+            let t = chunk.len();
+            let v = &mut v[..t * points * cin];
+            let mm = &mut mm[..t * points * cout];
+            crate::profile::timed(
+                || format!("  winograd input transform c{cin}"),
+                || {
+                    v.par_chunks_mut(points * cin)
+                        .zip(chunk.par_iter())
+                        .for_each(|(dst, at)| self.input_tile(x, *at, d, pad, dst))
+                },
+            );
+            let (vp, mp) = (SendPtr(v.as_mut_ptr()), SendPtr(mm.as_mut_ptr()));
+            crate::profile::timed(
+                || format!("  winograd GEMMs c{cin}"),
+                || {
+                    (0..points).into_par_iter().for_each(|p| {
+                        let (vp, mp) = (&vp, &mp);
+                        // SAFETY: point p reads the p-th cin-run of every tile's V and writes the p-th
+                        // cout-run of every tile's M: the tasks touch disjoint elements, all in bounds
+                        // (t rows of stride points·cin and points·cout).
+                        unsafe {
+                            gemm::gemm(
+                                t,
+                                cout,
+                                cin,
+                                mp.0.add(p * cout),
+                                1,
+                                (points * cout) as isize,
+                                false,
+                                vp.0.add(p * cin),
+                                1,
+                                (points * cin) as isize,
+                                self.u.as_ptr().add(p * cin * cout),
+                                1,
+                                cout as isize,
+                                0.0,
+                                1.0,
+                                false,
+                                false,
+                                false,
+                                gemm::Parallelism::None,
+                            );
+                        }
+                    })
+                },
+            );
+            crate::profile::timed(
+                || format!("  winograd output transform c{cin}"),
+                || {
+                    mm.par_chunks(points * cout)
+                        .zip(chunk.par_iter())
+                        .for_each(|(src, at)| {
+                            let o = &out_ptr;
+                            self.output_tile(src, *at, d, (oh, ow), bias, act, o.0);
+                        })
+                },
+            );
+        }
+        // SAFETY: the tiles cover every output pixel (`tiles`), and each pixel's cout values
+        // were written by the output transform of exactly one tile.
+        unsafe { out.set_len(x.n * oh * ow * cout) };
+        Feat {
+            n: x.n,
+            h: oh,
+            w: ow,
+            c: cout,
+            data: out,
+        }
+    }
+
+    fn input_tile(&self, x: &Feat, at: TileAt, d: usize, pad: usize, dst: &mut [f32]) {
+        match self.tile {
+            Tile::F2 => input_tile::<4>(x, at, d, pad, dst, bt4),
+            Tile::F4 => input_tile::<6>(x, at, d, pad, dst, bt6),
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn output_tile(
+        &self,
+        src: &[f32],
+        at: TileAt,
+        d: usize,
+        hw: (usize, usize),
+        bias: &[f32],
+        act: Act,
+        out: *mut f32,
+    ) {
+        match self.tile {
+            Tile::F2 => output_tile::<4, 2>(src, at, d, hw, bias, act, out, at4),
+            Tile::F4 => output_tile::<6, 4>(src, at, d, hw, bias, act, out, at6),
+        }
+    }
+}
+
+struct SendPtr(*mut f32);
+// SAFETY: used only to hand disjoint parts of one buffer to rayon tasks (see the call sites).
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+/// `V = Bᵀ d B` of one tile, written `[ξ·α + ν][cin]`.
+#[inline(always)]
+fn input_tile<const A: usize>(
+    x: &Feat,
+    at: TileAt,
+    d: usize,
+    pad: usize,
+    dst: &mut [f32],
+    bt: impl Fn([f32; A]) -> [f32; A] + Copy,
+) {
+    let c = x.c;
+    let coord = |o: usize, i: usize, len: usize| -> Option<usize> {
+        let v = (o + d * i) as isize - pad as isize;
+        (v >= 0 && (v as usize) < len).then_some(v as usize)
+    };
+    let rows: [Option<usize>; A] = std::array::from_fn(|i| coord(at.oy, i, x.h));
+    let cols: [Option<usize>; A] = std::array::from_fn(|j| coord(at.ox, j, x.w));
+    let mut t = [[[0.0f32; CB]; A]; A];
+    for c0 in (0..c).step_by(CB) {
+        let cb = CB.min(c - c0);
+        for (i, r) in rows.iter().enumerate() {
+            for (j, col) in cols.iter().enumerate() {
+                let lane = &mut t[i][j];
+                match (r, col) {
+                    (Some(r), Some(col)) => {
+                        let s = ((at.b * x.h + r) * x.w + col) * c + c0;
+                        lane[..cb].copy_from_slice(&x.data[s..s + cb]);
+                        lane[cb..].fill(0.0);
+                    }
+                    _ => lane.fill(0.0),
+                }
+            }
+        }
+        // Along the width, then along the height.
+        for row in t.iter_mut() {
+            for ch in 0..CB {
+                let v = bt(std::array::from_fn(|j| row[j][ch]));
+                for j in 0..A {
+                    row[j][ch] = v[j];
+                }
+            }
+        }
+        for j in 0..A {
+            for ch in 0..CB {
+                let v = bt(std::array::from_fn(|i| t[i][j][ch]));
+                for i in 0..A {
+                    t[i][j][ch] = v[i];
+                }
+            }
+        }
+        for i in 0..A {
+            for j in 0..A {
+                let o = (i * A + j) * c + c0;
+                dst[o..o + cb].copy_from_slice(&t[i][j][..cb]);
+            }
+        }
+    }
+}
+
+/// `Y = Aᵀ M A` of one tile plus bias and activation, stored where the tile's outputs lie in
+/// the map (those past its edge are dropped).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn output_tile<const A: usize, const M: usize>(
+    src: &[f32],
+    at: TileAt,
+    d: usize,
+    (oh, ow): (usize, usize),
+    bias: &[f32],
+    act: Act,
+    out: *mut f32,
+    atr: impl Fn([f32; A]) -> [f32; M] + Copy,
+) {
+    let c = bias.len();
+    let mut t = [[[0.0f32; CB]; A]; A];
+    let mut y = [[[0.0f32; CB]; M]; A];
+    let mut z = [[[0.0f32; CB]; M]; M];
+    for c0 in (0..c).step_by(CB) {
+        let cb = CB.min(c - c0);
+        for i in 0..A {
+            for j in 0..A {
+                let s = (i * A + j) * c + c0;
+                t[i][j][..cb].copy_from_slice(&src[s..s + cb]);
+            }
+        }
+        for i in 0..A {
+            for ch in 0..CB {
+                let v = atr(std::array::from_fn(|j| t[i][j][ch]));
+                for j in 0..M {
+                    y[i][j][ch] = v[j];
+                }
+            }
+        }
+        for j in 0..M {
+            for ch in 0..CB {
+                let v = atr(std::array::from_fn(|i| y[i][j][ch]));
+                for i in 0..M {
+                    z[i][j][ch] = v[i];
+                }
+            }
+        }
+        for (i, zr) in z.iter().enumerate() {
+            let oy = at.oy + d * i;
+            if oy >= oh {
+                break;
+            }
+            for (j, zv) in zr.iter().enumerate() {
+                let ox = at.ox + d * j;
+                if ox >= ow {
+                    break;
+                }
+                let base = ((at.b * oh + oy) * ow + ox) * c + c0;
+                for ch in 0..cb {
+                    let v = act.apply(zv[ch] + bias[c0 + ch]);
+                    // SAFETY: (b, oy, ox) is inside the output (checked above), and this tile
+                    // is the only one holding this pixel (see `Winograd::forward`).
+                    unsafe { out.add(base + ch).write(v) };
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv::Conv;
+
+    fn lcg(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+            })
+            .collect()
+    }
+
+    /// The convolution in float64, straight from the definition (OIHW weights, NHWC maps).
+    fn direct_f64(x: &Feat, w: &[f32], bias: &[f32], cout: usize, d: usize, pad: usize, act: Act) -> Vec<f64> {
+        let (oh, ow) = (x.h + 2 * pad - 2 * d, x.w + 2 * pad - 2 * d);
+        let mut out = Vec::with_capacity(x.n * oh * ow * cout);
+        for b in 0..x.n {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    for co in 0..cout {
+                        let mut s = bias[co] as f64;
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let (iy, ix) = (
+                                    (oy + ky * d) as isize - pad as isize,
+                                    (ox + kx * d) as isize - pad as isize,
+                                );
+                                if iy < 0 || ix < 0 || iy as usize >= x.h || ix as usize >= x.w {
+                                    continue;
+                                }
+                                let px = ((b * x.h + iy as usize) * x.w + ix as usize) * x.c;
+                                for ci in 0..x.c {
+                                    s += x.data[px + ci] as f64 * w[((co * x.c + ci) * 3 + ky) * 3 + kx] as f64;
+                                }
+                            }
+                        }
+                        out.push(match act {
+                            Act::None => s,
+                            Act::Relu => s.max(0.0),
+                            Act::Relu6 => s.clamp(0.0, 6.0),
+                        });
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Winograd against the im2col path of the same convolution, per tile size, dilation and
+    /// padding, on maps whose sides are not multiples of the tile (so tiles overhang).
+    #[test]
+    fn matches_im2col_per_dilation_padding_and_tile() {
+        for &(cin, cout, h, w, d, pad, act) in &[
+            (32, 48, 13, 11, 1, 1, Act::Relu),
+            (40, 32, 9, 17, 2, 2, Act::None),
+            (32, 32, 21, 10, 3, 3, Act::Relu6),
+            (48, 40, 12, 12, 1, 0, Act::None),
+            (33, 35, 7, 6, 2, 1, Act::Relu),
+        ] {
+            let w_oihw = lcg(cout * cin * 9, 7 + cin as u64);
+            let bias = lcg(cout, 3);
+            let mut plain = Conv::new(&w_oihw, Some(&bias), (cout, cin, 3), 1, 1, d, pad, None, act);
+            plain.winograd = None;
+            let x = Feat {
+                n: 2,
+                h,
+                w,
+                c: cin,
+                data: lcg(2 * h * w * cin, 11),
+            };
+            let want = plain.forward(&x);
+            let exact = direct_f64(&x, &w_oihw, &bias, cout, d, pad, act);
+            let c = memseg_nn::compare::agreement(&want.data, &exact);
+            assert!(c.relative < 1e-6, "im2col: {c:?}");
+            for tile in [Tile::F2, Tile::F4] {
+                let wino = Winograd::new(&plain.weight, cin, cout, tile);
+                let got = wino.forward(&x, d, pad, &plain.bias, act);
+                assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c));
+                let c = memseg_nn::compare::agreement(&got.data, &exact);
+                eprintln!("{tile:?} cin {cin} cout {cout} {h}x{w} d{d}: {c:?}");
+                assert!(
+                    c.relative < 2e-6,
+                    "{tile:?} cin {cin} cout {cout} {h}x{w} d{d} pad {pad}: {c:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn tiles_cover_each_sub_grid() {
+        let w = Winograd::new(&vec![0.0; 9 * 32 * 32], 32, 32, Tile::F4);
+        assert_eq!(w.tiles(2, 8, 8, 1).len(), 2 * 4);
+        // 43 rows at dilation 2: phases of 22 and 21 points, 6 tiles of 4 each; 32 columns:
+        // phases of 16, 4 tiles each.
+        assert_eq!(w.tiles(1, 43, 32, 2).len(), 12 * 8);
+        // A map shorter than the dilation: one tile per phase.
+        assert_eq!(w.tiles(1, 3, 2, 6).len(), 3 * 2);
+    }
+}
