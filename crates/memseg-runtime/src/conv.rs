@@ -223,16 +223,7 @@ impl Conv {
     fn epilogue(&self, rows: &mut [f32]) {
         let (bias, act, c) = (&self.bias, self.act, self.cout);
         rows.par_chunks_mut(c * 64)
-            .for_each(|chunk| self.epilogue_serial(chunk, bias, act, c));
-    }
-
-    #[inline]
-    fn epilogue_serial(&self, chunk: &mut [f32], bias: &[f32], act: Act, c: usize) {
-        for px in chunk.chunks_exact_mut(c) {
-            for (v, b) in px.iter_mut().zip(bias) {
-                *v = act.apply(*v + b);
-            }
-        }
+            .for_each(|chunk| epilogue_rows(chunk, bias, act));
     }
 
     /// Convolutions with a small reduction (1x1, the 3-channel stems, MobileNetV2's thin
@@ -268,13 +259,13 @@ impl Conv {
                 } else {
                     let mut col = vec![0.0f32; m * kk];
                     for (r, d) in col.chunks_exact_mut(kk).enumerate() {
-                        self.im2col_row(x, oh, ow, start + r, (0..taps).collect::<Vec<_>>().as_slice(), d);
+                        self.im2col_row_all(x, oh, ow, start + r, d);
                     }
                     gemm_raw(&col, m, kk, &self.weight, c, dst_ptr, false);
                 }
                 // SAFETY: the GEMM above wrote all m x c elements of this chunk.
                 let out = unsafe { std::slice::from_raw_parts_mut(dst_ptr, m * c) };
-                self.epilogue_serial(out, &self.bias, self.act, c);
+                epilogue_rows(out, &self.bias, self.act);
             });
         // SAFETY: every chunk of the first rows * c elements was written above.
         unsafe { data.set_len(rows * c) };
@@ -284,6 +275,39 @@ impl Conv {
             w: ow,
             c,
             data,
+        }
+    }
+
+    /// One im2col row (output pixel `row`) over all taps. Without dilation the k taps of one
+    /// kernel row read k neighbouring pixels, one contiguous run of k·cin values in NHWC (and
+    /// in the packed weights' K order), copied at once where the run is inside the image: the
+    /// 7x7 stem on 3 channels copies 7 runs of 21 values instead of 49 of 3.
+    #[inline]
+    fn im2col_row_all(&self, x: &Feat, oh: usize, ow: usize, row: usize, dst: &mut [f32]) {
+        let (b, rem) = (row / (oh * ow), row % (oh * ow));
+        let (oy, ox) = (rem / ow, rem % ow);
+        let run = self.k * self.cin;
+        for ky in 0..self.k {
+            let d = &mut dst[ky * run..(ky + 1) * run];
+            let (iy, ix0) = self.source(oy, ox, ky * self.k);
+            let row_in = iy >= 0 && (iy as usize) < x.h;
+            if row_in && self.dilation == 1 && ix0 >= 0 && ix0 as usize + self.k <= x.w {
+                let s = ((b * x.h + iy as usize) * x.w + ix0 as usize) * x.c;
+                d.copy_from_slice(&x.data[s..s + run]);
+            } else if !row_in {
+                d.fill(0.0);
+            } else {
+                for kx in 0..self.k {
+                    let (_, ix) = self.source(oy, ox, ky * self.k + kx);
+                    let dd = &mut d[kx * self.cin..(kx + 1) * self.cin];
+                    if ix >= 0 && (ix as usize) < x.w {
+                        let s = ((b * x.h + iy as usize) * x.w + ix as usize) * x.c;
+                        dd.copy_from_slice(&x.data[s..s + x.c]);
+                    } else {
+                        dd.fill(0.0);
+                    }
+                }
+            }
         }
     }
 
@@ -376,31 +400,97 @@ impl Conv {
     fn forward_depthwise(&self, x: &Feat) -> Feat {
         let (oh, ow) = self.out_size(x.h, x.w);
         let c = self.cout;
-        let mut out = Feat::zeros(x.n, oh, ow, c);
-        out.data.par_chunks_mut(ow * c).enumerate().for_each(|(row, dst)| {
-            let (b, oy) = (row / oh, row % oh);
-            for ox in 0..ow {
-                let acc = &mut dst[ox * c..(ox + 1) * c];
-                acc.copy_from_slice(&self.bias);
-                for t in 0..self.k * self.k {
-                    let (iy, ix) = self.source(oy, ox, t);
-                    if iy < 0 || ix < 0 || iy as usize >= x.h || ix as usize >= x.w {
-                        continue;
-                    }
-                    let s = ((b * x.h + iy as usize) * x.w + ix as usize) * c;
-                    let src = &x.data[s..s + c];
-                    let w = &self.weight[t * c..(t + 1) * c];
-                    for ((a, v), k) in acc.iter_mut().zip(src).zip(w) {
-                        *a += v * k;
-                    }
-                }
-                for a in acc.iter_mut() {
-                    *a = self.act.apply(*a);
-                }
-            }
-        });
-        out
+        let mut out: Vec<f32> = Vec::with_capacity(x.n * oh * ow * c);
+        out.spare_capacity_mut()[..x.n * oh * ow * c]
+            .par_chunks_mut(ow * c)
+            .enumerate()
+            .for_each(|(row, dst)| {
+                // SAFETY: f32 has no invalid bit patterns, and depthwise_row writes every
+                // element of the row before anything reads it.
+                let dst = unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut f32, dst.len()) };
+                depthwise_row(self, x, row / oh, row % oh, dst);
+            });
+        // SAFETY: every row was written above.
+        unsafe { out.set_len(x.n * oh * ow * c) };
+        Feat {
+            n: x.n,
+            h: oh,
+            w: ow,
+            c,
+            data: out,
+        }
     }
+}
+
+crate::simd::multiversion! {
+    /// `v = act(v + bias)` over rows of `bias.len()` channels.
+    fn epilogue_rows(rows: &mut [f32], bias: &[f32], act: Act) {
+        for px in rows.chunks_exact_mut(bias.len()) {
+            for (v, b) in px.iter_mut().zip(bias) {
+                *v = act.apply(*v + b);
+            }
+        }
+    }
+}
+
+crate::simd::multiversion! {
+    /// One output row (image `b`, row `oy`) of a depthwise convolution into `dst` (ow x c):
+    /// per pixel and block of channels, the accumulators stay in registers over the taps.
+    fn depthwise_row(conv: &Conv, x: &Feat, b: usize, oy: usize, dst: &mut [f32]) {
+        let c = conv.cout;
+        let taps: Vec<(usize, isize)> = (0..conv.k * conv.k)
+            .filter_map(|t| {
+                let (iy, _) = conv.source(oy, 0, t);
+                (iy >= 0 && (iy as usize) < x.h).then_some((t, iy))
+            })
+            .collect();
+        for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
+            let mut c0 = 0;
+            while c0 < c {
+                let left = c - c0;
+                c0 += if left >= 64 {
+                    depthwise_block::<64>(conv, x, b, ox, &taps, c0, px)
+                } else if left >= 16 {
+                    depthwise_block::<16>(conv, x, b, ox, &taps, c0, px)
+                } else {
+                    depthwise_block::<1>(conv, x, b, ox, &taps, c0, px)
+                };
+            }
+        }
+    }
+}
+
+/// Channels `c0..c0 + N` of one depthwise output pixel; returns N. Bias first, then the taps in
+/// order (the same sums in every build).
+#[inline(always)]
+fn depthwise_block<const N: usize>(
+    conv: &Conv,
+    x: &Feat,
+    b: usize,
+    ox: usize,
+    taps: &[(usize, isize)],
+    c0: usize,
+    px: &mut [f32],
+) -> usize {
+    let c = conv.cout;
+    let mut acc = [0.0f32; N];
+    acc.copy_from_slice(&conv.bias[c0..c0 + N]);
+    for &(t, iy) in taps {
+        let (_, ix) = conv.source(0, ox, t);
+        if ix < 0 || ix as usize >= x.w {
+            continue;
+        }
+        let s = ((b * x.h + iy as usize) * x.w + ix as usize) * c + c0;
+        let src: &[f32; N] = x.data[s..s + N].try_into().expect("channel block");
+        let w: &[f32; N] = conv.weight[t * c + c0..t * c + c0 + N].try_into().expect("channel block");
+        for i in 0..N {
+            acc[i] += src[i] * w[i];
+        }
+    }
+    for (d, a) in px[c0..c0 + N].iter_mut().zip(acc) {
+        *d = conv.act.apply(a);
+    }
+    N
 }
 
 /// `dst[m x n] = lhs[m x k] * rhs[k x n]`, all row-major.

@@ -8,6 +8,7 @@ pub mod model;
 pub mod onnx;
 pub mod ops;
 pub mod profile;
+mod simd;
 pub mod tensor;
 pub mod winograd;
 

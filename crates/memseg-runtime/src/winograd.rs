@@ -94,6 +94,10 @@ fn at6(m: [f32; 6]) -> [f32; 4] {
     ]
 }
 
+/// Layers whose transformed weights take at most this many values (F(4x4) at 128 x 128
+/// channels: 2.4 MB) run tile blocks per thread ([`Winograd::forward`]).
+const NARROW_WEIGHTS: usize = 36 * 128 * 128;
+
 /// Channels per inner block: one AVX-512 vector (the loops over it vectorise).
 const CB: usize = 16;
 
@@ -172,70 +176,73 @@ impl Winograd {
         let tiles = self.tiles(x.n, oh, ow, d);
         let (a, cin, cout) = (self.tile.alpha(), self.cin, self.cout);
         let points = a * a;
-        // Tiles per block: V and M of a block take at most about 8 MB each.
-        let block = ((1usize << 21) / (points * cin.max(cout))).max(16);
-        let mut v = vec![0.0f32; block.min(tiles.len()) * points * cin];
-        let mut mm = vec![0.0f32; block.min(tiles.len()) * points * cout];
         let mut out: Vec<f32> = Vec::with_capacity(x.n * oh * ow * cout);
         let out_ptr = SendPtr(out.as_mut_ptr());
-        for chunk in tiles.chunks(block) {
-            let t = chunk.len();
-            let v = &mut v[..t * points * cin];
-            let mm = &mut mm[..t * points * cout];
-            crate::profile::timed(
-                || format!("  winograd input transform c{cin}"),
-                || {
-                    v.par_chunks_mut(points * cin)
-                        .zip(chunk.par_iter())
-                        .for_each(|(dst, at)| self.input_tile(x, *at, d, pad, dst))
+        let hw = (oh, ow);
+        if points * cin * cout <= NARROW_WEIGHTS {
+            // Narrow layers: each thread takes small blocks of tiles through all three steps,
+            // so V, M and the transformed weights stay in its L2 cache.
+            let block = ((1usize << 18) / (points * (cin + cout))).max(8);
+            tiles.par_chunks(block).for_each_init(
+                || (vec![0.0f32; block * points * cin], vec![0.0f32; block * points * cout]),
+                |(v, mm), chunk| {
+                    let (v, mm) = (&mut v[..chunk.len() * points * cin], &mut mm[..chunk.len() * points * cout]);
+                    for (dst, at) in v.chunks_exact_mut(points * cin).zip(chunk) {
+                        self.input_tile(x, *at, d, pad, dst);
+                    }
+                    for p in 0..points {
+                        // SAFETY: this thread's own buffers, sized for chunk.len() tiles.
+                        unsafe { self.point_gemm(chunk.len(), p, v.as_ptr(), mm.as_mut_ptr()) };
+                    }
+                    let o = &out_ptr;
+                    for (src, at) in mm.chunks_exact(points * cout).zip(chunk) {
+                        self.output_tile(src, *at, d, hw, bias, act, o.0);
+                    }
                 },
             );
-            let (vp, mp) = (SendPtr(v.as_mut_ptr()), SendPtr(mm.as_mut_ptr()));
-            crate::profile::timed(
-                || format!("  winograd GEMMs c{cin}"),
-                || {
-                    (0..points).into_par_iter().for_each(|p| {
-                        let (vp, mp) = (&vp, &mp);
-                        // SAFETY: point p reads the p-th cin-run of every tile's V and writes the p-th
-                        // cout-run of every tile's M: the tasks touch disjoint elements, all in bounds
-                        // (t rows of stride points·cin and points·cout).
-                        unsafe {
-                            gemm::gemm(
-                                t,
-                                cout,
-                                cin,
-                                mp.0.add(p * cout),
-                                1,
-                                (points * cout) as isize,
-                                false,
-                                vp.0.add(p * cin),
-                                1,
-                                (points * cin) as isize,
-                                self.u.as_ptr().add(p * cin * cout),
-                                1,
-                                cout as isize,
-                                0.0,
-                                1.0,
-                                false,
-                                false,
-                                false,
-                                gemm::Parallelism::None,
-                            );
-                        }
-                    })
-                },
-            );
-            crate::profile::timed(
-                || format!("  winograd output transform c{cin}"),
-                || {
-                    mm.par_chunks(points * cout)
-                        .zip(chunk.par_iter())
-                        .for_each(|(src, at)| {
-                            let o = &out_ptr;
-                            self.output_tile(src, *at, d, (oh, ow), bias, act, o.0);
+        } else {
+            // Wide layers: large blocks, each step parallel on its own, the GEMMs split by
+            // transform point (so each point's weights are read once per block).
+            let block = ((1usize << 21) / (points * cin.max(cout))).max(16);
+            let mut v = vec![0.0f32; block.min(tiles.len()) * points * cin];
+            let mut mm = vec![0.0f32; block.min(tiles.len()) * points * cout];
+            for chunk in tiles.chunks(block) {
+                let t = chunk.len();
+                let v = &mut v[..t * points * cin];
+                let mm = &mut mm[..t * points * cout];
+                crate::profile::timed(
+                    || format!("  winograd input transform c{cin}"),
+                    || {
+                        v.par_chunks_mut(points * cin)
+                            .zip(chunk.par_iter())
+                            .for_each(|(dst, at)| self.input_tile(x, *at, d, pad, dst))
+                    },
+                );
+                let (vp, mp) = (SendPtr(v.as_mut_ptr()), SendPtr(mm.as_mut_ptr()));
+                crate::profile::timed(
+                    || format!("  winograd GEMMs c{cin}"),
+                    || {
+                        (0..points).into_par_iter().for_each(|p| {
+                            let (vp, mp) = (&vp, &mp);
+                            // SAFETY: point p reads the p-th cin-run of every tile's V and
+                            // writes the p-th cout-run of every tile's M: the tasks touch
+                            // disjoint elements.
+                            unsafe { self.point_gemm(t, p, vp.0, mp.0) };
                         })
-                },
-            );
+                    },
+                );
+                crate::profile::timed(
+                    || format!("  winograd output transform c{cin}"),
+                    || {
+                        mm.par_chunks(points * cout)
+                            .zip(chunk.par_iter())
+                            .for_each(|(src, at)| {
+                                let o = &out_ptr;
+                                self.output_tile(src, *at, d, hw, bias, act, o.0);
+                            })
+                    },
+                );
+            }
         }
         // SAFETY: the tiles cover every output pixel (`tiles`), and each pixel's cout values
         // were written by the output transform of exactly one tile.
@@ -249,10 +256,44 @@ impl Winograd {
         }
     }
 
+    /// `M_p = V_p · U_p` for transform point `p` over `t` tiles.
+    ///
+    /// # Safety
+    /// `v` and `m` hold t tiles of points·cin and points·cout values, and nothing else accesses
+    /// the p-th runs of `m` during the call.
+    unsafe fn point_gemm(&self, t: usize, p: usize, v: *const f32, m: *mut f32) {
+        let points = self.tile.alpha() * self.tile.alpha();
+        let (cin, cout) = (self.cin, self.cout);
+        // SAFETY: the caller's contract; U holds points cin x cout matrices.
+        unsafe {
+            gemm::gemm(
+                t,
+                cout,
+                cin,
+                m.add(p * cout),
+                1,
+                (points * cout) as isize,
+                false,
+                v.add(p * cin),
+                1,
+                (points * cin) as isize,
+                self.u.as_ptr().add(p * cin * cout),
+                1,
+                cout as isize,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+    }
+
     fn input_tile(&self, x: &Feat, at: TileAt, d: usize, pad: usize, dst: &mut [f32]) {
         match self.tile {
-            Tile::F2 => input_tile::<4>(x, at, d, pad, dst, bt4),
-            Tile::F4 => input_tile::<6>(x, at, d, pad, dst, bt6),
+            Tile::F2 => input_tile_f2(x, at, d, pad, dst),
+            Tile::F4 => input_tile_f4(x, at, d, pad, dst),
         }
     }
 
@@ -268,9 +309,33 @@ impl Winograd {
         out: *mut f32,
     ) {
         match self.tile {
-            Tile::F2 => output_tile::<4, 2>(src, at, d, hw, bias, act, out, at4),
-            Tile::F4 => output_tile::<6, 4>(src, at, d, hw, bias, act, out, at6),
+            Tile::F2 => output_tile_f2(src, at, d, hw, bias, act, SendPtr(out)),
+            Tile::F4 => output_tile_f4(src, at, d, hw, bias, act, SendPtr(out)),
         }
+    }
+}
+
+crate::simd::multiversion! {
+    fn input_tile_f2(x: &Feat, at: TileAt, d: usize, pad: usize, dst: &mut [f32]) {
+        input_tile::<4>(x, at, d, pad, dst, bt4)
+    }
+}
+
+crate::simd::multiversion! {
+    fn input_tile_f4(x: &Feat, at: TileAt, d: usize, pad: usize, dst: &mut [f32]) {
+        input_tile::<6>(x, at, d, pad, dst, bt6)
+    }
+}
+
+crate::simd::multiversion! {
+    fn output_tile_f2(src: &[f32], at: TileAt, d: usize, hw: (usize, usize), bias: &[f32], act: Act, out: SendPtr) {
+        output_tile::<4, 2>(src, at, d, hw, bias, act, out.0, at4)
+    }
+}
+
+crate::simd::multiversion! {
+    fn output_tile_f4(src: &[f32], at: TileAt, d: usize, hw: (usize, usize), bias: &[f32], act: Act, out: SendPtr) {
+        output_tile::<6, 4>(src, at, d, hw, bias, act, out.0, at6)
     }
 }
 
@@ -463,6 +528,8 @@ mod tests {
             (32, 32, 21, 10, 3, 3, Act::Relu6),
             (48, 40, 12, 12, 1, 0, Act::None),
             (33, 35, 7, 6, 2, 1, Act::Relu),
+            // Wide enough for the point-parallel path (the ones above run per-thread blocks).
+            (136, 144, 9, 7, 2, 2, Act::Relu),
         ] {
             let w_oihw = lcg(cout * cin * 9, 7 + cin as u64);
             let bias = lcg(cout, 3);
@@ -485,8 +552,11 @@ mod tests {
                 assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c));
                 let c = memseg_nn::compare::agreement(&got.data, &exact);
                 eprintln!("{tile:?} cin {cin} cout {cout} {h}x{w} d{d}: {c:?}");
+                // F(4x4)'s transforms multiply by up to 8 and 1/24, so its rounding error is
+                // several times F(2x2)'s (measured: up to 2.2e-6 against 3.8e-7).
+                let tol = if tile == Tile::F4 { 4e-6 } else { 1e-6 };
                 assert!(
-                    c.relative < 2e-6,
+                    c.relative < tol,
                     "{tile:?} cin {cin} cout {cout} {h}x{w} d{d} pad {pad}: {c:?}"
                 );
             }
