@@ -216,7 +216,11 @@ impl Conv {
         } else if self.k * self.k * self.cin <= SMALL_K {
             self.forward_row_chunks(x)
         } else {
-            self.forward_im2col(x)
+            if self.dilation > 1 {
+                self.forward_rectangles(x)
+            } else {
+                self.forward_im2col(x)
+            }
         }
     }
 
@@ -326,6 +330,103 @@ impl Conv {
                 d.fill(0.0);
             }
         }
+    }
+
+    /// Output ranges along one axis (input length `len`, output length `out`) on which the set
+    /// of in-bounds kernel offsets is constant: `(start, end, mask)`, bit `i` of the mask for
+    /// offset `i`.
+    fn axis_ranges(&self, len: usize, out: usize) -> Vec<(usize, usize, u64)> {
+        let mask = |o: usize| -> u64 {
+            (0..self.k)
+                .filter(|&i| {
+                    let p = (o * self.stride + i * self.dilation) as isize - self.pad as isize;
+                    p >= 0 && (p as usize) < len
+                })
+                .fold(0, |m, i| m | 1 << i)
+        };
+        let mut ranges: Vec<(usize, usize, u64)> = Vec::new();
+        for o in 0..out {
+            let m = mask(o);
+            match ranges.last_mut() {
+                Some(last) if last.2 == m => last.1 = o + 1,
+                _ => ranges.push((o, o + 1, m)),
+            }
+        }
+        ranges
+    }
+
+    /// Dilated convolutions (the ASPP's 12 and 18 on a 43x32 map, where about half of all taps
+    /// read padding): the output is cut into rectangles on which the same taps are in bounds,
+    /// and each rectangle multiplies only those, as one GEMM per kernel row over its run of
+    /// in-bounds columns, accumulated. Its im2col has no padding left to fill.
+    fn forward_rectangles(&self, x: &Feat) -> Feat {
+        assert!(self.k <= 64, "kernel sides up to 64");
+        let (oh, ow) = self.out_size(x.h, x.w);
+        let (cin, cout) = (self.cin, self.cout);
+        let mut out = Feat::zeros(x.n, oh, ow, cout);
+        for &(y0, y1, ymask) in &self.axis_ranges(x.h, oh) {
+            for &(x0, x1, xmask) in &self.axis_ranges(x.w, ow) {
+                let (rh, rw) = (y1 - y0, x1 - x0);
+                let kys: Vec<usize> = (0..self.k).filter(|i| ymask >> i & 1 == 1).collect();
+                let kxs: Vec<usize> = (0..self.k).filter(|i| xmask >> i & 1 == 1).collect();
+                let live: Vec<usize> = kys
+                    .iter()
+                    .flat_map(|ky| kxs.iter().map(move |kx| ky * self.k + kx))
+                    .collect();
+                let kk = live.len() * cin;
+                // (column of the im2col row, first weight row, length) of each contiguous run.
+                let mut runs: Vec<(usize, usize, usize)> = Vec::new();
+                for (j, &t) in live.iter().enumerate() {
+                    match runs.last_mut() {
+                        Some(r) if r.1 + r.2 == t * cin && r.0 + r.2 == j * cin => r.2 += cin,
+                        _ => runs.push((j * cin, t * cin, cin)),
+                    }
+                }
+                let pixels = x.n * rh * rw;
+                let tile = tile_rows(kk.max(1)).min(pixels);
+                let mut col = vec![0.0f32; tile * kk];
+                let mut acc = vec![0.0f32; tile * cout];
+                let mut start = 0;
+                while start < pixels {
+                    let m = tile.min(pixels - start);
+                    // Pixel r of the rectangle: image, row and column in the output.
+                    let at = |r: usize| {
+                        let (b, rem) = ((start + r) / (rh * rw), (start + r) % (rh * rw));
+                        (b, y0 + rem / rw, x0 + rem % rw)
+                    };
+                    let col = &mut col[..m * kk];
+                    if kk > 0 {
+                        col.par_chunks_mut(kk).enumerate().for_each(|(r, dst)| {
+                            let (b, oy, ox) = at(r);
+                            self.im2col_row(x, oh, ow, (b * oh + oy) * ow + ox, &live, dst);
+                        });
+                    }
+                    let acc = &mut acc[..m * cout];
+                    acc.fill(0.0);
+                    for (i, &(c0, w0, len)) in runs.iter().enumerate() {
+                        // SAFETY: col holds m rows of kk values (c0 + len <= kk), the weights
+                        // K x cout rows (w0 + len <= K), acc m x cout values.
+                        unsafe {
+                            gemm_strided(
+                                (m, cout, len),
+                                (acc.as_mut_ptr(), cout, i > 0),
+                                (col.as_ptr().add(c0), kk),
+                                (self.weight.as_ptr().add(w0 * cout), cout),
+                                m * cout * len >= 1 << 18,
+                            )
+                        };
+                    }
+                    epilogue_rows(acc, &self.bias, self.act);
+                    for (r, px) in acc.chunks_exact(cout).enumerate() {
+                        let (b, oy, ox) = at(r);
+                        let o = ((b * oh + oy) * ow + ox) * cout;
+                        out.data[o..o + cout].copy_from_slice(px);
+                    }
+                    start += m;
+                }
+            }
+        }
+        out
     }
 
     fn forward_im2col(&self, x: &Feat) -> Feat {
@@ -482,7 +583,9 @@ fn depthwise_block<const N: usize>(
         }
         let s = ((b * x.h + iy as usize) * x.w + ix as usize) * c + c0;
         let src: &[f32; N] = x.data[s..s + N].try_into().expect("channel block");
-        let w: &[f32; N] = conv.weight[t * c + c0..t * c + c0 + N].try_into().expect("channel block");
+        let w: &[f32; N] = conv.weight[t * c + c0..t * c + c0 + N]
+            .try_into()
+            .expect("channel block");
         for i in 0..N {
             acc[i] += src[i] * w[i];
         }
@@ -491,6 +594,52 @@ fn depthwise_block<const N: usize>(
         *d = conv.act.apply(a);
     }
     N
+}
+
+/// `dst (+)= lhs · rhs` for row-major matrices with row strides: `(m, n, k)`, `(dst, its row
+/// stride, accumulate)`, `(lhs, its row stride)`, `(rhs, its row stride)`, on the rayon pool
+/// when `parallel`.
+///
+/// # Safety
+/// Each pointer covers its matrix at its stride, and nothing else accesses `dst`'s elements
+/// during the call.
+pub(crate) unsafe fn gemm_strided(
+    (m, n, k): (usize, usize, usize),
+    (dst, dst_rs, accumulate): (*mut f32, usize, bool),
+    (lhs, lhs_rs): (*const f32, usize),
+    (rhs, rhs_rs): (*const f32, usize),
+    parallel: bool,
+) {
+    let threads = if parallel {
+        gemm::Parallelism::Rayon(rayon::current_num_threads())
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the caller's contract. With `accumulate`, dst = 1·dst + 1·lhs·rhs; without,
+    // dst = lhs·rhs and dst is only written.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            dst_rs as isize,
+            accumulate,
+            lhs,
+            1,
+            lhs_rs as isize,
+            rhs,
+            1,
+            rhs_rs as isize,
+            if accumulate { 1.0 } else { 0.0 },
+            1.0,
+            false,
+            false,
+            false,
+            threads,
+        );
+    }
 }
 
 /// `dst[m x n] = lhs[m x k] * rhs[k x n]`, all row-major.
@@ -543,5 +692,104 @@ fn gemm_raw(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, dst: *mut f3
             false,
             threads,
         );
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    pub(crate) fn lcg(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+            })
+            .collect()
+    }
+
+    /// The convolution in float64, straight from the definition (OIHW weights, NHWC maps).
+    pub(crate) fn direct_f64(
+        x: &Feat,
+        w: &[f32],
+        bias: &[f32],
+        cout: usize,
+        d: usize,
+        pad: usize,
+        act: Act,
+    ) -> Vec<f64> {
+        let (oh, ow) = (x.h + 2 * pad - 2 * d, x.w + 2 * pad - 2 * d);
+        let mut out = Vec::with_capacity(x.n * oh * ow * cout);
+        for b in 0..x.n {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    for co in 0..cout {
+                        let mut s = bias[co] as f64;
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let (iy, ix) = (
+                                    (oy + ky * d) as isize - pad as isize,
+                                    (ox + kx * d) as isize - pad as isize,
+                                );
+                                if iy < 0 || ix < 0 || iy as usize >= x.h || ix as usize >= x.w {
+                                    continue;
+                                }
+                                let px = ((b * x.h + iy as usize) * x.w + ix as usize) * x.c;
+                                for ci in 0..x.c {
+                                    s += x.data[px + ci] as f64 * w[((co * x.c + ci) * 3 + ky) * 3 + kx] as f64;
+                                }
+                            }
+                        }
+                        out.push(match act {
+                            Act::None => s,
+                            Act::Relu => s.max(0.0),
+                            Act::Relu6 => s.clamp(0.0, 6.0),
+                        });
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Dilated convolutions with a large reduction take the rectangle path; against the
+    /// definition, with dilations that leave some rectangles a single live tap row or column
+    /// and, at 12 on a 9x13 map, only the centre tap.
+    #[test]
+    fn rectangles_match_the_definition() {
+        for &(cin, cout, h, w, d, pad, act) in &[
+            (130, 24, 11, 9, 2, 2, Act::Relu),
+            (120, 40, 9, 13, 5, 5, Act::None),
+            (128, 16, 9, 13, 12, 12, Act::Relu6),
+            (116, 8, 14, 6, 3, 1, Act::None),
+        ] {
+            let w_oihw = lcg(cout * cin * 9, 5 + d as u64);
+            let bias = lcg(cout, 9);
+            let conv = Conv::new(&w_oihw, Some(&bias), (cout, cin, 3), 1, 1, d, pad, None, act);
+            assert!(conv.winograd.is_none() && 9 * cin > SMALL_K);
+            let x = Feat {
+                n: 2,
+                h,
+                w,
+                c: cin,
+                data: lcg(2 * h * w * cin, 13),
+            };
+            let got = conv.forward(&x);
+            let c = memseg_nn::compare::agreement(&got.data, &direct_f64(&x, &w_oihw, &bias, cout, d, pad, act));
+            assert!(c.relative < 1e-6, "cin {cin} {h}x{w} d{d} pad {pad}: {c:?}");
+        }
+    }
+
+    #[test]
+    fn axis_ranges_group_outputs_by_live_taps() {
+        let conv = Conv::new(&vec![0.0; 9 * 4], None, (2, 2, 3), 1, 1, 12, 12, None, Act::None);
+        // 43 rows at dilation 12: the top tap reads inside from row 12, the bottom one up to 30.
+        assert_eq!(
+            conv.axis_ranges(43, 43),
+            vec![(0, 12, 0b110), (12, 31, 0b111), (31, 43, 0b011)]
+        );
+        // 9 columns: only the centre tap ever reads inside.
+        assert_eq!(conv.axis_ranges(9, 9), vec![(0, 9, 0b010)]);
     }
 }

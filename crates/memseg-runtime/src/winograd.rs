@@ -186,7 +186,10 @@ impl Winograd {
             tiles.par_chunks(block).for_each_init(
                 || (vec![0.0f32; block * points * cin], vec![0.0f32; block * points * cout]),
                 |(v, mm), chunk| {
-                    let (v, mm) = (&mut v[..chunk.len() * points * cin], &mut mm[..chunk.len() * points * cout]);
+                    let (v, mm) = (
+                        &mut v[..chunk.len() * points * cin],
+                        &mut mm[..chunk.len() * points * cout],
+                    );
                     for (dst, at) in v.chunks_exact_mut(points * cin).zip(chunk) {
                         self.input_tile(x, *at, d, pad, dst);
                     }
@@ -266,26 +269,12 @@ impl Winograd {
         let (cin, cout) = (self.cin, self.cout);
         // SAFETY: the caller's contract; U holds points cin x cout matrices.
         unsafe {
-            gemm::gemm(
-                t,
-                cout,
-                cin,
-                m.add(p * cout),
-                1,
-                (points * cout) as isize,
+            crate::conv::gemm_strided(
+                (t, cout, cin),
+                (m.add(p * cout), points * cout, false),
+                (v.add(p * cin), points * cin),
+                (self.u.as_ptr().add(p * cin * cout), cout),
                 false,
-                v.add(p * cin),
-                1,
-                (points * cin) as isize,
-                self.u.as_ptr().add(p * cin * cout),
-                1,
-                cout as isize,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
             );
         }
     }
@@ -471,52 +460,7 @@ fn output_tile<const A: usize, const M: usize>(
 mod tests {
     use super::*;
     use crate::conv::Conv;
-
-    fn lcg(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
-            })
-            .collect()
-    }
-
-    /// The convolution in float64, straight from the definition (OIHW weights, NHWC maps).
-    fn direct_f64(x: &Feat, w: &[f32], bias: &[f32], cout: usize, d: usize, pad: usize, act: Act) -> Vec<f64> {
-        let (oh, ow) = (x.h + 2 * pad - 2 * d, x.w + 2 * pad - 2 * d);
-        let mut out = Vec::with_capacity(x.n * oh * ow * cout);
-        for b in 0..x.n {
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    for co in 0..cout {
-                        let mut s = bias[co] as f64;
-                        for ky in 0..3 {
-                            for kx in 0..3 {
-                                let (iy, ix) = (
-                                    (oy + ky * d) as isize - pad as isize,
-                                    (ox + kx * d) as isize - pad as isize,
-                                );
-                                if iy < 0 || ix < 0 || iy as usize >= x.h || ix as usize >= x.w {
-                                    continue;
-                                }
-                                let px = ((b * x.h + iy as usize) * x.w + ix as usize) * x.c;
-                                for ci in 0..x.c {
-                                    s += x.data[px + ci] as f64 * w[((co * x.c + ci) * 3 + ky) * 3 + kx] as f64;
-                                }
-                            }
-                        }
-                        out.push(match act {
-                            Act::None => s,
-                            Act::Relu => s.max(0.0),
-                            Act::Relu6 => s.clamp(0.0, 6.0),
-                        });
-                    }
-                }
-            }
-        }
-        out
-    }
+    use crate::conv::tests::{direct_f64, lcg};
 
     /// Winograd against the im2col path of the same convolution, per tile size, dilation and
     /// padding, on maps whose sides are not multiples of the tile (so tiles overhang).
