@@ -783,7 +783,7 @@ pub(crate) mod tests {
 
     #[test]
     fn axis_ranges_group_outputs_by_live_taps() {
-        let conv = Conv::new(&vec![0.0; 9 * 4], None, (2, 2, 3), 1, 1, 12, 12, None, Act::None);
+        let conv = Conv::new(&[0.0; 9 * 4], None, (2, 2, 3), 1, 1, 12, 12, None, Act::None);
         // 43 rows at dilation 12: the top tap reads inside from row 12, the bottom one up to 30.
         assert_eq!(
             conv.axis_ranges(43, 43),
