@@ -323,6 +323,13 @@ fn peak_rss() -> Option<u64> {
 
 /// Resets the peak so that each variant's peak is its own (Linux: "5" to clear_refs).
 fn reset_peak_rss() {
+    // The runtime keeps freed blocks in the heap between forwards; hand what the previous
+    // model freed back to the kernel first, so the peak is this model's own.
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only releases free heap memory.
+    unsafe {
+        libc::malloc_trim(0);
+    }
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 

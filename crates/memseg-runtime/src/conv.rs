@@ -103,7 +103,8 @@ const WINOGRAD_MIN_CHANNELS: usize = 32;
 /// 12 and 18 on a 43x32 map), where dropping padded taps from the GEMM saves more.
 const WINOGRAD_MAX_DILATION: usize = 6;
 
-/// Reductions up to this size take the row-chunk path ([`Conv::forward_row_chunks`]).
+/// Reductions up to this size, and every 1x1 stride-1 convolution (a GEMM straight on the
+/// input), take the row-chunk path ([`Conv::forward_row_chunks`]).
 const SMALL_K: usize = 1024;
 /// Output rows per chunk there: at most about 2 MB of im2col and 1 MB of output per thread (so
 /// the epilogue finds the chunk in cache), between 64 and 4096 rows.
@@ -213,7 +214,7 @@ impl Conv {
             w.forward(x, self.dilation, self.pad, &self.bias, self.act)
         } else if self.depthwise {
             self.forward_depthwise(x)
-        } else if self.k * self.k * self.cin <= SMALL_K {
+        } else if self.k * self.k * self.cin <= SMALL_K || (self.k == 1 && self.stride == 1 && self.pad == 0) {
             self.forward_row_chunks(x)
         } else {
             if self.dilation > 1 {
@@ -241,7 +242,11 @@ impl Conv {
         let kk = taps * self.cin;
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
         let c = self.cout;
-        let chunk = row_chunk(kk, c);
+        // Equal chunks, as many as a multiple of the threads: 1376 rows in chunks of at most
+        // 1024 would leave one thread a third of the other's work.
+        let threads = rayon::current_num_threads().max(1);
+        let chunks = rows.div_ceil(row_chunk(kk, c)).div_ceil(threads) * threads;
+        let chunk = rows.div_ceil(chunks).max(1);
         let mut data: Vec<f32> = Vec::with_capacity(rows * c);
         data.spare_capacity_mut()[..rows * c]
             .par_chunks_mut(chunk * c)

@@ -122,21 +122,34 @@ pub fn resize_argmax(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> Vec
         let (y0, y1, fy) = ty[oy];
         let r0 = &x.data[(b * x.h + y0) * x.w * c..(b * x.h + y0 + 1) * x.w * c];
         let r1 = &x.data[(b * x.h + y1) * x.w * c..(b * x.h + y1 + 1) * x.w * c];
+        resize_argmax_row(r0, r1, fy, &tx, c, dst);
+    });
+    out
+}
+
+crate::simd::multiversion! {
+    /// One output row of [`resize_argmax`] between input rows `r0` and `r1`: the class values
+    /// of a pixel are interpolated together (vectorised), then scanned for the first maximum.
+    fn resize_argmax_row(r0: &[f32], r1: &[f32], fy: f32, tx: &[(usize, usize, f32)], c: usize, dst: &mut [u8]) {
+        let mut v = vec![0.0f32; c];
         for (ox, &(x0, x1, fx)) in tx.iter().enumerate() {
-            let (mut best, mut arg) = (f32::NEG_INFINITY, 0usize);
+            let (a0, a1) = (&r0[x0 * c..x0 * c + c], &r0[x1 * c..x1 * c + c]);
+            let (b0, b1) = (&r1[x0 * c..x0 * c + c], &r1[x1 * c..x1 * c + c]);
             for k in 0..c {
-                let top = r0[x0 * c + k] + (r0[x1 * c + k] - r0[x0 * c + k]) * fx;
-                let bot = r1[x0 * c + k] + (r1[x1 * c + k] - r1[x0 * c + k]) * fx;
-                let v = top + (bot - top) * fy;
-                if v > best {
-                    best = v;
+                let top = a0[k] + (a1[k] - a0[k]) * fx;
+                let bot = b0[k] + (b1[k] - b0[k]) * fx;
+                v[k] = top + (bot - top) * fy;
+            }
+            let (mut best, mut arg) = (f32::NEG_INFINITY, 0usize);
+            for (k, &val) in v.iter().enumerate() {
+                if val > best {
+                    best = val;
                     arg = k;
                 }
             }
             dst[ox] = arg as u8;
         }
-    });
-    out
+    }
 }
 
 /// Softmax of each row of a row-major matrix, in place.
