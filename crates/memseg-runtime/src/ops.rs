@@ -154,7 +154,12 @@ crate::simd::multiversion! {
 
 /// Softmax of each row of a row-major matrix, in place.
 pub fn softmax_rows(m: &mut [f32], cols: usize) {
-    m.par_chunks_mut(cols).for_each(|row| {
+    m.par_chunks_mut(cols).for_each(|row| softmax_rows_serial(row, cols));
+}
+
+/// [`softmax_rows`] on the calling thread.
+fn softmax_rows_serial(m: &mut [f32], cols: usize) {
+    for row in m.chunks_exact_mut(cols) {
         let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut sum = 0.0;
         for v in row.iter_mut() {
@@ -165,7 +170,28 @@ pub fn softmax_rows(m: &mut [f32], cols: usize) {
         for v in row.iter_mut() {
             *v *= inv;
         }
-    });
+    }
+}
+
+crate::simd::multiversion! {
+    /// Each row of `cols` values divided by its L2 norm (at least 1e-12).
+    fn normalize_rows(m: &mut [f32], cols: usize) {
+        for px in m.chunks_exact_mut(cols) {
+            let norm = px.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            for v in px.iter_mut() {
+                *v /= norm;
+            }
+        }
+    }
+}
+
+crate::simd::multiversion! {
+    /// `out = base + gamma * out`.
+    fn add_scaled(out: &mut [f32], base: &[f32], gamma: f32) {
+        for (o, b) in out.iter_mut().zip(base) {
+            *o = b + gamma * *o;
+        }
+    }
 }
 
 /// Transpose of a row-major `rows x cols` matrix.
@@ -255,31 +281,55 @@ impl MemoryRead {
         }
     }
 
+    /// The read for every pixel: G = F + γ·softmax(F̂·Mᵀ)·M (F̂ = F / ‖F‖, and G starts from F̂
+    /// instead of F with `normalize_query`). Rows are taken in per-thread chunks that run all
+    /// steps while the chunk is in cache.
     pub fn forward(&self, f: &Feat) -> Feat {
         assert_eq!(f.c, self.d, "memory dimension");
+        let d = self.d;
         let rows = f.pixels();
-        let mut unit = f.data.clone();
-        unit.par_chunks_mut(self.d).for_each(|px| {
-            let norm = px.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-            for v in px.iter_mut() {
-                *v /= norm;
-            }
-        });
-        let mut scores = vec![0.0; rows * self.k];
-        gemm_rows(&unit, rows, self.d, &self.items_t, self.k, &mut scores);
-        softmax_rows(&mut scores, self.k);
-        let mut read = vec![0.0; rows * self.d];
-        gemm_rows(&scores, rows, self.k, &self.items, self.d, &mut read);
-        let mut out = Feat {
+        let chunk = rows.div_ceil(4 * rayon::current_num_threads().max(1)).clamp(16, 256);
+        let mut out = vec![0.0f32; rows * d];
+        out.par_chunks_mut(chunk * d)
+            .zip(f.data.par_chunks(chunk * d))
+            .for_each(|(o, x)| self.read_rows(x, o));
+        Feat {
             n: f.n,
             h: f.h,
             w: f.w,
             c: f.c,
-            data: if self.normalize_query { unit } else { f.data.clone() },
-        };
-        for (o, r) in out.data.iter_mut().zip(&read) {
-            *o += self.gamma * r;
+            data: out,
         }
-        out
+    }
+
+    fn read_rows(&self, x: &[f32], out: &mut [f32]) {
+        let (d, k) = (self.d, self.k);
+        let m = x.len() / d;
+        let mut unit = x.to_vec();
+        normalize_rows(&mut unit, d);
+        let mut scores = vec![0.0; m * k];
+        // SAFETY: unit is m x d, items_t d x k, scores m x k, items k x d, out m x d.
+        unsafe {
+            crate::conv::gemm_strided(
+                (m, k, d),
+                (scores.as_mut_ptr(), k, false),
+                (unit.as_ptr(), d),
+                (self.items_t.as_ptr(), k),
+                false,
+            );
+        }
+        softmax_rows_serial(&mut scores, k);
+        // SAFETY: as above.
+        unsafe {
+            crate::conv::gemm_strided(
+                (m, d, k),
+                (out.as_mut_ptr(), d, false),
+                (scores.as_ptr(), k),
+                (self.items.as_ptr(), d),
+                false,
+            );
+        }
+        let base = if self.normalize_query { &unit[..] } else { x };
+        add_scaled(out, base, self.gamma);
     }
 }
