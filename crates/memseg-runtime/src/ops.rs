@@ -177,12 +177,27 @@ crate::simd::multiversion! {
     /// Each row of `cols` values divided by its L2 norm (at least 1e-12).
     fn normalize_rows(m: &mut [f32], cols: usize) {
         for px in m.chunks_exact_mut(cols) {
-            let norm = px.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            let norm = sum_of_squares(px).sqrt().max(1e-12);
             for v in px.iter_mut() {
                 *v /= norm;
             }
         }
     }
+}
+
+/// Σ v², in 16 interleaved partial sums: a single running sum is a chain of dependent adds
+/// that cannot vectorise, and took most of the memory read's time.
+#[inline(always)]
+fn sum_of_squares(v: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 16];
+    let chunks = v.chunks_exact(16);
+    let tail: f32 = chunks.remainder().iter().map(|x| x * x).sum();
+    for c in chunks {
+        for l in 0..16 {
+            acc[l] += c[l] * c[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 crate::simd::multiversion! {
@@ -331,5 +346,44 @@ impl MemoryRead {
         }
         let base = if self.normalize_query { &unit[..] } else { x };
         add_scaled(out, base, self.gamma);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn memory_read_matches_its_definition() {
+        // G = F + γ·softmax(F̂·Mᵀ)·M per pixel, in float64, for both query conventions.
+        let (k, d, px) = (5, 37, 23);
+        let items: Vec<f32> = (0..k * d).map(|i| ((i * 7 % 13) as f32 - 6.0) / 9.0).collect();
+        let f = crate::tensor::Feat {
+            n: 1,
+            h: 1,
+            w: px,
+            c: d,
+            data: (0..px * d).map(|i| ((i * 11 % 17) as f32 - 8.0) / 5.0).collect(),
+        };
+        for normalize_query in [false, true] {
+            let read = super::MemoryRead::new(items.clone(), k, d, 0.3, normalize_query).forward(&f);
+            let mut want = Vec::new();
+            for x in f.data.chunks(d) {
+                let norm = x.iter().map(|&v| (v as f64).powi(2)).sum::<f64>().sqrt().max(1e-12);
+                let unit: Vec<f64> = x.iter().map(|&v| v as f64 / norm).collect();
+                let s: Vec<f64> = items
+                    .chunks(d)
+                    .map(|m| m.iter().zip(&unit).map(|(&a, b)| a as f64 * b).sum())
+                    .collect();
+                let top = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = s.iter().map(|v| (v - top).exp()).collect();
+                let z: f64 = e.iter().sum();
+                for c in 0..d {
+                    let r: f64 = (0..k).map(|j| e[j] / z * items[j * d + c] as f64).sum();
+                    let base = if normalize_query { unit[c] } else { x[c] as f64 };
+                    want.push(base + 0.3 * r);
+                }
+            }
+            let c = memseg_nn::compare::agreement(&read.data, &want);
+            assert!(c.relative < 1e-6, "normalize_query {normalize_query}: {c:?}");
+        }
     }
 }
