@@ -174,12 +174,12 @@ fn softmax_rows_serial(m: &mut [f32], cols: usize) {
 }
 
 crate::simd::multiversion! {
-    /// Each row of `cols` values divided by its L2 norm (at least 1e-12).
-    fn normalize_rows(m: &mut [f32], cols: usize) {
-        for px in m.chunks_exact_mut(cols) {
-            let norm = sum_of_squares(px).sqrt().max(1e-12);
-            for v in px.iter_mut() {
-                *v /= norm;
+    /// Row `i` of `m` (rows of `m.len() / factors.len()` values) times `factors[i]`.
+    fn scale_rows(m: &mut [f32], factors: &[f32]) {
+        let cols = m.len() / factors.len();
+        for (row, &f) in m.chunks_exact_mut(cols).zip(factors) {
+            for v in row.iter_mut() {
+                *v *= f;
             }
         }
     }
@@ -320,19 +320,24 @@ impl MemoryRead {
     fn read_rows(&self, x: &[f32], out: &mut [f32]) {
         let (d, k) = (self.d, self.k);
         let m = x.len() / d;
-        let mut unit = x.to_vec();
-        normalize_rows(&mut unit, d);
+        // Cosine similarity = (x · item) / ‖x‖ (the items are unit vectors): the GEMM runs on
+        // x itself and each pixel's k scores are scaled, instead of dividing its d values.
+        let inv_norms: Vec<f32> = x
+            .chunks_exact(d)
+            .map(|px| 1.0 / sum_of_squares(px).sqrt().max(1e-12))
+            .collect();
         let mut scores = vec![0.0; m * k];
-        // SAFETY: unit is m x d, items_t d x k, scores m x k, items k x d, out m x d.
+        // SAFETY: x is m x d, items_t d x k, scores m x k, items k x d, out m x d.
         unsafe {
             crate::conv::gemm_strided(
                 (m, k, d),
                 (scores.as_mut_ptr(), k, false),
-                (unit.as_ptr(), d),
+                (x.as_ptr(), d),
                 (self.items_t.as_ptr(), k),
                 false,
             );
         }
+        scale_rows(&mut scores, &inv_norms);
         softmax_rows_serial(&mut scores, k);
         // SAFETY: as above.
         unsafe {
@@ -344,8 +349,13 @@ impl MemoryRead {
                 false,
             );
         }
-        let base = if self.normalize_query { &unit[..] } else { x };
-        add_scaled(out, base, self.gamma);
+        if self.normalize_query {
+            let mut unit = x.to_vec();
+            scale_rows(&mut unit, &inv_norms);
+            add_scaled(out, &unit, self.gamma);
+        } else {
+            add_scaled(out, x, self.gamma);
+        }
     }
 }
 
