@@ -1,9 +1,8 @@
 //! Convolutions with BatchNorm folded in and the activation applied in the same pass as the
 //! bias: general ones as im2col (in bounded row tiles) + GEMM against weights packed once, 1x1
 //! stride-1 ones as a GEMM straight on the NHWC input, depthwise ones by a direct kernel over
-//! contiguous channels. Taps that fall in the padding are never multiplied: im2col writes zeros
-//! only where a tap is out of bounds, and a dilated tap that is out of bounds for the whole tile
-//! is dropped from its GEMM.
+//! contiguous channels, stride-1 3x3 ones as Winograd ([`crate::winograd`]). Dilated ones
+//! multiply only the taps in bounds, rectangle by rectangle of the output.
 
 use crate::tensor::Feat;
 use crate::winograd::{Tile, Winograd};
@@ -214,7 +213,7 @@ impl Conv {
             w.forward(x, self.dilation, self.pad, &self.bias, self.act)
         } else if self.depthwise {
             self.forward_depthwise(x)
-        } else if self.k * self.k * self.cin <= SMALL_K || (self.k == 1 && self.stride == 1 && self.pad == 0) {
+        } else if self.k * self.k * self.cin <= SMALL_K || self.pointwise() {
             self.forward_row_chunks(x)
         } else {
             if self.dilation > 1 {
@@ -240,7 +239,7 @@ impl Conv {
         let rows = x.n * oh * ow;
         let taps = self.k * self.k;
         let kk = taps * self.cin;
-        let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
+        let direct = self.pointwise();
         let c = self.cout;
         // Equal chunks, as many as a multiple of the threads: 1376 rows in chunks of at most
         // 1024 would leave one thread a third of the other's work.
@@ -335,6 +334,11 @@ impl Conv {
                 d.fill(0.0);
             }
         }
+    }
+
+    /// A 1x1 stride-1 convolution without padding: a GEMM straight on the NHWC input.
+    fn pointwise(&self) -> bool {
+        self.k == 1 && self.stride == 1 && self.pad == 0
     }
 
     /// Output ranges along one axis (input length `len`, output length `out`) on which the set
@@ -434,37 +438,24 @@ impl Conv {
         out
     }
 
+    /// Undilated convolutions with a large reduction: im2col in tiles, each a parallel GEMM.
+    /// (Dilated ones, where whole taps meet only padding, take [`Conv::forward_rectangles`].)
     fn forward_im2col(&self, x: &Feat) -> Feat {
         let (oh, ow) = self.out_size(x.h, x.w);
         let mut out = Feat::zeros(x.n, oh, ow, self.cout);
         let rows = x.n * oh * ow;
-        let taps = self.k * self.k;
-        let tile = tile_rows(taps * self.cin).min(rows);
-        let mut col = vec![0.0f32; tile * taps * self.cin];
+        let kk = self.k * self.k * self.cin;
+        let tile = tile_rows(kk).min(rows);
+        let mut col = vec![0.0f32; tile * kk];
         let mut start = 0;
         while start < rows {
             let m = tile.min(rows - start);
-            // Taps in bounds for at least one row of this tile; the others only meet padding.
-            let live: Vec<usize> = (0..taps).filter(|&t| self.tap_live(x, oh, ow, start, m, t)).collect();
-            let kk = live.len() * self.cin;
             let col = &mut col[..m * kk];
             col.par_chunks_mut(kk)
                 .enumerate()
-                .for_each(|(r, dst)| self.im2col_row(x, oh, ow, start + r, &live, dst));
+                .for_each(|(r, dst)| self.im2col_row_all(x, oh, ow, start + r, dst));
             let dst = &mut out.data[start * self.cout..(start + m) * self.cout];
-            if live.len() == taps {
-                gemm_rows(col, m, kk, &self.weight, self.cout, dst);
-            } else {
-                let w: Vec<f32> = live
-                    .iter()
-                    .flat_map(|&t| {
-                        self.weight[t * self.cin * self.cout..(t + 1) * self.cin * self.cout]
-                            .iter()
-                            .copied()
-                    })
-                    .collect();
-                gemm_rows(col, m, kk, &w, self.cout, dst);
-            }
+            gemm_rows(col, m, kk, &self.weight, self.cout, dst);
             self.epilogue(dst);
             start += m;
         }
@@ -479,28 +470,6 @@ impl Conv {
             (oy * self.stride + ky * self.dilation) as isize - self.pad as isize,
             (ox * self.stride + kx * self.dilation) as isize - self.pad as isize,
         )
-    }
-
-    /// Whether tap `t` reads inside the image for any output row in [start, start + m).
-    fn tap_live(&self, x: &Feat, oh: usize, ow: usize, start: usize, m: usize, t: usize) -> bool {
-        let (ky, kx) = (t / self.k, t % self.k);
-        let in_y = |oy: usize| {
-            let iy = (oy * self.stride + ky * self.dilation) as isize - self.pad as isize;
-            iy >= 0 && (iy as usize) < x.h
-        };
-        let in_x = (0..ow).any(|ox| {
-            let ix = (ox * self.stride + kx * self.dilation) as isize - self.pad as isize;
-            ix >= 0 && (ix as usize) < x.w
-        });
-        if !in_x {
-            return false;
-        }
-        let (first, last) = (start % (oh * ow) / ow, (start + m - 1) % (oh * ow) / ow);
-        // A tile spanning images covers all rows of some image.
-        if (start + m - 1) / (oh * ow) != start / (oh * ow) || last < first {
-            return (0..oh).any(in_y);
-        }
-        (first..=last).any(in_y)
     }
 
     fn forward_depthwise(&self, x: &Feat) -> Feat {
@@ -667,36 +636,16 @@ fn gemm_raw(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, dst: *mut f3
         }
         return;
     }
-    let threads = if parallel {
-        gemm::Parallelism::Rayon(rayon::current_num_threads())
-    } else {
-        gemm::Parallelism::None
-    };
     // SAFETY: lhs and rhs hold the m x k and k x n row-major matrices (checked above), dst at
-    // least m x n elements that nothing else accesses during the call (callers' contract);
-    // read_dst = false, so dst is only written.
+    // least m x n elements that nothing else accesses during the call (callers' contract).
     unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst,
-            1,
-            n as isize,
-            false,
-            lhs.as_ptr(),
-            1,
-            k as isize,
-            rhs.as_ptr(),
-            1,
-            n as isize,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            threads,
-        );
+        gemm_strided(
+            (m, n, k),
+            (dst, n, false),
+            (lhs.as_ptr(), k),
+            (rhs.as_ptr(), n),
+            parallel,
+        )
     }
 }
 

@@ -140,11 +140,6 @@ impl Winograd {
         Self { tile, cin, cout, u }
     }
 
-    /// Bytes of the transformed weights.
-    pub fn bytes(&self) -> usize {
-        self.u.len() * 4
-    }
-
     /// The tile origins covering an `oh x ow` output at dilation `d`: per sub-grid phase, tiles
     /// of m x m sub-grid points.
     fn tiles(&self, n: usize, oh: usize, ow: usize, d: usize) -> Vec<TileAt> {
