@@ -89,7 +89,9 @@ pub struct TrainArgs {
     /// Stop with a checkpoint once this many iterations are done in all (resume later).
     #[arg(long, value_name = "N")]
     pub stop_after: Option<usize>,
-    /// `cpu` or `cuda[:N]` (a build with `--features cuda`).
+    /// `cpu` or `cuda[:N]` (a build with `--features cuda`); several, comma-separated
+    /// (`cuda:0,cuda:1`), train data-parallel with one thread per device; under `mpirun`,
+    /// `cuda:local` is the GPU numbered by the process's rank on its machine.
     #[arg(long, default_value = "cpu")]
     pub device: String,
 }
@@ -120,15 +122,80 @@ pub fn train(a: TrainArgs) -> Result<()> {
         signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
         signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
     }
-    let opts = TrainOptions {
-        force: a.force,
-        resume,
-        stop_after: a.stop_after,
-        stop: Some(stop),
-        batch_hook: None,
-        device: Some(crate::device::parse(&a.device)?),
+    let devices: Vec<String> = a.device.split(',').map(|d| d.trim().to_string()).collect();
+    let options = |device: &str, local_rank: usize| -> Result<TrainOptions> {
+        Ok(TrainOptions {
+            force: a.force,
+            resume,
+            stop_after: a.stop_after,
+            stop: Some(stop.clone()),
+            batch_hook: None,
+            device: Some(crate::device::parse_for_rank(device, local_rank)?),
+        })
     };
-    let r = memseg_train::trainer::train(&cfg, &run, &opts)?;
+    let r = if devices.len() > 1 {
+        // Several devices of this machine: one thread per device, reductions through the host.
+        if memseg_dist::mpi::launched_size().is_some_and(|n| n > 1) {
+            bail!(
+                "--device {}: under mpirun give each process one device (e.g. cuda:local)",
+                a.device
+            );
+        }
+        let group = memseg_dist::ThreadGroup::new(devices.len());
+        let aborter = group[0].aborter();
+        let settings = cfg.train.distributed();
+        let results: Vec<Result<memseg_train::trainer::TrainResult>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = group
+                .into_iter()
+                .zip(&devices)
+                .map(|(rank, device)| {
+                    let (cfg, run, aborter) = (&cfg, &run, aborter.clone());
+                    let opts = options(device, 0);
+                    scope.spawn(move || {
+                        let result = opts.and_then(|opts| {
+                            let _installed = memseg_dist::install(std::rc::Rc::new(rank), settings);
+                            memseg_train::trainer::train(cfg, run, &opts)
+                        });
+                        if result.is_err() {
+                            aborter.abort();
+                        }
+                        result
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .enumerate()
+                .map(|(rank, h)| {
+                    h.join()
+                        .unwrap_or_else(|_| Err(anyhow::anyhow!("rank {rank} stopped because another rank failed")))
+                })
+                .collect()
+        });
+        // The first real failure, not the ranks that stopped because of it.
+        let mut results = results.into_iter();
+        let first = results.next().expect("at least two ranks");
+        let mut failures: Vec<anyhow::Error> = results.filter_map(Result::err).collect();
+        match first {
+            Ok(r) if failures.is_empty() => r,
+            Ok(_) => return Err(failures.remove(0)),
+            Err(e) if e.to_string().contains("another rank") => {
+                return Err(failures
+                    .into_iter()
+                    .find(|f| !f.to_string().contains("another rank"))
+                    .unwrap_or(e));
+            }
+            Err(e) => return Err(e),
+        }
+    } else {
+        // Under `mpirun`/`srun` with several processes: data-parallel over MPI.
+        let (_distributed, local_rank) = crate::device::distributed(&cfg)?;
+        let r = memseg_train::trainer::train(&cfg, &run, &options(&devices[0], local_rank)?)?;
+        if memseg_nn::dist::rank() != 0 {
+            return Ok(());
+        }
+        r
+    };
     let best = r
         .best_miou
         .map(|m| format!(", best validation mIoU {:.2}", 100.0 * m))

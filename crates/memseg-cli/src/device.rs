@@ -4,13 +4,51 @@
 use anyhow::{Result, bail};
 use burn::tensor::Device;
 
+/// [`parse`], where `cuda:local` is the GPU numbered by the process's rank on its node (one
+/// process per GPU under `mpirun`/`srun`).
+pub fn parse_for_rank(spec: &str, local_rank: usize) -> Result<Device> {
+    match spec.trim() {
+        "cuda:local" => parse(&format!("cuda:{local_rank}")),
+        other => parse(other),
+    }
+}
+
+/// Joins the MPI job when a launcher started several processes (installs the collective for
+/// this thread until the guard drops); returns the guard and the rank on this node.
+pub fn distributed(cfg: &memseg_train::config::Config) -> Result<(Option<Distributed>, usize)> {
+    let Some(size) = memseg_dist::mpi::launched_size().filter(|&n| n > 1) else {
+        return Ok((None, 0));
+    };
+    if std::env::var("MEMSEG_MPI").is_ok_and(|v| v == "off") {
+        tracing::warn!("launched as one of {size} MPI processes, but MEMSEG_MPI=off: training alone");
+        return Ok((None, 0));
+    }
+    let world = memseg_dist::mpi::MpiWorld::init()
+        .map_err(|e| anyhow::anyhow!("launched as one of {size} MPI processes: {e}"))?;
+    let (rank, size) = (
+        memseg_dist::Collective::rank(&world),
+        memseg_dist::Collective::world(&world),
+    );
+    tracing::info!("MPI rank {rank} of {size}");
+    let guard = memseg_dist::install(std::rc::Rc::new(world), cfg.train.distributed());
+    Ok((
+        Some(Distributed { _guard: guard }),
+        memseg_dist::mpi::local_rank().unwrap_or(rank),
+    ))
+}
+
+/// Membership of an MPI job; leaving it (drop) finalises MPI.
+pub struct Distributed {
+    _guard: memseg_dist::InstallGuard,
+}
+
 pub fn parse(spec: &str) -> Result<Device> {
     let spec = spec.trim();
     if spec == "cpu" {
         return Ok(Device::flex());
     }
     let Some(rest) = spec.strip_prefix("cuda") else {
-        bail!("--device {spec}: expected cpu or cuda[:N]");
+        bail!("--device {spec}: expected cpu, cuda[:N] or cuda:local");
     };
     let index: usize = match rest.strip_prefix(':') {
         Some(n) => n

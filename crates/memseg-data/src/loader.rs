@@ -97,6 +97,23 @@ impl TrainLoader {
         Self::spawn_in(None, ds, aug, batch_size, seed, epoch, skip_batches, prefetch)
     }
 
+    /// [`TrainLoader::spawn`] for data-parallel rank `rank` of `world`: every batch is this
+    /// rank's contiguous share of the global batch, decoded and augmented exactly as in the
+    /// global batch (the same per-position seeds).
+    #[allow(clippy::too_many_arguments)]
+    pub fn spawn_shard(
+        ds: Arc<SegDataset>,
+        aug: AugmentConfig,
+        batch_size: usize,
+        seed: u64,
+        epoch: usize,
+        skip_batches: usize,
+        prefetch: usize,
+        shard: (usize, usize),
+    ) -> Self {
+        Self::start(None, ds, aug, batch_size, seed, epoch, skip_batches, prefetch, shard)
+    }
+
     /// [`TrainLoader::spawn`] with the decoding and augmentation run on `pool` (rayon's global
     /// pool when `None`), e.g. to measure throughput per thread count.
     #[allow(clippy::too_many_arguments)]
@@ -110,13 +127,30 @@ impl TrainLoader {
         skip_batches: usize,
         prefetch: usize,
     ) -> Self {
+        Self::start(pool, ds, aug, batch_size, seed, epoch, skip_batches, prefetch, (0, 1))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn start(
+        pool: Option<Arc<rayon::ThreadPool>>,
+        ds: Arc<SegDataset>,
+        aug: AugmentConfig,
+        batch_size: usize,
+        seed: u64,
+        epoch: usize,
+        skip_batches: usize,
+        prefetch: usize,
+        (rank, world): (usize, usize),
+    ) -> Self {
+        let (first, len) = memseg_dist::share(batch_size, rank, world);
         let (tx, rx) = sync_channel(prefetch.max(1));
         std::thread::spawn(move || {
             let produce = || {
                 let order = epoch_order(ds.len(), seed, epoch);
                 // Drop the last incomplete batch, as the official loader (drop_last=True).
                 for (b, chunk) in order.chunks_exact(batch_size).enumerate().skip(skip_batches) {
-                    let batch = make_train_batch(&ds, chunk, &aug, seed, epoch, b * batch_size);
+                    let part = &chunk[first..first + len];
+                    let batch = make_train_batch(&ds, part, &aug, seed, epoch, b * batch_size + first);
                     let failed = batch.is_err();
                     if tx.send(batch).is_err() || failed {
                         return;

@@ -104,7 +104,9 @@ impl ConvBn {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.activation.apply(self.bn.forward(self.conv.forward(x)))
+        // Synchronised across ranks in data-parallel training when configured (memseg_nn::dist).
+        self.activation
+            .apply(memseg_nn::dist::batch_norm(&self.bn, self.conv.forward(x)))
     }
 }
 

@@ -2,8 +2,9 @@
 //! losses segmentation training needs.
 
 pub mod compare;
+pub mod dist;
 pub mod loss;
 pub mod memory;
 
-pub use loss::{IGNORE_INDEX, masked_cross_entropy};
+pub use loss::{IGNORE_INDEX, masked_cross_entropy, masked_cross_entropy_sums};
 pub use memory::{MaxScope, Memory, MemoryOptions, MemoryTrainOutput, Reduction, SoftmaxScope};

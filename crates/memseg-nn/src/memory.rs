@@ -6,6 +6,7 @@
 //! the paper's numbers (the default), [`MemoryOptions::paper`] the equations as written.
 //! `docs/fidelity.md` lists them point by point.
 
+use crate::dist;
 use burn::module::{Module, Param};
 use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -253,27 +254,54 @@ impl Memory {
             .add_scalar(self.options.margin)
             .clamp_min(0.0)
             .reshape([n]);
-        let triplet = match self.options.triplet_reduction {
-            Reduction::Mean => per_position.mean(),
-            Reduction::Sum => per_position.sum().div_scalar(b as f64),
+        let d = query.dims()[1];
+        let sq_dist = (query.clone() - positive).powi_scalar(2);
+        let (triplet, compact) = if dist::world() == 1 {
+            let triplet = match self.options.triplet_reduction {
+                Reduction::Mean => per_position.mean(),
+                Reduction::Sum => per_position.sum().div_scalar(b as f64),
+            };
+            (triplet, sq_dist.mean())
+        } else {
+            // Data-parallel: each rank's share of the global batch's mean, so that the ranks'
+            // gradients sum to the gradient of the global loss.
+            let positions = dist::sum_scalar(n as f64);
+            let triplet = match self.options.triplet_reduction {
+                Reduction::Mean => per_position.sum().div_scalar(positions),
+                Reduction::Sum => per_position.sum().div_scalar(dist::sum_scalar(b as f64)),
+            };
+            (triplet, sq_dist.sum().div_scalar(positions * d as f64))
         };
-        let compact = (query.clone() - positive).powi_scalar(2).mean();
 
         // Write, on detached values: assignment, update weights, renormalising max, sum, L2.
+        // With several ranks and `sync_memory`, every step below that spans the batch spans the
+        // global batch: softmax maxima and denominators, the renormalising maxima and the update.
+        let sync = dist::world() > 1 && dist::settings().sync_memory;
         let q = query.detach();
         let s = scores.detach();
         let update_weights = match self.options.write_softmax {
+            SoftmaxScope::Batch if sync => {
+                let shifted = (s.clone() - dist::max_detached(s.max_dim(0))).exp();
+                let denominator = dist::sum_detached(shifted.clone().sum_dim(0));
+                shifted / denominator
+            }
             SoftmaxScope::Batch => softmax(s, 0),
             SoftmaxScope::Image => softmax(s.reshape([b, h * w, k]), 1).reshape([n, k]),
         };
         let classes = Tensor::<1, Int>::arange(0..k as i64, &device).reshape([1, k]);
         let assigned = top1.clone().reshape([n, 1]).equal(classes).float();
-        let max = match self.options.write_max {
+        let mut max = match self.options.write_max {
             MaxScope::All => update_weights.clone().max_dim(0),
             MaxScope::Assigned => (update_weights.clone() * assigned.clone()).max_dim(0),
         };
+        if sync {
+            max = dist::max_detached(max);
+        }
         let weights = update_weights / max.clamp_min(f32::MIN_POSITIVE) * assigned;
-        let update = weights.transpose().matmul(q);
+        let mut update = weights.transpose().matmul(q);
+        if sync {
+            update = dist::sum_detached(update);
+        }
         let new_items = l2_normalize(items + update, 1).detach();
 
         MemoryTrainOutput {

@@ -180,6 +180,12 @@ pub struct TrainConfig {
     pub log_every: usize,
     /// Optional photometric augmentation (gamma, brightness, contrast, temperature), off by default.
     pub photometric: PhotometricConfig,
+    /// Data-parallel runs only (`mpirun`): batch-norm statistics over the global batch (true)
+    /// or over each rank's share, as each GPU of the paper's single-GPU recipe would (false).
+    pub sync_batch_norm: bool,
+    /// Data-parallel runs only: one memory write from the global batch, so that every rank
+    /// holds the same items (true), or the official code's per-GPU writes, which diverge (false).
+    pub sync_memory: bool,
 }
 
 impl Default for TrainConfig {
@@ -210,11 +216,21 @@ impl Default for TrainConfig {
             prefetch: 2,
             log_every: 10,
             photometric: PhotometricConfig::default(),
+            sync_batch_norm: true,
+            sync_memory: true,
         }
     }
 }
 
 impl TrainConfig {
+    /// What a data-parallel step synchronises.
+    pub fn distributed(&self) -> memseg_nn::dist::Settings {
+        memseg_nn::dist::Settings {
+            sync_batch_norm: self.sync_batch_norm,
+            sync_memory: self.sync_memory,
+        }
+    }
+
     pub fn augment(&self) -> AugmentConfig {
         AugmentConfig {
             scale_min: self.scale_min,

@@ -6,6 +6,7 @@ pub mod data;
 pub mod evaluate;
 pub mod inference;
 pub mod metrics;
+pub mod parallel;
 pub mod plot;
 pub mod progress;
 pub mod runs;

@@ -12,7 +12,7 @@ use burn::optim::{GradientsParams, ModuleOptimizer, SgdConfig};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use memseg_data::loader::Batch;
 use memseg_models::Segmentor;
-use memseg_nn::masked_cross_entropy;
+use memseg_nn::{dist, masked_cross_entropy, masked_cross_entropy_sums};
 use serde::{Deserialize, Serialize};
 
 /// Loss components of one iteration.
@@ -74,12 +74,21 @@ pub fn compute_loss(
 ) -> (Tensor<1>, [f64; 5], Option<Tensor<2>>) {
     let (x, y) = batch_tensors(batch, device);
     let out = model.forward_train(x);
-    let main = masked_cross_entropy(out.logits, y.clone(), class_weights);
+    // Data-parallel ranks normalise by the global count of (weighted) labelled pixels, so that
+    // the sum of their losses, and of their gradients, is the loss of the global batch.
+    let cross_entropy = |logits: Tensor<4>, y: Tensor<3, Int>| {
+        if dist::world() == 1 {
+            return masked_cross_entropy(logits, y, class_weights);
+        }
+        let (weighted_nll, weight) = masked_cross_entropy_sums(logits, y, class_weights);
+        weighted_nll.div_scalar(dist::sum_scalar(scalar(&weight)).max(f32::MIN_POSITIVE as f64))
+    };
+    let main = cross_entropy(out.logits, y.clone());
     let mut loss = main.clone();
     let mut parts = [0.0; 5];
     parts[1] = scalar(&main);
     if let Some(a) = out.aux_logits {
-        let aux = masked_cross_entropy(a, y, class_weights);
+        let aux = cross_entropy(a, y);
         parts[2] = scalar(&aux);
         loss = loss + aux.mul_scalar(cfg.train.aux_weight);
     }
@@ -94,7 +103,10 @@ pub fn compute_loss(
         }
     }
     parts[0] = scalar(&loss);
-    (loss, parts, out.new_items)
+    // Each rank holds its share of every global loss: their sum is the global value.
+    let mut global = parts;
+    dist::current().all_reduce_sum(&mut global);
+    (loss, global, out.new_items)
 }
 
 /// The gradients of one step, split into the parameter groups, with the loss components and
@@ -138,6 +150,8 @@ pub fn gradients(
     {
         heads.remove::<1>(m.gamma.id);
     }
+    let (mut backbone, mut heads) = (backbone, heads);
+    crate::parallel::all_reduce_gradients(model, &mut [&mut backbone, &mut heads]);
     if let Some(name) = first_non_finite_gradient(model, &[&backbone, &heads]) {
         bail!(
             "non-finite gradient of {name} at a finite loss {:.6} on samples {:?}; stopping before the weights move, the last checkpoint is kept",

@@ -157,23 +157,33 @@ fn utc(secs: u64) -> String {
 /// `train.log` of a run folder: what was loaded, resumed, validated, saved and why it stopped,
 /// one timestamped line each (also logged through tracing).
 pub struct RunLog {
-    file: std::fs::File,
+    /// `None` on data-parallel ranks other than 0, which only log at debug level.
+    file: Option<std::fs::File>,
 }
 
 impl RunLog {
     pub fn open(run_dir: &Path) -> Result<Self> {
         Ok(Self {
-            file: append_jsonl(&run_dir.join(RUN_LOG_FILE))?,
+            file: Some(append_jsonl(&run_dir.join(RUN_LOG_FILE))?),
         })
     }
 
+    /// A log that writes no file (data-parallel ranks other than 0).
+    pub fn silent() -> Self {
+        Self { file: None }
+    }
+
     pub fn info(&mut self, msg: &str) {
+        let Some(file) = self.file.as_mut() else {
+            tracing::debug!("{msg}");
+            return;
+        };
         tracing::info!("{msg}");
         let now = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_secs())
             .unwrap_or(0);
-        let _ = writeln!(self.file, "{} UTC  {msg}", utc(now));
+        let _ = writeln!(file, "{} UTC  {msg}", utc(now));
     }
 }
 
@@ -260,6 +270,17 @@ impl Position<'_> {
 /// `validation.jsonl`, `loss.png`, `lr.png`, `miou.png`, `checkpoints/`, `best/`, `checkpoint/`.
 pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainResult> {
     cfg.validate()?;
+    // Data-parallel ranks (memseg_dist): each trains on its share of every global batch; rank 0
+    // alone writes the run folder, and every rank reads the same checkpoint to resume.
+    let collective = memseg_nn::dist::current();
+    let (rank, world) = (collective.rank(), collective.world());
+    let lead = rank == 0;
+    if cfg.train.batch_size < world {
+        bail!(
+            "train.batch_size = {} is smaller than the {world} data-parallel ranks: each rank needs at least one image",
+            cfg.train.batch_size
+        );
+    }
     let has_results = [FINAL_DIR, STATES_DIR, BEST_DIR, METRICS_FILE]
         .iter()
         .any(|p| run_dir.join(p).exists());
@@ -304,13 +325,24 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         );
     }
     let base = opts.device.clone().unwrap_or_else(Device::flex);
+    if world > 1 && cfg.train.sync_batch_norm && base != Device::flex() {
+        // Its all-reduce is a custom autodiff operation, registered for Flex only: the CUDA
+        // backend cannot be built here to register and test it.
+        bail!(
+            "train.sync_batch_norm = true runs on the CPU backend only in this build; with --device {base:?} set train.sync_batch_norm = false (per-device batch norm, as in the paper's runs)"
+        );
+    }
     let device = base.clone().autodiff();
     device.seed(cfg.train.seed);
     let fresh = checkpoint::build_model(cfg, &device)?;
-    preflight(
-        run_dir,
-        checkpoint_bytes_needed(fresh.num_params(), cfg.train.keep_last),
-    )?;
+    if lead {
+        preflight(
+            run_dir,
+            checkpoint_bytes_needed(fresh.num_params(), cfg.train.keep_last),
+        )?;
+    }
+    // Every rank has checked the folder before rank 0 changes it.
+    collective.barrier();
     let (mut model, mut optim, start, notes) = match &resume_from {
         Some(dir) => {
             let (m, o, meta) = checkpoint::load_state(dir, &device, optimizer(cfg))?;
@@ -324,7 +356,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
             (m, o, Some(meta), vec![note])
         }
         None => {
-            if opts.force {
+            if opts.force && lead {
                 for d in [FINAL_DIR, STATES_DIR, BEST_DIR] {
                     let p = run_dir.join(d);
                     if p.exists() {
@@ -340,8 +372,10 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
                     }
                 }
             }
-            std::fs::remove_file(run_dir.join(RUN_LOG_FILE)).ok();
-            atomic_write(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
+            if lead {
+                std::fs::remove_file(run_dir.join(RUN_LOG_FILE)).ok();
+                atomic_write(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
+            }
             let mut fresh = fresh;
             let mut notes = Vec::new();
             if let Some(p) = &cfg.model.pretrained {
@@ -357,7 +391,9 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
             (fresh, optimizer(cfg), None, notes)
         }
     };
-    let mut runlog = RunLog::open(run_dir)?;
+    // Every rank starts from rank 0's state (a no-op with one rank).
+    model = crate::parallel::broadcast_from_rank0(model);
+    let mut runlog = if lead { RunLog::open(run_dir)? } else { RunLog::silent() };
     for n in &notes {
         runlog.info(n);
     }
@@ -385,10 +421,12 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         pos.iteration = m.iteration;
         pos.val_miou = m.val_miou;
         pos.best = m.best_miou.zip(m.best_iteration);
-        truncate_jsonl(&run_dir.join(METRICS_FILE), pos.iteration)?;
-        // A validation at the checkpoint's iteration came before it only at an epoch end.
-        let val_limit = pos.iteration + usize::from(pos.batch_in_epoch == 0);
-        truncate_jsonl(&run_dir.join(VALIDATION_FILE), val_limit)?;
+        if lead {
+            truncate_jsonl(&run_dir.join(METRICS_FILE), pos.iteration)?;
+            // A validation at the checkpoint's iteration came before it only at an epoch end.
+            let val_limit = pos.iteration + usize::from(pos.batch_in_epoch == 0);
+            truncate_jsonl(&run_dir.join(VALIDATION_FILE), val_limit)?;
+        }
     }
     if cfg.train.val_every > 0 && val.is_none() {
         tracing::warn!(
@@ -397,13 +435,23 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         );
     }
     runlog.info(&format!(
-        "training {} ({} trainable parameters) on {} images: {} epochs x {} iterations, batch {}, crop {:?}{}",
+        "training {} ({} trainable parameters) on {} images: {} epochs x {} iterations, batch {}{}, crop {:?}{}",
         cfg.model.name,
         model.num_trainable_params(),
         train.len(),
         cfg.train.epochs,
         per_epoch,
         cfg.train.batch_size,
+        if world > 1 {
+            let s = memseg_nn::dist::settings();
+            format!(
+                " over {world} data-parallel ranks ({} batch norm, {} memory write)",
+                if s.sync_batch_norm { "synchronised" } else { "per-rank" },
+                if s.sync_memory { "global" } else { "per-rank" }
+            )
+        } else {
+            String::new()
+        },
         cfg.train.crop,
         if pos.iteration > 0 {
             format!(", from iteration {}", pos.iteration)
@@ -411,15 +459,24 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
             String::new()
         }
     ));
-    let mut events = crate::tensorboard::EventWriter::create(run_dir)?;
-    let mut log = append_jsonl(&run_dir.join(METRICS_FILE))?;
+    let mut events = lead
+        .then(|| crate::tensorboard::EventWriter::create(run_dir))
+        .transpose()?;
+    let mut log = lead.then(|| append_jsonl(&run_dir.join(METRICS_FILE))).transpose()?;
     let train = Arc::new(train);
-    let pb = crate::progress::bar(total as u64, "training");
+    let pb = if lead {
+        crate::progress::bar(total as u64, "training")
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
     pb.set_position(pos.iteration as u64);
     let start_time = Instant::now();
     let (mut final_loss, mut wait_total, mut done_here) = (f64::NAN, 0.0, 0usize);
     let stop_requested = || opts.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst));
     let save_state = |model: &Segmentor, optim: &burn::optim::ModuleOptimizer, pos: &Position| -> Result<()> {
+        if !lead {
+            return Ok(());
+        }
         checkpoint::save_state(
             &checkpoint::state_dir(run_dir, pos.iteration),
             model,
@@ -431,7 +488,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
     let mut stopped = false;
     'epochs: while pos.epoch < cfg.train.epochs {
         let epoch = pos.epoch;
-        let loader = TrainLoader::spawn(
+        let loader = TrainLoader::spawn_shard(
             train.clone(),
             cfg.train.augment(),
             cfg.train.batch_size,
@@ -439,9 +496,15 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
             epoch,
             pos.batch_in_epoch,
             cfg.train.prefetch,
+            (rank, world),
         );
         loop {
-            if opts.stop_after.is_some_and(|n| pos.iteration >= n) || stop_requested() {
+            let mut stop_now = stop_requested();
+            if world > 1 {
+                // A signal may reach the ranks at different steps: stop together.
+                stop_now = memseg_nn::dist::sum_scalar(f64::from(u8::from(stop_now))) > 0.0;
+            }
+            if opts.stop_after.is_some_and(|n| pos.iteration >= n) || stop_now {
                 stopped = true;
                 break 'epochs;
             }
@@ -458,7 +521,8 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
             let iteration = pos.iteration;
             let lr = poly_lr(cfg.train.base_lr, iteration, total, cfg.train.poly_power);
             let t1 = Instant::now();
-            device.seed(step_seed(cfg.train.seed, iteration));
+            // Ranks other than 0 draw their own dropout masks.
+            device.seed(step_seed(cfg.train.seed, iteration) ^ (rank as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
             let (m, parts) = match train_step(model, &mut optim, cfg, &batch, lr, class_weights.as_ref(), &device) {
                 Ok(v) => v,
                 Err(e) => {
@@ -480,27 +544,31 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
                 data_wait_s: waited,
                 step_s: t1.elapsed().as_secs_f64(),
             };
-            writeln!(log, "{}", serde_json::to_string(&entry)?).context("writing metrics.jsonl")?;
-            events.scalars(
-                iteration,
-                &[
-                    ("loss/total", parts[0] as f32),
-                    ("loss/main", parts[1] as f32),
-                    ("loss/aux", parts[2] as f32),
-                    ("loss/triplet", parts[3] as f32),
-                    ("loss/compact", parts[4] as f32),
-                    ("lr", lr as f32),
-                    ("time/step_s", entry.step_s as f32),
-                    ("time/data_wait_s", waited as f32),
-                ],
-            )?;
+            if let Some(log) = log.as_mut() {
+                writeln!(log, "{}", serde_json::to_string(&entry)?).context("writing metrics.jsonl")?;
+            }
+            if let Some(events) = events.as_mut() {
+                events.scalars(
+                    iteration,
+                    &[
+                        ("loss/total", parts[0] as f32),
+                        ("loss/main", parts[1] as f32),
+                        ("loss/aux", parts[2] as f32),
+                        ("loss/triplet", parts[3] as f32),
+                        ("loss/compact", parts[4] as f32),
+                        ("lr", lr as f32),
+                        ("time/step_s", entry.step_s as f32),
+                        ("time/data_wait_s", waited as f32),
+                    ],
+                )?;
+            }
             final_loss = parts[0];
             pos.iteration += 1;
             pos.batch_in_epoch += 1;
             done_here += 1;
             let elapsed = start_time.elapsed().as_secs_f64();
             let rate = (done_here * cfg.train.batch_size) as f64 / elapsed.max(1e-9);
-            if iteration.is_multiple_of(cfg.train.log_every.max(1)) {
+            if lead && iteration.is_multiple_of(cfg.train.log_every.max(1)) {
                 tracing::info!(
                     "epoch {epoch} iter {iteration}/{total} lr {lr:.5} loss {:.4} (main {:.4} aux {:.4} triplet {:.4}) step {:.2}s data-wait {:.3}s, {rate:.1} img/s",
                     parts[0],
@@ -524,9 +592,10 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         pos.epoch += 1;
         pos.batch_in_epoch = 0;
         let last = pos.epoch == cfg.train.epochs;
+        // Rank 0 validates; the others wait for it at their next reduction.
         if let Some(v) = val
             .as_ref()
-            .filter(|_| cfg.train.val_every > 0 && (pos.epoch.is_multiple_of(cfg.train.val_every) || last))
+            .filter(|_| lead && cfg.train.val_every > 0 && (pos.epoch.is_multiple_of(cfg.train.val_every) || last))
         {
             pb.suspend(|| -> Result<()> {
                 let eval_model = model.valid();
@@ -541,8 +610,10 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
                     scalars.push(("memory/item_similarity", sim as f32));
                     scalars.push(("memory/items_addressed", p.iter().filter(|&&n| n > 0).count() as f32));
                 }
-                events.scalars(pos.iteration, &scalars)?;
-                events.flush()?;
+                if let Some(events) = events.as_mut() {
+                    events.scalars(pos.iteration, &scalars)?;
+                    events.flush()?;
+                }
                 writeln!(
                     append_jsonl(&run_dir.join(VALIDATION_FILE))?,
                     "{}",
@@ -569,8 +640,12 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         }
     }
     pb.finish_and_clear();
-    log.flush().ok();
-    events.flush()?;
+    if let Some(log) = log.as_mut() {
+        log.flush().ok();
+    }
+    if let Some(events) = events.as_mut() {
+        events.flush()?;
+    }
     let seconds = start_time.elapsed().as_secs_f64();
     runlog.info(&format!(
         "{} {done_here} iterations in {seconds:.1}s ({:.2} images/s); waited {wait_total:.1}s for data ({:.0}% of the time)",
@@ -589,10 +664,16 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         ));
     } else {
         pos.finished = true;
-        checkpoint::save(&run_dir.join(FINAL_DIR), &model, &pos.meta())?;
-        runlog.info(&format!("final model saved to {FINAL_DIR}/"));
+        if lead {
+            checkpoint::save(&run_dir.join(FINAL_DIR), &model, &pos.meta())?;
+            runlog.info(&format!("final model saved to {FINAL_DIR}/"));
+        }
     }
-    plot::training_curves(run_dir).ok();
+    if lead {
+        plot::training_curves(run_dir).ok();
+    }
+    // No rank returns (and, under MPI, finalises) before rank 0 has written the results.
+    collective.barrier();
     Ok(TrainResult {
         model,
         run_dir: run_dir.to_path_buf(),

@@ -1,0 +1,122 @@
+//! Data-parallel pieces of training that work on whole models: the gradient all-reduce of
+//! every step and the broadcast of rank 0's starting state. The per-tensor reductions (losses,
+//! memory write, batch norm) live in `memseg_nn::dist`.
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::{Tensor, TensorData};
+use memseg_models::Segmentor;
+use memseg_nn::dist;
+
+/// Sums every gradient over the data-parallel ranks, in one reduction of one flat buffer
+/// (parameters in module order, which is the same on every rank). A no-op with one rank.
+pub fn all_reduce_gradients(model: &Segmentor, groups: &mut [&mut GradientsParams]) {
+    if dist::world() == 1 {
+        return;
+    }
+    struct Gather<'a, 'b> {
+        groups: &'a [&'b mut GradientsParams],
+        flat: Vec<Tensor<1>>,
+        lengths: Vec<usize>,
+    }
+    impl ModuleVisitor for Gather<'_, '_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.groups.iter().find_map(|g| g.get::<D>(param.id)) {
+                let n = g.shape().num_elements();
+                self.lengths.push(n);
+                self.flat.push(g.reshape([n]));
+            }
+        }
+    }
+    let mut gather = Gather {
+        groups,
+        flat: Vec::new(),
+        lengths: Vec::new(),
+    };
+    model.visit(&mut gather);
+    let Gather { flat, lengths, .. } = gather;
+    if flat.is_empty() {
+        return;
+    }
+    let summed = dist::sum_detached(Tensor::cat(flat, 0));
+    struct Scatter<'a, 'b> {
+        groups: &'a mut [&'b mut GradientsParams],
+        summed: Tensor<1>,
+        offset: usize,
+        lengths: std::slice::Iter<'a, usize>,
+    }
+    impl ModuleVisitor for Scatter<'_, '_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(group) = self.groups.iter_mut().find(|g| g.get::<D>(param.id).is_some()) {
+                let old = group.remove::<D>(param.id).expect("gradient present");
+                let n = *self.lengths.next().expect("one length per gradient");
+                let dims = old.dims();
+                group.register::<D>(param.id, self.summed.clone().narrow(0, self.offset, n).reshape(dims));
+                self.offset += n;
+            }
+        }
+    }
+    model.visit(&mut Scatter {
+        groups,
+        summed,
+        offset: 0,
+        lengths: lengths.iter(),
+    });
+}
+
+/// Every rank's model becomes rank 0's: weights, BN statistics, gamma and items, in one sum
+/// all-reduce (rank 0 contributes its values, the others zeros). Ranks that built their
+/// models from the same seed in separate processes already agree; ranks that are threads of
+/// one process draw from one shared generator and do not.
+pub fn broadcast_from_rank0(model: Segmentor) -> Segmentor {
+    if dist::world() == 1 {
+        return model;
+    }
+    struct Gather {
+        values: Vec<f64>,
+        zero: bool,
+    }
+    impl ModuleVisitor for Gather {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let t = param.val();
+            if self.zero {
+                let n = t.shape().num_elements();
+                self.values.extend(std::iter::repeat_n(0.0, n));
+            } else {
+                let v = t
+                    .into_data()
+                    .convert::<f64>()
+                    .try_to_vec::<f64>()
+                    .expect("float tensor");
+                self.values.extend(v);
+            }
+        }
+    }
+    let mut gather = Gather {
+        values: Vec::new(),
+        zero: dist::rank() != 0,
+    };
+    model.visit(&mut gather);
+    let mut values = gather.values;
+    dist::current().all_reduce_sum(&mut values);
+    struct Scatter {
+        values: Vec<f64>,
+        offset: usize,
+    }
+    impl ModuleMapper for Scatter {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (id, tensor, mapper) = param.consume();
+            let dims = tensor.dims();
+            let n: usize = dims.iter().product();
+            let part: Vec<f32> = self.values[self.offset..self.offset + n]
+                .iter()
+                .map(|&v| v as f32)
+                .collect();
+            self.offset += n;
+            let t = Tensor::<D>::from_data(TensorData::new(part, dims), &tensor.device())
+                .set_require_grad(tensor.is_require_grad());
+            Param::from_mapped_value(id, t, mapper)
+        }
+    }
+    model.map(&mut Scatter { values, offset: 0 })
+}
