@@ -315,14 +315,14 @@ pub struct BenchArgs {
 }
 
 /// Peak resident set size of this process so far, in bytes (Linux).
-fn peak_rss() -> Option<u64> {
+pub(crate) fn peak_rss() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
     line.split_whitespace().nth(1)?.parse::<u64>().ok().map(|kb| kb * 1024)
 }
 
 /// Resets the peak so that each variant's peak is its own (Linux: "5" to clear_refs).
-fn reset_peak_rss() {
+pub(crate) fn reset_peak_rss() {
     // The runtime keeps freed blocks in the heap between forwards; hand what the previous
     // model freed back to the kernel first, so the peak is this model's own.
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
@@ -333,7 +333,7 @@ fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
-fn timings(warmup: usize, iters: usize, mut run: impl FnMut()) -> (f64, f64) {
+pub(crate) fn timings(warmup: usize, iters: usize, mut run: impl FnMut()) -> (f64, f64) {
     let mut times = Vec::new();
     for i in 0..warmup + iters {
         let t = Instant::now();
@@ -346,6 +346,23 @@ fn timings(warmup: usize, iters: usize, mut run: impl FnMut()) -> (f64, f64) {
     let median = times[times.len() / 2];
     let p90 = times[((times.len() as f64 * 0.9).ceil() as usize).min(times.len()) - 1];
     (median, p90)
+}
+
+/// The Python that runs the PyTorch side of a benchmark: `--python`, else `$MEMSEG_PYTHON`,
+/// else the venv of tools/reference.
+pub(crate) fn pytorch_python(arg: &Option<PathBuf>) -> PathBuf {
+    arg.clone()
+        .or_else(|| std::env::var_os("MEMSEG_PYTHON").map(PathBuf::from))
+        .unwrap_or_else(|| PathBuf::from("/work/venv/bin/python"))
+}
+
+/// A script of tools/reference/ (`$MEMSEG_REFERENCE_DIR` overrides the source tree's folder,
+/// for a binary run away from its checkout).
+pub(crate) fn reference_script(name: &str) -> PathBuf {
+    std::env::var_os("MEMSEG_REFERENCE_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/reference"))
+        .join(name)
 }
 
 pub fn bench(a: BenchArgs) -> Result<()> {
@@ -409,12 +426,8 @@ pub fn bench(a: BenchArgs) -> Result<()> {
         }
     }
     if a.vs_pytorch {
-        let python = a
-            .python
-            .clone()
-            .or_else(|| std::env::var_os("MEMSEG_PYTHON").map(PathBuf::from))
-            .unwrap_or_else(|| PathBuf::from("/work/venv/bin/python"));
-        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/reference/bench_pytorch.py");
+        let python = pytorch_python(&a.python);
+        let script = reference_script("bench_pytorch.py");
         for mode in ["nchw", "channels_last", "bf16"] {
             let out = std::process::Command::new(&python)
                 .arg(&script)

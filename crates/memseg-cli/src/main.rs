@@ -7,6 +7,7 @@ mod demo;
 mod device;
 mod export_cmd;
 mod ros_cmd;
+mod train_bench;
 mod weights_cmd;
 
 use clap::{Parser, Subcommand};
@@ -46,6 +47,9 @@ enum Command {
     Memory(analysis::MemoryArgs),
     /// Inference latency (median, p90), frames per second and peak memory, with and without memory.
     Bench(analysis::BenchArgs),
+    /// Training throughput (images/s, step time, peak memory) with and without memory, beside
+    /// PyTorch's same steps (--vs-pytorch).
+    BenchTrain(train_bench::TrainBenchArgs),
     /// Datasets: check every pair, convert labels between colours and ids, loader throughput.
     Data(data_cmd::DataArgs),
     /// Pretrained weights: import torchvision / semseg / HRNet / official MemSeg / mmseg checkpoints, export to safetensors.
@@ -87,6 +91,7 @@ fn main() -> ExitCode {
         Command::Robustness(a) => analysis::robustness(a),
         Command::Memory(a) => analysis::memory(a),
         Command::Bench(a) => analysis::bench(a),
+        Command::BenchTrain(a) => train_bench::run(a),
         Command::Data(a) => data_cmd::run(a),
         Command::Weights(a) => weights_cmd::run(a),
         Command::Export(a) => export_cmd::run(a),

@@ -1178,3 +1178,31 @@ fn weights_import_reports_and_names_a_wrong_format() {
         &["unknown weights format 'caffe'"],
     );
 }
+
+#[test]
+fn bench_train_reports_both_variants() {
+    let (ok, out, err) = memseg(&[
+        "bench-train",
+        "--model",
+        "mobilenetv2-os16-upsampling",
+        "--batch",
+        "2",
+        "--input",
+        "32x32",
+        "--warmup",
+        "0",
+        "--iters",
+        "2",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&out).unwrap();
+    let names: Vec<&str> = rows.iter().map(|r| r["model"].as_str().unwrap()).collect();
+    assert_eq!(names, ["mobilenetv2-os16-upsampling", "mobilenetv2-os16-upsampling-mem"]);
+    for r in &rows {
+        let (ms, ips) = (r["median_ms"].as_f64().unwrap(), r["images_per_s"].as_f64().unwrap());
+        assert!(ms > 0.0 && (ips - 2e3 / ms).abs() < 1e-6 * ips, "{r}");
+    }
+    assert_clean_failure(&["bench-train", "--batch", "0"], &["--batch and --iters must be at least 1"]);
+    assert_clean_failure(&["bench-train", "--model", "resnet7-os16-upsampling"], &["resnet7"]);
+}

@@ -87,6 +87,27 @@ pub struct SegmentorTrainOutput {
 pub const LOGIT_ALIGN_CORNERS: bool = true;
 
 impl Segmentor {
+    /// Sets every dropout probability of the decoder and the aux head (0 turns dropout off, e.g.
+    /// to compare training steps across devices or ranks, which draw different masks).
+    pub fn set_dropout(&mut self, prob: f64) {
+        let mut layers: Vec<&mut crate::layers::Dropout2d> = Vec::new();
+        match &mut self.decoder {
+            Decoder::Upsampling(c) => layers.push(&mut c.dropout),
+            Decoder::DeepLabV3(d) => {
+                layers.push(&mut d.aspp.dropout);
+                layers.push(&mut d.cls.dropout);
+            }
+            Decoder::PspNet(p) => layers.push(&mut p.cls.dropout),
+            Decoder::DaNet(d) => layers.push(&mut d.dropout),
+            Decoder::Pointwise(_) => {}
+        }
+        if let Some(a) = &mut self.aux {
+            layers.push(&mut a.dropout);
+        }
+        for d in layers {
+            d.prob = prob;
+        }
+    }
     pub fn new(spec: ModelSpec, options: &BuildOptions, device: &Device) -> Self {
         let resnet = |depth, stem| {
             let (aux, out) = ResNet::channels(depth);

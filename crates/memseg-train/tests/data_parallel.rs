@@ -21,7 +21,6 @@ use burn::tensor::{Device, Tensor, TensorData};
 use memseg_data::loader::Batch;
 use memseg_dist::{Collective, Settings, Solo, ThreadGroup};
 use memseg_models::Segmentor;
-use memseg_models::heads::Decoder;
 use memseg_train::Config;
 use memseg_train::checkpoint::{self, CheckpointMeta, build_model};
 use memseg_train::trainer::{optimizer, train_step};
@@ -74,10 +73,7 @@ fn model(cfg: &Config, device: &Device) -> Segmentor {
 }
 
 fn no_dropout(m: &mut Segmentor) {
-    match &mut m.decoder {
-        Decoder::Upsampling(c) => c.dropout.prob = 0.0,
-        _ => unreachable!("an upsampling decoder"),
-    }
+    m.set_dropout(0.0);
 }
 
 /// Step `i`'s global batch: smooth images, labels with ignored pixels, a different mix per step.

@@ -1,0 +1,134 @@
+//! The CUDA backend against the CPU (Flex): the same weights give the same eval logits, and one
+//! training step the same losses and weight changes. Built only with `--features cuda`; run on a
+//! GPU by tools/gpu/check.sh. GPU matmuls may use TF32 or another summation order, hence the
+//! tolerances (relative per tensor): 1e-3 for logits and losses, 1e-2 for weight changes.
+#![cfg(feature = "cuda")]
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::{Device, Tensor, TensorData};
+use memseg_data::loader::Batch;
+use memseg_models::Segmentor;
+use memseg_train::Config;
+use memseg_train::checkpoint::{self, CheckpointMeta, build_model};
+use memseg_train::trainer::{optimizer, train_step};
+use std::collections::BTreeMap;
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f64> {
+    t.into_data().convert::<f64>().try_to_vec::<f64>().unwrap()
+}
+
+fn relative(a: &[f64], b: &[f64]) -> (f64, f64) {
+    let norm = b.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-30);
+    let diff = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt();
+    let max_abs = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+    (diff / norm, max_abs)
+}
+
+fn snapshot(m: &Segmentor) -> BTreeMap<String, Vec<f64>> {
+    struct C(Vec<String>, BTreeMap<String, Vec<f64>>);
+    impl ModuleVisitor for C {
+        fn enter_module(&mut self, name: &str, _: &str) {
+            self.0.push(name.to_string());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.0.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            self.1.insert(self.0.join("."), values(p.val()));
+        }
+    }
+    let mut c = C(Vec::new(), BTreeMap::new());
+    m.valid().visit(&mut c);
+    c.1
+}
+
+fn batch() -> Batch {
+    let (b, h, w) = (2, 64, 64);
+    Batch {
+        batch: b,
+        height: h,
+        width: w,
+        images: (0..b * 3 * h * w).map(|i| ((i as f32) * 0.37).sin()).collect(),
+        labels: (0..b * h * w)
+            .map(|i| if i % 17 == 0 { 255 } else { ((i / 40) % 5) as u8 })
+            .collect(),
+        indices: vec![0, 1],
+    }
+}
+
+#[test]
+fn cuda_matches_the_cpu() {
+    for name in ["mobilenetv2-os16-upsampling-mem", "resnet18-os16-deeplabv3-mem"] {
+        let mut cfg = Config::default();
+        cfg.model.name = name.into();
+        cfg.model.classes = 5;
+        cfg.model.memory_items = 5;
+        let cpu = Device::flex().autodiff();
+        cpu.seed(1);
+        let mut model = build_model(&cfg, &cpu).unwrap();
+        // Dropout off: the two devices draw different masks.
+        model.set_dropout(0.0);
+        let dir = tempfile::tempdir().unwrap();
+        let meta = CheckpointMeta {
+            config: cfg.clone(),
+            epoch: 0,
+            iteration: 0,
+            batch_in_epoch: 0,
+            class_names: Vec::new(),
+            class_colors: Vec::new(),
+            val_miou: None,
+            best_miou: None,
+            best_iteration: None,
+            finished: false,
+        };
+        checkpoint::save(dir.path(), &model, &meta).unwrap();
+        let gpu = Device::cuda(0).autodiff();
+        let (mut on_gpu, _) = checkpoint::load(dir.path(), &gpu).unwrap();
+        on_gpu.set_dropout(0.0);
+
+        let x = |d: &Device| {
+            Tensor::<4>::from_data(
+                TensorData::new(
+                    (0..3 * 64 * 64)
+                        .map(|i| ((i as f32) * 0.11).cos())
+                        .collect::<Vec<f32>>(),
+                    [1, 3, 64, 64],
+                ),
+                d,
+            )
+        };
+        let (lc, lg) = (
+            values(model.valid().forward(x(&Device::flex()))),
+            values(on_gpu.valid().forward(x(&Device::cuda(0)))),
+        );
+        let (rel, max_abs) = relative(&lg, &lc);
+        println!("{name}: eval logits relative {rel:.2e}, max abs {max_abs:.2e}");
+        assert!(rel < 1e-3, "{name}: eval logits differ by {rel:.2e}");
+
+        let before = snapshot(&model);
+        let (mc, pc) = train_step(model, &mut optimizer(&cfg), &cfg, &batch(), 0.01, None, &cpu).unwrap();
+        let (mg, pg) = train_step(on_gpu, &mut optimizer(&cfg), &cfg, &batch(), 0.01, None, &gpu).unwrap();
+        let (rel, _) = relative(&pg, &pc);
+        println!("{name}: losses {pc:?} (CPU) {pg:?} (GPU), relative {rel:.2e}");
+        assert!(rel < 1e-3, "{name}: losses differ by {rel:.2e}");
+        let (sc, sg) = (snapshot(&mc), snapshot(&mg));
+        let mut worst = (String::new(), 0.0);
+        for (k, after) in &sc {
+            let dc: Vec<f64> = after.iter().zip(&before[k]).map(|(a, b)| a - b).collect();
+            let dg: Vec<f64> = sg[k].iter().zip(&before[k]).map(|(a, b)| a - b).collect();
+            if dc.iter().any(|v| *v != 0.0) {
+                let (rel, _) = relative(&dg, &dc);
+                if rel > worst.1 {
+                    worst = (k.clone(), rel);
+                }
+            }
+        }
+        println!("{name}: worst weight change {} relative {:.2e}", worst.0, worst.1);
+        assert!(
+            worst.1 < 1e-2,
+            "{name}: {} changed differently ({:.2e})",
+            worst.0,
+            worst.1
+        );
+    }
+}
