@@ -1198,11 +1198,17 @@ fn bench_train_reports_both_variants() {
     assert!(ok, "{err}");
     let rows: Vec<serde_json::Value> = serde_json::from_str(&out).unwrap();
     let names: Vec<&str> = rows.iter().map(|r| r["model"].as_str().unwrap()).collect();
-    assert_eq!(names, ["mobilenetv2-os16-upsampling", "mobilenetv2-os16-upsampling-mem"]);
+    assert_eq!(
+        names,
+        ["mobilenetv2-os16-upsampling", "mobilenetv2-os16-upsampling-mem"]
+    );
     for r in &rows {
         let (ms, ips) = (r["median_ms"].as_f64().unwrap(), r["images_per_s"].as_f64().unwrap());
         assert!(ms > 0.0 && (ips - 2e3 / ms).abs() < 1e-6 * ips, "{r}");
     }
-    assert_clean_failure(&["bench-train", "--batch", "0"], &["--batch and --iters must be at least 1"]);
+    assert_clean_failure(
+        &["bench-train", "--batch", "0"],
+        &["--batch and --iters must be at least 1"],
+    );
     assert_clean_failure(&["bench-train", "--model", "resnet7-os16-upsampling"], &["resnet7"]);
 }
