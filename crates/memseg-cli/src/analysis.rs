@@ -350,7 +350,7 @@ pub(crate) fn timings(warmup: usize, iters: usize, mut run: impl FnMut()) -> (f6
 
 /// The Python that runs the PyTorch side of a benchmark: `--python`, else `$MEMSEG_PYTHON`,
 /// else the venv of tools/reference.
-pub(crate) fn pytorch_python(arg: &Option<PathBuf>) -> PathBuf {
+fn pytorch_python(arg: &Option<PathBuf>) -> PathBuf {
     arg.clone()
         .or_else(|| std::env::var_os("MEMSEG_PYTHON").map(PathBuf::from))
         .unwrap_or_else(|| PathBuf::from("/work/venv/bin/python"))
@@ -358,11 +358,37 @@ pub(crate) fn pytorch_python(arg: &Option<PathBuf>) -> PathBuf {
 
 /// A script of tools/reference/ (`$MEMSEG_REFERENCE_DIR` overrides the source tree's folder,
 /// for a binary run away from its checkout).
-pub(crate) fn reference_script(name: &str) -> PathBuf {
+fn reference_script(name: &str) -> PathBuf {
     std::env::var_os("MEMSEG_REFERENCE_DIR")
         .map(PathBuf::from)
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/reference"))
         .join(name)
+}
+
+/// Runs a PyTorch script of tools/reference/ on `threads` threads and reads the one JSON
+/// value it prints.
+pub(crate) fn run_pytorch(
+    python: &Option<PathBuf>,
+    script: &str,
+    args: &[String],
+    threads: usize,
+) -> Result<serde_json::Value> {
+    let python = pytorch_python(python);
+    let script = reference_script(script);
+    let out = std::process::Command::new(&python)
+        .arg(&script)
+        .args(args)
+        .env("THREADS", threads.to_string())
+        .output()
+        .with_context(|| format!("{}: cannot run PyTorch (--python)", python.display()))?;
+    if !out.status.success() {
+        bail!(
+            "{}: PyTorch benchmark failed: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("")
+        );
+    }
+    serde_json::from_slice(&out.stdout).with_context(|| format!("{}: unreadable output", script.display()))
 }
 
 pub fn bench(a: BenchArgs) -> Result<()> {
@@ -426,30 +452,15 @@ pub fn bench(a: BenchArgs) -> Result<()> {
         }
     }
     if a.vs_pytorch {
-        let python = pytorch_python(&a.python);
-        let script = reference_script("bench_pytorch.py");
         for mode in ["nchw", "channels_last", "bf16"] {
-            let out = std::process::Command::new(&python)
-                .arg(&script)
-                .args([
-                    &base,
-                    &format!("{h}x{w}"),
-                    &a.warmup.to_string(),
-                    &a.iters.to_string(),
-                    mode,
-                ])
-                .env("THREADS", threads.to_string())
-                .output()
-                .with_context(|| format!("{}: cannot run PyTorch (--python)", python.display()))?;
-            if !out.status.success() {
-                bail!(
-                    "{}: PyTorch benchmark failed: {}",
-                    script.display(),
-                    String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("")
-                );
-            }
-            let mut v: serde_json::Value = serde_json::from_slice(&out.stdout)
-                .with_context(|| format!("{}: unreadable output", script.display()))?;
+            let args = [
+                base.clone(),
+                format!("{h}x{w}"),
+                a.warmup.to_string(),
+                a.iters.to_string(),
+                mode.into(),
+            ];
+            let mut v = run_pytorch(&a.python, "bench_pytorch.py", &args, threads)?;
             v["engine"] = serde_json::json!(format!("pytorch {mode}"));
             rows.push(v);
         }

@@ -48,8 +48,11 @@ pub fn parse(spec: &str) -> Result<Device> {
         return Ok(Device::flex());
     }
     let Some(rest) = spec.strip_prefix("cuda") else {
-        bail!("--device {spec}: expected cpu, cuda[:N] or cuda:local");
+        bail!("--device {spec}: expected cpu or cuda[:N]");
     };
+    if rest == ":local" {
+        bail!("--device {spec}: only `memseg train` under mpirun or srun picks the GPU by the process's local rank");
+    }
     let index: usize = match rest.strip_prefix(':') {
         Some(n) => n
             .parse()

@@ -2,7 +2,7 @@
 //! registry network with and without memory, on the CPU or a GPU, beside PyTorch running the
 //! same steps (tools/reference/train_bench_pytorch.py) in the same run.
 
-use crate::analysis::{peak_rss, pytorch_python, reference_script, reset_peak_rss};
+use crate::analysis::{peak_rss, reset_peak_rss, run_pytorch};
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use clap::Args;
@@ -132,27 +132,16 @@ pub fn run(a: TrainBenchArgs) -> Result<()> {
     for (name, memory) in [(base.clone(), false), (format!("{base}-mem"), true)] {
         rows.push(measure(&name, &a, [h, w], &device)?);
         if a.vs_pytorch {
-            let python = pytorch_python(&a.python);
-            let script = reference_script("train_bench_pytorch.py");
-            let out = std::process::Command::new(&python)
-                .arg(&script)
-                .args([&base, &a.batch.to_string(), &format!("{h}x{w}")])
-                .args([&a.warmup.to_string(), &a.iters.to_string(), &a.device])
-                .arg(if memory { "mem" } else { "nomem" })
-                .env("THREADS", threads.to_string())
-                .output()
-                .with_context(|| format!("{}: cannot run PyTorch (--python)", python.display()))?;
-            if !out.status.success() {
-                bail!(
-                    "{}: PyTorch benchmark failed: {}",
-                    script.display(),
-                    String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("")
-                );
-            }
-            rows.push(
-                serde_json::from_slice(&out.stdout)
-                    .with_context(|| format!("{}: unreadable output", script.display()))?,
-            );
+            let args = [
+                base.clone(),
+                a.batch.to_string(),
+                format!("{h}x{w}"),
+                a.warmup.to_string(),
+                a.iters.to_string(),
+                a.device.clone(),
+                if memory { "mem" } else { "nomem" }.to_string(),
+            ];
+            rows.push(run_pytorch(&a.python, "train_bench_pytorch.py", &args, threads)?);
         }
     }
     if a.json {

@@ -51,6 +51,25 @@ pub struct CheckpointMeta {
     pub finished: bool,
 }
 
+impl CheckpointMeta {
+    /// The metadata of an untrained model of `config`: iteration 0, no classes named, no
+    /// validation (tests and tools that save a model outside a run).
+    pub fn untrained(config: &Config) -> Self {
+        Self {
+            config: config.clone(),
+            epoch: 0,
+            iteration: 0,
+            batch_in_epoch: 0,
+            class_names: Vec::new(),
+            class_colors: Vec::new(),
+            val_miou: None,
+            best_miou: None,
+            best_iteration: None,
+            finished: false,
+        }
+    }
+}
+
 /// Builds the network a config describes (fresh weights, seeded memory items), with every
 /// parameter materialised: Burn initialises parameters lazily from the generator that also
 /// draws dropout masks, and a training run must not depend on when the first forward happens.

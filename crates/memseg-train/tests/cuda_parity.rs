@@ -69,18 +69,7 @@ fn cuda_matches_the_cpu() {
         // Dropout off: the two devices draw different masks.
         model.set_dropout(0.0);
         let dir = tempfile::tempdir().unwrap();
-        let meta = CheckpointMeta {
-            config: cfg.clone(),
-            epoch: 0,
-            iteration: 0,
-            batch_in_epoch: 0,
-            class_names: Vec::new(),
-            class_colors: Vec::new(),
-            val_miou: None,
-            best_miou: None,
-            best_iteration: None,
-            finished: false,
-        };
+        let meta = CheckpointMeta::untrained(&cfg);
         checkpoint::save(dir.path(), &model, &meta).unwrap();
         let gpu = Device::cuda(0).autodiff();
         let (mut on_gpu, _) = checkpoint::load(dir.path(), &gpu).unwrap();

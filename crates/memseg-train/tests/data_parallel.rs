@@ -158,18 +158,7 @@ fn train(rank: usize, world: usize) -> Run {
 /// One process's step from a copy of this rank's state, on the whole batch.
 fn reference_step(m: &Segmentor, optim: &ModuleOptimizer, cfg: &Config, batch: &Batch, device: &Device) -> Snapshot {
     let dir = tempfile::tempdir().unwrap();
-    let meta = CheckpointMeta {
-        config: cfg.clone(),
-        epoch: 0,
-        iteration: 0,
-        batch_in_epoch: 0,
-        class_names: Vec::new(),
-        class_colors: Vec::new(),
-        val_miou: None,
-        best_miou: None,
-        best_iteration: None,
-        finished: false,
-    };
+    let meta = CheckpointMeta::untrained(cfg);
     checkpoint::save_state(dir.path(), m, Some(optim), &meta).unwrap();
     let _alone = memseg_dist::install(Rc::new(Solo), Settings::default());
     let (mut copy, mut copy_optim, _) = checkpoint::load_state(dir.path(), device, optimizer(cfg)).unwrap();
