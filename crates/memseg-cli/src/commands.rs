@@ -144,48 +144,47 @@ pub fn train(a: TrainArgs) -> Result<()> {
         let group = memseg_dist::ThreadGroup::new(devices.len());
         let aborter = group[0].aborter();
         let settings = cfg.train.distributed();
-        let results: Vec<Result<memseg_train::trainer::TrainResult>> = std::thread::scope(|scope| {
-            let handles: Vec<_> = group
-                .into_iter()
-                .zip(&devices)
-                .map(|(rank, device)| {
-                    let (cfg, run, aborter) = (&cfg, &run, aborter.clone());
-                    let opts = options(device, 0);
-                    scope.spawn(move || {
-                        let result = opts.and_then(|opts| {
-                            let _installed = memseg_dist::install(std::rc::Rc::new(rank), settings);
-                            memseg_train::trainer::train(cfg, run, &opts)
-                        });
-                        if result.is_err() {
-                            aborter.abort();
-                        }
-                        result
-                    })
-                })
-                .collect();
-            handles
-                .into_iter()
-                .enumerate()
-                .map(|(rank, h)| {
-                    h.join()
-                        .unwrap_or_else(|_| Err(anyhow::anyhow!("rank {rank} stopped because another rank failed")))
-                })
-                .collect()
-        });
-        // The first real failure, not the ranks that stopped because of it.
-        let mut results = results.into_iter();
-        let first = results.next().expect("at least two ranks");
-        let mut failures: Vec<anyhow::Error> = results.filter_map(Result::err).collect();
-        match first {
-            Ok(r) if failures.is_empty() => r,
-            Ok(_) => return Err(failures.remove(0)),
-            Err(e) if e.to_string().contains("another rank") => {
-                return Err(failures
+        let mut results: Vec<std::thread::Result<Result<memseg_train::trainer::TrainResult>>> =
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = group
                     .into_iter()
-                    .find(|f| !f.to_string().contains("another rank"))
-                    .unwrap_or(e));
+                    .zip(&devices)
+                    .map(|(rank, device)| {
+                        let (cfg, run, aborter) = (&cfg, &run, rank.aborter());
+                        let opts = options(device, 0);
+                        scope.spawn(move || {
+                            // A failed or panicking rank aborts the group: the others would
+                            // wait for it in their next reduction forever.
+                            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                                let opts = opts?;
+                                let _installed = memseg_dist::install(std::rc::Rc::new(rank), settings);
+                                memseg_train::trainer::train(cfg, run, &opts)
+                            }));
+                            if !matches!(result, Ok(Ok(_))) {
+                                aborter.abort();
+                            }
+                            result
+                        })
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().expect("panics are caught"))
+                    .collect()
+            });
+        // The rank that failed first, not the ranks it stopped; else rank 0's result.
+        let rank = aborter.aborted_by().unwrap_or(0);
+        match results.swap_remove(rank) {
+            Ok(Ok(r)) => r,
+            Ok(Err(e)) => return Err(e),
+            Err(panic) => {
+                let msg = panic
+                    .downcast_ref::<String>()
+                    .map(String::as_str)
+                    .or_else(|| panic.downcast_ref::<&str>().copied())
+                    .unwrap_or("no message");
+                bail!("data-parallel rank {rank} panicked: {msg}");
             }
-            Err(e) => return Err(e),
         }
     } else {
         // Under `mpirun`/`srun` with several processes: data-parallel over MPI.

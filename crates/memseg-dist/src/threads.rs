@@ -1,6 +1,7 @@
 //! Ranks as threads of one process (tests, and several devices driven from one process).
 
 use crate::Collective;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 
 struct Round {
@@ -14,8 +15,8 @@ struct Round {
 struct Shared {
     round: Mutex<Round>,
     changed: Condvar,
-    /// Set when a rank gave up: the others would wait for it forever.
-    aborted: std::sync::atomic::AtomicBool,
+    /// The first rank that gave up (`usize::MAX`: none); the others would wait for it forever.
+    aborted_by: AtomicUsize,
 }
 
 /// One rank of a group of threads. [`ThreadGroup::new`] makes all of them; move each to its
@@ -38,7 +39,7 @@ impl ThreadGroup {
                 generation: 0,
             }),
             changed: Condvar::new(),
-            aborted: std::sync::atomic::AtomicBool::new(false),
+            aborted_by: AtomicUsize::new(NOT_ABORTED),
         });
         (0..world)
             .map(|rank| ThreadGroup {
@@ -51,27 +52,45 @@ impl ThreadGroup {
 }
 
 impl ThreadGroup {
-    /// A handle that aborts the group from outside the ranks (a rank that failed).
+    /// A handle with which this rank, once it has failed, aborts the group from outside the
+    /// reductions.
     pub fn aborter(&self) -> Aborter {
-        Aborter(self.shared.clone())
+        Aborter {
+            shared: self.shared.clone(),
+            rank: self.rank,
+        }
     }
 }
+
+const NOT_ABORTED: usize = usize::MAX;
 
 /// Ends a group: every rank waiting in, or later entering, a reduction panics with a message
 /// saying another rank failed, instead of waiting forever.
 #[derive(Clone)]
-pub struct Aborter(Arc<Shared>);
+pub struct Aborter {
+    shared: Arc<Shared>,
+    rank: usize,
+}
 
 impl Aborter {
     pub fn abort(&self) {
-        self.0.aborted.store(true, std::sync::atomic::Ordering::SeqCst);
-        let _round = self.0.round.lock();
-        self.0.changed.notify_all();
+        // Only the first failure is recorded: later ones are ranks stopped by it.
+        let _ = self
+            .shared
+            .aborted_by
+            .compare_exchange(NOT_ABORTED, self.rank, Ordering::SeqCst, Ordering::SeqCst);
+        let _round = self.shared.round.lock();
+        self.shared.changed.notify_all();
+    }
+
+    /// The rank whose failure aborted the group, if one did.
+    pub fn aborted_by(&self) -> Option<usize> {
+        Some(self.shared.aborted_by.load(Ordering::SeqCst)).filter(|&r| r != NOT_ABORTED)
     }
 }
 
 fn check_aborted(shared: &Shared) {
-    if shared.aborted.load(std::sync::atomic::Ordering::SeqCst) {
+    if shared.aborted_by.load(Ordering::SeqCst) != NOT_ABORTED {
         panic!("another data-parallel rank failed; this rank stops too");
     }
 }

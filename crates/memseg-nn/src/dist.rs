@@ -31,20 +31,20 @@ fn reduce_data(data: TensorData, max: bool) -> TensorData {
 
 /// The element-wise sum over all ranks, detached (no gradient flows through it).
 pub fn sum_detached<const D: usize>(t: Tensor<D>) -> Tensor<D> {
-    if world() == 1 {
-        return t;
-    }
-    let device = t.device();
-    Tensor::from_data(reduce_data(t.detach().into_data(), false), &device)
+    reduce_detached(t, false)
 }
 
 /// The element-wise maximum over all ranks, detached.
 pub fn max_detached<const D: usize>(t: Tensor<D>) -> Tensor<D> {
+    reduce_detached(t, true)
+}
+
+fn reduce_detached<const D: usize>(t: Tensor<D>, max: bool) -> Tensor<D> {
     if world() == 1 {
         return t;
     }
     let device = t.device();
-    Tensor::from_data(reduce_data(t.detach().into_data(), true), &device)
+    Tensor::from_data(reduce_data(t.detach().into_data(), max), &device)
 }
 
 /// The sum of one number over all ranks.

@@ -265,10 +265,11 @@ impl Memory {
         } else {
             // Data-parallel: each rank's share of the global batch's mean, so that the ranks'
             // gradients sum to the gradient of the global loss.
+            // Every rank's maps are h x w, so the global image count is positions / (h w).
             let positions = dist::sum_scalar(n as f64);
             let triplet = match self.options.triplet_reduction {
                 Reduction::Mean => per_position.sum().div_scalar(positions),
-                Reduction::Sum => per_position.sum().div_scalar(dist::sum_scalar(b as f64)),
+                Reduction::Sum => per_position.sum().div_scalar(positions / (h * w) as f64),
             };
             (triplet, sq_dist.sum().div_scalar(positions * d as f64))
         };

@@ -17,13 +17,11 @@ pub fn all_reduce_gradients(model: &Segmentor, groups: &mut [&mut GradientsParam
     struct Gather<'a, 'b> {
         groups: &'a [&'b mut GradientsParams],
         flat: Vec<Tensor<1>>,
-        lengths: Vec<usize>,
     }
     impl ModuleVisitor for Gather<'_, '_> {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
             if let Some(g) = self.groups.iter().find_map(|g| g.get::<D>(param.id)) {
                 let n = g.shape().num_elements();
-                self.lengths.push(n);
                 self.flat.push(g.reshape([n]));
             }
         }
@@ -31,28 +29,28 @@ pub fn all_reduce_gradients(model: &Segmentor, groups: &mut [&mut GradientsParam
     let mut gather = Gather {
         groups,
         flat: Vec::new(),
-        lengths: Vec::new(),
     };
     model.visit(&mut gather);
-    let Gather { flat, lengths, .. } = gather;
-    if flat.is_empty() {
+    if gather.flat.is_empty() {
         return;
     }
-    let summed = dist::sum_detached(Tensor::cat(flat, 0));
+    let summed = dist::sum_detached(Tensor::cat(gather.flat, 0));
+    // The same visit order again: each gradient takes the next slice of its own size.
     struct Scatter<'a, 'b> {
         groups: &'a mut [&'b mut GradientsParams],
         summed: Tensor<1>,
         offset: usize,
-        lengths: std::slice::Iter<'a, usize>,
     }
     impl ModuleVisitor for Scatter<'_, '_> {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            if let Some(group) = self.groups.iter_mut().find(|g| g.get::<D>(param.id).is_some()) {
-                let old = group.remove::<D>(param.id).expect("gradient present");
-                let n = *self.lengths.next().expect("one length per gradient");
-                let dims = old.dims();
-                group.register::<D>(param.id, self.summed.clone().narrow(0, self.offset, n).reshape(dims));
-                self.offset += n;
+            for group in self.groups.iter_mut() {
+                if let Some(old) = group.remove::<D>(param.id) {
+                    let dims = old.dims();
+                    let n = dims.iter().product();
+                    group.register::<D>(param.id, self.summed.clone().narrow(0, self.offset, n).reshape(dims));
+                    self.offset += n;
+                    return;
+                }
             }
         }
     }
@@ -60,7 +58,6 @@ pub fn all_reduce_gradients(model: &Segmentor, groups: &mut [&mut GradientsParam
         groups,
         summed,
         offset: 0,
-        lengths: lengths.iter(),
     });
 }
 

@@ -75,13 +75,16 @@ pub fn compute_loss(
     let (x, y) = batch_tensors(batch, device);
     let out = model.forward_train(x);
     // Data-parallel ranks normalise by the global count of (weighted) labelled pixels, so that
-    // the sum of their losses, and of their gradients, is the loss of the global batch.
+    // the sum of their losses, and of their gradients, is the loss of the global batch. Main
+    // and aux CE share labels and weights, hence one global count.
+    let global_weight = std::cell::OnceCell::new();
     let cross_entropy = |logits: Tensor<4>, y: Tensor<3, Int>| {
         if dist::world() == 1 {
             return masked_cross_entropy(logits, y, class_weights);
         }
         let (weighted_nll, weight) = masked_cross_entropy_sums(logits, y, class_weights);
-        weighted_nll.div_scalar(dist::sum_scalar(scalar(&weight)).max(f32::MIN_POSITIVE as f64))
+        let total = *global_weight.get_or_init(|| dist::sum_scalar(scalar(&weight)).max(f32::MIN_POSITIVE as f64));
+        weighted_nll.div_scalar(total)
     };
     let main = cross_entropy(out.logits, y.clone());
     let mut loss = main.clone();
