@@ -22,7 +22,7 @@ pub(crate) trait Exec {
     fn concat(&mut self, parts: &[Self::T]) -> Self::T;
     fn position_attention(&mut self, q: &Self::T, k: &Self::T, v: &Self::T, x: &Self::T, gamma: f32) -> Self::T;
     fn channel_attention(&mut self, x: &Self::T, gamma: f32) -> Self::T;
-    fn memory_read(&mut self, m: &MemoryRead, f: &Self::T) -> Self::T;
+    fn memory_read(&mut self, m: &MemoryRead, f: Self::T) -> Self::T;
 }
 
 /// Runs the operators on NHWC maps.
@@ -70,7 +70,7 @@ impl Exec for Native {
         ops::channel_attention(x, gamma)
     }
 
-    fn memory_read(&mut self, m: &MemoryRead, f: &Feat) -> Feat {
+    fn memory_read(&mut self, m: &MemoryRead, f: Feat) -> Feat {
         crate::profile::timed(|| "memory read".into(), || m.forward(f))
     }
 }

@@ -350,7 +350,7 @@ impl FastModel {
     pub(crate) fn run_decoder_logits<E: Exec>(&self, e: &mut E, x: &E::T) -> E::T {
         let f = self.encode(e, x);
         let g = match &self.memory {
-            Some(m) => e.memory_read(m, &f),
+            Some(m) => e.memory_read(m, f),
             None => f,
         };
         self.decode(e, &g)

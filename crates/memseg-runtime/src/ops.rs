@@ -114,52 +114,84 @@ pub fn resize_bilinear(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> F
 /// The final bilinear resize of the logits fused with the argmax: full-size logits are never
 /// stored. Returns one class id per pixel, row-major per image.
 pub fn resize_argmax(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> Vec<u8> {
+    assert!(x.c <= 256, "class ids are bytes");
     let (ty, tx) = (taps(x.h, oh, align_corners), taps(x.w, ow, align_corners));
     let c = x.c;
+    let fx: Vec<f32> = tx.iter().map(|t| t.2).collect();
+    let runs = column_runs(&tx);
     let mut out = vec![0u8; x.n * oh * ow];
     out.par_chunks_mut(ow).enumerate().for_each(|(row, dst)| {
         let (b, oy) = (row / oh, row % oh);
         let (y0, y1, fy) = ty[oy];
         let r0 = &x.data[(b * x.h + y0) * x.w * c..(b * x.h + y0 + 1) * x.w * c];
         let r1 = &x.data[(b * x.h + y1) * x.w * c..(b * x.h + y1 + 1) * x.w * c];
-        resize_argmax_row(r0, r1, fy, &tx, c, dst);
+        resize_argmax_row(r0, r1, fy, &runs, &fx, c, dst);
     });
     out
 }
 
+/// Consecutive output columns that share their two source columns: `(first, count, x0, x1)`.
+/// Upsampling by s gives runs of about s columns.
+fn column_runs(tx: &[(usize, usize, f32)]) -> Vec<(usize, usize, usize, usize)> {
+    let mut runs: Vec<(usize, usize, usize, usize)> = Vec::new();
+    for (o, &(x0, x1, _)) in tx.iter().enumerate() {
+        match runs.last_mut() {
+            Some(r) if (r.2, r.3) == (x0, x1) => r.1 += 1,
+            _ => runs.push((o, 1, x0, x1)),
+        }
+    }
+    runs
+}
+
 crate::simd::multiversion! {
-    /// One output row of [`resize_argmax`] between input rows `r0` and `r1`: the class values
-    /// of a pixel are interpolated together (vectorised), then scanned for the first maximum.
-    fn resize_argmax_row(r0: &[f32], r1: &[f32], fy: f32, tx: &[(usize, usize, f32)], c: usize, dst: &mut [u8]) {
-        let mut v = vec![0.0f32; c];
-        for (ox, &(x0, x1, fx)) in tx.iter().enumerate() {
+    /// One output row of [`resize_argmax`] between input rows `r0` and `r1`. Within a run of
+    /// columns the four source pixels are the same, so 16 output pixels are interpolated
+    /// together, one class at a time, with a running maximum per lane: no per-pixel scan.
+    /// The arithmetic is [`resize_bilinear`]'s, operation for operation (no fused multiply-
+    /// adds), so the chosen class is exactly the argmax of its logits (the first, on ties).
+    fn resize_argmax_row(
+        r0: &[f32],
+        r1: &[f32],
+        fy: f32,
+        runs: &[(usize, usize, usize, usize)],
+        fx: &[f32],
+        c: usize,
+        dst: &mut [u8],
+    ) {
+        for &(first, count, x0, x1) in runs {
             let (a0, a1) = (&r0[x0 * c..x0 * c + c], &r0[x1 * c..x1 * c + c]);
             let (b0, b1) = (&r1[x0 * c..x0 * c + c], &r1[x1 * c..x1 * c + c]);
-            for k in 0..c {
-                let top = a0[k] + (a1[k] - a0[k]) * fx;
-                let bot = b0[k] + (b1[k] - b0[k]) * fx;
-                v[k] = top + (bot - top) * fy;
-            }
-            let (mut best, mut arg) = (f32::NEG_INFINITY, 0usize);
-            for (k, &val) in v.iter().enumerate() {
-                if val > best {
-                    best = val;
-                    arg = k;
+            let mut o = first;
+            while o < first + count {
+                let n = (first + count - o).min(16);
+                let mut w = [0.0f32; 16];
+                w[..n].copy_from_slice(&fx[o..o + n]);
+                let mut best = [f32::NEG_INFINITY; 16];
+                let mut arg = [0u32; 16];
+                for k in 0..c {
+                    let (top0, top_step) = (a0[k], a1[k] - a0[k]);
+                    let (bot0, bot_step) = (b0[k], b1[k] - b0[k]);
+                    for l in 0..16 {
+                        let top = top0 + top_step * w[l];
+                        let bot = bot0 + bot_step * w[l];
+                        let v = top + (bot - top) * fy;
+                        let better = v > best[l];
+                        best[l] = if better { v } else { best[l] };
+                        arg[l] = if better { k as u32 } else { arg[l] };
+                    }
                 }
+                for l in 0..n {
+                    dst[o + l] = arg[l] as u8;
+                }
+                o += n;
             }
-            dst[ox] = arg as u8;
         }
     }
 }
 
 /// Softmax of each row of a row-major matrix, in place.
 pub fn softmax_rows(m: &mut [f32], cols: usize) {
-    m.par_chunks_mut(cols).for_each(|row| softmax_rows_serial(row, cols));
-}
-
-/// [`softmax_rows`] on the calling thread.
-fn softmax_rows_serial(m: &mut [f32], cols: usize) {
-    for row in m.chunks_exact_mut(cols) {
+    m.par_chunks_mut(cols).for_each(|row| {
         let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut sum = 0.0;
         for v in row.iter_mut() {
@@ -170,19 +202,7 @@ fn softmax_rows_serial(m: &mut [f32], cols: usize) {
         for v in row.iter_mut() {
             *v *= inv;
         }
-    }
-}
-
-crate::simd::multiversion! {
-    /// Row `i` of `m` (rows of `m.len() / factors.len()` values) times `factors[i]`.
-    fn scale_rows(m: &mut [f32], factors: &[f32]) {
-        let cols = m.len() / factors.len();
-        for (row, &f) in m.chunks_exact_mut(cols).zip(factors) {
-            for v in row.iter_mut() {
-                *v *= f;
-            }
-        }
-    }
+    });
 }
 
 /// Σ v², in 16 interleaved partial sums: a single running sum is a chain of dependent adds
@@ -198,15 +218,6 @@ fn sum_of_squares(v: &[f32]) -> f32 {
         }
     }
     acc.iter().sum::<f32>() + tail
-}
-
-crate::simd::multiversion! {
-    /// `out = base + gamma * out`.
-    fn add_scaled(out: &mut [f32], base: &[f32], gamma: f32) {
-        for (o, b) in out.iter_mut().zip(base) {
-            *o = b + gamma * *o;
-        }
-    }
 }
 
 /// Transpose of a row-major `rows x cols` matrix.
@@ -283,8 +294,12 @@ pub struct MemoryRead {
     pub normalize_query: bool,
 }
 
+/// Lanes of the softmax's registers: each pixel's K scores are stored padded to a multiple.
+const LANES: usize = 16;
+
 impl MemoryRead {
     pub fn new(items: Vec<f32>, k: usize, d: usize, gamma: f32, normalize_query: bool) -> Self {
+        assert_eq!(items.len(), k * d, "memory items size");
         let items_t = transpose(&items, k, d);
         Self {
             items,
@@ -296,104 +311,211 @@ impl MemoryRead {
         }
     }
 
-    /// The read for every pixel: G = F + γ·softmax(F̂·Mᵀ)·M (F̂ = F / ‖F‖, and G starts from F̂
-    /// instead of F with `normalize_query`). Rows are taken in per-thread chunks that run all
-    /// steps while the chunk is in cache.
-    pub fn forward(&self, f: &Feat) -> Feat {
+    /// The read for every pixel, in place: G = F + γ·softmax(F̂·Mᵀ)·M (F̂ = F / ‖F‖, and G
+    /// starts from F̂ instead of F with `normalize_query`). Rows are taken in per-thread chunks
+    /// that run all steps while the chunk is in cache; F's buffer becomes G's, so the map is
+    /// neither copied nor a second one allocated.
+    pub fn forward(&self, mut f: Feat) -> Feat {
         assert_eq!(f.c, self.d, "memory dimension");
-        let d = self.d;
         let rows = f.pixels();
         let chunk = rows.div_ceil(4 * rayon::current_num_threads().max(1)).clamp(16, 256);
-        let mut out = vec![0.0f32; rows * d];
-        out.par_chunks_mut(chunk * d)
-            .zip(f.data.par_chunks(chunk * d))
-            .for_each(|(o, x)| self.read_rows(x, o));
-        Feat {
-            n: f.n,
-            h: f.h,
-            w: f.w,
-            c: f.c,
-            data: out,
-        }
+        f.data.par_chunks_mut(chunk * self.d).for_each(|x| read_rows(self, x));
+        f
     }
+}
 
-    fn read_rows(&self, x: &[f32], out: &mut [f32]) {
-        let (d, k) = (self.d, self.k);
-        let m = x.len() / d;
-        // Cosine similarity = (x · item) / ‖x‖ (the items are unit vectors): the GEMM runs on
-        // x itself and each pixel's k scores are scaled, instead of dividing its d values.
-        let inv_norms: Vec<f32> = x
-            .chunks_exact(d)
-            .map(|px| 1.0 / sum_of_squares(px).sqrt().max(1e-12))
-            .collect();
-        let mut scores = vec![0.0; m * k];
-        // SAFETY: x is m x d, items_t d x k, scores m x k, items k x d, out m x d.
+crate::simd::multiversion! {
+    /// The read of a chunk of pixels, in place. Cosine similarity = (x · item) / ‖x‖ (the
+    /// items are unit vectors), so each pixel's K scores are scaled rather than its d values;
+    /// γ is folded into the softmax weights, and the weighted sum accumulates onto the base.
+    /// Every score is taken before the first pixel is overwritten.
+    ///
+    /// Plain loops only: a closure handed to an iterator adaptor is compiled as a function of
+    /// its own, without this body's instruction set, and ran several times slower.
+    fn read_rows(m: &MemoryRead, x: &mut [f32]) {
+        let (d, k) = (m.d, m.k);
+        let kp = k.next_multiple_of(LANES);
+        let rows = x.len() / d;
+        let mut inv_norms = vec![0.0f32; rows];
+        for r in 0..rows {
+            inv_norms[r] = 1.0 / sum_of_squares(&x[r * d..(r + 1) * d]).sqrt().max(1e-12);
+        }
+        let mut weights = vec![0.0f32; rows * kp];
+        // SAFETY: x is rows x d, items_t d x k, weights rows x kp (k used).
         unsafe {
             crate::conv::gemm_strided(
-                (m, k, d),
-                (scores.as_mut_ptr(), k, false),
+                (rows, k, d),
+                (weights.as_mut_ptr(), kp, false),
                 (x.as_ptr(), d),
-                (self.items_t.as_ptr(), k),
+                (m.items_t.as_ptr(), k),
                 false,
             );
         }
-        scale_rows(&mut scores, &inv_norms);
-        softmax_rows_serial(&mut scores, k);
-        // SAFETY: as above.
+        for r in 0..rows {
+            softmax_scaled(&mut weights[r * kp..(r + 1) * kp], k, inv_norms[r], m.gamma);
+        }
+        if m.normalize_query {
+            for r in 0..rows {
+                let s = inv_norms[r];
+                for v in x[r * d..(r + 1) * d].iter_mut() {
+                    *v *= s;
+                }
+            }
+        }
+        // SAFETY: weights is rows x kp (k used), items k x d, x rows x d; the scores that
+        // needed x are all taken, so x is the accumulated destination now.
         unsafe {
             crate::conv::gemm_strided(
-                (m, d, k),
-                (out.as_mut_ptr(), d, false),
-                (scores.as_ptr(), k),
-                (self.items.as_ptr(), d),
+                (rows, d, k),
+                (x.as_mut_ptr(), d, true),
+                (weights.as_ptr(), kp),
+                (m.items.as_ptr(), d),
                 false,
             );
-        }
-        if self.normalize_query {
-            let mut unit = x.to_vec();
-            scale_rows(&mut unit, &inv_norms);
-            add_scaled(out, &unit, self.gamma);
-        } else {
-            add_scaled(out, x, self.gamma);
         }
     }
+}
+
+/// `row[..k] = gamma · softmax(row[..k] · scale)` and `row[k..] = 0`, on whole registers of
+/// 16 lanes (`row.len()` is a multiple of 16): a libm `exp` per score cost as much as both
+/// products together.
+#[inline(always)]
+fn softmax_scaled(row: &mut [f32], k: usize, scale: f32, gamma: f32) {
+    let mut max = [f32::NEG_INFINITY; 16];
+    for (b, block) in row.chunks_exact_mut(16).enumerate() {
+        for l in 0..16 {
+            // Padding lanes become -inf, so they never win the maximum and weigh 0 below.
+            block[l] = if b * 16 + l < k {
+                block[l] * scale
+            } else {
+                f32::NEG_INFINITY
+            };
+            max[l] = max[l].max(block[l]);
+        }
+    }
+    let max = lanes_max(max);
+    let mut sum = [0.0f32; 16];
+    for block in row.chunks_exact_mut(16) {
+        for l in 0..16 {
+            block[l] = exp_nonpositive(block[l] - max);
+            sum[l] += block[l];
+        }
+    }
+    let norm = gamma / lanes_sum(sum);
+    for v in row.iter_mut() {
+        *v *= norm;
+    }
+}
+
+/// The largest of 16 lanes, as a tree (the same order in every build).
+#[inline(always)]
+fn lanes_max(mut v: [f32; 16]) -> f32 {
+    let mut width = 8;
+    while width > 0 {
+        for l in 0..width {
+            v[l] = v[l].max(v[l + width]);
+        }
+        width /= 2;
+    }
+    v[0]
+}
+
+/// The sum of 16 lanes, as a tree (the same order in every build).
+#[inline(always)]
+fn lanes_sum(mut v: [f32; 16]) -> f32 {
+    let mut width = 8;
+    while width > 0 {
+        for l in 0..width {
+            v[l] += v[l + width];
+        }
+        width /= 2;
+    }
+    v[0]
+}
+
+/// eˣ for x ≤ 0 (-inf gives 0), branch-free so that 16 lanes run as one register: x = n·ln 2 +
+/// r with |r| ≤ ln2/2, eʳ by its degree-6 Taylor polynomial (relative error under 2e-7 there),
+/// 2ⁿ built in the exponent bits; below -87.3 (where eˣ is under f32's smallest normal) the
+/// result is 0.
+#[inline(always)]
+fn exp_nonpositive(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // Adding and subtracting 1.5·2²³ rounds to the nearest integer without a rounding instruction.
+    const ROUND: f32 = 12_582_912.0;
+    let underflow = x < -87.3;
+    let x = x.max(-87.3);
+    let shifted = x * std::f32::consts::LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let mut p = 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    // `shifted`'s low mantissa bits hold n in two's complement (|n| < 2²²): 2ⁿ's exponent field
+    // comes from integer arithmetic, without a (saturating, slow) float-to-int conversion.
+    let n_bits = shifted.to_bits().wrapping_sub(ROUND.to_bits());
+    let two_n = f32::from_bits(n_bits.wrapping_add(127) << 23);
+    if underflow { 0.0 } else { p * two_n }
 }
 
 #[cfg(test)]
 mod tests {
     #[test]
+    fn exp_nonpositive_is_exp_to_float_precision() {
+        // Every 1/1000 from -87 to 0, and the ends: relative error within 4 ulp-ish (5e-7) of
+        // e^x, exactly 1 at 0, and 0 below the normal range and at -inf.
+        let mut worst = 0.0f64;
+        for i in 0..=87_000 {
+            let x = -(i as f32) / 1000.0;
+            let want = (x as f64).exp();
+            let got = super::exp_nonpositive(x) as f64;
+            worst = worst.max((got - want).abs() / want);
+        }
+        assert!(worst < 5e-7, "worst relative error {worst:e}");
+        assert_eq!(super::exp_nonpositive(0.0), 1.0);
+        assert_eq!(super::exp_nonpositive(-87.5), 0.0);
+        assert_eq!(super::exp_nonpositive(f32::NEG_INFINITY), 0.0);
+    }
+
+    #[test]
     fn memory_read_matches_its_definition() {
-        // G = F + γ·softmax(F̂·Mᵀ)·M per pixel, in float64, for both query conventions.
-        let (k, d, px) = (5, 37, 23);
-        let items: Vec<f32> = (0..k * d).map(|i| ((i * 7 % 13) as f32 - 6.0) / 9.0).collect();
-        let f = crate::tensor::Feat {
-            n: 1,
-            h: 1,
-            w: px,
-            c: d,
-            data: (0..px * d).map(|i| ((i * 11 % 17) as f32 - 8.0) / 5.0).collect(),
-        };
-        for normalize_query in [false, true] {
-            let read = super::MemoryRead::new(items.clone(), k, d, 0.3, normalize_query).forward(&f);
-            let mut want = Vec::new();
-            for x in f.data.chunks(d) {
-                let norm = x.iter().map(|&v| (v as f64).powi(2)).sum::<f64>().sqrt().max(1e-12);
-                let unit: Vec<f64> = x.iter().map(|&v| v as f64 / norm).collect();
-                let s: Vec<f64> = items
-                    .chunks(d)
-                    .map(|m| m.iter().zip(&unit).map(|(&a, b)| a as f64 * b).sum())
-                    .collect();
-                let top = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-                let e: Vec<f64> = s.iter().map(|v| (v - top).exp()).collect();
-                let z: f64 = e.iter().sum();
-                for c in 0..d {
-                    let r: f64 = (0..k).map(|j| e[j] / z * items[j * d + c] as f64).sum();
-                    let base = if normalize_query { unit[c] } else { x[c] as f64 };
-                    want.push(base + 0.3 * r);
+        // G = F + γ·softmax(F̂·Mᵀ)·M per pixel, in float64, for both query conventions; K
+        // below one register of scores and across two, one chunk of pixels and several.
+        for (k, d, px) in [(5, 37, 23), (24, 40, 70)] {
+            let items: Vec<f32> = (0..k * d).map(|i| ((i * 7 % 13) as f32 - 6.0) / 9.0).collect();
+            let f = crate::tensor::Feat {
+                n: 1,
+                h: 1,
+                w: px,
+                c: d,
+                data: (0..px * d).map(|i| ((i * 11 % 17) as f32 - 8.0) / 5.0).collect(),
+            };
+            for normalize_query in [false, true] {
+                let read = super::MemoryRead::new(items.clone(), k, d, 0.3, normalize_query).forward(f.clone());
+                let mut want = Vec::new();
+                for x in f.data.chunks(d) {
+                    let norm = x.iter().map(|&v| (v as f64).powi(2)).sum::<f64>().sqrt().max(1e-12);
+                    let unit: Vec<f64> = x.iter().map(|&v| v as f64 / norm).collect();
+                    let s: Vec<f64> = items
+                        .chunks(d)
+                        .map(|m| m.iter().zip(&unit).map(|(&a, b)| a as f64 * b).sum())
+                        .collect();
+                    let top = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = s.iter().map(|v| (v - top).exp()).collect();
+                    let z: f64 = e.iter().sum();
+                    for c in 0..d {
+                        let r: f64 = (0..k).map(|j| e[j] / z * items[j * d + c] as f64).sum();
+                        let base = if normalize_query { unit[c] } else { x[c] as f64 };
+                        want.push(base + 0.3 * r);
+                    }
                 }
+                let c = memseg_nn::compare::agreement(&read.data, &want);
+                assert!(c.relative < 1e-6, "k {k}, normalize_query {normalize_query}: {c:?}");
             }
-            let c = memseg_nn::compare::agreement(&read.data, &want);
-            assert!(c.relative < 1e-6, "normalize_query {normalize_query}: {c:?}");
         }
     }
 }

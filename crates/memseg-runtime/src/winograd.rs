@@ -202,6 +202,8 @@ impl Winograd {
             // Wide layers: large blocks, each step parallel on its own, the GEMMs split by
             // transform point (so each point's weights are read once per block).
             let block = ((1usize << 21) / (points * cin.max(cout))).max(16);
+            // Equal blocks: 352 tiles at 256 per block left a last GEMM of 96 rows.
+            let block = tiles.len().div_ceil(tiles.len().div_ceil(block).max(1)).max(1);
             let mut v = vec![0.0f32; block.min(tiles.len()) * points * cin];
             let mut mm = vec![0.0f32; block.min(tiles.len()) * points * cout];
             for chunk in tiles.chunks(block) {
@@ -323,7 +325,7 @@ crate::simd::multiversion! {
     }
 }
 
-struct SendPtr(*mut f32);
+pub(crate) struct SendPtr(pub(crate) *mut f32);
 // SAFETY: used only to hand disjoint parts of one buffer to rayon tasks (see the call sites).
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}

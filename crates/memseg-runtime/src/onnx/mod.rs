@@ -349,7 +349,7 @@ impl Exec for Recorder {
         self.residual(&o, x, gamma)
     }
 
-    fn memory_read(&mut self, m: &MemoryRead, f: &Value) -> Value {
+    fn memory_read(&mut self, m: &MemoryRead, f: Value) -> Value {
         // Cosine similarities and the weighted sum of items are 1x1 convolutions with the items
         // as weights; gamma is folded into the second.
         let norm = self.node(
