@@ -4,7 +4,7 @@
 //! contiguous channels, stride-1 3x3 ones as Winograd ([`crate::winograd`]). Dilated ones
 //! multiply only the taps in bounds, rectangle by rectangle of the output.
 
-use crate::tensor::Feat;
+use crate::tensor::{Feat, SendPtr};
 use crate::winograd::{Tile, Winograd};
 use rayon::prelude::*;
 
@@ -125,8 +125,13 @@ struct Rectangle {
     xs: (usize, usize, u64),
     start: usize,
     len: usize,
+}
+
+impl Rectangle {
     /// Live taps times pixels: the order the pieces are handed out in.
-    work: usize,
+    fn work(&self) -> usize {
+        (self.ys.2.count_ones() * self.xs.2.count_ones()) as usize * self.len
+    }
 }
 
 impl Conv {
@@ -289,13 +294,7 @@ impl Conv {
             });
         // SAFETY: every chunk of the first rows * c elements was written above.
         unsafe { data.set_len(rows * c) };
-        Feat {
-            n: x.n,
-            h: oh,
-            w: ow,
-            c,
-            data,
-        }
+        Feat::new(x.n, oh, ow, c, data)
     }
 
     /// One im2col row (output pixel `row`) over all taps. Without dilation the k taps of one
@@ -403,15 +402,14 @@ impl Conv {
                         xs: (x0, x1, xmask),
                         start,
                         len: rows.min(pixels - start),
-                        work: live * rows.min(pixels - start),
                     });
                 }
             }
         }
         // The largest pieces first, so that the threads finish together.
-        pieces.sort_by_key(|p| std::cmp::Reverse(p.work));
+        pieces.sort_by_key(|p| std::cmp::Reverse(p.work()));
         let mut out: Vec<f32> = Vec::with_capacity(x.n * oh * ow * cout);
-        let out_ptr = crate::winograd::SendPtr(out.as_mut_ptr());
+        let out_ptr = SendPtr(out.as_mut_ptr());
         pieces.par_iter().with_max_len(1).for_each(|p| {
             let o = &out_ptr;
             self.rectangle_piece(x, (oh, ow), p, o.0);
@@ -419,13 +417,7 @@ impl Conv {
         // SAFETY: the rectangles partition the output, their pieces partition each rectangle's
         // pixels, and every piece wrote all cout values of each of its pixels.
         unsafe { out.set_len(x.n * oh * ow * cout) };
-        Feat {
-            n: x.n,
-            h: oh,
-            w: ow,
-            c: cout,
-            data: out,
-        }
+        Feat::new(x.n, oh, ow, cout, out)
     }
 
     /// One piece of a rectangle of [`Conv::forward_rectangles`], on the calling thread, written
@@ -536,13 +528,7 @@ impl Conv {
             });
         // SAFETY: every row was written above.
         unsafe { out.set_len(x.n * oh * ow * c) };
-        Feat {
-            n: x.n,
-            h: oh,
-            w: ow,
-            c,
-            data: out,
-        }
+        Feat::new(x.n, oh, ow, c, out)
     }
 }
 

@@ -10,7 +10,20 @@ pub struct Feat {
     pub data: Vec<f32>,
 }
 
+/// A raw pointer into one output buffer, handed to rayon tasks that each write their own
+/// disjoint part of it (see the call sites).
+pub(crate) struct SendPtr(pub(crate) *mut f32);
+// SAFETY: used only to hand disjoint parts of one buffer to rayon tasks.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
 impl Feat {
+    /// An `n x h x w x c` map over `data`.
+    pub fn new(n: usize, h: usize, w: usize, c: usize, data: Vec<f32>) -> Self {
+        assert_eq!(data.len(), n * h * w * c, "feature map size");
+        Self { n, h, w, c, data }
+    }
+
     pub fn zeros(n: usize, h: usize, w: usize, c: usize) -> Self {
         Self {
             n,

@@ -14,7 +14,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use crate::conv::Act;
-use crate::tensor::Feat;
+use crate::tensor::{Feat, SendPtr};
 use rayon::prelude::*;
 
 /// Output tile side: 2 (α = 4 input points) or 4 (α = 6).
@@ -247,13 +247,7 @@ impl Winograd {
         // SAFETY: the tiles cover every output pixel (`tiles`), and each pixel's cout values
         // were written by the output transform of exactly one tile.
         unsafe { out.set_len(x.n * oh * ow * cout) };
-        Feat {
-            n: x.n,
-            h: oh,
-            w: ow,
-            c: cout,
-            data: out,
-        }
+        Feat::new(x.n, oh, ow, cout, out)
     }
 
     /// `M_p = V_p · U_p` for transform point `p` over `t` tiles.
@@ -324,11 +318,6 @@ crate::simd::multiversion! {
         output_tile::<6, 4>(src, at, d, hw, bias, act, out.0, at6)
     }
 }
-
-pub(crate) struct SendPtr(pub(crate) *mut f32);
-// SAFETY: used only to hand disjoint parts of one buffer to rayon tasks (see the call sites).
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
 
 /// `V = Bᵀ d B` of one tile, written `[ξ·α + ν][cin]`.
 #[inline(always)]
