@@ -345,8 +345,13 @@ fn input_tile<const A: usize>(
                 match (r, col) {
                     (Some(r), Some(col)) => {
                         let s = ((at.b * x.h + r) * x.w + col) * c + c0;
-                        lane[..cb].copy_from_slice(&x.data[s..s + cb]);
-                        lane[cb..].fill(0.0);
+                        // A whole vector as one load (a run of cb values is a memcpy call).
+                        if cb == CB {
+                            *lane = x.data[s..s + CB].try_into().expect("16 lanes");
+                        } else {
+                            lane[..cb].copy_from_slice(&x.data[s..s + cb]);
+                            lane[cb..].fill(0.0);
+                        }
                     }
                     _ => lane.fill(0.0),
                 }
@@ -372,7 +377,11 @@ fn input_tile<const A: usize>(
         for i in 0..A {
             for j in 0..A {
                 let o = (i * A + j) * c + c0;
-                dst[o..o + cb].copy_from_slice(&t[i][j][..cb]);
+                if cb == CB {
+                    dst[o..o + CB].copy_from_slice(&t[i][j]);
+                } else {
+                    dst[o..o + cb].copy_from_slice(&t[i][j][..cb]);
+                }
             }
         }
     }
@@ -401,7 +410,11 @@ fn output_tile<const A: usize, const M: usize>(
         for i in 0..A {
             for j in 0..A {
                 let s = (i * A + j) * c + c0;
-                t[i][j][..cb].copy_from_slice(&src[s..s + cb]);
+                if cb == CB {
+                    t[i][j] = src[s..s + CB].try_into().expect("16 lanes");
+                } else {
+                    t[i][j][..cb].copy_from_slice(&src[s..s + cb]);
+                }
             }
         }
         for i in 0..A {
