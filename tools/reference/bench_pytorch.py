@@ -1,9 +1,17 @@
 """PyTorch side of `memseg bench`: the same networks (networks_golden.py definitions, fp32, eval,
 batch 1), the same timing protocol (warm-up, then the median and p90 of timed forwards).
 
-Run beside memseg in the same window (`memseg bench --vs-pytorch` does it); the last argument
-is the mode: nchw (default), channels_last, or bf16 (autocast, channels_last):
+Run beside memseg in the same window (`memseg bench --vs-pytorch` does it); the mode is nchw
+(default), channels_last, or bf16 (autocast, channels_last):
   /work/venv/bin/python tools/reference/bench_pytorch.py resnet18-os16-deeplabv3 688x512 2 7 nchw
+
+With --serve the model stays loaded and the script answers requests on stdin, one JSON line
+each, so that `memseg bench` can interleave its own forwards with PyTorch's (the machine's
+speed drifts over minutes; timing both sides in alternating rounds compares them in the same
+conditions):
+  after the warm-up:  {"ready": true, "framework": ..., "threads": ...}
+  "run N [W]"      -> {"times_ms": [N timed forwards]}, after W untimed ones (default 0)
+  "done" or EOF    -> {"peak_rss_mb": ...}, then exit
 """
 import json
 import os
@@ -17,7 +25,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from networks_golden import build  # noqa: E402
 
 
-def main(name, size, warmup, iters, mode="nchw"):
+def load(name, size, mode):
     torch.set_default_dtype(torch.float32)
     torch.set_num_threads(int(os.environ.get("THREADS", "2")))
     h, w = (int(v) for v in size.split("x"))
@@ -26,19 +34,52 @@ def main(name, size, warmup, iters, mode="nchw"):
     if mode in ("channels_last", "bf16"):
         model = model.to(memory_format=torch.channels_last)
         x = x.to(memory_format=torch.channels_last)
+    return model, x
+
+
+def timed(model, x, mode, n):
     times = []
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):
-        for i in range(warmup + iters):
+        for _ in range(n):
             t = time.perf_counter()
             model(x)
-            if i >= warmup:
-                times.append(time.perf_counter() - t)
-    times.sort()
+            times.append(1e3 * (time.perf_counter() - t))
+    return times
+
+
+def peak_rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
+
+
+def main(name, size, warmup, iters, mode="nchw"):
+    model, x = load(name, size, mode)
+    timed(model, x, mode, warmup)
+    times = sorted(timed(model, x, mode, iters))
     p90 = times[min(len(times), -(-len(times) * 9 // 10)) - 1]
     print(json.dumps(dict(model=name, framework=f"pytorch {torch.__version__} {mode}", threads=torch.get_num_threads(),
-                          median_ms=1e3 * times[len(times) // 2], p90_ms=1e3 * p90,
-                          peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3)))
+                          median_ms=times[len(times) // 2], p90_ms=p90, peak_rss_mb=peak_rss_mb())))
+
+
+def serve(name, size, warmup, mode):
+    model, x = load(name, size, mode)
+    timed(model, x, mode, warmup)
+    print(json.dumps(dict(ready=True, framework=f"pytorch {torch.__version__} {mode}",
+                          threads=torch.get_num_threads())), flush=True)
+    for line in sys.stdin:
+        words = line.split()
+        if words[:1] == ["run"] and len(words) in (2, 3):
+            timed(model, x, mode, int(words[2]) if len(words) == 3 else 0)
+            print(json.dumps(dict(times_ms=timed(model, x, mode, int(words[1])))), flush=True)
+        elif words[:1] == ["done"]:
+            break
+        else:
+            print(json.dumps(dict(error=f"unknown request {line.strip()!r}")), flush=True)
+    print(json.dumps(dict(peak_rss_mb=peak_rss_mb())), flush=True)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), *(sys.argv[5:6] or ["nchw"]))
+    args = [a for a in sys.argv[1:] if a != "--serve"]
+    if "--serve" in sys.argv[1:]:
+        serve(args[0], args[1], int(args[2]), args[4] if len(args) > 4 else "nchw")
+    else:
+        main(args[0], args[1], int(args[2]), int(args[3]), *(args[4:5] or ["nchw"]))

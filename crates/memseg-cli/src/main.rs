@@ -1,6 +1,7 @@
 //! `memseg`: train, evaluate and run memory-augmented segmentation networks.
 
 mod analysis;
+mod bench;
 mod commands;
 mod data_cmd;
 mod demo;
@@ -46,7 +47,7 @@ enum Command {
     /// Memory items: the K x K cosine-similarity heatmap, and which item each pixel of an image addresses.
     Memory(analysis::MemoryArgs),
     /// Inference latency (median, p90), frames per second and peak memory, with and without memory.
-    Bench(analysis::BenchArgs),
+    Bench(bench::BenchArgs),
     /// Training throughput (images/s, step time, peak memory) with and without memory, beside
     /// PyTorch's same steps (--vs-pytorch).
     BenchTrain(train_bench::TrainBenchArgs),
@@ -90,7 +91,7 @@ fn main() -> ExitCode {
         Command::Demo(a) => demo::run(a),
         Command::Robustness(a) => analysis::robustness(a),
         Command::Memory(a) => analysis::memory(a),
-        Command::Bench(a) => analysis::bench(a),
+        Command::Bench(a) => bench::bench(a),
         Command::BenchTrain(a) => train_bench::run(a),
         Command::Data(a) => data_cmd::run(a),
         Command::Weights(a) => weights_cmd::run(a),

@@ -2,7 +2,7 @@
 //! registry network with and without memory, on the CPU or a GPU, beside PyTorch running the
 //! same steps (tools/reference/train_bench_pytorch.py) in the same run.
 
-use crate::analysis::{peak_rss, reset_peak_rss, run_pytorch};
+use crate::bench::{peak_rss, reset_peak_rss, run_pytorch};
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use clap::Args;

@@ -1212,3 +1212,107 @@ fn bench_train_reports_both_variants() {
     );
     assert_clean_failure(&["bench-train", "--model", "resnet7-os16-upsampling"], &["resnet7"]);
 }
+
+/// `memseg bench --vs-pytorch` of a small network with `dir/bench_pytorch.py` (a shell script)
+/// standing in for the PyTorch side; its requests are logged to `dir/requests.log`.
+fn bench_against_stand_in(dir: &std::path::Path, extra: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_memseg"))
+        .args(["bench", "--model", "mobilenetv2-os16-upsampling", "--input", "32x32"])
+        .args(["--engine", "fast", "--vs-pytorch", "--python", "/bin/sh"])
+        .args(extra)
+        .env("MEMSEG_LOG", "warn")
+        .env("MEMSEG_REFERENCE_DIR", dir)
+        .env("REQUEST_LOG", dir.join("requests.log"))
+        .output()
+        .unwrap()
+}
+
+/// `bench --vs-pytorch` with a stand-in for bench_pytorch.py (a shell script speaking its
+/// `--serve` protocol, with fixed times per mode): the two sides take turns round by round, and
+/// each ratio is ours over the faster fp32 layout (or bf16) of the same round.
+#[test]
+fn bench_vs_pytorch_interleaves_rounds_and_takes_ratios_per_round() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("bench_pytorch.py"),
+        r#"mode="$5"
+case "$mode" in nchw) ms=1000 ;; channels_last) ms=800 ;; *) ms=400 ;; esac
+[ "$6" = "--serve" ] || exit 3
+echo "{\"ready\": true, \"framework\": \"stand-in $mode\", \"threads\": 2}"
+while read cmd n warm; do
+  case "$cmd" in
+    run) echo "$mode $n $warm" >> "$REQUEST_LOG"
+         printf '{"times_ms": ['; i=0
+         while [ $i -lt $n ]; do [ $i -gt 0 ] && printf ','; printf '%s' $ms; i=$((i+1)); done
+         echo ']}' ;;
+    done) break ;;
+  esac
+done
+echo '{"peak_rss_mb": 123}'
+"#,
+    )
+    .unwrap();
+    let out = bench_against_stand_in(
+        dir.path(),
+        &["--iters", "2", "--warmup", "1", "--rounds", "3", "--json"],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let rows: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = rows.as_array().unwrap();
+    let of = |kind: &str| rows.iter().filter(|r| r["kind"] == kind).collect::<Vec<_>>();
+    assert_eq!(of("alone").len(), 2);
+    let inter = of("interleaved");
+    let engines: Vec<&str> = inter.iter().map(|r| r["engine"].as_str().unwrap()).collect();
+    assert_eq!(
+        engines,
+        ["pytorch nchw", "pytorch channels_last", "pytorch bf16", "fast", "fast"]
+    );
+    assert_eq!(inter[1]["median_ms"].as_f64().unwrap(), 800.0);
+    assert_eq!(inter[0]["peak_rss_mb"].as_f64().unwrap(), 123.0);
+    // Every side was asked for 3 rounds of 2 timed forwards after 1 untimed one.
+    let requests = std::fs::read_to_string(dir.path().join("requests.log")).unwrap();
+    for mode in ["nchw", "channels_last", "bf16"] {
+        assert_eq!(
+            requests.lines().filter(|l| *l == format!("{mode} 2 1")).count(),
+            3,
+            "{requests}"
+        );
+    }
+    let ratios = of("ratio");
+    assert_eq!(ratios.len(), 4);
+    for r in ratios {
+        let ours = inter
+            .iter()
+            .find(|i| i["model"] == r["model"] && i["engine"] == "fast")
+            .unwrap();
+        let floats =
+            |v: &serde_json::Value| -> Vec<f64> { v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect() };
+        let rounds = floats(&ours["round_medians_ms"]);
+        let reference = if r["against"] == "pytorch bf16" { 400.0 } else { 800.0 };
+        let per_round = floats(&r["per_round"]);
+        assert_eq!(per_round.len(), 3);
+        for (got, ours) in per_round.iter().zip(&rounds) {
+            assert!((got - ours / reference).abs() < 1e-12, "{r}");
+        }
+    }
+}
+
+/// A PyTorch side that dies before it is ready is a clear error, not a hang or a panic.
+#[test]
+fn bench_vs_pytorch_reports_a_pytorch_side_that_fails() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("bench_pytorch.py"),
+        "echo 'no torch here' >&2; exit 1\n",
+    )
+    .unwrap();
+    let out = bench_against_stand_in(dir.path(), &["--iters", "1", "--warmup", "0"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("bench_pytorch.py") && err.contains("exited early"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+}
