@@ -414,6 +414,18 @@ fn interleaved(
             }));
         }
     }
+    // What the memory module adds, per round: the two variants ran seconds apart there, where
+    // the alone pass timed them a whole variant apart.
+    for (j, engine) in engines.iter().enumerate() {
+        let (base, mem) = (&round_medians[3 + j], &round_medians[3 + engines.len() + j]);
+        let per_round_ms: Vec<f64> = (0..a.rounds).map(|r| 1e3 * (mem[r] - base[r])).collect();
+        let per_round_pct: Vec<f64> = (0..a.rounds).map(|r| 100.0 * (mem[r] / base[r] - 1.0)).collect();
+        out.push(serde_json::json!({
+            "kind": "memory_cost", "model": names[1], "engine": engine,
+            "per_round_ms": per_round_ms, "median_ms": median_p90(&mut per_round_ms.clone()).0,
+            "median_percent": median_p90(&mut per_round_pct.clone()).0,
+        }));
+    }
     Ok(out)
 }
 
@@ -459,7 +471,7 @@ fn print_tables(
     for &engine in engines {
         if let (Some(t0), Some(t1)) = (find(base, engine), find(&format!("{base}-mem"), engine)) {
             println!(
-                "{engine}: memory adds {:+.1} ms ({:+.1}%) to the median latency",
+                "{engine}: memory adds {:+.1} ms ({:+.1}%) to the median latency (timed apart)",
                 t1 - t0,
                 100.0 * (t1 - t0) / t0
             );
@@ -473,6 +485,14 @@ fn print_tables(
         a.rounds, a.iters
     );
     table("interleaved");
+    for r in rows.iter().filter(|r| r["kind"] == "memory_cost") {
+        println!(
+            "{}: memory adds {:+.1} ms ({:+.1}%), median of the rounds' differences",
+            r["engine"].as_str().unwrap_or("?"),
+            r["median_ms"].as_f64().unwrap_or(f64::NAN),
+            r["median_percent"].as_f64().unwrap_or(f64::NAN),
+        );
+    }
     for r in rows.iter().filter(|r| r["kind"] == "ratio") {
         let per_round: Vec<String> = r["per_round"]
             .as_array()

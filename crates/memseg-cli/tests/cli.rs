@@ -1213,6 +1213,10 @@ fn bench_train_reports_both_variants() {
     assert_clean_failure(&["bench-train", "--model", "resnet7-os16-upsampling"], &["resnet7"]);
 }
 
+fn floats_of(v: &serde_json::Value) -> Vec<f64> {
+    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+}
+
 /// `memseg bench --vs-pytorch` of a small network with `dir/bench_pytorch.py` (a shell script)
 /// standing in for the PyTorch side; its requests are logged to `dir/requests.log`.
 fn bench_against_stand_in(dir: &std::path::Path, extra: &[&str]) -> std::process::Output {
@@ -1290,12 +1294,24 @@ echo '{"peak_rss_mb": 123}'
             |v: &serde_json::Value| -> Vec<f64> { v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect() };
         let rounds = floats(&ours["round_medians_ms"]);
         let reference = if r["against"] == "pytorch bf16" { 400.0 } else { 800.0 };
-        let per_round = floats(&r["per_round"]);
+        let per_round = floats_of(&r["per_round"]);
         assert_eq!(per_round.len(), 3);
         for (got, ours) in per_round.iter().zip(&rounds) {
             assert!((got - ours / reference).abs() < 1e-12, "{r}");
         }
     }
+    // The memory module's cost, round by round: the memory variant's round medians minus the
+    // plain one's.
+    let cost = of("memory_cost");
+    assert_eq!(cost.len(), 1);
+    let medians = |i: usize| floats_of(&inter[i]["round_medians_ms"]);
+    let diffs = floats_of(&cost[0]["per_round_ms"]);
+    for (r, d) in diffs.iter().enumerate() {
+        assert!((d - (medians(4)[r] - medians(3)[r])).abs() < 1e-9, "{:?}", cost[0]);
+    }
+    let mut sorted = diffs.clone();
+    sorted.sort_by(f64::total_cmp);
+    assert_eq!(cost[0]["median_ms"].as_f64().unwrap(), sorted[1]);
 }
 
 /// A PyTorch side that dies before it is ready is a clear error, not a hang or a panic.
