@@ -4,7 +4,7 @@
 
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
-use burn::tensor::{Distribution, Tensor};
+use burn::tensor::{Device, Distribution, Tensor};
 use clap::Args;
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use std::path::{Path, PathBuf};
@@ -65,16 +65,22 @@ pub(crate) fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
-fn timings(warmup: usize, iters: usize, mut run: impl FnMut()) -> (f64, f64) {
-    let mut times = Vec::new();
-    for i in 0..warmup + iters {
-        let t = Instant::now();
+/// The times of `iters` runs (seconds), after `warmup` untimed ones.
+fn timed_runs(warmup: usize, iters: usize, mut run: impl FnMut()) -> Vec<f64> {
+    for _ in 0..warmup {
         run();
-        if i >= warmup {
-            times.push(t.elapsed().as_secs_f64());
-        }
     }
-    median_p90(&mut times)
+    (0..iters)
+        .map(|_| {
+            let t = Instant::now();
+            run();
+            t.elapsed().as_secs_f64()
+        })
+        .collect()
+}
+
+fn timings(warmup: usize, iters: usize, run: impl FnMut()) -> (f64, f64) {
+    median_p90(&mut timed_runs(warmup, iters, run))
 }
 
 /// The Python that runs the PyTorch side of a benchmark: `--python`, else `$MEMSEG_PYTHON`,
@@ -94,6 +100,20 @@ fn reference_script(name: &str) -> PathBuf {
         .join(name)
 }
 
+/// The command that runs `script` of tools/reference/ with `args` on `threads` threads, and the
+/// script's path.
+fn pytorch_command(
+    python: &Option<PathBuf>,
+    script: &str,
+    args: &[String],
+    threads: usize,
+) -> (std::process::Command, PathBuf) {
+    let script = reference_script(script);
+    let mut cmd = std::process::Command::new(pytorch_python(python));
+    cmd.arg(&script).args(args).env("THREADS", threads.to_string());
+    (cmd, script)
+}
+
 /// Runs a PyTorch script of tools/reference/ on `threads` threads and reads the one JSON
 /// value it prints.
 pub(crate) fn run_pytorch(
@@ -102,14 +122,10 @@ pub(crate) fn run_pytorch(
     args: &[String],
     threads: usize,
 ) -> Result<serde_json::Value> {
-    let python = pytorch_python(python);
-    let script = reference_script(script);
-    let out = std::process::Command::new(&python)
-        .arg(&script)
-        .args(args)
-        .env("THREADS", threads.to_string())
+    let (mut cmd, script) = pytorch_command(python, script, args, threads);
+    let out = cmd
         .output()
-        .with_context(|| format!("{}: cannot run PyTorch (--python)", python.display()))?;
+        .with_context(|| format!("{}: cannot run PyTorch (--python)", cmd.get_program().display()))?;
     if !out.status.success() {
         bail!(
             "{}: PyTorch benchmark failed: {}",
@@ -137,18 +153,14 @@ struct PytorchServer {
 
 impl PytorchServer {
     fn start(python: &Option<PathBuf>, args: &[String], threads: usize) -> Result<Self> {
-        let python = pytorch_python(python);
-        let script = reference_script("bench_pytorch.py");
+        let (mut cmd, script) = pytorch_command(python, "bench_pytorch.py", args, threads);
         let what = format!("{} {}", script.display(), args.join(" "));
-        let mut child = std::process::Command::new(&python)
-            .arg(&script)
-            .args(args)
+        let mut child = cmd
             .arg("--serve")
-            .env("THREADS", threads.to_string())
             .stdin(std::process::Stdio::piped())
             .stdout(std::process::Stdio::piped())
             .spawn()
-            .with_context(|| format!("{}: cannot run PyTorch (--python)", python.display()))?;
+            .with_context(|| format!("{}: cannot run PyTorch (--python)", cmd.get_program().display()))?;
         let stdin = child.stdin.take().expect("piped stdin");
         let stdout = std::io::BufReader::new(child.stdout.take().expect("piped stdout"));
         let mut server = Self {
@@ -214,10 +226,41 @@ fn median_p90(times: &mut [f64]) -> (f64, f64) {
     (times[times.len() / 2], p90)
 }
 
+/// PyTorch's modes, timed in this order ahead of memseg's variants.
+const MODES: [&str; 3] = ["nchw", "channels_last", "bf16"];
+
+/// What every timed variant is built from.
+struct Setup<'a> {
+    a: &'a BenchArgs,
+    hw: (usize, usize),
+    device: Device,
+    /// The network without and with memory.
+    names: [String; 2],
+    engines: Vec<&'static str>,
+}
+
+impl Setup<'_> {
+    fn model(&self, name: &str) -> Result<Segmentor> {
+        let (spec, _) = lookup(name).map_err(anyhow::Error::msg)?;
+        Ok(Segmentor::new(spec, &BuildOptions::new(self.a.classes), &self.device).valid())
+    }
+
+    fn input(&self) -> Tensor<4> {
+        let (h, w) = self.hw;
+        Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &self.device)
+    }
+
+    fn fast_input(&self, x: Tensor<4>) -> memseg_runtime::Feat {
+        let (h, w) = self.hw;
+        let v = x.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 input");
+        memseg_runtime::Feat::from_nchw(1, 3, h, w, &v)
+    }
+}
+
 pub fn bench(a: BenchArgs) -> Result<()> {
     let [h, w] = crate::commands::parse_hw("--input", &a.input)?;
     let cpu = a.device.trim() == "cpu";
-    let engines: Vec<&str> = match (a.engine.as_str(), cpu) {
+    let engines: Vec<&'static str> = match (a.engine.as_str(), cpu) {
         ("both", true) => vec!["burn", "fast"],
         ("both", false) | ("burn", _) => vec!["burn"],
         ("fast", true) => vec!["fast"],
@@ -231,25 +274,21 @@ pub fn bench(a: BenchArgs) -> Result<()> {
         bail!("--iters and --rounds must be at least 1");
     }
     let base = a.model.strip_suffix("-mem").unwrap_or(&a.model).to_string();
-    let names = [base.clone(), format!("{base}-mem")];
-    let device = crate::device::parse(&a.device)?;
+    let s = Setup {
+        a: &a,
+        hw: (h, w),
+        device: crate::device::parse(&a.device)?,
+        names: [base.clone(), format!("{base}-mem")],
+        engines,
+    };
     let mut rows = Vec::new();
     let threads = rayon::current_num_threads();
-    let build = |name: &str| -> Result<Segmentor> {
-        let (spec, _) = lookup(name).map_err(anyhow::Error::msg)?;
-        Ok(Segmentor::new(spec, &BuildOptions::new(a.classes), &device).valid())
-    };
-    let input = || Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
-    let fast_input = |x: Tensor<4>| {
-        let v = x.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 input");
-        memseg_runtime::Feat::from_nchw(1, 3, h, w, &v)
-    };
     // Alone: each variant by itself, so that its peak RSS is its own.
-    for name in &names {
-        for &engine in &engines {
-            let model = build(name)?;
+    for name in &s.names {
+        for &engine in &s.engines {
+            let model = s.model(name)?;
             let gmacs = model.cost([h, w]).total() as f64 / 1e9;
-            let x = input();
+            let x = s.input();
             let (median, p90) = if engine == "burn" {
                 reset_peak_rss();
                 timings(a.warmup, a.iters, || {
@@ -257,7 +296,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 })
             } else {
                 let fast = memseg_runtime::FastModel::compile(&model);
-                let input = fast_input(x);
+                let input = s.fast_input(x);
                 drop(model);
                 reset_peak_rss();
                 let t = timings(a.warmup, a.iters, || {
@@ -282,42 +321,23 @@ pub fn bench(a: BenchArgs) -> Result<()> {
         }
     }
     if a.vs_pytorch {
-        rows.extend(interleaved(
-            &a,
-            &names,
-            &engines,
-            &build,
-            &input,
-            &fast_input,
-            &rows,
-            threads,
-        )?);
+        rows.extend(interleaved(&s, &rows, threads)?);
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(());
     }
-    print_tables(&a, &rows, &engines, &base, (h, w), threads);
+    print_tables(&s, &rows, threads);
     Ok(())
 }
 
 /// Rounds of `--iters` forwards of every variant of ours and of PyTorch in each mode, in turn
 /// (the order reversed every other round); rows of pooled timings, and per engine and variant
 /// the ratio to PyTorch's best fp32 layout, round by round.
-#[allow(clippy::too_many_arguments)]
-fn interleaved(
-    a: &BenchArgs,
-    names: &[String; 2],
-    engines: &[&str],
-    build: &dyn Fn(&str) -> Result<Segmentor>,
-    input: &dyn Fn() -> Tensor<4>,
-    fast_input: &dyn Fn(Tensor<4>) -> memseg_runtime::Feat,
-    alone: &[serde_json::Value],
-    threads: usize,
-) -> Result<Vec<serde_json::Value>> {
-    let [h, w] = crate::commands::parse_hw("--input", &a.input)?;
+fn interleaved(s: &Setup, alone: &[serde_json::Value], threads: usize) -> Result<Vec<serde_json::Value>> {
+    let (a, names, engines, (h, w)) = (s.a, &s.names, &s.engines, s.hw);
     let mut runners: Vec<(String, String, Runner)> = Vec::new();
-    for mode in ["nchw", "channels_last", "bf16"] {
+    for mode in MODES {
         let args = [
             names[0].clone(),
             format!("{h}x{w}"),
@@ -330,22 +350,20 @@ fn interleaved(
     }
     for name in names {
         for &engine in engines {
-            let model = build(name)?;
-            let x = input();
+            let model = s.model(name)?;
+            let x = s.input();
             let mut run: Box<dyn FnMut()> = if engine == "burn" {
                 Box::new(move || {
                     let _ = model.forward(x.clone()).into_data();
                 })
             } else {
                 let fast = memseg_runtime::FastModel::compile(&model);
-                let feat = fast_input(x);
+                let feat = s.fast_input(x);
                 Box::new(move || {
                     let _ = fast.predict(&feat);
                 })
             };
-            for _ in 0..a.warmup {
-                run();
-            }
+            timed_runs(a.warmup, 0, &mut run);
             runners.push((name.clone(), engine.to_string(), Runner::Ours(run)));
         }
     }
@@ -363,14 +381,7 @@ fn interleaved(
             // Each turn starts with one untimed forward, on both sides: the caches and the
             // threads are cold after the other side's turn.
             let t = match &mut runners[i].2 {
-                Runner::Ours(run) => (0..=a.iters)
-                    .map(|_| {
-                        let t = Instant::now();
-                        run();
-                        t.elapsed().as_secs_f64()
-                    })
-                    .skip(1)
-                    .collect(),
+                Runner::Ours(run) => timed_runs(1, a.iters, run),
                 Runner::Torch(server) => server.run(a.iters)?,
             };
             times[i].push(t);
@@ -404,12 +415,17 @@ fn interleaved(
     let fp32_best: Vec<f64> = (0..a.rounds)
         .map(|r| round_medians[0][r].min(round_medians[1][r]))
         .collect();
-    for (i, row) in out.clone().iter().enumerate().skip(3) {
+    let ours: Vec<(serde_json::Value, serde_json::Value)> = out[MODES.len()..]
+        .iter()
+        .map(|r| (r["model"].clone(), r["engine"].clone()))
+        .collect();
+    for (i, (model, engine)) in ours.into_iter().enumerate() {
+        let medians = &round_medians[MODES.len() + i];
         for (against, reference) in [("pytorch fp32 best", &fp32_best), ("pytorch bf16", &round_medians[2])] {
-            let per_round: Vec<f64> = (0..a.rounds).map(|r| round_medians[i][r] / reference[r]).collect();
+            let per_round: Vec<f64> = (0..a.rounds).map(|r| medians[r] / reference[r]).collect();
             let (median, _) = median_p90(&mut per_round.clone());
             out.push(serde_json::json!({
-                "kind": "ratio", "model": row["model"], "engine": row["engine"], "against": against,
+                "kind": "ratio", "model": model, "engine": engine, "against": against,
                 "per_round": per_round, "median": median,
             }));
         }
@@ -417,7 +433,10 @@ fn interleaved(
     // What the memory module adds, per round: the two variants ran seconds apart there, where
     // the alone pass timed them a whole variant apart.
     for (j, engine) in engines.iter().enumerate() {
-        let (base, mem) = (&round_medians[3 + j], &round_medians[3 + engines.len() + j]);
+        let (base, mem) = (
+            &round_medians[MODES.len() + j],
+            &round_medians[MODES.len() + engines.len() + j],
+        );
         let per_round_ms: Vec<f64> = (0..a.rounds).map(|r| 1e3 * (mem[r] - base[r])).collect();
         let per_round_pct: Vec<f64> = (0..a.rounds).map(|r| 100.0 * (mem[r] / base[r] - 1.0)).collect();
         out.push(serde_json::json!({
@@ -429,14 +448,8 @@ fn interleaved(
     Ok(out)
 }
 
-fn print_tables(
-    a: &BenchArgs,
-    rows: &[serde_json::Value],
-    engines: &[&str],
-    base: &str,
-    (h, w): (usize, usize),
-    threads: usize,
-) {
+fn print_tables(s: &Setup, rows: &[serde_json::Value], threads: usize) {
+    let (a, base, (h, w)) = (s.a, &s.names[0], s.hw);
     let table = |kind: &str| {
         println!(
             "{:<34} {:<22} {:>11} {:>9} {:>7} {:>14}",
@@ -468,8 +481,8 @@ fn print_tables(
             .find(|r| r["kind"] == "alone" && r["model"] == model && r["engine"] == engine)
             .and_then(|r| r["median_ms"].as_f64())
     };
-    for &engine in engines {
-        if let (Some(t0), Some(t1)) = (find(base, engine), find(&format!("{base}-mem"), engine)) {
+    for &engine in &s.engines {
+        if let (Some(t0), Some(t1)) = (find(base, engine), find(&s.names[1], engine)) {
             println!(
                 "{engine}: memory adds {:+.1} ms ({:+.1}%) to the median latency (timed apart)",
                 t1 - t0,

@@ -319,6 +319,28 @@ crate::simd::multiversion! {
     }
 }
 
+/// The first `cb` values of `src` into `lane`, the rest zero. A whole vector is a fixed-size
+/// copy, one load; a run of `cb` values would compile to a `memcpy` call.
+#[inline(always)]
+fn load_lanes(lane: &mut [f32; CB], src: &[f32], cb: usize) {
+    if cb == CB {
+        *lane = src[..CB].try_into().expect("16 lanes");
+    } else {
+        lane[..cb].copy_from_slice(&src[..cb]);
+        lane[cb..].fill(0.0);
+    }
+}
+
+/// The first `cb` lanes into `dst` (see [`load_lanes`]).
+#[inline(always)]
+fn store_lanes(dst: &mut [f32], lane: &[f32; CB], cb: usize) {
+    if cb == CB {
+        dst[..CB].copy_from_slice(lane);
+    } else {
+        dst[..cb].copy_from_slice(&lane[..cb]);
+    }
+}
+
 /// `V = Bᵀ d B` of one tile, written `[ξ·α + ν][cin]`.
 #[inline(always)]
 fn input_tile<const A: usize>(
@@ -345,13 +367,7 @@ fn input_tile<const A: usize>(
                 match (r, col) {
                     (Some(r), Some(col)) => {
                         let s = ((at.b * x.h + r) * x.w + col) * c + c0;
-                        // A whole vector as one load (a run of cb values is a memcpy call).
-                        if cb == CB {
-                            *lane = x.data[s..s + CB].try_into().expect("16 lanes");
-                        } else {
-                            lane[..cb].copy_from_slice(&x.data[s..s + cb]);
-                            lane[cb..].fill(0.0);
-                        }
+                        load_lanes(lane, &x.data[s..], cb);
                     }
                     _ => lane.fill(0.0),
                 }
@@ -377,11 +393,7 @@ fn input_tile<const A: usize>(
         for i in 0..A {
             for j in 0..A {
                 let o = (i * A + j) * c + c0;
-                if cb == CB {
-                    dst[o..o + CB].copy_from_slice(&t[i][j]);
-                } else {
-                    dst[o..o + cb].copy_from_slice(&t[i][j][..cb]);
-                }
+                store_lanes(&mut dst[o..], &t[i][j], cb);
             }
         }
     }
@@ -410,11 +422,7 @@ fn output_tile<const A: usize, const M: usize>(
         for i in 0..A {
             for j in 0..A {
                 let s = (i * A + j) * c + c0;
-                if cb == CB {
-                    t[i][j] = src[s..s + CB].try_into().expect("16 lanes");
-                } else {
-                    t[i][j][..cb].copy_from_slice(&src[s..s + cb]);
-                }
+                load_lanes(&mut t[i][j], &src[s..], cb);
             }
         }
         for i in 0..A {
