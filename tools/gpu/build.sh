@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Builds, on a machine with a Rust toolchain and network access (Burn's CUDA backend downloads
-# LLVM at build time), the stripped `--features cuda` binaries that tools/gpu/check.sh runs on a
-# GPU machine without a toolchain: target/gpu/memseg and target/gpu/cuda_parity (under 64 MiB
-# together, the device tool's carry limit). Then carry target/gpu and run check.sh there.
+# Builds, on a machine with a Rust toolchain (the package registries are all it needs:
+# docs/gpu.md), the stripped and gzipped `--features cuda` binaries that tools/gpu/check.sh runs
+# on a GPU machine without a toolchain: target/gpu/memseg.gz and target/gpu/cuda_parity.gz
+# (about 35 MB together, under the device tool's 64 MiB carry limit). Then carry target/gpu and
+# run check.sh there.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 mkdir -p target/gpu
@@ -16,4 +17,5 @@ for l in sys.stdin:
         print(m["executable"])')
 cp "$test_bin" target/gpu/cuda_parity
 strip target/gpu/memseg target/gpu/cuda_parity
+gzip -f -9 target/gpu/memseg target/gpu/cuda_parity
 du -ch target/gpu/* | tail -1

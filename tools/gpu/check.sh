@@ -9,7 +9,10 @@
 set -uo pipefail
 OUT=${OUT:-out/gpu}
 mkdir -p "$OUT"
-export MEMSEG_REFERENCE_DIR="$PWD/tools/reference" MEMSEG_LOG=warn
+for bin in memseg cuda_parity; do
+  [ -f "target/gpu/$bin.gz" ] && gunzip -f "target/gpu/$bin.gz" && chmod +x "target/gpu/$bin"
+done
+export MEMSEG_REFERENCE_DIR="$PWD/tools/reference" MEMSEG_LOG=warn MEMSEG_REQUIRE_GPU=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.csv"
 date -u +%FT%TZ | tee "$OUT/date.txt"
 timeout 150 target/gpu/cuda_parity --nocapture --test-threads 1 2>&1 | tee "$OUT/cuda_parity.txt"

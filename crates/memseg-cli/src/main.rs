@@ -3,6 +3,8 @@
 mod analysis;
 mod bench;
 mod commands;
+#[cfg(all(feature = "cuda", unix))]
+mod cuda_check;
 mod data_cmd;
 mod demo;
 mod device;

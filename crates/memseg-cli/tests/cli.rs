@@ -1121,6 +1121,15 @@ fn fast_engine_agrees_with_burn_on_a_trained_run() {
         &["eval", "--checkpoint", run.to_str().unwrap(), "--device", "cuda:0"],
         &["--device cuda:0", "--features cuda"],
     );
+    // With it, on a machine without the NVIDIA driver (CI), one line names what is missing
+    // instead of the CUDA backend's panic.
+    #[cfg(feature = "cuda")]
+    if !std::path::Path::new("/proc/driver/nvidia").exists() {
+        assert_clean_failure(
+            &["eval", "--checkpoint", run.to_str().unwrap(), "--device", "cuda:0"],
+            &["--device cuda:0", "NVIDIA driver library was not found"],
+        );
+    }
     assert_clean_failure(
         &["eval", "--checkpoint", run.to_str().unwrap(), "--device", "tpu"],
         &["--device tpu", "expected cpu or cuda[:N]"],

@@ -58,6 +58,16 @@ fn batch() -> Batch {
 
 #[test]
 fn cuda_matches_the_cpu() {
+    // Builds with `cuda` run everywhere (CI has no GPU); tools/gpu/check.sh sets
+    // MEMSEG_REQUIRE_GPU so that a GPU machine fails here instead of skipping.
+    if !std::path::Path::new("/proc/driver/nvidia").exists() {
+        assert!(
+            std::env::var_os("MEMSEG_REQUIRE_GPU").is_none(),
+            "MEMSEG_REQUIRE_GPU is set but this machine has no NVIDIA driver (/proc/driver/nvidia)"
+        );
+        eprintln!("skipped: no NVIDIA driver on this machine");
+        return;
+    }
     for name in ["mobilenetv2-os16-upsampling-mem", "resnet18-os16-deeplabv3-mem"] {
         let mut cfg = Config::default();
         cfg.model.name = name.into();
