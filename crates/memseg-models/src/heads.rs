@@ -6,6 +6,7 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::activation::softmax;
 use burn::tensor::module::adaptive_avg_pool2d;
 use burn::tensor::{Device, Tensor};
+use memseg_nn::conv::conv2d;
 
 /// conv3x3 -> BN -> ReLU -> Dropout2d -> conv1x1: the official code's `cls` block, used as the
 /// "Upsampling" decoder (on the encoder output), as the last stage of DeepLabv3 (on the ASPP
@@ -27,7 +28,7 @@ impl ClassifierBlock {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.classifier.forward(self.dropout.forward(self.conv.forward(x)))
+        conv2d(&self.classifier, self.dropout.forward(self.conv.forward(x)))
     }
 }
 
@@ -132,10 +133,10 @@ impl PositionAttention {
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let [b, c, h, w] = x.dims();
         let n = h * w;
-        let q = self.query.forward(x.clone()).reshape([b, c / 8, n]).swap_dims(1, 2);
-        let k = self.key.forward(x.clone()).reshape([b, c / 8, n]);
+        let q = conv2d(&self.query, x.clone()).reshape([b, c / 8, n]).swap_dims(1, 2);
+        let k = conv2d(&self.key, x.clone()).reshape([b, c / 8, n]);
         let attention = softmax(q.matmul(k), 2);
-        let v = self.value.forward(x.clone()).reshape([b, c, n]);
+        let v = conv2d(&self.value, x.clone()).reshape([b, c, n]);
         let out = v.matmul(attention.swap_dims(1, 2)).reshape([b, c, h, w]);
         out * self.gamma.val().reshape([1, 1, 1, 1]) + x
     }
@@ -202,7 +203,7 @@ impl DanetHead {
         let sc = self
             .after_channel
             .forward(self.channel.forward(self.reduce_channel.forward(x)));
-        self.classifier.forward(self.dropout.forward(sa + sc))
+        conv2d(&self.classifier, self.dropout.forward(sa + sc))
     }
 }
 
@@ -227,7 +228,7 @@ impl PointwiseHead {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.classifier.forward(self.conv.forward(x))
+        conv2d(&self.classifier, self.conv.forward(x))
     }
 }
 

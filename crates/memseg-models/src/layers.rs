@@ -3,8 +3,6 @@
 use burn::module::{Flag, Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
-use burn::tensor::module::interpolate;
-use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Distribution, Tensor};
 
 /// Geometry of one convolution.
@@ -67,23 +65,7 @@ impl ConvSpec {
 }
 
 /// What follows the batch norm of a [`ConvBn`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
-pub enum Activation {
-    #[default]
-    None,
-    Relu,
-    Relu6,
-}
-
-impl Activation {
-    pub fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
-        match self {
-            Activation::None => x,
-            Activation::Relu => burn::tensor::activation::relu(x),
-            Activation::Relu6 => x.clamp(0.0, 6.0),
-        }
-    }
-}
+pub use memseg_nn::norm::Activation;
 
 /// Convolution, batch norm and an optional activation: the unit of every network here.
 #[derive(Module, Debug)]
@@ -105,8 +87,7 @@ impl ConvBn {
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         // Synchronised across ranks in data-parallel training when configured (memseg_nn::dist).
-        self.activation
-            .apply(memseg_nn::dist::batch_norm(&self.bn, self.conv.forward(x)))
+        memseg_nn::norm::batch_norm_act(&self.bn, memseg_nn::conv::conv2d(&self.conv, x), self.activation)
     }
 }
 
@@ -139,15 +120,4 @@ impl Dropout2d {
 }
 
 /// Bilinear resize with the corner convention stated, never Burn's implicit default.
-pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2], align_corners: bool) -> Tensor<4> {
-    let [_, _, h, w] = x.dims();
-    if [h, w] == size {
-        return x;
-    }
-    interpolate(
-        x,
-        InterpolateOptions::new(InterpolateMode::Bilinear)
-            .with_align_corners(align_corners)
-            .with_output_size(size),
-    )
-}
+pub use memseg_nn::resize::resize_bilinear;

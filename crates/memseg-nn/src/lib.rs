@@ -2,9 +2,12 @@
 //! losses segmentation training needs.
 
 pub mod compare;
+pub mod conv;
 pub mod dist;
 pub mod loss;
 pub mod memory;
+pub mod norm;
+pub mod resize;
 
 pub use loss::{IGNORE_INDEX, masked_cross_entropy, masked_cross_entropy_sums};
 pub use memory::{MaxScope, Memory, MemoryOptions, MemoryTrainOutput, Reduction, SoftmaxScope};

@@ -1,0 +1,159 @@
+//! Ungrouped convolution, forward and both backward products, as GEMMs over a column matrix
+//! per image (none for 1x1 stride-1 convolutions, whose input already is that matrix).
+//!
+//! With at least as many images as threads, each thread takes whole images with a serial
+//! GEMM; with fewer, the images go one after another and each GEMM (and the column copies)
+//! is split over the pool.
+
+use super::gemm::{Operand, gemm};
+use super::geometry::{ConvDims, ConvGeometry};
+use super::im2col::{col2im_channel, im2col_channel};
+use rayon::prelude::*;
+
+fn images_in_parallel(d: &ConvDims) -> bool {
+    d.batch >= rayon::current_num_threads()
+}
+
+/// The column matrix of one image (`in_channels * taps` rows of `out_plane`).
+fn im2col(image: &[f32], g: &ConvGeometry, d: &ConvDims, columns: &mut [f32], parallel: bool) {
+    let (plane, rows) = (d.in_plane(), g.taps() * d.out_plane());
+    let each = |(c, dst): (usize, &mut [f32])| im2col_channel(&image[c * plane..(c + 1) * plane], g, d, dst);
+    if parallel {
+        columns.par_chunks_mut(rows).enumerate().for_each(each);
+    } else {
+        columns.chunks_mut(rows).enumerate().for_each(each);
+    }
+}
+
+/// One image's input gradient from its column-matrix gradient.
+fn col2im(columns: &[f32], g: &ConvGeometry, d: &ConvDims, image: &mut [f32], parallel: bool) {
+    let (plane, rows) = (d.in_plane(), g.taps() * d.out_plane());
+    image.fill(0.0);
+    let each = |(c, dst): (usize, &mut [f32])| col2im_channel(&columns[c * rows..(c + 1) * rows], g, d, dst);
+    if parallel {
+        image.par_chunks_mut(plane).enumerate().for_each(each);
+    } else {
+        image.chunks_mut(plane).enumerate().for_each(each);
+    }
+}
+
+/// Runs `per_image(b, output_b, scratch)` for every image, over the pool or serially (then
+/// `per_image` is told to parallelise inside).
+fn for_each_image(
+    d: &ConvDims,
+    out: &mut [f32],
+    out_per_image: usize,
+    scratch_len: usize,
+    per_image: impl Fn(usize, &mut [f32], &mut Vec<f32>, bool) + Sync,
+) {
+    if images_in_parallel(d) {
+        out.par_chunks_mut(out_per_image)
+            .enumerate()
+            .for_each_init(Vec::new, |scratch, (b, o)| {
+                scratch.resize(scratch_len, 0.0);
+                per_image(b, o, scratch, false)
+            });
+    } else {
+        let mut scratch = vec![0.0; scratch_len];
+        for (b, o) in out.chunks_mut(out_per_image).enumerate() {
+            per_image(b, o, &mut scratch, true);
+        }
+    }
+}
+
+/// `y[b, out, oy, ox] = Σ weight[out, in, ky, kx] · x[b, in, oy·s + ky·d − p, ox·s + kx·d − p]`.
+pub fn forward(x: &[f32], weight: &[f32], g: &ConvGeometry, d: &ConvDims) -> Vec<f32> {
+    let (cin, cout, plane, out_plane) = (d.in_channels, d.out_channels, d.in_plane(), d.out_plane());
+    let k = cin * g.taps();
+    let mut y = vec![0.0; d.batch * cout * out_plane];
+    let scratch = if g.is_pointwise() { 0 } else { k * out_plane };
+    for_each_image(d, &mut y, cout * out_plane, scratch, |b, y_b, columns, parallel| {
+        let x_b = &x[b * cin * plane..(b + 1) * cin * plane];
+        let rhs = if g.is_pointwise() {
+            Operand::rows(x_b, plane)
+        } else {
+            im2col(x_b, g, d, columns, parallel);
+            Operand::rows(columns, out_plane)
+        };
+        // SAFETY: weight is cout x k, rhs k x out_plane, both row-major.
+        unsafe {
+            gemm(
+                (cout, out_plane, k),
+                y_b,
+                false,
+                Operand::rows(weight, k),
+                rhs,
+                parallel,
+            )
+        };
+    });
+    y
+}
+
+/// The input gradient: `weightᵀ · grad` per image, folded back onto the input positions.
+pub fn input_grad(weight: &[f32], grad: &[f32], g: &ConvGeometry, d: &ConvDims) -> Vec<f32> {
+    let (cin, cout, plane, out_plane) = (d.in_channels, d.out_channels, d.in_plane(), d.out_plane());
+    let k = cin * g.taps();
+    let mut dx = vec![0.0; d.batch * cin * plane];
+    let scratch = if g.is_pointwise() { 0 } else { k * out_plane };
+    for_each_image(d, &mut dx, cin * plane, scratch, |b, dx_b, columns, parallel| {
+        let grad_b = Operand::rows(&grad[b * cout * out_plane..(b + 1) * cout * out_plane], out_plane);
+        let weight_t = Operand::transposed(weight, k);
+        // SAFETY: weightᵀ is k x cout, grad_b cout x out_plane.
+        if g.is_pointwise() {
+            unsafe { gemm((cin, plane, cout), dx_b, false, weight_t, grad_b, parallel) };
+        } else {
+            unsafe { gemm((k, out_plane, cout), columns, false, weight_t, grad_b, parallel) };
+            col2im(columns, g, d, dx_b, parallel);
+        }
+    });
+    dx
+}
+
+/// The weight gradient: `Σ_b grad_b · columns_bᵀ`.
+pub fn weight_grad(x: &[f32], grad: &[f32], g: &ConvGeometry, d: &ConvDims) -> Vec<f32> {
+    let (cin, cout, plane, out_plane) = (d.in_channels, d.out_channels, d.in_plane(), d.out_plane());
+    let k = cin * g.taps();
+    let scratch = if g.is_pointwise() { 0 } else { k * out_plane };
+    let accumulate = |b: usize, dw: &mut [f32], columns: &mut Vec<f32>, first: bool, parallel: bool| {
+        let x_b = &x[b * cin * plane..(b + 1) * cin * plane];
+        let grad_b = Operand::rows(&grad[b * cout * out_plane..(b + 1) * cout * out_plane], out_plane);
+        let columns_t = if g.is_pointwise() {
+            Operand::transposed(x_b, plane)
+        } else {
+            columns.resize(scratch, 0.0);
+            im2col(x_b, g, d, columns, parallel);
+            Operand::transposed(columns, out_plane)
+        };
+        // SAFETY: grad_b is cout x out_plane, columnsᵀ out_plane x k.
+        unsafe { gemm((cout, k, out_plane), dw, !first, grad_b, columns_t, parallel) };
+    };
+    if images_in_parallel(d) {
+        let threads = rayon::current_num_threads().min(d.batch);
+        let per = d.batch.div_ceil(threads);
+        let partials: Vec<Vec<f32>> = (0..threads)
+            .into_par_iter()
+            .map(|t| {
+                let mut dw = vec![0.0; cout * k];
+                let mut columns = Vec::new();
+                for (i, b) in (t * per..((t + 1) * per).min(d.batch)).enumerate() {
+                    accumulate(b, &mut dw, &mut columns, i == 0, false);
+                }
+                dw
+            })
+            .collect();
+        let mut partials = partials.into_iter();
+        let mut dw = partials.next().expect("at least one thread");
+        for p in partials {
+            dw.iter_mut().zip(&p).for_each(|(a, b)| *a += b);
+        }
+        dw
+    } else {
+        let mut dw = vec![0.0; cout * k];
+        let mut columns = Vec::new();
+        for b in 0..d.batch {
+            accumulate(b, &mut dw, &mut columns, b == 0, true);
+        }
+        dw
+    }
+}

@@ -1,0 +1,246 @@
+//! Convolution for training on the CPU: memseg's own forward and backward kernels on Burn's
+//! Flex backend (GEMM over a column matrix per image, and plane-by-plane depthwise loops),
+//! registered as a backend operation with its backward pass.
+//!
+//! Burn 0.22 computes a convolution's weight gradient as another convolution with the batch
+//! as channels, and a grouped one as one such convolution per group, each written back into
+//! the whole gradient: a depthwise layer of 960 channels ran 960 convolutions and as many
+//! copies of its gradient. [`conv2d`] takes the kernels here for f32 Flex tensors, ungrouped
+//! or depthwise, with symmetric padding; anything else (another backend, f64, other groups)
+//! runs Burn's convolution unchanged.
+
+mod dense;
+mod depthwise;
+mod gemm;
+mod geometry;
+mod im2col;
+
+pub use geometry::{ConvDims, ConvGeometry};
+
+use burn::backend::autodiff::NodeId;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2d;
+use burn::tensor::{DType, Device, Tensor, TensorData};
+
+/// Which kernel family a convolution takes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvKind {
+    /// `groups == 1`.
+    Dense,
+    /// `groups == in_channels == out_channels`.
+    Depthwise,
+}
+
+/// A convolution's geometry and kernel family, as the backend operation receives it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvPlan {
+    pub geometry: ConvGeometry,
+    pub kind: ConvKind,
+}
+
+/// The plan for `conv` on an input of `channels` channels, or `None` where Burn's own
+/// convolution runs (asymmetric padding, grouped but not depthwise).
+pub fn plan(conv: &Conv2d, channels: usize) -> Option<ConvPlan> {
+    let padding = match conv.padding {
+        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => [top, left],
+        PaddingConfig2d::Valid => [0, 0],
+        _ => return None,
+    };
+    let [out_channels, per_group, _, _] = conv.weight.dims();
+    let kind = match conv.groups {
+        1 => ConvKind::Dense,
+        g if g == channels && out_channels == channels && per_group == 1 => ConvKind::Depthwise,
+        _ => return None,
+    };
+    Some(ConvPlan {
+        geometry: ConvGeometry {
+            kernel: conv.kernel_size,
+            stride: conv.stride,
+            padding,
+            dilation: conv.dilation,
+        },
+        kind,
+    })
+}
+
+fn runs_on_flex(device: &Device) -> bool {
+    matches!(
+        device.clone().inner().as_dispatch(),
+        burn::backend::DispatchDevice::Flex(_)
+    )
+}
+
+/// `conv.forward(x)`, through memseg's kernels where they apply (f32 on Flex, with or without
+/// autodiff), else through Burn's.
+pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let plan = plan(conv, x.dims()[1]);
+    let Some(plan) = plan.filter(|_| x.dtype() == DType::F32 && runs_on_flex(&x.device())) else {
+        return conv.forward(x);
+    };
+    let weight = conv.weight.val();
+    let y = Tensor::from_dispatch(<Dispatch as CpuConv>::cpu_conv2d(
+        x.into_dispatch(),
+        weight.into_dispatch(),
+        plan,
+    ));
+    match &conv.bias {
+        Some(bias) => {
+            let c = bias.dims()[0];
+            y + bias.val().reshape([1, c, 1, 1])
+        }
+        None => y,
+    }
+}
+
+/// memseg's convolution as a backend operation: forward, and the two gradients its backward
+/// pass needs.
+#[backend_extension(Flex, Autodiff)]
+pub trait CpuConv: Backend {
+    fn cpu_conv2d(x: FloatTensor<Self>, weight: FloatTensor<Self>, plan: ConvPlan) -> FloatTensor<Self>;
+    fn cpu_conv2d_input_grad(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        plan: ConvPlan,
+    ) -> FloatTensor<Self>;
+    fn cpu_conv2d_weight_grad(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        plan: ConvPlan,
+    ) -> FloatTensor<Self>;
+}
+
+/// The f32 values of a Flex tensor in row-major order (a copy only when it is a strided view).
+fn values(t: &FloatTensor<Flex>) -> std::borrow::Cow<'_, [f32]> {
+    match t.as_slice::<f32>() {
+        Some(s) => std::borrow::Cow::Borrowed(s),
+        None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("contiguous f32").to_vec()),
+    }
+}
+
+fn dims_of(x: &FloatTensor<Flex>, weight: &FloatTensor<Flex>, plan: &ConvPlan) -> ConvDims {
+    let [batch, in_channels, h, w] = x.shape().dims();
+    let out_channels = weight.shape().dims::<4>()[0];
+    ConvDims {
+        batch,
+        in_channels,
+        in_size: [h, w],
+        out_channels,
+        out_size: plan.geometry.output_size([h, w]),
+    }
+}
+
+fn tensor(values: Vec<f32>, shape: [usize; 4]) -> FloatTensor<Flex> {
+    FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
+}
+
+impl CpuConv for Flex {
+    fn cpu_conv2d(x: FloatTensor<Self>, weight: FloatTensor<Self>, plan: ConvPlan) -> FloatTensor<Self> {
+        let d = dims_of(&x, &weight, &plan);
+        let (xs, ws) = (values(&x), values(&weight));
+        let y = match plan.kind {
+            ConvKind::Dense => dense::forward(&xs, &ws, &plan.geometry, &d),
+            ConvKind::Depthwise => depthwise::forward(&xs, &ws, &plan.geometry, &d),
+        };
+        tensor(y, [d.batch, d.out_channels, d.out_size[0], d.out_size[1]])
+    }
+
+    fn cpu_conv2d_input_grad(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        plan: ConvPlan,
+    ) -> FloatTensor<Self> {
+        let d = dims_of(&x, &weight, &plan);
+        let (ws, gs) = (values(&weight), values(&grad));
+        let dx = match plan.kind {
+            ConvKind::Dense => dense::input_grad(&ws, &gs, &plan.geometry, &d),
+            ConvKind::Depthwise => depthwise::input_grad(&ws, &gs, &plan.geometry, &d),
+        };
+        tensor(dx, [d.batch, d.in_channels, d.in_size[0], d.in_size[1]])
+    }
+
+    fn cpu_conv2d_weight_grad(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        plan: ConvPlan,
+    ) -> FloatTensor<Self> {
+        let d = dims_of(&x, &weight, &plan);
+        let (xs, gs) = (values(&x), values(&grad));
+        let dw = match plan.kind {
+            ConvKind::Dense => dense::weight_grad(&xs, &gs, &plan.geometry, &d),
+            ConvKind::Depthwise => depthwise::weight_grad(&xs, &gs, &plan.geometry, &d),
+        };
+        tensor(dw, weight.shape().dims())
+    }
+}
+
+#[derive(Debug)]
+struct CpuConvBackward;
+
+impl<B: Backend + CpuConv> Backward<B, 2> for CpuConvBackward {
+    type State = (NodeId, NodeId, ConvPlan);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
+        let [node_x, node_weight] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let (x_state, weight_state, plan) = ops.state;
+        let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
+        let weight = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(weight_state);
+        if let Some(node) = node_x {
+            let dx = B::cpu_conv2d_input_grad(x.clone(), weight.clone(), grad.clone(), plan);
+            grads.register::<B>(node.id, dx);
+        }
+        if let Some(node) = node_weight {
+            grads.register::<B>(node.id, B::cpu_conv2d_weight_grad(x, weight, grad, plan));
+        }
+    }
+}
+
+impl<B: Backend + CpuConv, C: CheckpointStrategy> CpuConv for Autodiff<B, C> {
+    fn cpu_conv2d(x: FloatTensor<Self>, weight: FloatTensor<Self>, plan: ConvPlan) -> FloatTensor<Self> {
+        match CpuConvBackward
+            .prepare::<C>([x.node(), weight.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let weight_state = prep.checkpoint(&weight);
+                let y = B::cpu_conv2d(x.into_primitive(), weight.into_primitive(), plan);
+                prep.finish((x_state, weight_state, plan), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::cpu_conv2d(x.into_primitive(), weight.into_primitive(), plan)),
+        }
+    }
+
+    // The two gradients as values: they are not differentiated again (no second-order
+    // gradients through this operation).
+    fn cpu_conv2d_input_grad(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        plan: ConvPlan,
+    ) -> FloatTensor<Self> {
+        let inner = B::cpu_conv2d_input_grad(x.into_primitive(), weight.into_primitive(), grad.into_primitive(), plan);
+        FloatTensor::<Self>::new(inner)
+    }
+
+    fn cpu_conv2d_weight_grad(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        plan: ConvPlan,
+    ) -> FloatTensor<Self> {
+        let inner = B::cpu_conv2d_weight_grad(x.into_primitive(), weight.into_primitive(), grad.into_primitive(), plan);
+        FloatTensor::<Self>::new(inner)
+    }
+}

@@ -1,0 +1,413 @@
+//! Training-mode batch norm fused with the activation that follows it, as one Flex operation
+//! with its backward pass.
+//!
+//! Burn 0.22 builds training batch norm from a dozen element-wise operations (each a full
+//! pass and a fresh tensor), and ReLU6 as two clamps whose masks are filled element by
+//! element, forward and backward. Here the forward reads the input twice (statistics, then the
+//! normalised and activated output) and the backward twice (two per-channel sums, then the
+//! input gradient). Statistics are those of Burn's batch norm: the batch mean and the biased
+//! variance, which also move the running statistics.
+
+use crate::dist;
+use burn::backend::autodiff::NodeId;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
+use burn::nn::BatchNorm;
+use burn::tensor::{DType, Tensor, TensorData};
+use rayon::prelude::*;
+
+/// What follows a batch norm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Activation {
+    #[default]
+    None,
+    Relu,
+    Relu6,
+}
+
+impl Activation {
+    pub fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
+        match self {
+            Activation::None => x,
+            Activation::Relu => burn::tensor::activation::relu(x),
+            Activation::Relu6 => x.clamp(0.0, 6.0),
+        }
+    }
+
+    /// The open interval of outputs `y` at which the gradient passes (clamped outputs pass
+    /// none; at the kinks themselves none either, as Burn's relu).
+    fn passing(self) -> (f32, f32) {
+        match self {
+            Activation::None => (f32::NEG_INFINITY, f32::INFINITY),
+            Activation::Relu => (0.0, f32::INFINITY),
+            Activation::Relu6 => (0.0, 6.0),
+        }
+    }
+}
+
+/// `activation(bn(x))`: the fused operation while training on Flex in f32 with one rank (or
+/// without SyncBN), else Burn's batch norm (or the synchronised one) and the activation.
+pub fn batch_norm_act(bn: &BatchNorm, x: Tensor<4>, activation: Activation) -> Tensor<4> {
+    let device = x.device();
+    let training = device.is_autodiff() && bn.training.is_enabled();
+    let synchronised = dist::world() > 1 && dist::settings().sync_batch_norm;
+    let on_flex = matches!(
+        device.clone().inner().as_dispatch(),
+        burn::backend::DispatchDevice::Flex(_)
+    );
+    if !training || synchronised || !on_flex || x.dtype() != DType::F32 {
+        return activation.apply(dist::batch_norm(bn, x));
+    }
+    let (y, mean, variance) = <Dispatch as FusedBatchNorm>::batch_norm_act_train(
+        x.into_dispatch(),
+        bn.gamma.val().into_dispatch(),
+        bn.beta.val().into_dispatch(),
+        BatchNormAct {
+            epsilon: bn.epsilon,
+            activation,
+        },
+    );
+    let (mean, variance) = (Tensor::<1>::from_dispatch(mean), Tensor::<1>::from_dispatch(variance));
+    let momentum = bn.momentum;
+    let running_mean = bn.running_mean.value_sync().to_device(&device);
+    let running_var = bn.running_var.value_sync().to_device(&device);
+    bn.running_mean.update(
+        running_mean
+            .mul_scalar(1.0 - momentum)
+            .add(mean.detach().mul_scalar(momentum))
+            .detach(),
+    );
+    bn.running_var.update(
+        running_var
+            .mul_scalar(1.0 - momentum)
+            .add(variance.detach().mul_scalar(momentum))
+            .detach(),
+    );
+    Tensor::from_dispatch(y)
+}
+
+/// The constants of one fused batch norm.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BatchNormAct {
+    pub epsilon: f64,
+    pub activation: Activation,
+}
+
+/// The fused training batch norm: output, batch mean and biased batch variance.
+#[backend_extension(Flex, Autodiff)]
+pub trait FusedBatchNorm: Backend {
+    fn batch_norm_act_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        op: BatchNormAct,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+
+    /// The gradients of x, gamma and beta, from the forward's input and output.
+    #[allow(clippy::too_many_arguments)]
+    fn batch_norm_act_backward(
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        op: BatchNormAct,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+}
+
+fn values(t: &FloatTensor<Flex>) -> std::borrow::Cow<'_, [f32]> {
+    match t.as_slice::<f32>() {
+        Some(s) => std::borrow::Cow::Borrowed(s),
+        None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("contiguous f32").to_vec()),
+    }
+}
+
+fn flex(values: Vec<f32>, shape: &[usize]) -> FloatTensor<Flex> {
+    FloatTensor::<Flex>::from_data(TensorData::new(values, shape.to_vec()))
+}
+
+/// Values per f32 partial sum before it is added into f64.
+const BLOCK: usize = 512;
+
+/// `(Σ (x − shift), Σ (x − shift)²)` over a run: eight f32 lanes per block of [`BLOCK`]
+/// values (so that it vectorises), blocks summed in f64.
+fn shifted_sums(run: &[f32], shift: f32) -> (f64, f64) {
+    let (mut s1, mut s2) = (0.0f64, 0.0f64);
+    for block in run.chunks(BLOCK) {
+        let (mut a, mut q) = ([0.0f32; 8], [0.0f32; 8]);
+        let lanes = block.chunks_exact(8);
+        for &v in lanes.remainder() {
+            a[0] += v - shift;
+            q[0] += (v - shift) * (v - shift);
+        }
+        for chunk in lanes {
+            for l in 0..8 {
+                let d = chunk[l] - shift;
+                a[l] += d;
+                q[l] += d * d;
+            }
+        }
+        s1 += a.iter().map(|&v| v as f64).sum::<f64>();
+        s2 += q.iter().map(|&v| v as f64).sum::<f64>();
+    }
+    (s1, s2)
+}
+
+/// The gradient reaching the batch norm's output: `dy` where the output `y` lies in the
+/// activation's passing interval, else 0 (branch-free, so that loops over it vectorise).
+#[inline(always)]
+fn passed((lo, hi): (f32, f32), y: f32, dy: f32) -> f32 {
+    if (y > lo) & (y < hi) { dy } else { 0.0 }
+}
+
+/// `(Σ dz, Σ dz · (x − mean))` over a run, as [`shifted_sums`].
+fn gradient_sums(act: (f32, f32), x: &[f32], y: &[f32], dy: &[f32], mean: f32) -> (f64, f64) {
+    let (mut s1, mut s2) = (0.0f64, 0.0f64);
+    for ((xb, yb), db) in x.chunks(BLOCK).zip(y.chunks(BLOCK)).zip(dy.chunks(BLOCK)) {
+        let (mut a, mut q) = ([0.0f32; 8], [0.0f32; 8]);
+        let (xl, yl, dl) = (xb.chunks_exact(8), yb.chunks_exact(8), db.chunks_exact(8));
+        for ((&xv, &yv), &dv) in xl.remainder().iter().zip(yl.remainder()).zip(dl.remainder()) {
+            let dz = passed(act, yv, dv);
+            a[0] += dz;
+            q[0] += dz * (xv - mean);
+        }
+        for ((xc, yc), dc) in xl.zip(yl).zip(dl) {
+            for l in 0..8 {
+                let dz = passed(act, yc[l], dc[l]);
+                a[l] += dz;
+                q[l] += dz * (xc[l] - mean);
+            }
+        }
+        s1 += a.iter().map(|&v| v as f64).sum::<f64>();
+        s2 += q.iter().map(|&v| v as f64).sum::<f64>();
+    }
+    (s1, s2)
+}
+
+/// `[batch, channels, plane]` of an NCHW shape.
+fn layout(shape: &[usize]) -> (usize, usize, usize) {
+    (shape[0], shape[1], shape[2..].iter().product())
+}
+
+/// Channel `c`'s runs: one slice of `plane` values per image.
+fn runs(data: &[f32], c: usize, (b, ch, plane): (usize, usize, usize)) -> impl Iterator<Item = &[f32]> {
+    (0..b).map(move |i| &data[(i * ch + c) * plane..][..plane])
+}
+
+/// Writes `f(c, run_of_x, run_of_out)` over channel `c`'s runs of the output, for every channel
+/// in parallel.
+fn per_channel_write(
+    out: &mut [f32],
+    (b, ch, plane): (usize, usize, usize),
+    f: impl Fn(usize, usize, &mut [f32]) + Sync,
+) {
+    // The output's channel runs are disjoint slices; collect them per channel, then fill.
+    let mut by_channel: Vec<Vec<(usize, &mut [f32])>> = (0..ch).map(|_| Vec::with_capacity(b)).collect();
+    for (k, run) in out.chunks_mut(plane).enumerate() {
+        by_channel[k % ch].push((k / ch, run));
+    }
+    by_channel.into_par_iter().enumerate().for_each(|(c, channel_runs)| {
+        for (image, run) in channel_runs {
+            f(c, image, run);
+        }
+    });
+}
+
+impl FusedBatchNorm for Flex {
+    fn batch_norm_act_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        op: BatchNormAct,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let shape = x.shape().dims::<4>();
+        let dims = layout(&shape);
+        let (b, ch, plane) = dims;
+        let n = (b * plane) as f64;
+        let (xs, gs, bs) = (values(&x), values(&gamma), values(&beta));
+        // Per channel, sums shifted by the channel's first value (no cancellation when the
+        // mean is large against the spread): mean and biased variance.
+        let stats: Vec<(f32, f32)> = (0..ch)
+            .into_par_iter()
+            .map(|c| {
+                let shift = xs[c * plane];
+                let (mut s1, mut s2) = (0.0f64, 0.0f64);
+                for run in runs(&xs, c, dims) {
+                    let (a, q) = shifted_sums(run, shift);
+                    s1 += a;
+                    s2 += q;
+                }
+                let mean = s1 / n;
+                ((shift as f64 + mean) as f32, (s2 / n - mean * mean).max(0.0) as f32)
+            })
+            .collect();
+        let mut y = vec![0.0f32; xs.len()];
+        per_channel_write(&mut y, dims, |c, image, out| {
+            let (mean, var) = stats[c];
+            let scale = gs[c] / (var as f64 + op.epsilon).sqrt() as f32;
+            let shift = bs[c] - mean * scale;
+            let src = &xs[(image * ch + c) * plane..][..plane];
+            // One loop per activation, so that each vectorises.
+            match op.activation {
+                Activation::None => out.iter_mut().zip(src).for_each(|(o, &v)| *o = v * scale + shift),
+                Activation::Relu => out
+                    .iter_mut()
+                    .zip(src)
+                    .for_each(|(o, &v)| *o = (v * scale + shift).max(0.0)),
+                Activation::Relu6 => out
+                    .iter_mut()
+                    .zip(src)
+                    .for_each(|(o, &v)| *o = (v * scale + shift).clamp(0.0, 6.0)),
+            }
+        });
+        let (mean, var): (Vec<f32>, Vec<f32>) = stats.into_iter().unzip();
+        (flex(y, &shape), flex(mean, &[ch]), flex(var, &[ch]))
+    }
+
+    fn batch_norm_act_backward(
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        op: BatchNormAct,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let shape = x.shape().dims::<4>();
+        let dims = layout(&shape);
+        let (b, ch, plane) = dims;
+        let n = (b * plane) as f64;
+        let (xs, ys, gs, ms, vs, dys) = (
+            values(&x),
+            values(&y),
+            values(&gamma),
+            values(&mean),
+            values(&variance),
+            values(&grad),
+        );
+        let act = op.activation.passing();
+        let inv_std: Vec<f32> = vs
+            .iter()
+            .map(|&v| (1.0 / (v as f64 + op.epsilon).sqrt()) as f32)
+            .collect();
+        // dz = dy where the activation passes; dβ = Σ dz, dγ = Σ dz · x̂.
+        let sums: Vec<(f64, f64)> = (0..ch)
+            .into_par_iter()
+            .map(|c| {
+                let (mut dbeta, mut dgamma) = (0.0f64, 0.0f64);
+                for ((xr, yr), dyr) in runs(&xs, c, dims).zip(runs(&ys, c, dims)).zip(runs(&dys, c, dims)) {
+                    let (a, q) = gradient_sums(act, xr, yr, dyr, ms[c]);
+                    dbeta += a;
+                    dgamma += q;
+                }
+                (dbeta, dgamma * inv_std[c] as f64)
+            })
+            .collect();
+        // dx = γ/σ · (dz − dβ/N − x̂ · dγ/N).
+        let mut dx = vec![0.0f32; xs.len()];
+        per_channel_write(&mut dx, dims, |c, image, out| {
+            let (m, s, g) = (ms[c], inv_std[c], gs[c]);
+            let (mean_dz, mean_dzx) = ((sums[c].0 / n) as f32, (sums[c].1 / n) as f32);
+            let k = (image * ch + c) * plane;
+            let (xr, yr, dyr) = (&xs[k..k + plane], &ys[k..k + plane], &dys[k..k + plane]);
+            let (gs_, ss) = (g * s, s * mean_dzx);
+            for (((o, &xv), &yv), &dv) in out.iter_mut().zip(xr).zip(yr).zip(dyr) {
+                *o = gs_ * (passed(act, yv, dv) - mean_dz - (xv - m) * ss);
+            }
+        });
+        let dgamma: Vec<f32> = sums.iter().map(|s| s.1 as f32).collect();
+        let dbeta: Vec<f32> = sums.iter().map(|s| s.0 as f32).collect();
+        (flex(dx, &shape), flex(dgamma, &[ch]), flex(dbeta, &[ch]))
+    }
+}
+
+#[derive(Debug)]
+struct FusedBatchNormBackward;
+
+impl<B: Backend + FusedBatchNorm> Backward<B, 3> for FusedBatchNormBackward {
+    /// x (checkpointed), and the output, gamma, mean and variance as values.
+    #[allow(clippy::type_complexity)]
+    type State = (
+        NodeId,
+        B::FloatTensorPrimitive,
+        B::FloatTensorPrimitive,
+        B::FloatTensorPrimitive,
+        B::FloatTensorPrimitive,
+        BatchNormAct,
+    );
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
+        let [node_x, node_gamma, node_beta] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let (x_state, y, gamma, mean, variance, op) = ops.state;
+        let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
+        let (dx, dgamma, dbeta) = B::batch_norm_act_backward(x, y, gamma, mean, variance, grad, op);
+        if let Some(node) = node_x {
+            grads.register::<B>(node.id, dx);
+        }
+        if let Some(node) = node_gamma {
+            grads.register::<B>(node.id, dgamma);
+        }
+        if let Some(node) = node_beta {
+            grads.register::<B>(node.id, dbeta);
+        }
+    }
+}
+
+impl<B: Backend + FusedBatchNorm, C: CheckpointStrategy> FusedBatchNorm for Autodiff<B, C> {
+    fn batch_norm_act_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        op: BatchNormAct,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let prep = FusedBatchNormBackward
+            .prepare::<C>([x.node(), gamma.node(), beta.node()])
+            .compute_bound()
+            .stateful();
+        let gamma_value = gamma.primitive().clone();
+        let untracked = |t| FloatTensor::<Self>::new(t);
+        match prep {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let (y, mean, variance) =
+                    B::batch_norm_act_train(x.into_primitive(), gamma.into_primitive(), beta.into_primitive(), op);
+                let state = (x_state, y.clone(), gamma_value, mean.clone(), variance.clone(), op);
+                (prep.finish(state, y), untracked(mean), untracked(variance))
+            }
+            OpsKind::UnTracked(prep) => {
+                let (y, mean, variance) =
+                    B::batch_norm_act_train(x.into_primitive(), gamma.into_primitive(), beta.into_primitive(), op);
+                (prep.finish(y), untracked(mean), untracked(variance))
+            }
+        }
+    }
+
+    // The gradients as values: not differentiated again (no second-order gradients).
+    fn batch_norm_act_backward(
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        op: BatchNormAct,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (dx, dgamma, dbeta) = B::batch_norm_act_backward(
+            x.into_primitive(),
+            y.into_primitive(),
+            gamma.into_primitive(),
+            mean.into_primitive(),
+            variance.into_primitive(),
+            grad.into_primitive(),
+            op,
+        );
+        let untracked = |t| FloatTensor::<Self>::new(t);
+        (untracked(dx), untracked(dgamma), untracked(dbeta))
+    }
+}
