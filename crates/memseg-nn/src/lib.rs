@@ -4,6 +4,7 @@
 pub mod compare;
 pub mod conv;
 pub mod dist;
+mod flex;
 pub mod loss;
 pub mod memory;
 pub mod norm;

@@ -9,6 +9,7 @@
 //! variance, which also move the running statistics.
 
 use crate::dist;
+use crate::flex::{is_flex, tensor, values};
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -17,7 +18,7 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
 use burn::nn::BatchNorm;
-use burn::tensor::{DType, Tensor, TensorData};
+use burn::tensor::{DType, Tensor};
 use rayon::prelude::*;
 
 /// What follows a batch norm.
@@ -55,10 +56,7 @@ pub fn batch_norm_act(bn: &BatchNorm, x: Tensor<4>, activation: Activation) -> T
     let device = x.device();
     let training = device.is_autodiff() && bn.training.is_enabled();
     let synchronised = dist::world() > 1 && dist::settings().sync_batch_norm;
-    let on_flex = matches!(
-        device.clone().inner().as_dispatch(),
-        burn::backend::DispatchDevice::Flex(_)
-    );
+    let on_flex = is_flex(&device);
     if !training || synchronised || !on_flex || x.dtype() != DType::F32 {
         return activation.apply(dist::batch_norm(bn, x));
     }
@@ -118,17 +116,6 @@ pub trait FusedBatchNorm: Backend {
         grad: FloatTensor<Self>,
         op: BatchNormAct,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
-}
-
-fn values(t: &FloatTensor<Flex>) -> std::borrow::Cow<'_, [f32]> {
-    match t.as_slice::<f32>() {
-        Some(s) => std::borrow::Cow::Borrowed(s),
-        None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("contiguous f32").to_vec()),
-    }
-}
-
-fn flex(values: Vec<f32>, shape: &[usize]) -> FloatTensor<Flex> {
-    FloatTensor::<Flex>::from_data(TensorData::new(values, shape.to_vec()))
 }
 
 /// Values per f32 partial sum before it is added into f64.
@@ -266,7 +253,7 @@ impl FusedBatchNorm for Flex {
             }
         });
         let (mean, var): (Vec<f32>, Vec<f32>) = stats.into_iter().unzip();
-        (flex(y, &shape), flex(mean, &[ch]), flex(var, &[ch]))
+        (tensor(y, &shape), tensor(mean, &[ch]), tensor(var, &[ch]))
     }
 
     fn batch_norm_act_backward(
@@ -322,7 +309,7 @@ impl FusedBatchNorm for Flex {
         });
         let dgamma: Vec<f32> = sums.iter().map(|s| s.1 as f32).collect();
         let dbeta: Vec<f32> = sums.iter().map(|s| s.0 as f32).collect();
-        (flex(dx, &shape), flex(dgamma, &[ch]), flex(dbeta, &[ch]))
+        (tensor(dx, &shape), tensor(dgamma, &[ch]), tensor(dbeta, &[ch]))
     }
 }
 

@@ -6,6 +6,7 @@
 //! of those rows, which vectorises; the backward runs the same two steps transposed. Source
 //! positions follow Burn's and PyTorch's conventions for both corner settings.
 
+use crate::flex::{is_flex, tensor, values};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
@@ -14,7 +15,7 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
-use burn::tensor::{DType, Tensor, TensorData};
+use burn::tensor::{DType, Tensor};
 use rayon::prelude::*;
 
 /// Bilinear resize of `[batch, channels, h, w]` to `size`, with the corner convention stated
@@ -25,10 +26,7 @@ pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2], align_corners: bool) -> T
         return x;
     }
     let device = x.device();
-    let on_flex = matches!(
-        device.clone().inner().as_dispatch(),
-        burn::backend::DispatchDevice::Flex(_)
-    );
+    let on_flex = is_flex(&device);
     if !on_flex || x.dtype() != DType::F32 || h == 0 || w == 0 {
         return interpolate(
             x,
@@ -125,13 +123,6 @@ fn resize_plane_backward(
     }
 }
 
-fn values(t: &FloatTensor<Flex>) -> std::borrow::Cow<'_, [f32]> {
-    match t.as_slice::<f32>() {
-        Some(s) => std::borrow::Cow::Borrowed(s),
-        None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("contiguous f32").to_vec()),
-    }
-}
-
 impl BilinearResize for Flex {
     fn bilinear_resize(x: FloatTensor<Self>, op: Resize) -> FloatTensor<Self> {
         let [b, c, h, w] = x.shape().dims::<4>();
@@ -144,7 +135,7 @@ impl BilinearResize for Flex {
             .for_each(|(dst, plane)| {
                 resize_plane(plane, [h, w], [ho, wo], &ys, &xs, dst);
             });
-        FloatTensor::<Flex>::from_data(TensorData::new(out, [b, c, ho, wo]))
+        tensor(out, &[b, c, ho, wo])
     }
 
     fn bilinear_resize_backward(grad: FloatTensor<Self>, [h, w]: [usize; 2], op: Resize) -> FloatTensor<Self> {
@@ -157,7 +148,7 @@ impl BilinearResize for Flex {
             .for_each(|(dst, plane)| {
                 resize_plane_backward(plane, [h, w], wo, &ys, &xs, dst);
             });
-        FloatTensor::<Flex>::from_data(TensorData::new(out, [b, c, h, w]))
+        tensor(out, &[b, c, h, w])
     }
 }
 

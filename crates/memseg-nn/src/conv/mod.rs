@@ -17,6 +17,7 @@ mod im2col;
 
 pub use geometry::{ConvDims, ConvGeometry};
 
+use crate::flex::{is_flex, tensor, values};
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -26,7 +27,7 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{DType, Tensor};
 
 /// Which kernel family a convolution takes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -69,18 +70,11 @@ pub fn plan(conv: &Conv2d, channels: usize) -> Option<ConvPlan> {
     })
 }
 
-fn runs_on_flex(device: &Device) -> bool {
-    matches!(
-        device.clone().inner().as_dispatch(),
-        burn::backend::DispatchDevice::Flex(_)
-    )
-}
-
 /// `conv.forward(x)`, through memseg's kernels where they apply (f32 on Flex, with or without
 /// autodiff), else through Burn's.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let plan = plan(conv, x.dims()[1]);
-    let Some(plan) = plan.filter(|_| x.dtype() == DType::F32 && runs_on_flex(&x.device())) else {
+    let Some(plan) = plan.filter(|_| x.dtype() == DType::F32 && is_flex(&x.device())) else {
         return conv.forward(x);
     };
     let weight = conv.weight.val();
@@ -117,14 +111,6 @@ pub trait CpuConv: Backend {
     ) -> FloatTensor<Self>;
 }
 
-/// The f32 values of a Flex tensor in row-major order (a copy only when it is a strided view).
-fn values(t: &FloatTensor<Flex>) -> std::borrow::Cow<'_, [f32]> {
-    match t.as_slice::<f32>() {
-        Some(s) => std::borrow::Cow::Borrowed(s),
-        None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("contiguous f32").to_vec()),
-    }
-}
-
 fn dims_of(x: &FloatTensor<Flex>, weight: &FloatTensor<Flex>, plan: &ConvPlan) -> ConvDims {
     let [batch, in_channels, h, w] = x.shape().dims();
     let out_channels = weight.shape().dims::<4>()[0];
@@ -137,10 +123,6 @@ fn dims_of(x: &FloatTensor<Flex>, weight: &FloatTensor<Flex>, plan: &ConvPlan) -
     }
 }
 
-fn tensor(values: Vec<f32>, shape: [usize; 4]) -> FloatTensor<Flex> {
-    FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
-}
-
 impl CpuConv for Flex {
     fn cpu_conv2d(x: FloatTensor<Self>, weight: FloatTensor<Self>, plan: ConvPlan) -> FloatTensor<Self> {
         let d = dims_of(&x, &weight, &plan);
@@ -149,7 +131,7 @@ impl CpuConv for Flex {
             ConvKind::Dense => dense::forward(&xs, &ws, &plan.geometry, &d),
             ConvKind::Depthwise => depthwise::forward(&xs, &ws, &plan.geometry, &d),
         };
-        tensor(y, [d.batch, d.out_channels, d.out_size[0], d.out_size[1]])
+        tensor(y, &[d.batch, d.out_channels, d.out_size[0], d.out_size[1]])
     }
 
     fn cpu_conv2d_input_grad(
@@ -164,7 +146,7 @@ impl CpuConv for Flex {
             ConvKind::Dense => dense::input_grad(&ws, &gs, &plan.geometry, &d),
             ConvKind::Depthwise => depthwise::input_grad(&ws, &gs, &plan.geometry, &d),
         };
-        tensor(dx, [d.batch, d.in_channels, d.in_size[0], d.in_size[1]])
+        tensor(dx, &[d.batch, d.in_channels, d.in_size[0], d.in_size[1]])
     }
 
     fn cpu_conv2d_weight_grad(
@@ -179,7 +161,7 @@ impl CpuConv for Flex {
             ConvKind::Dense => dense::weight_grad(&xs, &gs, &plan.geometry, &d),
             ConvKind::Depthwise => depthwise::weight_grad(&xs, &gs, &plan.geometry, &d),
         };
-        tensor(dw, weight.shape().dims())
+        tensor(dw, &weight.shape().dims::<4>())
     }
 }
 

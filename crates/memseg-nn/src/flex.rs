@@ -1,0 +1,28 @@
+//! Shared plumbing of memseg's Flex operations (conv, norm, resize): which device runs them and
+//! the f32 values in and out of a Flex tensor.
+
+use burn::backend::Flex;
+use burn::backend::tensor::FloatTensor;
+use burn::tensor::{Device, TensorData};
+use std::borrow::Cow;
+
+/// Whether `device` is Burn's Flex CPU backend, with or without autodiff.
+pub(crate) fn is_flex(device: &Device) -> bool {
+    matches!(
+        device.clone().inner().as_dispatch(),
+        burn::backend::DispatchDevice::Flex(_)
+    )
+}
+
+/// The f32 values of a Flex tensor in row-major order (a copy only when it is a strided view).
+pub(crate) fn values(t: &FloatTensor<Flex>) -> Cow<'_, [f32]> {
+    match t.as_slice::<f32>() {
+        Some(s) => Cow::Borrowed(s),
+        None => Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("contiguous f32").to_vec()),
+    }
+}
+
+/// A Flex tensor of `shape` holding `values`.
+pub(crate) fn tensor(values: Vec<f32>, shape: &[usize]) -> FloatTensor<Flex> {
+    FloatTensor::<Flex>::from_data(TensorData::new(values, shape.to_vec()))
+}
