@@ -27,7 +27,8 @@ pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2], align_corners: bool) -> T
     }
     let device = x.device();
     let on_flex = is_flex(&device);
-    if !on_flex || x.dtype() != DType::F32 || h == 0 || w == 0 {
+    // Training only: inference keeps Burn's resize (and the goldens measured against it).
+    if !on_flex || !device.is_autodiff() || x.dtype() != DType::F32 || h == 0 || w == 0 {
         return interpolate(
             x,
             InterpolateOptions::new(InterpolateMode::Bilinear)

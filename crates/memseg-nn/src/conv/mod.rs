@@ -70,11 +70,13 @@ pub fn plan(conv: &Conv2d, channels: usize) -> Option<ConvPlan> {
     })
 }
 
-/// `conv.forward(x)`, through memseg's kernels where they apply (f32 on Flex, with or without
-/// autodiff), else through Burn's.
+/// `conv.forward(x)`, through memseg's kernels where they apply (training in f32 on Flex), else
+/// through Burn's.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let plan = plan(conv, x.dims()[1]);
-    let Some(plan) = plan.filter(|_| x.dtype() == DType::F32 && is_flex(&x.device())) else {
+    // Training only: inference keeps Burn's forward (and the goldens measured against it).
+    let Some(plan) = plan.filter(|_| x.dtype() == DType::F32 && x.device().is_autodiff() && is_flex(&x.device()))
+    else {
         return conv.forward(x);
     };
     let weight = conv.weight.val();
