@@ -41,7 +41,8 @@ fn out_size(n: usize, c: &Case) -> usize {
     (n + 2 * c.pad - c.dilation * (c.k - 1) - 1) / c.stride + 1
 }
 
-/// y, dL/dx and dL/dw of loss = Σ y · r by their definitions.
+/// y, dL/dx and dL/dw of loss = Σ y · r by their definitions (index loops, as the formula).
+#[allow(clippy::needless_range_loop)]
 fn reference(c: &Case, x: &[f32], w: &[f32], bias: &[f32], r: &[f32]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     let (ho, wo) = (out_size(c.h, c), out_size(c.w, c));
     let per_group = if c.depthwise { 1 } else { c.cin };
@@ -151,6 +152,7 @@ fn check(c: Case) {
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn case(
     batch: usize,
     cin: usize,
