@@ -123,21 +123,22 @@ pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
     let scale = bn.gamma.val() / variance.clone().add_scalar(bn.epsilon).sqrt();
     let out = centered * scale.reshape([1, c, 1, 1]) + bn.beta.val().reshape([1, c, 1, 1]);
 
-    let device = out.device();
-    let momentum = bn.momentum;
-    let running_mean = bn.running_mean.value_sync().to_device(&device);
-    let running_var = bn.running_var.value_sync().to_device(&device);
-    bn.running_mean.update(
-        running_mean
-            .mul_scalar(1.0 - momentum)
-            .add(mean.detach().mul_scalar(momentum))
-            .detach(),
-    );
-    bn.running_var.update(
-        running_var
-            .mul_scalar(1.0 - momentum)
-            .add(variance.detach().mul_scalar(momentum))
-            .detach(),
-    );
+    update_running_stats(bn, mean, variance);
     out
+}
+
+/// Moves `bn`'s running statistics toward a batch's mean and biased variance by its momentum,
+/// as Burn's training batch norm does.
+pub(crate) fn update_running_stats(bn: &BatchNorm, mean: Tensor<1>, variance: Tensor<1>) {
+    let device = mean.device();
+    let momentum = bn.momentum;
+    let moved = |running: Tensor<1>, batch: Tensor<1>| {
+        running
+            .to_device(&device)
+            .mul_scalar(1.0 - momentum)
+            .add(batch.detach().mul_scalar(momentum))
+            .detach()
+    };
+    bn.running_mean.update(moved(bn.running_mean.value_sync(), mean));
+    bn.running_var.update(moved(bn.running_var.value_sync(), variance));
 }

@@ -69,22 +69,7 @@ pub fn batch_norm_act(bn: &BatchNorm, x: Tensor<4>, activation: Activation) -> T
             activation,
         },
     );
-    let (mean, variance) = (Tensor::<1>::from_dispatch(mean), Tensor::<1>::from_dispatch(variance));
-    let momentum = bn.momentum;
-    let running_mean = bn.running_mean.value_sync().to_device(&device);
-    let running_var = bn.running_var.value_sync().to_device(&device);
-    bn.running_mean.update(
-        running_mean
-            .mul_scalar(1.0 - momentum)
-            .add(mean.detach().mul_scalar(momentum))
-            .detach(),
-    );
-    bn.running_var.update(
-        running_var
-            .mul_scalar(1.0 - momentum)
-            .add(variance.detach().mul_scalar(momentum))
-            .detach(),
-    );
+    dist::update_running_stats(bn, Tensor::from_dispatch(mean), Tensor::from_dispatch(variance));
     Tensor::from_dispatch(y)
 }
 
@@ -102,18 +87,6 @@ pub trait FusedBatchNorm: Backend {
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
-        op: BatchNormAct,
-    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
-
-    /// The gradients of x, gamma and beta, from the forward's input and output.
-    #[allow(clippy::too_many_arguments)]
-    fn batch_norm_act_backward(
-        x: FloatTensor<Self>,
-        y: FloatTensor<Self>,
-        gamma: FloatTensor<Self>,
-        mean: FloatTensor<Self>,
-        variance: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
         op: BatchNormAct,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 }
@@ -255,98 +228,96 @@ impl FusedBatchNorm for Flex {
         let (mean, var): (Vec<f32>, Vec<f32>) = stats.into_iter().unzip();
         (tensor(y, &shape), tensor(mean, &[ch]), tensor(var, &[ch]))
     }
+}
 
-    fn batch_norm_act_backward(
-        x: FloatTensor<Self>,
-        y: FloatTensor<Self>,
-        gamma: FloatTensor<Self>,
-        mean: FloatTensor<Self>,
-        variance: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        op: BatchNormAct,
-    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let shape = x.shape().dims::<4>();
-        let dims = layout(&shape);
-        let (b, ch, plane) = dims;
-        let n = (b * plane) as f64;
-        let (xs, ys, gs, ms, vs, dys) = (
-            values(&x),
-            values(&y),
-            values(&gamma),
-            values(&mean),
-            values(&variance),
-            values(&grad),
-        );
-        let act = op.activation.passing();
-        let inv_std: Vec<f32> = vs
-            .iter()
-            .map(|&v| (1.0 / (v as f64 + op.epsilon).sqrt()) as f32)
-            .collect();
-        // dz = dy where the activation passes; dβ = Σ dz, dγ = Σ dz · x̂.
-        let sums: Vec<(f64, f64)> = (0..ch)
-            .into_par_iter()
-            .map(|c| {
-                let (mut dbeta, mut dgamma) = (0.0f64, 0.0f64);
-                for ((xr, yr), dyr) in runs(&xs, c, dims).zip(runs(&ys, c, dims)).zip(runs(&dys, c, dims)) {
-                    let (a, q) = gradient_sums(act, xr, yr, dyr, ms[c]);
-                    dbeta += a;
-                    dgamma += q;
-                }
-                (dbeta, dgamma * inv_std[c] as f64)
-            })
-            .collect();
-        // dx = γ/σ · (dz − dβ/N − x̂ · dγ/N).
-        let mut dx = vec![0.0f32; xs.len()];
-        per_channel_write(&mut dx, dims, |c, image, out| {
-            let (m, s, g) = (ms[c], inv_std[c], gs[c]);
-            let (mean_dz, mean_dzx) = ((sums[c].0 / n) as f32, (sums[c].1 / n) as f32);
-            let k = (image * ch + c) * plane;
-            let (xr, yr, dyr) = (&xs[k..k + plane], &ys[k..k + plane], &dys[k..k + plane]);
-            let (gs_, ss) = (g * s, s * mean_dzx);
-            for (((o, &xv), &yv), &dv) in out.iter_mut().zip(xr).zip(yr).zip(dyr) {
-                *o = gs_ * (passed(act, yv, dv) - mean_dz - (xv - m) * ss);
+/// The gradients of x, gamma and beta, from the forward's input and output.
+#[allow(clippy::too_many_arguments)]
+fn batch_norm_act_backward(
+    x: FloatTensor<Flex>,
+    y: FloatTensor<Flex>,
+    gamma: FloatTensor<Flex>,
+    mean: FloatTensor<Flex>,
+    variance: FloatTensor<Flex>,
+    grad: FloatTensor<Flex>,
+    op: BatchNormAct,
+) -> (FloatTensor<Flex>, FloatTensor<Flex>, FloatTensor<Flex>) {
+    let shape = x.shape().dims::<4>();
+    let dims = layout(&shape);
+    let (b, ch, plane) = dims;
+    let n = (b * plane) as f64;
+    let (xs, ys, gs, ms, vs, dys) = (
+        values(&x),
+        values(&y),
+        values(&gamma),
+        values(&mean),
+        values(&variance),
+        values(&grad),
+    );
+    let act = op.activation.passing();
+    let inv_std: Vec<f32> = vs
+        .iter()
+        .map(|&v| (1.0 / (v as f64 + op.epsilon).sqrt()) as f32)
+        .collect();
+    // dz = dy where the activation passes; dβ = Σ dz, dγ = Σ dz · x̂.
+    let sums: Vec<(f64, f64)> = (0..ch)
+        .into_par_iter()
+        .map(|c| {
+            let (mut dbeta, mut dgamma) = (0.0f64, 0.0f64);
+            for ((xr, yr), dyr) in runs(&xs, c, dims).zip(runs(&ys, c, dims)).zip(runs(&dys, c, dims)) {
+                let (a, q) = gradient_sums(act, xr, yr, dyr, ms[c]);
+                dbeta += a;
+                dgamma += q;
             }
-        });
-        let dgamma: Vec<f32> = sums.iter().map(|s| s.1 as f32).collect();
-        let dbeta: Vec<f32> = sums.iter().map(|s| s.0 as f32).collect();
-        (tensor(dx, &shape), tensor(dgamma, &[ch]), tensor(dbeta, &[ch]))
-    }
+            (dbeta, dgamma * inv_std[c] as f64)
+        })
+        .collect();
+    // dx = γ/σ · (dz − dβ/N − x̂ · dγ/N).
+    let mut dx = vec![0.0f32; xs.len()];
+    per_channel_write(&mut dx, dims, |c, image, out| {
+        let (m, s, g) = (ms[c], inv_std[c], gs[c]);
+        let (mean_dz, mean_dzx) = ((sums[c].0 / n) as f32, (sums[c].1 / n) as f32);
+        let k = (image * ch + c) * plane;
+        let (xr, yr, dyr) = (&xs[k..k + plane], &ys[k..k + plane], &dys[k..k + plane]);
+        let (gs_, ss) = (g * s, s * mean_dzx);
+        for (((o, &xv), &yv), &dv) in out.iter_mut().zip(xr).zip(yr).zip(dyr) {
+            *o = gs_ * (passed(act, yv, dv) - mean_dz - (xv - m) * ss);
+        }
+    });
+    let dgamma: Vec<f32> = sums.iter().map(|s| s.1 as f32).collect();
+    let dbeta: Vec<f32> = sums.iter().map(|s| s.0 as f32).collect();
+    (tensor(dx, &shape), tensor(dgamma, &[ch]), tensor(dbeta, &[ch]))
 }
 
 #[derive(Debug)]
 struct FusedBatchNormBackward;
 
-impl<B: Backend + FusedBatchNorm> Backward<B, 3> for FusedBatchNormBackward {
+impl Backward<Flex, 3> for FusedBatchNormBackward {
     /// x (checkpointed), and the output, gamma, mean and variance as values.
     #[allow(clippy::type_complexity)]
     type State = (
         NodeId,
-        B::FloatTensorPrimitive,
-        B::FloatTensorPrimitive,
-        B::FloatTensorPrimitive,
-        B::FloatTensorPrimitive,
+        FloatTensor<Flex>,
+        FloatTensor<Flex>,
+        FloatTensor<Flex>,
+        FloatTensor<Flex>,
         BatchNormAct,
     );
 
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
         let [node_x, node_gamma, node_beta] = ops.parents;
-        let grad = grads.consume::<B>(&ops.node);
+        let grad = grads.consume::<Flex>(&ops.node);
         let (x_state, y, gamma, mean, variance, op) = ops.state;
-        let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
-        let (dx, dgamma, dbeta) = B::batch_norm_act_backward(x, y, gamma, mean, variance, grad, op);
-        if let Some(node) = node_x {
-            grads.register::<B>(node.id, dx);
-        }
-        if let Some(node) = node_gamma {
-            grads.register::<B>(node.id, dgamma);
-        }
-        if let Some(node) = node_beta {
-            grads.register::<B>(node.id, dbeta);
+        let x = checkpointer.retrieve_node_output::<FloatTensor<Flex>>(x_state);
+        let (dx, dgamma, dbeta) = batch_norm_act_backward(x, y, gamma, mean, variance, grad, op);
+        for (node, g) in [(node_x, dx), (node_gamma, dgamma), (node_beta, dbeta)] {
+            if let Some(node) = node {
+                grads.register::<Flex>(node.id, g);
+            }
         }
     }
 }
 
-impl<B: Backend + FusedBatchNorm, C: CheckpointStrategy> FusedBatchNorm for Autodiff<B, C> {
+impl<C: CheckpointStrategy> FusedBatchNorm for Autodiff<Flex, C> {
     fn batch_norm_act_train(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
@@ -363,38 +334,15 @@ impl<B: Backend + FusedBatchNorm, C: CheckpointStrategy> FusedBatchNorm for Auto
             OpsKind::Tracked(mut prep) => {
                 let x_state = prep.checkpoint(&x);
                 let (y, mean, variance) =
-                    B::batch_norm_act_train(x.into_primitive(), gamma.into_primitive(), beta.into_primitive(), op);
+                    Flex::batch_norm_act_train(x.into_primitive(), gamma.into_primitive(), beta.into_primitive(), op);
                 let state = (x_state, y.clone(), gamma_value, mean.clone(), variance.clone(), op);
                 (prep.finish(state, y), untracked(mean), untracked(variance))
             }
             OpsKind::UnTracked(prep) => {
                 let (y, mean, variance) =
-                    B::batch_norm_act_train(x.into_primitive(), gamma.into_primitive(), beta.into_primitive(), op);
+                    Flex::batch_norm_act_train(x.into_primitive(), gamma.into_primitive(), beta.into_primitive(), op);
                 (prep.finish(y), untracked(mean), untracked(variance))
             }
         }
-    }
-
-    // The gradients as values: not differentiated again (no second-order gradients).
-    fn batch_norm_act_backward(
-        x: FloatTensor<Self>,
-        y: FloatTensor<Self>,
-        gamma: FloatTensor<Self>,
-        mean: FloatTensor<Self>,
-        variance: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        op: BatchNormAct,
-    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let (dx, dgamma, dbeta) = B::batch_norm_act_backward(
-            x.into_primitive(),
-            y.into_primitive(),
-            gamma.into_primitive(),
-            mean.into_primitive(),
-            variance.into_primitive(),
-            grad.into_primitive(),
-            op,
-        );
-        let untracked = |t| FloatTensor::<Self>::new(t);
-        (untracked(dx), untracked(dgamma), untracked(dbeta))
     }
 }

@@ -47,11 +47,10 @@ pub struct Resize {
     pub align_corners: bool,
 }
 
+/// The resize as a backend operation (its gradient runs inside the backward pass).
 #[backend_extension(Flex, Autodiff)]
 pub trait BilinearResize: Backend {
     fn bilinear_resize(x: FloatTensor<Self>, op: Resize) -> FloatTensor<Self>;
-    /// The input gradient, for an input of `[h, w]`.
-    fn bilinear_resize_backward(grad: FloatTensor<Self>, input_size: [usize; 2], op: Resize) -> FloatTensor<Self>;
 }
 
 /// For each output position along one axis: the two source positions and the second's weight.
@@ -138,48 +137,44 @@ impl BilinearResize for Flex {
             });
         tensor(out, &[b, c, ho, wo])
     }
+}
 
-    fn bilinear_resize_backward(grad: FloatTensor<Self>, [h, w]: [usize; 2], op: Resize) -> FloatTensor<Self> {
-        let [b, c, ho, wo] = grad.shape().dims::<4>();
-        let (ys, xs) = (taps(h, ho, op.align_corners), taps(w, wo, op.align_corners));
-        let g = values(&grad);
-        let mut out = vec![0.0f32; b * c * h * w];
-        out.par_chunks_mut(h * w)
-            .zip(g.par_chunks(ho * wo))
-            .for_each(|(dst, plane)| {
-                resize_plane_backward(plane, [h, w], wo, &ys, &xs, dst);
-            });
-        tensor(out, &[b, c, h, w])
-    }
+/// The input gradient of a resize from an input of `[h, w]`.
+fn resize_backward(grad: &FloatTensor<Flex>, [h, w]: [usize; 2], op: Resize) -> FloatTensor<Flex> {
+    let [b, c, ho, wo] = grad.shape().dims::<4>();
+    let (ys, xs) = (taps(h, ho, op.align_corners), taps(w, wo, op.align_corners));
+    let g = values(grad);
+    let mut out = vec![0.0f32; b * c * h * w];
+    out.par_chunks_mut(h * w)
+        .zip(g.par_chunks(ho * wo))
+        .for_each(|(dst, plane)| {
+            resize_plane_backward(plane, [h, w], wo, &ys, &xs, dst);
+        });
+    tensor(out, &[b, c, h, w])
 }
 
 #[derive(Debug)]
 struct ResizeBackward;
 
-impl<B: Backend + BilinearResize> Backward<B, 1> for ResizeBackward {
+impl Backward<Flex, 1> for ResizeBackward {
     type State = ([usize; 2], Resize);
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let [node] = ops.parents;
-        let grad = grads.consume::<B>(&ops.node);
+        let grad = grads.consume::<Flex>(&ops.node);
         let (input_size, op) = ops.state;
         if let Some(node) = node {
-            grads.register::<B>(node.id, B::bilinear_resize_backward(grad, input_size, op));
+            grads.register::<Flex>(node.id, resize_backward(&grad, input_size, op));
         }
     }
 }
 
-impl<B: Backend + BilinearResize, C: CheckpointStrategy> BilinearResize for Autodiff<B, C> {
+impl<C: CheckpointStrategy> BilinearResize for Autodiff<Flex, C> {
     fn bilinear_resize(x: FloatTensor<Self>, op: Resize) -> FloatTensor<Self> {
         let [_, _, h, w] = x.primitive().shape().dims::<4>();
         match ResizeBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => prep.finish(([h, w], op), B::bilinear_resize(x.into_primitive(), op)),
-            OpsKind::UnTracked(prep) => prep.finish(B::bilinear_resize(x.into_primitive(), op)),
+            OpsKind::Tracked(prep) => prep.finish(([h, w], op), Flex::bilinear_resize(x.into_primitive(), op)),
+            OpsKind::UnTracked(prep) => prep.finish(Flex::bilinear_resize(x.into_primitive(), op)),
         }
-    }
-
-    // The gradient as a value: not differentiated again (no second-order gradients).
-    fn bilinear_resize_backward(grad: FloatTensor<Self>, input_size: [usize; 2], op: Resize) -> FloatTensor<Self> {
-        FloatTensor::<Self>::new(B::bilinear_resize_backward(grad.into_primitive(), input_size, op))
     }
 }

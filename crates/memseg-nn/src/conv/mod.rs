@@ -94,23 +94,10 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     }
 }
 
-/// memseg's convolution as a backend operation: forward, and the two gradients its backward
-/// pass needs.
+/// memseg's convolution as a backend operation (its gradients run inside the backward pass).
 #[backend_extension(Flex, Autodiff)]
 pub trait CpuConv: Backend {
     fn cpu_conv2d(x: FloatTensor<Self>, weight: FloatTensor<Self>, plan: ConvPlan) -> FloatTensor<Self>;
-    fn cpu_conv2d_input_grad(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        plan: ConvPlan,
-    ) -> FloatTensor<Self>;
-    fn cpu_conv2d_weight_grad(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        plan: ConvPlan,
-    ) -> FloatTensor<Self>;
 }
 
 fn dims_of(x: &FloatTensor<Flex>, weight: &FloatTensor<Flex>, plan: &ConvPlan) -> ConvDims {
@@ -135,61 +122,61 @@ impl CpuConv for Flex {
         };
         tensor(y, &[d.batch, d.out_channels, d.out_size[0], d.out_size[1]])
     }
+}
 
-    fn cpu_conv2d_input_grad(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        plan: ConvPlan,
-    ) -> FloatTensor<Self> {
-        let d = dims_of(&x, &weight, &plan);
-        let (ws, gs) = (values(&weight), values(&grad));
-        let dx = match plan.kind {
-            ConvKind::Dense => dense::input_grad(&ws, &gs, &plan.geometry, &d),
-            ConvKind::Depthwise => depthwise::input_grad(&ws, &gs, &plan.geometry, &d),
-        };
-        tensor(dx, &[d.batch, d.in_channels, d.in_size[0], d.in_size[1]])
-    }
+fn input_grad(
+    x: &FloatTensor<Flex>,
+    weight: &FloatTensor<Flex>,
+    grad: &FloatTensor<Flex>,
+    plan: ConvPlan,
+) -> FloatTensor<Flex> {
+    let d = dims_of(x, weight, &plan);
+    let (ws, gs) = (values(weight), values(grad));
+    let dx = match plan.kind {
+        ConvKind::Dense => dense::input_grad(&ws, &gs, &plan.geometry, &d),
+        ConvKind::Depthwise => depthwise::input_grad(&ws, &gs, &plan.geometry, &d),
+    };
+    tensor(dx, &[d.batch, d.in_channels, d.in_size[0], d.in_size[1]])
+}
 
-    fn cpu_conv2d_weight_grad(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        plan: ConvPlan,
-    ) -> FloatTensor<Self> {
-        let d = dims_of(&x, &weight, &plan);
-        let (xs, gs) = (values(&x), values(&grad));
-        let dw = match plan.kind {
-            ConvKind::Dense => dense::weight_grad(&xs, &gs, &plan.geometry, &d),
-            ConvKind::Depthwise => depthwise::weight_grad(&xs, &gs, &plan.geometry, &d),
-        };
-        tensor(dw, &weight.shape().dims::<4>())
-    }
+fn weight_grad(
+    x: &FloatTensor<Flex>,
+    weight: &FloatTensor<Flex>,
+    grad: &FloatTensor<Flex>,
+    plan: ConvPlan,
+) -> FloatTensor<Flex> {
+    let d = dims_of(x, weight, &plan);
+    let (xs, gs) = (values(x), values(grad));
+    let dw = match plan.kind {
+        ConvKind::Dense => dense::weight_grad(&xs, &gs, &plan.geometry, &d),
+        ConvKind::Depthwise => depthwise::weight_grad(&xs, &gs, &plan.geometry, &d),
+    };
+    tensor(dw, &weight.shape().dims::<4>())
 }
 
 #[derive(Debug)]
 struct CpuConvBackward;
 
-impl<B: Backend + CpuConv> Backward<B, 2> for CpuConvBackward {
+impl Backward<Flex, 2> for CpuConvBackward {
     type State = (NodeId, NodeId, ConvPlan);
 
     fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
         let [node_x, node_weight] = ops.parents;
-        let grad = grads.consume::<B>(&ops.node);
+        let grad = grads.consume::<Flex>(&ops.node);
         let (x_state, weight_state, plan) = ops.state;
-        let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
-        let weight = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(weight_state);
+        let x = checkpointer.retrieve_node_output::<FloatTensor<Flex>>(x_state);
+        let weight = checkpointer.retrieve_node_output::<FloatTensor<Flex>>(weight_state);
+        // Only the gradients asked for: the stem's input needs none.
         if let Some(node) = node_x {
-            let dx = B::cpu_conv2d_input_grad(x.clone(), weight.clone(), grad.clone(), plan);
-            grads.register::<B>(node.id, dx);
+            grads.register::<Flex>(node.id, input_grad(&x, &weight, &grad, plan));
         }
         if let Some(node) = node_weight {
-            grads.register::<B>(node.id, B::cpu_conv2d_weight_grad(x, weight, grad, plan));
+            grads.register::<Flex>(node.id, weight_grad(&x, &weight, &grad, plan));
         }
     }
 }
 
-impl<B: Backend + CpuConv, C: CheckpointStrategy> CpuConv for Autodiff<B, C> {
+impl<C: CheckpointStrategy> CpuConv for Autodiff<Flex, C> {
     fn cpu_conv2d(x: FloatTensor<Self>, weight: FloatTensor<Self>, plan: ConvPlan) -> FloatTensor<Self> {
         match CpuConvBackward
             .prepare::<C>([x.node(), weight.node()])
@@ -199,32 +186,12 @@ impl<B: Backend + CpuConv, C: CheckpointStrategy> CpuConv for Autodiff<B, C> {
             OpsKind::Tracked(mut prep) => {
                 let x_state = prep.checkpoint(&x);
                 let weight_state = prep.checkpoint(&weight);
-                let y = B::cpu_conv2d(x.into_primitive(), weight.into_primitive(), plan);
+                let y = Flex::cpu_conv2d(x.into_primitive(), weight.into_primitive(), plan);
                 prep.finish((x_state, weight_state, plan), y)
             }
-            OpsKind::UnTracked(prep) => prep.finish(B::cpu_conv2d(x.into_primitive(), weight.into_primitive(), plan)),
+            OpsKind::UnTracked(prep) => {
+                prep.finish(Flex::cpu_conv2d(x.into_primitive(), weight.into_primitive(), plan))
+            }
         }
-    }
-
-    // The two gradients as values: they are not differentiated again (no second-order
-    // gradients through this operation).
-    fn cpu_conv2d_input_grad(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        plan: ConvPlan,
-    ) -> FloatTensor<Self> {
-        let inner = B::cpu_conv2d_input_grad(x.into_primitive(), weight.into_primitive(), grad.into_primitive(), plan);
-        FloatTensor::<Self>::new(inner)
-    }
-
-    fn cpu_conv2d_weight_grad(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        plan: ConvPlan,
-    ) -> FloatTensor<Self> {
-        let inner = B::cpu_conv2d_weight_grad(x.into_primitive(), weight.into_primitive(), grad.into_primitive(), plan);
-        FloatTensor::<Self>::new(inner)
     }
 }
