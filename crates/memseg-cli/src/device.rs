@@ -67,7 +67,8 @@ pub fn parse(spec: &str) -> Result<Device> {
 fn cuda(index: usize, spec: &str) -> Result<Device> {
     // Burn's CUDA backend loads the driver and NVRTC on its first operation and panics on a
     // worker thread when either is missing; say what is missing before that.
-    crate::cuda_check::preflight(index).map_err(|e| anyhow::anyhow!("--device {spec}: {e}"))?;
+    let found = crate::cuda_check::preflight(index).map_err(|e| anyhow::anyhow!("--device {spec}: {e}"))?;
+    tracing::info!("--device {spec}: {found}");
     Ok(Device::cuda(index))
 }
 
