@@ -86,7 +86,8 @@ impl ConvBn {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        // Synchronised across ranks in data-parallel training when configured (memseg_nn::dist).
+        // memseg's kernels while training on the CPU; batch norm synchronised across ranks in
+        // data-parallel training when configured (memseg_nn::dist).
         memseg_nn::norm::batch_norm_act(&self.bn, memseg_nn::conv::conv2d(&self.conv, x), self.activation)
     }
 }
