@@ -234,10 +234,28 @@ pub fn load_state(
         );
     }
     let bytes = std::fs::read(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+    stage_optimizer_state_for(device);
     let optim = fresh
         .from_bytes(Bytes::from_bytes_vec(bytes))
         .map_err(|e| anyhow::anyhow!("{}: corrupt optimiser state ({e:?})", path.display()))?;
     Ok((model, optim, meta))
+}
+
+/// Burn's optimiser loading creates the momentum buffers on `Device::default()` and moves them
+/// to their parameters' device at the next step. In a build with the `cuda` feature that default
+/// is the GPU, which a CPU run may not have: for a CPU run, make the default the CPU
+/// (`BURN_DEVICE=flex`) unless the user chose one.
+fn stage_optimizer_state_for(device: &Device) {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    let on_cpu = matches!(
+        device.clone().inner().as_dispatch(),
+        burn::backend::DispatchDevice::Flex(_)
+    );
+    if on_cpu && std::env::var_os("BURN_DEVICE").is_none() {
+        // SAFETY: std's environment functions take its environment lock, and Burn reads
+        // BURN_DEVICE through them; nothing in this process reads it through libc's getenv.
+        ONCE.call_once(|| unsafe { std::env::set_var("BURN_DEVICE", "flex") });
+    }
 }
 
 /// One tensor of a burnpack file: name, parameter id, values.
