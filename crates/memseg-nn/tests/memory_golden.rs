@@ -8,6 +8,11 @@ use memseg_nn::memory::{Memory, MemoryOptions};
 use serde_json::Value;
 
 const TOL: f64 = 1e-5;
+/// The gamma gradient is one sum of b·d·h·w products (16,384 for d512) that largely cancel (it is
+/// -0.0205 there), so f32 summation order moves it relative to its small value: on an AVX2-only
+/// CPU (other reduction kernels in Burn's Flex than on AVX-512) it is 5.3e-5 off, 1.1e-6
+/// absolute, which is f32 rounding of such a sum. Every other tensor keeps TOL.
+const GAMMA_GRAD_TOL: f64 = 1e-4;
 
 fn fixture() -> Value {
     let text = include_str!("fixtures/memory_golden.json");
@@ -75,7 +80,12 @@ fn check(case: &str, variant: &str) {
     let gf = f.grad(&grads).expect("feature gradient");
     assert_close(&tag("grad_features"), &to_vec(gf), &floats(&c["grad_features"]), TOL);
     let gg = memory.gamma.val().grad(&grads).expect("gamma gradient");
-    assert_close(&tag("grad_gamma"), &to_vec(gg), &floats(&c["grad_gamma"]), TOL);
+    assert_close(
+        &tag("grad_gamma"),
+        &to_vec(gg),
+        &floats(&c["grad_gamma"]),
+        GAMMA_GRAD_TOL,
+    );
 }
 
 #[test]
