@@ -3,7 +3,7 @@ batch 1), the same timing protocol (warm-up, then the median and p90 of timed fo
 
 Run beside memseg in the same window (`memseg bench --vs-pytorch` does it); the mode is nchw
 (default), channels_last, or bf16 (autocast, channels_last):
-  /work/venv/bin/python tools/reference/bench_pytorch.py resnet18-os16-deeplabv3 688x512 2 7 nchw
+  <venv>/bin/python tools/reference/bench_pytorch.py resnet18-os16-deeplabv3 688x512 2 7 nchw
 
 With --serve the model stays loaded and the script answers requests on stdin, one JSON line
 each, so that `memseg bench` can interleave its own forwards with PyTorch's (the machine's

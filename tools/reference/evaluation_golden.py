@@ -4,7 +4,7 @@ bilinear half-pixel interpolation, arg-max) and the mIoU conventions, on a formu
 network from networks_golden.py.
 
 Regenerate:
-  /work/venv/bin/python tools/reference/evaluation_golden.py crates/memseg-train/tests/fixtures/evaluation_golden.json
+  <venv>/bin/python tools/reference/evaluation_golden.py crates/memseg-train/tests/fixtures/evaluation_golden.json
 """
 import json
 import math

@@ -3,8 +3,8 @@ networks_golden.py (state dict keys = memseg canonical names, strict) and compar
 for the fixed input with the logits memseg wrote next to the export (`--logits`).
 
 Regenerate / rerun (docs/weights.md):
-  memseg weights export --checkpoint RUN --out /tmp/m.safetensors --logits /tmp/m.json
-  /work/venv/bin/python tools/reference/export_roundtrip.py /tmp/m.safetensors /tmp/m.json
+  memseg weights export --checkpoint RUN --out D/m.safetensors --logits D/m.json
+  <venv>/bin/python tools/reference/export_roundtrip.py D/m.safetensors D/m.json
 Needs only torch and numpy (the safetensors header is parsed here).
 """
 import json

@@ -1,7 +1,8 @@
 """Golden values for memseg's memory module, written independently of the Rust code.
 
 Two variants:
-  * official: step by step as youngsjjn/MemSeg `model/memory.py` does it (reference.md 1.1):
+  * official: step by step as youngsjjn/MemSeg `model/memory.py` does it (docs/reference-facts.md,
+    "The memory module as the code implements it"):
     L2-normalised query, scores over the flattened batch, read weights detached, G = q + gamma*F~,
     score_query = softmax over all N positions of the batch, per-item loop with the max over all N,
     new M = normalize(M + update), TripletMarginLoss(margin=1) with mean, MSE compactness.
@@ -11,8 +12,8 @@ Two variants:
     each image (Eq. 11) then averaged over the batch.
 
 Inputs are formulas (shared with the Rust test) so the fixture holds outputs only.
-Regenerate:  /work/venv/bin/python tools/reference/memory_golden.py crates/memseg-nn/tests/fixtures/memory_golden.json
-(venv: python3 -m venv /work/venv && /work/venv/bin/pip install torch==2.9.1)
+Regenerate:  <venv>/bin/python tools/reference/memory_golden.py crates/memseg-nn/tests/fixtures/memory_golden.json
+(venv: python3 -m venv <venv> && <venv>/bin/pip install torch==2.9.1)
 """
 import json
 import math

@@ -8,8 +8,8 @@ shapes (the Rust test checks zero missing and zero unused), the encoder's aux an
 the decoder's logits at feature resolution and the whole network's logits at input resolution.
 
 Regenerate:
-  /work/venv/bin/python tools/reference/networks_golden.py crates/memseg-models/tests/fixtures/networks_golden.json
-(venv: python3 -m venv /work/venv && /work/venv/bin/pip install torch==2.9.1)
+  <venv>/bin/python tools/reference/networks_golden.py crates/memseg-models/tests/fixtures/networks_golden.json
+(venv: python3 -m venv <venv> && <venv>/bin/pip install torch==2.9.1)
 """
 import json
 import math

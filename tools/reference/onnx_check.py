@@ -6,8 +6,8 @@ uint8 mask with normalisation inside the graph.
 
 Run (docs/deployment.md records the output):
   cargo build --release -p memseg-cli
-  /work/venv/bin/pip install onnx onnxruntime
-  /work/venv/bin/python tools/reference/onnx_check.py [--memseg target/release/memseg] [NAME ...]
+  <venv>/bin/pip install onnx onnxruntime
+  <venv>/bin/python tools/reference/onnx_check.py [--memseg target/release/memseg] [NAME ...]
 """
 import argparse
 import os

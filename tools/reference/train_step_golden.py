@@ -19,8 +19,8 @@ signs from an integer hash both sides compute exactly): ||S(a - b)|| / ||S b|| e
 relative L2 difference of a and b (Johnson-Lindenstrauss), which keeps the fixture small.
 
 Regenerate:
-  /work/venv/bin/python tools/reference/train_step_golden.py crates/memseg-train/tests/fixtures/train_step_golden.json
-(venv: python3 -m venv /work/venv && /work/venv/bin/pip install torch==2.9.1)
+  <venv>/bin/python tools/reference/train_step_golden.py crates/memseg-train/tests/fixtures/train_step_golden.json
+(venv: python3 -m venv <venv> && <venv>/bin/pip install torch==2.9.1)
 """
 import json
 import math

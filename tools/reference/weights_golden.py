@@ -40,9 +40,9 @@ sigmoid_focal_loss), so `import_mmseg` puts a stub `mmcv.ops` in `sys.modules` f
 the modules built here uses an op.
 
 Regenerate (torchvision and mmseg only needed here, never in CI):
-  /work/venv/bin/pip install --no-deps torchvision==0.24.1
-  /work/venv/bin/pip install mmcv-lite==2.1.0 mmengine==0.10.7 mmsegmentation==1.2.2 ftfy regex
-  /work/venv/bin/python tools/reference/weights_golden.py crates/memseg-models/tests/fixtures
+  <venv>/bin/pip install --no-deps torchvision==0.24.1
+  <venv>/bin/pip install mmcv-lite==2.1.0 mmengine==0.10.7 mmsegmentation==1.2.2 ftfy regex
+  <venv>/bin/python tools/reference/weights_golden.py crates/memseg-models/tests/fixtures
 """
 import json
 import os

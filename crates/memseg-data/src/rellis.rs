@@ -3,7 +3,7 @@
 //! `train.lst` / `val.lst` / `test.lst` files ("image label" lines relative to `Rellis-3D/`).
 //!
 //! Raw ids are not contiguous; [`id_map`] turns them into the 19 train ids of MemSeg's table
-//! (reference.md section 1.6) or of the RELLIS benchmark's.
+//! (docs/reference-facts.md, "Label mappings") or of the RELLIS benchmark's.
 
 use crate::dataset::{IdMap, Sample};
 use crate::palette::{ClassInfo, IGNORE, Palette};
@@ -141,8 +141,8 @@ pub fn read_lst(root: &Path, list: &Path) -> Result<Vec<Sample>> {
     })
 }
 
-/// The official split as frame ranges (reference.md section 2), used when no `.lst` file is
-/// there: (sequence, first frame, last frame), inclusive.
+/// The official split as frame ranges (docs/reference-facts.md, "RELLIS-3D"), used when no
+/// `.lst` file is there: (sequence, first frame, last frame), inclusive.
 pub fn frame_ranges(split: &str) -> Result<&'static [(&'static str, u32, u32)]> {
     const TRAIN: [(&str, u32, u32); 4] = [
         ("00000", 308, 1705),

@@ -6,7 +6,7 @@ use crate::synth::{FRAMES_DIR, LABELS_DIR};
 use anyhow::{Result, bail};
 use std::path::Path;
 
-/// The sequence split most loaders use (reference.md section 2): 4,779 / 733 / 1,924 frames.
+/// The sequence split most loaders use (docs/reference-facts.md, "RUGD"): 4,779 / 733 / 1,924 frames.
 pub const TRAIN: [&str; 12] = [
     "park-2", "trail", "trail-3", "trail-4", "trail-6", "trail-9", "trail-10", "trail-11", "trail-12", "trail-14",
     "trail-15", "village",

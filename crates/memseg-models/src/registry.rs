@@ -74,7 +74,8 @@ impl fmt::Display for ModelSpec {
 }
 
 /// One row of the paper's Table I (RUGD, 24 classes) and what the official code measures for it
-/// (ptflops 0.7, reference.md section 8). GFLOPs are multiply-accumulates, without / with memory.
+/// (ptflops 0.7, docs/reference-facts.md, "Cost figures of the official code"). GFLOPs are
+/// multiply-accumulates, without / with memory.
 #[derive(Clone, Copy, Debug)]
 pub struct PaperRow {
     pub label: &'static str,

@@ -1,5 +1,5 @@
 //! ResNet18 and ResNet50 encoders, dilated to output stride 8 or 16 as the official MemSeg code
-//! does it (reference.md 1.2):
+//! does it (docs/reference-facts.md, "Encoders, decoders and where the memory sits"):
 //! - ResNet18 ("drn" backbone): every convolution of a dilated stage gets the stage's dilation
 //!   and stride 1, and so does the stage's downsample;
 //! - ResNet50 (semseg): only `conv2` of each block of a dilated stage is dilated, and the

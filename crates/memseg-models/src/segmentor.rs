@@ -152,7 +152,7 @@ impl Segmentor {
             DecoderKind::DaNet => Decoder::DaNet(DanetHead::new(out_ch, classes, device)),
         };
         // The official aux head keeps 256 hidden channels for ResNet and the block's own 96 for
-        // MobileNetV2 (reference.md 1.2, 8).
+        // MobileNetV2 (docs/reference-facts.md, "Encoders, decoders and where the memory sits").
         let aux_hidden = match spec.encoder {
             EncoderKind::MobileNetV2 => aux_ch,
             _ => 256,

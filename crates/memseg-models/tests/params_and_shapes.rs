@@ -100,11 +100,11 @@ fn unknown_model_lists_known_names() {
 
 #[test]
 fn multiply_accumulates_match_the_official_code() {
-    // reference.md section 8: ptflops on the official classes at 3 x 688 x 512 (H x W), without
-    // memory, counting what those classes run (their DeepLabv3 class computes the aux head in eval
-    // mode too). DANet's official figure is 23.87 (the paper's 25.61 does not reproduce from it);
-    // MobileNetV2, whose official figure (8.17) matches no count of this network, is tested
-    // separately below.
+    // docs/reference-facts.md, "Cost figures of the official code": ptflops on the official
+    // classes at 3 x 688 x 512 (H x W), without memory, counting what those classes run (their
+    // DeepLabv3 class computes the aux head in eval mode too). DANet's official figure is 23.87
+    // (the paper's 25.61 does not reproduce from it); MobileNetV2, whose official figure (8.17)
+    // matches no count of this network, is tested separately below.
     let device = Device::flex();
     for (name, official) in [
         ("resnet18-os16-upsampling", 23.94),

@@ -136,8 +136,8 @@ fn computed_hash<M: Message>() -> String {
 
 #[test]
 fn type_hashes_are_reproduced_from_the_type_descriptions() {
-    // The constants are the ones ROS 2 generates (Image's also appears in shared/notes, measured
-    // against hiroz-msgs); recomputing them checks the RIHS01 JSON and the field lists.
+    // The constants are the ones ROS 2 generates (Image's also appears in docs/reference-facts.md,
+    // measured against hiroz-msgs); recomputing them checks the RIHS01 JSON and the field lists.
     assert_eq!(computed_hash::<Time>(), Time::TYPE_HASH);
     assert_eq!(computed_hash::<Header>(), Header::TYPE_HASH);
     assert_eq!(computed_hash::<Float32>(), Float32::TYPE_HASH);
