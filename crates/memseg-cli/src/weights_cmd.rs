@@ -1,7 +1,7 @@
 //! `memseg weights`: import ImageNet / PyTorch checkpoints into memseg's naming, export a memseg
 //! checkpoint as safetensors with PyTorch-style names (docs/weights.md).
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use burn::tensor::{Device, Tensor, TensorData};
 use clap::{Args, Subcommand};
 use memseg_models::import::{Format, write_canonical_bpk, write_safetensors};
@@ -153,8 +153,7 @@ fn export(a: ExportArgs) -> Result<()> {
             "shape": dims,
             "logits": values,
         });
-        std::fs::write(&path, serde_json::to_vec(&json)?)
-            .with_context(|| format!("{}: cannot write", path.display()))?;
+        memseg_data::io::atomic_write(&path, &serde_json::to_vec(&json)?)?;
         println!("wrote logits {dims:?} to {}", path.display());
     }
     Ok(())

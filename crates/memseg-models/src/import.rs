@@ -12,7 +12,7 @@
 use crate::formula::tensor_ids;
 use crate::registry::DecoderKind;
 use crate::segmentor::Segmentor;
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use burn::module::{Module, ModuleMapper, Param};
 use burn::store::burn_pack::{Tensor as PackTensor, Writer};
 use burn::store::{BurnpackStore, ModuleStore, PytorchStore, SafetensorsStore, bridge};
@@ -930,13 +930,12 @@ pub fn write_canonical_bpk<M: Module>(
         .map(|(n, d)| bridge::from_data(d, n, None))
         .collect();
     let count = tensors.len();
-    Writer::new(tensors)
+    let bytes = Writer::new(tensors)
         .with_metadata("memseg", "canonical-names")
         .with_metadata("source", source)
-        .auto_extension(false)
-        .overwrite(true)
-        .write_to_file(out)
-        .map_err(|e| anyhow::anyhow!("{}: cannot write ({e:?})", out.display()))?;
+        .into_bytes()
+        .map_err(|e| anyhow::anyhow!("{}: cannot encode ({e:?})", out.display()))?;
+    memseg_data::io::atomic_write(out, &bytes)?;
     Ok(count)
 }
 
@@ -1012,7 +1011,7 @@ pub fn write_safetensors_tensors(
     for b in blobs {
         file.extend_from_slice(&b);
     }
-    std::fs::write(out, file).with_context(|| format!("{}: cannot write", out.display()))?;
+    memseg_data::io::atomic_write(out, &file)?;
     Ok(tensors.len())
 }
 
