@@ -5,6 +5,27 @@ use burn::backend::Flex;
 use burn::backend::tensor::FloatTensor;
 use burn::tensor::{Device, TensorData};
 use std::borrow::Cow;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+static CPU_KERNELS: AtomicBool = AtomicBool::new(true);
+
+/// Turns memseg's CPU training kernels (convolution, fused batch norm + activation, bilinear
+/// resize) on or off for the whole process. They are on unless this is called: off, training on
+/// Flex runs Burn's own operations, which is there to compare the two (the f32 step-parity test,
+/// `memseg bench-train --burn-ops`).
+pub fn set_cpu_kernels(enabled: bool) {
+    CPU_KERNELS.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether memseg's CPU training kernels are on ([`set_cpu_kernels`]).
+pub fn cpu_kernels() -> bool {
+    CPU_KERNELS.load(Ordering::Relaxed)
+}
+
+/// Whether memseg's kernels may run on `device`: they are on and it is Flex.
+pub(crate) fn kernels_run_on(device: &Device) -> bool {
+    cpu_kernels() && is_flex(device)
+}
 
 /// Whether `device` is Burn's Flex CPU backend, with or without autodiff.
 pub(crate) fn is_flex(device: &Device) -> bool {

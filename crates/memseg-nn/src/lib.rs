@@ -10,5 +10,6 @@ pub mod memory;
 pub mod norm;
 pub mod resize;
 
+pub use flex::{cpu_kernels, set_cpu_kernels};
 pub use loss::{IGNORE_INDEX, masked_cross_entropy, masked_cross_entropy_sums};
 pub use memory::{MaxScope, Memory, MemoryOptions, MemoryTrainOutput, Reduction, SoftmaxScope};

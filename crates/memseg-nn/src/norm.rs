@@ -9,7 +9,7 @@
 //! variance, which also move the running statistics.
 
 use crate::dist;
-use crate::flex::{is_flex, tensor, values};
+use crate::flex::{kernels_run_on, tensor, values};
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -56,7 +56,7 @@ pub fn batch_norm_act(bn: &BatchNorm, x: Tensor<4>, activation: Activation) -> T
     let device = x.device();
     let training = device.is_autodiff() && bn.training.is_enabled();
     let synchronised = dist::world() > 1 && dist::settings().sync_batch_norm;
-    let on_flex = is_flex(&device);
+    let on_flex = kernels_run_on(&device);
     if !training || synchronised || !on_flex || x.dtype() != DType::F32 {
         return activation.apply(dist::batch_norm(bn, x));
     }

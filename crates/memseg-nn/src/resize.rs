@@ -6,7 +6,7 @@
 //! of those rows, which vectorises; the backward runs the same two steps transposed. Source
 //! positions follow Burn's and PyTorch's conventions for both corner settings.
 
-use crate::flex::{is_flex, tensor, values};
+use crate::flex::{kernels_run_on, tensor, values};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
@@ -26,7 +26,7 @@ pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2], align_corners: bool) -> T
         return x;
     }
     let device = x.device();
-    let on_flex = is_flex(&device);
+    let on_flex = kernels_run_on(&device);
     // Training only: inference keeps Burn's resize (and the goldens measured against it).
     if !on_flex || !device.is_autodiff() || x.dtype() != DType::F32 || h == 0 || w == 0 {
         return interpolate(

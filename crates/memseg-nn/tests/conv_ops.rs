@@ -197,6 +197,17 @@ fn dense_convolutions_match_the_definition() {
     }
 }
 
+/// Each thread keeps its column matrix between calls: a small padded convolution after a large
+/// one must see none of the large one's values where its padding is.
+#[test]
+fn a_kept_column_matrix_leaks_nothing_into_the_next_convolution() {
+    for batch in [1, 3] {
+        check(case(batch, 8, 4, (16, 18), 3, 1, 1, 1));
+        check(case(batch, 2, 3, (5, 4), 3, 1, 2, 2));
+        check(case(batch, 3, 2, (6, 5), 3, 2, 3, 1));
+    }
+}
+
 #[test]
 fn dense_convolution_with_bias_matches_the_definition() {
     check(Case {

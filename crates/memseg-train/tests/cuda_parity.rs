@@ -4,56 +4,20 @@
 //! tolerances (relative per tensor): 1e-3 for logits and losses, 1e-2 for weight changes.
 #![cfg(feature = "cuda")]
 
-use burn::module::{Module, ModuleVisitor, Param};
+use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
-use memseg_data::loader::Batch;
-use memseg_models::Segmentor;
 use memseg_train::Config;
 use memseg_train::checkpoint::{self, CheckpointMeta, build_model};
 use memseg_train::trainer::{optimizer, train_step};
-use std::collections::BTreeMap;
 
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f64> {
-    t.into_data().convert::<f64>().try_to_vec::<f64>().unwrap()
-}
+mod common;
+use common::{batch, snapshot, values};
 
 fn relative(a: &[f64], b: &[f64]) -> (f64, f64) {
     let norm = b.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-30);
     let diff = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt();
     let max_abs = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
     (diff / norm, max_abs)
-}
-
-fn snapshot(m: &Segmentor) -> BTreeMap<String, Vec<f64>> {
-    struct C(Vec<String>, BTreeMap<String, Vec<f64>>);
-    impl ModuleVisitor for C {
-        fn enter_module(&mut self, name: &str, _: &str) {
-            self.0.push(name.to_string());
-        }
-        fn exit_module(&mut self, _: &str, _: &str) {
-            self.0.pop();
-        }
-        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
-            self.1.insert(self.0.join("."), values(p.val()));
-        }
-    }
-    let mut c = C(Vec::new(), BTreeMap::new());
-    m.valid().visit(&mut c);
-    c.1
-}
-
-fn batch() -> Batch {
-    let (b, h, w) = (2, 64, 64);
-    Batch {
-        batch: b,
-        height: h,
-        width: w,
-        images: (0..b * 3 * h * w).map(|i| ((i as f32) * 0.37).sin()).collect(),
-        labels: (0..b * h * w)
-            .map(|i| if i % 17 == 0 { 255 } else { ((i / 40) % 5) as u8 })
-            .collect(),
-        indices: vec![0, 1],
-    }
 }
 
 #[test]

@@ -9,6 +9,32 @@ use super::gemm::{Operand, gemm};
 use super::geometry::{ConvDims, ConvGeometry};
 use super::im2col::{col2im_channel, im2col_channel};
 use rayon::prelude::*;
+use std::cell::RefCell;
+
+thread_local! {
+    /// This thread's column matrix, kept between calls. At training sizes a column matrix is
+    /// tens of MB: allocated afresh per call it came from mmap, and every call paid the page
+    /// faults and the zeroing of it (a tenth of a ResNet18 step at 512 x 512) before im2col
+    /// overwrote it anyway.
+    static COLUMNS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on a scratch column matrix of `len` values whose contents are undefined: this
+/// thread's kept one, or a fresh one if that is in use (a rayon thread that steals work while a
+/// caller up its stack holds it).
+fn with_columns<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    COLUMNS.with(|kept| match kept.try_borrow_mut() {
+        Ok(mut columns) => {
+            if columns.len() < len {
+                // Grow without copying what is there: the contents are scratch.
+                columns.clear();
+                columns.resize(len, 0.0);
+            }
+            f(&mut columns[..len])
+        }
+        Err(_) => f(&mut vec![0.0; len]),
+    })
+}
 
 fn images_in_parallel(d: &ConvDims) -> bool {
     d.batch >= rayon::current_num_threads()
@@ -38,26 +64,24 @@ fn col2im(columns: &[f32], g: &ConvGeometry, d: &ConvDims, image: &mut [f32], pa
 }
 
 /// Runs `per_image(b, output_b, scratch)` for every image, over the pool or serially (then
-/// `per_image` is told to parallelise inside).
+/// `per_image` is told to parallelise inside); `scratch` holds `scratch_len` undefined values.
 fn for_each_image(
     d: &ConvDims,
     out: &mut [f32],
     out_per_image: usize,
     scratch_len: usize,
-    per_image: impl Fn(usize, &mut [f32], &mut Vec<f32>, bool) + Sync,
+    per_image: impl Fn(usize, &mut [f32], &mut [f32], bool) + Sync,
 ) {
     if images_in_parallel(d) {
         out.par_chunks_mut(out_per_image)
             .enumerate()
-            .for_each_init(Vec::new, |scratch, (b, o)| {
-                scratch.resize(scratch_len, 0.0);
-                per_image(b, o, scratch, false)
-            });
+            .for_each(|(b, o)| with_columns(scratch_len, |scratch| per_image(b, o, scratch, false)));
     } else {
-        let mut scratch = vec![0.0; scratch_len];
-        for (b, o) in out.chunks_mut(out_per_image).enumerate() {
-            per_image(b, o, &mut scratch, true);
-        }
+        with_columns(scratch_len, |scratch| {
+            for (b, o) in out.chunks_mut(out_per_image).enumerate() {
+                per_image(b, o, scratch, true);
+            }
+        });
     }
 }
 
@@ -115,13 +139,12 @@ pub fn weight_grad(x: &[f32], grad: &[f32], g: &ConvGeometry, d: &ConvDims) -> V
     let (cin, cout, plane, out_plane) = (d.in_channels, d.out_channels, d.in_plane(), d.out_plane());
     let k = cin * g.taps();
     let scratch = if g.is_pointwise() { 0 } else { k * out_plane };
-    let accumulate = |b: usize, dw: &mut [f32], columns: &mut Vec<f32>, first: bool, parallel: bool| {
+    let accumulate = |b: usize, dw: &mut [f32], columns: &mut [f32], first: bool, parallel: bool| {
         let x_b = &x[b * cin * plane..(b + 1) * cin * plane];
         let grad_b = Operand::rows(&grad[b * cout * out_plane..(b + 1) * cout * out_plane], out_plane);
         let columns_t = if g.is_pointwise() {
             Operand::transposed(x_b, plane)
         } else {
-            columns.resize(scratch, 0.0);
             im2col(x_b, g, d, columns, parallel);
             Operand::transposed(columns, out_plane)
         };
@@ -135,10 +158,11 @@ pub fn weight_grad(x: &[f32], grad: &[f32], g: &ConvGeometry, d: &ConvDims) -> V
             .into_par_iter()
             .map(|t| {
                 let mut dw = vec![0.0; cout * k];
-                let mut columns = Vec::new();
-                for (i, b) in (t * per..((t + 1) * per).min(d.batch)).enumerate() {
-                    accumulate(b, &mut dw, &mut columns, i == 0, false);
-                }
+                with_columns(scratch, |columns| {
+                    for (i, b) in (t * per..((t + 1) * per).min(d.batch)).enumerate() {
+                        accumulate(b, &mut dw, columns, i == 0, false);
+                    }
+                });
                 dw
             })
             .collect();
@@ -150,10 +174,11 @@ pub fn weight_grad(x: &[f32], grad: &[f32], g: &ConvGeometry, d: &ConvDims) -> V
         dw
     } else {
         let mut dw = vec![0.0; cout * k];
-        let mut columns = Vec::new();
-        for b in 0..d.batch {
-            accumulate(b, &mut dw, &mut columns, b == 0, true);
-        }
+        with_columns(scratch, |columns| {
+            for b in 0..d.batch {
+                accumulate(b, &mut dw, columns, b == 0, true);
+            }
+        });
         dw
     }
 }

@@ -17,7 +17,7 @@ mod im2col;
 
 pub use geometry::{ConvDims, ConvGeometry};
 
-use crate::flex::{is_flex, tensor, values};
+use crate::flex::{kernels_run_on, tensor, values};
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -75,7 +75,8 @@ pub fn plan(conv: &Conv2d, channels: usize) -> Option<ConvPlan> {
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let plan = plan(conv, x.dims()[1]);
     // Training only: inference keeps Burn's forward (and the goldens measured against it).
-    let Some(plan) = plan.filter(|_| x.dtype() == DType::F32 && x.device().is_autodiff() && is_flex(&x.device()))
+    let Some(plan) =
+        plan.filter(|_| x.dtype() == DType::F32 && x.device().is_autodiff() && kernels_run_on(&x.device()))
     else {
         return conv.forward(x);
     };
