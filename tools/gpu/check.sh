@@ -5,7 +5,8 @@
 #     changes (crates/memseg-train/tests/cuda_parity.rs);
 #  2. training throughput at batch 8, 512x512, ResNet18-DeepLabv3 and MobileNetV2-Upsampling with
 #     and without memory, memseg beside PyTorch on the same GPU (memseg bench-train --vs-pytorch).
-# Results go to $OUT (default out/gpu): copy the tables into docs/benchmarks.md with the date and card.
+# Results go to $OUT (default out/gpu): the tables go into docs/benchmarks.md (current figures, with
+# the card) and docs/history/benchmarks.md (the dated run).
 set -uo pipefail
 OUT=${OUT:-out/gpu}
 mkdir -p "$OUT"
@@ -18,5 +19,5 @@ date -u +%FT%TZ | tee "$OUT/date.txt"
 timeout 150 target/gpu/cuda_parity --nocapture --test-threads 1 2>&1 | tee "$OUT/cuda_parity.txt"
 for model in mobilenetv2-os16-upsampling resnet18-os16-deeplabv3; do
   timeout 130 target/gpu/memseg bench-train --model "$model" --device cuda:0 --batch 8 --input 512x512 \
-    --warmup 3 --iters 10 --vs-pytorch --python python3 2>&1 | tee "$OUT/train-$model.txt"
+    --warmup 3 --iters 5 --rounds 3 --vs-pytorch --python python3 2>&1 | tee "$OUT/train-$model.txt"
 done

@@ -4,8 +4,16 @@ recipe (CE with ignore 255 + 0.4 aux CE + 0.05 triplet, SGD momentum 0.9, weight
 the same timing protocol (warm-up steps, then the median and p90 of timed steps). Prints one
 JSON line: step times, images per second, peak memory (CUDA: max allocated; CPU: peak RSS).
 
-  /work/venv/bin/python tools/reference/train_bench_pytorch.py resnet18-os16-deeplabv3 8 512x512 2 5 cpu mem
+  <venv>/bin/python tools/reference/train_bench_pytorch.py resnet18-os16-deeplabv3 8 512x512 2 5 cpu mem
   python tools/reference/train_bench_pytorch.py mobilenetv2-os16-upsampling 8 512x512 3 10 cuda nomem
+
+With --serve the model and optimiser stay loaded and the script answers requests on stdin, one
+JSON line each, so that `memseg bench-train` can alternate its own steps with PyTorch's in
+rounds (the machine's speed drifts over minutes; rounds in turn give both sides the same
+conditions):
+  after the warm-up:  {"ready": true, "framework": ..., "device": ...}
+  "run N"          -> {"times_ms": [N timed steps]}
+  "done" or EOF    -> {"peak_mb": ..., "peak_kind": ...}, then exit
 """
 import json
 import os
@@ -23,56 +31,93 @@ from networks_golden import build  # noqa: E402
 CLASSES = 24
 
 
-def main(name, batch, size, warmup, iters, device, memory):
-    torch.set_default_dtype(torch.float32)  # networks_golden sets float64 for its fixtures
-    torch.set_num_threads(int(os.environ.get("THREADS", str(os.cpu_count()))))
-    h, w = (int(v) for v in size.split("x"))
-    dev = torch.device("cuda" if device.startswith("cuda") else "cpu")
-    model = build(name, CLASSES).float().to(dev).train()
-    gen = torch.Generator().manual_seed(0)
-    x = torch.randn(batch, 3, h, w, generator=gen).to(dev)
-    y = torch.randint(0, CLASSES, (batch, h, w), generator=gen).to(dev)
-    y[:, ::7, ::5] = 255
-    items = None  # K x D, made at the first step once D is known
-    gamma = torch.tensor(0.1, device=dev)
-    opt = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9, weight_decay=1e-4)
-    times = []
-    if dev.type == "cuda":
-        torch.cuda.reset_peak_memory_stats()
-    for i in range(warmup + iters):
-        if dev.type == "cuda":
+class Trainer:
+    """One network, its batch, optimiser and memory items, ready to run timed steps."""
+
+    def __init__(self, name, batch, size, device, memory):
+        torch.set_default_dtype(torch.float32)  # networks_golden sets float64 for its fixtures
+        torch.set_num_threads(int(os.environ.get("THREADS", str(os.cpu_count()))))
+        h, w = (int(v) for v in size.split("x"))
+        self.size = (h, w)
+        self.dev = torch.device("cuda" if device.startswith("cuda") else "cpu")
+        self.memory = memory
+        self.model = build(name, CLASSES).float().to(self.dev).train()
+        self.gen = torch.Generator().manual_seed(0)
+        self.x = torch.randn(batch, 3, h, w, generator=self.gen).to(self.dev)
+        y = torch.randint(0, CLASSES, (batch, h, w), generator=self.gen)
+        y[:, ::7, ::5] = 255
+        self.y = y.to(self.dev)
+        self.items = None  # K x D, made at the first step once D is known
+        self.gamma = torch.tensor(0.1, device=self.dev)
+        self.opt = torch.optim.SGD(self.model.parameters(), lr=0.01, momentum=0.9, weight_decay=1e-4)
+        if self.dev.type == "cuda":
+            torch.cuda.reset_peak_memory_stats()
+        self.row = dict(model=name + ("-mem" if memory else ""), framework=f"pytorch {torch.__version__}",
+                        device=torch.cuda.get_device_name() if self.dev.type == "cuda" else f"cpu x{torch.get_num_threads()}",
+                        batch=batch)
+
+    def step(self):
+        """One training step; its time in seconds."""
+        model, (h, w) = self.model, self.size
+        if self.dev.type == "cuda":
             torch.cuda.synchronize()
         t = time.perf_counter()
-        aux_in, f = model.encoder(x)
+        aux_in, f = model.encoder(self.x)
         loss = 0.0
-        if memory:
-            if items is None:
-                items = F.normalize(torch.rand(CLASSES, f.shape[1], generator=gen), dim=1).to(dev)
-            f, triplet, _, items = official(f, items, gamma)
+        if self.memory:
+            if self.items is None:
+                self.items = F.normalize(torch.rand(CLASSES, f.shape[1], generator=self.gen), dim=1).to(self.dev)
+            f, triplet, _, self.items = official(f, self.items, self.gamma)
             loss = 0.05 * triplet
         logits = F.interpolate(model.decoder(f), size=(h, w), mode="bilinear", align_corners=True)
-        loss = loss + F.cross_entropy(logits, y, ignore_index=255)
+        loss = loss + F.cross_entropy(logits, self.y, ignore_index=255)
         if model.aux is not None:
             aux = F.interpolate(model.aux(aux_in), size=(h, w), mode="bilinear", align_corners=True)
-            loss = loss + 0.4 * F.cross_entropy(aux, y, ignore_index=255)
-        opt.zero_grad(set_to_none=True)
+            loss = loss + 0.4 * F.cross_entropy(aux, self.y, ignore_index=255)
+        self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        opt.step()
+        self.opt.step()
         float(loss.detach())  # wait for the step
-        if dev.type == "cuda":
+        if self.dev.type == "cuda":
             torch.cuda.synchronize()
-        if i >= warmup:
-            times.append(time.perf_counter() - t)
-    times.sort()
+        return time.perf_counter() - t
+
+    def peak(self):
+        if self.dev.type == "cuda":
+            return dict(peak_mb=torch.cuda.max_memory_allocated() / 1e6, peak_kind="cuda max allocated")
+        return dict(peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3, peak_kind="peak RSS")
+
+
+def main(name, batch, size, warmup, iters, device, memory):
+    trainer = Trainer(name, batch, size, device, memory)
+    for _ in range(warmup):
+        trainer.step()
+    times = sorted(trainer.step() for _ in range(iters))
     p90 = times[min(len(times), -(-len(times) * 9 // 10)) - 1]
     median = times[len(times) // 2]
-    peak = torch.cuda.max_memory_allocated() / 1e6 if dev.type == "cuda" else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
-    print(json.dumps(dict(model=name + ("-mem" if memory else ""), framework=f"pytorch {torch.__version__}",
-                          device=torch.cuda.get_device_name() if dev.type == "cuda" else f"cpu x{torch.get_num_threads()}",
-                          batch=batch, median_ms=1e3 * median, p90_ms=1e3 * p90, images_per_s=batch / median,
-                          peak_mb=peak, peak_kind="cuda max allocated" if dev.type == "cuda" else "peak RSS")))
+    print(json.dumps(dict(**trainer.row, median_ms=1e3 * median, p90_ms=1e3 * p90, images_per_s=batch / median,
+                          **trainer.peak())))
+
+
+def serve(name, batch, size, warmup, device, memory):
+    trainer = Trainer(name, batch, size, device, memory)
+    for _ in range(warmup):
+        trainer.step()
+    print(json.dumps(dict(ready=True, **trainer.row)), flush=True)
+    for line in sys.stdin:
+        words = line.split()
+        if words[:1] == ["run"] and len(words) == 2:
+            print(json.dumps(dict(times_ms=[1e3 * trainer.step() for _ in range(int(words[1]))])), flush=True)
+        elif words[:1] == ["done"]:
+            break
+        else:
+            print(json.dumps(dict(error=f"unknown request {line.strip()!r}")), flush=True)
+    print(json.dumps(trainer.peak()), flush=True)
 
 
 if __name__ == "__main__":
-    a = sys.argv[1:]
-    main(a[0], int(a[1]), a[2], int(a[3]), int(a[4]), a[5], a[6] == "mem")
+    a = [v for v in sys.argv[1:] if v != "--serve"]
+    if "--serve" in sys.argv[1:]:
+        serve(a[0], int(a[1]), a[2], int(a[3]), a[5], a[6] == "mem")
+    else:
+        main(a[0], int(a[1]), a[2], int(a[3]), int(a[4]), a[5], a[6] == "mem")

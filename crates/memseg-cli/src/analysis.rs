@@ -37,14 +37,15 @@ pub struct RobustnessArgs {
     pub out: PathBuf,
 }
 
-const COLORS: [[u8; 3]; 6] = [
-    [31, 119, 180],
-    [214, 39, 40],
-    [44, 160, 44],
-    [148, 103, 189],
-    [255, 127, 14],
-    [23, 190, 207],
-];
+/// The x axis of a sweep: what the strength is, and where the image is unchanged.
+fn strength_axis(kind: ShiftKind) -> &'static str {
+    match kind {
+        ShiftKind::Gamma => "gamma exponent s, v -> v^s (1 = unchanged)",
+        ShiftKind::Brightness => "brightness factor (1 = unchanged)",
+        ShiftKind::Contrast => "contrast factor about mid-grey (1 = unchanged)",
+        ShiftKind::Temperature => "colour temperature shift (0 = unchanged, > 0 warmer)",
+    }
+}
 
 pub fn robustness(a: RobustnessArgs) -> Result<()> {
     let device = Device::flex();
@@ -118,7 +119,17 @@ pub fn robustness(a: RobustnessArgs) -> Result<()> {
             per_model.insert(path.display().to_string(), serde_json::json!(values));
             results.push((meta.config.model.name.clone(), values));
         }
-        let mut series = Vec::new();
+        let mut chart = plot::Chart::new(
+            format!(
+                "Robustness to {} on the {} split ({} images)",
+                kind.name(),
+                a.split,
+                ds.len()
+            ),
+            strength_axis(kind),
+            "mIoU (%)",
+        )
+        .x_ticks(strengths.iter().map(|&s| s as f64).collect());
         for (k, arm) in arms.iter().enumerate() {
             let runs: Vec<&Vec<f64>> = results.iter().filter(|(m, _)| m == arm).map(|(_, v)| v).collect();
             let stats: Vec<(f64, f64)> = (0..strengths.len())
@@ -141,27 +152,24 @@ pub fn robustness(a: RobustnessArgs) -> Result<()> {
                 .zip(&stats)
                 .map(|(&s, (m, _))| (s as f64, *m))
                 .collect();
-            series.push((points, Rgb(COLORS[k % COLORS.len()])));
+            let name = if runs.len() > 1 {
+                format!("{arm} (mean of {} runs)", runs.len())
+            } else {
+                arm.clone()
+            };
+            chart = chart.series(plot::Series::new(name, points, plot::COLORS[k % plot::COLORS.len()]).with_markers());
             per_model.insert(format!("{arm} (mean, sd)"), serde_json::json!(stats));
         }
-        let chart = plot::line_chart(&series, 640, 360);
-        write_png_rgb(&a.out.join(format!("{}.png", kind.name())), &chart)?;
+        plot::write_chart(&chart, &a.out.join(format!("{}.png", kind.name())), true)?;
         per_model.insert("strengths".into(), serde_json::json!(strengths));
         report.insert(kind.name().into(), serde_json::Value::Object(per_model));
     }
-    let legend: Vec<String> = arms
-        .iter()
-        .enumerate()
-        .map(|(k, m)| format!("{m} = rgb{:?}", COLORS[k % COLORS.len()]))
-        .collect();
-    report.insert("legend".into(), serde_json::json!(legend));
     atomic_write(
         &a.out.join("robustness.json"),
         serde_json::to_string_pretty(&report)?.as_bytes(),
     )?;
     println!(
-        "\nplots (x: shift strength, y: mean mIoU per model; {}) and robustness.json in {}",
-        legend.join(", "),
+        "\nplots (<shift>.png and .svg: mIoU per model against shift strength) and robustness.json in {}",
         a.out.display()
     );
     Ok(())

@@ -1,13 +1,15 @@
 //! `memseg bench`: inference latency, frames per second and peak memory of Burn and the fast
-//! runtime, with PyTorch timed beside them (tools/reference/bench_pytorch.py), and the helpers
-//! the training benchmark shares (peak RSS, the PyTorch scripts).
+//! runtime, with PyTorch timed beside them (tools/reference/bench_pytorch.py), and the peak-RSS
+//! helpers the training benchmark shares.
 
-use anyhow::{Context, Result, bail};
+use crate::pytorch::{Server, median_p90};
+use anyhow::{Result, bail};
 use burn::module::Module;
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::Args;
 use memseg_models::{BuildOptions, Segmentor, lookup};
-use std::path::{Path, PathBuf};
+use serde::Serialize;
+use std::path::PathBuf;
 use std::time::Instant;
 
 #[derive(Args)]
@@ -25,7 +27,7 @@ pub struct BenchArgs {
     #[arg(long, default_value = "cpu")]
     pub device: String,
     /// Also time PyTorch (tools/reference/bench_pytorch.py, fp32 NCHW and channels_last, bf16
-    /// autocast) in the same run, with this Python (default: $MEMSEG_PYTHON or /work/venv/bin/python):
+    /// autocast) in the same run, with `--python` (else $MEMSEG_PYTHON, else python3 on PATH):
     /// in `--rounds` rounds of `--iters` forwards, memseg's and PyTorch's in turn.
     #[arg(long)]
     pub vs_pytorch: bool,
@@ -44,6 +46,42 @@ pub struct BenchArgs {
     pub classes: usize,
     #[arg(long)]
     pub json: bool,
+}
+
+/// The CPU's model and the vector extensions the kernels dispatch on, e.g. "AMD EPYC (AVX2, FMA;
+/// no AVX-512)", for benchmark reports: figures from different CPUs are not comparable.
+pub(crate) fn cpu_description() -> String {
+    static DESCRIPTION: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    DESCRIPTION.get_or_init(read_cpu_description).clone()
+}
+
+fn read_cpu_description() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |name: &str| {
+        info.lines()
+            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == name))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    let model = field("model name").unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let flags: Vec<String> = field("flags")
+        .unwrap_or_default()
+        .split_whitespace()
+        .map(str::to_string)
+        .collect();
+    let has = |f: &str| flags.iter().any(|x| x == f);
+    let mut isa: Vec<&str> = [("avx512f", "AVX-512"), ("avx2", "AVX2"), ("fma", "FMA")]
+        .into_iter()
+        .filter(|(flag, _)| has(flag))
+        .map(|(_, name)| name)
+        .collect();
+    if flags.is_empty() {
+        return model;
+    }
+    if !has("avx512f") {
+        isa.push("no AVX-512");
+    }
+    format!("{model} ({})", isa.join(", ").replacen(", no", "; no", 1))
 }
 
 /// Peak resident set size of this process so far, in bytes (Linux).
@@ -83,151 +121,93 @@ fn timings(warmup: usize, iters: usize, run: impl FnMut()) -> (f64, f64) {
     median_p90(&mut timed_runs(warmup, iters, run))
 }
 
-/// The Python that runs the PyTorch side of a benchmark: `--python`, else `$MEMSEG_PYTHON`,
-/// else the venv of tools/reference.
-fn pytorch_python(arg: &Option<PathBuf>) -> PathBuf {
-    arg.clone()
-        .or_else(|| std::env::var_os("MEMSEG_PYTHON").map(PathBuf::from))
-        .unwrap_or_else(|| PathBuf::from("/work/venv/bin/python"))
-}
-
-/// A script of tools/reference/ (`$MEMSEG_REFERENCE_DIR` overrides the source tree's folder,
-/// for a binary run away from its checkout).
-fn reference_script(name: &str) -> PathBuf {
-    std::env::var_os("MEMSEG_REFERENCE_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/reference"))
-        .join(name)
-}
-
-/// The command that runs `script` of tools/reference/ with `args` on `threads` threads, and the
-/// script's path.
-fn pytorch_command(
-    python: &Option<PathBuf>,
-    script: &str,
-    args: &[String],
-    threads: usize,
-) -> (std::process::Command, PathBuf) {
-    let script = reference_script(script);
-    let mut cmd = std::process::Command::new(pytorch_python(python));
-    cmd.arg(&script).args(args).env("THREADS", threads.to_string());
-    (cmd, script)
-}
-
-/// Runs a PyTorch script of tools/reference/ on `threads` threads and reads the one JSON
-/// value it prints.
-pub(crate) fn run_pytorch(
-    python: &Option<PathBuf>,
-    script: &str,
-    args: &[String],
-    threads: usize,
-) -> Result<serde_json::Value> {
-    let (mut cmd, script) = pytorch_command(python, script, args, threads);
-    let out = cmd
-        .output()
-        .with_context(|| format!("{}: cannot run PyTorch (--python)", cmd.get_program().display()))?;
-    if !out.status.success() {
-        bail!(
-            "{}: PyTorch benchmark failed: {}",
-            script.display(),
-            String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("")
-        );
-    }
-    serde_json::from_slice(&out.stdout).with_context(|| format!("{}: unreadable output", script.display()))
-}
-
 /// One side of the interleaved comparison: memseg's forwards run here, PyTorch's in a server.
 enum Runner<'a> {
     Ours(Box<dyn FnMut() + 'a>),
-    Torch(PytorchServer),
-}
-
-/// A PyTorch benchmark kept loaded (`bench_pytorch.py --serve`): warmed up once, then timed on
-/// request, one JSON line per request.
-struct PytorchServer {
-    child: std::process::Child,
-    stdin: std::process::ChildStdin,
-    stdout: std::io::BufReader<std::process::ChildStdout>,
-    what: String,
-}
-
-impl PytorchServer {
-    fn start(python: &Option<PathBuf>, args: &[String], threads: usize) -> Result<Self> {
-        let (mut cmd, script) = pytorch_command(python, "bench_pytorch.py", args, threads);
-        let what = format!("{} {}", script.display(), args.join(" "));
-        let mut child = cmd
-            .arg("--serve")
-            .stdin(std::process::Stdio::piped())
-            .stdout(std::process::Stdio::piped())
-            .spawn()
-            .with_context(|| format!("{}: cannot run PyTorch (--python)", cmd.get_program().display()))?;
-        let stdin = child.stdin.take().expect("piped stdin");
-        let stdout = std::io::BufReader::new(child.stdout.take().expect("piped stdout"));
-        let mut server = Self {
-            child,
-            stdin,
-            stdout,
-            what,
-        };
-        let ready = server.reply()?;
-        if ready["ready"] != true {
-            bail!("{}: expected a ready line, got {ready}", server.what);
-        }
-        Ok(server)
-    }
-
-    fn reply(&mut self) -> Result<serde_json::Value> {
-        use std::io::BufRead;
-        let mut line = String::new();
-        if self.stdout.read_line(&mut line)? == 0 {
-            bail!("{}: PyTorch exited early (its error is printed above)", self.what);
-        }
-        let v: serde_json::Value =
-            serde_json::from_str(&line).with_context(|| format!("{}: unreadable reply {line:?}", self.what))?;
-        if let Some(e) = v.get("error") {
-            bail!("{}: {e}", self.what);
-        }
-        Ok(v)
-    }
-
-    fn request(&mut self, line: &str) -> Result<serde_json::Value> {
-        use std::io::Write;
-        writeln!(self.stdin, "{line}")
-            .and_then(|_| self.stdin.flush())
-            .with_context(|| format!("{}: PyTorch stopped reading", self.what))?;
-        self.reply()
-    }
-
-    /// Times `n` forwards after one untimed one, in seconds.
-    fn run(&mut self, n: usize) -> Result<Vec<f64>> {
-        let v = self.request(&format!("run {n} 1"))?;
-        let times: Vec<f64> = v["times_ms"]
-            .as_array()
-            .map(|t| t.iter().filter_map(|x| x.as_f64()).map(|ms| ms / 1e3).collect())
-            .unwrap_or_default();
-        if times.len() != n {
-            bail!("{}: asked for {n} timings, got {v}", self.what);
-        }
-        Ok(times)
-    }
-
-    /// Ends the server; its peak RSS in MB.
-    fn finish(mut self) -> Result<Option<f64>> {
-        let v = self.request("done")?;
-        let _ = self.child.wait();
-        Ok(v["peak_rss_mb"].as_f64())
-    }
-}
-
-/// Median and p90 of `times` (sorted in place).
-fn median_p90(times: &mut [f64]) -> (f64, f64) {
-    times.sort_by(|p, q| p.total_cmp(q));
-    let p90 = times[((times.len() as f64 * 0.9).ceil() as usize).min(times.len()) - 1];
-    (times[times.len() / 2], p90)
+    Torch(Server),
 }
 
 /// PyTorch's modes, timed in this order ahead of memseg's variants.
 const MODES: [&str; 3] = ["nchw", "channels_last", "bf16"];
+
+/// Latency of one variant on one engine: timed alone (`kind` "alone") or in the rounds
+/// ("interleaved").
+#[derive(Clone, Debug, Serialize)]
+struct LatencyRow {
+    kind: &'static str,
+    model: String,
+    engine: String,
+    input: [usize; 2],
+    iterations: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    warmup: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    rounds: Option<usize>,
+    median_ms: f64,
+    p90_ms: f64,
+    fps: f64,
+    peak_rss_mb: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    gmacs: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    round_medians_ms: Option<Vec<f64>>,
+    threads: usize,
+    /// The host CPU's model and vector extensions.
+    cpu: String,
+}
+
+/// One of our engines' round medians over a PyTorch reference's, round by round.
+#[derive(Clone, Debug, Serialize)]
+struct RatioRow {
+    kind: &'static str,
+    model: String,
+    engine: String,
+    against: &'static str,
+    per_round: Vec<f64>,
+    median: f64,
+}
+
+/// What the memory module adds on one engine, from the two variants' round medians.
+#[derive(Clone, Debug, Serialize)]
+struct MemoryCostRow {
+    kind: &'static str,
+    model: String,
+    engine: String,
+    per_round_ms: Vec<f64>,
+    median_ms: f64,
+    median_percent: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+#[serde(untagged)]
+enum Row {
+    Latency(LatencyRow),
+    Ratio(RatioRow),
+    MemoryCost(MemoryCostRow),
+}
+
+impl Row {
+    fn latency(&self, kind: &str) -> Option<&LatencyRow> {
+        match self {
+            Row::Latency(r) if r.kind == kind => Some(r),
+            _ => None,
+        }
+    }
+}
+
+/// One timed variant in the rounds, its times per round (seconds).
+struct Turn<'a> {
+    model: String,
+    engine: String,
+    runner: Runner<'a>,
+    times: Vec<Vec<f64>>,
+}
+
+impl Turn<'_> {
+    fn round_medians(&self) -> Vec<f64> {
+        self.times.iter().map(|t| median_p90(&mut t.clone()).0).collect()
+    }
+}
 
 /// What every timed variant is built from.
 struct Setup<'a> {
@@ -313,10 +293,22 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 }
                 t
             };
-            rows.push(serde_json::json!({
-                "kind": "alone", "model": name, "engine": engine, "input": [h, w], "iterations": a.iters,
-                "warmup": a.warmup, "median_ms": median * 1e3, "p90_ms": p90 * 1e3, "fps": 1.0 / median,
-                "peak_rss_mb": peak_rss().map(|b| b as f64 / 1e6), "gmacs": gmacs, "threads": threads,
+            rows.push(Row::Latency(LatencyRow {
+                kind: "alone",
+                model: name.clone(),
+                engine: engine.to_string(),
+                input: [h, w],
+                iterations: a.iters,
+                warmup: Some(a.warmup),
+                rounds: None,
+                median_ms: median * 1e3,
+                p90_ms: p90 * 1e3,
+                fps: 1.0 / median,
+                peak_rss_mb: peak_rss().map(|b| b as f64 / 1e6),
+                gmacs: Some(gmacs),
+                round_medians_ms: None,
+                threads,
+                cpu: cpu_description(),
             }));
         }
     }
@@ -334,9 +326,9 @@ pub fn bench(a: BenchArgs) -> Result<()> {
 /// Rounds of `--iters` forwards of every variant of ours and of PyTorch in each mode, in turn
 /// (the order reversed every other round); rows of pooled timings, and per engine and variant
 /// the ratio to PyTorch's best fp32 layout, round by round.
-fn interleaved(s: &Setup, alone: &[serde_json::Value], threads: usize) -> Result<Vec<serde_json::Value>> {
+fn interleaved(s: &Setup, alone: &[Row], threads: usize) -> Result<Vec<Row>> {
     let (a, names, engines, (h, w)) = (s.a, &s.names, &s.engines, s.hw);
-    let mut runners: Vec<(String, String, Runner)> = Vec::new();
+    let mut turns: Vec<Turn> = Vec::new();
     for mode in MODES {
         let args = [
             names[0].clone(),
@@ -345,8 +337,13 @@ fn interleaved(s: &Setup, alone: &[serde_json::Value], threads: usize) -> Result
             a.iters.to_string(),
             mode.into(),
         ];
-        let server = PytorchServer::start(&a.python, &args, threads)?;
-        runners.push((names[0].clone(), format!("pytorch {mode}"), Runner::Torch(server)));
+        let server = Server::start(&a.python, "bench_pytorch.py", &args, threads)?;
+        turns.push(Turn {
+            model: names[0].clone(),
+            engine: format!("pytorch {mode}"),
+            runner: Runner::Torch(server),
+            times: Vec::new(),
+        });
     }
     for name in names {
         for &engine in engines {
@@ -364,122 +361,148 @@ fn interleaved(s: &Setup, alone: &[serde_json::Value], threads: usize) -> Result
                 })
             };
             timed_runs(a.warmup, 0, &mut run);
-            runners.push((name.clone(), engine.to_string(), Runner::Ours(run)));
+            turns.push(Turn {
+                model: name.clone(),
+                engine: engine.to_string(),
+                runner: Runner::Ours(run),
+                times: Vec::new(),
+            });
         }
     }
-    let bar = memseg_train::progress::bar((a.rounds * runners.len()) as u64, "interleaved rounds");
-    let mut times: Vec<Vec<Vec<f64>>> = vec![Vec::new(); runners.len()];
+    let bar = memseg_train::progress::bar((a.rounds * turns.len()) as u64, "interleaved rounds");
     for round in 0..a.rounds {
-        let mut order: Vec<usize> = (0..runners.len()).collect();
+        let mut order: Vec<usize> = (0..turns.len()).collect();
         if round % 2 == 1 {
             order.reverse();
         }
         for i in order {
-            bar.set_message(format!("{} {}", runners[i].0, runners[i].1));
+            let turn = &mut turns[i];
+            bar.set_message(format!("{} {}", turn.model, turn.engine));
             // Let the other side's threads go idle first (OpenMP spins a while after a loop).
             std::thread::sleep(std::time::Duration::from_millis(100));
             // Each turn starts with one untimed forward, on both sides: the caches and the
             // threads are cold after the other side's turn.
-            let t = match &mut runners[i].2 {
+            let t = match &mut turn.runner {
                 Runner::Ours(run) => timed_runs(1, a.iters, run),
-                Runner::Torch(server) => server.run(a.iters)?,
+                Runner::Torch(server) => server.times(&format!("run {} 1", a.iters), a.iters)?,
             };
-            times[i].push(t);
+            turn.times.push(t);
             bar.inc(1);
         }
     }
     bar.finish_and_clear();
-    let round_medians: Vec<Vec<f64>> = times
-        .iter()
-        .map(|rounds| rounds.iter().map(|t| median_p90(&mut t.clone()).0).collect())
-        .collect();
-    let mut out = Vec::new();
-    for (i, (model, engine, runner)) in runners.into_iter().enumerate() {
-        let mut pooled: Vec<f64> = times[i].concat();
-        let (median, p90) = median_p90(&mut pooled);
-        let rss = match runner {
-            Runner::Torch(server) => server.finish()?,
-            Runner::Ours(_) => alone
-                .iter()
-                .find(|r| r["model"] == model.as_str() && r["engine"] == engine.as_str())
-                .and_then(|r| r["peak_rss_mb"].as_f64()),
-        };
-        out.push(serde_json::json!({
-            "kind": "interleaved", "model": model, "engine": engine, "input": [h, w], "rounds": a.rounds,
-            "iterations": a.iters, "median_ms": median * 1e3, "p90_ms": p90 * 1e3, "fps": 1.0 / median,
-            "round_medians_ms": round_medians[i].iter().map(|t| t * 1e3).collect::<Vec<_>>(),
-            "peak_rss_mb": rss, "threads": threads,
-        }));
-    }
+    let medians_of = |model: &str, engine: &str| -> Vec<f64> {
+        turns
+            .iter()
+            .find(|t| t.model == model && t.engine == engine)
+            .map(Turn::round_medians)
+            .expect("every variant took its turns")
+    };
     // Per round: ours over the faster of PyTorch's two fp32 layouts, and over its bf16.
-    let fp32_best: Vec<f64> = (0..a.rounds)
-        .map(|r| round_medians[0][r].min(round_medians[1][r]))
-        .collect();
-    let ours: Vec<(serde_json::Value, serde_json::Value)> = out[MODES.len()..]
-        .iter()
-        .map(|r| (r["model"].clone(), r["engine"].clone()))
-        .collect();
-    for (i, (model, engine)) in ours.into_iter().enumerate() {
-        let medians = &round_medians[MODES.len() + i];
-        for (against, reference) in [("pytorch fp32 best", &fp32_best), ("pytorch bf16", &round_medians[2])] {
-            let per_round: Vec<f64> = (0..a.rounds).map(|r| medians[r] / reference[r]).collect();
-            let (median, _) = median_p90(&mut per_round.clone());
-            out.push(serde_json::json!({
-                "kind": "ratio", "model": model, "engine": engine, "against": against,
-                "per_round": per_round, "median": median,
-            }));
+    let (nchw, channels_last) = (
+        medians_of(&names[0], "pytorch nchw"),
+        medians_of(&names[0], "pytorch channels_last"),
+    );
+    let fp32_best: Vec<f64> = nchw.iter().zip(&channels_last).map(|(p, q)| p.min(*q)).collect();
+    let bf16 = medians_of(&names[0], "pytorch bf16");
+    let mut derived = Vec::new();
+    for name in names {
+        for &engine in engines {
+            let medians = medians_of(name, engine);
+            for (against, reference) in [("pytorch fp32 best", &fp32_best), ("pytorch bf16", &bf16)] {
+                let per_round: Vec<f64> = medians.iter().zip(reference).map(|(m, r)| m / r).collect();
+                let (median, _) = median_p90(&mut per_round.clone());
+                derived.push(Row::Ratio(RatioRow {
+                    kind: "ratio",
+                    model: name.clone(),
+                    engine: engine.to_string(),
+                    against,
+                    per_round,
+                    median,
+                }));
+            }
         }
     }
     // What the memory module adds, per round: the two variants ran seconds apart there, where
     // the alone pass timed them a whole variant apart.
-    for (j, engine) in engines.iter().enumerate() {
-        let (base, mem) = (
-            &round_medians[MODES.len() + j],
-            &round_medians[MODES.len() + engines.len() + j],
-        );
-        let per_round_ms: Vec<f64> = (0..a.rounds).map(|r| 1e3 * (mem[r] - base[r])).collect();
-        let per_round_pct: Vec<f64> = (0..a.rounds).map(|r| 100.0 * (mem[r] / base[r] - 1.0)).collect();
-        out.push(serde_json::json!({
-            "kind": "memory_cost", "model": names[1], "engine": engine,
-            "per_round_ms": per_round_ms, "median_ms": median_p90(&mut per_round_ms.clone()).0,
-            "median_percent": median_p90(&mut per_round_pct.clone()).0,
+    for &engine in engines {
+        let (base, mem) = (medians_of(&names[0], engine), medians_of(&names[1], engine));
+        let per_round_ms: Vec<f64> = base.iter().zip(&mem).map(|(b, m)| 1e3 * (m - b)).collect();
+        let mut per_round_pct: Vec<f64> = base.iter().zip(&mem).map(|(b, m)| 100.0 * (m / b - 1.0)).collect();
+        derived.push(Row::MemoryCost(MemoryCostRow {
+            kind: "memory_cost",
+            model: names[1].clone(),
+            engine: engine.to_string(),
+            median_ms: median_p90(&mut per_round_ms.clone()).0,
+            per_round_ms,
+            median_percent: median_p90(&mut per_round_pct).0,
         }));
     }
+    let mut out = Vec::new();
+    for turn in turns {
+        let round_medians = turn.round_medians();
+        let (median, p90) = median_p90(&mut turn.times.concat());
+        let peak_rss_mb = match turn.runner {
+            Runner::Torch(server) => server.finish()?["peak_rss_mb"].as_f64(),
+            Runner::Ours(_) => alone
+                .iter()
+                .filter_map(|r| r.latency("alone"))
+                .find(|r| r.model == turn.model && r.engine == turn.engine)
+                .and_then(|r| r.peak_rss_mb),
+        };
+        out.push(Row::Latency(LatencyRow {
+            kind: "interleaved",
+            model: turn.model,
+            engine: turn.engine,
+            input: [h, w],
+            iterations: a.iters,
+            warmup: None,
+            rounds: Some(a.rounds),
+            median_ms: median * 1e3,
+            p90_ms: p90 * 1e3,
+            fps: 1.0 / median,
+            peak_rss_mb,
+            gmacs: None,
+            round_medians_ms: Some(round_medians.iter().map(|t| t * 1e3).collect()),
+            threads,
+            cpu: cpu_description(),
+        }));
+    }
+    out.extend(derived);
     Ok(out)
 }
 
-fn print_tables(s: &Setup, rows: &[serde_json::Value], threads: usize) {
+fn print_tables(s: &Setup, rows: &[Row], threads: usize) {
     let (a, base, (h, w)) = (s.a, &s.names[0], s.hw);
     let table = |kind: &str| {
         println!(
             "{:<34} {:<22} {:>11} {:>9} {:>7} {:>14}",
             "model", "engine", "median (ms)", "p90 (ms)", "fps", "peak RSS (MB)"
         );
-        for r in rows.iter().filter(|r| r["kind"] == kind) {
-            let median = r["median_ms"].as_f64().unwrap_or(f64::NAN);
+        for r in rows.iter().filter_map(|r| r.latency(kind)) {
             println!(
                 "{:<34} {:<22} {:>11.1} {:>9.1} {:>7.2} {:>14}",
-                r["model"].as_str().unwrap_or("?"),
-                r["engine"].as_str().unwrap_or("?"),
-                median,
-                r["p90_ms"].as_f64().unwrap_or(f64::NAN),
-                1e3 / median,
-                r["peak_rss_mb"]
-                    .as_f64()
-                    .map(|v| format!("{v:.0}"))
-                    .unwrap_or_else(|| "-".into()),
+                r.model,
+                r.engine,
+                r.median_ms,
+                r.p90_ms,
+                1e3 / r.median_ms,
+                r.peak_rss_mb.map(|v| format!("{v:.0}")).unwrap_or_else(|| "-".into()),
             );
         }
     };
     println!(
-        "CPU, batch 1, 3x{h}x{w}, {} warm-up + {} timed forwards, {threads} threads",
-        a.warmup, a.iters
+        "{}, batch 1, 3x{h}x{w}, {} warm-up + {} timed forwards, {threads} threads",
+        cpu_description(),
+        a.warmup,
+        a.iters
     );
     table("alone");
     let find = |model: &str, engine: &str| {
         rows.iter()
-            .find(|r| r["kind"] == "alone" && r["model"] == model && r["engine"] == engine)
-            .and_then(|r| r["median_ms"].as_f64())
+            .filter_map(|r| r.latency("alone"))
+            .find(|r| r.model == model && r.engine == engine)
+            .map(|r| r.median_ms)
     };
     for &engine in &s.engines {
         if let (Some(t0), Some(t1)) = (find(base, engine), find(&s.names[1], engine)) {
@@ -498,26 +521,24 @@ fn print_tables(s: &Setup, rows: &[serde_json::Value], threads: usize) {
         a.rounds, a.iters
     );
     table("interleaved");
-    for r in rows.iter().filter(|r| r["kind"] == "memory_cost") {
-        println!(
-            "{}: memory adds {:+.1} ms ({:+.1}%), median of the rounds' differences",
-            r["engine"].as_str().unwrap_or("?"),
-            r["median_ms"].as_f64().unwrap_or(f64::NAN),
-            r["median_percent"].as_f64().unwrap_or(f64::NAN),
-        );
-    }
-    for r in rows.iter().filter(|r| r["kind"] == "ratio") {
-        let per_round: Vec<String> = r["per_round"]
-            .as_array()
-            .map(|v| v.iter().filter_map(|x| x.as_f64()).map(|x| format!("{x:.2}")).collect())
-            .unwrap_or_default();
-        println!(
-            "{} {} / {}: {:.2}x (median of rounds: {})",
-            r["model"].as_str().unwrap_or("?"),
-            r["engine"].as_str().unwrap_or("?"),
-            r["against"].as_str().unwrap_or("?"),
-            r["median"].as_f64().unwrap_or(f64::NAN),
-            per_round.join(" ")
-        );
+    for r in rows {
+        match r {
+            Row::MemoryCost(r) => println!(
+                "{}: memory adds {:+.1} ms ({:+.1}%), median of the rounds' differences",
+                r.engine, r.median_ms, r.median_percent
+            ),
+            Row::Ratio(r) => {
+                let per_round: Vec<String> = r.per_round.iter().map(|x| format!("{x:.2}")).collect();
+                println!(
+                    "{} {} / {}: {:.2}x (median of rounds: {})",
+                    r.model,
+                    r.engine,
+                    r.against,
+                    r.median,
+                    per_round.join(" ")
+                );
+            }
+            Row::Latency(_) => {}
+        }
     }
 }

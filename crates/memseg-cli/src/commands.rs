@@ -578,6 +578,36 @@ fn opt2(v: Option<f64>) -> String {
     v.map(|x| format!("{x:.2}")).unwrap_or_else(|| "-".into())
 }
 
+/// One network's size and cost, as `memseg stats --json` prints it.
+#[derive(serde::Serialize)]
+struct StatsRow {
+    model: String,
+    params: usize,
+    params_with_memory: usize,
+    input: [usize; 2],
+    gmacs: f64,
+    gmacs_with_memory: f64,
+    gmacs_inference: f64,
+    gmacs_inference_with_memory: f64,
+    memory_gmacs_full: f64,
+    memory_gmacs_paper_convention: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    paper: Option<PaperStats>,
+}
+
+/// The paper's Table I row and the official code's figures beside ours.
+#[derive(serde::Serialize)]
+struct PaperStats {
+    row: &'static str,
+    params_m: f64,
+    gflops: (f64, Option<f64>),
+    official_688x512: (f64, Option<f64>),
+    official_550x688: (f64, Option<f64>),
+    compare_at: [usize; 2],
+    ours_550x688: [f64; 2],
+    ours_at_compare: f64,
+}
+
 pub fn stats(a: StatsArgs) -> Result<()> {
     let device = Device::flex();
     let hw = parse_hw("--input", &a.input)?;
@@ -607,29 +637,29 @@ pub fn stats(a: StatsArgs) -> Result<()> {
         let base = build(entry.spec(false));
         let mem = build(entry.spec(true));
         let mem_cost = mem.cost_in(hw, CostScope::Official);
-        let mut row = serde_json::json!({
-            "model": entry.spec(false).to_string(),
-            "params": base.num_trainable_params(),
-            "params_with_memory": mem.num_trainable_params(),
-            "input": hw,
-            "gmacs": gmacs(&base, hw),
-            "gmacs_with_memory": mem_cost.total() as f64 / 1e9,
-            "gmacs_inference": base.cost(hw).total() as f64 / 1e9,
-            "gmacs_inference_with_memory": mem.cost(hw).total() as f64 / 1e9,
-            "memory_gmacs_full": mem_cost.under("memory") as f64 / 1e9,
-            "memory_gmacs_paper_convention": mem_cost.memory_similarity as f64 / 1e9,
+        let paper = entry.paper.map(|p| PaperStats {
+            row: p.label,
+            params_m: p.params_m,
+            gflops: p.gflops,
+            official_688x512: p.official_688x512,
+            official_550x688: p.official_550x688,
+            compare_at: p.compare_at,
+            ours_550x688: [gmacs(&base, [550, 688]), gmacs(&mem, [550, 688])],
+            ours_at_compare: gmacs(&base, p.compare_at),
         });
-        if let Some(p) = entry.paper {
-            let at = p.compare_at;
-            row["paper"] = serde_json::json!({
-                "row": p.label, "params_m": p.params_m, "gflops": [p.gflops.0, p.gflops.1],
-                "official_688x512": [p.official_688x512.0, p.official_688x512.1],
-                "official_550x688": [p.official_550x688.0, p.official_550x688.1],
-                "compare_at": at,
-                "ours_550x688": [gmacs(&base, [550, 688]), gmacs(&mem, [550, 688])],
-                "ours_at_compare": gmacs(&base, at),
-            });
-        }
+        let row = StatsRow {
+            model: entry.spec(false).to_string(),
+            params: base.num_trainable_params(),
+            params_with_memory: mem.num_trainable_params(),
+            input: hw,
+            gmacs: gmacs(&base, hw),
+            gmacs_with_memory: mem_cost.total() as f64 / 1e9,
+            gmacs_inference: base.cost(hw).total() as f64 / 1e9,
+            gmacs_inference_with_memory: mem.cost(hw).total() as f64 / 1e9,
+            memory_gmacs_full: mem_cost.under("memory") as f64 / 1e9,
+            memory_gmacs_paper_convention: mem_cost.memory_similarity as f64 / 1e9,
+            paper,
+        };
         rows.push(row);
     }
     if a.json {
@@ -668,49 +698,45 @@ pub fn stats(a: StatsArgs) -> Result<()> {
         );
     }
     for r in &rows {
-        let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
-        let params = r["params"].as_u64().unwrap() as f64 / 1e6;
-        if a.table == "paper" {
-            let p = &r["paper"];
-            let pair = |v: &serde_json::Value| (v[0].as_f64().unwrap_or(f64::NAN), v[1].as_f64());
-            let (code0, code1) = match hw {
-                [688, 512] => pair(&p["official_688x512"]),
-                [550, 688] => pair(&p["official_550x688"]),
-                _ => (f64::NAN, None),
-            };
-            let (paper0, paper1) = pair(&p["gflops"]);
-            let (c550, _) = pair(&p["official_550x688"]);
-            let ours550 = p["ours_550x688"][0].as_f64().unwrap();
-            println!(
-                "{:<30} {:>8.4} {:>6.2} | {:>7.2} / {:>5.2} {:>7.2} / {:>5} {:>7.2} / {:>5} {:>7} {:>8} | {:>8.2} {:>8.2} | {:>9.4} {:>9.4}",
-                r["model"].as_str().unwrap(),
-                params,
-                p["params_m"].as_f64().unwrap(),
-                f("gmacs"),
-                f("gmacs_with_memory"),
-                code0,
-                opt2(code1),
-                paper0,
-                opt2(paper1),
-                pct(f("gmacs"), code0),
-                pct(p["ours_at_compare"].as_f64().unwrap(), paper0),
-                ours550,
-                c550,
-                f("memory_gmacs_full"),
-                f("memory_gmacs_paper_convention"),
-            );
-        } else {
-            println!(
+        let params = r.params as f64 / 1e6;
+        match (&r.paper, a.table == "paper") {
+            (Some(p), true) => {
+                let (code0, code1) = match hw {
+                    [688, 512] => p.official_688x512,
+                    [550, 688] => p.official_550x688,
+                    _ => (f64::NAN, None),
+                };
+                let (paper0, paper1) = p.gflops;
+                println!(
+                    "{:<30} {:>8.4} {:>6.2} | {:>7.2} / {:>5.2} {:>7.2} / {:>5} {:>7.2} / {:>5} {:>7} {:>8} | {:>8.2} {:>8.2} | {:>9.4} {:>9.4}",
+                    r.model,
+                    params,
+                    p.params_m,
+                    r.gmacs,
+                    r.gmacs_with_memory,
+                    code0,
+                    opt2(code1),
+                    paper0,
+                    opt2(paper1),
+                    pct(r.gmacs, code0),
+                    pct(p.ours_at_compare, paper0),
+                    p.ours_550x688[0],
+                    p.official_550x688.0,
+                    r.memory_gmacs_full,
+                    r.memory_gmacs_paper_convention,
+                );
+            }
+            _ => println!(
                 "{:<32} {:>10.4} {:>10.6} {:>9.2} {:>10.2} {:>9.2} {:>9.4} {:>10.4}",
-                r["model"].as_str().unwrap(),
+                r.model,
                 params,
-                r["params_with_memory"].as_u64().unwrap() as f64 / 1e6,
-                f("gmacs"),
-                f("gmacs_with_memory"),
-                f("gmacs_inference"),
-                f("memory_gmacs_full"),
-                f("memory_gmacs_paper_convention"),
-            );
+                r.params_with_memory as f64 / 1e6,
+                r.gmacs,
+                r.gmacs_with_memory,
+                r.gmacs_inference,
+                r.memory_gmacs_full,
+                r.memory_gmacs_paper_convention,
+            ),
         }
     }
     if a.table == "paper" {

@@ -9,6 +9,7 @@ mod data_cmd;
 mod demo;
 mod device;
 mod export_cmd;
+mod pytorch;
 mod ros_cmd;
 mod train_bench;
 mod weights_cmd;
@@ -71,9 +72,14 @@ fn main() -> ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    // Colour only on a terminal, and never where NO_COLOR is set (https://no-color.org): a log
+    // written to a file or a pipe stays plain text.
+    use std::io::IsTerminal;
+    let colour = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty());
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("MEMSEG_LOG").unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
+        .with_ansi(colour)
         .with_target(false)
         .init();
     let cli = Cli::parse();

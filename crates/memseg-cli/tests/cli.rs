@@ -392,6 +392,7 @@ fn quick_demo_writes_the_report() {
         "| memory | 0 |",
         "majority class",
         "Memory minus baseline",
+        "paired bootstrap 95% interval",
         "prediction-0.png",
     ] {
         assert!(report.contains(needle), "report lacks {needle}");
@@ -1188,6 +1189,11 @@ fn weights_import_reports_and_names_a_wrong_format() {
     );
 }
 
+/// Rows of `kind` from a `--json` report.
+fn rows_of<'a>(rows: &'a [serde_json::Value], kind: &str) -> Vec<&'a serde_json::Value> {
+    rows.iter().filter(|r| r["kind"] == kind).collect()
+}
+
 #[test]
 fn bench_train_reports_both_variants() {
     let (ok, out, err) = memseg(&[
@@ -1202,24 +1208,125 @@ fn bench_train_reports_both_variants() {
         "0",
         "--iters",
         "2",
+        "--rounds",
+        "2",
         "--json",
     ]);
     assert!(ok, "{err}");
     let rows: Vec<serde_json::Value> = serde_json::from_str(&out).unwrap();
-    let names: Vec<&str> = rows.iter().map(|r| r["model"].as_str().unwrap()).collect();
+    let steps = rows_of(&rows, "steps");
+    let names: Vec<&str> = steps.iter().map(|r| r["model"].as_str().unwrap()).collect();
     assert_eq!(
         names,
         ["mobilenetv2-os16-upsampling", "mobilenetv2-os16-upsampling-mem"]
     );
-    for r in &rows {
+    for r in &steps {
         let (ms, ips) = (r["median_ms"].as_f64().unwrap(), r["images_per_s"].as_f64().unwrap());
         assert!(ms > 0.0 && (ips - 2e3 / ms).abs() < 1e-6 * ips, "{r}");
+        assert_eq!(floats_of(&r["round_medians_ms"]).len(), 2, "{r}");
+        assert!(r["peak_mb"].as_f64().unwrap() > 0.0, "{r}");
     }
+    // The memory's cost is the difference of the two variants within each round.
+    let cost = rows_of(&rows, "memory_cost");
+    assert_eq!(cost.len(), 1);
+    let (no, with) = (
+        floats_of(&steps[0]["round_medians_ms"]),
+        floats_of(&steps[1]["round_medians_ms"]),
+    );
+    let per_round = floats_of(&cost[0]["per_round_ms"]);
+    for k in 0..2 {
+        assert!((per_round[k] - (with[k] - no[k])).abs() < 1e-9, "{:?}", cost[0]);
+    }
+    assert!(rows_of(&rows, "ratio").is_empty(), "no PyTorch side was asked for");
+    // Logs to a pipe are plain text: no colour codes.
+    let logged = Command::new(env!("CARGO_BIN_EXE_memseg"))
+        .args(["bench-train", "--model", "mobilenetv2-os16-upsampling", "--batch", "1"])
+        .args(["--input", "32x32", "--warmup", "0", "--iters", "1", "--rounds", "1"])
+        .env("MEMSEG_LOG", "info")
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&logged.stderr);
+    assert!(logged.status.success() && log.contains("step 0 loss"), "{log}");
+    assert!(!log.contains('\u{1b}'), "ANSI codes in a piped log: {log:?}");
     assert_clean_failure(
         &["bench-train", "--batch", "0"],
-        &["--batch and --iters must be at least 1"],
+        &["--batch, --iters and --rounds must be at least 1"],
     );
     assert_clean_failure(&["bench-train", "--model", "resnet7-os16-upsampling"], &["resnet7"]);
+}
+
+/// `bench-train --vs-pytorch` with a stand-in for train_bench_pytorch.py (a shell script speaking
+/// its `--serve` protocol, every step 40 ms without memory and 50 ms with): each server runs once
+/// per round, in turn, and each ratio is memseg's round median over the same round's.
+#[test]
+fn bench_train_alternates_with_a_pytorch_server() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("train_bench_pytorch.py"),
+        r#"# model batch HxW warmup iters device mem|nomem --serve
+[ "$8" = "--serve" ] || exit 3
+ms=40; [ "$7" = mem ] && ms=50
+echo '{"ready": true, "framework": "stand-in", "device": "cpu"}'
+while read cmd n; do
+  echo "$7 $cmd $n" >> "$REQUEST_LOG"
+  case "$cmd" in
+    run) printf '{"times_ms": ['; i=0
+         while [ $i -lt $n ]; do [ $i -gt 0 ] && printf ','; printf '%s' $ms; i=$((i+1)); done
+         echo ']}' ;;
+    done) break ;;
+  esac
+done
+echo '{"peak_mb": 7.5, "peak_kind": "peak RSS"}'
+"#,
+    )
+    .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_memseg"))
+        .args(["bench-train", "--model", "mobilenetv2-os16-upsampling", "--batch", "1"])
+        .args(["--input", "32x32", "--warmup", "0", "--iters", "2", "--rounds", "3"])
+        .args(["--vs-pytorch", "--python", "/bin/sh", "--json"])
+        .env("MEMSEG_LOG", "warn")
+        .env("MEMSEG_REFERENCE_DIR", dir.path())
+        .env("REQUEST_LOG", dir.path().join("requests.log"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let rows: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    let steps = rows_of(&rows, "steps");
+    assert_eq!(steps.len(), 4);
+    assert_eq!(steps[2]["framework"], "stand-in");
+    assert_eq!(floats_of(&steps[3]["round_medians_ms"]), [50.0; 3]);
+    assert_eq!(steps[3]["peak_mb"].as_f64(), Some(7.5));
+    let ratios = rows_of(&rows, "ratio");
+    assert_eq!(ratios.len(), 2);
+    for (v, torch_ms) in [(0, 40.0), (1, 50.0)] {
+        let ours = floats_of(&steps[v]["round_medians_ms"]);
+        let per_round = floats_of(&ratios[v]["per_round"]);
+        assert_eq!(ratios[v]["model"], steps[v]["model"]);
+        for k in 0..3 {
+            assert!((per_round[k] - ours[k] / torch_ms).abs() < 1e-9, "{:?}", ratios[v]);
+        }
+    }
+    let torch_cost = rows_of(&rows, "memory_cost")
+        .into_iter()
+        .find(|r| r["framework"] == "stand-in")
+        .unwrap();
+    assert_eq!(floats_of(&torch_cost["per_round_percent"]), [25.0; 3]);
+    let requests = std::fs::read_to_string(dir.path().join("requests.log")).unwrap();
+    assert_eq!(
+        requests.lines().collect::<Vec<_>>(),
+        [
+            "nomem run 2",
+            "mem run 2",
+            "mem run 2",
+            "nomem run 2",
+            "nomem run 2",
+            "mem run 2",
+            "nomem done ",
+            "mem done ",
+        ],
+        "each server runs once per round, in turn, then is told it is done"
+    );
 }
 
 fn floats_of(v: &serde_json::Value) -> Vec<f64> {

@@ -1,0 +1,177 @@
+//! The PyTorch side of `bench --vs-pytorch` and `bench-train --vs-pytorch`: which Python runs
+//! it, where the scripts of tools/reference/ are, and a script kept loaded as a server that
+//! times work on request, so that memseg's and PyTorch's turns can alternate in rounds.
+
+use anyhow::{Context, Result, bail};
+use std::path::PathBuf;
+
+/// The Python that runs the PyTorch side: `--python`, else `$MEMSEG_PYTHON`, else `python3` on
+/// PATH (a venv with `pip install -r tools/reference/requirements.txt`).
+fn python(arg: &Option<PathBuf>) -> PathBuf {
+    arg.clone()
+        .or_else(|| std::env::var_os("MEMSEG_PYTHON").map(PathBuf::from))
+        .unwrap_or_else(|| PathBuf::from("python3"))
+}
+
+/// The scripts the PyTorch side runs, built into the binary: an installed `memseg`, away from
+/// its checkout, carries them.
+const SCRIPTS: [(&str, &str); 4] = [
+    (
+        "bench_pytorch.py",
+        include_str!("../../../tools/reference/bench_pytorch.py"),
+    ),
+    (
+        "train_bench_pytorch.py",
+        include_str!("../../../tools/reference/train_bench_pytorch.py"),
+    ),
+    (
+        "networks_golden.py",
+        include_str!("../../../tools/reference/networks_golden.py"),
+    ),
+    (
+        "memory_golden.py",
+        include_str!("../../../tools/reference/memory_golden.py"),
+    ),
+];
+
+/// A script of tools/reference/: from `$MEMSEG_REFERENCE_DIR` when set (other copies, such as a
+/// checkout's), else the built-in copy, written with the scripts it imports to a folder of the
+/// system's temporary directory.
+fn reference_script(name: &str) -> Result<PathBuf> {
+    if let Some(dir) = std::env::var_os("MEMSEG_REFERENCE_DIR") {
+        return Ok(PathBuf::from(dir).join(name));
+    }
+    if !SCRIPTS.iter().any(|(file, _)| *file == name) {
+        bail!("{name}: not one of memseg's built-in PyTorch scripts");
+    }
+    // Written once per process, atomically: a folder left by another build of the same version,
+    // or a run beside this one, never serves a different script.
+    static WRITTEN: std::sync::OnceLock<Result<PathBuf, String>> = std::sync::OnceLock::new();
+    let dir = WRITTEN
+        .get_or_init(|| {
+            let dir = std::env::temp_dir().join(format!("memseg-reference-{}", env!("CARGO_PKG_VERSION")));
+            for (file, text) in SCRIPTS {
+                memseg_data::io::atomic_write(&dir.join(file), text.as_bytes()).map_err(|e| format!("{e:#}"))?;
+            }
+            Ok(dir)
+        })
+        .clone()
+        .map_err(anyhow::Error::msg)?;
+    Ok(dir.join(name))
+}
+
+/// The command that runs `script` of tools/reference/ with `args` on `threads` threads, and the
+/// script's path.
+fn command(
+    python_arg: &Option<PathBuf>,
+    script: &str,
+    args: &[String],
+    threads: usize,
+) -> Result<(std::process::Command, PathBuf)> {
+    let script = reference_script(script)?;
+    let mut cmd = std::process::Command::new(python(python_arg));
+    cmd.arg(&script).args(args).env("THREADS", threads.to_string());
+    Ok((cmd, script))
+}
+
+/// A PyTorch benchmark script kept loaded (`--serve`): warmed up once, then timed on request,
+/// one JSON line per request (the protocol is written at the top of each script).
+pub(crate) struct Server {
+    child: std::process::Child,
+    stdin: std::process::ChildStdin,
+    stdout: std::io::BufReader<std::process::ChildStdout>,
+    what: String,
+    /// The ready line: what the script says it runs (framework, device).
+    pub ready: serde_json::Value,
+}
+
+impl Server {
+    pub(crate) fn start(python: &Option<PathBuf>, script: &str, args: &[String], threads: usize) -> Result<Self> {
+        let (mut cmd, script) = command(python, script, args, threads)?;
+        let what = format!("{} {}", script.display(), args.join(" "));
+        let mut child = cmd
+            .arg("--serve")
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .with_context(|| format!("{}: cannot run PyTorch (--python)", cmd.get_program().display()))?;
+        let stdin = child.stdin.take().expect("piped stdin");
+        let stdout = std::io::BufReader::new(child.stdout.take().expect("piped stdout"));
+        let mut server = Self {
+            child,
+            stdin,
+            stdout,
+            what,
+            ready: serde_json::Value::Null,
+        };
+        let ready = server.reply()?;
+        if ready["ready"] != true {
+            bail!("{}: expected a ready line, got {ready}", server.what);
+        }
+        server.ready = ready;
+        Ok(server)
+    }
+
+    fn reply(&mut self) -> Result<serde_json::Value> {
+        use std::io::BufRead;
+        let mut line = String::new();
+        if self.stdout.read_line(&mut line)? == 0 {
+            bail!("{}: PyTorch exited early (its error is printed above)", self.what);
+        }
+        let v: serde_json::Value =
+            serde_json::from_str(&line).with_context(|| format!("{}: unreadable reply {line:?}", self.what))?;
+        if let Some(e) = v.get("error") {
+            bail!("{}: {e}", self.what);
+        }
+        Ok(v)
+    }
+
+    fn request(&mut self, line: &str) -> Result<serde_json::Value> {
+        use std::io::Write;
+        writeln!(self.stdin, "{line}")
+            .and_then(|_| self.stdin.flush())
+            .with_context(|| format!("{}: PyTorch stopped reading", self.what))?;
+        self.reply()
+    }
+
+    /// Sends `request` ("run N ..."), which must answer with `n` timings; they come back in
+    /// seconds.
+    pub(crate) fn times(&mut self, request: &str, n: usize) -> Result<Vec<f64>> {
+        let v = self.request(request)?;
+        let times: Vec<f64> = v["times_ms"]
+            .as_array()
+            .map(|t| t.iter().filter_map(|x| x.as_f64()).map(|ms| ms / 1e3).collect())
+            .unwrap_or_default();
+        if times.len() != n {
+            bail!("{}: asked for {n} timings, got {v}", self.what);
+        }
+        Ok(times)
+    }
+
+    /// Ends the server; its last line (peak memory).
+    pub(crate) fn finish(mut self) -> Result<serde_json::Value> {
+        let v = self.request("done")?;
+        let _ = self.child.wait();
+        Ok(v)
+    }
+}
+
+/// Median and p90 of `times` (sorted in place).
+pub(crate) fn median_p90(times: &mut [f64]) -> (f64, f64) {
+    times.sort_by(|p, q| p.total_cmp(q));
+    let p90 = times[((times.len() as f64 * 0.9).ceil() as usize).min(times.len()) - 1];
+    (times[times.len() / 2], p90)
+}
+
+/// Median (the mean of the middle two for an even count), smallest and largest of `values`.
+pub(crate) fn median_range(values: &[f64]) -> (f64, f64, f64) {
+    let mut v = values.to_vec();
+    v.sort_by(|p, q| p.total_cmp(q));
+    let n = v.len();
+    let median = if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    };
+    (median, v[0], v[n - 1])
+}
