@@ -9,8 +9,10 @@ use burn::module::Module;
 use burn::tensor::Device;
 use clap::Args;
 use memseg_data::io::{atomic_write, write_png_rgb};
+use memseg_train::bootstrap::paired_miou_difference;
 use memseg_train::data::{Splits, open_splits};
-use memseg_train::evaluate::{evaluate, majority_baseline, predict_sample};
+use memseg_train::evaluate::{evaluate, evaluate_frames, majority_baseline, predict_sample};
+use memseg_train::inference::InferenceConfig;
 use memseg_train::metrics::mean_sd;
 use memseg_train::{Config, ConfusionMatrix, MiouConvention, Scores, checkpoint, plot, trainer, visual};
 use std::fmt::Write as _;
@@ -26,7 +28,7 @@ pub struct DemoArgs {
     #[arg(long, default_value = "mobilenetv2-os16-upsampling")]
     pub model: String,
     /// Training seeds per arm.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 3)]
     pub seeds: usize,
     /// Epochs per run.
     #[arg(long, default_value_t = 14)]
@@ -40,6 +42,8 @@ struct RunResult {
     arm: &'static str,
     seed: u64,
     test: Scores,
+    /// One confusion matrix per test frame, for the paired bootstrap.
+    test_frames: Vec<ConfusionMatrix>,
     test_official: f64,
     val: Option<Scores>,
     seconds: f64,
@@ -102,7 +106,15 @@ pub fn run(a: DemoArgs) -> Result<()> {
                 },
             )?;
             let model = r.model.valid();
-            let cm = evaluate(&model, &splits.test, cfg.eval.flip, &device)?;
+            let test_frames = evaluate_frames(
+                &model,
+                &splits.test,
+                &InferenceConfig::whole(cfg.eval.flip),
+                None,
+                &device,
+            )?;
+            let mut cm = ConfusionMatrix::new(splits.test.num_classes());
+            test_frames.iter().for_each(|f| cm.merge(f));
             let val = match &splits.val {
                 Some(v) => Some(Scores::from_matrix(
                     &evaluate(&model, v, cfg.eval.flip, &device)?,
@@ -119,6 +131,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
                 arm,
                 seed,
                 test: Scores::from_matrix(&cm, convention, names.clone()),
+                test_frames,
                 test_official: cm.miou(MiouConvention::Official),
                 val,
                 seconds: r.seconds,
@@ -221,19 +234,9 @@ fn write_report(
         let (vm, vs) = arm_stats(arm, &|r| r.val.as_ref().map(|v| 100.0 * v.miou));
         writeln!(md, "| {arm} | {n} | {tm:.2} ± {ts:.2} | {vm:.2} ± {vs:.2} |")?;
     }
-    let (bm, bs) = arm_stats("baseline", &|r| Some(100.0 * r.test.miou));
-    let (mm, ms) = arm_stats("memory", &|r| Some(100.0 * r.test.miou));
-    let spread = if a.seeds > 1 {
-        format!("standard deviations over {} seeds per arm", a.seeds)
-    } else {
-        "one seed per arm, so no spread is known".into()
-    };
-    writeln!(
-        md,
-        "\nMemory minus baseline on the held-out test split: **{:+.2} mIoU points** ({spread}: baseline ± {bs:.2}, memory ± {ms:.2}). \
-         A difference smaller than the spread is not evidence either way.\n",
-        mm - bm
-    )?;
+    let (_, bs) = arm_stats("baseline", &|r| Some(100.0 * r.test.miou));
+    let (_, ms) = arm_stats("memory", &|r| Some(100.0 * r.test.miou));
+    writeln!(md, "{}", difference_paragraph(results, splits.test.len(), bs, ms))?;
     writeln!(md, "## Per-class IoU on the test split (seed 0)\n")?;
     writeln!(md, "| class | baseline | memory |\n|---|---|---|")?;
     let first = |arm: &str| results.iter().find(|r| r.arm == arm && r.seed == 0);
@@ -278,36 +281,16 @@ fn write_report(
                 splits.test.samples[i].image.file_name().unwrap().to_string_lossy()
             )?;
         }
-        let curve = |r: &RunResult| -> Vec<(f64, f64)> {
-            std::fs::read_to_string(r.run_dir.join("metrics.jsonl"))
-                .unwrap_or_default()
-                .lines()
-                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-                .map(|v| {
-                    (
-                        v["iteration"].as_f64().unwrap_or(0.0),
-                        v["main"].as_f64().unwrap_or(f64::NAN),
-                    )
-                })
-                .collect()
-        };
-        let chart = plot::line_chart(
-            &[
-                (curve(b), image::Rgb([31, 119, 180])),
-                (curve(m), image::Rgb([214, 39, 40])),
-            ],
-            640,
-            360,
-        );
-        write_png_rgb(&a.out.join("loss.png"), &chart)?;
-        writeln!(
-            md,
-            "## Training loss (main cross entropy per iteration, seed 0)\n\nBlue: baseline. Red: memory.\n\n![loss](loss.png)\n"
-        )?;
     }
+    write_charts(a, results)?;
     writeln!(
         md,
-        "Total demo time: {:.0} s on this machine ({} threads).",
+        "## Training loss and test mIoU\n\n![training loss](loss.png)\n\n![test mIoU per seed](miou.png)\n\n\
+         The loss curves are each arm's mean over its seeds of the main cross entropy, per iteration (SVG beside each PNG).\n"
+    )?;
+    writeln!(
+        md,
+        "Total demo time: {:.0} s ({} threads).",
         total_s,
         rayon::current_num_threads()
     )?;
@@ -315,4 +298,103 @@ fn write_report(
     println!("{md}");
     println!("report written to {}", a.out.join("report.md").display());
     Ok(())
+}
+
+/// Resamples of the paired bootstrap, and its seed (fixed, so the report is reproducible).
+const BOOTSTRAP_RESAMPLES: usize = 2000;
+const BOOTSTRAP_SEED: u64 = 0;
+
+/// The report's verdict: memory minus baseline on the test split, with a paired bootstrap 95%
+/// interval over the test frames (the same resampled frames for both arms), said plainly.
+fn difference_paragraph(results: &[RunResult], frames: usize, baseline_sd: f64, memory_sd: f64) -> String {
+    let arm = |name: &str| -> Vec<Vec<ConfusionMatrix>> {
+        results
+            .iter()
+            .filter(|r| r.arm == name)
+            .map(|r| r.test_frames.clone())
+            .collect()
+    };
+    let (base, mem) = (arm("baseline"), arm("memory"));
+    if base.is_empty() || mem.is_empty() {
+        return "Memory minus baseline: one arm has no runs.\n".into();
+    }
+    let r = paired_miou_difference(
+        &base,
+        &mem,
+        MiouConvention::Present,
+        BOOTSTRAP_RESAMPLES,
+        0.95,
+        BOOTSTRAP_SEED,
+    );
+    let seeds = base.len().min(mem.len());
+    let seed_sd = baseline_sd.max(memory_sd);
+    let spread = if seeds > 1 {
+        let within = if (100.0 * r.difference).abs() < seed_sd {
+            "; the difference is smaller than that, so other seeds could change its sign"
+        } else {
+            ""
+        };
+        format!(
+            "over seeds the test mIoU varies by ± {baseline_sd:.2} (baseline) and ± {memory_sd:.2} (memory), one standard deviation{within}"
+        )
+    } else {
+        "with one seed per arm, how much training seeds move the result is not known".into()
+    };
+    let verdict = if r.low > 0.0 {
+        "The interval lies above zero: on these test frames the memory arm scored higher."
+    } else if r.high < 0.0 {
+        "The interval lies below zero: on these test frames the memory arm scored lower."
+    } else {
+        "The interval includes zero: these test frames do not show a difference between the arms."
+    };
+    format!(
+        "\nMemory minus baseline on the held-out test split (each arm's mean mIoU over its {seeds} seeds): **{:+.2} mIoU points**, \
+         paired bootstrap 95% interval **[{:+.2}, {:+.2}]** ({} resamples of the {frames} test frames, the same frames for both arms). \
+         {verdict} The interval covers which frames were tested, not which seeds trained; {spread}.\n",
+        100.0 * r.difference,
+        100.0 * r.low,
+        100.0 * r.high,
+        r.resamples
+    )
+}
+
+/// Per-iteration values of `key` from a run's log.
+fn run_curve(r: &RunResult, key: &str) -> Vec<(f64, f64)> {
+    plot::read_metrics(&r.run_dir)
+        .map(|rows| plot::series_of(&rows, "iteration", key))
+        .unwrap_or_default()
+}
+
+/// The mean over runs of curves logged at the same iterations (runs of one arm share the
+/// recipe, so their iterations match; a run that logged fewer points shortens the mean).
+fn mean_curve(curves: &[Vec<(f64, f64)>]) -> Vec<(f64, f64)> {
+    let n = curves.iter().map(Vec::len).min().unwrap_or(0);
+    (0..n)
+        .map(|i| {
+            let y = curves.iter().map(|c| c[i].1).sum::<f64>() / curves.len() as f64;
+            (curves[0][i].0, y)
+        })
+        .collect()
+}
+
+/// `loss.png` (each arm's mean main cross entropy per iteration) and `miou.png` (each run's test
+/// mIoU against its seed), with SVG beside them.
+fn write_charts(a: &DemoArgs, results: &[RunResult]) -> Result<()> {
+    let mut loss = plot::Chart::new(
+        "Training loss on the synthetic set",
+        "iteration",
+        "main cross entropy (nats per pixel)",
+    );
+    let mut miou = plot::Chart::new("Test mIoU per training seed", "training seed", "test mIoU (%)")
+        .x_ticks((0..a.seeds).map(|s| s as f64).collect());
+    for (k, arm) in ["baseline", "memory"].into_iter().enumerate() {
+        let runs: Vec<&RunResult> = results.iter().filter(|r| r.arm == arm).collect();
+        let curves: Vec<_> = runs.iter().map(|r| run_curve(r, "main")).collect();
+        let name = format!("{arm} (mean of {} seeds)", runs.len());
+        loss = loss.series(plot::Series::new(name, mean_curve(&curves), plot::COLORS[k]));
+        let points = runs.iter().map(|r| (r.seed as f64, 100.0 * r.test.miou)).collect();
+        miou = miou.series(plot::Series::new(arm, points, plot::COLORS[k]).points_only());
+    }
+    plot::write_chart(&loss, &a.out.join("loss.png"), true)?;
+    plot::write_chart(&miou, &a.out.join("miou.png"), true)
 }

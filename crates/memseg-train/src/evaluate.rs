@@ -53,14 +53,33 @@ pub fn evaluate_with(
     device: &Device,
 ) -> Result<ConfusionMatrix> {
     let mut cm = ConfusionMatrix::new(ds.num_classes());
-    let pb = crate::progress::bar(ds.len() as u64, "evaluating");
-    for i in 0..ds.len() {
-        let (pred, gt, _, _) = predict_with(model, ds, i, cfg, shift, device)?;
-        cm.add(&gt, &pred);
-        pb.inc(1);
+    for frame in evaluate_frames(model, ds, cfg, shift, device)? {
+        cm.merge(&frame);
     }
-    pb.finish_and_clear();
     Ok(cm)
+}
+
+/// One confusion matrix per image of `ds`, in the split's order (for statistics over frames,
+/// such as a paired bootstrap); their sum is [`evaluate_with`]'s matrix.
+pub fn evaluate_frames(
+    model: &dyn Engine,
+    ds: &SegDataset,
+    cfg: &InferenceConfig,
+    shift: Option<(ShiftKind, f32)>,
+    device: &Device,
+) -> Result<Vec<ConfusionMatrix>> {
+    let pb = crate::progress::bar(ds.len() as u64, "evaluating");
+    let frames = (0..ds.len())
+        .map(|i| {
+            let (pred, gt, _, _) = predict_with(model, ds, i, cfg, shift, device)?;
+            let mut cm = ConfusionMatrix::new(ds.num_classes());
+            cm.add(&gt, &pred);
+            pb.inc(1);
+            Ok(cm)
+        })
+        .collect();
+    pb.finish_and_clear();
+    frames
 }
 
 /// The majority-class baseline: predict the most frequent class of `train` everywhere, scored on

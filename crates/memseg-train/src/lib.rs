@@ -1,5 +1,6 @@
 //! Training, evaluation and inference for memseg.
 
+pub mod bootstrap;
 pub mod checkpoint;
 pub mod config;
 pub mod data;

@@ -1,0 +1,144 @@
+//! Paired bootstrap over evaluation frames: how sure a difference in mIoU between two arms is,
+//! given which frames happened to be in the test split. Both arms are scored on the same
+//! resampled frames each time, so what the frames share (an easy sequence, a hard one) cancels.
+
+use crate::metrics::{ConfusionMatrix, MiouConvention};
+use rand::{Rng, SeedableRng};
+
+/// The difference `b - a` of the arms' mean mIoU and its percentile interval.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PairedInterval {
+    /// On all frames (no resampling).
+    pub difference: f64,
+    pub low: f64,
+    pub high: f64,
+    /// The interval's coverage, e.g. 0.95.
+    pub level: f64,
+    pub resamples: usize,
+}
+
+/// mIoU over the frames `weights` selects (each frame counted `weights[f]` times), averaged over
+/// an arm's runs.
+fn arm_miou(runs: &[Vec<ConfusionMatrix>], weights: &[u64], convention: MiouConvention) -> f64 {
+    let miou = |frames: &Vec<ConfusionMatrix>| {
+        let mut total = ConfusionMatrix::new(frames[0].classes);
+        for (cm, &w) in frames.iter().zip(weights).filter(|(_, w)| **w > 0) {
+            for (t, c) in total.counts.iter_mut().zip(&cm.counts) {
+                *t += w * c;
+            }
+        }
+        total.miou(convention)
+    };
+    runs.iter().map(miou).sum::<f64>() / runs.len() as f64
+}
+
+/// Paired bootstrap of `mean mIoU(b) - mean mIoU(a)`: `a[run][frame]` and `b[run][frame]` are
+/// per-frame confusion matrices of each arm's runs (seeds) over the same frames in the same
+/// order. Each resample draws the frames with replacement once and scores every run of both
+/// arms on it; the interval is the percentile one at `level`. `seed` makes it reproducible.
+pub fn paired_miou_difference(
+    a: &[Vec<ConfusionMatrix>],
+    b: &[Vec<ConfusionMatrix>],
+    convention: MiouConvention,
+    resamples: usize,
+    level: f64,
+    seed: u64,
+) -> PairedInterval {
+    let frames = a[0].len();
+    assert!(frames > 0 && resamples > 0, "a bootstrap needs frames and resamples");
+    assert!(
+        a.iter().chain(b).all(|run| run.len() == frames),
+        "every run must be scored on the same frames"
+    );
+    let all = vec![1u64; frames];
+    let difference = arm_miou(b, &all, convention) - arm_miou(a, &all, convention);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut diffs: Vec<f64> = (0..resamples)
+        .map(|_| {
+            let mut weights = vec![0u64; frames];
+            for _ in 0..frames {
+                weights[rng.random_range(0..frames)] += 1;
+            }
+            arm_miou(b, &weights, convention) - arm_miou(a, &weights, convention)
+        })
+        .collect();
+    diffs.sort_by(|p, q| p.total_cmp(q));
+    let tail = (1.0 - level) / 2.0;
+    let at = |q: f64| diffs[((q * resamples as f64).floor() as usize).min(resamples - 1)];
+    PairedInterval {
+        difference,
+        low: at(tail),
+        high: at(1.0 - tail),
+        level,
+        resamples,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 2-class frame of `n` pixels: class 0 predicted right on `right0` of its `n / 2` pixels
+    /// (the rest called 1), class 1 always right.
+    fn frame(n: u64, right0: u64) -> ConfusionMatrix {
+        ConfusionMatrix {
+            classes: 2,
+            counts: vec![right0, n / 2 - right0, 0, n / 2],
+        }
+    }
+
+    #[test]
+    fn identical_arms_differ_by_exactly_zero() {
+        let run: Vec<_> = (0..10).map(|f| frame(100, 10 + 4 * f)).collect();
+        let runs = std::slice::from_ref(&run);
+        let r = paired_miou_difference(runs, runs, MiouConvention::Present, 200, 0.95, 1);
+        assert_eq!((r.difference, r.low, r.high), (0.0, 0.0, 0.0));
+    }
+
+    #[test]
+    fn pairing_cancels_what_the_frames_share() {
+        // Frames range from hard to easy; arm b gets 5 more class-0 pixels right on every frame.
+        let a: Vec<_> = (0..20).map(|f| frame(100, 2 * f)).collect();
+        let b: Vec<_> = (0..20).map(|f| frame(100, 2 * f + 5)).collect();
+        let r = paired_miou_difference(
+            std::slice::from_ref(&a),
+            std::slice::from_ref(&b),
+            MiouConvention::Present,
+            500,
+            0.95,
+            7,
+        );
+        let full = |frames: &[ConfusionMatrix]| {
+            let mut t = ConfusionMatrix::new(2);
+            frames.iter().for_each(|f| t.merge(f));
+            t.miou(MiouConvention::Present)
+        };
+        assert!((r.difference - (full(&b) - full(&a))).abs() < 1e-12);
+        assert!(r.low > 0.0 && r.low <= r.difference && r.difference <= r.high, "{r:?}");
+        // Unpaired, the frames' own spread (class-0 IoU from 0 to ~0.6 between frames) would
+        // dominate; paired, the interval is a small fraction of it.
+        assert!(r.high - r.low < 0.5 * r.difference, "{r:?}");
+        // The same seed gives the same interval.
+        assert_eq!(
+            r,
+            paired_miou_difference(&[a], &[b], MiouConvention::Present, 500, 0.95, 7)
+        );
+    }
+
+    #[test]
+    fn each_arm_is_the_mean_of_its_runs() {
+        let a = vec![(0..4).map(|_| frame(100, 20)).collect::<Vec<_>>()];
+        let b = vec![
+            (0..4).map(|_| frame(100, 20)).collect::<Vec<_>>(),
+            (0..4).map(|_| frame(100, 40)).collect::<Vec<_>>(),
+        ];
+        let r = paired_miou_difference(&a, &b, MiouConvention::Present, 50, 0.9, 3);
+        let miou = |right0: u64| frame(100, right0).miou(MiouConvention::Present);
+        let expected = (miou(20) + miou(40)) / 2.0 - miou(20);
+        // Identical frames: every resample gives the same value.
+        assert!(
+            (r.difference - expected).abs() < 1e-12 && (r.high - r.low).abs() < 1e-12,
+            "{r:?}"
+        );
+    }
+}
