@@ -5,17 +5,13 @@ Run beside memseg in the same window (`memseg bench --vs-pytorch` does it); the 
 (default), channels_last, or bf16 (autocast, channels_last):
   <venv>/bin/python tools/reference/bench_pytorch.py resnet18-os16-deeplabv3 688x512 2 7 nchw
 
-With --serve the model stays loaded and the script answers requests on stdin, one JSON line
-each, so that `memseg bench` can interleave its own forwards with PyTorch's (the machine's
-speed drifts over minutes; timing both sides in alternating rounds compares them in the same
-conditions):
-  after the warm-up:  {"ready": true, "framework": ..., "threads": ...}
-  "run N [W]"      -> {"times_ms": [N timed forwards]}, after W untimed ones (default 0)
-  "done" or EOF    -> {"peak_rss_mb": ...}, then exit
+With --serve the model stays loaded and the script answers requests on stdin (serve.py's
+protocol; the last line is {"peak_rss_mb": ...}), so that `memseg bench` can interleave its own
+forwards with PyTorch's (the machine's speed drifts over minutes; timing both sides in
+alternating rounds compares them in the same conditions).
 """
 import json
 import os
-import resource
 import sys
 import time
 
@@ -23,6 +19,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(__file__))
 from networks_golden import build  # noqa: E402
+from serve import peak_rss_mb, serve as serve_requests  # noqa: E402
 
 
 def load(name, size, mode):
@@ -47,10 +44,6 @@ def timed(model, x, mode, n):
     return times
 
 
-def peak_rss_mb():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
-
-
 def main(name, size, warmup, iters, mode="nchw"):
     model, x = load(name, size, mode)
     timed(model, x, mode, warmup)
@@ -63,18 +56,9 @@ def main(name, size, warmup, iters, mode="nchw"):
 def serve(name, size, warmup, mode):
     model, x = load(name, size, mode)
     timed(model, x, mode, warmup)
-    print(json.dumps(dict(ready=True, framework=f"pytorch {torch.__version__} {mode}",
-                          threads=torch.get_num_threads())), flush=True)
-    for line in sys.stdin:
-        words = line.split()
-        if words[:1] == ["run"] and len(words) in (2, 3):
-            timed(model, x, mode, int(words[2]) if len(words) == 3 else 0)
-            print(json.dumps(dict(times_ms=timed(model, x, mode, int(words[1])))), flush=True)
-        elif words[:1] == ["done"]:
-            break
-        else:
-            print(json.dumps(dict(error=f"unknown request {line.strip()!r}")), flush=True)
-    print(json.dumps(dict(peak_rss_mb=peak_rss_mb())), flush=True)
+    serve_requests(lambda n: timed(model, x, mode, n),
+                   dict(framework=f"pytorch {torch.__version__} {mode}", threads=torch.get_num_threads()),
+                   lambda: dict(peak_rss_mb=peak_rss_mb()))
 
 
 if __name__ == "__main__":

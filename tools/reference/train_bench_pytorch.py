@@ -7,13 +7,10 @@ JSON line: step times, images per second, peak memory (CUDA: max allocated; CPU:
   <venv>/bin/python tools/reference/train_bench_pytorch.py resnet18-os16-deeplabv3 8 512x512 2 5 cpu mem
   python tools/reference/train_bench_pytorch.py mobilenetv2-os16-upsampling 8 512x512 3 10 cuda nomem
 
-With --serve the model and optimiser stay loaded and the script answers requests on stdin, one
-JSON line each, so that `memseg bench-train` can alternate its own steps with PyTorch's in
-rounds (the machine's speed drifts over minutes; rounds in turn give both sides the same
-conditions):
-  after the warm-up:  {"ready": true, "framework": ..., "device": ...}
-  "run N"          -> {"times_ms": [N timed steps]}
-  "done" or EOF    -> {"peak_mb": ..., "peak_kind": ...}, then exit
+With --serve the model and optimiser stay loaded and the script answers requests on stdin
+(serve.py's protocol: "run N" times N steps; the last line is {"peak_mb": ..., "peak_kind":
+...}), so that `memseg bench-train` can alternate its own steps with PyTorch's in rounds (the
+machine's speed drifts over minutes; rounds in turn give both sides the same conditions).
 """
 import json
 import os
@@ -27,6 +24,7 @@ import torch.nn.functional as F
 sys.path.insert(0, os.path.dirname(__file__))
 from memory_golden import official  # noqa: E402
 from networks_golden import build  # noqa: E402
+from serve import serve as serve_requests  # noqa: E402
 
 CLASSES = 24
 
@@ -103,16 +101,7 @@ def serve(name, batch, size, warmup, device, memory):
     trainer = Trainer(name, batch, size, device, memory)
     for _ in range(warmup):
         trainer.step()
-    print(json.dumps(dict(ready=True, **trainer.row)), flush=True)
-    for line in sys.stdin:
-        words = line.split()
-        if words[:1] == ["run"] and len(words) == 2:
-            print(json.dumps(dict(times_ms=[1e3 * trainer.step() for _ in range(int(words[1]))])), flush=True)
-        elif words[:1] == ["done"]:
-            break
-        else:
-            print(json.dumps(dict(error=f"unknown request {line.strip()!r}")), flush=True)
-    print(json.dumps(trainer.peak()), flush=True)
+    serve_requests(lambda n: [1e3 * trainer.step() for _ in range(n)], trainer.row, trainer.peak)
 
 
 if __name__ == "__main__":

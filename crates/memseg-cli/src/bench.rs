@@ -1,13 +1,16 @@
 //! `memseg bench`: inference latency, frames per second and peak memory of Burn and the fast
-//! runtime, with PyTorch timed beside them (tools/reference/bench_pytorch.py), and the peak-RSS
-//! helpers the training benchmark shares.
+//! runtime, with peers timed beside them in alternating rounds (PyTorch eager through
+//! tools/reference/bench_pytorch.py; ONNX Runtime and OpenVINO on memseg's ONNX export through
+//! tools/reference/bench_onnx.py), and the peak-RSS helpers the training benchmark shares.
 
-use crate::pytorch::{Server, median_p90};
+use crate::peers::{Server, median_p90, median_range};
 use anyhow::{Result, bail};
 use burn::module::Module;
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::Args;
 use memseg_models::{BuildOptions, Segmentor, lookup};
+use memseg_runtime::onnx::{OnnxOptions, OnnxOutput};
+use memseg_runtime::{FastModel, WinogradPolicy};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -27,15 +30,23 @@ pub struct BenchArgs {
     #[arg(long, default_value = "cpu")]
     pub device: String,
     /// Also time PyTorch (tools/reference/bench_pytorch.py, fp32 NCHW and channels_last, bf16
-    /// autocast) in the same run, with `--python` (else $MEMSEG_PYTHON, else python3 on PATH):
-    /// in `--rounds` rounds of `--iters` forwards, memseg's and PyTorch's in turn.
+    /// autocast) in the same run: the same as `--vs pytorch`.
     #[arg(long)]
     pub vs_pytorch: bool,
-    /// With --vs-pytorch: rounds of interleaved timing. The machine's speed can drift over
-    /// minutes; alternating the two sides gives each the same conditions, and the ratio is
-    /// taken per round.
+    /// Peers timed in the same run, comma-separated: `pytorch` (the networks in PyTorch eager),
+    /// `onnxruntime` and `openvino` (tools/reference/bench_onnx.py running the ONNX file memseg
+    /// exports for each variant: fp32, batch 1, the uint8 mask as output). They run with
+    /// `--python` (else $MEMSEG_PYTHON, else python3 on PATH), in `--rounds` rounds of `--iters`
+    /// forwards, memseg's and each peer's in turn.
+    #[arg(long, value_delimiter = ',')]
+    pub vs: Vec<String>,
+    /// With peers: rounds of interleaved timing. The machine's speed can drift over minutes;
+    /// alternating the sides gives each the same conditions, and the ratio is taken per round.
     #[arg(long, default_value_t = 15)]
     pub rounds: usize,
+    /// Threads for memseg and for every peer (default: RAYON_NUM_THREADS, else every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
     #[arg(long)]
     pub python: Option<PathBuf>,
     #[arg(long, default_value_t = 2)]
@@ -121,14 +132,93 @@ fn timings(warmup: usize, iters: usize, run: impl FnMut()) -> (f64, f64) {
     median_p90(&mut timed_runs(warmup, iters, run))
 }
 
-/// One side of the interleaved comparison: memseg's forwards run here, PyTorch's in a server.
+/// One side of the interleaved comparison: memseg's forwards run here, a peer's in a server
+/// (a reference script kept loaded).
 enum Runner<'a> {
     Ours(Box<dyn FnMut() + 'a>),
-    Torch(Server),
+    Peer(Server),
 }
 
-/// PyTorch's modes, timed in this order ahead of memseg's variants.
+/// PyTorch's modes, timed in this order ahead of the other sides.
 const MODES: [&str; 3] = ["nchw", "channels_last", "bf16"];
+
+/// The deployment runtimes that run memseg's ONNX export, in the order they are timed.
+const ONNX_PEERS: [&str; 2] = ["onnxruntime", "openvino"];
+
+/// The peers timed beside memseg (`--vs`, `--vs-pytorch`).
+#[derive(Default)]
+struct Peers {
+    pytorch: bool,
+    onnx: Vec<&'static str>,
+}
+
+impl Peers {
+    fn parse(a: &BenchArgs) -> Result<Self> {
+        let mut peers = Peers {
+            pytorch: a.vs_pytorch,
+            onnx: Vec::new(),
+        };
+        for name in a.vs.iter().map(|v| v.trim()).filter(|v| !v.is_empty()) {
+            if name == "pytorch" {
+                peers.pytorch = true;
+            } else if let Some(&peer) = ONNX_PEERS.iter().find(|p| **p == name) {
+                if !peers.onnx.contains(&peer) {
+                    peers.onnx.push(peer);
+                }
+            } else {
+                bail!("--vs {name}: expected pytorch, onnxruntime or openvino (comma-separated)");
+            }
+        }
+        Ok(peers)
+    }
+
+    fn any(&self) -> bool {
+        self.pytorch || !self.onnx.is_empty()
+    }
+
+    fn describe(&self) -> String {
+        let mut names: Vec<&str> = Vec::new();
+        if self.pytorch {
+            names.push("PyTorch");
+        }
+        names.extend(self.onnx.iter().copied());
+        names.join(", ")
+    }
+}
+
+/// A folder of the system's temporary directory for the ONNX files the peers load, removed
+/// when the benchmark ends.
+struct OnnxFiles(PathBuf);
+
+impl OnnxFiles {
+    fn new() -> Self {
+        Self(std::env::temp_dir().join(format!("memseg-bench-{}", std::process::id())))
+    }
+
+    /// `model` exported as memseg's deployment file for `name` (the mask at the benchmark's
+    /// size, batch 1, the weights as trained: no Winograd transform).
+    fn write(&self, name: &str, model: &Segmentor, (h, w): (usize, usize)) -> Result<PathBuf> {
+        let options = OnnxOptions {
+            size: Some((h, w)),
+            batch: Some(1),
+            output: OnnxOutput::Mask,
+            normalize: None,
+            metadata: vec![("model".into(), name.into())],
+        };
+        let bytes = FastModel::compile_with(model, WinogradPolicy::Off)
+            .to_onnx(&options)
+            .map_err(|e| anyhow::anyhow!("{name}: cannot export ONNX for the peers: {e}"))?;
+        let path = self.0.join(format!("{name}-{h}x{w}-mask.onnx"));
+        memseg_data::io::atomic_write(&path, &bytes)?;
+        Ok(path)
+    }
+}
+
+impl Drop for OnnxFiles {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
 
 /// Latency of one variant on one engine: timed alone (`kind` "alone") or in the rounds
 /// ("interleaved").
@@ -137,6 +227,9 @@ struct LatencyRow {
     kind: &'static str,
     model: String,
     engine: String,
+    /// What a peer said it runs (its version and settings).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    framework: Option<String>,
     input: [usize; 2],
     iterations: usize,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -156,15 +249,34 @@ struct LatencyRow {
     cpu: String,
 }
 
-/// One of our engines' round medians over a PyTorch reference's, round by round.
+/// One of our engines' round medians over a peer's, round by round.
 #[derive(Clone, Debug, Serialize)]
 struct RatioRow {
     kind: &'static str,
     model: String,
     engine: String,
-    against: &'static str,
+    against: String,
     per_round: Vec<f64>,
     median: f64,
+    /// The smallest and largest per-round ratio.
+    range: [f64; 2],
+}
+
+impl RatioRow {
+    fn new(model: &str, engine: &str, against: String, ours: &[f64], reference: &[f64]) -> Self {
+        let per_round: Vec<f64> = ours.iter().zip(reference).map(|(m, r)| m / r).collect();
+        let (median, _) = median_p90(&mut per_round.clone());
+        let (_, lo, hi) = median_range(&per_round);
+        RatioRow {
+            kind: "ratio",
+            model: model.to_string(),
+            engine: engine.to_string(),
+            against,
+            per_round,
+            median,
+            range: [lo, hi],
+        }
+    }
 }
 
 /// What the memory module adds on one engine, from the two variants' round medians.
@@ -203,9 +315,57 @@ struct Turn<'a> {
     times: Vec<Vec<f64>>,
 }
 
-impl Turn<'_> {
+impl<'a> Turn<'a> {
+    fn new(model: &str, engine: &str, runner: Runner<'a>) -> Self {
+        Turn {
+            model: model.to_string(),
+            engine: engine.to_string(),
+            runner,
+            times: Vec::new(),
+        }
+    }
+
     fn round_medians(&self) -> Vec<f64> {
         self.times.iter().map(|t| median_p90(&mut t.clone()).0).collect()
+    }
+
+    /// The turn's row of pooled timings; a peer's server is told it is done and gives its
+    /// peak memory, ours takes the peak of its alone pass.
+    fn finish(self, s: &Setup, alone: &[Row], threads: usize) -> Result<LatencyRow> {
+        let round_medians = self.round_medians();
+        let (median, p90) = median_p90(&mut self.times.concat());
+        let (peak_rss_mb, framework) = match self.runner {
+            Runner::Peer(server) => {
+                let framework = server.ready["framework"].as_str().map(str::to_string);
+                (server.finish()?["peak_rss_mb"].as_f64(), framework)
+            }
+            Runner::Ours(_) => (
+                alone
+                    .iter()
+                    .filter_map(|r| r.latency("alone"))
+                    .find(|r| r.model == self.model && r.engine == self.engine)
+                    .and_then(|r| r.peak_rss_mb),
+                None,
+            ),
+        };
+        Ok(LatencyRow {
+            kind: "interleaved",
+            model: self.model,
+            engine: self.engine,
+            framework,
+            input: [s.hw.0, s.hw.1],
+            iterations: s.a.iters,
+            warmup: None,
+            rounds: Some(s.a.rounds),
+            median_ms: median * 1e3,
+            p90_ms: p90 * 1e3,
+            fps: 1.0 / median,
+            peak_rss_mb,
+            gmacs: None,
+            round_medians_ms: Some(round_medians.iter().map(|t| t * 1e3).collect()),
+            threads,
+            cpu: cpu_description(),
+        })
     }
 }
 
@@ -217,6 +377,7 @@ struct Setup<'a> {
     /// The network without and with memory.
     names: [String; 2],
     engines: Vec<&'static str>,
+    peers: Peers,
 }
 
 impl Setup<'_> {
@@ -250,8 +411,18 @@ pub fn bench(a: BenchArgs) -> Result<()> {
         ),
         (other, _) => bail!("--engine {other}: expected burn, fast or both"),
     };
-    if a.iters == 0 || (a.vs_pytorch && a.rounds == 0) {
+    let peers = Peers::parse(&a)?;
+    if a.iters == 0 || (peers.any() && a.rounds == 0) {
         bail!("--iters and --rounds must be at least 1");
+    }
+    if let Some(n) = a.threads {
+        if n == 0 {
+            bail!("--threads must be at least 1");
+        }
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .map_err(|e| anyhow::anyhow!("--threads {n}: {e}"))?;
     }
     let base = a.model.strip_suffix("-mem").unwrap_or(&a.model).to_string();
     let s = Setup {
@@ -260,6 +431,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
         device: crate::device::parse(&a.device)?,
         names: [base.clone(), format!("{base}-mem")],
         engines,
+        peers,
     };
     let mut rows = Vec::new();
     let threads = rayon::current_num_threads();
@@ -275,7 +447,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                     let _ = model.forward(x.clone()).into_data(); // wait for the result
                 })
             } else {
-                let fast = memseg_runtime::FastModel::compile(&model);
+                let fast = FastModel::compile_with(&model, crate::settings::winograd());
                 let input = s.fast_input(x);
                 drop(model);
                 reset_peak_rss();
@@ -297,6 +469,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 kind: "alone",
                 model: name.clone(),
                 engine: engine.to_string(),
+                framework: None,
                 input: [h, w],
                 iterations: a.iters,
                 warmup: Some(a.warmup),
@@ -312,7 +485,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
             }));
         }
     }
-    if a.vs_pytorch {
+    if s.peers.any() {
         rows.extend(interleaved(&s, &rows, threads)?);
     }
     if a.json {
@@ -323,52 +496,83 @@ pub fn bench(a: BenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// Rounds of `--iters` forwards of every variant of ours and of PyTorch in each mode, in turn
-/// (the order reversed every other round); rows of pooled timings, and per engine and variant
-/// the ratio to PyTorch's best fp32 layout, round by round.
+/// Rounds of `--iters` forwards of every variant of ours and of every peer, in turn (the order
+/// reversed every other round): rows of pooled timings; per engine and variant the ratio to
+/// PyTorch's best fp32 layout and to each deployment peer, round by round; and what the memory
+/// module adds on each side.
 fn interleaved(s: &Setup, alone: &[Row], threads: usize) -> Result<Vec<Row>> {
-    let (a, names, engines, (h, w)) = (s.a, &s.names, &s.engines, s.hw);
-    let mut turns: Vec<Turn> = Vec::new();
-    for mode in MODES {
-        let args = [
-            names[0].clone(),
-            format!("{h}x{w}"),
-            a.warmup.to_string(),
-            a.iters.to_string(),
-            mode.into(),
-        ];
-        let server = Server::start(&a.python, "bench_pytorch.py", &args, threads)?;
-        turns.push(Turn {
-            model: names[0].clone(),
-            engine: format!("pytorch {mode}"),
-            runner: Runner::Torch(server),
-            times: Vec::new(),
-        });
+    // The ONNX files live until every peer has finished.
+    let files = OnnxFiles::new();
+    let mut turns = start_turns(s, &files, threads)?;
+    run_rounds(s.a, &mut turns)?;
+    let derived = derived_rows(s, &turns);
+    let mut out = Vec::new();
+    for turn in turns {
+        out.push(Row::Latency(turn.finish(s, alone, threads)?));
     }
+    out.extend(derived);
+    Ok(out)
+}
+
+/// Every side, loaded and warmed up: PyTorch's modes, then each variant's deployment peers
+/// (on the ONNX file of the very network memseg's engines run) and memseg's engines.
+fn start_turns<'a>(s: &'a Setup, files: &OnnxFiles, threads: usize) -> Result<Vec<Turn<'a>>> {
+    let (a, names, (h, w)) = (s.a, &s.names, s.hw);
+    let mut turns: Vec<Turn> = Vec::new();
+    if s.peers.pytorch {
+        for mode in MODES {
+            let args = [
+                names[0].clone(),
+                format!("{h}x{w}"),
+                a.warmup.to_string(),
+                a.iters.to_string(),
+                mode.into(),
+            ];
+            let server = Server::start(&a.python, "bench_pytorch.py", &args, threads)?;
+            turns.push(Turn::new(&names[0], &format!("pytorch {mode}"), Runner::Peer(server)));
+        }
+    }
+    let mut ours = Vec::new();
     for name in names {
-        for &engine in engines {
-            let model = s.model(name)?;
+        let model = s.model(name)?;
+        if !s.peers.onnx.is_empty() {
+            let path = files.write(name, &model, (h, w))?;
+            for &peer in &s.peers.onnx {
+                let args = [
+                    peer.to_string(),
+                    path.display().to_string(),
+                    format!("{h}x{w}"),
+                    a.warmup.to_string(),
+                ];
+                let server = Server::start(&a.python, "bench_onnx.py", &args, threads)?;
+                turns.push(Turn::new(name, peer, Runner::Peer(server)));
+            }
+        }
+        for &engine in &s.engines {
             let x = s.input();
             let mut run: Box<dyn FnMut()> = if engine == "burn" {
+                let model = model.clone();
                 Box::new(move || {
                     let _ = model.forward(x.clone()).into_data();
                 })
             } else {
-                let fast = memseg_runtime::FastModel::compile(&model);
+                let fast = FastModel::compile_with(&model, crate::settings::winograd());
                 let feat = s.fast_input(x);
                 Box::new(move || {
                     let _ = fast.predict(&feat);
                 })
             };
             timed_runs(a.warmup, 0, &mut run);
-            turns.push(Turn {
-                model: name.clone(),
-                engine: engine.to_string(),
-                runner: Runner::Ours(run),
-                times: Vec::new(),
-            });
+            ours.push(Turn::new(name, engine, Runner::Ours(run)));
         }
     }
+    turns.extend(ours);
+    Ok(turns)
+}
+
+/// `--rounds` rounds in which every side takes one turn of one untimed and `--iters` timed
+/// forwards, in reverse order every other round.
+fn run_rounds(a: &BenchArgs, turns: &mut [Turn]) -> Result<()> {
     let bar = memseg_train::progress::bar((a.rounds * turns.len()) as u64, "interleaved rounds");
     for round in 0..a.rounds {
         let mut order: Vec<usize> = (0..turns.len()).collect();
@@ -380,17 +584,25 @@ fn interleaved(s: &Setup, alone: &[Row], threads: usize) -> Result<Vec<Row>> {
             bar.set_message(format!("{} {}", turn.model, turn.engine));
             // Let the other side's threads go idle first (OpenMP spins a while after a loop).
             std::thread::sleep(std::time::Duration::from_millis(100));
-            // Each turn starts with one untimed forward, on both sides: the caches and the
+            // Each turn starts with one untimed forward, on every side: the caches and the
             // threads are cold after the other side's turn.
             let t = match &mut turn.runner {
                 Runner::Ours(run) => timed_runs(1, a.iters, run),
-                Runner::Torch(server) => server.times(&format!("run {} 1", a.iters), a.iters)?,
+                Runner::Peer(server) => server.times(&format!("run {} 1", a.iters), a.iters)?,
             };
             turn.times.push(t);
             bar.inc(1);
         }
     }
     bar.finish_and_clear();
+    Ok(())
+}
+
+/// The ratios of our engines to every reference, and the memory module's cost on each side,
+/// round by round.
+fn derived_rows(s: &Setup, turns: &[Turn]) -> Vec<Row> {
+    let (names, engines) = (&s.names, &s.engines);
+    let rounds = s.a.rounds;
     let medians_of = |model: &str, engine: &str| -> Vec<f64> {
         turns
             .iter()
@@ -398,38 +610,57 @@ fn interleaved(s: &Setup, alone: &[Row], threads: usize) -> Result<Vec<Row>> {
             .map(Turn::round_medians)
             .expect("every variant took its turns")
     };
-    // Per round: ours over the faster of PyTorch's two fp32 layouts, and over its bf16.
-    let (nchw, channels_last) = (
-        medians_of(&names[0], "pytorch nchw"),
-        medians_of(&names[0], "pytorch channels_last"),
-    );
-    let fp32_best: Vec<f64> = nchw.iter().zip(&channels_last).map(|(p, q)| p.min(*q)).collect();
-    let bf16 = medians_of(&names[0], "pytorch bf16");
-    let mut derived = Vec::new();
-    for name in names {
+    let per_round_min = |series: &[Vec<f64>]| -> Vec<f64> {
+        (0..rounds)
+            .map(|r| series.iter().map(|s| s[r]).fold(f64::INFINITY, f64::min))
+            .collect()
+    };
+    // The references, per variant and round: the faster of PyTorch's two fp32 layouts and its
+    // bf16 (of the network without memory, which is what the PyTorch side runs); each
+    // deployment peer on the same variant, and the best of them.
+    let mut references: Vec<(String, [Vec<f64>; 2])> = Vec::new();
+    if s.peers.pytorch {
+        let fp32_best = per_round_min(&[
+            medians_of(&names[0], "pytorch nchw"),
+            medians_of(&names[0], "pytorch channels_last"),
+        ]);
+        let bf16 = medians_of(&names[0], "pytorch bf16");
+        references.push(("pytorch fp32 best".into(), [fp32_best.clone(), fp32_best]));
+        references.push(("pytorch bf16".into(), [bf16.clone(), bf16]));
+    }
+    for &peer in &s.peers.onnx {
+        references.push((peer.to_string(), names.clone().map(|n| medians_of(&n, peer))));
+    }
+    if s.peers.onnx.len() > 1 {
+        let best = names.clone().map(|n| {
+            let series: Vec<Vec<f64>> = s.peers.onnx.iter().map(|p| medians_of(&n, p)).collect();
+            per_round_min(&series)
+        });
+        references.push((format!("best of {}", s.peers.onnx.join(", ")), best));
+    }
+    let mut rows = Vec::new();
+    for (v, name) in names.iter().enumerate() {
         for &engine in engines {
             let medians = medians_of(name, engine);
-            for (against, reference) in [("pytorch fp32 best", &fp32_best), ("pytorch bf16", &bf16)] {
-                let per_round: Vec<f64> = medians.iter().zip(reference).map(|(m, r)| m / r).collect();
-                let (median, _) = median_p90(&mut per_round.clone());
-                derived.push(Row::Ratio(RatioRow {
-                    kind: "ratio",
-                    model: name.clone(),
-                    engine: engine.to_string(),
-                    against,
-                    per_round,
-                    median,
-                }));
+            for (against, reference) in &references {
+                rows.push(Row::Ratio(RatioRow::new(
+                    name,
+                    engine,
+                    against.clone(),
+                    &medians,
+                    &reference[v],
+                )));
             }
         }
     }
     // What the memory module adds, per round: the two variants ran seconds apart there, where
-    // the alone pass timed them a whole variant apart.
-    for &engine in engines {
+    // the alone pass timed them a whole variant apart. The deployment peers run both variants
+    // too, so their cost is shown beside ours.
+    for &engine in s.peers.onnx.iter().chain(engines) {
         let (base, mem) = (medians_of(&names[0], engine), medians_of(&names[1], engine));
         let per_round_ms: Vec<f64> = base.iter().zip(&mem).map(|(b, m)| 1e3 * (m - b)).collect();
         let mut per_round_pct: Vec<f64> = base.iter().zip(&mem).map(|(b, m)| 100.0 * (m / b - 1.0)).collect();
-        derived.push(Row::MemoryCost(MemoryCostRow {
+        rows.push(Row::MemoryCost(MemoryCostRow {
             kind: "memory_cost",
             model: names[1].clone(),
             engine: engine.to_string(),
@@ -438,38 +669,7 @@ fn interleaved(s: &Setup, alone: &[Row], threads: usize) -> Result<Vec<Row>> {
             median_percent: median_p90(&mut per_round_pct).0,
         }));
     }
-    let mut out = Vec::new();
-    for turn in turns {
-        let round_medians = turn.round_medians();
-        let (median, p90) = median_p90(&mut turn.times.concat());
-        let peak_rss_mb = match turn.runner {
-            Runner::Torch(server) => server.finish()?["peak_rss_mb"].as_f64(),
-            Runner::Ours(_) => alone
-                .iter()
-                .filter_map(|r| r.latency("alone"))
-                .find(|r| r.model == turn.model && r.engine == turn.engine)
-                .and_then(|r| r.peak_rss_mb),
-        };
-        out.push(Row::Latency(LatencyRow {
-            kind: "interleaved",
-            model: turn.model,
-            engine: turn.engine,
-            input: [h, w],
-            iterations: a.iters,
-            warmup: None,
-            rounds: Some(a.rounds),
-            median_ms: median * 1e3,
-            p90_ms: p90 * 1e3,
-            fps: 1.0 / median,
-            peak_rss_mb,
-            gmacs: None,
-            round_medians_ms: Some(round_medians.iter().map(|t| t * 1e3).collect()),
-            threads,
-            cpu: cpu_description(),
-        }));
-    }
-    out.extend(derived);
-    Ok(out)
+    rows
 }
 
 fn print_tables(s: &Setup, rows: &[Row], threads: usize) {
@@ -513,14 +713,30 @@ fn print_tables(s: &Setup, rows: &[Row], threads: usize) {
             );
         }
     }
-    if !a.vs_pytorch {
+    if !s.peers.any() {
         return;
     }
+    let pytorch_note = if s.peers.pytorch {
+        format!(" (PyTorch runs {base}, no memory)")
+    } else {
+        String::new()
+    };
     println!(
-        "\nInterleaved with PyTorch ({base}, no memory): {} rounds of {} forwards each, in turn",
-        a.rounds, a.iters
+        "\nInterleaved with {}{pytorch_note}: {} rounds of {} forwards each, in turn",
+        s.peers.describe(),
+        a.rounds,
+        a.iters
     );
     table("interleaved");
+    let mut said = Vec::new();
+    for r in rows.iter().filter_map(|r| r.latency("interleaved")) {
+        if let Some(f) = &r.framework
+            && !said.contains(&&r.engine)
+        {
+            println!("  {}: {f}", r.engine);
+            said.push(&r.engine);
+        }
+    }
     for r in rows {
         match r {
             Row::MemoryCost(r) => println!(
@@ -530,11 +746,13 @@ fn print_tables(s: &Setup, rows: &[Row], threads: usize) {
             Row::Ratio(r) => {
                 let per_round: Vec<String> = r.per_round.iter().map(|x| format!("{x:.2}")).collect();
                 println!(
-                    "{} {} / {}: {:.2}x (median of rounds: {})",
+                    "{} {} / {}: {:.2}x, range {:.2}-{:.2} (rounds: {})",
                     r.model,
                     r.engine,
                     r.against,
                     r.median,
+                    r.range[0],
+                    r.range[1],
                     per_round.join(" ")
                 );
             }

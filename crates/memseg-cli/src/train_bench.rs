@@ -4,7 +4,7 @@
 //! ratio is taken within a round, because the machine's speed drifts over minutes.
 
 use crate::bench::{cpu_description, peak_rss, reset_peak_rss};
-use crate::pytorch::{Server, median_p90, median_range};
+use crate::peers::{Server, median_p90, median_range};
 use anyhow::{Context, Result, bail};
 use burn::optim::ModuleOptimizer;
 use burn::tensor::Device;
@@ -180,7 +180,12 @@ impl OurTrainer {
             .map_err(|e| anyhow::anyhow!("{}: device error: {e:?}", self.name))?;
         self.model = Some(model);
         let secs = t.elapsed().as_secs_f64();
-        tracing::info!("{}: step {} loss {:.4} in {secs:.2}s", self.name, self.steps, parts[0]);
+        tracing::info!(
+            "{}: step {} loss {:.4} in {secs:.2}s",
+            self.name,
+            self.steps,
+            parts.total
+        );
         self.steps += 1;
         Ok(secs)
     }

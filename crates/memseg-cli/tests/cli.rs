@@ -1263,21 +1263,15 @@ fn bench_train_alternates_with_a_pytorch_server() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(
         dir.path().join("train_bench_pytorch.py"),
-        r#"# model batch HxW warmup iters device mem|nomem --serve
+        stand_in_server(
+            r#"# model batch HxW warmup iters device mem|nomem --serve
 [ "$8" = "--serve" ] || exit 3
 ms=40; [ "$7" = mem ] && ms=50
-echo '{"ready": true, "framework": "stand-in", "device": "cpu"}'
-while read cmd n; do
-  echo "$7 $cmd $n" >> "$REQUEST_LOG"
-  case "$cmd" in
-    run) printf '{"times_ms": ['; i=0
-         while [ $i -lt $n ]; do [ $i -gt 0 ] && printf ','; printf '%s' $ms; i=$((i+1)); done
-         echo ']}' ;;
-    done) break ;;
-  esac
-done
-echo '{"peak_mb": 7.5, "peak_kind": "peak RSS"}'
-"#,
+echo '{"ready": true, "framework": "stand-in", "device": "cpu"}'"#,
+            r#"echo "$7 $cmd $n" >> "$REQUEST_LOG""#,
+            "",
+            r#"{"peak_mb": 7.5, "peak_kind": "peak RSS"}"#,
+        ),
     )
     .unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_memseg"))
@@ -1329,6 +1323,28 @@ echo '{"peak_mb": 7.5, "peak_kind": "peak RSS"}'
     );
 }
 
+/// A shell script speaking the reference scripts' `--serve` protocol (tools/reference/serve.py):
+/// `setup` checks the arguments, sets `$ms` (each timing) and prints the ready line; every request
+/// runs `on_request`, every "run N [W]" `on_run` and answers N timings of `$ms`; "done" ends it
+/// with `last`.
+fn stand_in_server(setup: &str, on_request: &str, on_run: &str, last: &str) -> String {
+    format!(
+        r#"{setup}
+while read cmd n warm; do
+  {on_request}
+  case "$cmd" in
+    run) {on_run}
+         printf '{{"times_ms": ['; i=0
+         while [ $i -lt $n ]; do [ $i -gt 0 ] && printf ','; printf '%s' $ms; i=$((i+1)); done
+         echo ']}}' ;;
+    done) break ;;
+  esac
+done
+echo '{last}'
+"#
+    )
+}
+
 fn floats_of(v: &serde_json::Value) -> Vec<f64> {
     v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
 }
@@ -1355,21 +1371,15 @@ fn bench_vs_pytorch_interleaves_rounds_and_takes_ratios_per_round() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(
         dir.path().join("bench_pytorch.py"),
-        r#"mode="$5"
+        stand_in_server(
+            r#"mode="$5"
 case "$mode" in nchw) ms=1000 ;; channels_last) ms=800 ;; *) ms=400 ;; esac
 [ "$6" = "--serve" ] || exit 3
-echo "{\"ready\": true, \"framework\": \"stand-in $mode\", \"threads\": 2}"
-while read cmd n warm; do
-  case "$cmd" in
-    run) echo "$mode $n $warm" >> "$REQUEST_LOG"
-         printf '{"times_ms": ['; i=0
-         while [ $i -lt $n ]; do [ $i -gt 0 ] && printf ','; printf '%s' $ms; i=$((i+1)); done
-         echo ']}' ;;
-    done) break ;;
-  esac
-done
-echo '{"peak_rss_mb": 123}'
-"#,
+echo "{\"ready\": true, \"framework\": \"stand-in $mode\", \"threads\": 2}""#,
+            "",
+            r#"echo "$mode $n $warm" >> "$REQUEST_LOG""#,
+            r#"{"peak_rss_mb": 123}"#,
+        ),
     )
     .unwrap();
     let out = bench_against_stand_in(
@@ -1447,4 +1457,184 @@ fn bench_vs_pytorch_reports_a_pytorch_side_that_fails() {
         "{err}"
     );
     assert!(!err.contains("panicked"), "{err}");
+}
+
+/// `bench --vs onnxruntime,openvino` with a stand-in for bench_onnx.py (a shell script speaking
+/// its `--serve` protocol, with fixed times per runtime and variant): each peer loads the ONNX
+/// file memseg exported for the variant, the sides take turns, and each ratio is ours over that
+/// peer's (or the faster peer's) time in the same round.
+#[test]
+fn bench_vs_onnx_peers_times_memsegs_export_in_rounds() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("bench_onnx.py"),
+        stand_in_server(
+            r#"# engine file HxW warmup --serve
+[ "$5" = "--serve" ] || exit 3
+[ -s "$2" ] || { echo "no ONNX file at $2" >&2; exit 4; }
+case "$1-$2" in
+  onnxruntime-*-mem-*) ms=110 ;; onnxruntime-*) ms=100 ;;
+  openvino-*-mem-*) ms=120 ;; *) ms=80 ;;
+esac
+echo "$1 $2 $3 $(head -c 2 "$2" | od -An -tx1 | tr -d ' ')" >> "$REQUEST_LOG"
+echo "{\"ready\": true, \"framework\": \"stand-in $1\", \"threads\": $THREADS}""#,
+            "",
+            "",
+            r#"{"peak_rss_mb": 42}"#,
+        ),
+    )
+    .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_memseg"))
+        .args(["bench", "--model", "mobilenetv2-os16-upsampling", "--input", "32x48"])
+        .args([
+            "--engine",
+            "fast",
+            "--vs",
+            "onnxruntime,openvino",
+            "--python",
+            "/bin/sh",
+        ])
+        .args([
+            "--iters",
+            "2",
+            "--warmup",
+            "0",
+            "--rounds",
+            "3",
+            "--threads",
+            "1",
+            "--json",
+        ])
+        .env("MEMSEG_LOG", "warn")
+        .env("MEMSEG_REFERENCE_DIR", dir.path())
+        .env("REQUEST_LOG", dir.path().join("requests.log"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let rows: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    let inter = rows_of(&rows, "interleaved");
+    let sides: Vec<(&str, &str)> = inter
+        .iter()
+        .map(|r| (r["model"].as_str().unwrap(), r["engine"].as_str().unwrap()))
+        .collect();
+    let (base, mem) = ("mobilenetv2-os16-upsampling", "mobilenetv2-os16-upsampling-mem");
+    assert_eq!(
+        sides,
+        [
+            (base, "onnxruntime"),
+            (base, "openvino"),
+            (mem, "onnxruntime"),
+            (mem, "openvino"),
+            (base, "fast"),
+            (mem, "fast"),
+        ]
+    );
+    assert_eq!(inter[1]["framework"], "stand-in openvino");
+    assert_eq!(inter[2]["peak_rss_mb"].as_f64(), Some(42.0));
+    assert_eq!(floats_of(&inter[3]["round_medians_ms"]), [120.0; 3]);
+    assert!(inter.iter().all(|r| r["threads"] == 1), "{inter:?}");
+    // Each peer loaded the file of its variant, at the benchmark's size: an ONNX protobuf
+    // (field 1, ir_version, comes first: 0x08). The folder is gone after the run.
+    let requests = std::fs::read_to_string(dir.path().join("requests.log")).unwrap();
+    let loads: Vec<Vec<&str>> = requests.lines().map(|l| l.split(' ').collect()).collect();
+    assert_eq!(loads.len(), 4, "{requests}");
+    for (load, (model, engine)) in loads.iter().zip(&sides) {
+        assert_eq!(load[0], *engine);
+        assert!(load[1].contains(&format!("{model}-32x48-mask.onnx")), "{requests}");
+        assert_eq!(load[2], "32x48");
+        assert!(load[3].starts_with("08"), "{requests}");
+        assert!(!std::path::Path::new(load[1]).exists(), "{} was left behind", load[1]);
+    }
+    let ratios = rows_of(&rows, "ratio");
+    assert_eq!(ratios.len(), 6, "per variant: each peer and the best of them");
+    for r in &ratios {
+        let model = r["model"].as_str().unwrap();
+        let ours = floats_of(
+            &inter
+                .iter()
+                .find(|i| i["model"] == model && i["engine"] == "fast")
+                .unwrap()["round_medians_ms"],
+        );
+        let mem_variant = model == mem;
+        let reference = match r["against"].as_str().unwrap() {
+            "onnxruntime" => {
+                if mem_variant {
+                    110.0
+                } else {
+                    100.0
+                }
+            }
+            "openvino" => {
+                if mem_variant {
+                    120.0
+                } else {
+                    80.0
+                }
+            }
+            "best of onnxruntime, openvino" => {
+                if mem_variant {
+                    110.0
+                } else {
+                    80.0
+                }
+            }
+            other => panic!("unexpected reference {other}"),
+        };
+        let per_round = floats_of(&r["per_round"]);
+        for (got, ours) in per_round.iter().zip(&ours) {
+            assert!((got - ours / reference).abs() < 1e-12, "{r}");
+        }
+        let range = floats_of(&r["range"]);
+        let lo = per_round.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = per_round.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        assert_eq!(range, [lo, hi]);
+    }
+    let costs = rows_of(&rows, "memory_cost");
+    let engines: Vec<&str> = costs.iter().map(|r| r["engine"].as_str().unwrap()).collect();
+    assert_eq!(engines, ["onnxruntime", "openvino", "fast"]);
+    for d in floats_of(&costs[1]["per_round_ms"]) {
+        assert!((d - 40.0).abs() < 1e-9, "{:?}", costs[1]);
+    }
+    assert_eq!(costs[0]["median_percent"].as_f64().unwrap().round(), 10.0);
+}
+
+/// An unknown peer is refused before anything is built, naming the valid ones.
+#[test]
+fn bench_refuses_an_unknown_peer() {
+    let out = Command::new(env!("CARGO_BIN_EXE_memseg"))
+        .args([
+            "bench",
+            "--model",
+            "mobilenetv2-os16-upsampling",
+            "--vs",
+            "onnxruntime,tensorrt",
+        ])
+        .env("MEMSEG_LOG", "warn")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("--vs tensorrt") && err.contains("pytorch, onnxruntime or openvino"),
+        "{err}"
+    );
+}
+
+/// A bad `MEMSEG_WINOGRAD` is one clear error at start-up, before any work, never a panic.
+#[test]
+fn a_bad_winograd_policy_is_an_error_before_any_work() {
+    let out = Command::new(env!("CARGO_BIN_EXE_memseg"))
+        .args(["bench", "--model", "mobilenetv2-os16-upsampling", "--engine", "fast"])
+        .env("MEMSEG_WINOGRAD", "f8")
+        .env("MEMSEG_LOG", "warn")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("MEMSEG_WINOGRAD=\"f8\"") && err.contains("expected auto, f4, f2 or off"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked") && out.stdout.is_empty(), "{err}");
 }

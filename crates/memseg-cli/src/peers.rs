@@ -1,25 +1,28 @@
-//! The PyTorch side of `bench --vs-pytorch` and `bench-train --vs-pytorch`: which Python runs
-//! it, where the scripts of tools/reference/ are, and a script kept loaded as a server that
-//! times work on request, so that memseg's and PyTorch's turns can alternate in rounds.
+//! The Python side of `bench --vs` and `bench-train --vs-pytorch` (PyTorch, ONNX Runtime,
+//! OpenVINO): which Python runs it, where the scripts of tools/reference/ are, and a script kept
+//! loaded as a server that times work on request, so that memseg's and the peer's turns can
+//! alternate in rounds.
 
 use anyhow::{Context, Result, bail};
 use std::path::PathBuf;
 
-/// The Python that runs the PyTorch side: `--python`, else `$MEMSEG_PYTHON`, else `python3` on
-/// PATH (a venv with `pip install -r tools/reference/requirements.txt`).
+/// The Python that runs the peers: `--python`, else `$MEMSEG_PYTHON`, else `python3` on PATH (a
+/// venv with `pip install -r tools/reference/requirements.txt`).
 fn python(arg: &Option<PathBuf>) -> PathBuf {
     arg.clone()
         .or_else(|| std::env::var_os("MEMSEG_PYTHON").map(PathBuf::from))
         .unwrap_or_else(|| PathBuf::from("python3"))
 }
 
-/// The scripts the PyTorch side runs, built into the binary: an installed `memseg`, away from
-/// its checkout, carries them.
-const SCRIPTS: [(&str, &str); 4] = [
+/// The scripts the peers run, built into the binary: an installed `memseg`, away from its
+/// checkout, carries them.
+const SCRIPTS: [(&str, &str); 6] = [
+    ("serve.py", include_str!("../../../tools/reference/serve.py")),
     (
         "bench_pytorch.py",
         include_str!("../../../tools/reference/bench_pytorch.py"),
     ),
+    ("bench_onnx.py", include_str!("../../../tools/reference/bench_onnx.py")),
     (
         "train_bench_pytorch.py",
         include_str!("../../../tools/reference/train_bench_pytorch.py"),
@@ -42,7 +45,7 @@ fn reference_script(name: &str) -> Result<PathBuf> {
         return Ok(PathBuf::from(dir).join(name));
     }
     if !SCRIPTS.iter().any(|(file, _)| *file == name) {
-        bail!("{name}: not one of memseg's built-in PyTorch scripts");
+        bail!("{name}: not one of memseg's built-in reference scripts");
     }
     // Written once per process, atomically: a folder left by another build of the same version,
     // or a run beside this one, never serves a different script.
@@ -74,7 +77,7 @@ fn command(
     Ok((cmd, script))
 }
 
-/// A PyTorch benchmark script kept loaded (`--serve`): warmed up once, then timed on request,
+/// A peer's benchmark script kept loaded (`--serve`): warmed up once, then timed on request,
 /// one JSON line per request (the protocol is written at the top of each script).
 pub(crate) struct Server {
     child: std::process::Child,
@@ -94,7 +97,12 @@ impl Server {
             .stdin(std::process::Stdio::piped())
             .stdout(std::process::Stdio::piped())
             .spawn()
-            .with_context(|| format!("{}: cannot run PyTorch (--python)", cmd.get_program().display()))?;
+            .with_context(|| {
+                format!(
+                    "{}: cannot run the Python of the peers (--python)",
+                    cmd.get_program().display()
+                )
+            })?;
         let stdin = child.stdin.take().expect("piped stdin");
         let stdout = std::io::BufReader::new(child.stdout.take().expect("piped stdout"));
         let mut server = Self {
@@ -116,7 +124,7 @@ impl Server {
         use std::io::BufRead;
         let mut line = String::new();
         if self.stdout.read_line(&mut line)? == 0 {
-            bail!("{}: PyTorch exited early (its error is printed above)", self.what);
+            bail!("{}: the script exited early (its error is printed above)", self.what);
         }
         let v: serde_json::Value =
             serde_json::from_str(&line).with_context(|| format!("{}: unreadable reply {line:?}", self.what))?;
@@ -130,7 +138,7 @@ impl Server {
         use std::io::Write;
         writeln!(self.stdin, "{line}")
             .and_then(|_| self.stdin.flush())
-            .with_context(|| format!("{}: PyTorch stopped reading", self.what))?;
+            .with_context(|| format!("{}: the script stopped reading", self.what))?;
         self.reply()
     }
 
