@@ -105,7 +105,7 @@ pub fn robustness(a: RobustnessArgs) -> Result<()> {
         let mut per_model = serde_json::Map::new();
         let mut results: Vec<(String, Vec<f64>)> = Vec::new();
         for (path, model, meta) in &models {
-            let net = Net::new(model, &a.engine)?;
+            let net = Net::new(model, &a.engine, crate::settings::winograd())?;
             let mut values = Vec::new();
             for &s in &strengths {
                 let cm = evaluate_with(&net, &ds, &InferenceConfig::whole(a.flip), Some((kind, s)), &device)?;

@@ -9,8 +9,9 @@ mod data_cmd;
 mod demo;
 mod device;
 mod export_cmd;
-mod pytorch;
+mod peers;
 mod ros_cmd;
+mod settings;
 mod train_bench;
 mod weights_cmd;
 
@@ -83,10 +84,10 @@ fn main() -> ExitCode {
         .with_target(false)
         .init();
     let cli = Cli::parse();
-    // The fast runtime reads its Winograd policy when it compiles a model: refuse a bad value
-    // here, before any work, rather than deep inside a command.
-    if let Err(e) = memseg_runtime::WinogradPolicy::from_env() {
-        eprintln!("error: {e}");
+    // Settings from the environment are read here, before any work: a bad value is an error
+    // now rather than deep inside a command.
+    if let Err(e) = settings::init() {
+        eprintln!("error: {e:#}");
         return ExitCode::FAILURE;
     }
     let result = match cli.command {

@@ -108,7 +108,7 @@ fn load_segmenter(a: &RosArgs) -> Result<FastSegmenter> {
         (Some(run), _) => {
             let (model, meta) = checkpoint::load(run, &device)?;
             let what = format!("{} from {}", meta.config.model.name, checkpoint::resolve(run).display());
-            (model, crate::commands::palette_of(&meta)?, what)
+            (model, meta.palette()?, what)
         }
         (None, Some(cfg)) => {
             let cfg = Config::load(cfg)?.with_overrides(&a.overrides)?;
@@ -127,7 +127,7 @@ fn load_segmenter(a: &RosArgs) -> Result<FastSegmenter> {
     };
     tracing::info!("compiling {what} for the fast CPU runtime");
     Ok(FastSegmenter {
-        model: FastModel::compile(&model),
+        model: FastModel::compile_with(&model, crate::settings::winograd()),
         palette,
     })
 }

@@ -60,18 +60,22 @@ pub enum WinogradPolicy {
     Off,
 }
 
-impl WinogradPolicy {
-    /// `MEMSEG_WINOGRAD` = `auto` (the default), `f4`, `f2` or `off`.
-    pub fn from_env() -> Result<Self, String> {
-        match std::env::var("MEMSEG_WINOGRAD").as_deref() {
-            Err(_) | Ok("auto") => Ok(Self::Auto),
-            Ok("f4") => Ok(Self::F4),
-            Ok("f2") => Ok(Self::F2),
-            Ok("off") => Ok(Self::Off),
-            Ok(other) => Err(format!("MEMSEG_WINOGRAD={other}: expected auto, f4, f2 or off")),
+impl std::str::FromStr for WinogradPolicy {
+    type Err = String;
+
+    /// `auto`, `f4`, `f2` or `off` (the values of the CLI's `MEMSEG_WINOGRAD`).
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "f4" => Ok(Self::F4),
+            "f2" => Ok(Self::F2),
+            "off" => Ok(Self::Off),
+            other => Err(format!("{other:?}: expected auto, f4, f2 or off")),
         }
     }
+}
 
+impl WinogradPolicy {
     fn tile(self, cin: usize, cout: usize) -> Option<Tile> {
         match self {
             Self::Auto if cin * cout > 256 * 256 => Some(Tile::F2),
@@ -80,19 +84,6 @@ impl WinogradPolicy {
             Self::Off => None,
         }
     }
-}
-
-thread_local! {
-    /// The policy of the model being compiled on this thread (see [`compiling_with`]).
-    static POLICY: std::cell::Cell<WinogradPolicy> = const { std::cell::Cell::new(WinogradPolicy::Off) };
-}
-
-/// Runs `f` (a model's compilation) with every [`Conv::new`] in it following `policy`.
-pub(crate) fn compiling_with<T>(policy: WinogradPolicy, f: impl FnOnce() -> T) -> T {
-    let before = POLICY.with(|p| p.replace(policy));
-    let out = f();
-    POLICY.with(|p| p.set(before));
-    out
 }
 
 /// Convolutions thinner than this stay on im2col: their transforms would cost more than the
@@ -136,7 +127,8 @@ impl Rectangle {
 
 impl Conv {
     /// Packs PyTorch/Burn-layout weights `[cout, cin/groups, k, k]` with an optional per-channel
-    /// affine (the folded BatchNorm: `w * scale`, `bias * scale + shift`).
+    /// affine (the folded BatchNorm: `w * scale`, `bias * scale + shift`); `winograd` decides
+    /// whether a stride-1 3x3 convolution runs as Winograd.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         w_oihw: &[f32],
@@ -148,6 +140,7 @@ impl Conv {
         pad: usize,
         affine: Option<(&[f32], &[f32])>,
         act: Act,
+        winograd: WinogradPolicy,
     ) -> Self {
         let depthwise = groups > 1;
         assert!(
@@ -176,8 +169,7 @@ impl Conv {
         let bias = (0..cout)
             .map(|co| bias.map_or(0.0, |b| b[co]) * scale[co] + shift[co])
             .collect();
-        let winograd = POLICY
-            .with(|p| p.get())
+        let winograd = winograd
             .tile(cin, cout)
             .filter(|_| {
                 k == 3
@@ -755,7 +747,18 @@ pub(crate) mod tests {
         ] {
             let w_oihw = lcg(cout * cin * 9, 5 + d as u64);
             let bias = lcg(cout, 9);
-            let conv = Conv::new(&w_oihw, Some(&bias), (cout, cin, 3), 1, 1, d, pad, None, act);
+            let conv = Conv::new(
+                &w_oihw,
+                Some(&bias),
+                (cout, cin, 3),
+                1,
+                1,
+                d,
+                pad,
+                None,
+                act,
+                WinogradPolicy::Off,
+            );
             assert!(conv.winograd.is_none() && 9 * cin > SMALL_K);
             let x = Feat {
                 n: 2,
@@ -772,7 +775,18 @@ pub(crate) mod tests {
 
     #[test]
     fn axis_ranges_group_outputs_by_live_taps() {
-        let conv = Conv::new(&[0.0; 9 * 4], None, (2, 2, 3), 1, 1, 12, 12, None, Act::None);
+        let conv = Conv::new(
+            &[0.0; 9 * 4],
+            None,
+            (2, 2, 3),
+            1,
+            1,
+            12,
+            12,
+            None,
+            Act::None,
+            WinogradPolicy::Off,
+        );
         // 43 rows at dilation 12: the top tap reads inside from row 12, the bottom one up to 30.
         assert_eq!(
             conv.axis_ranges(43, 43),

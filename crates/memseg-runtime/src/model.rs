@@ -21,26 +21,53 @@ fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 tensor")
 }
 
-fn compile_conv(c: &Conv2d, affine: Option<(&[f32], &[f32])>, act: Act) -> Conv {
-    let w = c.weight.val();
-    let [cout, per_group, kh, kw] = w.dims();
-    assert_eq!(kh, kw, "square kernels only");
-    let pad = match &c.padding {
-        PaddingConfig2d::Explicit(top, ..) => *top,
-        _ => c.dilation[0] * (kh - 1) / 2,
-    };
-    let bias = c.bias.as_ref().map(|b| values(b.val()));
-    Conv::new(
-        &values(w),
-        bias.as_deref(),
-        (cout, per_group * c.groups, kh),
-        c.groups,
-        c.stride[0],
-        c.dilation[0],
-        pad,
-        affine,
-        act,
-    )
+/// What every convolution of one model is compiled with.
+struct Compiler {
+    winograd: WinogradPolicy,
+}
+
+impl Compiler {
+    fn conv(&self, c: &Conv2d, affine: Option<(&[f32], &[f32])>, act: Act) -> Conv {
+        let w = c.weight.val();
+        let [cout, per_group, kh, kw] = w.dims();
+        assert_eq!(kh, kw, "square kernels only");
+        let pad = match &c.padding {
+            PaddingConfig2d::Explicit(top, ..) => *top,
+            _ => c.dilation[0] * (kh - 1) / 2,
+        };
+        let bias = c.bias.as_ref().map(|b| values(b.val()));
+        Conv::new(
+            &values(w),
+            bias.as_deref(),
+            (cout, per_group * c.groups, kh),
+            c.groups,
+            c.stride[0],
+            c.dilation[0],
+            pad,
+            affine,
+            act,
+            self.winograd,
+        )
+    }
+
+    /// ConvBn with the BatchNorm (eval mode: running statistics) folded into the convolution.
+    fn convbn(&self, cb: &ConvBn) -> Conv {
+        let bn = &cb.bn;
+        let (gamma, beta) = (values(bn.gamma.val()), values(bn.beta.val()));
+        let (mean, var) = (values(bn.running_mean.value()), values(bn.running_var.value()));
+        let scale: Vec<f32> = gamma
+            .iter()
+            .zip(&var)
+            .map(|(g, v)| g / (v + bn.epsilon as f32).sqrt())
+            .collect();
+        let shift: Vec<f32> = beta
+            .iter()
+            .zip(&mean)
+            .zip(&scale)
+            .map(|((b, m), s)| b - m * s)
+            .collect();
+        self.conv(&cb.conv, Some((&scale, &shift)), act_of(cb.activation))
+    }
 }
 
 fn act_of(a: Activation) -> Act {
@@ -49,25 +76,6 @@ fn act_of(a: Activation) -> Act {
         Activation::Relu => Act::Relu,
         Activation::Relu6 => Act::Relu6,
     }
-}
-
-/// ConvBn with the BatchNorm (eval mode: running statistics) folded into the convolution.
-fn compile_convbn(cb: &ConvBn) -> Conv {
-    let bn = &cb.bn;
-    let (gamma, beta) = (values(bn.gamma.val()), values(bn.beta.val()));
-    let (mean, var) = (values(bn.running_mean.value()), values(bn.running_var.value()));
-    let scale: Vec<f32> = gamma
-        .iter()
-        .zip(&var)
-        .map(|(g, v)| g / (v + bn.epsilon as f32).sqrt())
-        .collect();
-    let shift: Vec<f32> = beta
-        .iter()
-        .zip(&mean)
-        .zip(&scale)
-        .map(|((b, m), s)| b - m * s)
-        .collect();
-    compile_conv(&cb.conv, Some((&scale, &shift)), act_of(cb.activation))
 }
 
 enum FastBlock {
@@ -85,18 +93,18 @@ enum FastBlock {
 }
 
 impl FastBlock {
-    fn new(b: &Block) -> Self {
+    fn new(cx: &Compiler, b: &Block) -> Self {
         match b {
             Block::Basic(b) => FastBlock::Basic {
-                conv1: compile_convbn(&b.conv1),
-                conv2: compile_convbn(&b.conv2),
-                downsample: b.downsample.as_ref().map(compile_convbn),
+                conv1: cx.convbn(&b.conv1),
+                conv2: cx.convbn(&b.conv2),
+                downsample: b.downsample.as_ref().map(|c| cx.convbn(c)),
             },
             Block::Bottleneck(b) => FastBlock::Bottleneck {
-                conv1: compile_convbn(&b.conv1),
-                conv2: compile_convbn(&b.conv2),
-                conv3: compile_convbn(&b.conv3),
-                downsample: b.downsample.as_ref().map(compile_convbn),
+                conv1: cx.convbn(&b.conv1),
+                conv2: cx.convbn(&b.conv2),
+                conv3: cx.convbn(&b.conv3),
+                downsample: b.downsample.as_ref().map(|c| cx.convbn(c)),
             },
         }
     }
@@ -184,10 +192,10 @@ struct FastClassifier {
 }
 
 impl FastClassifier {
-    fn new(c: &ClassifierBlock) -> Self {
+    fn new(cx: &Compiler, c: &ClassifierBlock) -> Self {
         Self {
-            conv: compile_convbn(&c.conv),
-            classifier: compile_conv(&c.classifier, None, Act::None),
+            conv: cx.convbn(&c.conv),
+            classifier: cx.conv(&c.classifier, None, Act::None),
         }
     }
 
@@ -243,37 +251,32 @@ fn scalar(p: &burn::module::Param<Tensor<1>>) -> f32 {
 }
 
 impl FastModel {
-    /// Compiles a Burn model (its eval-mode behaviour: BN running statistics, no dropout), with
-    /// the Winograd policy of `MEMSEG_WINOGRAD` ([`WinogradPolicy::from_env`]; an unknown
-    /// value panics with the accepted ones: check it with `from_env` first where that matters).
+    /// Compiles a Burn model (its eval-mode behaviour: BN running statistics, no dropout) with
+    /// the default Winograd policy, [`WinogradPolicy::Auto`].
     pub fn compile(model: &Segmentor) -> Self {
-        let policy = WinogradPolicy::from_env().unwrap_or_else(|e| panic!("{e}"));
-        Self::compile_with(model, policy)
+        Self::compile_with(model, WinogradPolicy::Auto)
     }
 
     /// [`FastModel::compile`] with an explicit Winograd policy (`Off` for the ONNX exporter).
-    pub fn compile_with(model: &Segmentor, policy: WinogradPolicy) -> Self {
-        crate::conv::compiling_with(policy, || Self::compile_now(model))
-    }
-
-    fn compile_now(model: &Segmentor) -> Self {
+    pub fn compile_with(model: &Segmentor, winograd: WinogradPolicy) -> Self {
+        let cx = &Compiler { winograd };
         keep_freed_memory();
         let encoder = match &model.encoder {
-            Encoder::ResNet(r) => FastEncoder::ResNet(compile_resnet(r)),
+            Encoder::ResNet(r) => FastEncoder::ResNet(compile_resnet(cx, r)),
             Encoder::MobileNetV2(m) => FastEncoder::MobileNetV2 {
-                stem: compile_convbn(&m.stem),
+                stem: cx.convbn(&m.stem),
                 blocks: m
                     .blocks
                     .iter()
                     .map(|b| FastInvertedResidual {
-                        expand: b.expand.as_ref().map(compile_convbn),
-                        depthwise: compile_convbn(&b.depthwise),
-                        project: compile_convbn(&b.project),
+                        expand: b.expand.as_ref().map(|c| cx.convbn(c)),
+                        depthwise: cx.convbn(&b.depthwise),
+                        project: cx.convbn(&b.project),
                         residual: b.residual,
                     })
                     .collect(),
             },
-            Encoder::HrNet(h) => FastEncoder::HrNet(compile_hrnet(h)),
+            Encoder::HrNet(h) => FastEncoder::HrNet(compile_hrnet(cx, h)),
         };
         let memory = model.memory.as_ref().map(|m| {
             let items = m.items.val();
@@ -281,38 +284,38 @@ impl FastModel {
             MemoryRead::new(values(items), k, d, scalar(&m.gamma), m.options.normalize_query)
         });
         let decoder = match &model.decoder {
-            Decoder::Upsampling(c) => FastDecoder::Classifier(FastClassifier::new(c)),
+            Decoder::Upsampling(c) => FastDecoder::Classifier(FastClassifier::new(cx, c)),
             Decoder::DeepLabV3(d) => FastDecoder::DeepLabV3 {
-                branch1x1: compile_convbn(&d.aspp.branch1x1),
-                atrous: d.aspp.atrous.iter().map(compile_convbn).collect(),
-                pooling: compile_convbn(&d.aspp.pooling),
-                project: compile_convbn(&d.aspp.project),
-                cls: FastClassifier::new(&d.cls),
+                branch1x1: cx.convbn(&d.aspp.branch1x1),
+                atrous: d.aspp.atrous.iter().map(|c| cx.convbn(c)).collect(),
+                pooling: cx.convbn(&d.aspp.pooling),
+                project: cx.convbn(&d.aspp.project),
+                cls: FastClassifier::new(cx, &d.cls),
             },
             Decoder::PspNet(p) => FastDecoder::PspNet {
                 stages: p
                     .bins
                     .iter()
                     .copied()
-                    .zip(p.stages.iter().map(compile_convbn))
+                    .zip(p.stages.iter().map(|c| cx.convbn(c)))
                     .collect(),
-                cls: FastClassifier::new(&p.cls),
+                cls: FastClassifier::new(cx, &p.cls),
             },
             Decoder::DaNet(d) => FastDecoder::DaNet {
-                reduce_position: compile_convbn(&d.reduce_position),
-                reduce_channel: compile_convbn(&d.reduce_channel),
-                query: compile_conv(&d.position.query, None, Act::None),
-                key: compile_conv(&d.position.key, None, Act::None),
-                value: compile_conv(&d.position.value, None, Act::None),
+                reduce_position: cx.convbn(&d.reduce_position),
+                reduce_channel: cx.convbn(&d.reduce_channel),
+                query: cx.conv(&d.position.query, None, Act::None),
+                key: cx.conv(&d.position.key, None, Act::None),
+                value: cx.conv(&d.position.value, None, Act::None),
                 position_gamma: scalar(&d.position.gamma),
                 channel_gamma: scalar(&d.channel.gamma),
-                after_position: compile_convbn(&d.after_position),
-                after_channel: compile_convbn(&d.after_channel),
-                classifier: compile_conv(&d.classifier, None, Act::None),
+                after_position: cx.convbn(&d.after_position),
+                after_channel: cx.convbn(&d.after_channel),
+                classifier: cx.conv(&d.classifier, None, Act::None),
             },
             Decoder::Pointwise(p) => FastDecoder::Pointwise {
-                conv: compile_convbn(&p.conv),
-                classifier: compile_conv(&p.classifier, None, Act::None),
+                conv: cx.convbn(&p.conv),
+                classifier: cx.conv(&p.classifier, None, Act::None),
             },
         };
         Self {
@@ -321,6 +324,13 @@ impl FastModel {
             decoder,
             classes: model.classes,
         }
+    }
+
+    /// The item each encoder position addresses most, in (n, y, x) order at the encoder's
+    /// resolution (`None` without memory): what `Segmentor::addressing` gives, on this runtime.
+    pub fn memory_addressing(&self, x: &Feat) -> Option<Vec<u32>> {
+        let m = self.memory.as_ref()?;
+        Some(m.nearest(&self.encode(&mut Native, x)))
     }
 
     /// Logits at feature resolution (before the final upsampling), NHWC.
@@ -457,22 +467,22 @@ impl FastModel {
     }
 }
 
-fn compile_resnet(r: &ResNet) -> FastResNet {
-    let stage = |s: &memseg_models::resnet::Stage| s.blocks.iter().map(FastBlock::new).collect();
+fn compile_resnet(cx: &Compiler, r: &ResNet) -> FastResNet {
+    let stage = |s: &memseg_models::resnet::Stage| s.blocks.iter().map(|b| FastBlock::new(cx, b)).collect();
     FastResNet {
-        stem: r.stem.iter().map(compile_convbn).collect(),
+        stem: r.stem.iter().map(|c| cx.convbn(c)).collect(),
         stages: [stage(&r.layer1), stage(&r.layer2), stage(&r.layer3), stage(&r.layer4)],
     }
 }
 
-fn compile_hrnet(h: &HrNet) -> FastHrNet {
+fn compile_hrnet(cx: &Compiler, h: &HrNet) -> FastHrNet {
     FastHrNet {
-        stem: h.stem.iter().map(compile_convbn).collect(),
-        layer1: h.layer1.iter().map(FastBlock::new).collect(),
+        stem: h.stem.iter().map(|c| cx.convbn(c)).collect(),
+        layer1: h.layer1.iter().map(|b| FastBlock::new(cx, b)).collect(),
         transitions: h
             .transitions
             .iter()
-            .map(|t| t.paths.iter().map(|p| p.as_ref().map(compile_convbn)).collect())
+            .map(|t| t.paths.iter().map(|p| p.as_ref().map(|c| cx.convbn(c))).collect())
             .collect(),
         stages: h
             .stages
@@ -484,7 +494,7 @@ fn compile_hrnet(h: &HrNet) -> FastHrNet {
                         branches: m
                             .branches
                             .iter()
-                            .map(|b| b.iter().map(FastBlock::new).collect())
+                            .map(|b| b.iter().map(|b| FastBlock::new(cx, b)).collect())
                             .collect(),
                         fuse: m
                             .fuse
@@ -494,9 +504,9 @@ fn compile_hrnet(h: &HrNet) -> FastHrNet {
                                     .iter()
                                     .map(|p| match p {
                                         None => FastFuse::Identity,
-                                        Some(FusePath::Up(c)) => FastFuse::Up(compile_convbn(c)),
+                                        Some(FusePath::Up(c)) => FastFuse::Up(cx.convbn(c)),
                                         Some(FusePath::Down(steps)) => {
-                                            FastFuse::Down(steps.iter().map(compile_convbn).collect())
+                                            FastFuse::Down(steps.iter().map(|c| cx.convbn(c)).collect())
                                         }
                                     })
                                     .collect()

@@ -466,8 +466,8 @@ fn output_tile<const A: usize, const M: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::conv::Conv;
     use crate::conv::tests::{direct_f64, lcg};
+    use crate::conv::{Conv, WinogradPolicy};
 
     /// Winograd against the im2col path of the same convolution, per tile size, dilation and
     /// padding, on maps whose sides are not multiples of the tile (so tiles overhang).
@@ -484,7 +484,18 @@ mod tests {
         ] {
             let w_oihw = lcg(cout * cin * 9, 7 + cin as u64);
             let bias = lcg(cout, 3);
-            let mut plain = Conv::new(&w_oihw, Some(&bias), (cout, cin, 3), 1, 1, d, pad, None, act);
+            let mut plain = Conv::new(
+                &w_oihw,
+                Some(&bias),
+                (cout, cin, 3),
+                1,
+                1,
+                d,
+                pad,
+                None,
+                act,
+                WinogradPolicy::Off,
+            );
             plain.winograd = None;
             let x = Feat {
                 n: 2,

@@ -118,17 +118,19 @@ impl Engine for memseg_runtime::FastModel {
     }
 }
 
-/// The engine a command runs: `"fast"` (memseg's runtime, compiled from the model) or
-/// `"burn"` (the Burn module itself).
+/// The engine a command runs: `"fast"` (memseg's runtime, compiled from the model with the
+/// given Winograd policy) or `"burn"` (the Burn module itself).
 pub enum Net<'a> {
     Burn(&'a Segmentor),
     Fast(Box<memseg_runtime::FastModel>),
 }
 
 impl<'a> Net<'a> {
-    pub fn new(model: &'a Segmentor, engine: &str) -> anyhow::Result<Self> {
+    pub fn new(model: &'a Segmentor, engine: &str, winograd: memseg_runtime::WinogradPolicy) -> anyhow::Result<Self> {
         match engine {
-            "fast" => Ok(Net::Fast(Box::new(memseg_runtime::FastModel::compile(model)))),
+            "fast" => Ok(Net::Fast(Box::new(memseg_runtime::FastModel::compile_with(
+                model, winograd,
+            )))),
             "burn" => Ok(Net::Burn(model)),
             other => anyhow::bail!("--engine {other}: expected fast or burn"),
         }

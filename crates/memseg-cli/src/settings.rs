@@ -1,0 +1,24 @@
+//! Settings the CLI takes from the environment: read once, at start-up, so that a bad value is
+//! an error before any work; the libraries get them as arguments.
+
+use anyhow::{Result, anyhow};
+use memseg_runtime::WinogradPolicy;
+use std::sync::OnceLock;
+
+static WINOGRAD: OnceLock<WinogradPolicy> = OnceLock::new();
+
+/// Reads the environment: `MEMSEG_WINOGRAD` = `auto` (the default), `f4`, `f2` or `off`, the
+/// fast runtime's Winograd policy (docs/runtime.md).
+pub fn init() -> Result<()> {
+    let winograd = match std::env::var("MEMSEG_WINOGRAD") {
+        Err(_) => WinogradPolicy::Auto,
+        Ok(v) => v.parse().map_err(|e| anyhow!("MEMSEG_WINOGRAD={e}"))?,
+    };
+    let _ = WINOGRAD.set(winograd);
+    Ok(())
+}
+
+/// The Winograd policy every model the CLI compiles for the fast runtime gets.
+pub fn winograd() -> WinogradPolicy {
+    *WINOGRAD.get_or_init(|| WinogradPolicy::Auto)
+}
