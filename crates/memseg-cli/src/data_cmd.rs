@@ -3,11 +3,13 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
+use memseg_data::DatasetKind;
 use memseg_data::augment::AugmentConfig;
 use memseg_data::check::{check_split, class_weights_toml, enet_class_weights};
-use memseg_data::dataset::{IdMap, LabelEncoding, Sample, SegDataset, colors_to_ids, decode_ids, unknown_error};
+use memseg_data::convert::{LabelTarget, convert_label, label_files};
+use memseg_data::dataset::{LabelEncoding, Sample, SegDataset};
 use memseg_data::folder::ClassFile;
-use memseg_data::io::{RawLabel, atomic_write, encode_png_gray, read_label, write_png_rgb};
+use memseg_data::io::{atomic_write, encode_png_gray, write_png_rgb};
 use memseg_data::loader::TrainLoader;
 use memseg_data::palette::{IGNORE, Palette};
 use memseg_data::rellis::{self, RellisMapping};
@@ -73,11 +75,20 @@ impl DatasetArgs {
         let (Some(dataset), Some(root)) = (&self.dataset, &self.root) else {
             bail!("give --config CFG, or --dataset rugd|rellis|folder with --root DIR");
         };
-        if !["rugd", "rellis", "folder"].contains(&dataset.as_str()) {
-            bail!("--dataset {dataset}: expected rugd, rellis or folder (other kinds through --config)");
-        }
+        // The kinds a root alone describes; the others need list files or generator settings.
+        let direct = [DatasetKind::Rugd, DatasetKind::Rellis, DatasetKind::Folder];
+        let kind = dataset
+            .parse::<DatasetKind>()
+            .ok()
+            .filter(|k| direct.contains(k))
+            .with_context(|| {
+                format!(
+                    "--dataset {dataset}: expected {} (other kinds through --config)",
+                    DatasetKind::expected(&direct)
+                )
+            })?;
         let mut cfg = Config::default();
-        cfg.data.dataset = dataset.clone();
+        cfg.data.dataset = kind;
         cfg.data.root = root.clone();
         if let Some(c) = &self.classes {
             cfg.data.classes_file = std::path::absolute(c).with_context(|| format!("{}: bad path", c.display()))?;
@@ -85,7 +96,7 @@ impl DatasetArgs {
         if let Some(m) = &self.rellis_mapping {
             cfg.data.rellis_mapping = m.clone();
         }
-        if dataset == "rellis" {
+        if kind == DatasetKind::Rellis {
             cfg.model.classes = rellis::CLASSES.len();
         }
         cfg.validate()?;
@@ -210,68 +221,6 @@ pub struct ConvertArgs {
     pub rellis_raw: bool,
 }
 
-fn pngs_under(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
-    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
-        .with_context(|| format!("{}: cannot read folder", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .collect();
-    entries.sort();
-    for p in entries {
-        if p.is_dir() {
-            pngs_under(&p, out)?;
-        } else if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")) {
-            out.push(p);
-        }
-    }
-    Ok(())
-}
-
-fn convert_one(src: &Path, dst: &Path, to_ids: bool, palette: &Palette, raw: Option<&IdMap>) -> Result<()> {
-    let k = palette.num_classes();
-    let (width, height, ids) = match (read_label(src)?, raw) {
-        (RawLabel::Ids { width, height, ids }, Some(m)) => {
-            let d = decode_ids(width, height, ids, k, Some(m));
-            unknown_error(src, &d.unknown, &format!("the {} id mapping", m.name))?;
-            (width, height, d.ids)
-        }
-        (RawLabel::Color(_), Some(_)) => bail!(
-            "{}: a colour image; --rellis-raw expects RELLIS-3D raw-id PNGs (pylon_camera_node_label_id)",
-            src.display()
-        ),
-        (RawLabel::Color(img), None) if to_ids => {
-            let ids = colors_to_ids(src, &img, palette)?;
-            (img.width(), img.height(), ids)
-        }
-        (RawLabel::Color(_), None) => bail!(
-            "{}: a colour image; --to colors expects single-channel train-id PNGs",
-            src.display()
-        ),
-        (RawLabel::Ids { .. }, None) if to_ids => bail!("{}: already a single-channel id image", src.display()),
-        (RawLabel::Ids { width, height, ids }, None) => {
-            if let Some(i) = ids.iter().position(|&v| v as usize >= k && v != IGNORE) {
-                bail!(
-                    "{}: id {} at x={}, y={} is not a train id (0..{} or 255)",
-                    src.display(),
-                    ids[i],
-                    i as u32 % width,
-                    i as u32 / width,
-                    k - 1
-                );
-            }
-            (width, height, ids)
-        }
-    };
-    if to_ids {
-        return atomic_write(dst, &encode_png_gray(width, height, &ids)?);
-    }
-    let void = palette.void_colors.first().copied().unwrap_or([0, 0, 0]);
-    let mut img = image::RgbImage::new(width, height);
-    for (p, &v) in img.pixels_mut().zip(&ids) {
-        p.0 = if v == IGNORE { void } else { palette.color_of(v) };
-    }
-    write_png_rgb(dst, &img)
-}
-
 pub fn convert(a: ConvertArgs) -> Result<()> {
     let to_ids = match a.to.as_str() {
         "ids" => true,
@@ -300,30 +249,11 @@ pub fn convert(a: ConvertArgs) -> Result<()> {
     } else {
         None
     };
-    let files: Vec<(PathBuf, PathBuf)> = if a.input.is_dir() {
-        let mut v = Vec::new();
-        pngs_under(&a.input, &mut v)?;
-        v.into_iter()
-            .map(|p| {
-                let rel = p.strip_prefix(&a.input).expect("under input").to_path_buf();
-                (p, a.out.join(rel))
-            })
-            .collect()
-    } else if a.input.is_file() {
-        let name = a
-            .input
-            .file_name()
-            .with_context(|| format!("{}: not a file", a.input.display()))?;
-        vec![(a.input.clone(), a.out.join(Path::new(name).with_extension("png")))]
-    } else {
-        bail!("{}: no such file or folder", a.input.display());
-    };
-    if files.is_empty() {
-        bail!("{}: no PNG files", a.input.display());
-    }
+    let files = label_files(&a.input, &a.out)?;
+    let target = if to_ids { LabelTarget::Ids } else { LabelTarget::Colors };
     let mut failed = Vec::new();
     for (src, dst) in &files {
-        if let Err(e) = convert_one(src, dst, to_ids, &palette, raw.as_ref()) {
+        if let Err(e) = convert_label(src, dst, target, &palette, raw.as_ref()) {
             println!("  failed: {e:#}");
             failed.push(src);
         }

@@ -2,9 +2,11 @@
 
 pub mod augment;
 pub mod check;
+pub mod convert;
 pub mod dataset;
 pub mod folder;
 pub mod io;
+pub mod kind;
 pub mod loader;
 pub mod palette;
 pub mod photometric;
@@ -13,4 +15,5 @@ pub mod rugd;
 pub mod synth;
 
 pub use dataset::{Decoded, IdMap, LabelEncoding, Sample, SegDataset};
+pub use kind::DatasetKind;
 pub use palette::{ClassInfo, IGNORE, Palette};

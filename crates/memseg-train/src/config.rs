@@ -2,6 +2,7 @@
 
 use crate::inference::InferenceConfig;
 use anyhow::{Context, Result, bail};
+use memseg_data::DatasetKind;
 use memseg_data::augment::AugmentConfig;
 use memseg_data::photometric::PhotometricConfig;
 use memseg_data::synth::SynthConfig;
@@ -41,7 +42,7 @@ pub struct DataConfig {
     /// unpacked under `root`, split by sequence), `"rugd-list"` (a RUGD-layout tree with
     /// "image label" list files), `"rellis"` (RELLIS-3D under `root`, split by its `.lst` files)
     /// or `"folder"` (`images/` and `masks/` under `root` with a class file).
-    pub dataset: String,
+    pub dataset: DatasetKind,
     /// For `dataset = "rugd"`: `"standard"` or `"ganav"` (GA-Nav's lists swap val and test).
     pub rugd_split: String,
     pub root: PathBuf,
@@ -67,7 +68,7 @@ pub struct DataConfig {
 impl Default for DataConfig {
     fn default() -> Self {
         Self {
-            dataset: "synthetic".into(),
+            dataset: DatasetKind::Synthetic,
             rugd_split: "standard".into(),
             root: PathBuf::from("data/synthetic"),
             train_list: PathBuf::from("list/train.txt"),
@@ -300,7 +301,7 @@ impl Config {
             .map_err(|e| anyhow::anyhow!("{}: {}", origin.display(), with_suggestion(&one_line(&e.to_string()))))?;
         // RELLIS-3D has 19 classes: a config that names the dataset but leaves the class count
         // (and K) at RUGD's defaults gets the dataset's.
-        if cfg.data.dataset == "rellis" {
+        if cfg.data.dataset == DatasetKind::Rellis {
             let model = toml::from_str::<toml::Table>(text)
                 .ok()
                 .and_then(|t| t.get("model").and_then(|m| m.as_table()).cloned())
@@ -449,12 +450,6 @@ impl Config {
         if !["official", "paper"].contains(&self.variant.as_str()) {
             bail!("variant = '{}': expected 'official' or 'paper'", self.variant);
         }
-        if !["synthetic", "rugd", "rugd-list", "rellis", "folder"].contains(&self.data.dataset.as_str()) {
-            bail!(
-                "data.dataset = '{}': expected 'synthetic', 'rugd', 'rugd-list', 'rellis' or 'folder'",
-                self.data.dataset
-            );
-        }
         self.train
             .photometric
             .validate("train.photometric")
@@ -466,7 +461,7 @@ impl Config {
             )
         })?;
         let defaults = DataConfig::default();
-        if self.data.dataset != "rellis" {
+        if self.data.dataset != DatasetKind::Rellis {
             if self.data.rellis_mapping != defaults.rellis_mapping {
                 bail!("data.rellis_mapping applies to dataset = 'rellis' only");
             }
@@ -488,10 +483,10 @@ impl Config {
                 );
             }
         }
-        if self.data.dataset != "folder" && self.data.classes_file != defaults.classes_file {
+        if self.data.dataset != DatasetKind::Folder && self.data.classes_file != defaults.classes_file {
             bail!("data.classes_file applies to dataset = 'folder' only");
         }
-        if self.data.unknown_ids_to_ignore && !["rellis", "folder"].contains(&self.data.dataset.as_str()) {
+        if self.data.unknown_ids_to_ignore && !self.data.dataset.id_labels() {
             bail!("data.unknown_ids_to_ignore applies to dataset = 'rellis' or 'folder' (id labels) only");
         }
         if memseg_data::rugd::RugdSplit::parse(&self.data.rugd_split).is_none() {

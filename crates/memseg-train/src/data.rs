@@ -2,6 +2,7 @@
 
 use crate::config::Config;
 use anyhow::{Result, bail};
+use memseg_data::DatasetKind;
 use memseg_data::dataset::{LabelEncoding, SegDataset};
 use memseg_data::folder::{self, ClassFile};
 use memseg_data::palette::Palette;
@@ -30,10 +31,10 @@ fn rellis_mapping(cfg: &Config) -> RellisMapping {
 /// The class table: RELLIS-3D's 19 classes, the folder dataset's class file, or RUGD's (the
 /// colormap file shipped in the dataset root when present).
 pub fn palette_for(cfg: &Config) -> Result<Palette> {
-    match cfg.data.dataset.as_str() {
-        "rellis" => return Ok(rellis::palette(rellis_mapping(cfg))),
-        "folder" => return Ok(folder_classes(cfg)?.palette),
-        _ => {}
+    match cfg.data.dataset {
+        DatasetKind::Rellis => return Ok(rellis::palette(rellis_mapping(cfg))),
+        DatasetKind::Folder => return Ok(folder_classes(cfg)?.palette),
+        DatasetKind::Synthetic | DatasetKind::Rugd | DatasetKind::RugdList => {}
     }
     let cmap = cfg.data.root.join(COLORMAP_FILE);
     if cmap.exists() {
@@ -56,7 +57,7 @@ fn folder_classes(cfg: &Config) -> Result<ClassFile> {
 
 /// Generates the synthetic set when it is the configured dataset and not there yet.
 pub fn ensure_dataset(cfg: &Config) -> Result<()> {
-    if cfg.data.dataset == "synthetic" && !cfg.data.root.join(&cfg.data.train_list).exists() {
+    if cfg.data.dataset == DatasetKind::Synthetic && !cfg.data.root.join(&cfg.data.train_list).exists() {
         tracing::info!("generating the synthetic dataset under {}", cfg.data.root.display());
         synth::generate(&cfg.data.root, &cfg.data.synth)?;
     }
@@ -78,20 +79,20 @@ fn scan_split(cfg: &Config, palette: &Palette, name: &'static str) -> Result<Opt
             faults,
         })
     };
-    Ok(match cfg.data.dataset.as_str() {
-        "rugd" => {
+    Ok(match cfg.data.dataset {
+        DatasetKind::Rugd => {
             let variant = RugdSplit::parse(&cfg.data.rugd_split).expect("validated");
             let (samples, faults) = rugd::scan(root, name, variant)?;
             make(samples, LabelEncoding::Color, faults)
         }
-        "rellis" => {
+        DatasetKind::Rellis => {
             // The official quirk concerns evaluation only: training always ignores void.
             let void_as_dirt = cfg.data.rellis_eval_void_as_dirt && name != "train";
             let map = rellis::id_map(rellis_mapping(cfg), void_as_dirt, cfg.data.unknown_ids_to_ignore)?;
             let (samples, faults) = rellis::scan(root, name)?;
             make(samples, LabelEncoding::Remap(Arc::new(map)), faults)
         }
-        "folder" => {
+        DatasetKind::Folder => {
             let encoding = folder_classes(cfg)?.encoding;
             match folder::scan(root, name)? {
                 Some((samples, faults)) if !samples.is_empty() || !faults.is_empty() || name != "val" => {
@@ -100,7 +101,7 @@ fn scan_split(cfg: &Config, palette: &Palette, name: &'static str) -> Result<Opt
                 _ => None,
             }
         }
-        _ => {
+        DatasetKind::Synthetic | DatasetKind::RugdList => {
             let list = match name {
                 "train" => &cfg.data.train_list,
                 "val" => &cfg.data.val_list,
@@ -155,7 +156,7 @@ pub fn open_splits(cfg: &Config) -> Result<Splits> {
             bail!(
                 "{}: the {name} split has no samples{}",
                 cfg.data.root.display(),
-                if cfg.data.dataset == "folder" {
+                if cfg.data.dataset == DatasetKind::Folder {
                     " (without train.txt / val.txt / test.txt the split is by a hash of the file stem: add lists)"
                 } else {
                     ""

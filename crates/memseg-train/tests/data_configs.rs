@@ -101,7 +101,10 @@ fn data_options_are_validated_by_name() {
             "applies to dataset = 'folder' only",
         ),
         ("[data]\nunknown_ids_to_ignore = true\n", "'rellis' or 'folder'"),
-        ("[data]\ndataset = \"coco\"\n", "data.dataset = 'coco'"),
+        (
+            "[data]\ndataset = \"coco\"\n",
+            "dataset 'coco': expected 'synthetic', 'rugd', 'rugd-list', 'rellis' or 'folder'",
+        ),
         ("[data]\nrellis_maping = \"memseg\"\n", "did you mean `rellis_mapping`?"),
         (
             "[train.photometric]\ngamma = { prob = 2.0, range = [0.5, 1.5] }\n",

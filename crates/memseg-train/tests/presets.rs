@@ -50,7 +50,7 @@ fn table_one_rows_copy_the_official_configs() {
         assert!(!base.model.name.ends_with("-mem"));
         for c in [&mem, &base] {
             assert_eq!(
-                (c.data.dataset.as_str(), c.model.classes, c.train.epochs),
+                (c.data.dataset.name(), c.model.classes, c.train.epochs),
                 ("rugd", 24, 150)
             );
             assert_eq!(
@@ -124,7 +124,7 @@ fn table_two_rows_copy_the_official_rellis_configs() {
         );
         assert_eq!(mem.model.name, format!("{}-mem", base.model.name));
         for c in [&base, &mem] {
-            assert_eq!((c.data.dataset.as_str(), c.model.classes), ("rellis", 19));
+            assert_eq!((c.data.dataset.name(), c.model.classes), ("rellis", 19));
             assert_eq!((c.train.crop, c.eval.long_side), ([640, 640], Some(960)));
         }
         let k = if ["resnet50-os8-deeplabv3", "mobilenetv2-upsampling"].contains(&stem) {

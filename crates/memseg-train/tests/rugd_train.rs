@@ -23,7 +23,7 @@ fn trains_from_a_bare_rugd_root() {
         lab.save(ld.join(&name)).unwrap();
     }
     let mut cfg = Config::default();
-    cfg.data.dataset = "rugd".into();
+    cfg.data.dataset = memseg_data::DatasetKind::Rugd;
     cfg.data.root = root;
     cfg.model.name = "mobilenetv2-os16-upsampling".into();
     cfg.train.epochs = 1;
