@@ -3,8 +3,6 @@
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use clap::Args;
-use memseg_data::io::{atomic_write, encode_png_gray, read_rgb, write_png_rgb};
-use memseg_data::palette::{ClassInfo, Palette};
 use memseg_data::synth::{self, SynthConfig};
 use memseg_models::cost::CostScope;
 use memseg_models::registry::REGISTRY;
@@ -12,14 +10,14 @@ use memseg_models::{BuildOptions, Segmentor};
 use memseg_train::checkpoint;
 use memseg_train::data::open_splits;
 use memseg_train::evaluate::evaluate_with;
-use memseg_train::inference::{Net, argmax_ids, probabilities_batch};
+use memseg_train::inference::Net;
 use memseg_train::metrics::mean_sd;
+use memseg_train::predict::{PredictJob, collect_inputs, predict_images};
 use memseg_train::trainer::TrainOptions;
-use memseg_train::{Config, MiouConvention, Scores, visual};
-use std::path::{Path, PathBuf};
+use memseg_train::{Config, MiouConvention, Scores};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
-use std::time::Instant;
 
 #[derive(Args)]
 pub struct SynthArgs {
@@ -141,51 +139,11 @@ pub fn train(a: TrainArgs) -> Result<()> {
                 a.device
             );
         }
-        let group = memseg_dist::ThreadGroup::new(devices.len());
-        let aborter = group[0].aborter();
-        let settings = cfg.train.distributed();
-        let mut results: Vec<std::thread::Result<Result<memseg_train::trainer::TrainResult>>> =
-            std::thread::scope(|scope| {
-                let handles: Vec<_> = group
-                    .into_iter()
-                    .zip(&devices)
-                    .map(|(rank, device)| {
-                        let (cfg, run, aborter) = (&cfg, &run, rank.aborter());
-                        let opts = options(device, 0);
-                        scope.spawn(move || {
-                            // A failed or panicking rank aborts the group: the others would
-                            // wait for it in their next reduction forever.
-                            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                                let opts = opts?;
-                                let _installed = memseg_dist::install(std::rc::Rc::new(rank), settings);
-                                memseg_train::trainer::train(cfg, run, &opts)
-                            }));
-                            if !matches!(result, Ok(Ok(_))) {
-                                aborter.abort();
-                            }
-                            result
-                        })
-                    })
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| h.join().expect("panics are caught"))
-                    .collect()
-            });
-        // The rank that failed first, not the ranks it stopped; else rank 0's result.
-        let rank = aborter.aborted_by().unwrap_or(0);
-        match results.swap_remove(rank) {
-            Ok(Ok(r)) => r,
-            Ok(Err(e)) => return Err(e),
-            Err(panic) => {
-                let msg = panic
-                    .downcast_ref::<String>()
-                    .map(String::as_str)
-                    .or_else(|| panic.downcast_ref::<&str>().copied())
-                    .unwrap_or("no message");
-                bail!("data-parallel rank {rank} panicked: {msg}");
-            }
-        }
+        let per_rank = devices
+            .iter()
+            .map(|device| options(device, 0))
+            .collect::<Result<Vec<_>>>()?;
+        memseg_train::launch::train_data_parallel(&cfg, &run, per_rank)?
     } else {
         // Under `mpirun`/`srun` with several processes: data-parallel over MPI.
         let (_distributed, local_rank) = crate::device::distributed(&cfg)?;
@@ -329,7 +287,13 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             icfg.stride_rate = r;
         }
         icfg.validate()?;
-        let cm = evaluate_with(&Net::new(&model, engine)?, &ds, &icfg, None, &device)?;
+        let cm = evaluate_with(
+            &Net::new(&model, engine, crate::settings::winograd())?,
+            &ds,
+            &icfg,
+            None,
+            &device,
+        )?;
         let scores = Scores::from_matrix(&cm, convention, meta.class_names.clone());
         println!(
             "{} ({}) on {} ({} images); {}; mIoU convention: {}",
@@ -359,26 +323,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         if a.checkpoints.len() == 1 {
             println!("{}", scores.class_table());
         }
-        atomic_write(
-            &out.join("scores.json"),
-            serde_json::to_string_pretty(&scores)?.as_bytes(),
-        )?;
-        atomic_write(&out.join("confusion.json"), serde_json::to_string(&cm)?.as_bytes())?;
-        let table: String = meta
-            .class_names
-            .iter()
-            .enumerate()
-            .map(|(i, n)| format!("{i}: {n}\n"))
-            .collect();
-        atomic_write(
-            &out.join("per_class.md"),
-            format!("{}\nClass indices in the pictures:\n\n{table}", scores.class_table()).as_bytes(),
-        )?;
-        write_png_rgb(&out.join("confusion.png"), &visual::confusion_png(&cm))?;
-        write_png_rgb(
-            &out.join("per_class_iou.png"),
-            &visual::class_bars(&scores.per_class_iou, &meta.class_colors),
-        )?;
+        memseg_train::report::write_eval_report(&out, &scores, &cm, &meta.class_names, &meta.class_colors)?;
         println!("wrote {}", out.display());
         match groups.iter_mut().find(|(m, _)| *m == meta.config.model.name) {
             Some((_, v)) => v.push(100.0 * scores.miou),
@@ -421,111 +366,32 @@ pub struct PredictArgs {
     pub device: String,
 }
 
-fn collect_inputs(input: &Path) -> Result<Vec<PathBuf>> {
-    if input.is_dir() {
-        let mut v: Vec<PathBuf> = std::fs::read_dir(input)
-            .with_context(|| format!("{}: cannot list folder", input.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                p.extension()
-                    .is_some_and(|e| ["png", "jpg", "jpeg"].contains(&e.to_string_lossy().to_lowercase().as_str()))
-            })
-            .collect();
-        v.sort();
-        if v.is_empty() {
-            bail!("{}: no PNG or JPEG images in folder", input.display());
-        }
-        Ok(v)
-    } else if input.extension().is_some_and(|e| e == "txt" || e == "lst") {
-        let text = std::fs::read_to_string(input).with_context(|| format!("{}: cannot read list", input.display()))?;
-        let base = input.parent().unwrap_or(Path::new("."));
-        Ok(text
-            .lines()
-            .filter_map(|l| l.split_whitespace().next())
-            .map(|p| base.join(p))
-            .collect())
-    } else if input.exists() {
-        Ok(vec![input.to_path_buf()])
-    } else {
-        bail!("{}: no such file or folder", input.display())
-    }
-}
-
-pub fn palette_of(meta: &checkpoint::CheckpointMeta) -> Result<Palette> {
-    let classes = meta
-        .class_names
-        .iter()
-        .zip(&meta.class_colors)
-        .map(|(n, c)| ClassInfo {
-            name: n.clone(),
-            color: *c,
-        })
-        .collect();
-    Palette::new(classes, vec![]).map_err(anyhow::Error::msg)
-}
-
 pub fn predict(a: PredictArgs) -> Result<()> {
     let device = crate::device::parse(&a.device)?;
     let (model, meta) = checkpoint::load(&a.checkpoint, &device)?;
-    let net = Net::new(&model, crate::device::engine(&a.engine, &a.device)?)?;
-    let palette = palette_of(&meta)?;
+    let net = Net::new(
+        &model,
+        crate::device::engine(&a.engine, &a.device)?,
+        crate::settings::winograd(),
+    )?;
+    let palette = meta.palette()?;
     let inputs = collect_inputs(&a.input)?;
-    if a.batch == 0 {
-        bail!("--batch must be at least 1");
-    }
-    let start = Instant::now();
-    let mut network_s = 0.0;
+    let job = PredictJob {
+        inputs: &inputs,
+        out: &a.out,
+        palette: &palette,
+        batch: a.batch,
+        flip: a.flip,
+    };
     let pb = memseg_train::progress::bar(inputs.len() as u64, "predicting");
-    for chunk in inputs.chunks(a.batch) {
-        let images: Vec<(PathBuf, image::RgbImage)> = chunk
-            .iter()
-            .map(|p| read_rgb(p).map(|img| (p.clone(), img)))
-            .collect::<Result<_>>()?;
-        // Batch runs of consecutive images that share a size.
-        let mut k = 0;
-        while k < images.len() {
-            let (w, h) = images[k].1.dimensions();
-            let run = images[k..].iter().take_while(|(_, i)| i.dimensions() == (w, h)).count();
-            let (w, h) = (w as usize, h as usize);
-            let mut data = Vec::with_capacity(run * 3 * h * w);
-            for (_, img) in &images[k..k + run] {
-                data.extend(memseg_data::augment::normalize_rgb(img));
-            }
-            let t = Instant::now();
-            let ids = match &net {
-                Net::Fast(f) if !a.flip => f.predict(&memseg_runtime::Feat::from_nchw(run, 3, h, w, &data)),
-                _ => argmax_ids(probabilities_batch(&net, data, run, h, w, a.flip, &device)),
-            };
-            network_s += t.elapsed().as_secs_f64();
-            for (n, (path, img)) in images[k..k + run].iter().enumerate() {
-                let ids = &ids[n * h * w..(n + 1) * h * w];
-                let stem = path
-                    .file_stem()
-                    .map(|s| s.to_string_lossy().to_string())
-                    .unwrap_or_else(|| "image".into());
-                let mask = visual::color_mask(ids, w, h, &palette);
-                write_png_rgb(&a.out.join(format!("{stem}_mask.png")), &mask)?;
-                write_png_rgb(
-                    &a.out.join(format!("{stem}_overlay.png")),
-                    &visual::overlay(img, &mask, 0.5),
-                )?;
-                atomic_write(
-                    &a.out.join(format!("{stem}_ids.png")),
-                    &encode_png_gray(w as u32, h as u32, ids)?,
-                )?;
-                pb.inc(1);
-            }
-            k += run;
-        }
-    }
+    let t = predict_images(&net, &job, &device, || pb.inc(1))?;
     pb.finish_and_clear();
-    let secs = start.elapsed().as_secs_f64();
     println!(
         "{} images in {:.2}s: {:.2} frames/s end to end (decode and PNG writing included), {:.2} frames/s in the network (batch {}); outputs in {}",
-        inputs.len(),
-        secs,
-        inputs.len() as f64 / secs.max(1e-9),
-        inputs.len() as f64 / network_s.max(1e-9),
+        t.images,
+        t.seconds,
+        t.images as f64 / t.seconds.max(1e-9),
+        t.images as f64 / t.network_seconds.max(1e-9),
         a.batch,
         a.out.display()
     );

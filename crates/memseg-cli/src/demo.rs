@@ -3,7 +3,6 @@
 //! harsh-light test sequences and on the normally lit validation sequences, and writes a
 //! Markdown report with the figures, per-class IoU, curves and prediction pictures.
 
-use crate::commands::palette_of;
 use anyhow::Result;
 use burn::module::Module;
 use burn::tensor::Device;
@@ -261,7 +260,7 @@ fn write_report(
         )?;
         let (bm_model, meta) = checkpoint::load(&b.run_dir, &device)?;
         let (mm_model, _) = checkpoint::load(&m.run_dir, &device)?;
-        let pal = palette_of(&meta)?;
+        let pal = meta.palette()?;
         let n = splits.test.len();
         for (k, i) in [0, n / 3, 2 * n / 3].into_iter().enumerate() {
             let img = memseg_data::io::read_rgb(&splits.test.samples[i].image)?;

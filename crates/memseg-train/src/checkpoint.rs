@@ -52,6 +52,20 @@ pub struct CheckpointMeta {
 }
 
 impl CheckpointMeta {
+    /// The class table the model was trained with (names and colours as saved).
+    pub fn palette(&self) -> Result<memseg_data::palette::Palette> {
+        let classes = self
+            .class_names
+            .iter()
+            .zip(&self.class_colors)
+            .map(|(n, c)| memseg_data::palette::ClassInfo {
+                name: n.clone(),
+                color: *c,
+            })
+            .collect();
+        memseg_data::palette::Palette::new(classes, vec![]).map_err(anyhow::Error::msg)
+    }
+
     /// The metadata of an untrained model of `config`: iteration 0, no classes named, no
     /// validation (tests and tools that save a model outside a run).
     pub fn untrained(config: &Config) -> Self {

@@ -15,6 +15,46 @@ use memseg_models::Segmentor;
 use memseg_nn::{dist, masked_cross_entropy, masked_cross_entropy_sums};
 use serde::{Deserialize, Serialize};
 
+/// The loss of one step and its terms, each the global batch's (summed over the data-parallel
+/// ranks' shares).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LossParts {
+    /// main + aux_weight * aux + triplet_weight * triplet + compact_weight * compact.
+    pub total: f64,
+    /// Cross entropy of the decoder's logits.
+    pub main: f64,
+    /// Cross entropy of the aux head's logits (0 without one).
+    pub aux: f64,
+    /// The memory's triplet loss (0 without memory).
+    pub triplet: f64,
+    /// The memory's compactness loss (0 without memory).
+    pub compact: f64,
+}
+
+impl LossParts {
+    /// The names of [`LossParts::to_array`]'s values, in order.
+    pub const NAMES: [&'static str; 5] = ["total", "main", "aux", "triplet", "compact"];
+
+    /// [total, main, aux, triplet, compact].
+    pub fn to_array(self) -> [f64; 5] {
+        [self.total, self.main, self.aux, self.triplet, self.compact]
+    }
+
+    fn from_array([total, main, aux, triplet, compact]: [f64; 5]) -> Self {
+        Self {
+            total,
+            main,
+            aux,
+            triplet,
+            compact,
+        }
+    }
+
+    pub fn all_finite(self) -> bool {
+        self.to_array().iter().all(|v| v.is_finite())
+    }
+}
+
 /// Loss components of one iteration.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct StepLog {
@@ -63,15 +103,14 @@ fn scalar(t: &Tensor<1>) -> f64 {
 }
 
 /// The training loss of one batch (main CE + aux_weight * aux CE + triplet_weight * triplet +
-/// compact_weight * compactness), its components [total, main, aux, triplet, compact] and the
-/// forward's outputs (the written items among them).
+/// compact_weight * compactness), its components and the items the memory wrote.
 pub fn compute_loss(
     model: &Segmentor,
     cfg: &Config,
     batch: &Batch,
     class_weights: Option<&Tensor<1>>,
     device: &Device,
-) -> (Tensor<1>, [f64; 5], Option<Tensor<2>>) {
+) -> (Tensor<1>, LossParts, Option<Tensor<2>>) {
     let (x, y) = batch_tensors(batch, device);
     let out = model.forward_train(x);
     // Data-parallel ranks normalise by the global count of (weighted) labelled pixels, so that
@@ -88,28 +127,30 @@ pub fn compute_loss(
     };
     let main = cross_entropy(out.logits, y.clone());
     let mut loss = main.clone();
-    let mut parts = [0.0; 5];
-    parts[1] = scalar(&main);
+    let mut parts = LossParts {
+        main: scalar(&main),
+        ..LossParts::default()
+    };
     if let Some(a) = out.aux_logits {
         let aux = cross_entropy(a, y);
-        parts[2] = scalar(&aux);
+        parts.aux = scalar(&aux);
         loss = loss + aux.mul_scalar(cfg.train.aux_weight);
     }
     if let Some(t) = out.triplet {
-        parts[3] = scalar(&t);
+        parts.triplet = scalar(&t);
         loss = loss + t.mul_scalar(cfg.train.triplet_weight);
     }
     if let Some(c) = out.compact {
-        parts[4] = scalar(&c);
+        parts.compact = scalar(&c);
         if cfg.train.compact_weight != 0.0 {
             loss = loss + c.mul_scalar(cfg.train.compact_weight);
         }
     }
-    parts[0] = scalar(&loss);
+    parts.total = scalar(&loss);
     // Each rank holds its share of every global loss: their sum is the global value.
-    let mut global = parts;
+    let mut global = parts.to_array();
     dist::current().all_reduce_sum(&mut global);
-    (loss, global, out.new_items)
+    (loss, LossParts::from_array(global), out.new_items)
 }
 
 /// The gradients of one step, split into the parameter groups, with the loss components and
@@ -119,8 +160,7 @@ pub struct StepGradients {
     pub backbone: GradientsParams,
     /// Decoder, aux head and (when trained) gamma (`head_lr_mult` x the rate).
     pub heads: GradientsParams,
-    /// [total, main, aux, triplet, compact].
-    pub parts: [f64; 5],
+    pub parts: LossParts,
     pub new_items: Option<Tensor<2>>,
 }
 
@@ -134,14 +174,14 @@ pub fn gradients(
     device: &Device,
 ) -> Result<StepGradients> {
     let (loss, parts, new_items) = compute_loss(model, cfg, batch, class_weights, device);
-    if !parts.iter().all(|v| v.is_finite()) {
+    if !parts.all_finite() {
         bail!(
             "non-finite loss (total {}, main {}, aux {}, triplet {}, compact {}) on samples {:?}; stopping, the last checkpoint is kept",
-            parts[0],
-            parts[1],
-            parts[2],
-            parts[3],
-            parts[4],
+            parts.total,
+            parts.main,
+            parts.aux,
+            parts.triplet,
+            parts.compact,
             batch.indices
         );
     }
@@ -158,7 +198,7 @@ pub fn gradients(
     if let Some(name) = first_non_finite_gradient(model, &[&backbone, &heads]) {
         bail!(
             "non-finite gradient of {name} at a finite loss {:.6} on samples {:?}; stopping before the weights move, the last checkpoint is kept",
-            parts[0],
+            parts.total,
             batch.indices
         );
     }
@@ -195,7 +235,7 @@ pub fn train_step(
     lr: f64,
     class_weights: Option<&Tensor<1>>,
     device: &Device,
-) -> Result<(Segmentor, [f64; 5])> {
+) -> Result<(Segmentor, LossParts)> {
     let grads = gradients(&model, cfg, batch, class_weights, device)?;
     let parts = grads.parts;
     Ok((apply_gradients(model, optim, cfg, grads, lr), parts))

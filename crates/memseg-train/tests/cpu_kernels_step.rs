@@ -45,7 +45,7 @@ fn steps(model: Segmentor, cfg: &Config, kernels: &[bool]) -> (Vec<[f64; 5]>, BT
     for &on in kernels {
         memseg_nn::set_cpu_kernels(on);
         let (m, parts) = train_step(model.take().unwrap(), &mut optim, cfg, &batch(), 0.01, None, &device).unwrap();
-        losses.push(parts);
+        losses.push(parts.to_array());
         model = Some(m);
     }
     memseg_nn::set_cpu_kernels(true);

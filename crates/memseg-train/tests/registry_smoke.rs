@@ -59,7 +59,7 @@ fn every_registered_network_learns_a_fixed_batch() {
         let mut model = build_model(&cfg, &device).unwrap();
         let measure = |m: &memseg_models::Segmentor| {
             device.seed(11);
-            compute_loss(m, &cfg, &batch, None, &device).1[1]
+            compute_loss(m, &cfg, &batch, None, &device).1.main
         };
         let _ = measure(&model); // materialise lazily initialised parameters first
         let before = measure(&model);

@@ -6,6 +6,7 @@ use memseg_data::loader::Batch;
 use memseg_models::Segmentor;
 use memseg_models::heads::Decoder;
 use memseg_models::segmentor::Encoder;
+use memseg_test_support::f32_values as values;
 use memseg_train::Config;
 use memseg_train::checkpoint::build_model;
 use memseg_train::trainer::{compute_loss, optimizer, train_step};
@@ -28,10 +29,6 @@ fn batch() -> Batch {
         labels,
         indices: vec![0, 1],
     }
-}
-
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
 }
 
 fn config(train_gamma: bool) -> Config {
@@ -95,7 +92,7 @@ fn step_installs_written_items_and_applies_ten_times_the_rate_to_heads() {
     let (w_stem, w_cls) = (values(stem(&model)), values(classifier(&model)));
     device.seed(7);
     let (model, parts) = train_step(model, &mut optimizer(&cfg), &cfg, &batch(), lr, None, &device).unwrap();
-    assert!(parts.iter().all(|v| v.is_finite()));
+    assert!(parts.all_finite());
     let items = values(model.memory.as_ref().unwrap().items.val());
     let expected = values(expected_items.unwrap());
     let rel = memseg_nn::compare::agreement(&items, &expected.iter().map(|&v| v as f64).collect::<Vec<_>>());

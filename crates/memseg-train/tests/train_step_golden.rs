@@ -14,6 +14,7 @@ use memseg_data::loader::Batch;
 use memseg_models::formula::{fill_by_formula, tensor_ids};
 use memseg_models::heads::Decoder;
 use memseg_nn::compare::agreement_f64;
+use memseg_test_support::{floats, parse_fixture};
 use memseg_train::Config;
 use memseg_train::checkpoint::{build_model, pack_tensors};
 use memseg_train::schedule::poly_lr;
@@ -24,11 +25,10 @@ use std::collections::BTreeMap;
 const TOL: f64 = 1e-5;
 
 fn fixture() -> Value {
-    serde_json::from_str(include_str!("fixtures/train_step_golden.json")).expect("fixture parses")
-}
-
-fn floats(v: &Value) -> Vec<f64> {
-    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+    parse_fixture(
+        include_str!("fixtures/train_step_golden.json"),
+        "train_step_golden.json",
+    )
 }
 
 fn fnv1a(s: &str) -> u32 {
@@ -223,7 +223,7 @@ fn two_steps_match_pytorch() {
         let grads = gradients(&model, &cfg, &batch, None, &device).unwrap();
         for (i, key) in ["loss", "main", "aux", "triplet", "compact"].iter().enumerate() {
             let want = reference[*key].as_f64().unwrap();
-            note("losses", key, (grads.parts[i] - want).abs() / want.abs());
+            note("losses", key, (grads.parts.to_array()[i] - want).abs() / want.abs());
         }
         // Some gradients are exactly zero in exact arithmetic (a BN bias whose output only feeds
         // another training-mode BN): relative to 1e-9 of the whole gradient's norm there.
