@@ -232,85 +232,130 @@ impl Memory {
         scores.argmax(1).reshape([b, h, w])
     }
 
-    /// Training forward: read, losses against the old items, then the write (Eq. 5-9).
+    /// Training forward: read (Eq. 1-4), the losses against the items read (Eq. 11 and the
+    /// compactness loss), then the write (Eq. 5-9), whose items the optimiser step installs.
     pub fn forward_train(&self, features: Tensor<4>) -> MemoryTrainOutput {
         let dims = features.dims();
-        let [b, _, h, w] = dims;
         let (query, items, scores, refined) = self.read_rows(features);
         let n = query.dims()[0];
-        let k = items.dims()[0];
-        let device = query.device();
-
-        // Top-1 and top-2 items by addressing weight (softmax is monotone, so by score).
+        // The most and second most similar item of every position: Eq. 11's p_i and q_i, and
+        // p_i = j defines the sets A_j of Eq. 5. Softmax (Eq. 1) is monotone, so the scores
+        // rank the items as the addressing weights do.
         let (_, top) = scores.clone().detach().topk_with_indices(2, 1);
-        let top1 = top.clone().narrow(1, 0, 1).reshape([n]);
-        let top2 = top.narrow(1, 1, 1).reshape([n]);
-        let positive = items.clone().select(0, top1.clone());
-        let negative = items.clone().select(0, top2);
-
-        // Triplet loss, as torch.nn.TripletMarginLoss (p = 2, eps = 1e-6 inside the distance).
-        let dist = |a: Tensor<2>, p: Tensor<2>| (a - p).add_scalar(1e-6).powi_scalar(2).sum_dim(1).sqrt();
-        let per_position = (dist(query.clone(), positive.clone()) - dist(query.clone(), negative))
-            .add_scalar(self.options.margin)
-            .clamp_min(0.0)
-            .reshape([n]);
-        let d = query.dims()[1];
-        let sq_dist = (query.clone() - positive).powi_scalar(2);
-        let (triplet, compact) = if dist::world() == 1 {
-            let triplet = match self.options.triplet_reduction {
-                Reduction::Mean => per_position.mean(),
-                Reduction::Sum => per_position.sum().div_scalar(b as f64),
-            };
-            (triplet, sq_dist.mean())
-        } else {
-            // Data-parallel: each rank's share of the global batch's mean, so that the ranks'
-            // gradients sum to the gradient of the global loss.
-            // Every rank's maps are h x w, so the global image count is positions / (h w).
-            let positions = dist::sum_scalar(n as f64);
-            let triplet = match self.options.triplet_reduction {
-                Reduction::Mean => per_position.sum().div_scalar(positions),
-                Reduction::Sum => per_position.sum().div_scalar(positions / (h * w) as f64),
-            };
-            (triplet, sq_dist.sum().div_scalar(positions * d as f64))
-        };
-
-        // Write, on detached values: assignment, update weights, renormalising max, sum, L2.
-        // With several ranks and `sync_memory`, every step below that spans the batch spans the
-        // global batch: softmax maxima and denominators, the renormalising maxima and the update.
-        let sync = dist::world() > 1 && dist::settings().sync_memory;
-        let q = query.detach();
-        let s = scores.detach();
-        let update_weights = match self.options.write_softmax {
-            SoftmaxScope::Batch if sync => {
-                let shifted = (s.clone() - dist::max_detached(s.max_dim(0))).exp();
-                let denominator = dist::sum_detached(shifted.clone().sum_dim(0));
-                shifted / denominator
-            }
-            SoftmaxScope::Batch => softmax(s, 0),
-            SoftmaxScope::Image => softmax(s.reshape([b, h * w, k]), 1).reshape([n, k]),
-        };
-        let classes = Tensor::<1, Int>::arange(0..k as i64, &device).reshape([1, k]);
-        let assigned = top1.clone().reshape([n, 1]).equal(classes).float();
-        let mut max = match self.options.write_max {
-            MaxScope::All => update_weights.clone().max_dim(0),
-            MaxScope::Assigned => (update_weights.clone() * assigned.clone()).max_dim(0),
-        };
-        if sync {
-            max = dist::max_detached(max);
-        }
-        let weights = update_weights / max.clamp_min(f32::MIN_POSITIVE) * assigned;
-        let mut update = weights.transpose().matmul(q);
-        if sync {
-            update = dist::sum_detached(update);
-        }
-        let new_items = l2_normalize(items + update, 1).detach();
-
+        let nearest = top.clone().narrow(1, 0, 1).reshape([n]);
+        let second = top.narrow(1, 1, 1).reshape([n]);
+        let ranks = Ranks::current();
+        let (triplet, compact) = self.losses(&query, &items, nearest.clone(), second, dims, ranks);
+        let new_items = self.write(query.detach(), items, scores.detach(), nearest.clone(), dims, ranks);
         MemoryTrainOutput {
             features: Self::unrows(refined, dims),
             triplet,
             compact,
             new_items,
-            assignment: top1,
+            assignment: nearest,
+        }
+    }
+
+    /// The triplet loss (Eq. 11) and the compactness loss (mean squared distance to the nearest
+    /// item), reduced as `triplet_reduction` says; on data-parallel ranks, each rank's share
+    /// of the global batch's value.
+    fn losses(
+        &self,
+        query: &Tensor<2>,
+        items: &Tensor<2>,
+        nearest: Tensor<1, Int>,
+        second: Tensor<1, Int>,
+        [b, _, h, w]: [usize; 4],
+        ranks: Ranks,
+    ) -> (Tensor<1>, Tensor<1>) {
+        let [n, d] = query.dims();
+        let nearest_items = items.clone().select(0, nearest);
+        let second_items = items.clone().select(0, second);
+        // As torch.nn.TripletMarginLoss: p = 2, eps = 1e-6 inside the distance.
+        let distance = |a: Tensor<2>, p: Tensor<2>| (a - p).add_scalar(1e-6).powi_scalar(2).sum_dim(1).sqrt();
+        let per_position = (distance(query.clone(), nearest_items.clone()) - distance(query.clone(), second_items))
+            .add_scalar(self.options.margin)
+            .clamp_min(0.0)
+            .reshape([n]);
+        let squared = (query.clone() - nearest_items).powi_scalar(2);
+        if ranks.world == 1 {
+            let triplet = match self.options.triplet_reduction {
+                Reduction::Mean => per_position.mean(),
+                Reduction::Sum => per_position.sum().div_scalar(b as f64),
+            };
+            return (triplet, squared.mean());
+        }
+        // Each rank's share of the global batch's mean, so that the ranks' gradients sum to the
+        // gradient of the global loss. Every rank's maps are h x w, so the global image count
+        // is positions / (h w).
+        let positions = dist::sum_scalar(n as f64);
+        let triplet = match self.options.triplet_reduction {
+            Reduction::Mean => per_position.sum().div_scalar(positions),
+            Reduction::Sum => per_position.sum().div_scalar(positions / (h * w) as f64),
+        };
+        (triplet, squared.sum().div_scalar(positions * d as f64))
+    }
+
+    /// The write (Eq. 5-9) on detached values: the new K x D items from the items read, the
+    /// query rows, their scores and each row's nearest item.
+    fn write(
+        &self,
+        query: Tensor<2>,
+        items: Tensor<2>,
+        scores: Tensor<2>,
+        nearest: Tensor<1, Int>,
+        [b, _, h, w]: [usize; 4],
+        ranks: Ranks,
+    ) -> Tensor<2> {
+        let [n, k] = scores.dims();
+        // With several ranks and `sync_memory`, every step that spans the batch spans the
+        // global batch: the softmax's maxima and denominators, the maxima of Eq. 8, the sum.
+        let global = ranks.global_write;
+        // Eq. 6-7: update weights v_ji, a softmax over positions (s' = s: both are cosines).
+        let v = match self.options.write_softmax {
+            SoftmaxScope::Batch if global => {
+                let shifted = (scores.clone() - dist::max_detached(scores.max_dim(0))).exp();
+                let denominator = dist::sum_detached(shifted.clone().sum_dim(0));
+                shifted / denominator
+            }
+            SoftmaxScope::Batch => softmax(scores, 0),
+            SoftmaxScope::Image => softmax(scores.reshape([b, h * w, k]), 1).reshape([n, k]),
+        };
+        // Eq. 5: membership of A_j, N x K (1 where item j is the position's nearest).
+        let item_ids = Tensor::<1, Int>::arange(0..k as i64, &query.device()).reshape([1, k]);
+        let in_set = nearest.reshape([n, 1]).equal(item_ids).float();
+        // Eq. 8: v~_ji = v_ji / max_{n in A_j} v_jn (the official code: the max over all n).
+        let mut max_v = match self.options.write_max {
+            MaxScope::All => v.clone().max_dim(0),
+            MaxScope::Assigned => (v.clone() * in_set.clone()).max_dim(0),
+        };
+        if global {
+            max_v = dist::max_detached(max_v);
+        }
+        let v_tilde = v / max_v.clamp_min(f32::MIN_POSITIVE) * in_set;
+        // Eq. 9: m~_j = h(m_j + sum_{i in A_j} v~_ji f_i).
+        let mut weighted_sum = v_tilde.transpose().matmul(query);
+        if global {
+            weighted_sum = dist::sum_detached(weighted_sum);
+        }
+        l2_normalize(items + weighted_sum, 1).detach()
+    }
+}
+
+/// The data-parallel group a training forward runs in, read once per forward.
+#[derive(Clone, Copy)]
+struct Ranks {
+    world: usize,
+    /// One write from the global batch (`Settings::sync_memory`, more than one rank).
+    global_write: bool,
+}
+
+impl Ranks {
+    fn current() -> Self {
+        let world = dist::world();
+        Self {
+            world,
+            global_write: world > 1 && dist::settings().sync_memory,
         }
     }
 }
