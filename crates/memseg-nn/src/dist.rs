@@ -15,7 +15,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_e
 use burn::nn::BatchNorm;
 use burn::tensor::{Tensor, TensorData};
 
-pub use memseg_dist::{Settings, current, rank, settings, world};
+pub use memseg_dist::{Settings, ThreadGroup, current, install, rank, settings, world};
 
 fn reduce_data(data: TensorData, max: bool) -> TensorData {
     let shape = data.shape().clone();
@@ -63,8 +63,10 @@ pub fn sum<const D: usize>(t: Tensor<D>) -> Tensor<D> {
     Tensor::from_dispatch(<Dispatch as HostAllReduce>::host_all_reduce_sum(t.into_dispatch()))
 }
 
-/// A sum all-reduce through the host, as a backend operation so that autodiff can record it.
-#[backend_extension(Flex, Autodiff)]
+/// A sum all-reduce through the host, as a backend operation so that autodiff can record it:
+/// on the CPU backend, and with the `cuda` feature on Burn's cubecl backend (CUDA ranks read
+/// their tensor back, reduce on the host and upload the sum).
+#[backend_extension(Flex, Cube: cfg(feature = "cuda"), Autodiff)]
 pub trait HostAllReduce: Backend {
     fn host_all_reduce_sum(x: FloatTensor<Self>) -> FloatTensor<Self>;
 }
@@ -80,6 +82,13 @@ fn host_sum<B: Backend>(x: FloatTensor<B>) -> FloatTensor<B> {
 impl HostAllReduce for Flex {
     fn host_all_reduce_sum(x: FloatTensor<Self>) -> FloatTensor<Self> {
         host_sum::<Flex>(x)
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl HostAllReduce for burn::backend::Cube {
+    fn host_all_reduce_sum(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        host_sum::<burn::backend::Cube>(x)
     }
 }
 

@@ -20,16 +20,23 @@ fn relative(a: &[f64], b: &[f64]) -> (f64, f64) {
     (diff / norm, max_abs)
 }
 
+/// Whether a GPU is here to test on. Builds with `cuda` run everywhere (CI has no GPU);
+/// tools/gpu/check.sh sets MEMSEG_REQUIRE_GPU so that a GPU machine fails instead of skipping.
+fn gpu_present() -> bool {
+    if std::path::Path::new("/proc/driver/nvidia").exists() {
+        return true;
+    }
+    assert!(
+        std::env::var_os("MEMSEG_REQUIRE_GPU").is_none(),
+        "MEMSEG_REQUIRE_GPU is set but this machine has no NVIDIA driver (/proc/driver/nvidia)"
+    );
+    eprintln!("skipped: no NVIDIA driver on this machine");
+    false
+}
+
 #[test]
 fn cuda_matches_the_cpu() {
-    // Builds with `cuda` run everywhere (CI has no GPU); tools/gpu/check.sh sets
-    // MEMSEG_REQUIRE_GPU so that a GPU machine fails here instead of skipping.
-    if !std::path::Path::new("/proc/driver/nvidia").exists() {
-        assert!(
-            std::env::var_os("MEMSEG_REQUIRE_GPU").is_none(),
-            "MEMSEG_REQUIRE_GPU is set but this machine has no NVIDIA driver (/proc/driver/nvidia)"
-        );
-        eprintln!("skipped: no NVIDIA driver on this machine");
+    if !gpu_present() {
         return;
     }
     for name in ["mobilenetv2-os16-upsampling-mem", "resnet18-os16-deeplabv3-mem"] {
@@ -71,6 +78,7 @@ fn cuda_matches_the_cpu() {
         let before = snapshot(&model);
         let (mc, pc) = train_step(model, &mut optimizer(&cfg), &cfg, &batch(), 0.01, None, &cpu).unwrap();
         let (mg, pg) = train_step(on_gpu, &mut optimizer(&cfg), &cfg, &batch(), 0.01, None, &gpu).unwrap();
+        let (pc, pg) = (pc.to_array(), pg.to_array());
         let (rel, _) = relative(&pg, &pc);
         println!("{name}: losses {pc:?} (CPU) {pg:?} (GPU), relative {rel:.2e}");
         assert!(rel < 1e-3, "{name}: losses differ by {rel:.2e}");
@@ -94,4 +102,90 @@ fn cuda_matches_the_cpu() {
             worst.1
         );
     }
+}
+
+/// SyncBN and the memory's global write on CUDA ranks: two thread ranks sharing the GPU, each
+/// stepping on its half of a batch, end one step where one rank stepping on the whole batch
+/// does, per tensor within 1e-3 (GPU reductions sum in another order), and both ranks agree.
+#[test]
+fn two_cuda_ranks_equal_one_on_the_whole_batch() {
+    use memseg_dist::{Settings, ThreadGroup};
+    if !gpu_present() {
+        return;
+    }
+    let mut cfg = Config::default();
+    cfg.model.name = "mobilenetv2-os16-upsampling-mem".into();
+    cfg.model.classes = 5;
+    cfg.model.memory_items = 5;
+    let cpu = Device::flex().autodiff();
+    cpu.seed(2);
+    let mut model = build_model(&cfg, &cpu).unwrap();
+    model.set_dropout(0.0);
+    let dir = tempfile::tempdir().unwrap();
+    checkpoint::save(dir.path(), &model, &CheckpointMeta::untrained(&cfg)).unwrap();
+    let gpu = Device::cuda(0).autodiff();
+    let load = || {
+        let (mut m, _) = checkpoint::load(dir.path(), &gpu).unwrap();
+        m.set_dropout(0.0);
+        m
+    };
+    let whole = batch();
+    let half = |rank: usize| {
+        let (img, lab) = (3 * whole.height * whole.width, whole.height * whole.width);
+        memseg_data::loader::Batch {
+            batch: 1,
+            height: whole.height,
+            width: whole.width,
+            images: whole.images[rank * img..(rank + 1) * img].to_vec(),
+            labels: whole.labels[rank * lab..(rank + 1) * lab].to_vec(),
+            indices: vec![rank],
+        }
+    };
+    let before = snapshot(&model);
+    let (alone, _) = train_step(load(), &mut optimizer(&cfg), &cfg, &whole, 0.01, None, &gpu).unwrap();
+    let alone = snapshot(&alone);
+    let models = [load(), load()];
+    let ranks: Vec<_> = std::thread::scope(|scope| {
+        let handles: Vec<_> = ThreadGroup::new(2)
+            .into_iter()
+            .zip(models)
+            .enumerate()
+            .map(|(r, (rank, m))| {
+                let (cfg, gpu, shard) = (&cfg, &gpu, half(r));
+                scope.spawn(move || {
+                    let _installed = memseg_dist::install(std::rc::Rc::new(rank), Settings::default());
+                    let (m, _) = train_step(m, &mut optimizer(cfg), cfg, &shard, 0.01, None, gpu).unwrap();
+                    snapshot(&m)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let mut worst = (String::new(), 0.0);
+    for (k, after) in &alone {
+        let state = k.ends_with("running_mean") || k.ends_with("running_var") || k.ends_with("items");
+        let change = |s: &[f64]| -> Vec<f64> {
+            if state {
+                s.to_vec()
+            } else {
+                s.iter().zip(&before[k]).map(|(a, b)| a - b).collect()
+            }
+        };
+        let (rel, _) = relative(&change(&ranks[0][k]), &change(after));
+        if rel > worst.1 {
+            worst = (k.clone(), rel);
+        }
+        let (between, _) = relative(&ranks[1][k], &ranks[0][k]);
+        assert!(
+            between < 1e-6,
+            "{k}: the two ranks hold different values ({between:.2e})"
+        );
+    }
+    println!("two CUDA ranks: worst {} relative {:.2e}", worst.0, worst.1);
+    assert!(
+        worst.1 < 1e-3,
+        "{} differs from one rank's step by {:.2e}",
+        worst.0,
+        worst.1
+    );
 }
