@@ -324,6 +324,30 @@ impl MemoryRead {
     }
 }
 
+impl MemoryRead {
+    /// The item each pixel addresses most (argmax of its scores, Eq. 1-2), in (n, y, x) order.
+    /// The cosine's 1/|f| is a positive factor of a pixel's every score, so the argmax of the
+    /// plain products is the argmax of the cosines. Ties go to the lower index.
+    pub fn nearest(&self, f: &Feat) -> Vec<u32> {
+        assert_eq!(f.c, self.d, "memory dimension");
+        let rows = f.pixels();
+        let mut scores = vec![0.0f32; rows * self.k];
+        gemm_rows(&f.data, rows, self.d, &self.items_t, self.k, &mut scores);
+        scores
+            .chunks_exact(self.k)
+            .map(|s| {
+                let mut best = 0;
+                for (j, &v) in s.iter().enumerate() {
+                    if v > s[best] {
+                        best = j;
+                    }
+                }
+                best as u32
+            })
+            .collect()
+    }
+}
+
 crate::simd::multiversion! {
     /// The read of a chunk of pixels, in place. Cosine similarity = (x · item) / ‖x‖ (the
     /// items are unit vectors), so each pixel's K scores are scaled rather than its d values;

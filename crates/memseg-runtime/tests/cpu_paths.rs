@@ -11,7 +11,8 @@ use memseg_nn::compare::agreement;
 use memseg_runtime::{FastModel, Feat};
 use std::process::Command;
 
-const TOL: f64 = 1e-3;
+/// About 20x the worst measured on any path (5.3e-7, docs/runtime.md).
+const TOL: f64 = 1e-5;
 /// Convolutions of every kind: depthwise, 1x1 on the row-chunk path, dilated im2col tiles.
 const MODELS: [&str; 2] = ["mobilenetv2-os16-upsampling-mem", "resnet18-os8-deeplabv3-mem"];
 

@@ -1,5 +1,5 @@
 //! For every registry entry, the runtime's logits equal the Burn forward pass in eval mode to
-//! 1e-3 relative per tensor (weights from the shared formula, so BatchNorm statistics, biases,
+//! 1e-4 relative per tensor (weights from the shared formula, so BatchNorm statistics, biases,
 //! gamma and the memory items are all non-trivial), and its fused resize + argmax gives the
 //! argmax of those logits.
 
@@ -10,7 +10,8 @@ use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_nn::compare::agreement;
 use memseg_runtime::{FastModel, Feat};
 
-const TOL: f64 = 1e-3;
+/// About 3x the worst measured: 3.4e-5 (HRNetV2-W48), on AVX-512 and on AVX2 alike.
+const TOL: f64 = 1e-4;
 
 fn input(n: usize, h: usize, w: usize) -> Vec<f32> {
     (0..n * 3 * h * w)
@@ -74,4 +75,69 @@ fn every_registry_entry_matches_burn() {
 fn batches_of_two_match_burn() {
     check("resnet18-os8-deeplabv3-mem", 2, 40, 36);
     check("mobilenetv2-os16-upsampling-mem", 2, 40, 36);
+}
+
+/// The runtime's memory addressing (each encoder position's nearest item, what validation
+/// counts) is Burn's: wherever the two pick different items, the picks' cosines tie to 1e-5.
+#[test]
+fn memory_addressing_matches_burn() {
+    let device = Device::flex();
+    for name in ["mobilenetv2-os16-upsampling-mem", "resnet18-os8-deeplabv3-mem"] {
+        let (spec, _) = lookup(name).unwrap();
+        let mut options = BuildOptions::new(5);
+        options.memory_items = 6;
+        let model = fill_by_formula(Segmentor::new(spec, &options, &device));
+        let (n, h, w) = (1, 96, 128);
+        let x = input(n, h, w);
+        let tensor = Tensor::<4>::from_data(TensorData::new(x.clone(), [n, 3, h, w]), &device);
+        let burn: Vec<i64> = model
+            .addressing(tensor.clone())
+            .unwrap()
+            .into_data()
+            .convert::<i64>()
+            .try_to_vec::<i64>()
+            .unwrap();
+        let fast = FastModel::compile(&model)
+            .memory_addressing(&Feat::from_nchw(n, 3, h, w, &x))
+            .unwrap();
+        assert_eq!(fast.len(), burn.len(), "{name}: positions");
+        // Cosines in f64 from Burn's features, to judge any disagreement.
+        let (_, features) = model.encoder.forward(tensor);
+        let [_, d, fh, fw] = features.dims();
+        let f: Vec<f64> = features.into_data().convert::<f64>().try_to_vec::<f64>().unwrap();
+        let items: Vec<f64> = model
+            .memory
+            .as_ref()
+            .unwrap()
+            .items
+            .val()
+            .into_data()
+            .convert::<f64>()
+            .try_to_vec::<f64>()
+            .unwrap();
+        let cosine = |p: usize, j: usize| -> f64 {
+            let v: Vec<f64> = (0..d).map(|c| f[c * fh * fw + p]).collect();
+            let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+            v.iter()
+                .zip(&items[j * d..(j + 1) * d])
+                .map(|(a, b)| a * b)
+                .sum::<f64>()
+                / norm
+        };
+        let mut differ = 0;
+        for (p, (&ours, &theirs)) in fast.iter().zip(&burn).enumerate() {
+            if ours as i64 != theirs {
+                differ += 1;
+                let (a, b) = (cosine(p, ours as usize), cosine(p, theirs as usize));
+                assert!(
+                    (a - b).abs() <= 1e-5 * a.abs().max(b.abs()),
+                    "{name}: position {p}: item {ours} ({a}) against {theirs} ({b})"
+                );
+            }
+        }
+        eprintln!(
+            "{name}: {} positions, {differ} near-ties picked differently",
+            fast.len()
+        );
+    }
 }

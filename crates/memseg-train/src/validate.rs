@@ -47,12 +47,16 @@ pub fn validate(
     let convention = MiouConvention::parse(&cfg.eval.miou).expect("validated config");
     // On the CPU, score with memseg's runtime (the engine `memseg eval` uses there, about 3x
     // Burn's speed); elsewhere with the Burn model itself.
-    let engine = Net::new(model, if *device == Device::flex() { "fast" } else { "burn" })?;
+    let engine = Net::new(
+        model,
+        if *device == Device::flex() { "fast" } else { "burn" },
+        memseg_runtime::WinogradPolicy::Auto,
+    )?;
     let cm = evaluate_with(&engine, ds, &cfg.eval.inference(), None, device)?;
     let (item_similarity, item_positions) = match &model.memory {
         Some(m) => {
             let (mean, _) = memseg_nn::memory::item_similarity(&m.items.val());
-            (Some(mean), Some(item_usage(model, ds, m.num_items(), device)?))
+            (Some(mean), Some(item_usage(&engine, ds, m.num_items(), device)?))
         }
         None => (None, None),
     };
@@ -71,17 +75,28 @@ pub fn validate(
 }
 
 /// How many encoder positions address each item (top-1), over every image of `ds` at its
-/// native size.
-pub fn item_usage(model: &Segmentor, ds: &SegDataset, k: usize, device: &Device) -> Result<Vec<u64>> {
+/// native size, on the engine that scored the split (the fast runtime's encoder on the CPU).
+pub fn item_usage(engine: &Net, ds: &SegDataset, k: usize, device: &Device) -> Result<Vec<u64>> {
     let mut counts = vec![0u64; k];
     for i in 0..ds.len() {
         let d = ds.load(i)?;
         let (w, h) = (d.image.width() as usize, d.image.height() as usize);
-        let x = Tensor::<4>::from_data(TensorData::new(normalize_rgb(&d.image), [1, 3, h, w]), device);
-        if let Some(addr) = model.addressing(x) {
-            for id in addr.into_data().convert::<i64>().try_to_vec::<i64>().expect("int ids") {
-                counts[id as usize] += 1;
+        let pixels = normalize_rgb(&d.image);
+        let ids: Vec<i64> = match engine {
+            Net::Fast(f) => match f.memory_addressing(&memseg_runtime::Feat::from_nchw(1, 3, h, w, &pixels)) {
+                Some(ids) => ids.into_iter().map(i64::from).collect(),
+                None => continue,
+            },
+            Net::Burn(model) => {
+                let x = Tensor::<4>::from_data(TensorData::new(pixels, [1, 3, h, w]), device);
+                match model.addressing(x) {
+                    Some(addr) => addr.into_data().convert::<i64>().try_to_vec::<i64>().expect("int ids"),
+                    None => continue,
+                }
             }
+        };
+        for id in ids {
+            counts[id as usize] += 1;
         }
     }
     Ok(counts)
