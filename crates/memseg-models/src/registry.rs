@@ -29,6 +29,16 @@ pub enum DecoderKind {
 }
 
 impl EncoderKind {
+    /// Every kind (tests/network_checklist.rs checks each against the registry, the goldens and
+    /// the formula's names).
+    pub const ALL: [EncoderKind; 5] = [
+        EncoderKind::ResNet18,
+        EncoderKind::ResNet50,
+        EncoderKind::ResNet50Torchvision,
+        EncoderKind::MobileNetV2,
+        EncoderKind::HrNetW48,
+    ];
+
     pub fn name(self) -> &'static str {
         match self {
             EncoderKind::ResNet18 => "resnet18",
@@ -41,6 +51,14 @@ impl EncoderKind {
 }
 
 impl DecoderKind {
+    /// Every kind (see [`EncoderKind::ALL`]).
+    pub const ALL: [DecoderKind; 4] = [
+        DecoderKind::Upsampling,
+        DecoderKind::DeepLabV3,
+        DecoderKind::PspNet,
+        DecoderKind::DaNet,
+    ];
+
     pub fn name(self) -> &'static str {
         match self {
             DecoderKind::Upsampling => "upsampling",
