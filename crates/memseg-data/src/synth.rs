@@ -288,6 +288,34 @@ fn scene_for(seq_seed: u64, frame: usize, frames: usize, w: f32, h: f32) -> Scen
     }
 }
 
+/// The frame's own light, drawn from its seed: the exposure (now and then badly over- or
+/// under-exposed) and the cast shadows on the ground below `horizon`.
+fn frame_light(light: &Lighting, seq_seed: u64, frame: usize, (w, h): (f32, f32), horizon: f32) -> (f32, Vec<Blob>) {
+    let mut frame_rng = ChaCha8Rng::seed_from_u64(seq_seed ^ ((frame as u64 + 1) << 32));
+    let exposure = light.exposure
+        * if frame_rng.random_bool(light.bad_exposure_prob as f64) {
+            if frame_rng.random_bool(0.5) { 0.45 } else { 1.9 }
+        } else {
+            1.0
+        };
+    let shadows: Vec<Blob> = if frame_rng.random_bool(light.shadow_prob as f64) {
+        (0..frame_rng.random_range(1..4))
+            .map(|_| Blob {
+                class: "shadow",
+                cx: w * frame_rng.random_range(0.0..1.0),
+                cy: horizon + (h - horizon) * frame_rng.random_range(0.1..1.0),
+                rx: w * frame_rng.random_range(0.15..0.4),
+                ry: h * frame_rng.random_range(0.08..0.2),
+                angle: frame_rng.random_range(-0.6..0.6),
+                rough: 0.8,
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    (exposure, shadows)
+}
+
 /// Renders one frame: (RGB image, train-id label map).
 pub fn render_frame(
     palette: &Palette,
@@ -316,28 +344,7 @@ pub fn render_frame(
     let trail = id(sc.trail_class);
     let seed = (seq_seed as u32).wrapping_add(frame as u32 * 7919);
     let tex_seed = seq_seed as u32;
-    let mut frame_rng = ChaCha8Rng::seed_from_u64(seq_seed ^ ((frame as u64 + 1) << 32));
-    let exposure = light.exposure
-        * if frame_rng.random_bool(light.bad_exposure_prob as f64) {
-            if frame_rng.random_bool(0.5) { 0.45 } else { 1.9 }
-        } else {
-            1.0
-        };
-    let shadows: Vec<Blob> = if frame_rng.random_bool(light.shadow_prob as f64) {
-        (0..frame_rng.random_range(1..4))
-            .map(|_| Blob {
-                class: "shadow",
-                cx: w * frame_rng.random_range(0.0..1.0),
-                cy: sc.horizon + (h - sc.horizon) * frame_rng.random_range(0.1..1.0),
-                rx: w * frame_rng.random_range(0.15..0.4),
-                ry: h * frame_rng.random_range(0.08..0.2),
-                angle: frame_rng.random_range(-0.6..0.6),
-                rough: 0.8,
-            })
-            .collect()
-    } else {
-        Vec::new()
-    };
+    let (exposure, shadows) = frame_light(light, seq_seed, frame, (w, h), sc.horizon);
 
     let mut labels = vec![0u8; width * height];
     let mut img = RgbImage::new(width as u32, height as u32);
@@ -410,34 +417,7 @@ pub fn render_frame(
                     continue;
                 };
                 class = id(b.class);
-                rgb = match b.class {
-                    "bush" => {
-                        let v = 0.55 + 0.7 * fractal(x, y, 3.0, tex_seed + 23);
-                        [0.36 * v, 0.4 * v, 0.1 * v]
-                    }
-                    "rock" => {
-                        let shade = 1.1 - 0.6 * r - 0.3 * ((y - b.cy) / b.ry).clamp(-1.0, 1.0);
-                        let v = shade * (0.8 + 0.4 * n2);
-                        [0.5 * v, 0.5 * v, 0.53 * v]
-                    }
-                    "log" => {
-                        let along = (x - b.cx) * b.angle.cos() + (y - b.cy) * b.angle.sin();
-                        let grain = value_noise(along * 0.2, (y - b.cy) * 3.0, 1.5, tex_seed + 29);
-                        let v = 0.7 + 0.5 * grain - 0.3 * r;
-                        [0.36 * v, 0.22 * v, 0.11 * v]
-                    }
-                    _ => {
-                        let window = (y - b.cy) < -0.15 * b.ry && r < 0.8;
-                        let wheel = (y - b.cy) > 0.5 * b.ry;
-                        if window {
-                            [0.1, 0.12, 0.15]
-                        } else if wheel {
-                            [0.05, 0.05, 0.05]
-                        } else {
-                            b.vehicle_tint(sc.vehicle_color, n1)
-                        }
-                    }
-                };
+                rgb = b.material((x, y), r, (n1, n2), tex_seed, sc.vehicle_color);
             }
             if let Some((x0, x1, base)) = sc.fence {
                 let post_h = 0.18 * (h - sc.horizon) * (0.5 + depth);
@@ -469,6 +449,47 @@ pub fn render_frame(
 }
 
 impl Blob {
+    /// The colour of this blob's material at (x, y), `r` its distance from the centre (0 to 1),
+    /// `n` two texture noises of the pixel.
+    fn material(
+        &self,
+        (x, y): (f32, f32),
+        r: f32,
+        (n1, n2): (f32, f32),
+        tex_seed: u32,
+        vehicle_color: [f32; 3],
+    ) -> [f32; 3] {
+        let b = self;
+        match b.class {
+            "bush" => {
+                let v = 0.55 + 0.7 * fractal(x, y, 3.0, tex_seed + 23);
+                [0.36 * v, 0.4 * v, 0.1 * v]
+            }
+            "rock" => {
+                let shade = 1.1 - 0.6 * r - 0.3 * ((y - b.cy) / b.ry).clamp(-1.0, 1.0);
+                let v = shade * (0.8 + 0.4 * n2);
+                [0.5 * v, 0.5 * v, 0.53 * v]
+            }
+            "log" => {
+                let along = (x - b.cx) * b.angle.cos() + (y - b.cy) * b.angle.sin();
+                let grain = value_noise(along * 0.2, (y - b.cy) * 3.0, 1.5, tex_seed + 29);
+                let v = 0.7 + 0.5 * grain - 0.3 * r;
+                [0.36 * v, 0.22 * v, 0.11 * v]
+            }
+            _ => {
+                let window = (y - b.cy) < -0.15 * b.ry && r < 0.8;
+                let wheel = (y - b.cy) > 0.5 * b.ry;
+                if window {
+                    [0.1, 0.12, 0.15]
+                } else if wheel {
+                    [0.05, 0.05, 0.05]
+                } else {
+                    b.vehicle_tint(vehicle_color, n1)
+                }
+            }
+        }
+    }
+
     fn vehicle_tint(&self, base: [f32; 3], n: f32) -> [f32; 3] {
         base.map(|c| c * (0.85 + 0.3 * n))
     }
