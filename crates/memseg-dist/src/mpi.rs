@@ -218,8 +218,10 @@ impl Collective for MpiWorld {
         for chunk in buf.chunks_mut(1 << 30) {
             let n = chunk.len() as c_int;
             let out = chunk.as_mut_ptr() as *mut c_void;
-            // SAFETY: MPI_IN_PLACE is not used; a separate send copy keeps the call simple.
+            // MPI_IN_PLACE is not used; a separate send copy keeps the call simple.
             let send = chunk.to_vec();
+            // SAFETY: both buffers hold `n` doubles and outlive the call; the handles and the
+            // function were loaded from the MPI library this world was initialised with.
             let code = unsafe {
                 match &self.abi {
                     Abi::OpenMpi {

@@ -8,21 +8,14 @@ use burn::tensor::{Device, Tensor, TensorData};
 use memseg_models::formula::{fill_by_formula, tensor_names};
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_nn::compare::assert_close;
+use memseg_test_support::{f32_values as values, floats, parse_fixture};
 use serde_json::Value;
 use std::collections::BTreeMap;
 
 const TOL: f64 = 1e-5;
 
 fn fixture() -> Value {
-    serde_json::from_str(include_str!("fixtures/networks_golden.json")).expect("fixture parses")
-}
-
-fn floats(v: &Value) -> Vec<f64> {
-    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
-}
-
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
+    parse_fixture(include_str!("fixtures/networks_golden.json"), "networks_golden.json")
 }
 
 fn check(name: &str) {

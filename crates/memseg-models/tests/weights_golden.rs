@@ -19,6 +19,7 @@ use memseg_models::import::{
 use memseg_models::registry::{DecoderKind, EncoderKind, ModelSpec};
 use memseg_models::{BuildOptions, Segmentor, apply_pretrained, lookup};
 use memseg_nn::compare::assert_close;
+use memseg_test_support::{f32_values as values, floats, parse_fixture};
 use serde_json::Value;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -31,11 +32,7 @@ fn fixtures() -> PathBuf {
 
 fn fixture() -> Value {
     let text = std::fs::read_to_string(fixtures().join("weights_golden.json")).expect("weights_golden.json");
-    serde_json::from_str(&text).expect("fixture parses")
-}
-
-fn floats(v: &Value) -> Vec<f64> {
-    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+    parse_fixture(&text, "weights_golden.json")
 }
 
 fn dims(v: &Value) -> Vec<usize> {
@@ -44,10 +41,6 @@ fn dims(v: &Value) -> Vec<usize> {
         .iter()
         .map(|x| x.as_u64().unwrap() as usize)
         .collect()
-}
-
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
 }
 
 /// The fixed input, at the layout's own shape where it has one.

@@ -5,6 +5,7 @@
 use burn::tensor::{Device, Tensor, TensorData};
 use memseg_nn::compare::assert_close;
 use memseg_nn::memory::{Memory, MemoryOptions};
+use memseg_test_support::{floats, parse_fixture};
 use serde_json::Value;
 
 const TOL: f64 = 1e-5;
@@ -16,11 +17,7 @@ const GAMMA_GRAD_TOL: f64 = 1e-4;
 
 fn fixture() -> Value {
     let text = include_str!("fixtures/memory_golden.json");
-    serde_json::from_str(text).expect("fixture parses")
-}
-
-fn floats(v: &Value) -> Vec<f64> {
-    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+    parse_fixture(text, "memory_golden.json")
 }
 
 fn features(b: usize, d: usize, h: usize, w: usize, scale: f64) -> Vec<f32> {

@@ -9,8 +9,8 @@ use std::time::Instant;
 fn main() {
     // As the compiled model does: freed buffers stay in the heap instead of going back to the
     // kernel, so a forward's allocations do not page-fault.
-    // SAFETY: mallopt only changes allocator thresholds, before any large buffer exists.
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator thresholds, before any large buffer exists.
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);

@@ -15,6 +15,7 @@ pub struct Feat {
 pub(crate) struct SendPtr(pub(crate) *mut f32);
 // SAFETY: used only to hand disjoint parts of one buffer to rayon tasks.
 unsafe impl Send for SendPtr {}
+// SAFETY: as for Send: every task writes only its own part.
 unsafe impl Sync for SendPtr {}
 
 impl Feat {

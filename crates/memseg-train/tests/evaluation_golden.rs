@@ -10,12 +10,16 @@ use burn::tensor::Device;
 use memseg_models::formula::fill_by_formula;
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_nn::compare::assert_close;
+use memseg_test_support::parse_fixture;
 use memseg_train::inference::{InferenceConfig, argmax_planes, infer_probabilities};
 use memseg_train::{ConfusionMatrix, MiouConvention};
 use serde_json::Value;
 
 fn fixture() -> Value {
-    serde_json::from_str(include_str!("fixtures/evaluation_golden.json")).unwrap()
+    parse_fixture(
+        include_str!("fixtures/evaluation_golden.json"),
+        "evaluation_golden.json",
+    )
 }
 
 fn setup() -> (Value, Segmentor, image::RgbImage, Vec<u8>) {

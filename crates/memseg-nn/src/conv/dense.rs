@@ -123,10 +123,11 @@ pub fn input_grad(weight: &[f32], grad: &[f32], g: &ConvGeometry, d: &ConvDims) 
     for_each_image(d, &mut dx, cin * plane, scratch, |b, dx_b, columns, parallel| {
         let grad_b = Operand::rows(&grad[b * cout * out_plane..(b + 1) * cout * out_plane], out_plane);
         let weight_t = Operand::transposed(weight, k);
-        // SAFETY: weightᵀ is k x cout, grad_b cout x out_plane.
         if g.is_pointwise() {
+            // SAFETY: weightᵀ is cin x cout here (k = cin), grad_b cout x plane, dx_b cin x plane.
             unsafe { gemm((cin, plane, cout), dx_b, false, weight_t, grad_b, parallel) };
         } else {
+            // SAFETY: weightᵀ is k x cout, grad_b cout x out_plane, columns k x out_plane.
             unsafe { gemm((k, out_plane, cout), columns, false, weight_t, grad_b, parallel) };
             col2im(columns, g, d, dx_b, parallel);
         }

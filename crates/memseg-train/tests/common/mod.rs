@@ -6,9 +6,7 @@ use memseg_data::loader::Batch;
 use memseg_models::Segmentor;
 use std::collections::BTreeMap;
 
-pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f64> {
-    t.into_data().convert::<f64>().try_to_vec::<f64>().unwrap()
-}
+pub use memseg_test_support::f64_values as values;
 
 /// Every float parameter (memory items included) by its module path.
 pub fn snapshot(m: &Segmentor) -> BTreeMap<String, Vec<f64>> {
