@@ -1274,15 +1274,26 @@ echo '{"ready": true, "framework": "stand-in", "device": "cpu"}'"#,
         ),
     )
     .unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_memseg"))
-        .args(["bench-train", "--model", "mobilenetv2-os16-upsampling", "--batch", "1"])
-        .args(["--input", "32x32", "--warmup", "0", "--iters", "2", "--rounds", "3"])
-        .args(["--vs-pytorch", "--python", "/bin/sh", "--json"])
-        .env("MEMSEG_LOG", "warn")
-        .env("MEMSEG_REFERENCE_DIR", dir.path())
-        .env("REQUEST_LOG", dir.path().join("requests.log"))
-        .output()
-        .unwrap();
+    let out = with_stand_ins(
+        dir.path(),
+        &[
+            "bench-train",
+            "--model",
+            "mobilenetv2-os16-upsampling",
+            "--batch",
+            "1",
+            "--input",
+            "32x32",
+            "--warmup",
+            "0",
+            "--iters",
+            "2",
+            "--rounds",
+            "3",
+            "--vs-pytorch",
+            "--json",
+        ],
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     let rows: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
@@ -1352,10 +1363,18 @@ fn floats_of(v: &serde_json::Value) -> Vec<f64> {
 /// `memseg bench --vs-pytorch` of a small network with `dir/bench_pytorch.py` (a shell script)
 /// standing in for the PyTorch side; its requests are logged to `dir/requests.log`.
 fn bench_against_stand_in(dir: &std::path::Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec!["bench", "--model", "mobilenetv2-os16-upsampling", "--input", "32x32"];
+    args.extend(["--engine", "fast", "--vs-pytorch"]);
+    args.extend(extra);
+    with_stand_ins(dir, &args)
+}
+
+/// `memseg ARGS` with the reference scripts taken from `dir` (shell stand-ins, run by
+/// `--python /bin/sh`) and their requests logged to `dir/requests.log`.
+fn with_stand_ins(dir: &std::path::Path, args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_memseg"))
-        .args(["bench", "--model", "mobilenetv2-os16-upsampling", "--input", "32x32"])
-        .args(["--engine", "fast", "--vs-pytorch", "--python", "/bin/sh"])
-        .args(extra)
+        .args(args)
+        .args(["--python", "/bin/sh"])
         .env("MEMSEG_LOG", "warn")
         .env("MEMSEG_REFERENCE_DIR", dir)
         .env("REQUEST_LOG", dir.join("requests.log"))
@@ -1484,17 +1503,18 @@ echo "{\"ready\": true, \"framework\": \"stand-in $1\", \"threads\": $THREADS}""
         ),
     )
     .unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_memseg"))
-        .args(["bench", "--model", "mobilenetv2-os16-upsampling", "--input", "32x48"])
-        .args([
+    let out = with_stand_ins(
+        dir.path(),
+        &[
+            "bench",
+            "--model",
+            "mobilenetv2-os16-upsampling",
+            "--input",
+            "32x48",
             "--engine",
             "fast",
             "--vs",
             "onnxruntime,openvino",
-            "--python",
-            "/bin/sh",
-        ])
-        .args([
             "--iters",
             "2",
             "--warmup",
@@ -1504,12 +1524,8 @@ echo "{\"ready\": true, \"framework\": \"stand-in $1\", \"threads\": $THREADS}""
             "--threads",
             "1",
             "--json",
-        ])
-        .env("MEMSEG_LOG", "warn")
-        .env("MEMSEG_REFERENCE_DIR", dir.path())
-        .env("REQUEST_LOG", dir.path().join("requests.log"))
-        .output()
-        .unwrap();
+        ],
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     let rows: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
