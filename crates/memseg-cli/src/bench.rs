@@ -3,7 +3,7 @@
 //! tools/reference/bench_pytorch.py; ONNX Runtime and OpenVINO on memseg's ONNX export through
 //! tools/reference/bench_onnx.py), and the peak-RSS helpers the training benchmark shares.
 
-use crate::peers::{Server, median_p90, median_range};
+use crate::peers::{Server, alternate_rounds, median_p90, median_range};
 use anyhow::{Result, bail};
 use burn::module::Module;
 use burn::tensor::{Device, Distribution, Tensor};
@@ -573,17 +573,14 @@ fn start_turns<'a>(s: &'a Setup, files: &OnnxFiles, threads: usize) -> Result<Ve
 /// `--rounds` rounds in which every side takes one turn of one untimed and `--iters` timed
 /// forwards, in reverse order every other round.
 fn run_rounds(a: &BenchArgs, turns: &mut [Turn]) -> Result<()> {
-    let bar = memseg_train::progress::bar((a.rounds * turns.len()) as u64, "interleaved rounds");
-    for round in 0..a.rounds {
-        let mut order: Vec<usize> = (0..turns.len()).collect();
-        if round % 2 == 1 {
-            order.reverse();
-        }
-        for i in order {
+    let labels: Vec<String> = turns.iter().map(|t| format!("{} {}", t.model, t.engine)).collect();
+    alternate_rounds(
+        a.rounds,
+        turns.len(),
+        "interleaved rounds",
+        |_, i| labels[i].clone(),
+        |_, i| {
             let turn = &mut turns[i];
-            bar.set_message(format!("{} {}", turn.model, turn.engine));
-            // Let the other side's threads go idle first (OpenMP spins a while after a loop).
-            std::thread::sleep(std::time::Duration::from_millis(100));
             // Each turn starts with one untimed forward, on every side: the caches and the
             // threads are cold after the other side's turn.
             let t = match &mut turn.runner {
@@ -591,11 +588,9 @@ fn run_rounds(a: &BenchArgs, turns: &mut [Turn]) -> Result<()> {
                 Runner::Peer(server) => server.times(&format!("run {} 1", a.iters), a.iters)?,
             };
             turn.times.push(t);
-            bar.inc(1);
-        }
-    }
-    bar.finish_and_clear();
-    Ok(())
+            Ok(())
+        },
+    )
 }
 
 /// The ratios of our engines to every reference, and the memory module's cost on each side,

@@ -164,6 +164,33 @@ impl Server {
     }
 }
 
+/// `rounds` rounds in which each of `sides` sides takes one turn (`turn(round, side)`), in
+/// reverse order every other round, after a pause that lets the previous side's threads go idle
+/// (OpenMP spins a while after a loop); `label(round, side)` names the turn on the progress bar.
+pub(crate) fn alternate_rounds(
+    rounds: usize,
+    sides: usize,
+    title: &'static str,
+    label: impl Fn(usize, usize) -> String,
+    mut turn: impl FnMut(usize, usize) -> Result<()>,
+) -> Result<()> {
+    let bar = memseg_train::progress::bar((rounds * sides) as u64, title);
+    for round in 0..rounds {
+        let mut order: Vec<usize> = (0..sides).collect();
+        if round % 2 == 1 {
+            order.reverse();
+        }
+        for side in order {
+            bar.set_message(label(round, side));
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            turn(round, side)?;
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    Ok(())
+}
+
 /// Median and p90 of `times` (sorted in place).
 pub(crate) fn median_p90(times: &mut [f64]) -> (f64, f64) {
     times.sort_by(|p, q| p.total_cmp(q));

@@ -4,7 +4,7 @@
 //! ratio is taken within a round, because the machine's speed drifts over minutes.
 
 use crate::bench::{cpu_description, peak_rss, reset_peak_rss};
-use crate::peers::{Server, median_p90, median_range};
+use crate::peers::{Server, alternate_rounds, median_p90, median_range};
 use anyhow::{Context, Result, bail};
 use burn::optim::ModuleOptimizer;
 use burn::tensor::Device;
@@ -287,27 +287,22 @@ pub fn run(a: TrainBenchArgs) -> Result<()> {
 
 /// `--rounds` rounds of `--iters` steps of every runner, in turn.
 fn run_rounds(a: &TrainBenchArgs, runners: &mut [Runner]) -> Result<()> {
-    let bar = memseg_train::progress::bar((a.rounds * runners.len()) as u64, "rounds");
-    for round in 0..a.rounds {
-        let mut order: Vec<usize> = (0..runners.len()).collect();
-        if round % 2 == 1 {
-            order.reverse();
-        }
-        for i in order {
+    let labels: Vec<String> = runners.iter().map(|r| format!("{} {}", r.model, r.framework)).collect();
+    alternate_rounds(
+        a.rounds,
+        runners.len(),
+        "rounds",
+        |round, i| format!("round {} {}", round + 1, labels[i]),
+        |_, i| {
             let r = &mut runners[i];
-            bar.set_message(format!("round {} {} {}", round + 1, r.model, r.framework));
-            // Let the other side's threads go idle first (OpenMP spins a while after a loop).
-            std::thread::sleep(std::time::Duration::from_millis(100));
             let t = match &mut r.side {
                 Side::Ours(ours) => (0..a.iters).map(|_| ours.step()).collect::<Result<Vec<_>>>()?,
                 Side::Torch(server) => server.times(&format!("run {}", a.iters), a.iters)?,
             };
             r.times.push(t);
-            bar.inc(1);
-        }
-    }
-    bar.finish_and_clear();
-    Ok(())
+            Ok(())
+        },
+    )
 }
 
 fn rows(a: &TrainBenchArgs, input: [usize; 2], runners: Vec<Runner>) -> Result<Vec<Row>> {
