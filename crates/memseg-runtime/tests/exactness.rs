@@ -9,6 +9,7 @@ use memseg_models::registry::all_names;
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_nn::compare::agreement;
 use memseg_runtime::{FastModel, Feat};
+use memseg_test_support::f64_values;
 
 /// About 3x the worst measured: 3.4e-5 (HRNetV2-W48), on AVX-512 and on AVX2 alike.
 const TOL: f64 = 1e-4;
@@ -104,17 +105,8 @@ fn memory_addressing_matches_burn() {
         // Cosines in f64 from Burn's features, to judge any disagreement.
         let (_, features) = model.encoder.forward(tensor);
         let [_, d, fh, fw] = features.dims();
-        let f: Vec<f64> = features.into_data().convert::<f64>().try_to_vec::<f64>().unwrap();
-        let items: Vec<f64> = model
-            .memory
-            .as_ref()
-            .unwrap()
-            .items
-            .val()
-            .into_data()
-            .convert::<f64>()
-            .try_to_vec::<f64>()
-            .unwrap();
+        let f = f64_values(features);
+        let items = f64_values(model.memory.as_ref().unwrap().items.val());
         let cosine = |p: usize, j: usize| -> f64 {
             let v: Vec<f64> = (0..d).map(|c| f[c * fh * fw + p]).collect();
             let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
