@@ -394,8 +394,9 @@ pub enum CostScope {
     /// What memseg runs at inference: no aux head.
     Inference,
     /// What the official code's ptflops figures cover: its DeepLabv3 class (which also serves the
-    /// "Upsampling" rows) computes the aux head in eval mode too, its PSPNet, DANet and HRNet
-    /// classes do not. The paper's figures follow this.
+    /// "Upsampling" rows) computes the aux head in eval mode too, and so does its DANet class
+    /// with memory (`danet_mem.py` calls `self.aux(x3)` outside its training branch); its PSPNet,
+    /// plain DANet and HRNet classes do not. The paper's figures follow this.
     Official,
 }
 
@@ -430,7 +431,11 @@ impl Segmentor {
         }
         let logits = named(&mut c, "decoder", |c| self.decoder.cost(c, features));
         named(&mut c, "upsample", |c| c.resize([1, logits[1], input[0], input[1]]));
-        let official_runs_aux = matches!(self.decoder, Decoder::Upsampling(_) | Decoder::DeepLabV3(_));
+        let official_runs_aux = match self.decoder {
+            Decoder::Upsampling(_) | Decoder::DeepLabV3(_) => true,
+            Decoder::DaNet(_) => self.memory.is_some(),
+            _ => false,
+        };
         if let (CostScope::Official, true, Some(aux)) = (scope, official_runs_aux, &self.aux) {
             named(&mut c, "aux", |c| {
                 let s = aux.cost(c, aux_in);

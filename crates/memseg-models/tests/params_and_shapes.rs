@@ -104,15 +104,16 @@ fn multiply_accumulates_match_the_official_code() {
     // classes at 3 x 688 x 512 (H x W), without memory, counting what those classes run (their
     // DeepLabv3 class computes the aux head in eval mode too). DANet's official figure is 23.87
     // (the paper's 25.61 does not reproduce from it); MobileNetV2, whose official figure (8.17)
-    // matches no count of this network, is tested separately below.
+    // matches no count of this network, is tested separately below. With memory, the official
+    // DANet class also runs its aux head at inference (24.72): counted in the official scope.
     let device = Device::flex();
-    for (name, official) in [
-        ("resnet18-os16-upsampling", 23.94),
-        ("resnet18-os16-pspnet", 28.01),
-        ("resnet18-os16-deeplabv3", 28.64),
-        ("resnet18-os16-danet", 23.87),
-        ("resnet18-os8-deeplabv3", 93.44),
-        ("resnet50-os8-deeplabv3", 243.17),
+    for (name, official, official_with_memory) in [
+        ("resnet18-os16-upsampling", 23.94, 23.97),
+        ("resnet18-os16-pspnet", 28.01, 28.04),
+        ("resnet18-os16-deeplabv3", 28.64, 28.67),
+        ("resnet18-os16-danet", 23.87, 24.72),
+        ("resnet18-os8-deeplabv3", 93.44, 93.57),
+        ("resnet50-os8-deeplabv3", 243.17, 243.71),
     ] {
         let (spec, _) = lookup(name).unwrap();
         let model = Segmentor::new(spec, &BuildOptions::new(24), &device);
@@ -121,7 +122,20 @@ fn multiply_accumulates_match_the_official_code() {
         eprintln!("{name}: {ours:.3} GMAC vs official {official} ({:+.2}%)", 100.0 * rel);
         assert!(rel.abs() < 0.03, "{name}: {ours:.3} vs {official}");
         let (spec, _) = lookup(&format!("{name}-mem")).unwrap();
-        let with = Segmentor::new(spec, &BuildOptions::new(24), &device).cost([688, 512]);
+        let with_model = Segmentor::new(spec, &BuildOptions::new(24), &device);
+        let ours_with = with_model.cost_in([688, 512], CostScope::Official).total() as f64 / 1e9;
+        let rel_with = (ours_with - official_with_memory) / official_with_memory;
+        eprintln!("{name}-mem: {ours_with:.3} GMAC vs official {official_with_memory} ({:+.2}%)", 100.0 * rel_with);
+        assert!(rel_with.abs() < 0.03, "{name}-mem: {ours_with:.3} vs {official_with_memory}");
+        // What the memory adds in the official scope is the memory alone, except for DANet,
+        // whose class with memory also runs the aux head.
+        let added = ours_with - ours;
+        let official_added = official_with_memory - official;
+        assert!(
+            (added - official_added).abs() < 0.05 + 0.1 * official_added,
+            "{name}: memory adds {added:.3} against the official {official_added:.2}"
+        );
+        let with = with_model.cost([688, 512]);
         // The paper's convention for the memory: one N x D x K similarity product.
         let d = if name.starts_with("resnet50") { 2048 } else { 512 };
         let os = spec.output_stride;
