@@ -73,6 +73,9 @@ fn main() -> ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    // Before any thread or tensor exists: freed tensors stay in the heap for the next step or
+    // forward (memseg_nn::alloc), for every command, bench-train's steps included.
+    memseg_nn::alloc::keep_freed_memory();
     // Colour only on a terminal, and never where NO_COLOR is set (https://no-color.org): a log
     // written to a file or a pipe stays plain text.
     use std::io::IsTerminal;

@@ -1,6 +1,7 @@
 //! Neural-network pieces of memseg that are not encoders or decoders: the memory module and the
 //! losses segmentation training needs.
 
+pub mod alloc;
 pub mod compare;
 pub mod conv;
 pub mod dist;

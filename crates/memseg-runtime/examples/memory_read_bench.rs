@@ -9,12 +9,7 @@ use std::time::Instant;
 fn main() {
     // As the compiled model does: freed buffers stay in the heap instead of going back to the
     // kernel, so a forward's allocations do not page-fault.
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only changes allocator thresholds, before any large buffer exists.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-    }
+    memseg_nn::alloc::keep_freed_memory();
     let a: Vec<usize> = std::env::args().skip(1).map(|s| s.parse().expect("a number")).collect();
     let (h, w, d, k) = match a.as_slice() {
         [h, w, d, k] => (*h, *w, *d, *k),

@@ -260,7 +260,8 @@ impl FastModel {
     /// [`FastModel::compile`] with an explicit Winograd policy (`Off` for the ONNX exporter).
     pub fn compile_with(model: &Segmentor, winograd: WinogradPolicy) -> Self {
         let cx = &Compiler { winograd };
-        keep_freed_memory();
+        // Each operator allocates its output map (tens of MB at 688x512): freed ones are reused.
+        memseg_nn::alloc::keep_freed_memory();
         let encoder = match &model.encoder {
             Encoder::ResNet(r) => FastEncoder::ResNet(compile_resnet(cx, r)),
             Encoder::MobileNetV2(m) => FastEncoder::MobileNetV2 {
@@ -594,23 +595,4 @@ fn hrnet_forward<E: Exec>(e: &mut E, h: &FastHrNet, x: &E::T) -> E::T {
         })
         .collect();
     e.concat(&ups)
-}
-
-/// Each operator allocates its output map (tens of MB at 688x512). glibc hands such blocks back
-/// to the kernel on free and maps fresh zero pages on the next allocation, so every forward
-/// would pay a page fault per 4 KB it writes; keeping freed blocks in the heap lets the next
-/// forward reuse them.
-fn keep_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        static ONCE: std::sync::Once = std::sync::Once::new();
-        ONCE.call_once(|| {
-            // SAFETY: mallopt only changes allocator thresholds; called once, before our buffers.
-            unsafe {
-                libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
-                libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-                libc::mallopt(libc::M_ARENA_MAX, 1);
-            }
-        });
-    }
 }

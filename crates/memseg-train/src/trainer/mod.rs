@@ -134,6 +134,8 @@ impl<'a> Position<'a> {
 /// `validation.jsonl`, `loss.png`, `lr.png`, `miou.png`, `checkpoints/`, `best/`, `checkpoint/`.
 pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainResult> {
     cfg.validate()?;
+    // Every step allocates and frees the same large tensors: reuse them (7-12% of a step).
+    memseg_nn::alloc::keep_freed_memory();
     // Data-parallel ranks (memseg_dist): each trains on its share of every global batch; rank 0
     // alone writes the run folder, and every rank reads the same checkpoint to resume.
     let collective = memseg_nn::dist::current();
