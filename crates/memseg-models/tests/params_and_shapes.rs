@@ -125,8 +125,14 @@ fn multiply_accumulates_match_the_official_code() {
         let with_model = Segmentor::new(spec, &BuildOptions::new(24), &device);
         let ours_with = with_model.cost_in([688, 512], CostScope::Official).total() as f64 / 1e9;
         let rel_with = (ours_with - official_with_memory) / official_with_memory;
-        eprintln!("{name}-mem: {ours_with:.3} GMAC vs official {official_with_memory} ({:+.2}%)", 100.0 * rel_with);
-        assert!(rel_with.abs() < 0.03, "{name}-mem: {ours_with:.3} vs {official_with_memory}");
+        eprintln!(
+            "{name}-mem: {ours_with:.3} GMAC vs official {official_with_memory} ({:+.2}%)",
+            100.0 * rel_with
+        );
+        assert!(
+            rel_with.abs() < 0.03,
+            "{name}-mem: {ours_with:.3} vs {official_with_memory}"
+        );
         // What the memory adds in the official scope is the memory alone, except for DANet,
         // whose class with memory also runs the aux head.
         let added = ours_with - ours;
