@@ -49,8 +49,9 @@ pub struct Conv {
 /// A convolution compiled as Winograd keeps only its transformed weights.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum WinogradPolicy {
-    /// F(4x4) up to 256 x 256 channels and F(2x2) above: the speed of F(4x4) where its 4x
-    /// weight memory is small, 1.78x where it would be large.
+    /// F(4x4) up to 320 x 256 channels (MobileNetV2's head; 11.8 MB of transformed weights)
+    /// and F(2x2) above: the speed of F(4x4) where its 4x weight memory is small, 1.78x where it
+    /// would be large (ResNet's 512-channel layers).
     Auto,
     /// F(4x4) for every eligible convolution: the fastest, and the most memory.
     F4,
@@ -78,7 +79,7 @@ impl std::str::FromStr for WinogradPolicy {
 impl WinogradPolicy {
     fn tile(self, cin: usize, cout: usize) -> Option<Tile> {
         match self {
-            Self::Auto if cin * cout > 256 * 256 => Some(Tile::F2),
+            Self::Auto if cin * cout > 320 * 256 => Some(Tile::F2),
             Self::Auto | Self::F4 => Some(Tile::F4),
             Self::F2 => Some(Tile::F2),
             Self::Off => None,
@@ -340,7 +341,7 @@ impl Conv {
     }
 
     /// A 1x1 stride-1 convolution without padding: a GEMM straight on the NHWC input.
-    fn pointwise(&self) -> bool {
+    pub(crate) fn pointwise(&self) -> bool {
         self.k == 1 && self.stride == 1 && self.pad == 0
     }
 
@@ -516,17 +517,43 @@ impl Conv {
                 // SAFETY: f32 has no invalid bit patterns, and depthwise_row writes every
                 // element of the row before anything reads it.
                 let dst = unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut f32, dst.len()) };
-                depthwise_row(self, x, row / oh, row % oh, dst);
+                let (b, oy) = (row / oh, row % oh);
+                let taps = self.row_taps(oy, x.h, |iy| (b * x.h + iy) * x.w * c);
+                depthwise_row(self, &x.data, x.w, &taps, dst);
             });
         // SAFETY: every row was written above.
         unsafe { out.set_len(x.n * oh * ow * c) };
         Feat::new(x.n, oh, ow, c, out)
     }
+
+    /// The taps of output row `oy` whose input row lies inside the `h` rows of the input, each
+    /// with the offset of that input row in the source buffer (`row_offset(iy)`).
+    pub(crate) fn row_taps(&self, oy: usize, h: usize, row_offset: impl Fn(usize) -> usize) -> Vec<RowTap> {
+        (0..self.k * self.k)
+            .filter_map(|t| {
+                let (iy, _) = self.source(oy, 0, t);
+                (iy >= 0 && (iy as usize) < h).then(|| RowTap {
+                    weights: t * self.cout,
+                    row: row_offset(iy as usize),
+                    dx: ((t % self.k) * self.dilation) as isize - self.pad as isize,
+                })
+            })
+            .collect()
+    }
+}
+
+/// One tap of a depthwise output row ([`Conv::row_taps`]): where its weights start, where its
+/// input row starts in the source buffer, and its column offset (input column = output column
+/// x stride + `dx`), so the per-pixel loop does no division.
+pub(crate) struct RowTap {
+    weights: usize,
+    row: usize,
+    dx: isize,
 }
 
 crate::simd::multiversion! {
     /// `v = act(v + bias)` over rows of `bias.len()` channels.
-    fn epilogue_rows(rows: &mut [f32], bias: &[f32], act: Act) {
+    pub(crate) fn epilogue_rows(rows: &mut [f32], bias: &[f32], act: Act) {
         for px in rows.chunks_exact_mut(bias.len()) {
             for (v, b) in px.iter_mut().zip(bias) {
                 *v = act.apply(*v + b);
@@ -536,26 +563,21 @@ crate::simd::multiversion! {
 }
 
 crate::simd::multiversion! {
-    /// One output row (image `b`, row `oy`) of a depthwise convolution into `dst` (ow x c):
-    /// per pixel and block of channels, the accumulators stay in registers over the taps.
-    fn depthwise_row(conv: &Conv, x: &Feat, b: usize, oy: usize, dst: &mut [f32]) {
+    /// One output row of a depthwise convolution into `dst` (ow x c), from the input rows of
+    /// width `w_in` that `taps` names in `src` ([`Conv::row_taps`]): per pixel and block of
+    /// channels, the accumulators stay in registers over the taps.
+    pub(crate) fn depthwise_row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
         let c = conv.cout;
-        let taps: Vec<(usize, isize)> = (0..conv.k * conv.k)
-            .filter_map(|t| {
-                let (iy, _) = conv.source(oy, 0, t);
-                (iy >= 0 && (iy as usize) < x.h).then_some((t, iy))
-            })
-            .collect();
         for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
             let mut c0 = 0;
             while c0 < c {
                 let left = c - c0;
                 c0 += if left >= 64 {
-                    depthwise_block::<64>(conv, x, b, ox, &taps, c0, px)
+                    depthwise_block::<64>(conv, src, w_in, ox, taps, c0, px)
                 } else if left >= 16 {
-                    depthwise_block::<16>(conv, x, b, ox, &taps, c0, px)
+                    depthwise_block::<16>(conv, src, w_in, ox, taps, c0, px)
                 } else {
-                    depthwise_block::<1>(conv, x, b, ox, &taps, c0, px)
+                    depthwise_block::<1>(conv, src, w_in, ox, taps, c0, px)
                 };
             }
         }
@@ -567,24 +589,25 @@ crate::simd::multiversion! {
 #[inline(always)]
 fn depthwise_block<const N: usize>(
     conv: &Conv,
-    x: &Feat,
-    b: usize,
+    src: &[f32],
+    w_in: usize,
     ox: usize,
-    taps: &[(usize, isize)],
+    taps: &[RowTap],
     c0: usize,
     px: &mut [f32],
 ) -> usize {
     let c = conv.cout;
     let mut acc = [0.0f32; N];
     acc.copy_from_slice(&conv.bias[c0..c0 + N]);
-    for &(t, iy) in taps {
-        let (_, ix) = conv.source(0, ox, t);
-        if ix < 0 || ix as usize >= x.w {
+    let x0 = (ox * conv.stride) as isize;
+    for tap in taps {
+        let ix = x0 + tap.dx;
+        if ix < 0 || ix as usize >= w_in {
             continue;
         }
-        let s = ((b * x.h + iy as usize) * x.w + ix as usize) * c + c0;
-        let src: &[f32; N] = x.data[s..s + N].try_into().expect("channel block");
-        let w: &[f32; N] = conv.weight[t * c + c0..t * c + c0 + N]
+        let s = tap.row + ix as usize * c + c0;
+        let src: &[f32; N] = src[s..s + N].try_into().expect("channel block");
+        let w: &[f32; N] = conv.weight[tap.weights + c0..tap.weights + c0 + N]
             .try_into()
             .expect("channel block");
         for i in 0..N {
@@ -651,7 +674,7 @@ pub fn gemm_rows(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, dst: &m
 
 /// [`gemm_rows`] into a raw destination of at least m x n elements (which may be uninitialised:
 /// every element is written), optionally on the rayon pool.
-fn gemm_raw(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, dst: *mut f32, parallel: bool) {
+pub(crate) fn gemm_raw(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, dst: *mut f32, parallel: bool) {
     assert!(lhs.len() >= m * k && rhs.len() >= k * n, "gemm operand sizes");
     if m == 0 || n == 0 {
         return;

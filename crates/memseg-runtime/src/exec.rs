@@ -3,6 +3,7 @@
 //! exported file and the runtime from drifting apart.
 
 use crate::conv::Conv;
+use crate::inverted_residual::InvertedResidual;
 use crate::ops::{self, MemoryRead};
 use crate::tensor::Feat;
 
@@ -23,6 +24,14 @@ pub(crate) trait Exec {
     fn position_attention(&mut self, q: &Self::T, k: &Self::T, v: &Self::T, x: &Self::T, gamma: f32) -> Self::T;
     fn channel_attention(&mut self, x: &Self::T, gamma: f32) -> Self::T;
     fn memory_read(&mut self, m: &MemoryRead, f: Self::T) -> Self::T;
+    /// MobileNetV2's block: its operators one by one unless the executor fuses them (the runtime
+    /// does where the expanded map is large).
+    fn inverted_residual(&mut self, b: &InvertedResidual, x: Self::T) -> Self::T
+    where
+        Self: Sized,
+    {
+        b.forward_ops(self, x)
+    }
 }
 
 /// Runs the operators on NHWC maps.
@@ -72,5 +81,13 @@ impl Exec for Native {
 
     fn memory_read(&mut self, m: &MemoryRead, f: Feat) -> Feat {
         crate::profile::timed(|| "memory read".into(), || m.forward(f))
+    }
+
+    fn inverted_residual(&mut self, b: &InvertedResidual, x: Feat) -> Feat {
+        if b.fuses_on(&x) {
+            crate::profile::timed(|| b.profile_label(&x), || b.forward_fused(&x))
+        } else {
+            b.forward_ops(self, x)
+        }
     }
 }

@@ -4,6 +4,7 @@
 
 pub mod conv;
 mod exec;
+mod inverted_residual;
 pub mod model;
 pub mod onnx;
 pub mod ops;

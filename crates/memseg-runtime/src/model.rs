@@ -4,6 +4,7 @@
 
 use crate::conv::{Act, Conv, WinogradPolicy};
 use crate::exec::{Exec, Native};
+use crate::inverted_residual::InvertedResidual;
 use crate::ops::{self, MemoryRead};
 use crate::tensor::Feat;
 use burn::nn::PaddingConfig2d;
@@ -151,13 +152,6 @@ struct FastResNet {
     stages: [Vec<FastBlock>; 4],
 }
 
-struct FastInvertedResidual {
-    expand: Option<Conv>,
-    depthwise: Conv,
-    project: Conv,
-    residual: bool,
-}
-
 enum FastFuse {
     Identity,
     Up(Conv),
@@ -179,10 +173,7 @@ struct FastHrNet {
 #[allow(clippy::large_enum_variant)]
 enum FastEncoder {
     ResNet(FastResNet),
-    MobileNetV2 {
-        stem: Conv,
-        blocks: Vec<FastInvertedResidual>,
-    },
+    MobileNetV2 { stem: Conv, blocks: Vec<InvertedResidual> },
     HrNet(FastHrNet),
 }
 
@@ -269,7 +260,7 @@ impl FastModel {
                 blocks: m
                     .blocks
                     .iter()
-                    .map(|b| FastInvertedResidual {
+                    .map(|b| InvertedResidual {
                         expand: b.expand.as_ref().map(|c| cx.convbn(c)),
                         depthwise: cx.convbn(&b.depthwise),
                         project: cx.convbn(&b.project),
@@ -391,15 +382,7 @@ impl FastModel {
             FastEncoder::MobileNetV2 { stem, blocks } => {
                 let mut x = e.conv(stem, x);
                 for b in blocks {
-                    let y = match &b.expand {
-                        Some(expand) => {
-                            let h = e.conv(expand, &x);
-                            e.conv(&b.depthwise, &h)
-                        }
-                        None => e.conv(&b.depthwise, &x),
-                    };
-                    let y = e.conv(&b.project, &y);
-                    x = if b.residual { e.add(y, &x) } else { y };
+                    x = e.inverted_residual(b, x);
                 }
                 x
             }

@@ -113,77 +113,83 @@ pub fn resize_bilinear(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> F
 
 /// The final bilinear resize of the logits fused with the argmax: full-size logits are never
 /// stored. Returns one class id per pixel, row-major per image.
+///
+/// Separable: each task takes consecutive output rows, which share their source rows (about s
+/// output rows per source row when upsampling by s), interpolates each source row along x once
+/// into a class-major row, and per output row interpolates between two such rows and takes the
+/// argmax, 16 pixels per step with a running maximum per lane. The arithmetic is
+/// [`resize_bilinear`]'s, operation for operation (no fused multiply-adds; the x pass is the
+/// same expression on the same inputs), so the chosen class is exactly the argmax of its
+/// logits (the first, on ties).
 pub fn resize_argmax(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> Vec<u8> {
     assert!(x.c <= 256, "class ids are bytes");
     let (ty, tx) = (taps(x.h, oh, align_corners), taps(x.w, ow, align_corners));
     let c = x.c;
-    let fx: Vec<f32> = tx.iter().map(|t| t.2).collect();
-    let runs = column_runs(&tx);
-    let mut out = vec![0u8; x.n * oh * ow];
-    out.par_chunks_mut(ow).enumerate().for_each(|(row, dst)| {
-        let (b, oy) = (row / oh, row % oh);
-        let (y0, y1, fy) = ty[oy];
-        let r0 = &x.data[(b * x.h + y0) * x.w * c..(b * x.h + y0 + 1) * x.w * c];
-        let r1 = &x.data[(b * x.h + y1) * x.w * c..(b * x.h + y1 + 1) * x.w * c];
-        resize_argmax_row(r0, r1, fy, &runs, &fx, c, dst);
+    // Class-major rows padded to whole 16-pixel steps.
+    let stride = ow.div_ceil(16) * 16;
+    let rows = x.n * oh;
+    let per_task = rows.div_ceil(4 * rayon::current_num_threads().max(1)).max(1);
+    let mut out = vec![0u8; rows * ow];
+    out.par_chunks_mut(ow * per_task).enumerate().for_each(|(task, dst)| {
+        // The two source rows last interpolated along x: (image row, values).
+        let mut slots: [(usize, Vec<f32>); 2] =
+            [(usize::MAX, vec![0.0; c * stride]), (usize::MAX, vec![0.0; c * stride])];
+        for (i, drow) in dst.chunks_mut(ow).enumerate() {
+            let row = task * per_task + i;
+            let (b, oy) = (row / oh, row % oh);
+            let (y0, y1, fy) = ty[oy];
+            let (k0, k1) = (b * x.h + y0, b * x.h + y1);
+            let mut slot_of = |key: usize, keep: usize| -> usize {
+                if let Some(i) = slots.iter().position(|s| s.0 == key) {
+                    return i;
+                }
+                let i = if slots[0].0 == keep { 1 } else { 0 };
+                let src = &x.data[key * x.w * c..(key + 1) * x.w * c];
+                resize_x_class_major(src, &tx, c, stride, &mut slots[i].1);
+                slots[i].0 = key;
+                i
+            };
+            let i0 = slot_of(k0, k1);
+            let i1 = slot_of(k1, k0);
+            resize_argmax_row(&slots[i0].1, &slots[i1].1, fy, c, stride, drow);
+        }
     });
     out
 }
 
-/// Consecutive output columns that share their two source columns: `(first, count, x0, x1)`.
-/// Upsampling by s gives runs of about s columns.
-fn column_runs(tx: &[(usize, usize, f32)]) -> Vec<(usize, usize, usize, usize)> {
-    let mut runs: Vec<(usize, usize, usize, usize)> = Vec::new();
-    for (o, &(x0, x1, _)) in tx.iter().enumerate() {
-        match runs.last_mut() {
-            Some(r) if (r.2, r.3) == (x0, x1) => r.1 += 1,
-            _ => runs.push((o, 1, x0, x1)),
+crate::simd::multiversion! {
+    /// One source row (`w` pixels of `c` classes, NHWC) interpolated along x at the output
+    /// columns `tx`, into `dst` class-major: class k's values at `k * stride ..`.
+    fn resize_x_class_major(src: &[f32], tx: &[(usize, usize, f32)], c: usize, stride: usize, dst: &mut [f32]) {
+        for (ox, &(x0, x1, fx)) in tx.iter().enumerate() {
+            let (a, b) = (&src[x0 * c..x0 * c + c], &src[x1 * c..x1 * c + c]);
+            for k in 0..c {
+                dst[k * stride + ox] = a[k] + (b[k] - a[k]) * fx;
+            }
         }
     }
-    runs
 }
 
 crate::simd::multiversion! {
-    /// One output row of [`resize_argmax`] between input rows `r0` and `r1`. Within a run of
-    /// columns the four source pixels are the same, so 16 output pixels are interpolated
-    /// together, one class at a time, with a running maximum per lane: no per-pixel scan.
-    /// The arithmetic is [`resize_bilinear`]'s, operation for operation (no fused multiply-
-    /// adds), so the chosen class is exactly the argmax of its logits (the first, on ties).
-    fn resize_argmax_row(
-        r0: &[f32],
-        r1: &[f32],
-        fy: f32,
-        runs: &[(usize, usize, usize, usize)],
-        fx: &[f32],
-        c: usize,
-        dst: &mut [u8],
-    ) {
-        for &(first, count, x0, x1) in runs {
-            let (a0, a1) = (&r0[x0 * c..x0 * c + c], &r0[x1 * c..x1 * c + c]);
-            let (b0, b1) = (&r1[x0 * c..x0 * c + c], &r1[x1 * c..x1 * c + c]);
-            let mut o = first;
-            while o < first + count {
-                let n = (first + count - o).min(16);
-                let mut w = [0.0f32; 16];
-                w[..n].copy_from_slice(&fx[o..o + n]);
-                let mut best = [f32::NEG_INFINITY; 16];
-                let mut arg = [0u32; 16];
-                for k in 0..c {
-                    let (top0, top_step) = (a0[k], a1[k] - a0[k]);
-                    let (bot0, bot_step) = (b0[k], b1[k] - b0[k]);
-                    for l in 0..16 {
-                        let top = top0 + top_step * w[l];
-                        let bot = bot0 + bot_step * w[l];
-                        let v = top + (bot - top) * fy;
-                        let better = v > best[l];
-                        best[l] = if better { v } else { best[l] };
-                        arg[l] = if better { k as u32 } else { arg[l] };
-                    }
+    /// One output row of [`resize_argmax`] from two class-major rows interpolated along x:
+    /// per 16 pixels, one class at a time, with a running maximum per lane.
+    fn resize_argmax_row(top: &[f32], bot: &[f32], fy: f32, c: usize, stride: usize, dst: &mut [u8]) {
+        for (step, out) in dst.chunks_mut(16).enumerate() {
+            let o = step * 16;
+            let mut best = [f32::NEG_INFINITY; 16];
+            let mut arg = [0u32; 16];
+            for k in 0..c {
+                let t: &[f32; 16] = top[k * stride + o..k * stride + o + 16].try_into().expect("padded row");
+                let u: &[f32; 16] = bot[k * stride + o..k * stride + o + 16].try_into().expect("padded row");
+                for l in 0..16 {
+                    let v = t[l] + (u[l] - t[l]) * fy;
+                    let better = v > best[l];
+                    best[l] = if better { v } else { best[l] };
+                    arg[l] = if better { k as u32 } else { arg[l] };
                 }
-                for l in 0..n {
-                    dst[o + l] = arg[l] as u8;
-                }
-                o += n;
+            }
+            for (d, a) in out.iter_mut().zip(arg) {
+                *d = a as u8;
             }
         }
     }
@@ -488,6 +494,49 @@ fn exp_nonpositive(x: f32) -> f32 {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+    use crate::conv::tests::lcg;
+
+    /// The fused resize + argmax is exactly the first maximum of [`resize_bilinear`]'s logits:
+    /// upsampling by whole and odd factors, the same size, downsampling and a single pixel,
+    /// both corner conventions, widths that are not multiples of 16, several images, and
+    /// logits rounded to halves so that ties occur.
+    #[test]
+    fn resize_argmax_is_the_argmax_of_the_resized_logits() {
+        for &(n, h, w, c, oh, ow) in &[
+            (1, 3, 4, 24, 48, 64),
+            (2, 7, 9, 5, 50, 37),
+            (1, 7, 9, 3, 7, 9),
+            (1, 8, 6, 7, 3, 4),
+            (3, 2, 2, 2, 1, 1),
+            (1, 43, 32, 24, 688, 512),
+        ] {
+            for (round, align_corners) in [(false, false), (false, true), (true, false)] {
+                let data: Vec<f32> = lcg(n * h * w * c, (h * w + c) as u64)
+                    .iter()
+                    .map(|v| if round { (v * 4.0).round() / 2.0 } else { v * 8.0 })
+                    .collect();
+                let x = Feat::new(n, h, w, c, data);
+                let logits = resize_bilinear(&x, oh, ow, align_corners);
+                let want: Vec<u8> = logits
+                    .data
+                    .chunks_exact(c)
+                    .map(|px| {
+                        let best = px.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                        px.iter().position(|&v| v == best).unwrap() as u8
+                    })
+                    .collect();
+                let got = resize_argmax(&x, oh, ow, align_corners);
+                assert_eq!(got.len(), want.len());
+                let differ = got.iter().zip(&want).filter(|(a, b)| a != b).count();
+                assert_eq!(
+                    differ, 0,
+                    "{n}x{h}x{w}x{c} to {oh}x{ow}, align {align_corners}, rounded {round}"
+                );
+            }
+        }
+    }
+
     #[test]
     fn exp_nonpositive_is_exp_to_float_precision() {
         // Every 1/1000 from -87 to 0, and the ends: relative error within 4 ulp-ish (5e-7) of

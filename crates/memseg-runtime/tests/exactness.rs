@@ -72,6 +72,15 @@ fn every_registry_entry_matches_burn() {
     eprintln!("largest: {:.2e} ({})", worst.0, worst.1);
 }
 
+/// At this size MobileNetV2's first four blocks have expanded maps above the runtime's fusing
+/// threshold (6 MB), so they run fused (expand, depthwise and project in one pass per band of
+/// rows), and the later ones as separate operators; both against Burn.
+#[test]
+fn mobilenetv2_fused_blocks_match_burn() {
+    let rel = check("mobilenetv2-os16-upsampling-mem", 1, 449, 451);
+    eprintln!("mobilenetv2-os16-upsampling-mem at 449x451: relative difference {rel:.2e}");
+}
+
 #[test]
 fn batches_of_two_match_burn() {
     check("resnet18-os8-deeplabv3-mem", 2, 40, 36);

@@ -1,0 +1,274 @@
+//! MobileNetV2's inverted residual block (1x1 expand → depthwise → 1x1 project, plus the skip)
+//! fused into one pass. The expanded map is six times wider than the block's input and only the
+//! depthwise convolution reads it; run as three operators, it and the depthwise output are
+//! written to memory whole and read back (at 688x512 the first expanded map is 34 MB). Fused,
+//! each thread takes a band of output rows and slides down it: the expanded input rows it
+//! needs are computed into a window that stays in cache (the rows shared with the previous
+//! step are kept, not recomputed), the depthwise convolution runs on the window, and its rows
+//! are projected straight into the output with the bias and the skip. The first block, which
+//! has no expand layer, runs its depthwise convolution on its input rows the same way.
+
+use crate::conv::{Conv, depthwise_row, epilogue_rows, gemm_raw};
+use crate::exec::Exec;
+use crate::tensor::{Feat, SendPtr};
+use rayon::prelude::*;
+
+pub(crate) struct InvertedResidual {
+    pub(crate) expand: Option<Conv>,
+    pub(crate) depthwise: Conv,
+    pub(crate) project: Conv,
+    pub(crate) residual: bool,
+}
+
+/// Floats of expanded rows a thread keeps in its window: about 512 KB, a core's L2 share.
+const WINDOW_FLOATS: usize = 1 << 17;
+/// Blocks whose depthwise input (the expanded map, over the whole batch) is smaller than this
+/// run unfused: their maps stay in the last-level cache anyway, and the operators' larger GEMMs,
+/// with no rows recomputed between bands, are faster. On MobileNetV2 at 688x512 (2-core AMD
+/// EPYC) fusing only above 6 MB took 63.6 ms against 66.0 ms fusing every block, and 64.0 and
+/// 67.5 ms at 12 and 20 MB.
+const FUSE_MIN_FLOATS: usize = 6_000_000 / 4;
+/// Fewest pixels per projection GEMM: thinner ones spend more time packing the weights than
+/// multiplying.
+const MIN_GEMM_ROWS: usize = 128;
+
+impl InvertedResidual {
+    /// The block as separate operators (what the ONNX exporter records, and the reference of
+    /// the fused pass).
+    pub(crate) fn forward_ops<E: Exec>(&self, e: &mut E, x: E::T) -> E::T {
+        let y = match &self.expand {
+            Some(expand) => {
+                let h = e.conv(expand, &x);
+                e.conv(&self.depthwise, &h)
+            }
+            None => e.conv(&self.depthwise, &x),
+        };
+        let y = e.conv(&self.project, &y);
+        if self.residual { e.add(y, &x) } else { y }
+    }
+
+    /// Whether [`InvertedResidual::forward_fused`] applies: 1x1 layers that are plain GEMMs on
+    /// NHWC rows (the first block has no expand layer: its depthwise convolution reads the
+    /// block's input).
+    pub(crate) fn fusable(&self) -> bool {
+        self.expand
+            .as_ref()
+            .is_none_or(|e| e.pointwise() && !e.depthwise && e.winograd.is_none())
+            && self.depthwise.depthwise
+            && self.project.pointwise()
+            && !self.project.depthwise
+            && self.project.winograd.is_none()
+    }
+
+    /// Whether fusing pays on `x` ([`FUSE_MIN_FLOATS`]).
+    pub(crate) fn fuses_on(&self, x: &Feat) -> bool {
+        self.fusable() && x.pixels() * self.depthwise.cin >= FUSE_MIN_FLOATS
+    }
+
+    /// The fused block (see the module's comment); the same operations as
+    /// [`InvertedResidual::forward_ops`] in the same order per output value.
+    pub(crate) fn forward_fused(&self, x: &Feat) -> Feat {
+        assert!(self.fusable(), "fused inverted residual needs 1x1 layers");
+        let cin = self.expand.as_ref().map_or(self.depthwise.cin, |e| e.cin);
+        assert_eq!(x.c, cin, "inverted residual input channels");
+        let (oh, ow) = self.depthwise.out_size(x.h, x.w);
+        let cout = self.project.cout;
+        if self.residual {
+            assert_eq!((oh, ow, cout), (x.h, x.w, x.c), "skip of an inverted residual");
+        }
+        // Bands of output rows, one per thread (each image whole when the batch has as many
+        // images as threads), each sliding its own window: a band boundary recomputes the few
+        // expanded rows two windows share, which costs more than an uneven finish would save
+        // (two bands per thread were 2-10% slower on MobileNetV2 at 688x512).
+        let threads = rayon::current_num_threads().max(1);
+        let per_image = threads.div_ceil(x.n).clamp(1, oh.max(1));
+        let band = oh.div_ceil(per_image).max(1);
+        let bands: Vec<(usize, usize, usize)> = (0..x.n)
+            .flat_map(|b| (0..oh).step_by(band).map(move |y0| (b, y0, (y0 + band).min(oh))))
+            .collect();
+        let mut out: Vec<f32> = Vec::with_capacity(x.n * oh * ow * cout);
+        let out_ptr = SendPtr(out.as_mut_ptr());
+        bands.par_iter().with_max_len(1).for_each(|&(b, y0, y1)| {
+            let o = &out_ptr;
+            self.band(x, b, (y0, y1), (oh, ow), o.0);
+        });
+        // SAFETY: the bands partition the output rows of every image, and each band wrote
+        // every value of its rows.
+        unsafe { out.set_len(x.n * oh * ow * cout) };
+        Feat::new(x.n, oh, ow, cout, out)
+    }
+
+    /// Output rows `y0..y1` of image `b`, written into `out` (the N x oh x ow x cout output).
+    fn band(&self, x: &Feat, b: usize, (y0, y1): (usize, usize), (oh, ow): (usize, usize), out: *mut f32) {
+        let (dw, project) = (&self.depthwise, &self.project);
+        let (hidden, cout) = (dw.cout, project.cout);
+        let (stride, span) = (dw.stride, dw.dilation * (dw.k - 1) + 1);
+        let row_floats = x.w * hidden;
+        // Output rows per step: as many as the window holds, but enough pixels for the GEMMs.
+        let by_cache = (WINDOW_FLOATS / row_floats.max(1)).saturating_sub(span) / stride + 1;
+        let step = by_cache.max(MIN_GEMM_ROWS.div_ceil(ow.max(1))).min(y1 - y0).max(1);
+        // Input rows (clipped to the image) that output rows a..c read.
+        let needed = |a: usize, c: usize| -> (usize, usize) {
+            let lo = (a * stride) as isize - dw.pad as isize;
+            let hi = ((c - 1) * stride + span) as isize - dw.pad as isize;
+            (lo.clamp(0, x.h as isize) as usize, hi.clamp(0, x.h as isize) as usize)
+        };
+        let image = &x.data[b * x.h * x.w * x.c..(b + 1) * x.h * x.w * x.c];
+        let capacity = ((step - 1) * stride + span).min(x.h);
+        let mut window = vec![
+            0.0f32;
+            if self.expand.is_some() {
+                capacity * row_floats
+            } else {
+                0
+            }
+        ];
+        let mut depthwise = vec![0.0f32; step * ow * hidden];
+        // The expanded input rows the window holds, from its first row.
+        let (mut have0, mut have1) = (0usize, 0usize);
+        let mut a = y0;
+        while a < y1 {
+            let c = (a + step).min(y1);
+            // The depthwise input: the window of expanded rows, or the block's input itself.
+            let (src, first_row) = match &self.expand {
+                Some(expand) => {
+                    let (lo, hi) = needed(a, c);
+                    // Keep the rows still needed at the window's start; expand the new ones
+                    // after them.
+                    let keep0 = lo.max(have0).min(have1);
+                    if keep0 < have1 && keep0 > have0 {
+                        window.copy_within((keep0 - have0) * row_floats..(have1 - have0) * row_floats, 0);
+                    }
+                    let first_new = lo.max(have1);
+                    let (at, new) = (first_new - lo, hi.saturating_sub(first_new));
+                    if new > 0 {
+                        let rows = &image[first_new * x.w * x.c..(first_new + new) * x.w * x.c];
+                        let dst = &mut window[at * row_floats..(at + new) * row_floats];
+                        gemm_raw(rows, new * x.w, x.c, &expand.weight, hidden, dst.as_mut_ptr(), false);
+                        epilogue_rows(dst, &expand.bias, expand.act);
+                    }
+                    (have0, have1) = (lo, hi);
+                    (&window[..], lo)
+                }
+                None => (image, 0),
+            };
+            let dws = &mut depthwise[..(c - a) * ow * hidden];
+            for (r, dst) in dws.chunks_exact_mut(ow * hidden).enumerate() {
+                let taps = dw.row_taps(a + r, x.h, |iy| (iy - first_row) * row_floats);
+                depthwise_row(dw, src, x.w, &taps, dst);
+            }
+            let first = (b * oh + a) * ow;
+            let pixels = (c - a) * ow;
+            // SAFETY: rows a..c of image b are this band's alone (see `forward_fused`), and
+            // the GEMM writes all of their pixels x cout values.
+            let dst = unsafe {
+                gemm_raw(dws, pixels, hidden, &project.weight, cout, out.add(first * cout), false);
+                std::slice::from_raw_parts_mut(out.add(first * cout), pixels * cout)
+            };
+            epilogue_rows(dst, &project.bias, project.act);
+            if self.residual {
+                let skip = &x.data[first * cout..(first + pixels) * cout];
+                for (v, s) in dst.iter_mut().zip(skip) {
+                    *v += s;
+                }
+            }
+            a = c;
+        }
+    }
+
+    /// The block's name in the runtime profile (`MEMSEG_RUNTIME_PROFILE`).
+    pub(crate) fn profile_label(&self, x: &Feat) -> String {
+        let dw = &self.depthwise;
+        format!(
+            "inverted residual {}x{} {}->{}->{} s{} d{}",
+            x.h, x.w, x.c, dw.cout, self.project.cout, dw.stride, dw.dilation
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv::tests::lcg;
+    use crate::conv::{Act, WinogradPolicy};
+    use crate::exec::Native;
+
+    fn conv(
+        cout: usize,
+        cin: usize,
+        (k, groups): (usize, usize),
+        (stride, dilation): (usize, usize),
+        act: Act,
+        seed: u64,
+    ) -> Conv {
+        let per_out = if groups > 1 { 1 } else { cin };
+        let w = lcg(cout * per_out * k * k, seed);
+        let bias = lcg(cout, seed + 1);
+        let pad = dilation * (k - 1) / 2;
+        Conv::new(
+            &w,
+            Some(&bias),
+            (cout, cin, k),
+            groups,
+            stride,
+            dilation,
+            pad,
+            None,
+            act,
+            WinogradPolicy::Off,
+        )
+    }
+
+    /// A block as MobileNetV2 builds it: no expand layer where `t` is 1.
+    fn block(cin: usize, t: usize, cout: usize, stride: usize, dilation: usize, seed: u64) -> InvertedResidual {
+        let hidden = cin * t;
+        InvertedResidual {
+            expand: (t > 1).then(|| conv(hidden, cin, (1, 1), (1, 1), Act::Relu6, seed)),
+            depthwise: conv(hidden, hidden, (3, hidden), (stride, dilation), Act::Relu6, seed + 2),
+            project: conv(cout, hidden, (1, 1), (1, 1), Act::None, seed + 4),
+            residual: stride == 1 && cin == cout,
+        }
+    }
+
+    /// The fused pass against the three operators and the skip, on odd sizes, both strides,
+    /// the dilations of MobileNetV2 at OS 8 and 16, batches of 1 to 3, narrow maps whose
+    /// windows hold one step and wide ones that slide over many, with and without the expand
+    /// layer.
+    #[test]
+    fn fused_block_matches_the_operators() {
+        for &(cin, t, cout, stride, dilation, n, h, w) in &[
+            (16, 6, 16, 1, 1, 1, 37, 29),
+            (16, 6, 24, 2, 1, 1, 37, 29),
+            (24, 6, 24, 1, 2, 3, 11, 13),
+            (32, 6, 64, 2, 1, 3, 9, 8),
+            (64, 6, 64, 1, 4, 1, 21, 17),
+            (96, 6, 96, 1, 2, 1, 5, 7),
+            (8, 6, 8, 1, 1, 2, 200, 150),
+            (12, 6, 20, 2, 1, 1, 1, 1),
+            (32, 1, 16, 1, 1, 1, 37, 29),
+            (32, 1, 32, 1, 1, 2, 9, 11),
+            (24, 1, 16, 2, 2, 1, 13, 10),
+        ] {
+            let b = block(cin, t, cout, stride, dilation, 3 + cin as u64);
+            assert!(b.fusable());
+            let x = Feat::new(n, h, w, cin, lcg(n * h * w * cin, 11).iter().map(|v| 4.0 * v).collect());
+            let want = b.forward_ops(&mut Native, x.clone());
+            let got = b.forward_fused(&x);
+            assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c));
+            assert!(want.data.iter().any(|&v| v != 0.0));
+            let want: Vec<f64> = want.data.iter().map(|&v| f64::from(v)).collect();
+            let c = memseg_nn::compare::agreement(&got.data, &want);
+            assert!(
+                c.relative < 1e-6,
+                "{cin}->{cout} s{stride} d{dilation} {n}x{h}x{w}: {c:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn blocks_with_other_layers_are_not_fused() {
+        let mut b = block(16, 6, 16, 1, 1, 1);
+        b.project = conv(16, 96, (3, 1), (1, 1), Act::None, 7);
+        assert!(!b.fusable());
+    }
+}
