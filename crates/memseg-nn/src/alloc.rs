@@ -27,3 +27,13 @@ pub fn keep_freed_memory() {
         });
     }
 }
+
+/// Hands the heap's free memory back to the system (glibc's `malloc_trim`), for the end of a
+/// job after which the process goes on with other work; a no-op outside glibc.
+pub fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only returns free pages of the heap to the kernel.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}

@@ -255,6 +255,9 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         run.end_epoch(val.as_ref())?;
     }
     let result = run.finish(stopped)?;
+    // The freed tensors kept for reuse go back to the system, so that runs one after another in
+    // one process (the demo's six) do not pile up their heaps.
+    memseg_nn::alloc::release_freed_memory();
     // No rank returns (and, under MPI, finalises) before rank 0 has written the results.
     collective.barrier();
     Ok(result)
