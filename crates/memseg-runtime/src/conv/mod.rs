@@ -1,0 +1,358 @@
+//! Convolutions with BatchNorm folded in and the activation applied in the same pass as the
+//! bias: general ones as im2col (in bounded row tiles) + GEMM against weights packed once, 1x1
+//! stride-1 ones as a GEMM straight on the NHWC input, depthwise ones by a direct kernel over
+//! contiguous channels, stride-1 3x3 ones as Winograd ([`crate::winograd`]). Dilated ones
+//! multiply only the taps in bounds, rectangle by rectangle of the output.
+//!
+//! One file per way of running them: [`im2col`] (row chunks, tiles), [`rectangles`] (dilated
+//! ones), [`depthwise`], and [`gemm`] (the GEMM calls and the bias/activation epilogue).
+
+mod depthwise;
+mod gemm;
+mod im2col;
+mod rectangles;
+
+pub(crate) use depthwise::depthwise_row;
+pub use gemm::gemm_rows;
+pub(crate) use gemm::{epilogue_rows, gemm_raw, gemm_strided};
+
+use crate::tensor::Feat;
+use crate::winograd::{Tile, Winograd};
+use rayon::prelude::*;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Act {
+    None,
+    Relu,
+    Relu6,
+}
+
+impl Act {
+    #[inline]
+    pub(crate) fn apply(self, v: f32) -> f32 {
+        match self {
+            Act::None => v,
+            Act::Relu => v.max(0.0),
+            Act::Relu6 => v.clamp(0.0, 6.0),
+        }
+    }
+}
+
+/// A frozen convolution.
+#[derive(Clone, Debug)]
+pub struct Conv {
+    pub cin: usize,
+    pub cout: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub dilation: usize,
+    pub pad: usize,
+    pub depthwise: bool,
+    /// General: `[tap][cin][cout]` (K x cout, tap = ky*k + kx). Depthwise: `[tap][c]`. Empty
+    /// where `winograd` holds the weights instead.
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+    pub act: Act,
+    /// Stride-1 3x3 convolutions: the weights in the Winograd domain as well.
+    pub winograd: Option<Winograd>,
+}
+
+/// Which stride-1 3x3 convolutions run as Winograd F(m x m, 3 x 3) (the others use im2col).
+/// A convolution compiled as Winograd keeps only its transformed weights.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WinogradPolicy {
+    /// F(4x4) up to 320 x 256 channels (MobileNetV2's head; 11.8 MB of transformed weights)
+    /// and F(2x2) above: the speed of F(4x4) where its 4x weight memory is small, 1.78x where it
+    /// would be large (ResNet's 512-channel layers).
+    Auto,
+    /// F(4x4) for every eligible convolution: the fastest, and the most memory.
+    F4,
+    /// F(2x2) for every eligible convolution.
+    F2,
+    /// None: im2col everywhere, weights as trained (what the ONNX exporter needs).
+    Off,
+}
+
+impl std::str::FromStr for WinogradPolicy {
+    type Err = String;
+
+    /// `auto`, `f4`, `f2` or `off` (the values of the CLI's `MEMSEG_WINOGRAD`).
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "f4" => Ok(Self::F4),
+            "f2" => Ok(Self::F2),
+            "off" => Ok(Self::Off),
+            other => Err(format!("{other:?}: expected auto, f4, f2 or off")),
+        }
+    }
+}
+
+impl WinogradPolicy {
+    fn tile(self, cin: usize, cout: usize) -> Option<Tile> {
+        match self {
+            Self::Auto if cin * cout > 320 * 256 => Some(Tile::F2),
+            Self::Auto | Self::F4 => Some(Tile::F4),
+            Self::F2 => Some(Tile::F2),
+            Self::Off => None,
+        }
+    }
+}
+
+/// Convolutions thinner than this stay on im2col: their transforms would cost more than the
+/// multiplies they save.
+const WINOGRAD_MIN_CHANNELS: usize = 32;
+/// Dilations above this leave sub-grids too short for whole tiles on typical maps (the ASPP's
+/// 12 and 18 on a 43x32 map), where dropping padded taps from the GEMM saves more.
+const WINOGRAD_MAX_DILATION: usize = 6;
+
+impl Conv {
+    /// Packs PyTorch/Burn-layout weights `[cout, cin/groups, k, k]` with an optional per-channel
+    /// affine (the folded BatchNorm: `w * scale`, `bias * scale + shift`); `winograd` decides
+    /// whether a stride-1 3x3 convolution runs as Winograd.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        w_oihw: &[f32],
+        bias: Option<&[f32]>,
+        (cout, cin, k): (usize, usize, usize),
+        groups: usize,
+        stride: usize,
+        dilation: usize,
+        pad: usize,
+        affine: Option<(&[f32], &[f32])>,
+        act: Act,
+        winograd: WinogradPolicy,
+    ) -> Self {
+        let depthwise = groups > 1;
+        assert!(
+            groups == 1 || (groups == cin && groups == cout),
+            "only plain and depthwise convolutions"
+        );
+        let ones = vec![1.0; cout];
+        let zeros = vec![0.0; cout];
+        let (scale, shift) = affine.unwrap_or((&ones, &zeros));
+        let per_out = if depthwise { 1 } else { cin };
+        let taps = k * k;
+        let mut weight = vec![0.0; taps * per_out * cout];
+        for co in 0..cout {
+            for ci in 0..per_out {
+                for t in 0..taps {
+                    let v = w_oihw[(co * per_out + ci) * taps + t] * scale[co];
+                    let dst = if depthwise {
+                        t * cout + co
+                    } else {
+                        (t * cin + ci) * cout + co
+                    };
+                    weight[dst] = v;
+                }
+            }
+        }
+        let bias = (0..cout)
+            .map(|co| bias.map_or(0.0, |b| b[co]) * scale[co] + shift[co])
+            .collect();
+        let winograd = winograd
+            .tile(cin, cout)
+            .filter(|_| {
+                k == 3
+                    && stride == 1
+                    && !depthwise
+                    && dilation <= WINOGRAD_MAX_DILATION
+                    && cin.min(cout) >= WINOGRAD_MIN_CHANNELS
+            })
+            .map(|t| Winograd::new(&weight, cin, cout, t));
+        // The transformed weights replace the plain ones: keeping both would cost their memory
+        // twice for nothing (the export compiles with `WinogradPolicy::Off`).
+        let weight = if winograd.is_some() { Vec::new() } else { weight };
+        Self {
+            cin,
+            cout,
+            k,
+            stride,
+            dilation,
+            pad,
+            depthwise,
+            weight,
+            bias,
+            act,
+            winograd,
+        }
+    }
+
+    pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
+        let span = self.dilation * (self.k - 1) + 1;
+        (
+            (h + 2 * self.pad - span) / self.stride + 1,
+            (w + 2 * self.pad - span) / self.stride + 1,
+        )
+    }
+
+    pub fn forward(&self, x: &Feat) -> Feat {
+        crate::profile::timed(
+            || {
+                let kind = if self.depthwise { "depthwise" } else { "conv" };
+                let wino = if self.winograd.is_some() { " winograd" } else { "" };
+                format!("{kind} {0}x{0} s{1} d{2}{wino}", self.k, self.stride, self.dilation)
+            },
+            || self.forward_untimed(x),
+        )
+    }
+
+    fn forward_untimed(&self, x: &Feat) -> Feat {
+        assert_eq!(x.c, self.cin, "conv input channels");
+        if let Some(w) = &self.winograd {
+            w.forward(x, self.dilation, self.pad, &self.bias, self.act)
+        } else if self.depthwise {
+            self.forward_depthwise(x)
+        } else if self.k * self.k * self.cin <= im2col::SMALL_K || self.pointwise() {
+            self.forward_row_chunks(x)
+        } else {
+            if self.dilation > 1 {
+                self.forward_rectangles(x)
+            } else {
+                self.forward_im2col(x)
+            }
+        }
+    }
+
+    fn epilogue(&self, rows: &mut [f32]) {
+        let (bias, act, c) = (&self.bias, self.act, self.cout);
+        rows.par_chunks_mut(c * 64)
+            .for_each(|chunk| epilogue_rows(chunk, bias, act));
+    }
+
+    /// A 1x1 stride-1 convolution without padding: a GEMM straight on the NHWC input.
+    pub(crate) fn pointwise(&self) -> bool {
+        self.k == 1 && self.stride == 1 && self.pad == 0
+    }
+
+    /// Input position of tap `t` for output pixel (oy, ox), before bounds checks.
+    #[inline]
+    fn source(&self, oy: usize, ox: usize, t: usize) -> (isize, isize) {
+        let (ky, kx) = (t / self.k, t % self.k);
+        (
+            (oy * self.stride + ky * self.dilation) as isize - self.pad as isize,
+            (ox * self.stride + kx * self.dilation) as isize - self.pad as isize,
+        )
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    pub(crate) fn lcg(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+            })
+            .collect()
+    }
+
+    /// The convolution in float64, straight from the definition (OIHW weights, NHWC maps).
+    pub(crate) fn direct_f64(
+        x: &Feat,
+        w: &[f32],
+        bias: &[f32],
+        cout: usize,
+        d: usize,
+        pad: usize,
+        act: Act,
+    ) -> Vec<f64> {
+        let (oh, ow) = (x.h + 2 * pad - 2 * d, x.w + 2 * pad - 2 * d);
+        let mut out = Vec::with_capacity(x.n * oh * ow * cout);
+        for b in 0..x.n {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    for co in 0..cout {
+                        let mut s = bias[co] as f64;
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let (iy, ix) = (
+                                    (oy + ky * d) as isize - pad as isize,
+                                    (ox + kx * d) as isize - pad as isize,
+                                );
+                                if iy < 0 || ix < 0 || iy as usize >= x.h || ix as usize >= x.w {
+                                    continue;
+                                }
+                                let px = ((b * x.h + iy as usize) * x.w + ix as usize) * x.c;
+                                for ci in 0..x.c {
+                                    s += x.data[px + ci] as f64 * w[((co * x.c + ci) * 3 + ky) * 3 + kx] as f64;
+                                }
+                            }
+                        }
+                        out.push(match act {
+                            Act::None => s,
+                            Act::Relu => s.max(0.0),
+                            Act::Relu6 => s.clamp(0.0, 6.0),
+                        });
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Dilated convolutions with a large reduction take the rectangle path; against the
+    /// definition, with dilations that leave some rectangles a single live tap row or column
+    /// and, at 12 on a 9x13 map, only the centre tap.
+    #[test]
+    fn rectangles_match_the_definition() {
+        for &(cin, cout, h, w, d, pad, act) in &[
+            (130, 24, 11, 9, 2, 2, Act::Relu),
+            (120, 40, 9, 13, 5, 5, Act::None),
+            (128, 16, 9, 13, 12, 12, Act::Relu6),
+            (116, 8, 14, 6, 3, 1, Act::None),
+        ] {
+            let w_oihw = lcg(cout * cin * 9, 5 + d as u64);
+            let bias = lcg(cout, 9);
+            let conv = Conv::new(
+                &w_oihw,
+                Some(&bias),
+                (cout, cin, 3),
+                1,
+                1,
+                d,
+                pad,
+                None,
+                act,
+                WinogradPolicy::Off,
+            );
+            assert!(conv.winograd.is_none() && 9 * cin > im2col::SMALL_K);
+            let x = Feat {
+                n: 2,
+                h,
+                w,
+                c: cin,
+                data: lcg(2 * h * w * cin, 13),
+            };
+            let got = conv.forward(&x);
+            let c = memseg_nn::compare::agreement(&got.data, &direct_f64(&x, &w_oihw, &bias, cout, d, pad, act));
+            assert!(c.relative < 1e-6, "cin {cin} {h}x{w} d{d} pad {pad}: {c:?}");
+        }
+    }
+
+    #[test]
+    fn axis_ranges_group_outputs_by_live_taps() {
+        let conv = Conv::new(
+            &[0.0; 9 * 4],
+            None,
+            (2, 2, 3),
+            1,
+            1,
+            12,
+            12,
+            None,
+            Act::None,
+            WinogradPolicy::Off,
+        );
+        // 43 rows at dilation 12: the top tap reads inside from row 12, the bottom one up to 30.
+        assert_eq!(
+            conv.axis_ranges(43, 43),
+            vec![(0, 12, 0b110), (12, 31, 0b111), (31, 43, 0b011)]
+        );
+        // 9 columns: only the centre tap ever reads inside.
+        assert_eq!(conv.axis_ranges(9, 9), vec![(0, 9, 0b010)]);
+    }
+}
