@@ -1,5 +1,7 @@
 """Golden forwards of memseg's encoders and decoders, from PyTorch models written after the
 official code (youngsjjn/MemSeg, semseg, HRNet-Semantic-Segmentation), not after the Rust.
+The `mobilenetv2official` models follow MemSeg's model/mobilenet.py (fixed_padding of each block's
+input, unpadded depthwise convolutions, its dilation loop).
 
 Module attribute names follow memseg's struct fields so that the state_dict keys are memseg's
 canonical tensor names; every tensor is set by the formula of memseg-models/src/formula.rs from
@@ -207,6 +209,51 @@ class MobileNetV2(nn.Module):
             if i + 1 == 13:
                 aux = x
         return aux, x
+
+
+class OfficialInvertedResidual(nn.Module):
+    """model/mobilenet.py's InvertedResidual: fixed_padding of the block input by the dilation,
+    then the 1x1 expand, an unpadded depthwise conv and the 1x1 projection."""
+
+    def __init__(self, cin, cout, stride, t, dilation):
+        super().__init__()
+        hidden = cin * t
+        self.expand = ConvBn(cin, hidden, 1, act="relu6") if t != 1 else None
+        self.depthwise = ConvBn(hidden, hidden, 3, stride, dilation, groups=hidden, act="relu6")
+        self.depthwise.conv.padding = (0, 0)
+        self.project = ConvBn(hidden, cout, 1, act=None)
+        self.residual = stride == 1 and cin == cout
+        self.dilation = dilation
+
+    def forward(self, x):
+        # fixed_padding(x, 3, dilation): (3 + 2 (d - 1) - 1) split evenly, d on each side.
+        d = self.dilation
+        y = F.pad(x, (d, d, d, d))
+        y = self.expand(y) if self.expand is not None else y
+        y = self.project(self.depthwise(y))
+        return x + y if self.residual else y
+
+
+class OfficialMobileNetV2(MobileNetV2):
+    """model/mobilenet.py's MobileNetV2 (features[0:18]): the stage loop that sets stride 1 and
+    the running rate once current_stride == output_stride."""
+
+    def __init__(self, os):
+        nn.Module.__init__(self)
+        self.stem = ConvBn(3, 32, 3, 2, act="relu6")
+        settings = [(1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1), (6, 160, 3, 2), (6, 320, 1, 1)]
+        blocks, cin, current_stride, rate = [], 32, 2, 1
+        for t, c, n, s in settings:
+            if current_stride == os:
+                stride, dilation = 1, rate
+                rate *= s
+            else:
+                stride, dilation = s, 1
+                current_stride *= s
+            for i in range(n):
+                blocks.append(OfficialInvertedResidual(cin, c, stride if i == 0 else 1, t, dilation))
+                cin = c
+        self.blocks = nn.ModuleList(blocks)
 
 
 class HRModule(nn.Module):
@@ -437,6 +484,9 @@ def build(name, classes):
     elif enc == "mobilenetv2":
         encoder = MobileNetV2(os_)
         aux_c, out_c, aux_hidden = 96, 320, 96
+    elif enc == "mobilenetv2official":
+        encoder = OfficialMobileNetV2(os_)
+        aux_c, out_c, aux_hidden = 96, 320, 96
     else:
         encoder = HRNet()
         aux_c, out_c = None, 720
@@ -462,6 +512,8 @@ MODELS = [
     "resnet50tv-os16-pspnet",
     "mobilenetv2-os16-upsampling",
     "mobilenetv2-os8-deeplabv3",
+    "mobilenetv2official-os16-deeplabv3",
+    "mobilenetv2official-os8-deeplabv3",
     "hrnetv2w48-os4-upsampling",
 ]
 INPUT = (1, 3, 33, 45)

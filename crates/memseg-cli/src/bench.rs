@@ -671,12 +671,12 @@ fn print_tables(s: &Setup, rows: &[Row], threads: usize) {
     let (a, base, (h, w)) = (s.a, &s.names[0], s.hw);
     let table = |kind: &str| {
         println!(
-            "{:<34} {:<22} {:>11} {:>9} {:>7} {:>14}",
+            "{:<40} {:<22} {:>11} {:>9} {:>7} {:>14}",
             "model", "engine", "median (ms)", "p90 (ms)", "fps", "peak RSS (MB)"
         );
         for r in rows.iter().filter_map(|r| r.latency(kind)) {
             println!(
-                "{:<34} {:<22} {:>11.1} {:>9.1} {:>7.2} {:>14}",
+                "{:<40} {:<22} {:>11.1} {:>9.1} {:>7.2} {:>14}",
                 r.model,
                 r.engine,
                 r.median_ms,

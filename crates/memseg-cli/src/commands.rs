@@ -197,12 +197,12 @@ pub fn runs(a: RunsArgs) -> Result<()> {
         bail!("{}: no run folders here", a.dir.display());
     }
     println!(
-        "{:<40} {:<34} {:<13} {:>9} {:>9} {:>9} {:>9}",
+        "{:<40} {:<40} {:<13} {:>9} {:>9} {:>9} {:>9}",
         "run", "model", "status", "epoch", "iter", "best mIoU", "loss"
     );
     for r in runs {
         println!(
-            "{:<40} {:<34} {:<13} {:>9} {:>9} {:>9} {:>9}",
+            "{:<40} {:<40} {:<13} {:>9} {:>9} {:>9} {:>9}",
             r.dir.display().to_string(),
             r.model,
             r.status,
@@ -331,10 +331,10 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         }
     }
     if a.checkpoints.len() > 1 {
-        println!("\n{:<36} {:>5} {:>20}", "model", "runs", "mIoU mean ± sd (%)");
+        println!("\n{:<40} {:>5} {:>20}", "model", "runs", "mIoU mean ± sd (%)");
         for (m, v) in &groups {
             let (mean, sd) = mean_sd(v);
-            println!("{m:<36} {:>5} {:>12.2} ± {sd:<6.2}", v.len(), mean);
+            println!("{m:<40} {:>5} {:>12.2} ± {sd:<6.2}", v.len(), mean);
         }
     }
     Ok(())
@@ -559,7 +559,7 @@ pub fn stats(a: StatsArgs) -> Result<()> {
         );
     } else {
         println!(
-            "\n{:<32} {:>10} {:>10} {:>9} {:>10} {:>9} {:>9} {:>10}",
+            "\n{:<40} {:>10} {:>10} {:>9} {:>10} {:>9} {:>9} {:>10}",
             "model", "#Param (M)", "+memory", "GMAC", "+memory", "infer", "mem full", "mem NxDxK"
         );
     }
@@ -593,7 +593,7 @@ pub fn stats(a: StatsArgs) -> Result<()> {
                 );
             }
             _ => println!(
-                "{:<32} {:>10.4} {:>10.6} {:>9.2} {:>10.2} {:>9.2} {:>9.4} {:>10.4}",
+                "{:<40} {:>10.4} {:>10.6} {:>9.2} {:>10.2} {:>9.2} {:>9.4} {:>10.4}",
                 r.model,
                 params,
                 r.params_with_memory as f64 / 1e6,

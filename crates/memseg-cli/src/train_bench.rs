@@ -385,13 +385,13 @@ fn print_tables(a: &TrainBenchArgs, [h, w]: [usize; 2], threads: usize, rows: &[
         a.iters
     );
     println!(
-        "{:<34} {:<24} {:>11} {:>9} {:>8} {:>10}",
+        "{:<40} {:<24} {:>11} {:>9} {:>8} {:>10}",
         "model", "framework", "median (ms)", "p90 (ms)", "img/s", "peak (MB)"
     );
     for row in rows {
         match row {
             Row::Steps(r) => println!(
-                "{:<34} {:<24} {:>11.1} {:>9.1} {:>8.2} {:>10}",
+                "{:<40} {:<24} {:>11.1} {:>9.1} {:>8.2} {:>10}",
                 r.model,
                 r.framework,
                 r.median_ms,

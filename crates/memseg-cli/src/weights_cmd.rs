@@ -5,6 +5,7 @@ use anyhow::{Result, bail};
 use burn::tensor::{Device, Tensor, TensorData};
 use clap::{Args, Subcommand};
 use memseg_models::import::{Format, write_canonical_bpk, write_safetensors};
+use memseg_models::registry::EncoderKind;
 use memseg_models::{BuildOptions, Segmentor, apply_pretrained, lookup};
 use std::collections::{BTreeMap, HashSet};
 use std::path::PathBuf;
@@ -71,7 +72,10 @@ pub fn run(a: WeightsArgs) -> Result<()> {
                 println!(
                     "{:<24} {}",
                     f.name(),
-                    f.encoder_name().unwrap_or("(whole network; name it with --model)")
+                    match f.encoders() {
+                        [] => "(whole network; name it with --model)".to_string(),
+                        kinds => kinds.iter().map(|k| k.name()).collect::<Vec<_>>().join(", "),
+                    }
                 );
             }
             Ok(())
@@ -79,13 +83,16 @@ pub fn run(a: WeightsArgs) -> Result<()> {
     }
 }
 
+/// The network a backbone file is imported into when `--model` is not given: the format's first
+/// encoder (the one its weights were trained as) in its most common configuration.
 fn default_model(format: Format) -> Option<&'static str> {
-    Some(match format.encoder_name()? {
-        "resnet18" => "resnet18-os16-deeplabv3",
-        "resnet50" => "resnet50-os8-deeplabv3",
-        "resnet50tv" => "resnet50tv-os8-deeplabv3",
-        "mobilenetv2" => "mobilenetv2-os16-upsampling",
-        _ => "hrnetv2w48-os4-upsampling",
+    Some(match format.encoders().first()? {
+        EncoderKind::ResNet18 => "resnet18-os16-deeplabv3",
+        EncoderKind::ResNet50 => "resnet50-os8-deeplabv3",
+        EncoderKind::ResNet50Torchvision => "resnet50tv-os8-deeplabv3",
+        EncoderKind::MobileNetV2 => "mobilenetv2-os16-upsampling",
+        EncoderKind::MobileNetV2Official => "mobilenetv2official-os16-upsampling",
+        EncoderKind::HrNetW48 => "hrnetv2w48-os4-upsampling",
     })
 }
 

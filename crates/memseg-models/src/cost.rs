@@ -189,7 +189,10 @@ impl Block {
 
 impl InvertedResidual {
     fn cost(&self, c: &mut Cost, input: Shape) -> Shape {
-        let mut s = input;
+        // The official variant's zero padding costs no arithmetic, but the expand layer then
+        // runs on the padded map.
+        let p = self.input_padding;
+        let mut s = [input[0], input[1], input[2] + 2 * p, input[3] + 2 * p];
         if let Some(e) = &self.expand {
             s = named(c, "expand", |c| e.cost(c, s));
         }

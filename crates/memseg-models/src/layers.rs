@@ -15,6 +15,9 @@ pub struct ConvSpec {
     pub dilation: usize,
     pub groups: usize,
     pub bias: bool,
+    /// No padding at all (the official MobileNetV2's depthwise convolutions, whose input the
+    /// block has already padded).
+    pub unpadded: bool,
 }
 
 impl ConvSpec {
@@ -27,6 +30,7 @@ impl ConvSpec {
             dilation: 1,
             groups: 1,
             bias: false,
+            unpadded: false,
         }
     }
     pub fn stride(mut self, s: usize) -> Self {
@@ -45,11 +49,20 @@ impl ConvSpec {
         self.bias = b;
         self
     }
+    pub fn unpadded(mut self) -> Self {
+        self.unpadded = true;
+        self
+    }
 
     /// "Same"-style symmetric padding for odd kernels, scaled by the dilation (as PyTorch models
-    /// write `padding=dilation` for 3x3 and `padding=3` for the 7x7 stem).
+    /// write `padding=dilation` for 3x3 and `padding=3` for the 7x7 stem); 0 when
+    /// [`ConvSpec::unpadded`].
     pub fn padding(&self) -> usize {
-        self.dilation * (self.kernel - 1) / 2
+        if self.unpadded {
+            0
+        } else {
+            self.dilation * (self.kernel - 1) / 2
+        }
     }
 
     pub fn init(&self, device: &Device) -> Conv2d {

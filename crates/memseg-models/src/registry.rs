@@ -14,7 +14,11 @@ pub enum EncoderKind {
     ResNet50,
     /// ResNet50 with torchvision's 7x7 stem (for torchvision ImageNet weights).
     ResNet50Torchvision,
+    /// torchvision's forward (zero-padded depthwise inputs), CSAIL's dilation.
     MobileNetV2,
+    /// The official MemSeg forward (`model/mobilenet.py`: block inputs padded before the expand
+    /// layer, the official dilation schedule); the same tensors as [`EncoderKind::MobileNetV2`].
+    MobileNetV2Official,
     /// HRNetV2-W48 (output stride 4, 720 channels).
     HrNetW48,
 }
@@ -31,11 +35,12 @@ pub enum DecoderKind {
 impl EncoderKind {
     /// Every kind (tests/network_checklist.rs checks each against the registry, the goldens and
     /// the formula's names).
-    pub const ALL: [EncoderKind; 5] = [
+    pub const ALL: [EncoderKind; 6] = [
         EncoderKind::ResNet18,
         EncoderKind::ResNet50,
         EncoderKind::ResNet50Torchvision,
         EncoderKind::MobileNetV2,
+        EncoderKind::MobileNetV2Official,
         EncoderKind::HrNetW48,
     ];
 
@@ -45,6 +50,7 @@ impl EncoderKind {
             EncoderKind::ResNet50 => "resnet50",
             EncoderKind::ResNet50Torchvision => "resnet50tv",
             EncoderKind::MobileNetV2 => "mobilenetv2",
+            EncoderKind::MobileNetV2Official => "mobilenetv2official",
             EncoderKind::HrNetW48 => "hrnetv2w48",
         }
     }
@@ -280,6 +286,25 @@ pub const REGISTRY: &[RegistryEntry] = &[
     },
     RegistryEntry {
         encoder: EncoderKind::MobileNetV2,
+        output_stride: 8,
+        decoder: DecoderKind::DeepLabV3,
+        paper: None,
+    },
+    // The official code's MobileNetV2 (the RELLIS `mobile19*` configs: DeepLabv3, OS 16).
+    RegistryEntry {
+        encoder: EncoderKind::MobileNetV2Official,
+        output_stride: 16,
+        decoder: DecoderKind::Upsampling,
+        paper: None,
+    },
+    RegistryEntry {
+        encoder: EncoderKind::MobileNetV2Official,
+        output_stride: 16,
+        decoder: DecoderKind::DeepLabV3,
+        paper: None,
+    },
+    RegistryEntry {
+        encoder: EncoderKind::MobileNetV2Official,
         output_stride: 8,
         decoder: DecoderKind::DeepLabV3,
         paper: None,

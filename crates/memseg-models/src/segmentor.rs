@@ -3,7 +3,7 @@
 use crate::heads::{Aspp, ClassifierBlock, DanetHead, Decoder, DeepLabV3Head, PointwiseHead, PspHead};
 use crate::hrnet::HrNet;
 use crate::layers::resize_bilinear;
-use crate::mobilenetv2::MobileNetV2;
+use crate::mobilenetv2::{MobileNetV2, MobileNetV2Variant};
 use crate::registry::{DecoderKind, EncoderKind, ModelSpec};
 use crate::resnet::{Depth, ResNet, Stem};
 use burn::module::Module;
@@ -121,11 +121,18 @@ impl Segmentor {
             EncoderKind::ResNet18 => resnet(Depth::R18, Stem::Torchvision),
             EncoderKind::ResNet50 => resnet(Depth::R50, Stem::Deep),
             EncoderKind::ResNet50Torchvision => resnet(Depth::R50, Stem::Torchvision),
-            EncoderKind::MobileNetV2 => (
-                Encoder::MobileNetV2(MobileNetV2::new(spec.output_stride, device)),
-                MobileNetV2::AUX_CHANNELS,
-                MobileNetV2::OUT_CHANNELS,
-            ),
+            EncoderKind::MobileNetV2 | EncoderKind::MobileNetV2Official => {
+                let variant = if spec.encoder == EncoderKind::MobileNetV2 {
+                    MobileNetV2Variant::Torchvision
+                } else {
+                    MobileNetV2Variant::Official
+                };
+                (
+                    Encoder::MobileNetV2(MobileNetV2::new(spec.output_stride, variant, device)),
+                    MobileNetV2::AUX_CHANNELS,
+                    MobileNetV2::OUT_CHANNELS,
+                )
+            }
             EncoderKind::HrNetW48 => {
                 assert_eq!(spec.output_stride, 4, "HRNetV2-W48 runs at output stride 4");
                 (Encoder::HrNet(HrNet::w48(device)), 0, HrNet::OUT_CHANNELS)
@@ -154,7 +161,7 @@ impl Segmentor {
         // The official aux head keeps 256 hidden channels for ResNet and the block's own 96 for
         // MobileNetV2 (docs/reference-facts.md, "Encoders, decoders and where the memory sits").
         let aux_hidden = match spec.encoder {
-            EncoderKind::MobileNetV2 => aux_ch,
+            EncoderKind::MobileNetV2 | EncoderKind::MobileNetV2Official => aux_ch,
             _ => 256,
         };
         // The official HRNet config sets aux_weight 0 and builds no aux head.

@@ -15,7 +15,8 @@ fn encoder_position(k: EncoderKind) -> usize {
         EncoderKind::ResNet50 => 1,
         EncoderKind::ResNet50Torchvision => 2,
         EncoderKind::MobileNetV2 => 3,
-        EncoderKind::HrNetW48 => 4,
+        EncoderKind::MobileNetV2Official => 4,
+        EncoderKind::HrNetW48 => 5,
     }
 }
 

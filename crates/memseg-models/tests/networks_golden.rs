@@ -131,6 +131,30 @@ fn mobilenetv2_os8_deeplabv3() {
     check("mobilenetv2-os8-deeplabv3");
 }
 
+/// The official MemSeg MobileNetV2 (model/mobilenet.py: block inputs padded before the expand
+/// layer, unpadded depthwise convolutions, its dilation loop) at both output strides.
+#[test]
+fn mobilenetv2_official_os16_deeplabv3() {
+    check("mobilenetv2official-os16-deeplabv3");
+}
+
+#[test]
+fn mobilenetv2_official_os8_deeplabv3() {
+    check("mobilenetv2official-os8-deeplabv3");
+}
+
+/// The two MobileNetV2 variants share every tensor name, so the fixture holds both with the same
+/// weights: their features must differ well beyond the tolerance, or the official golden would
+/// not tell the forwards apart.
+#[test]
+fn official_and_torchvision_mobilenetv2_goldens_differ() {
+    let fx = fixture();
+    let f = |name: &str| floats(&fx["models"][name]["features"]);
+    let (official, torchvision) = (f("mobilenetv2official-os8-deeplabv3"), f("mobilenetv2-os8-deeplabv3"));
+    let c = memseg_nn::compare::agreement_f64(&official, &torchvision);
+    assert!(c.relative > 100.0 * TOL, "the variants' features agree: {c:?}");
+}
+
 #[test]
 fn hrnetv2_w48_with_fusion_stages() {
     check("hrnetv2w48-os4-upsampling");

@@ -363,7 +363,10 @@ fn format_is_detected_and_wrong_formats_are_named() {
     let err = apply_pretrained(model, &path, Some("official-mobilenetv2"))
         .unwrap_err()
         .to_string();
-    assert!(err.contains("mobilenetv2 encoder"), "{err}");
+    assert!(
+        err.contains("holds a mobilenetv2official or mobilenetv2 encoder"),
+        "{err}"
+    );
 
     let model = build("resnet18-os16-upsampling", 5, 5, &device);
     let err = apply_pretrained(model, &path, Some("caffe")).unwrap_err().to_string();
@@ -405,6 +408,36 @@ fn import_keeps_ids_and_require_grad_on_autodiff() {
         _ => unreachable!(),
     };
     assert!(w.grad(&grads).is_some(), "no gradient reached the imported stem");
+}
+
+/// The official file fills the official MobileNetV2 forward (`mobilenetv2official`) as completely
+/// as the torchvision one, with the same values.
+#[test]
+fn official_mobilenetv2_file_fills_both_variants() {
+    let device = Device::flex();
+    let path = fixtures().join("official_mobilenetv2_legacy.pth");
+    let mut encoders = Vec::new();
+    for name in ["mobilenetv2official-os16-upsampling", "mobilenetv2-os16-upsampling"] {
+        let model = build(name, 5, 5, &device);
+        let (model, report) = apply_pretrained(model, &path, Some("official-mobilenetv2")).unwrap();
+        assert!(
+            report.missing.is_empty() && report.unused.is_empty(),
+            "{name}: {report}"
+        );
+        assert_eq!(report.applied.len(), 255, "{name}");
+        encoders.push(project_weights(&model));
+    }
+    assert_eq!(encoders[0], encoders[1]);
+}
+
+/// Every block's projection weights, as imported.
+fn project_weights(model: &Segmentor) -> Vec<Vec<f32>> {
+    match &model.encoder {
+        memseg_models::segmentor::Encoder::MobileNetV2(e) => {
+            e.blocks.iter().map(|b| values(b.project.conv.weight.val())).collect()
+        }
+        _ => unreachable!(),
+    }
 }
 
 /// export (safetensors, canonical names) -> import (format None) reproduces every tensor.

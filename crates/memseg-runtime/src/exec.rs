@@ -13,6 +13,8 @@ pub(crate) trait Exec {
     /// `a + b`, elementwise.
     fn add(&mut self, a: Self::T, b: &Self::T) -> Self::T;
     fn relu(&mut self, x: Self::T) -> Self::T;
+    /// `p` zeros on each side of the spatial dimensions.
+    fn pad(&mut self, x: &Self::T, p: usize) -> Self::T;
     /// 3x3 max pooling, stride 2, padding 1.
     fn max_pool_3x3_s2(&mut self, x: &Self::T) -> Self::T;
     /// PyTorch's adaptive average pooling to `bins x bins`.
@@ -52,6 +54,10 @@ impl Exec for Native {
     fn relu(&mut self, mut x: Feat) -> Feat {
         x.relu();
         x
+    }
+
+    fn pad(&mut self, x: &Feat, p: usize) -> Feat {
+        x.padded(p)
     }
 
     fn max_pool_3x3_s2(&mut self, x: &Feat) -> Feat {

@@ -18,6 +18,9 @@ pub(crate) struct InvertedResidual {
     pub(crate) depthwise: Conv,
     pub(crate) project: Conv,
     pub(crate) residual: bool,
+    /// Zeros added around the block's input before the expand layer (the official MobileNetV2's
+    /// `fixed_padding`; its depthwise convolution is then unpadded), 0 for torchvision's.
+    pub(crate) input_padding: usize,
 }
 
 /// Floats of expanded rows a thread keeps in its window: about 512 KB, a core's L2 share.
@@ -36,12 +39,14 @@ impl InvertedResidual {
     /// The block as separate operators (what the ONNX exporter records, and the reference of
     /// the fused pass).
     pub(crate) fn forward_ops<E: Exec>(&self, e: &mut E, x: E::T) -> E::T {
+        let padded = (self.input_padding > 0).then(|| e.pad(&x, self.input_padding));
+        let input = padded.as_ref().unwrap_or(&x);
         let y = match &self.expand {
             Some(expand) => {
-                let h = e.conv(expand, &x);
+                let h = e.conv(expand, input);
                 e.conv(&self.depthwise, &h)
             }
-            None => e.conv(&self.depthwise, &x),
+            None => e.conv(&self.depthwise, input),
         };
         let y = e.conv(&self.project, &y);
         if self.residual { e.add(y, &x) } else { y }
@@ -71,7 +76,11 @@ impl InvertedResidual {
         assert!(self.fusable(), "fused inverted residual needs 1x1 layers");
         let cin = self.expand.as_ref().map_or(self.depthwise.cin, |e| e.cin);
         assert_eq!(x.c, cin, "inverted residual input channels");
-        let (oh, ow) = self.depthwise.out_size(x.h, x.w);
+        // The official variant's padded input is what the expand layer reads; the skip reads
+        // the block's own input.
+        let padded = (self.input_padding > 0).then(|| x.padded(self.input_padding));
+        let src = padded.as_ref().unwrap_or(x);
+        let (oh, ow) = self.depthwise.out_size(src.h, src.w);
         let cout = self.project.cout;
         if self.residual {
             assert_eq!((oh, ow, cout), (x.h, x.w, x.c), "skip of an inverted residual");
@@ -90,7 +99,7 @@ impl InvertedResidual {
         let out_ptr = SendPtr(out.as_mut_ptr());
         bands.par_iter().with_max_len(1).for_each(|&(b, y0, y1)| {
             let o = &out_ptr;
-            self.band(x, b, (y0, y1), (oh, ow), o.0);
+            self.band((src, x), b, (y0, y1), (oh, ow), o.0);
         });
         // SAFETY: the bands partition the output rows of every image, and each band wrote
         // every value of its rows.
@@ -98,8 +107,16 @@ impl InvertedResidual {
         Feat::new(x.n, oh, ow, cout, out)
     }
 
-    /// Output rows `y0..y1` of image `b`, written into `out` (the N x oh x ow x cout output).
-    fn band(&self, x: &Feat, b: usize, (y0, y1): (usize, usize), (oh, ow): (usize, usize), out: *mut f32) {
+    /// Output rows `y0..y1` of image `b`, written into `out` (the N x oh x ow x cout output),
+    /// from the (padded) input `x` and the block's own input `skip`.
+    fn band(
+        &self,
+        (x, skip): (&Feat, &Feat),
+        b: usize,
+        (y0, y1): (usize, usize),
+        (oh, ow): (usize, usize),
+        out: *mut f32,
+    ) {
         let (dw, project) = (&self.depthwise, &self.project);
         let (hidden, cout) = (dw.cout, project.cout);
         let (stride, span) = (dw.stride, dw.dilation * (dw.k - 1) + 1);
@@ -167,7 +184,7 @@ impl InvertedResidual {
             };
             epilogue_rows(dst, &project.bias, project.act);
             if self.residual {
-                let skip = &x.data[first * cout..(first + pixels) * cout];
+                let skip = &skip.data[first * cout..(first + pixels) * cout];
                 for (v, s) in dst.iter_mut().zip(skip) {
                     *v += s;
                 }
@@ -199,12 +216,12 @@ mod tests {
         (k, groups): (usize, usize),
         (stride, dilation): (usize, usize),
         act: Act,
-        seed: u64,
+        (seed, padded): (u64, bool),
     ) -> Conv {
         let per_out = if groups > 1 { 1 } else { cin };
         let w = lcg(cout * per_out * k * k, seed);
         let bias = lcg(cout, seed + 1);
-        let pad = dilation * (k - 1) / 2;
+        let pad = if padded { dilation * (k - 1) / 2 } else { 0 };
         Conv::new(
             &w,
             Some(&bias),
@@ -219,37 +236,57 @@ mod tests {
         )
     }
 
-    /// A block as MobileNetV2 builds it: no expand layer where `t` is 1.
-    fn block(cin: usize, t: usize, cout: usize, stride: usize, dilation: usize, seed: u64) -> InvertedResidual {
+    /// A block as MobileNetV2 builds it: no expand layer where `t` is 1; `official`: the block's
+    /// input padded and the depthwise convolution unpadded.
+    fn block(
+        (cin, t, cout): (usize, usize, usize),
+        (stride, dilation): (usize, usize),
+        seed: u64,
+        official: bool,
+    ) -> InvertedResidual {
         let hidden = cin * t;
         InvertedResidual {
-            expand: (t > 1).then(|| conv(hidden, cin, (1, 1), (1, 1), Act::Relu6, seed)),
-            depthwise: conv(hidden, hidden, (3, hidden), (stride, dilation), Act::Relu6, seed + 2),
-            project: conv(cout, hidden, (1, 1), (1, 1), Act::None, seed + 4),
+            expand: (t > 1).then(|| conv(hidden, cin, (1, 1), (1, 1), Act::Relu6, (seed, true))),
+            depthwise: conv(
+                hidden,
+                hidden,
+                (3, hidden),
+                (stride, dilation),
+                Act::Relu6,
+                (seed + 2, !official),
+            ),
+            project: conv(cout, hidden, (1, 1), (1, 1), Act::None, (seed + 4, true)),
             residual: stride == 1 && cin == cout,
+            input_padding: if official { dilation } else { 0 },
         }
     }
 
     /// The fused pass against the three operators and the skip, on odd sizes, both strides,
     /// the dilations of MobileNetV2 at OS 8 and 16, batches of 1 to 3, narrow maps whose
     /// windows hold one step and wide ones that slide over many, with and without the expand
-    /// layer.
+    /// layer, in both variants (the official one pads the block's input).
     #[test]
     fn fused_block_matches_the_operators() {
-        for &(cin, t, cout, stride, dilation, n, h, w) in &[
-            (16, 6, 16, 1, 1, 1, 37, 29),
-            (16, 6, 24, 2, 1, 1, 37, 29),
-            (24, 6, 24, 1, 2, 3, 11, 13),
-            (32, 6, 64, 2, 1, 3, 9, 8),
-            (64, 6, 64, 1, 4, 1, 21, 17),
-            (96, 6, 96, 1, 2, 1, 5, 7),
-            (8, 6, 8, 1, 1, 2, 200, 150),
-            (12, 6, 20, 2, 1, 1, 1, 1),
-            (32, 1, 16, 1, 1, 1, 37, 29),
-            (32, 1, 32, 1, 1, 2, 9, 11),
-            (24, 1, 16, 2, 2, 1, 13, 10),
+        for &(cin, t, cout, stride, dilation, n, h, w, official) in &[
+            (16, 6, 16, 1, 1, 1, 37, 29, false),
+            (16, 6, 24, 2, 1, 1, 37, 29, false),
+            (24, 6, 24, 1, 2, 3, 11, 13, false),
+            (32, 6, 64, 2, 1, 3, 9, 8, false),
+            (64, 6, 64, 1, 4, 1, 21, 17, false),
+            (96, 6, 96, 1, 2, 1, 5, 7, false),
+            (8, 6, 8, 1, 1, 2, 200, 150, false),
+            (12, 6, 20, 2, 1, 1, 1, 1, false),
+            (32, 1, 16, 1, 1, 1, 37, 29, false),
+            (32, 1, 32, 1, 1, 2, 9, 11, false),
+            (24, 1, 16, 2, 2, 1, 13, 10, false),
+            (16, 6, 16, 1, 1, 1, 37, 29, true),
+            (16, 6, 24, 2, 1, 2, 36, 30, true),
+            (24, 6, 24, 1, 2, 3, 11, 13, true),
+            (64, 6, 64, 1, 4, 1, 21, 17, true),
+            (8, 6, 8, 1, 1, 2, 200, 150, true),
+            (32, 1, 16, 1, 1, 1, 37, 29, true),
         ] {
-            let b = block(cin, t, cout, stride, dilation, 3 + cin as u64);
+            let b = block((cin, t, cout), (stride, dilation), 3 + cin as u64, official);
             assert!(b.fusable());
             let x = Feat::new(n, h, w, cin, lcg(n * h * w * cin, 11).iter().map(|v| 4.0 * v).collect());
             let want = b.forward_ops(&mut Native, x.clone());
@@ -260,15 +297,15 @@ mod tests {
             let c = memseg_nn::compare::agreement(&got.data, &want);
             assert!(
                 c.relative < 1e-6,
-                "{cin}->{cout} s{stride} d{dilation} {n}x{h}x{w}: {c:?}"
+                "{cin}->{cout} s{stride} d{dilation} {n}x{h}x{w} official {official}: {c:?}"
             );
         }
     }
 
     #[test]
     fn blocks_with_other_layers_are_not_fused() {
-        let mut b = block(16, 6, 16, 1, 1, 1);
-        b.project = conv(16, 96, (3, 1), (1, 1), Act::None, 7);
+        let mut b = block((16, 6, 16), (1, 1), 1, false);
+        b.project = conv(16, 96, (3, 1), (1, 1), Act::None, (7, true));
         assert!(!b.fusable());
     }
 }

@@ -90,6 +90,23 @@ impl Feat {
         out
     }
 
+    /// The map with `p` zero pixels added on each side of every image.
+    pub fn padded(&self, p: usize) -> Feat {
+        use rayon::prelude::*;
+        let (h, w, c) = (self.h + 2 * p, self.w + 2 * p, self.c);
+        let mut out = Feat::zeros(self.n, h, w, c);
+        let row = self.w * c;
+        // One output row per task: a copied image row between zero margins, or zeros.
+        out.data.par_chunks_mut(w * c).enumerate().for_each(|(r, dst)| {
+            let (b, y) = (r / h, r % h);
+            if (p..p + self.h).contains(&y) {
+                let src = ((b * self.h + y - p) * self.w) * c;
+                dst[p * c..p * c + row].copy_from_slice(&self.data[src..src + row]);
+            }
+        });
+        out
+    }
+
     /// Element-wise `self += other`.
     pub fn add_assign(&mut self, other: &Feat) {
         assert_eq!(self.data.len(), other.data.len(), "add of maps of different sizes");

@@ -74,11 +74,17 @@ fn every_registry_entry_matches_burn() {
 
 /// At this size MobileNetV2's first four blocks have expanded maps above the runtime's fusing
 /// threshold (6 MB), so they run fused (expand, depthwise and project in one pass per band of
-/// rows), and the later ones as separate operators; both against Burn.
+/// rows), and the later ones as separate operators; both against Burn, in both variants (the
+/// official one pads each block's input before the expand layer).
 #[test]
 fn mobilenetv2_fused_blocks_match_burn() {
-    let rel = check("mobilenetv2-os16-upsampling-mem", 1, 449, 451);
-    eprintln!("mobilenetv2-os16-upsampling-mem at 449x451: relative difference {rel:.2e}");
+    for name in [
+        "mobilenetv2-os16-upsampling-mem",
+        "mobilenetv2official-os16-upsampling-mem",
+    ] {
+        let rel = check(name, 1, 449, 451);
+        eprintln!("{name} at 449x451: relative difference {rel:.2e}");
+    }
 }
 
 #[test]

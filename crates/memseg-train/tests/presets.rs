@@ -35,7 +35,7 @@ fn every_preset_parses() {
 fn table_one_rows_copy_the_official_configs() {
     let load = |f: &str| Config::load(&dir().join(f)).unwrap_or_else(|e| panic!("{f}: {e:#}"));
     for (stem, model) in [
-        ("mobilenetv2-upsampling", "mobilenetv2-os16-upsampling"),
+        ("mobilenetv2-upsampling", "mobilenetv2official-os16-upsampling"),
         ("resnet18-upsampling", "resnet18-os16-upsampling"),
         ("hrnetv2w48-upsampling", "hrnetv2w48-os4-upsampling"),
         ("resnet18-pspnet", "resnet18-os16-pspnet"),
@@ -123,6 +123,10 @@ fn table_two_rows_copy_the_official_rellis_configs() {
             load(&format!("rellis-{stem}-mem.toml")),
         );
         assert_eq!(mem.model.name, format!("{}-mem", base.model.name));
+        if stem.starts_with("mobilenetv2") {
+            // The official configs ran the official MobileNetV2 forward.
+            assert!(base.model.name.starts_with("mobilenetv2official-os16-"), "{stem}");
+        }
         for c in [&base, &mem] {
             assert_eq!((c.data.dataset.name(), c.model.classes), ("rellis", 19));
             assert_eq!((c.train.crop, c.eval.long_side), ([640, 640], Some(960)));

@@ -141,12 +141,14 @@ pub fn set_tensors<M: Module>(module: M, values: HashMap<String, TensorData>) ->
 pub fn apply_pretrained(model: Segmentor, path: &Path, format: Option<&str>) -> Result<(Segmentor, ImportReport)> {
     let format = format.map(Format::parse).transpose()?;
     if let Some(f) = format
-        && let Some(enc) = f.encoder_name()
-        && enc != model.spec.encoder.name()
+        && !f.encoders().is_empty()
+        && !f.encoders().contains(&model.spec.encoder)
     {
+        let fits: Vec<_> = f.encoders().iter().map(|e| e.name()).collect();
         bail!(
-            "{}: format '{f}' holds a {enc} encoder, but the model '{}' has a {} encoder",
+            "{}: format '{f}' holds a {} encoder, but the model '{}' has a {} encoder",
             path.display(),
+            fits.join(" or "),
             model.spec,
             model.spec.encoder.name()
         );

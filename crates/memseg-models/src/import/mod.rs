@@ -15,7 +15,7 @@ mod readers;
 mod writers;
 
 use crate::formula::tensor_ids;
-use crate::registry::DecoderKind;
+use crate::registry::{DecoderKind, EncoderKind};
 use crate::segmentor::Segmentor;
 use anyhow::{Result, bail};
 use burn::module::{Module, ModuleMapper, Param};
@@ -83,15 +83,18 @@ impl Format {
         })
     }
 
-    /// The registry encoder name a file of this format fills (None: any).
-    pub fn encoder_name(self) -> Option<&'static str> {
+    /// The encoders a file of this format fills, the one it was trained as first (empty: any).
+    /// Both MobileNetV2 layouts hold the same tensors, so either loads into either variant.
+    pub fn encoders(self) -> &'static [EncoderKind] {
+        use EncoderKind as E;
         match self {
-            Format::TorchvisionResnet18 => Some("resnet18"),
-            Format::TorchvisionResnet50 => Some("resnet50tv"),
-            Format::SemsegResnet50 => Some("resnet50"),
-            Format::TorchvisionMobilenetV2 | Format::OfficialMobilenetV2 => Some("mobilenetv2"),
-            Format::HrnetV2W48Imagenet => Some("hrnetv2w48"),
-            Format::Memseg | Format::MemsegOfficial | Format::Mmseg => None,
+            Format::TorchvisionResnet18 => &[E::ResNet18],
+            Format::TorchvisionResnet50 => &[E::ResNet50Torchvision],
+            Format::SemsegResnet50 => &[E::ResNet50],
+            Format::TorchvisionMobilenetV2 => &[E::MobileNetV2, E::MobileNetV2Official],
+            Format::OfficialMobilenetV2 => &[E::MobileNetV2Official, E::MobileNetV2],
+            Format::HrnetV2W48Imagenet => &[E::HrNetW48],
+            Format::Memseg | Format::MemsegOfficial | Format::Mmseg => &[],
         }
     }
 

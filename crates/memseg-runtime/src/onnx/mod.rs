@@ -252,6 +252,15 @@ impl Exec for Recorder {
         self.value(y, x.channels, x.hw)
     }
 
+    fn pad(&mut self, x: &Value, p: usize) -> Value {
+        let p = p as i64;
+        // Pad (opset 11+): begins then ends of N, C, H, W.
+        let pads = self.ints("pads", &[0, 0, p, p, 0, 0, p, p]);
+        let y = self.node("Pad", &[&x.name, &pads], &[]);
+        let grow = 2 * p as usize;
+        self.value(y, x.channels, x.hw.map(|(h, w)| (h + grow, w + grow)))
+    }
+
     fn max_pool_3x3_s2(&mut self, x: &Value) -> Value {
         let y = self.node(
             "MaxPool",
