@@ -10,6 +10,7 @@ pub mod loss;
 pub mod memory;
 pub mod norm;
 pub mod resize;
+pub mod simd;
 
 pub use flex::{cpu_kernels, set_cpu_kernels};
 pub use loss::{IGNORE_INDEX, masked_cross_entropy, masked_cross_entropy_sums};

@@ -225,6 +225,11 @@ fn depthwise_convolutions_match_the_definition() {
             (4, (13, 12), 1, 2, 2),
             (3, (7, 7), 2, 1, 1),
             (3, (21, 19), 1, 1, 1),
+            // Unpadded (the official MobileNetV2's depthwise convolutions), odd and even
+            // widths at stride 2, a dilation of 4 wider than half the map.
+            (4, (10, 9), 1, 0, 1),
+            (4, (11, 10), 2, 0, 1),
+            (2, (6, 7), 1, 4, 4),
         ] {
             check(Case {
                 depthwise: true,
