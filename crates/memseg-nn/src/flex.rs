@@ -1,4 +1,4 @@
-//! Shared plumbing of memseg's Flex operations (conv, norm, resize): which device runs them and
+//! Shared plumbing of memseg's Flex operations (conv, norm, resize, loss): which device runs them and
 //! the f32 values in and out of a Flex tensor.
 
 use burn::backend::Flex;
@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 static CPU_KERNELS: AtomicBool = AtomicBool::new(true);
 
 /// Turns memseg's CPU training kernels (convolution, fused batch norm + activation, bilinear
-/// resize) on or off for the whole process. They are on unless this is called: off, training on
+/// resize, masked cross entropy) on or off for the whole process. They are on unless this is called: off, training on
 /// Flex runs Burn's own operations, which is there to compare the two (the f32 step-parity test,
 /// `memseg bench-train --burn-ops`).
 pub fn set_cpu_kernels(enabled: bool) {

@@ -20,6 +20,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_e
 use burn::nn::BatchNorm;
 use burn::tensor::{DType, Tensor};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// What follows a batch norm.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -94,28 +95,30 @@ pub trait FusedBatchNorm: Backend {
 /// Values per f32 partial sum before it is added into f64.
 const BLOCK: usize = 512;
 
-/// `(Σ (x − shift), Σ (x − shift)²)` over a run: eight f32 lanes per block of [`BLOCK`]
-/// values (so that it vectorises), blocks summed in f64.
-fn shifted_sums(run: &[f32], shift: f32) -> (f64, f64) {
-    let (mut s1, mut s2) = (0.0f64, 0.0f64);
-    for block in run.chunks(BLOCK) {
-        let (mut a, mut q) = ([0.0f32; 8], [0.0f32; 8]);
-        let lanes = block.chunks_exact(8);
-        for &v in lanes.remainder() {
-            a[0] += v - shift;
-            q[0] += (v - shift) * (v - shift);
-        }
-        for chunk in lanes {
-            for l in 0..8 {
-                let d = chunk[l] - shift;
-                a[l] += d;
-                q[l] += d * d;
+crate::multiversion! {
+    /// `(Σ (x − shift), Σ (x − shift)²)` over a run: eight f32 lanes per block of [`BLOCK`]
+    /// values (so that it vectorises), blocks summed in f64.
+    fn shifted_sums(run: &[f32], shift: f32) -> (f64, f64) {
+        let (mut s1, mut s2) = (0.0f64, 0.0f64);
+        for block in run.chunks(BLOCK) {
+            let (mut a, mut q) = ([0.0f32; 8], [0.0f32; 8]);
+            let lanes = block.chunks_exact(8);
+            for &v in lanes.remainder() {
+                a[0] += v - shift;
+                q[0] += (v - shift) * (v - shift);
             }
+            for chunk in lanes {
+                for l in 0..8 {
+                    let d = chunk[l] - shift;
+                    a[l] += d;
+                    q[l] += d * d;
+                }
+            }
+            s1 += a.iter().map(|&v| v as f64).sum::<f64>();
+            s2 += q.iter().map(|&v| v as f64).sum::<f64>();
         }
-        s1 += a.iter().map(|&v| v as f64).sum::<f64>();
-        s2 += q.iter().map(|&v| v as f64).sum::<f64>();
+        (s1, s2)
     }
-    (s1, s2)
 }
 
 /// The gradient reaching the batch norm's output: `dy` where the output `y` lies in the
@@ -125,28 +128,58 @@ fn passed((lo, hi): (f32, f32), y: f32, dy: f32) -> f32 {
     if (y > lo) & (y < hi) { dy } else { 0.0 }
 }
 
-/// `(Σ dz, Σ dz · (x − mean))` over a run, as [`shifted_sums`].
-fn gradient_sums(act: (f32, f32), x: &[f32], y: &[f32], dy: &[f32], mean: f32) -> (f64, f64) {
-    let (mut s1, mut s2) = (0.0f64, 0.0f64);
-    for ((xb, yb), db) in x.chunks(BLOCK).zip(y.chunks(BLOCK)).zip(dy.chunks(BLOCK)) {
-        let (mut a, mut q) = ([0.0f32; 8], [0.0f32; 8]);
-        let (xl, yl, dl) = (xb.chunks_exact(8), yb.chunks_exact(8), db.chunks_exact(8));
-        for ((&xv, &yv), &dv) in xl.remainder().iter().zip(yl.remainder()).zip(dl.remainder()) {
-            let dz = passed(act, yv, dv);
-            a[0] += dz;
-            q[0] += dz * (xv - mean);
-        }
-        for ((xc, yc), dc) in xl.zip(yl).zip(dl) {
-            for l in 0..8 {
-                let dz = passed(act, yc[l], dc[l]);
-                a[l] += dz;
-                q[l] += dz * (xc[l] - mean);
+crate::multiversion! {
+    /// `(Σ dz, Σ dz · (x − mean))` over a run, as [`shifted_sums`].
+    fn gradient_sums(act: (f32, f32), x: &[f32], y: &[f32], dy: &[f32], mean: f32) -> (f64, f64) {
+        let (mut s1, mut s2) = (0.0f64, 0.0f64);
+        for ((xb, yb), db) in x.chunks(BLOCK).zip(y.chunks(BLOCK)).zip(dy.chunks(BLOCK)) {
+            let (mut a, mut q) = ([0.0f32; 8], [0.0f32; 8]);
+            let (xl, yl, dl) = (xb.chunks_exact(8), yb.chunks_exact(8), db.chunks_exact(8));
+            for ((&xv, &yv), &dv) in xl.remainder().iter().zip(yl.remainder()).zip(dl.remainder()) {
+                let dz = passed(act, yv, dv);
+                a[0] += dz;
+                q[0] += dz * (xv - mean);
             }
+            for ((xc, yc), dc) in xl.zip(yl).zip(dl) {
+                for l in 0..8 {
+                    let dz = passed(act, yc[l], dc[l]);
+                    a[l] += dz;
+                    q[l] += dz * (xc[l] - mean);
+                }
+            }
+            s1 += a.iter().map(|&v| v as f64).sum::<f64>();
+            s2 += q.iter().map(|&v| v as f64).sum::<f64>();
         }
-        s1 += a.iter().map(|&v| v as f64).sum::<f64>();
-        s2 += q.iter().map(|&v| v as f64).sum::<f64>();
+        (s1, s2)
     }
-    (s1, s2)
+}
+
+crate::multiversion! {
+    /// `out = act(x · scale + shift)` over a run (one loop per activation, so that each vectorises).
+    fn affine_act(out: &mut [MaybeUninit<f32>], src: &[f32], scale: f32, shift: f32, activation: Activation) {
+        match activation {
+            Activation::None => out.iter_mut().zip(src).for_each(|(o, &v)| {
+                o.write(v * scale + shift);
+            }),
+            Activation::Relu => out.iter_mut().zip(src).for_each(|(o, &v)| {
+                o.write((v * scale + shift).max(0.0));
+            }),
+            Activation::Relu6 => out.iter_mut().zip(src).for_each(|(o, &v)| {
+                o.write((v * scale + shift).clamp(0.0, 6.0));
+            }),
+        }
+    }
+}
+
+crate::multiversion! {
+    /// `dx = γ/σ · (dz − mean(dz) − (x − mean) · mean(dz · x̂)/σ)` over a run, with
+    /// `(γ/σ, mean(dz), mean, mean(dz · x̂)/σ)` as `k`.
+    fn input_gradient(out: &mut [MaybeUninit<f32>], runs: (&[f32], &[f32], &[f32]), act: (f32, f32), k: (f32, f32, f32, f32)) {
+        let ((x, y, dy), (gs, mean_dz, m, ss)) = (runs, k);
+        for (((o, &xv), &yv), &dv) in out.iter_mut().zip(x).zip(y).zip(dy) {
+            o.write(gs * (passed(act, yv, dv) - mean_dz - (xv - m) * ss));
+        }
+    }
 }
 
 /// `[batch, channels, plane]` of an NCHW shape.
@@ -159,16 +192,21 @@ fn runs(data: &[f32], c: usize, (b, ch, plane): (usize, usize, usize)) -> impl I
     (0..b).map(move |i| &data[(i * ch + c) * plane..][..plane])
 }
 
-/// Writes `f(c, run_of_x, run_of_out)` over channel `c`'s runs of the output, for every channel
-/// in parallel.
+/// One image's run of a channel in an output being written: (image, its values).
+type ImageRun<'a> = (usize, &'a mut [MaybeUninit<f32>]);
+
+/// A `b x ch x plane` tensor whose every value `f(c, image, run)` writes, channel by channel in
+/// parallel. It is not zeroed first: at training sizes that pass over memory cost as much as
+/// one of the operation's own.
 fn per_channel_write(
-    out: &mut [f32],
     (b, ch, plane): (usize, usize, usize),
-    f: impl Fn(usize, usize, &mut [f32]) + Sync,
-) {
+    f: impl Fn(usize, usize, &mut [MaybeUninit<f32>]) + Sync,
+) -> Vec<f32> {
+    let len = b * ch * plane;
+    let mut out: Vec<f32> = Vec::with_capacity(len);
     // The output's channel runs are disjoint slices; collect them per channel, then fill.
-    let mut by_channel: Vec<Vec<(usize, &mut [f32])>> = (0..ch).map(|_| Vec::with_capacity(b)).collect();
-    for (k, run) in out.chunks_mut(plane).enumerate() {
+    let mut by_channel: Vec<Vec<ImageRun>> = (0..ch).map(|_| Vec::with_capacity(b)).collect();
+    for (k, run) in out.spare_capacity_mut()[..len].chunks_mut(plane).enumerate() {
         by_channel[k % ch].push((k / ch, run));
     }
     by_channel.into_par_iter().enumerate().for_each(|(c, channel_runs)| {
@@ -176,6 +214,10 @@ fn per_channel_write(
             f(c, image, run);
         }
     });
+    // SAFETY: the runs cover all `len` values, and `f` writes each of its run's values (the
+    // callers' loops run over the whole run).
+    unsafe { out.set_len(len) };
+    out
 }
 
 impl FusedBatchNorm for Flex {
@@ -206,24 +248,12 @@ impl FusedBatchNorm for Flex {
                 ((shift as f64 + mean) as f32, (s2 / n - mean * mean).max(0.0) as f32)
             })
             .collect();
-        let mut y = vec![0.0f32; xs.len()];
-        per_channel_write(&mut y, dims, |c, image, out| {
+        let y = per_channel_write(dims, |c, image, out| {
             let (mean, var) = stats[c];
             let scale = gs[c] / (var as f64 + op.epsilon).sqrt() as f32;
             let shift = bs[c] - mean * scale;
             let src = &xs[(image * ch + c) * plane..][..plane];
-            // One loop per activation, so that each vectorises.
-            match op.activation {
-                Activation::None => out.iter_mut().zip(src).for_each(|(o, &v)| *o = v * scale + shift),
-                Activation::Relu => out
-                    .iter_mut()
-                    .zip(src)
-                    .for_each(|(o, &v)| *o = (v * scale + shift).max(0.0)),
-                Activation::Relu6 => out
-                    .iter_mut()
-                    .zip(src)
-                    .for_each(|(o, &v)| *o = (v * scale + shift).clamp(0.0, 6.0)),
-            }
+            affine_act(out, src, scale, shift, op.activation);
         });
         let (mean, var): (Vec<f32>, Vec<f32>) = stats.into_iter().unzip();
         (tensor(y, &shape), tensor(mean, &[ch]), tensor(var, &[ch]))
@@ -272,16 +302,12 @@ fn batch_norm_act_backward(
         })
         .collect();
     // dx = γ/σ · (dz − dβ/N − x̂ · dγ/N).
-    let mut dx = vec![0.0f32; xs.len()];
-    per_channel_write(&mut dx, dims, |c, image, out| {
+    let dx = per_channel_write(dims, |c, image, out| {
         let (m, s, g) = (ms[c], inv_std[c], gs[c]);
         let (mean_dz, mean_dzx) = ((sums[c].0 / n) as f32, (sums[c].1 / n) as f32);
         let k = (image * ch + c) * plane;
-        let (xr, yr, dyr) = (&xs[k..k + plane], &ys[k..k + plane], &dys[k..k + plane]);
-        let (gs_, ss) = (g * s, s * mean_dzx);
-        for (((o, &xv), &yv), &dv) in out.iter_mut().zip(xr).zip(yr).zip(dyr) {
-            *o = gs_ * (passed(act, yv, dv) - mean_dz - (xv - m) * ss);
-        }
+        let runs = (&xs[k..k + plane], &ys[k..k + plane], &dys[k..k + plane]);
+        input_gradient(out, runs, act, (g * s, mean_dz, m, s * mean_dzx));
     });
     let dgamma: Vec<f32> = sums.iter().map(|s| s.1 as f32).collect();
     let dbeta: Vec<f32> = sums.iter().map(|s| s.0 as f32).collect();

@@ -7,26 +7,26 @@
 //! bodies do the same operations in the same order in every version, so the results do not
 //! depend on the path taken.
 
-/// Defines `fn $name(args)` whose body is compiled for AVX-512, AVX2+FMA and the baseline, and
+/// Defines `fn $name(args) [-> type]` whose body is compiled for AVX-512, AVX2+FMA and the baseline, and
 /// dispatched on the running CPU's features.
 #[macro_export]
 macro_rules! multiversion {
-    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
         $(#[$meta])*
-        $vis fn $name($($arg: $ty),*) {
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
             #[inline(always)]
             #[allow(clippy::too_many_arguments)]
-            fn body($($arg: $ty),*) $body
+            fn body($($arg: $ty),*) $(-> $ret)? $body
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f")]
                 #[allow(clippy::too_many_arguments)]
-                unsafe fn avx512($($arg: $ty),*) {
+                unsafe fn avx512($($arg: $ty),*) $(-> $ret)? {
                     body($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
-                unsafe fn avx2($($arg: $ty),*) {
+                unsafe fn avx2($($arg: $ty),*) $(-> $ret)? {
                     body($($arg),*)
                 }
                 if std::arch::is_x86_feature_detected!("avx512f") {
@@ -41,4 +41,53 @@ macro_rules! multiversion {
             body($($arg),*)
         }
     };
+}
+
+/// eˣ for x ≤ 0 (-inf gives 0), branch-free so that 16 lanes run as one register: x = n·ln 2 +
+/// r with |r| ≤ ln2/2, eʳ by its degree-6 Taylor polynomial (relative error under 2e-7 there),
+/// 2ⁿ built in the exponent bits; below -87.3 (where eˣ is under f32's smallest normal) the
+/// result is 0.
+#[inline(always)]
+pub fn exp_nonpositive(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // Adding and subtracting 1.5·2²³ rounds to the nearest integer without a rounding instruction.
+    const ROUND: f32 = 12_582_912.0;
+    let underflow = x < -87.3;
+    let x = x.max(-87.3);
+    let shifted = x * std::f32::consts::LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let mut p = 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    // `shifted`'s low mantissa bits hold n in two's complement (|n| < 2²²): 2ⁿ's exponent field
+    // comes from integer arithmetic, without a (saturating, slow) float-to-int conversion.
+    let n_bits = shifted.to_bits().wrapping_sub(ROUND.to_bits());
+    let two_n = f32::from_bits(n_bits.wrapping_add(127) << 23);
+    if underflow { 0.0 } else { p * two_n }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn exp_nonpositive_is_exp_to_float_precision() {
+        // Every 1/1000 from -87 to 0, and the ends: relative error within 4 ulp-ish (5e-7) of
+        // e^x, exactly 1 at 0, and 0 below the normal range and at -inf.
+        let mut worst = 0.0f64;
+        for i in 0..=87_000 {
+            let x = -(i as f32) / 1000.0;
+            let want = (x as f64).exp();
+            let got = super::exp_nonpositive(x) as f64;
+            worst = worst.max((got - want).abs() / want);
+        }
+        assert!(worst < 5e-7, "worst relative error {worst:e}");
+        assert_eq!(super::exp_nonpositive(0.0), 1.0);
+        assert_eq!(super::exp_nonpositive(-87.5), 0.0);
+        assert_eq!(super::exp_nonpositive(f32::NEG_INFINITY), 0.0);
+    }
 }
