@@ -152,50 +152,46 @@ crate::multiversion! {
     }
 }
 
+/// `count` planes of `plane` values, each zeroed and then written by `f(index, plane, scratch)`
+/// in its own task (a plane is zeroed while it is in cache, not the whole output up front), with
+/// one scratch buffer per thread.
+fn planes_in_parallel(count: usize, plane: usize, f: impl Fn(usize, &mut [f32], &mut Vec<f32>) + Sync) -> Vec<f32> {
+    let len = count * plane;
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    out.spare_capacity_mut()[..len]
+        .par_chunks_mut(plane.max(1))
+        .enumerate()
+        .for_each_init(Vec::new, |buf, (index, part)| f(index, init_zeroed(part), buf));
+    // SAFETY: the chunks cover all `len` values and `init_zeroed` initialised each.
+    unsafe { out.set_len(len) };
+    out
+}
+
 pub fn forward(x: &[f32], weight: &[f32], g: &ConvGeometry, d: &ConvDims) -> Vec<f32> {
     let (c, plane, out_plane, taps) = (d.in_channels, d.in_plane(), d.out_plane(), g.taps());
     let layout = Phased::new(g, d);
     let tap_table = layout.taps(g);
-    let len = d.batch * c * out_plane;
-    // Not zeroed first: every plane is written whole below.
-    let mut y: Vec<f32> = Vec::with_capacity(len);
-    y.spare_capacity_mut()[..len]
-        .par_chunks_mut(out_plane)
-        .enumerate()
-        .for_each_init(Vec::new, |buf, (bc, out)| {
-            layout.fill(buf, &x[bc * plane..(bc + 1) * plane], d.in_size);
-            let filter = &weight[(bc % c) * taps..][..taps];
-            let out = init_zeroed(out);
-            forward_plane(&tap_table, buf, filter, out, d.out_size[1]);
-        });
-    // SAFETY: the chunks above cover all `len` values and each was initialised.
-    unsafe { y.set_len(len) };
-    y
+    planes_in_parallel(d.batch * c, out_plane, |bc, out, buf| {
+        layout.fill(buf, &x[bc * plane..(bc + 1) * plane], d.in_size);
+        let filter = &weight[(bc % c) * taps..][..taps];
+        forward_plane(&tap_table, buf, filter, out, d.out_size[1]);
+    })
 }
 
 pub fn input_grad(weight: &[f32], grad: &[f32], g: &ConvGeometry, d: &ConvDims) -> Vec<f32> {
     let (c, plane, out_plane, taps) = (d.in_channels, d.in_plane(), d.out_plane(), g.taps());
     let layout = Phased::new(g, d);
     let tap_table = layout.taps(g);
-    let len = d.batch * c * plane;
-    let mut dx: Vec<f32> = Vec::with_capacity(len);
-    dx.spare_capacity_mut()[..len]
-        .par_chunks_mut(plane)
-        .enumerate()
-        .for_each_init(Vec::new, |buf: &mut Vec<f32>, (bc, dst_plane)| {
-            let dst_plane = init_zeroed(dst_plane);
-            buf.clear();
-            buf.resize(layout.size(), 0.0);
-            let (dy, filter) = (
-                &grad[bc * out_plane..(bc + 1) * out_plane],
-                &weight[(bc % c) * taps..][..taps],
-            );
-            input_grad_plane(&tap_table, buf, filter, dy, d.out_size[1]);
-            layout.extract(buf, dst_plane, d.in_size);
-        });
-    // SAFETY: the chunks above cover all `len` values and each was initialised.
-    unsafe { dx.set_len(len) };
-    dx
+    planes_in_parallel(d.batch * c, plane, |bc, dst_plane, buf| {
+        buf.clear();
+        buf.resize(layout.size(), 0.0);
+        let (dy, filter) = (
+            &grad[bc * out_plane..(bc + 1) * out_plane],
+            &weight[(bc % c) * taps..][..taps],
+        );
+        input_grad_plane(&tap_table, buf, filter, dy, d.out_size[1]);
+        layout.extract(buf, dst_plane, d.in_size);
+    })
 }
 
 pub fn weight_grad(x: &[f32], grad: &[f32], g: &ConvGeometry, d: &ConvDims) -> Vec<f32> {
