@@ -37,8 +37,8 @@ pub fn masked_cross_entropy(logits: Tensor<4>, labels: Tensor<3, Int>, class_wei
 /// ranks, so the loss is normalised by the global count, not by each rank's.
 ///
 /// # Panics
-/// If a label is neither [`IGNORE_INDEX`] nor a class index of the logits (the data loaders
-/// reject such labels with the file named before training starts).
+/// If a label is neither [`IGNORE_INDEX`] nor a class index of the logits: the data loaders
+/// turn every label value into a train id or the ignore value, or fail naming the file.
 pub fn masked_cross_entropy_sums(
     logits: Tensor<4>,
     labels: Tensor<3, Int>,
