@@ -32,7 +32,8 @@ pub struct InvertedResidual {
     pub residual: bool,
     /// Zeros added on each side of the block's input before the expand layer: the official
     /// variant's `fixed_padding` (the depthwise dilation; its depthwise convolution is then
-    /// unpadded), 0 for torchvision's.
+    /// unpadded), 0 for torchvision's and for an official block without an expand layer, whose
+    /// padded zeros are exactly its depthwise convolution's own zero padding.
     #[module(skip)]
     pub input_padding: usize,
 }
@@ -50,8 +51,8 @@ impl InvertedResidual {
             .dilation(dilation)
             .groups(hidden);
         let (depthwise, input_padding) = match variant {
-            MobileNetV2Variant::Torchvision => (depthwise, 0),
-            MobileNetV2Variant::Official => (depthwise.unpadded(), dilation),
+            MobileNetV2Variant::Official if expansion != 1 => (depthwise.unpadded(), dilation),
+            _ => (depthwise, 0),
         };
         Self {
             expand: (expansion != 1).then(|| ConvBn::new(ConvSpec::new(inp, hidden, 1), Activation::Relu6, device)),

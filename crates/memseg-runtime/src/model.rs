@@ -260,22 +260,12 @@ impl FastModel {
                 blocks: m
                     .blocks
                     .iter()
-                    .map(|b| {
-                        let mut depthwise = cx.convbn(&b.depthwise);
-                        let mut input_padding = b.input_padding;
-                        // Without an expand layer, zeros around the block's input are the
-                        // depthwise convolution's own zero padding: no padded copy is needed.
-                        if b.expand.is_none() && input_padding > 0 {
-                            depthwise.pad = input_padding;
-                            input_padding = 0;
-                        }
-                        InvertedResidual {
-                            expand: b.expand.as_ref().map(|c| cx.convbn(c)),
-                            depthwise,
-                            project: cx.convbn(&b.project),
-                            residual: b.residual,
-                            input_padding,
-                        }
+                    .map(|b| InvertedResidual {
+                        expand: b.expand.as_ref().map(|c| cx.convbn(c)),
+                        depthwise: cx.convbn(&b.depthwise),
+                        project: cx.convbn(&b.project),
+                        residual: b.residual,
+                        input_padding: b.input_padding,
                     })
                     .collect(),
             },
