@@ -18,6 +18,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_e
 use burn::tensor::activation::log_softmax;
 use burn::tensor::{DType, Int, Tensor};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 use std::sync::Arc;
 
 /// The label value that marks pixels without ground truth.
@@ -131,6 +132,13 @@ struct SoftmaxStats {
     sum: Vec<f32>,
 }
 
+/// Autodiff state must be `Debug`: the size, not the values.
+impl std::fmt::Debug for SoftmaxStats {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "SoftmaxStats({} pixels)", self.max.len())
+    }
+}
+
 crate::multiversion! {
     /// One chunk of pixels (`len` from `p0` of image `i`): maximum and sum of exponentials
     /// into `max` / `sum`. `sum` starts as Σ x·0, which is NaN where a logit is NaN or
@@ -156,29 +164,24 @@ crate::multiversion! {
 }
 
 crate::multiversion! {
-    /// One chunk's gradient: `scale[j] · (softmax − onehot(y))` per class, into `out`.
+    /// One chunk's gradient, `scale · softmax − scale · [y = class]` per class and pixel: into
+    /// `dst` (the chunk's run of each class plane, in class order), from the logits of image `i`
+    /// from pixel `p0`, the chunk's per-pixel maximum, `scale / Σ exp`, `scale` and class.
     fn chunk_gradient(
-        out: &mut [f32],
+        dst: &mut [&mut [MaybeUninit<f32>]],
         xs: &[f32],
-        dims: (usize, usize, usize),
+        image: (usize, usize, usize),
         p0: usize,
-        stats: (&[f32], &[f32]),
-        targets: (&[f32], &[usize]),
+        pixels: (&[f32], &[f32], &[f32], &[u32]),
     ) {
-        let ((i, c, plane), (max, sum), (scale, classes)) = (dims, stats, targets);
-        let len = max.len();
-        // scale / Σ exp, so that each value costs one exp and two multiplies.
-        let k_scale: Vec<f32> = scale.iter().zip(sum).map(|(g, s)| g / s).collect();
-        for k in 0..c {
-            let at = (i * c + k) * plane + p0;
-            let (row, dst) = (&xs[at..at + len], &mut out[at..at + len]);
-            for (((d, &v), &m), &ks) in dst.iter_mut().zip(row).zip(max).zip(&k_scale) {
-                *d = exp_nonpositive(v - m) * ks;
+        let ((i, c, plane), (max, k_scale, scale, classes)) = (image, pixels);
+        for (k, run) in dst.iter_mut().enumerate() {
+            let row = &xs[(i * c + k) * plane + p0..][..run.len()];
+            let own = classes.iter().zip(scale);
+            for ((((d, &v), &m), &ks), (&y, &g)) in run.iter_mut().zip(row).zip(max).zip(k_scale).zip(own) {
+                let own = if y == k as u32 { g } else { 0.0 };
+                d.write(exp_nonpositive(v - m) * ks - own);
             }
-        }
-        // − scale at each pixel's own class (0 where ignored: its scale is 0).
-        for (j, (&y, &g)) in classes.iter().zip(scale).enumerate() {
-            out[(i * c + y) * plane + p0 + j] -= g;
         }
     }
 }
@@ -235,33 +238,41 @@ fn backward(
     grad: f32,
 ) -> Vec<f32> {
     let (b, c, plane) = dims;
-    let mut out = vec![0.0f32; xs.len()];
-    let out_ptr = SendPtr(out.as_mut_ptr());
-    let len_all = out.len();
-    chunks(b, plane).into_par_iter().for_each(|(i, p0, len)| {
+    // Not zeroed first: every value is written below. Each task takes one chunk of pixels of one
+    // image across all its class planes (the chunk's per-pixel values stay in cache), as the
+    // chunk's run of each plane: disjoint slices, collected per chunk.
+    let mut out: Vec<f32> = Vec::with_capacity(xs.len());
+    let per_image = plane.div_ceil(CHUNK);
+    let mut by_chunk: Vec<Vec<&mut [MaybeUninit<f32>]>> = (0..b * per_image).map(|_| Vec::with_capacity(c)).collect();
+    for (ik, class_plane) in out.spare_capacity_mut()[..xs.len()]
+        .chunks_mut(plane.max(1))
+        .enumerate()
+    {
+        for (q, run) in class_plane.chunks_mut(CHUNK).enumerate() {
+            by_chunk[(ik / c) * per_image + q].push(run);
+        }
+    }
+    by_chunk.into_par_iter().enumerate().for_each(|(n, mut runs)| {
+        let (i, p0) = (n / per_image, (n % per_image) * CHUNK);
         let first = i * plane + p0;
-        let (scale, classes): (Vec<f32>, Vec<usize>) = (0..len)
-            .map(|j| {
-                let (w, y) = targets.pixel(first + j, c);
-                (grad * w, y)
+        let px = first..first + runs.first().map_or(0, |r| r.len());
+        // Per pixel: the incoming gradient times its weight (0 where ignored), that over Σ exp,
+        // and its class.
+        let (scale, classes): (Vec<f32>, Vec<u32>) = px
+            .clone()
+            .map(|p| {
+                let (w, y) = targets.pixel(p, c);
+                (grad * w, y as u32)
             })
             .unzip();
-        let o = &out_ptr;
-        // SAFETY: each chunk writes only its own pixels' values of every class plane, which no
-        // other chunk touches; `out` outlives the loop.
-        let out = unsafe { std::slice::from_raw_parts_mut(o.0, len_all) };
-        let s = (&stats.max[first..first + len], &stats.sum[first..first + len]);
-        chunk_gradient(out, xs, (i, c, plane), p0, s, (&scale, &classes));
+        let k_scale: Vec<f32> = scale.iter().zip(&stats.sum[px.clone()]).map(|(g, s)| g / s).collect();
+        let pixels = (&stats.max[px], &k_scale[..], &scale[..], &classes[..]);
+        chunk_gradient(&mut runs, xs, (i, c, plane), p0, pixels);
     });
+    // SAFETY: the chunks' runs cover all values, and `chunk_gradient` writes each of them.
+    unsafe { out.set_len(xs.len()) };
     out
 }
-
-/// A raw pointer to the gradient buffer, shared by tasks that write disjoint parts of it.
-struct SendPtr(*mut f32);
-// SAFETY: used only to hand disjoint parts of one buffer to rayon tasks.
-unsafe impl Send for SendPtr {}
-// SAFETY: as for Send.
-unsafe impl Sync for SendPtr {}
 
 fn nchw(shape: &[usize]) -> (usize, usize, usize) {
     (shape[0], shape[1], shape[2..].iter().product())
@@ -283,7 +294,7 @@ struct FusedCrossEntropyBackward;
 
 impl Backward<Flex, 1> for FusedCrossEntropyBackward {
     /// The logits (checkpointed), the targets and the per-pixel softmax statistics.
-    type State = (NodeId, CrossEntropyTargets, Arc<SoftmaxStatsState>);
+    type State = (NodeId, CrossEntropyTargets, Arc<SoftmaxStats>);
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
         let [node_logits] = ops.parents;
@@ -293,17 +304,8 @@ impl Backward<Flex, 1> for FusedCrossEntropyBackward {
         let logits = checkpointer.retrieve_node_output::<FloatTensor<Flex>>(logits_state);
         let shape = logits.shape().dims::<4>();
         let g = values(&grad)[0];
-        let dx = backward(&values(&logits), nchw(&shape), &targets, &stats.0, g);
+        let dx = backward(&values(&logits), nchw(&shape), &targets, &stats, g);
         grads.register::<Flex>(node.id, tensor(dx, &shape));
-    }
-}
-
-/// [`SoftmaxStats`] as autodiff state (which must be `Debug`).
-struct SoftmaxStatsState(SoftmaxStats);
-
-impl std::fmt::Debug for SoftmaxStatsState {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "SoftmaxStats({} pixels)", self.0.max.len())
     }
 }
 
@@ -323,7 +325,7 @@ impl<C: CheckpointStrategy> FusedCrossEntropy for Autodiff<Flex, C> {
                 let x = logits.into_primitive();
                 let dims = nchw(&x.shape().dims::<4>());
                 let ((nll, weight), stats) = forward(&values(&x), dims, &targets);
-                let stats = Arc::new(SoftmaxStatsState(stats));
+                let stats = Arc::new(stats);
                 let nll = tensor(vec![nll as f32], &[1]);
                 (
                     prep.finish((state, targets, stats), nll),
