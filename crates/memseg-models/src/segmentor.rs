@@ -197,6 +197,18 @@ impl Segmentor {
         resize_bilinear(self.decoder.forward(features), [h, w], LOGIT_ALIGN_CORNERS)
     }
 
+    /// [`Self::forward`]'s logits and [`Self::addressing`]'s items from one encoder pass.
+    pub fn forward_and_addressing(&self, x: Tensor<4>) -> (Tensor<4>, Option<Tensor<3, Int>>) {
+        let [_, _, h, w] = x.dims();
+        let (_, features) = self.encoder.forward(x);
+        let (features, addressing) = match &self.memory {
+            Some(m) => (m.read(features.clone()), Some(m.addressing(features))),
+            None => (features, None),
+        };
+        let logits = resize_bilinear(self.decoder.forward(features), [h, w], LOGIT_ALIGN_CORNERS);
+        (logits, addressing)
+    }
+
     /// Training: main and aux logits at the input size, memory losses and the written items
     /// (computed against the items this forward read; the caller installs them).
     pub fn forward_train(&self, x: Tensor<4>) -> SegmentorTrainOutput {

@@ -326,6 +326,22 @@ impl FastModel {
         Some(m.nearest(&self.encode(&mut Native, x)))
     }
 
+    /// Logits at the input size, NHWC, and (with memory) the item each encoder position
+    /// addresses most: [`Self::logits`] and [`Self::memory_addressing`] from one encoder pass.
+    pub fn logits_and_addressing(&self, x: &Feat) -> (Feat, Option<Vec<u32>>) {
+        let e = &mut Native;
+        let f = self.encode(e, x);
+        let (g, addressing) = match &self.memory {
+            Some(m) => {
+                let ids = m.nearest(&f);
+                (e.memory_read(m, f), Some(ids))
+            }
+            None => (f, None),
+        };
+        let d = self.decode(e, &g);
+        (e.resize_like(&d, x, LOGIT_ALIGN_CORNERS), addressing)
+    }
+
     /// Logits at feature resolution (before the final upsampling), NHWC.
     pub fn decoder_logits(&self, x: &Feat) -> Feat {
         self.run_decoder_logits(&mut Native, x)

@@ -113,9 +113,13 @@ fn memory_addressing_matches_burn() {
             .convert::<i64>()
             .try_to_vec::<i64>()
             .unwrap();
-        let fast = FastModel::compile(&model)
-            .memory_addressing(&Feat::from_nchw(n, 3, h, w, &x))
-            .unwrap();
+        let compiled = FastModel::compile(&model);
+        let feat = Feat::from_nchw(n, 3, h, w, &x);
+        let fast = compiled.memory_addressing(&feat).unwrap();
+        // Logits and addressing from one encoder pass are the two separate calls' bit for bit.
+        let (logits, addressing) = compiled.logits_and_addressing(&feat);
+        assert_eq!(addressing.as_ref(), Some(&fast), "{name}: one-pass addressing");
+        assert_eq!(logits.data, compiled.logits(&feat).data, "{name}: one-pass logits");
         assert_eq!(fast.len(), burn.len(), "{name}: positions");
         // Cosines in f64 from Burn's features, to judge any disagreement.
         let (_, features) = model.encoder.forward(tensor);

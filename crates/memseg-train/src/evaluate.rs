@@ -1,6 +1,8 @@
 //! Inference on dataset images and evaluation over a split.
 
-use crate::inference::{Engine, InferenceConfig, argmax_planes, infer_probabilities};
+use crate::inference::{
+    Engine, InferenceConfig, argmax_planes, infer_probabilities, infer_probabilities_and_addressing, native_addressing,
+};
 use crate::metrics::ConfusionMatrix;
 use crate::shifts::ShiftKind;
 use anyhow::Result;
@@ -80,6 +82,34 @@ pub fn evaluate_frames(
         .collect();
     pb.finish_and_clear();
     frames
+}
+
+/// [`evaluate_with`] (no shift) and, for a network with `items` memory items, how many encoder
+/// positions over the split address each item most, every image at its native size: taken from
+/// the protocol's own native-size pass where it runs one, else from one extra encoder pass.
+pub fn evaluate_with_item_usage(
+    model: &dyn Engine,
+    ds: &SegDataset,
+    cfg: &InferenceConfig,
+    items: usize,
+    device: &Device,
+) -> Result<(ConfusionMatrix, Vec<u64>)> {
+    let mut cm = ConfusionMatrix::new(ds.num_classes());
+    let mut usage = vec![0u64; items];
+    let pb = crate::progress::bar(ds.len() as u64, "validating");
+    for i in 0..ds.len() {
+        let d = ds.load(i)?;
+        let (h, w) = (d.image.height() as usize, d.image.width() as usize);
+        let (p, addressing) = infer_probabilities_and_addressing(model, &d.image, cfg, device);
+        let addressing = addressing.or_else(|| native_addressing(model, &d.image, device));
+        for id in addressing.into_iter().flatten() {
+            usage[id as usize] += 1;
+        }
+        cm.add(&d.labels, &argmax_planes(&p, model.classes(), h, w, device));
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    Ok((cm, usage))
 }
 
 /// The majority-class baseline: predict the most frequent class of `train` everywhere, scored on

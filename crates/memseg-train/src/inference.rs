@@ -92,6 +92,12 @@ impl InferenceConfig {
 pub trait Engine {
     fn classes(&self) -> usize;
     fn logits(&self, x: Tensor<4>) -> Tensor<4>;
+
+    /// [`Self::logits`] and, for a network with memory, the item each encoder position
+    /// addresses most, in (n, y, x) order, from one encoder pass.
+    fn logits_and_addressing(&self, x: Tensor<4>) -> (Tensor<4>, Option<Vec<u32>>) {
+        (self.logits(x), None)
+    }
 }
 
 impl Engine for Segmentor {
@@ -101,6 +107,15 @@ impl Engine for Segmentor {
 
     fn logits(&self, x: Tensor<4>) -> Tensor<4> {
         self.forward(x)
+    }
+
+    fn logits_and_addressing(&self, x: Tensor<4>) -> (Tensor<4>, Option<Vec<u32>>) {
+        let (logits, addressing) = self.forward_and_addressing(x);
+        let ids = addressing.map(|a| {
+            let ids = a.into_data().convert::<i64>().try_to_vec::<i64>().expect("int ids");
+            ids.into_iter().map(|i| i as u32).collect()
+        });
+        (logits, ids)
     }
 }
 
@@ -115,6 +130,18 @@ impl Engine for memseg_runtime::FastModel {
         let values = x.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 input");
         let out = memseg_runtime::FastModel::logits(self, &memseg_runtime::Feat::from_nchw(n, c, h, w, &values));
         Tensor::from_data(TensorData::new(out.to_nchw(), [n, out.c, h, w]), &device)
+    }
+
+    fn logits_and_addressing(&self, x: Tensor<4>) -> (Tensor<4>, Option<Vec<u32>>) {
+        let [n, c, h, w] = x.dims();
+        let device = x.device();
+        let values = x.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 input");
+        let (out, ids) = memseg_runtime::FastModel::logits_and_addressing(
+            self,
+            &memseg_runtime::Feat::from_nchw(n, c, h, w, &values),
+        );
+        let logits = Tensor::from_data(TensorData::new(out.to_nchw(), [n, out.c, h, w]), &device);
+        (logits, ids)
     }
 }
 
@@ -151,6 +178,13 @@ impl Engine for Net<'_> {
             Net::Fast(f) => Engine::logits(f.as_ref(), x),
         }
     }
+
+    fn logits_and_addressing(&self, x: Tensor<4>) -> (Tensor<4>, Option<Vec<u32>>) {
+        match self {
+            Net::Burn(m) => Engine::logits_and_addressing(*m, x),
+            Net::Fast(f) => Engine::logits_and_addressing(f.as_ref(), x),
+        }
+    }
 }
 
 /// Bilinear resize of K x H x W planes with half-pixel centres (PyTorch `align_corners=False`,
@@ -185,12 +219,36 @@ pub fn probabilities_batch(
     flip: bool,
     device: &Device,
 ) -> Tensor<4> {
+    probabilities_and_addressing(model, chw, batch, height, width, flip, false, device).0
+}
+
+/// [`probabilities_batch`], and with `addressed` the item addressing of the unflipped pass
+/// (`None` without memory or when not asked for).
+#[allow(clippy::too_many_arguments)]
+fn probabilities_and_addressing(
+    model: &dyn Engine,
+    chw: Vec<f32>,
+    batch: usize,
+    height: usize,
+    width: usize,
+    flip: bool,
+    addressed: bool,
+    device: &Device,
+) -> (Tensor<4>, Option<Vec<u32>>) {
     let x = Tensor::<4>::from_data(TensorData::new(chw, [batch, 3, height, width]), device);
-    let p = softmax(model.logits(x.clone()), 1);
+    let (logits, addressing) = if addressed {
+        model.logits_and_addressing(x.clone())
+    } else {
+        (model.logits(x.clone()), None)
+    };
+    let p = softmax(logits, 1);
     if !flip {
-        return p;
+        return (p, addressing);
     }
-    (p + softmax(model.logits(x.flip([3])), 1).flip([3])).div_scalar(2.0)
+    (
+        (p + softmax(model.logits(x.flip([3])), 1).flip([3])).div_scalar(2.0),
+        addressing,
+    )
 }
 
 /// Arg-max class per pixel of a B x K x H x W tensor (B x H x W ids, batch-major).
@@ -206,11 +264,26 @@ pub fn argmax_ids(p: Tensor<4>) -> Vec<u8> {
 
 /// Softmax probabilities (K x h x w) of an H x W x 3 image on the 0-255 scale.
 fn net_probabilities(model: &dyn Engine, hwc: &[f32], h: usize, w: usize, flip: bool, device: &Device) -> Vec<f32> {
-    probabilities_batch(model, normalize_hwc(hwc), 1, h, w, flip, device)
+    net_probabilities_addressed(model, hwc, h, w, flip, false, device).0
+}
+
+/// [`net_probabilities`], and with `addressed` the unflipped pass's item addressing.
+fn net_probabilities_addressed(
+    model: &dyn Engine,
+    hwc: &[f32],
+    h: usize,
+    w: usize,
+    flip: bool,
+    addressed: bool,
+    device: &Device,
+) -> (Vec<f32>, Option<Vec<u32>>) {
+    let (p, addressing) = probabilities_and_addressing(model, normalize_hwc(hwc), 1, h, w, flip, addressed, device);
+    let p = p
         .into_data()
         .convert::<f32>()
         .try_to_vec::<f32>()
-        .expect("f32 probabilities")
+        .expect("f32 probabilities");
+    (p, addressing)
 }
 
 /// The official `scale_process`: pad to at least the window with the mean (half before, half
@@ -288,10 +361,23 @@ fn slide_probabilities(
 
 /// Class probabilities (K x H x W at the image's own size) under the protocol `cfg`.
 pub fn infer_probabilities(model: &dyn Engine, image: &RgbImage, cfg: &InferenceConfig, device: &Device) -> Vec<f32> {
+    infer_probabilities_and_addressing(model, image, cfg, device).0
+}
+
+/// [`infer_probabilities`], and the item addressing of the image at its own size, unflipped,
+/// when the protocol runs that pass (a whole-image scale that keeps the native size) and the
+/// network has memory: statistics over the split then cost no extra encoder pass.
+pub fn infer_probabilities_and_addressing(
+    model: &dyn Engine,
+    image: &RgbImage,
+    cfg: &InferenceConfig,
+    device: &Device,
+) -> (Vec<f32>, Option<Vec<u32>>) {
     let (h0, w0) = (image.height() as usize, image.width() as usize);
     let k = model.classes();
     let src: Vec<f32> = image.as_raw().iter().map(|&v| v as f32).collect();
     let mut total = vec![0.0f32; k * h0 * w0];
+    let mut native_addressing = None;
     for &s in &cfg.scales {
         let long = cfg.long_side.unwrap_or(h0.max(w0)) as f32 * s;
         // semseg: the long side becomes `long`, the short side round(long / long0 * short0).
@@ -309,7 +395,10 @@ pub fn infer_probabilities(model: &dyn Engine, image: &RgbImage, cfg: &Inference
         let p = if cfg.mode == "slide" {
             slide_probabilities(model, &img, h, w, k, cfg, device)
         } else {
-            net_probabilities(model, &img, h, w, cfg.flip, device)
+            let native = (h, w) == (h0, w0) && native_addressing.is_none();
+            let (p, addressing) = net_probabilities_addressed(model, &img, h, w, cfg.flip, native, device);
+            native_addressing = native_addressing.or(addressing);
+            p
         };
         let back = resize_planes(&p, k, h, w, h0, w0);
         for (t, v) in total.iter_mut().zip(back) {
@@ -318,7 +407,16 @@ pub fn infer_probabilities(model: &dyn Engine, image: &RgbImage, cfg: &Inference
     }
     let n = cfg.scales.len() as f32;
     total.iter_mut().for_each(|v| *v /= n);
-    total
+    (total, native_addressing)
+}
+
+/// The item each encoder position addresses most for an H x W x 3 image on the 0-255 scale at
+/// its own size (`None` without memory).
+pub fn native_addressing(model: &dyn Engine, image: &RgbImage, device: &Device) -> Option<Vec<u32>> {
+    let (h, w) = (image.height() as usize, image.width() as usize);
+    let hwc: Vec<f32> = image.as_raw().iter().map(|&v| v as f32).collect();
+    let x = Tensor::<4>::from_data(TensorData::new(normalize_hwc(&hwc), [1, 3, h, w]), device);
+    model.logits_and_addressing(x).1
 }
 
 /// Arg-max class per pixel of K x H x W probabilities.

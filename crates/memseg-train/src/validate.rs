@@ -4,12 +4,11 @@
 //! each item).
 
 use crate::config::Config;
-use crate::evaluate::evaluate_with;
+use crate::evaluate::{evaluate_with, evaluate_with_item_usage};
 use crate::inference::Net;
 use crate::metrics::MiouConvention;
 use anyhow::Result;
-use burn::tensor::{Device, Tensor, TensorData};
-use memseg_data::augment::normalize_rgb;
+use burn::tensor::Device;
 use memseg_data::dataset::SegDataset;
 use memseg_models::Segmentor;
 use serde::{Deserialize, Serialize};
@@ -52,13 +51,14 @@ pub fn validate(
         if *device == Device::flex() { "fast" } else { "burn" },
         memseg_runtime::WinogradPolicy::Auto,
     )?;
-    let cm = evaluate_with(&engine, ds, &cfg.eval.inference(), None, device)?;
-    let (item_similarity, item_positions) = match &model.memory {
+    let protocol = cfg.eval.inference();
+    let (cm, item_similarity, item_positions) = match &model.memory {
         Some(m) => {
+            let (cm, usage) = evaluate_with_item_usage(&engine, ds, &protocol, m.num_items(), device)?;
             let (mean, _) = memseg_nn::memory::item_similarity(&m.items.val());
-            (Some(mean), Some(item_usage(&engine, ds, m.num_items(), device)?))
+            (cm, Some(mean), Some(usage))
         }
-        None => (None, None),
+        None => (evaluate_with(&engine, ds, &protocol, None, device)?, None, None),
     };
     Ok(Validation {
         epoch,
@@ -72,32 +72,4 @@ pub fn validate(
         item_positions,
         seconds: start.elapsed().as_secs_f64(),
     })
-}
-
-/// How many encoder positions address each item (top-1), over every image of `ds` at its
-/// native size, on the engine that scored the split (the fast runtime's encoder on the CPU).
-pub fn item_usage(engine: &Net, ds: &SegDataset, k: usize, device: &Device) -> Result<Vec<u64>> {
-    let mut counts = vec![0u64; k];
-    for i in 0..ds.len() {
-        let d = ds.load(i)?;
-        let (w, h) = (d.image.width() as usize, d.image.height() as usize);
-        let pixels = normalize_rgb(&d.image);
-        let ids: Vec<i64> = match engine {
-            Net::Fast(f) => match f.memory_addressing(&memseg_runtime::Feat::from_nchw(1, 3, h, w, &pixels)) {
-                Some(ids) => ids.into_iter().map(i64::from).collect(),
-                None => continue,
-            },
-            Net::Burn(model) => {
-                let x = Tensor::<4>::from_data(TensorData::new(pixels, [1, 3, h, w]), device);
-                match model.addressing(x) {
-                    Some(addr) => addr.into_data().convert::<i64>().try_to_vec::<i64>().expect("int ids"),
-                    None => continue,
-                }
-            }
-        };
-        for id in ids {
-            counts[id as usize] += 1;
-        }
-    }
-    Ok(counts)
 }
