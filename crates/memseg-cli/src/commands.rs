@@ -129,6 +129,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
             stop: Some(stop.clone()),
             batch_hook: None,
             device: Some(crate::device::parse_for_rank(device, local_rank)?),
+            collective: None,
         })
     };
     let r = if devices.len() > 1 {
@@ -146,9 +147,14 @@ pub fn train(a: TrainArgs) -> Result<()> {
         memseg_train::launch::train_data_parallel(&cfg, &run, per_rank)?
     } else {
         // Under `mpirun`/`srun` with several processes: data-parallel over MPI.
-        let (_distributed, local_rank) = crate::device::distributed(&cfg)?;
-        let r = memseg_train::trainer::train(&cfg, &run, &options(&devices[0], local_rank)?)?;
-        if memseg_nn::dist::rank() != 0 {
+        let (collective, local_rank) = crate::device::distributed()?;
+        let rank = collective.as_ref().map_or(0, |c| c.rank());
+        let opts = TrainOptions {
+            collective,
+            ..options(&devices[0], local_rank)?
+        };
+        let r = memseg_train::trainer::train(&cfg, &run, &opts)?;
+        if rank != 0 {
             return Ok(());
         }
         r

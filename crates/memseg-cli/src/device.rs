@@ -3,6 +3,8 @@
 
 use anyhow::{Result, bail};
 use burn::tensor::Device;
+use memseg_dist::Collective;
+use std::sync::Arc;
 
 /// [`parse`], where `cuda:local` is the GPU numbered by the process's rank on its node (one
 /// process per GPU under `mpirun`/`srun`).
@@ -13,9 +15,9 @@ pub fn parse_for_rank(spec: &str, local_rank: usize) -> Result<Device> {
     }
 }
 
-/// Joins the MPI job when a launcher started several processes (installs the collective for
-/// this thread until the guard drops); returns the guard and the rank on this node.
-pub fn distributed(cfg: &memseg_train::config::Config) -> Result<(Option<Distributed>, usize)> {
+/// Joins the MPI job when a launcher started several processes: this process's rank (the
+/// collective a run trains with) and its rank on this node. `None` when training alone.
+pub fn distributed() -> Result<(Option<Arc<dyn Collective>>, usize)> {
     let Some(size) = memseg_dist::mpi::launched_size().filter(|&n| n > 1) else {
         return Ok((None, 0));
     };
@@ -25,21 +27,10 @@ pub fn distributed(cfg: &memseg_train::config::Config) -> Result<(Option<Distrib
     }
     let world = memseg_dist::mpi::MpiWorld::init()
         .map_err(|e| anyhow::anyhow!("launched as one of {size} MPI processes: {e}"))?;
-    let (rank, size) = (
-        memseg_dist::Collective::rank(&world),
-        memseg_dist::Collective::world(&world),
-    );
+    let (rank, size) = (world.rank(), world.world());
     tracing::info!("MPI rank {rank} of {size}");
-    let guard = memseg_dist::install(std::rc::Rc::new(world), cfg.train.distributed());
-    Ok((
-        Some(Distributed { _guard: guard }),
-        memseg_dist::mpi::local_rank().unwrap_or(rank),
-    ))
-}
-
-/// Membership of an MPI job; leaving it (drop) finalises MPI.
-pub struct Distributed {
-    _guard: memseg_dist::InstallGuard,
+    // MPI is finalised when the last holder of the world (the run, this caller) drops it.
+    Ok((Some(Arc::new(world)), memseg_dist::mpi::local_rank().unwrap_or(rank)))
 }
 
 pub fn parse(spec: &str) -> Result<Device> {

@@ -8,13 +8,18 @@ use std::sync::OnceLock;
 static WINOGRAD: OnceLock<WinogradPolicy> = OnceLock::new();
 
 /// Reads the environment: `MEMSEG_WINOGRAD` = `auto` (the default), `f4`, `f2` or `off`, the
-/// fast runtime's Winograd policy (docs/runtime.md).
+/// fast runtime's Winograd policy (docs/runtime.md), and `MEMSEG_RUNTIME_PROFILE`.
 pub fn init() -> Result<()> {
     let winograd = match std::env::var("MEMSEG_WINOGRAD") {
         Err(_) => WinogradPolicy::Auto,
         Ok(v) => v.parse().map_err(|e| anyhow!("MEMSEG_WINOGRAD={e}"))?,
     };
     let _ = WINOGRAD.set(winograd);
+    // `MEMSEG_RUNTIME_PROFILE` (any value): the fast runtime times its operators and `bench`
+    // prints the table.
+    if std::env::var_os("MEMSEG_RUNTIME_PROFILE").is_some() {
+        memseg_runtime::profile::enable();
+    }
     Ok(())
 }
 

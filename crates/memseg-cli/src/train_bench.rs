@@ -173,8 +173,17 @@ impl OurTrainer {
     fn step(&mut self) -> Result<f64> {
         let t = Instant::now();
         let model = self.model.take().expect("a model between steps");
-        let (model, parts) = train_step(model, &mut self.optim, &self.cfg, &self.batch, 0.01, None, &self.device)
-            .with_context(|| format!("{}: training step {}", self.name, self.steps))?;
+        let (model, parts) = train_step(
+            model,
+            &mut self.optim,
+            &self.cfg,
+            &self.batch,
+            0.01,
+            None,
+            &self.device,
+            &memseg_nn::dist::Group::solo(),
+        )
+        .with_context(|| format!("{}: training step {}", self.name, self.steps))?;
         self.device
             .sync()
             .map_err(|e| anyhow::anyhow!("{}: device error: {e:?}", self.name))?;

@@ -7,20 +7,22 @@
 //! [`ThreadGroup`] (ranks as threads of one process) and [`mpi::MpiWorld`] (processes started by
 //! `mpirun` or `srun`, one per device or CPU socket).
 //!
-//! The collective of the running thread is installed with [`install`]; model code asks
-//! [`current`] and its [`Settings`] what to synchronise.
+//! What a training step synchronises travels as a [`Group`] (a collective and its [`Settings`]),
+//! an argument of every function that reduces across ranks: the trainer holds one, the model's
+//! training forward and the gradient all-reduce take it.
 
 pub mod mpi;
 mod threads;
 
 pub use threads::{Aborter, ThreadGroup};
 
-use std::cell::RefCell;
-use std::rc::Rc;
+use std::fmt;
+use std::sync::Arc;
 
 /// A group of ranks that reduce host buffers together. Every rank must issue the same calls,
-/// with the same lengths, in the same order.
-pub trait Collective {
+/// with the same lengths, in the same order. `Send + Sync` because the reductions of a backward
+/// pass are recorded in Burn's autodiff graph, whose operations must be.
+pub trait Collective: Send + Sync {
     fn rank(&self) -> usize;
     fn world(&self) -> usize;
     /// Element-wise sum over all ranks, in place; every rank gets the same result.
@@ -81,56 +83,76 @@ impl Default for Settings {
     }
 }
 
-struct Installed {
-    collective: Rc<dyn Collective>,
+/// A collective and what it synchronises: what the data-parallel parts of a training step take.
+#[derive(Clone)]
+pub struct Group {
+    collective: Arc<dyn Collective>,
     settings: Settings,
 }
 
-thread_local! {
-    static CURRENT: RefCell<Option<Installed>> = const { RefCell::new(None) };
-}
+impl Group {
+    pub fn new(collective: Arc<dyn Collective>, settings: Settings) -> Self {
+        Self { collective, settings }
+    }
 
-/// Makes `collective` the running thread's collective until the guard drops.
-pub fn install(collective: Rc<dyn Collective>, settings: Settings) -> InstallGuard {
-    let previous = CURRENT.with(|c| c.replace(Some(Installed { collective, settings })));
-    InstallGuard { previous }
-}
+    /// One process: every reduction is the identity.
+    pub fn solo() -> Self {
+        Self::new(Arc::new(Solo), Settings::default())
+    }
 
-/// Restores the previously installed collective when dropped.
-pub struct InstallGuard {
-    previous: Option<Installed>,
-}
+    pub fn rank(&self) -> usize {
+        self.collective.rank()
+    }
 
-impl Drop for InstallGuard {
-    fn drop(&mut self) {
-        let previous = self.previous.take();
-        CURRENT.with(|c| *c.borrow_mut() = previous);
+    pub fn world(&self) -> usize {
+        self.collective.world()
+    }
+
+    pub fn settings(&self) -> Settings {
+        self.settings
+    }
+
+    /// Batch-norm statistics over the global batch: several ranks and SyncBN on.
+    pub fn syncs_batch_norm(&self) -> bool {
+        self.world() > 1 && self.settings.sync_batch_norm
+    }
+
+    /// One memory write from the global batch: several ranks and `sync_memory` on.
+    pub fn writes_memory_globally(&self) -> bool {
+        self.world() > 1 && self.settings.sync_memory
+    }
+
+    pub fn collective(&self) -> &dyn Collective {
+        self.collective.as_ref()
+    }
+
+    pub fn all_reduce_sum(&self, buf: &mut [f64]) {
+        self.collective.all_reduce_sum(buf);
+    }
+
+    pub fn all_reduce_max(&self, buf: &mut [f64]) {
+        self.collective.all_reduce_max(buf);
+    }
+
+    pub fn barrier(&self) {
+        self.collective.barrier();
     }
 }
 
-/// The running thread's collective ([`Solo`] when none is installed).
-pub fn current() -> Rc<dyn Collective> {
-    CURRENT.with(|c| {
-        c.borrow()
-            .as_ref()
-            .map(|i| i.collective.clone())
-            .unwrap_or_else(|| Rc::new(Solo))
-    })
+impl Default for Group {
+    fn default() -> Self {
+        Self::solo()
+    }
 }
 
-/// The running thread's settings; only meaningful when [`world`] > 1.
-pub fn settings() -> Settings {
-    CURRENT.with(|c| c.borrow().as_ref().map(|i| i.settings).unwrap_or_default())
-}
-
-/// Number of ranks of the running thread's collective.
-pub fn world() -> usize {
-    CURRENT.with(|c| c.borrow().as_ref().map_or(1, |i| i.collective.world()))
-}
-
-/// Rank of the running thread's collective.
-pub fn rank() -> usize {
-    CURRENT.with(|c| c.borrow().as_ref().map_or(0, |i| i.collective.rank()))
+impl fmt::Debug for Group {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Group")
+            .field("rank", &self.rank())
+            .field("world", &self.world())
+            .field("settings", &self.settings)
+            .finish()
+    }
 }
 
 /// `(first, len)` of rank `rank`'s share of `total` items split over `world` ranks: contiguous,
@@ -160,14 +182,20 @@ mod tests {
     }
 
     #[test]
-    fn install_is_scoped() {
-        assert_eq!(world(), 1);
-        let group = ThreadGroup::new(1).pop().unwrap();
-        {
-            let _g = install(Rc::new(group), Settings::default());
-            assert_eq!(world(), 1);
-            assert!(settings().sync_memory);
-        }
-        assert_eq!(rank(), 0);
+    fn a_group_says_what_it_synchronises() {
+        let solo = Group::solo();
+        assert_eq!((solo.rank(), solo.world()), (0, 1));
+        assert!(
+            !solo.syncs_batch_norm() && !solo.writes_memory_globally(),
+            "one rank syncs nothing"
+        );
+        let ranks = ThreadGroup::new(2);
+        let settings = Settings {
+            sync_batch_norm: false,
+            sync_memory: true,
+        };
+        let group = Group::new(Arc::new(ranks.into_iter().nth(1).unwrap()), settings);
+        assert_eq!((group.rank(), group.world()), (1, 2));
+        assert!(!group.syncs_batch_norm() && group.writes_memory_globally());
     }
 }

@@ -83,9 +83,21 @@ pub struct MpiWorld {
     rank: usize,
     world: usize,
     finalized: bool,
+    /// Held across each MPI call: the library is initialised with `MPI_Init` (no thread
+    /// support asked for), so calls must never overlap.
+    calls: std::sync::Mutex<()>,
     // Kept last: the symbols above point into it.
     _library: Library,
 }
+
+// SAFETY: the raw handles are addresses of the MPI library's predefined objects, immutable and
+// valid while `_library` is loaded, which the struct owns. Every MPI call takes `calls` first,
+// so no two overlap. Training issues them from the rank's thread, the one that called
+// `MPI_Init` (Burn runs a backward pass, and the reductions recorded in it, on the calling
+// thread).
+unsafe impl Send for MpiWorld {}
+// SAFETY: as for Send: shared access only reaches MPI through the `calls` lock.
+unsafe impl Sync for MpiWorld {}
 
 fn symbol<T>(lib: &Library, name: &'static str, library: &str) -> Result<Symbol<T>, MpiError> {
     let mut bytes = name.as_bytes().to_vec();
@@ -183,6 +195,7 @@ impl MpiWorld {
             rank: rank as usize,
             world: size as usize,
             finalized: false,
+            calls: std::sync::Mutex::new(()),
             _library: lib,
         })
     }
@@ -214,6 +227,7 @@ impl Collective for MpiWorld {
 
     fn all_reduce_sum(&self, buf: &mut [f64]) {
         assert!(!self.finalized, "MPI reduction after MPI_Finalize");
+        let _serialised = self.calls.lock().unwrap_or_else(|e| e.into_inner());
         // MPI counts are C ints: reduce in pieces that fit.
         for chunk in buf.chunks_mut(1 << 30) {
             let n = chunk.len() as c_int;

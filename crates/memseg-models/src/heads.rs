@@ -7,6 +7,7 @@ use burn::tensor::activation::softmax;
 use burn::tensor::module::adaptive_avg_pool2d;
 use burn::tensor::{Device, Tensor};
 use memseg_nn::conv::conv2d;
+use memseg_nn::dist::Group;
 
 /// conv3x3 -> BN -> ReLU -> Dropout2d -> conv1x1: the official code's `cls` block, used as the
 /// "Upsampling" decoder (on the encoder output), as the last stage of DeepLabv3 (on the ASPP
@@ -27,8 +28,8 @@ impl ClassifierBlock {
         }
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        conv2d(&self.classifier, self.dropout.forward(self.conv.forward(x)))
+    pub fn forward(&self, x: Tensor<4>, group: &Group) -> Tensor<4> {
+        conv2d(&self.classifier, self.dropout.forward(self.conv.forward(x, group)))
     }
 }
 
@@ -60,16 +61,16 @@ impl Aspp {
         }
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    pub fn forward(&self, x: Tensor<4>, group: &Group) -> Tensor<4> {
         let [_, _, h, w] = x.dims();
-        let mut parts = vec![self.branch1x1.forward(x.clone())];
+        let mut parts = vec![self.branch1x1.forward(x.clone(), group)];
         for a in &self.atrous {
-            parts.push(a.forward(x.clone()));
+            parts.push(a.forward(x.clone(), group));
         }
-        let pooled = self.pooling.forward(adaptive_avg_pool2d(x, [1, 1]));
+        let pooled = self.pooling.forward(adaptive_avg_pool2d(x, [1, 1]), group);
         // Upsampling a 1x1 map is a broadcast under either corner convention.
         parts.push(pooled.repeat_dim(2, h).repeat_dim(3, w));
-        self.dropout.forward(self.project.forward(Tensor::cat(parts, 1)))
+        self.dropout.forward(self.project.forward(Tensor::cat(parts, 1), group))
     }
 }
 
@@ -99,14 +100,14 @@ impl PspHead {
         }
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    pub fn forward(&self, x: Tensor<4>, group: &Group) -> Tensor<4> {
         let [_, _, h, w] = x.dims();
         let mut parts = vec![x.clone()];
         for (stage, &b) in self.stages.iter().zip(&self.bins) {
-            let pooled = stage.forward(adaptive_avg_pool2d(x.clone(), [b, b]));
+            let pooled = stage.forward(adaptive_avg_pool2d(x.clone(), [b, b]), group);
             parts.push(resize_bilinear(pooled, [h, w], true));
         }
-        self.cls.forward(Tensor::cat(parts, 1))
+        self.cls.forward(Tensor::cat(parts, 1), group)
     }
 }
 
@@ -196,13 +197,14 @@ impl DanetHead {
         }
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let sa = self
-            .after_position
-            .forward(self.position.forward(self.reduce_position.forward(x.clone())));
+    pub fn forward(&self, x: Tensor<4>, group: &Group) -> Tensor<4> {
+        let sa = self.after_position.forward(
+            self.position.forward(self.reduce_position.forward(x.clone(), group)),
+            group,
+        );
         let sc = self
             .after_channel
-            .forward(self.channel.forward(self.reduce_channel.forward(x)));
+            .forward(self.channel.forward(self.reduce_channel.forward(x, group)), group);
         conv2d(&self.classifier, self.dropout.forward(sa + sc))
     }
 }
@@ -227,8 +229,8 @@ impl PointwiseHead {
         }
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        conv2d(&self.classifier, self.conv.forward(x))
+    pub fn forward(&self, x: Tensor<4>, group: &Group) -> Tensor<4> {
+        conv2d(&self.classifier, self.conv.forward(x, group))
     }
 }
 
@@ -251,13 +253,13 @@ pub struct DeepLabV3Head {
 }
 
 impl Decoder {
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    pub fn forward(&self, x: Tensor<4>, group: &Group) -> Tensor<4> {
         match self {
-            Decoder::Upsampling(c) => c.forward(x),
-            Decoder::DeepLabV3(d) => d.cls.forward(d.aspp.forward(x)),
-            Decoder::PspNet(p) => p.forward(x),
-            Decoder::DaNet(d) => d.forward(x),
-            Decoder::Pointwise(p) => p.forward(x),
+            Decoder::Upsampling(c) => c.forward(x, group),
+            Decoder::DeepLabV3(d) => d.cls.forward(d.aspp.forward(x, group), group),
+            Decoder::PspNet(p) => p.forward(x, group),
+            Decoder::DaNet(d) => d.forward(x, group),
+            Decoder::Pointwise(p) => p.forward(x, group),
         }
     }
 }

@@ -8,6 +8,7 @@ use crate::resnet::{BasicBlock, Block, Bottleneck};
 use burn::module::Module;
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
+use memseg_nn::dist::Group;
 
 /// Branch widths of W48.
 pub const WIDTHS: [usize; 4] = [48, 96, 192, 384];
@@ -22,9 +23,9 @@ fn basic(inp: usize, out: usize, device: &Device) -> Block {
     })
 }
 
-fn run_blocks(blocks: &[Block], mut x: Tensor<4>) -> Tensor<4> {
+fn run_blocks(blocks: &[Block], mut x: Tensor<4>, group: &Group) -> Tensor<4> {
     for b in blocks {
-        x = b.forward(x);
+        x = b.forward(x, group);
     }
     x
 }
@@ -85,8 +86,13 @@ impl HighResolutionModule {
         Self { branches, fuse }
     }
 
-    fn forward(&self, xs: Vec<Tensor<4>>) -> Vec<Tensor<4>> {
-        let ys: Vec<Tensor<4>> = self.branches.iter().zip(xs).map(|(b, x)| run_blocks(b, x)).collect();
+    fn forward(&self, xs: Vec<Tensor<4>>, group: &Group) -> Vec<Tensor<4>> {
+        let ys: Vec<Tensor<4>> = self
+            .branches
+            .iter()
+            .zip(xs)
+            .map(|(b, x)| run_blocks(b, x, group))
+            .collect();
         if ys.len() == 1 {
             return ys;
         }
@@ -99,8 +105,10 @@ impl HighResolutionModule {
                 for (from, path) in paths.iter().enumerate() {
                     let y = match path {
                         None => ys[from].clone(),
-                        Some(FusePath::Up(c)) => resize_bilinear(c.forward(ys[from].clone()), [h, w], ALIGN_CORNERS),
-                        Some(FusePath::Down(steps)) => steps.iter().fold(ys[from].clone(), |x, c| c.forward(x)),
+                        Some(FusePath::Up(c)) => {
+                            resize_bilinear(c.forward(ys[from].clone(), group), [h, w], ALIGN_CORNERS)
+                        }
+                        Some(FusePath::Down(steps)) => steps.iter().fold(ys[from].clone(), |x, c| c.forward(x, group)),
                     };
                     sum = Some(match sum {
                         Some(s) => s + y,
@@ -187,11 +195,11 @@ impl HrNet {
 
     /// The four branches upsampled to stride 4 and concatenated (720 channels). HRNet has no
     /// aux head in the official configs, so the first output repeats the second.
-    pub fn forward(&self, mut x: Tensor<4>) -> Tensor<4> {
+    pub fn forward(&self, mut x: Tensor<4>, group: &Group) -> Tensor<4> {
         for s in &self.stem {
-            x = s.forward(x);
+            x = s.forward(x, group);
         }
-        let x = run_blocks(&self.layer1, x);
+        let x = run_blocks(&self.layer1, x, group);
         let mut xs = vec![x];
         for (t, stage) in self.transitions.iter().zip(&self.stages) {
             let last = xs.last().unwrap().clone();
@@ -202,13 +210,13 @@ impl HrNet {
                 .map(|(i, p)| {
                     let input = if i < xs.len() { xs[i].clone() } else { last.clone() };
                     match p {
-                        Some(c) => c.forward(input),
+                        Some(c) => c.forward(input, group),
                         None => input,
                     }
                 })
                 .collect();
             for m in stage {
-                xs = m.forward(xs);
+                xs = m.forward(xs, group);
             }
         }
         let [_, _, h, w] = xs[0].dims();

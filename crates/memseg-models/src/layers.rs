@@ -4,6 +4,7 @@ use burn::module::{Flag, Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::tensor::{Device, Distribution, Tensor};
+use memseg_nn::dist::Group;
 
 /// Geometry of one convolution.
 #[derive(Clone, Copy, Debug)]
@@ -98,10 +99,10 @@ impl ConvBn {
         }
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    pub fn forward(&self, x: Tensor<4>, group: &Group) -> Tensor<4> {
         // memseg's kernels while training on the CPU; batch norm synchronised across ranks in
         // data-parallel training when configured (memseg_nn::dist).
-        memseg_nn::norm::batch_norm_act(&self.bn, memseg_nn::conv::conv2d(&self.conv, x), self.activation)
+        memseg_nn::norm::batch_norm_act(&self.bn, memseg_nn::conv::conv2d(&self.conv, x), self.activation, group)
     }
 }
 

@@ -15,6 +15,7 @@ use crate::layers::{Activation, ConvBn, ConvSpec};
 use burn::module::Module;
 use burn::tensor::ops::PadMode;
 use burn::tensor::{Device, Tensor};
+use memseg_nn::dist::Group;
 
 /// Which forward and dilation schedule a [`MobileNetV2`] follows (see the module's comment).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -63,7 +64,7 @@ impl InvertedResidual {
         }
     }
 
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    fn forward(&self, x: Tensor<4>, group: &Group) -> Tensor<4> {
         let p = self.input_padding;
         let mut y = if p > 0 {
             x.clone().pad((p, p, p, p), PadMode::Constant(0.0))
@@ -71,9 +72,9 @@ impl InvertedResidual {
             x.clone()
         };
         if let Some(e) = &self.expand {
-            y = e.forward(y);
+            y = e.forward(y, group);
         }
-        let y = self.project.forward(self.depthwise.forward(y));
+        let y = self.project.forward(self.depthwise.forward(y, group), group);
         if self.residual { x + y } else { y }
     }
 }
@@ -134,11 +135,11 @@ impl MobileNetV2 {
     }
 
     /// Returns (block-13 output for the aux head, last block output).
-    pub fn forward(&self, x: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
-        let mut x = self.stem.forward(x);
+    pub fn forward(&self, x: Tensor<4>, group: &Group) -> (Tensor<4>, Tensor<4>) {
+        let mut x = self.stem.forward(x, group);
         let mut aux = None;
         for (i, b) in self.blocks.iter().enumerate() {
-            x = b.forward(x);
+            x = b.forward(x, group);
             if i + 1 == Self::AUX_BLOCK {
                 aux = Some(x.clone());
             }

@@ -15,6 +15,7 @@ use burn::tensor::Tensor;
 use burn::tensor::activation::relu;
 use burn::tensor::module::max_pool2d;
 use burn::tensor::ops::MaxPoolOptions;
+use memseg_nn::dist::Group;
 use serde::{Deserialize, Serialize};
 
 /// Which stem opens the network.
@@ -51,23 +52,27 @@ pub enum Block {
 }
 
 impl Block {
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    pub fn forward(&self, x: Tensor<4>, group: &Group) -> Tensor<4> {
         match self {
             Block::Basic(b) => {
                 let identity = b
                     .downsample
                     .as_ref()
-                    .map(|d| d.forward(x.clone()))
+                    .map(|d| d.forward(x.clone(), group))
                     .unwrap_or_else(|| x.clone());
-                relu(b.conv2.forward(b.conv1.forward(x)) + identity)
+                relu(b.conv2.forward(b.conv1.forward(x, group), group) + identity)
             }
             Block::Bottleneck(b) => {
                 let identity = b
                     .downsample
                     .as_ref()
-                    .map(|d| d.forward(x.clone()))
+                    .map(|d| d.forward(x.clone(), group))
                     .unwrap_or_else(|| x.clone());
-                relu(b.conv3.forward(b.conv2.forward(b.conv1.forward(x))) + identity)
+                relu(
+                    b.conv3
+                        .forward(b.conv2.forward(b.conv1.forward(x, group), group), group)
+                        + identity,
+                )
             }
         }
     }
@@ -79,9 +84,9 @@ pub struct Stage {
 }
 
 impl Stage {
-    fn forward(&self, mut x: Tensor<4>) -> Tensor<4> {
+    fn forward(&self, mut x: Tensor<4>, group: &Group) -> Tensor<4> {
         for b in &self.blocks {
-            x = b.forward(x);
+            x = b.forward(x, group);
         }
         x
     }
@@ -215,14 +220,14 @@ impl ResNet {
     }
 
     /// Returns (layer3 output for the aux head, layer4 output).
-    pub fn forward(&self, mut x: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
+    pub fn forward(&self, mut x: Tensor<4>, group: &Group) -> (Tensor<4>, Tensor<4>) {
         for s in &self.stem {
-            x = s.forward(x);
+            x = s.forward(x, group);
         }
         let x = max_pool2d(x, MaxPoolOptions::new([3, 3]).with_stride([2, 2]).with_padding([1, 1]));
-        let x = self.layer2.forward(self.layer1.forward(x));
-        let c3 = self.layer3.forward(x);
-        let c4 = self.layer4.forward(c3.clone());
+        let x = self.layer2.forward(self.layer1.forward(x, group), group);
+        let c3 = self.layer3.forward(x, group);
+        let c4 = self.layer4.forward(c3.clone(), group);
         (c3, c4)
     }
 }

@@ -8,6 +8,7 @@ use crate::registry::{DecoderKind, EncoderKind, ModelSpec};
 use crate::resnet::{Depth, ResNet, Stem};
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor};
+use memseg_nn::dist::Group;
 use memseg_nn::memory::{Memory, MemoryOptions};
 
 #[allow(clippy::large_enum_variant)]
@@ -20,15 +21,15 @@ pub enum Encoder {
 
 impl Encoder {
     /// (input of the aux head, encoder output).
-    pub fn forward(&self, x: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
+    pub fn forward(&self, x: Tensor<4>, group: &Group) -> (Tensor<4>, Tensor<4>) {
         match self {
-            Encoder::ResNet(e) => e.forward(x),
+            Encoder::ResNet(e) => e.forward(x, group),
             // HRNet has no aux head; its features stand in for the aux input.
             Encoder::HrNet(e) => {
-                let f = e.forward(x);
+                let f = e.forward(x, group);
                 (f.clone(), f)
             }
-            Encoder::MobileNetV2(e) => e.forward(x),
+            Encoder::MobileNetV2(e) => e.forward(x, group),
         }
     }
 }
@@ -188,35 +189,39 @@ impl Segmentor {
 
     /// Inference: logits at the input size (memory read only).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        // Inference reduces across nothing: one rank.
+        let group = &Group::solo();
         let [_, _, h, w] = x.dims();
-        let (_, features) = self.encoder.forward(x);
+        let (_, features) = self.encoder.forward(x, group);
         let features = match &self.memory {
             Some(m) => m.read(features),
             None => features,
         };
-        resize_bilinear(self.decoder.forward(features), [h, w], LOGIT_ALIGN_CORNERS)
+        resize_bilinear(self.decoder.forward(features, group), [h, w], LOGIT_ALIGN_CORNERS)
     }
 
     /// [`Self::forward`]'s logits and [`Self::addressing`]'s items from one encoder pass.
     pub fn forward_and_addressing(&self, x: Tensor<4>) -> (Tensor<4>, Option<Tensor<3, Int>>) {
+        let group = &Group::solo();
         let [_, _, h, w] = x.dims();
-        let (_, features) = self.encoder.forward(x);
+        let (_, features) = self.encoder.forward(x, group);
         let (features, addressing) = match &self.memory {
             Some(m) => (m.read(features.clone()), Some(m.addressing(features))),
             None => (features, None),
         };
-        let logits = resize_bilinear(self.decoder.forward(features), [h, w], LOGIT_ALIGN_CORNERS);
+        let logits = resize_bilinear(self.decoder.forward(features, group), [h, w], LOGIT_ALIGN_CORNERS);
         (logits, addressing)
     }
 
     /// Training: main and aux logits at the input size, memory losses and the written items
-    /// (computed against the items this forward read; the caller installs them).
-    pub fn forward_train(&self, x: Tensor<4>) -> SegmentorTrainOutput {
+    /// (computed against the items this forward read; the caller installs them). With several
+    /// ranks in `group`, batch norm and the memory synchronise as its settings say.
+    pub fn forward_train(&self, x: Tensor<4>, group: &Group) -> SegmentorTrainOutput {
         let [_, _, h, w] = x.dims();
-        let (aux_features, features) = self.encoder.forward(x);
+        let (aux_features, features) = self.encoder.forward(x, group);
         let (features, triplet, compact, new_items, assignment) = match &self.memory {
             Some(m) => {
-                let o = m.forward_train(features);
+                let o = m.forward_train(features, group);
                 (
                     o.features,
                     Some(o.triplet),
@@ -227,11 +232,11 @@ impl Segmentor {
             }
             None => (features, None, None, None, None),
         };
-        let logits = resize_bilinear(self.decoder.forward(features), [h, w], LOGIT_ALIGN_CORNERS);
+        let logits = resize_bilinear(self.decoder.forward(features, group), [h, w], LOGIT_ALIGN_CORNERS);
         let aux_logits = self
             .aux
             .as_ref()
-            .map(|a| resize_bilinear(a.forward(aux_features), [h, w], LOGIT_ALIGN_CORNERS));
+            .map(|a| resize_bilinear(a.forward(aux_features, group), [h, w], LOGIT_ALIGN_CORNERS));
         SegmentorTrainOutput {
             logits,
             aux_logits,
@@ -244,7 +249,7 @@ impl Segmentor {
 
     /// Encoder features and, with memory, the item each position addresses most.
     pub fn addressing(&self, x: Tensor<4>) -> Option<Tensor<3, Int>> {
-        let (_, features) = self.encoder.forward(x);
+        let (_, features) = self.encoder.forward(x, &Group::solo());
         self.memory.as_ref().map(|m| m.addressing(features))
     }
 

@@ -8,6 +8,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use memseg_models::formula::{fill_by_formula, tensor_names};
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_nn::compare::assert_close;
+use memseg_nn::dist::Group;
 use memseg_test_support::{f32_values as values, floats, parse_fixture};
 use serde_json::Value;
 use std::collections::BTreeMap;
@@ -63,7 +64,7 @@ fn check(name: &str) {
         .map(|i| ((0.11 * i as f64 + 0.3).sin() + 0.5 * (0.07 * i as f64).cos()) as f32)
         .collect();
     let x = Tensor::<4>::from_data(TensorData::new(x, [dims[0], dims[1], dims[2], dims[3]]), &device);
-    let (aux_in, features) = model.encoder.forward(x.clone());
+    let (aux_in, features) = model.encoder.forward(x.clone(), &Group::solo());
     assert_close(
         &format!("{name}/features"),
         &values(features.clone()),
@@ -76,7 +77,7 @@ fn check(name: &str) {
         &floats(&m["aux_input"]),
         TOL,
     );
-    let d = model.decoder.forward(features);
+    let d = model.decoder.forward(features, &Group::solo());
     assert_close(&format!("{name}/decoder"), &values(d), &floats(&m["decoder"]), TOL);
     assert_close(
         &format!("{name}/logits"),

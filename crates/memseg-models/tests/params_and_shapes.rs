@@ -3,6 +3,7 @@
 use burn::tensor::{Device, Distribution, Tensor};
 use memseg_models::cost::CostScope;
 use memseg_models::{BuildOptions, Segmentor, lookup};
+use memseg_nn::dist::Group;
 
 fn count(name: &str, classes: usize) -> usize {
     let (spec, _) = lookup(name).unwrap();
@@ -53,7 +54,7 @@ fn output_strides_and_odd_sizes() {
         let model = Segmentor::new(spec, &BuildOptions::new(5), &device);
         for (h, w) in [(64, 64), (49, 67), (97, 131)] {
             let x = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
-            let (_, features) = model.encoder.forward(x.clone());
+            let (_, features) = model.encoder.forward(x.clone(), &Group::solo());
             // The cost model derives the same feature size as the forward pass.
             let cost = model.cost([h, w]);
             let enc = cost

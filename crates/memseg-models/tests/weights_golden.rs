@@ -19,6 +19,7 @@ use memseg_models::import::{
 use memseg_models::registry::{DecoderKind, EncoderKind, ModelSpec};
 use memseg_models::{BuildOptions, Segmentor, apply_pretrained, lookup};
 use memseg_nn::compare::assert_close;
+use memseg_nn::dist::Group;
 use memseg_test_support::{f32_values as values, floats, parse_fixture};
 use serde_json::Value;
 use std::collections::{BTreeMap, HashMap};
@@ -159,7 +160,7 @@ fn check_layout(name: &str, path: Option<&Path>, heads: &[&str], expect_missing:
             TOL,
         );
     } else {
-        let (aux, features) = model.encoder.forward(x);
+        let (aux, features) = model.encoder.forward(x, &Group::solo());
         assert_eq!(features.dims().to_vec(), dims(&layout["features_shape"]));
         assert_close(
             &format!("{name} aux input"),
@@ -512,7 +513,7 @@ fn imported_burnpack_applies_like_the_source_file() {
     assert!(again.is_complete(), "{again}");
     assert_eq!(again.applied.len(), n);
     let x = Tensor::<4>::ones([1, 3, 32, 32], &device);
-    let (_, a) = model.encoder.forward(x.clone());
-    let (_, b) = fresh.encoder.forward(x);
+    let (_, a) = model.encoder.forward(x.clone(), &Group::solo());
+    let (_, b) = fresh.encoder.forward(x, &Group::solo());
     assert_eq!(values(a), values(b));
 }

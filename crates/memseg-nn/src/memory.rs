@@ -234,7 +234,9 @@ impl Memory {
 
     /// Training forward: read (Eq. 1-4), the losses against the items read (Eq. 11 and the
     /// compactness loss), then the write (Eq. 5-9), whose items the optimiser step installs.
-    pub fn forward_train(&self, features: Tensor<4>) -> MemoryTrainOutput {
+    /// With several ranks in `group`, the losses are each rank's share of the global batch's,
+    /// and with `sync_memory` the write is one from the global batch.
+    pub fn forward_train(&self, features: Tensor<4>, group: &dist::Group) -> MemoryTrainOutput {
         let dims = features.dims();
         let (query, items, scores, refined) = self.read_rows(features);
         let n = query.dims()[0];
@@ -244,9 +246,8 @@ impl Memory {
         let (_, top) = scores.clone().detach().topk_with_indices(2, 1);
         let nearest = top.clone().narrow(1, 0, 1).reshape([n]);
         let second = top.narrow(1, 1, 1).reshape([n]);
-        let ranks = Ranks::current();
-        let (triplet, compact) = self.losses(&query, &items, nearest.clone(), second, dims, ranks);
-        let new_items = self.write(query.detach(), items, scores.detach(), nearest.clone(), dims, ranks);
+        let (triplet, compact) = self.losses(&query, &items, nearest.clone(), second, dims, group);
+        let new_items = self.write(query.detach(), items, scores.detach(), nearest.clone(), dims, group);
         MemoryTrainOutput {
             features: Self::unrows(refined, dims),
             triplet,
@@ -266,7 +267,7 @@ impl Memory {
         nearest: Tensor<1, Int>,
         second: Tensor<1, Int>,
         [b, _, h, w]: [usize; 4],
-        ranks: Ranks,
+        group: &dist::Group,
     ) -> (Tensor<1>, Tensor<1>) {
         let [n, d] = query.dims();
         let nearest_items = items.clone().select(0, nearest);
@@ -278,7 +279,7 @@ impl Memory {
             .clamp_min(0.0)
             .reshape([n]);
         let squared = (query.clone() - nearest_items).powi_scalar(2);
-        if ranks.world == 1 {
+        if group.world() == 1 {
             let triplet = match self.options.triplet_reduction {
                 Reduction::Mean => per_position.mean(),
                 Reduction::Sum => per_position.sum().div_scalar(b as f64),
@@ -288,7 +289,7 @@ impl Memory {
         // Each rank's share of the global batch's mean, so that the ranks' gradients sum to the
         // gradient of the global loss. Every rank's maps are h x w, so the global image count
         // is positions / (h w).
-        let positions = dist::sum_scalar(n as f64);
+        let positions = dist::sum_scalar(group, n as f64);
         let triplet = match self.options.triplet_reduction {
             Reduction::Mean => per_position.sum().div_scalar(positions),
             Reduction::Sum => per_position.sum().div_scalar(positions / (h * w) as f64),
@@ -305,17 +306,17 @@ impl Memory {
         scores: Tensor<2>,
         nearest: Tensor<1, Int>,
         [b, _, h, w]: [usize; 4],
-        ranks: Ranks,
+        group: &dist::Group,
     ) -> Tensor<2> {
         let [n, k] = scores.dims();
         // With several ranks and `sync_memory`, every step that spans the batch spans the
         // global batch: the softmax's maxima and denominators, the maxima of Eq. 8, the sum.
-        let global = ranks.global_write;
+        let global = group.writes_memory_globally();
         // Eq. 6-7: update weights v_ji, a softmax over positions (s' = s: both are cosines).
         let v = match self.options.write_softmax {
             SoftmaxScope::Batch if global => {
-                let shifted = (scores.clone() - dist::max_detached(scores.max_dim(0))).exp();
-                let denominator = dist::sum_detached(shifted.clone().sum_dim(0));
+                let shifted = (scores.clone() - dist::max_detached(group, scores.max_dim(0))).exp();
+                let denominator = dist::sum_detached(group, shifted.clone().sum_dim(0));
                 shifted / denominator
             }
             SoftmaxScope::Batch => softmax(scores, 0),
@@ -330,33 +331,15 @@ impl Memory {
             MaxScope::Assigned => (v.clone() * in_set.clone()).max_dim(0),
         };
         if global {
-            max_v = dist::max_detached(max_v);
+            max_v = dist::max_detached(group, max_v);
         }
         let v_tilde = v / max_v.clamp_min(f32::MIN_POSITIVE) * in_set;
         // Eq. 9: m~_j = h(m_j + sum_{i in A_j} v~_ji f_i).
         let mut weighted_sum = v_tilde.transpose().matmul(query);
         if global {
-            weighted_sum = dist::sum_detached(weighted_sum);
+            weighted_sum = dist::sum_detached(group, weighted_sum);
         }
         l2_normalize(items + weighted_sum, 1).detach()
-    }
-}
-
-/// The data-parallel group a training forward runs in, read once per forward.
-#[derive(Clone, Copy)]
-struct Ranks {
-    world: usize,
-    /// One write from the global batch (`Settings::sync_memory`, more than one rank).
-    global_write: bool,
-}
-
-impl Ranks {
-    fn current() -> Self {
-        let world = dist::world();
-        Self {
-            world,
-            global_write: world > 1 && dist::settings().sync_memory,
-        }
     }
 }
 

@@ -51,15 +51,15 @@ impl Activation {
     }
 }
 
-/// `activation(bn(x))`: the fused operation while training on Flex in f32 with one rank (or
-/// without SyncBN), else Burn's batch norm (or the synchronised one) and the activation.
-pub fn batch_norm_act(bn: &BatchNorm, x: Tensor<4>, activation: Activation) -> Tensor<4> {
+/// `activation(bn(x))`: the fused operation while training on Flex in f32 with one rank in
+/// `group` (or without SyncBN), else Burn's batch norm (or the synchronised one over `group`)
+/// and the activation.
+pub fn batch_norm_act(bn: &BatchNorm, x: Tensor<4>, activation: Activation, group: &dist::Group) -> Tensor<4> {
     let device = x.device();
     let training = device.is_autodiff() && bn.training.is_enabled();
-    let synchronised = dist::world() > 1 && dist::settings().sync_batch_norm;
     let on_flex = kernels_run_on(&device);
-    if !training || synchronised || !on_flex || x.dtype() != DType::F32 {
-        return activation.apply(dist::batch_norm(bn, x));
+    if !training || group.syncs_batch_norm() || !on_flex || x.dtype() != DType::F32 {
+        return activation.apply(dist::batch_norm(bn, x, group));
     }
     let (y, mean, variance) = <Dispatch as FusedBatchNorm>::batch_norm_act_train(
         x.into_dispatch(),

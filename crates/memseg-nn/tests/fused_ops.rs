@@ -8,6 +8,7 @@ use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor, TensorData};
 use memseg_nn::compare::{agreement, assert_close};
+use memseg_nn::dist::Group;
 use memseg_nn::norm::{Activation, batch_norm_act};
 use memseg_nn::resize::resize_bilinear;
 
@@ -103,7 +104,7 @@ fn run_bn(
     let bn = batch_norm(shape[1], gamma, beta, &device);
     let xt = tensor(x, shape, &device).require_grad();
     let y = if ours {
-        batch_norm_act(&bn, xt.clone(), act)
+        batch_norm_act(&bn, xt.clone(), act, &Group::solo())
     } else {
         act.apply(bn.forward(xt.clone()))
     };
@@ -158,7 +159,7 @@ fn batch_norm_keeps_burns_path_outside_training() {
     let device = Device::flex();
     let bn = batch_norm(3, &[1.0, 2.0, 0.5], &[0.0, 0.1, -0.2], &device);
     let x = tensor(&values(2 * 3 * 4 * 5, 0.3, 1.0, 0.0), [2, 3, 4, 5], &device);
-    let ours = to_vec(batch_norm_act(&bn, x.clone(), Activation::Relu6));
+    let ours = to_vec(batch_norm_act(&bn, x.clone(), Activation::Relu6, &Group::solo()));
     let burn = to_vec(bn.forward(x).clamp(0.0, 6.0));
     assert_eq!(ours, burn);
 }

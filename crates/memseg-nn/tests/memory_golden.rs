@@ -4,6 +4,7 @@
 
 use burn::tensor::{Device, Tensor, TensorData};
 use memseg_nn::compare::assert_close;
+use memseg_nn::dist::Group;
 use memseg_nn::memory::{Memory, MemoryOptions};
 use memseg_test_support::{floats, parse_fixture};
 use serde_json::Value;
@@ -52,7 +53,7 @@ fn check(case: &str, variant: &str) {
     memory.set_items(items0(k, d, &device));
 
     let f = Tensor::<4>::from_data(TensorData::new(features(b, d, h, w, scale), [b, d, h, w]), &device).require_grad();
-    let out = memory.forward_train(f.clone());
+    let out = memory.forward_train(f.clone(), &Group::solo());
     let n = b * d * h * w;
     let lw: Vec<f32> = (0..n).map(|i| (0.13 * i as f64).cos() as f32).collect();
     let lw = Tensor::<4>::from_data(TensorData::new(lw, [b, d, h, w]), &device);
@@ -124,7 +125,7 @@ fn eval_read_leaves_items_alone_and_matches_training_output() {
     let before = to_vec(memory.items.val());
     let f = Tensor::<4>::from_data(TensorData::new(features(2, 8, 3, 3, 1.0), [2, 8, 3, 3]), &device);
     let read = to_vec(memory.read(f.clone()));
-    let train = memory.forward_train(f);
+    let train = memory.forward_train(f, &Group::solo());
     assert_eq!(to_vec(memory.items.val()), before);
     let train: Vec<f64> = to_vec(train.features).into_iter().map(f64::from).collect();
     assert_close("eval read vs training read", &read, &train, 1e-6);

@@ -1,13 +1,21 @@
-//! Per-operator timing of the runtime, on when `MEMSEG_RUNTIME_PROFILE` is set: `report()` lists
-//! the time spent per operator kind (what `memseg bench` prints under that variable).
+//! Per-operator timing of the runtime, off until [`enable`] (the CLI turns it on when
+//! `MEMSEG_RUNTIME_PROFILE` is set): `take_report()` lists the time spent per operator kind (what
+//! `memseg bench` prints then).
 
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
+static ON: AtomicBool = AtomicBool::new(false);
+
+/// Times every operator from now on, for this process.
+pub fn enable() {
+    ON.store(true, Ordering::Relaxed);
+}
+
 fn enabled() -> bool {
-    static ON: OnceLock<bool> = OnceLock::new();
-    *ON.get_or_init(|| std::env::var_os("MEMSEG_RUNTIME_PROFILE").is_some())
+    ON.load(Ordering::Relaxed)
 }
 
 fn table() -> &'static Mutex<BTreeMap<String, (f64, usize)>> {

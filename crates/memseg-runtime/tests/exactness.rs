@@ -8,6 +8,7 @@ use memseg_models::formula::fill_by_formula;
 use memseg_models::registry::all_names;
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_nn::compare::agreement;
+use memseg_nn::dist::Group;
 use memseg_runtime::{FastModel, Feat};
 use memseg_test_support::f64_values;
 
@@ -122,7 +123,7 @@ fn memory_addressing_matches_burn() {
         assert_eq!(logits.data, compiled.logits(&feat).data, "{name}: one-pass logits");
         assert_eq!(fast.len(), burn.len(), "{name}: positions");
         // Cosines in f64 from Burn's features, to judge any disagreement.
-        let (_, features) = model.encoder.forward(tensor);
+        let (_, features) = model.encoder.forward(tensor, &Group::solo());
         let [_, d, fh, fw] = features.dims();
         let f = f64_values(features);
         let items = f64_values(model.memory.as_ref().unwrap().items.val());

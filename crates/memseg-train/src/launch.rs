@@ -17,18 +17,18 @@ pub fn train_data_parallel(cfg: &Config, run_dir: &Path, per_rank: Vec<TrainOpti
     }
     let group = memseg_nn::dist::ThreadGroup::new(per_rank.len());
     let aborter = group[0].aborter();
-    let settings = cfg.train.distributed();
     let mut results: Vec<std::thread::Result<Result<TrainResult>>> = std::thread::scope(|scope| {
         let handles: Vec<_> = group
             .into_iter()
             .zip(per_rank)
             .map(|(rank, opts)| {
                 let aborter = rank.aborter();
+                let opts = TrainOptions {
+                    collective: Some(std::sync::Arc::new(rank)),
+                    ..opts
+                };
                 scope.spawn(move || {
-                    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                        let _installed = memseg_nn::dist::install(std::rc::Rc::new(rank), settings);
-                        train(cfg, run_dir, &opts)
-                    }));
+                    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| train(cfg, run_dir, &opts)));
                     if !matches!(result, Ok(Ok(_))) {
                         aborter.abort();
                     }

@@ -6,12 +6,12 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Tensor, TensorData};
 use memseg_models::Segmentor;
-use memseg_nn::dist;
+use memseg_nn::dist::{self, Group};
 
 /// Sums every gradient over the data-parallel ranks, in one reduction of one flat buffer
 /// (parameters in module order, which is the same on every rank). A no-op with one rank.
-pub fn all_reduce_gradients(model: &Segmentor, groups: &mut [&mut GradientsParams]) {
-    if dist::world() == 1 {
+pub fn all_reduce_gradients(model: &Segmentor, groups: &mut [&mut GradientsParams], ranks: &Group) {
+    if ranks.world() == 1 {
         return;
     }
     struct Gather<'a, 'b> {
@@ -34,7 +34,7 @@ pub fn all_reduce_gradients(model: &Segmentor, groups: &mut [&mut GradientsParam
     if gather.flat.is_empty() {
         return;
     }
-    let summed = dist::sum_detached(Tensor::cat(gather.flat, 0));
+    let summed = dist::sum_detached(ranks, Tensor::cat(gather.flat, 0));
     // The same visit order again: each gradient takes the next slice of its own size.
     struct Scatter<'a, 'b> {
         groups: &'a mut [&'b mut GradientsParams],
@@ -65,8 +65,8 @@ pub fn all_reduce_gradients(model: &Segmentor, groups: &mut [&mut GradientsParam
 /// all-reduce (rank 0 contributes its values, the others zeros). Ranks that built their
 /// models from the same seed in separate processes already agree; ranks that are threads of
 /// one process draw from one shared generator and do not.
-pub fn broadcast_from_rank0(model: Segmentor) -> Segmentor {
-    if dist::world() == 1 {
+pub fn broadcast_from_rank0(model: Segmentor, group: &Group) -> Segmentor {
+    if group.world() == 1 {
         return model;
     }
     struct Gather {
@@ -91,11 +91,11 @@ pub fn broadcast_from_rank0(model: Segmentor) -> Segmentor {
     }
     let mut gather = Gather {
         values: Vec::new(),
-        zero: dist::rank() != 0,
+        zero: group.rank() != 0,
     };
     model.visit(&mut gather);
     let mut values = gather.values;
-    dist::current().all_reduce_sum(&mut values);
+    group.all_reduce_sum(&mut values);
     struct Scatter {
         values: Vec<f64>,
         offset: usize,

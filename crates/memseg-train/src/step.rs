@@ -12,7 +12,8 @@ use burn::optim::{GradientsParams, ModuleOptimizer, SgdConfig};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use memseg_data::loader::Batch;
 use memseg_models::Segmentor;
-use memseg_nn::{dist, masked_cross_entropy, masked_cross_entropy_sums};
+use memseg_nn::dist::{self, Group};
+use memseg_nn::{masked_cross_entropy, masked_cross_entropy_sums};
 use serde::{Deserialize, Serialize};
 
 /// The loss of one step and its terms, each the global batch's (summed over the data-parallel
@@ -110,19 +111,21 @@ pub fn compute_loss(
     batch: &Batch,
     class_weights: Option<&Tensor<1>>,
     device: &Device,
+    group: &Group,
 ) -> (Tensor<1>, LossParts, Option<Tensor<2>>) {
     let (x, y) = batch_tensors(batch, device);
-    let out = model.forward_train(x);
+    let out = model.forward_train(x, group);
     // Data-parallel ranks normalise by the global count of (weighted) labelled pixels, so that
     // the sum of their losses, and of their gradients, is the loss of the global batch. Main
     // and aux CE share labels and weights, hence one global count.
     let global_weight = std::cell::OnceCell::new();
     let cross_entropy = |logits: Tensor<4>, y: Tensor<3, Int>| {
-        if dist::world() == 1 {
+        if group.world() == 1 {
             return masked_cross_entropy(logits, y, class_weights);
         }
         let (weighted_nll, weight) = masked_cross_entropy_sums(logits, y, class_weights);
-        let total = *global_weight.get_or_init(|| dist::sum_scalar(scalar(&weight)).max(f32::MIN_POSITIVE as f64));
+        let total =
+            *global_weight.get_or_init(|| dist::sum_scalar(group, scalar(&weight)).max(f32::MIN_POSITIVE as f64));
         weighted_nll.div_scalar(total)
     };
     let main = cross_entropy(out.logits, y.clone());
@@ -149,7 +152,7 @@ pub fn compute_loss(
     parts.total = scalar(&loss);
     // Each rank holds its share of every global loss: their sum is the global value.
     let mut global = parts.to_array();
-    dist::current().all_reduce_sum(&mut global);
+    group.all_reduce_sum(&mut global);
     (loss, LossParts::from_array(global), out.new_items)
 }
 
@@ -164,16 +167,17 @@ pub struct StepGradients {
     pub new_items: Option<Tensor<2>>,
 }
 
-/// Forward, loss and backward of one batch; fails on a non-finite loss or gradient before any
-/// weight moves.
+/// Forward, loss and backward of one batch, the gradients summed over `group`'s ranks; fails on
+/// a non-finite loss or gradient before any weight moves.
 pub fn gradients(
     model: &Segmentor,
     cfg: &Config,
     batch: &Batch,
     class_weights: Option<&Tensor<1>>,
     device: &Device,
+    group: &Group,
 ) -> Result<StepGradients> {
-    let (loss, parts, new_items) = compute_loss(model, cfg, batch, class_weights, device);
+    let (loss, parts, new_items) = compute_loss(model, cfg, batch, class_weights, device, group);
     if !parts.all_finite() {
         bail!(
             "non-finite loss (total {}, main {}, aux {}, triplet {}, compact {}) on samples {:?}; stopping, the last checkpoint is kept",
@@ -194,7 +198,7 @@ pub fn gradients(
         heads.remove::<1>(m.gamma.id);
     }
     let (mut backbone, mut heads) = (backbone, heads);
-    crate::parallel::all_reduce_gradients(model, &mut [&mut backbone, &mut heads]);
+    crate::parallel::all_reduce_gradients(model, &mut [&mut backbone, &mut heads], group);
     if let Some(name) = first_non_finite_gradient(model, &[&backbone, &heads]) {
         bail!(
             "non-finite gradient of {name} at a finite loss {:.6} on samples {:?}; stopping before the weights move, the last checkpoint is kept",
@@ -226,7 +230,9 @@ pub fn apply_gradients(
     model
 }
 
-/// One optimisation step. Returns the new model and the loss components.
+/// One optimisation step, data-parallel over `group` (`Group::solo()` for one process). Returns
+/// the new model and the loss components.
+#[allow(clippy::too_many_arguments)]
 pub fn train_step(
     model: Segmentor,
     optim: &mut ModuleOptimizer,
@@ -235,8 +241,9 @@ pub fn train_step(
     lr: f64,
     class_weights: Option<&Tensor<1>>,
     device: &Device,
+    group: &Group,
 ) -> Result<(Segmentor, LossParts)> {
-    let grads = gradients(&model, cfg, batch, class_weights, device)?;
+    let grads = gradients(&model, cfg, batch, class_weights, device, group)?;
     let parts = grads.parts;
     Ok((apply_gradients(model, optim, cfg, grads, lr), parts))
 }

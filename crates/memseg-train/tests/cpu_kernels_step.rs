@@ -19,6 +19,7 @@
 use burn::tensor::Device;
 use memseg_models::Segmentor;
 use memseg_nn::compare::agreement_f64 as agreement;
+use memseg_nn::dist::Group;
 use memseg_train::Config;
 use memseg_train::checkpoint::build_model;
 use memseg_train::trainer::{optimizer, train_step};
@@ -45,7 +46,17 @@ fn steps(model: Segmentor, cfg: &Config, kernels: &[bool]) -> (Vec<[f64; 5]>, BT
     let mut losses = Vec::new();
     for &on in kernels {
         memseg_nn::set_cpu_kernels(on);
-        let (m, parts) = train_step(model.take().unwrap(), &mut optim, cfg, &batch(), 0.01, None, &device).unwrap();
+        let (m, parts) = train_step(
+            model.take().unwrap(),
+            &mut optim,
+            cfg,
+            &batch(),
+            0.01,
+            None,
+            &device,
+            &Group::solo(),
+        )
+        .unwrap();
         losses.push(parts.to_array());
         model = Some(m);
     }

@@ -76,8 +76,28 @@ fn cuda_matches_the_cpu() {
         assert!(rel < 1e-3, "{name}: eval logits differ by {rel:.2e}");
 
         let before = snapshot(&model);
-        let (mc, pc) = train_step(model, &mut optimizer(&cfg), &cfg, &batch(), 0.01, None, &cpu).unwrap();
-        let (mg, pg) = train_step(on_gpu, &mut optimizer(&cfg), &cfg, &batch(), 0.01, None, &gpu).unwrap();
+        let (mc, pc) = train_step(
+            model,
+            &mut optimizer(&cfg),
+            &cfg,
+            &batch(),
+            0.01,
+            None,
+            &cpu,
+            &memseg_dist::Group::solo(),
+        )
+        .unwrap();
+        let (mg, pg) = train_step(
+            on_gpu,
+            &mut optimizer(&cfg),
+            &cfg,
+            &batch(),
+            0.01,
+            None,
+            &gpu,
+            &memseg_dist::Group::solo(),
+        )
+        .unwrap();
         let (pc, pg) = (pc.to_array(), pg.to_array());
         let (rel, _) = relative(&pg, &pc);
         println!("{name}: losses {pc:?} (CPU) {pg:?} (GPU), relative {rel:.2e}");
@@ -109,7 +129,7 @@ fn cuda_matches_the_cpu() {
 /// does, per tensor within 1e-3 (GPU reductions sum in another order), and both ranks agree.
 #[test]
 fn two_cuda_ranks_equal_one_on_the_whole_batch() {
-    use memseg_dist::{Settings, ThreadGroup};
+    use memseg_dist::{Group, Settings, ThreadGroup};
     if !gpu_present() {
         return;
     }
@@ -142,7 +162,17 @@ fn two_cuda_ranks_equal_one_on_the_whole_batch() {
         }
     };
     let before = snapshot(&model);
-    let (alone, _) = train_step(load(), &mut optimizer(&cfg), &cfg, &whole, 0.01, None, &gpu).unwrap();
+    let (alone, _) = train_step(
+        load(),
+        &mut optimizer(&cfg),
+        &cfg,
+        &whole,
+        0.01,
+        None,
+        &gpu,
+        &memseg_dist::Group::solo(),
+    )
+    .unwrap();
     let alone = snapshot(&alone);
     let models = [load(), load()];
     let ranks: Vec<_> = std::thread::scope(|scope| {
@@ -153,8 +183,8 @@ fn two_cuda_ranks_equal_one_on_the_whole_batch() {
             .map(|(r, (rank, m))| {
                 let (cfg, gpu, shard) = (&cfg, &gpu, half(r));
                 scope.spawn(move || {
-                    let _installed = memseg_dist::install(std::rc::Rc::new(rank), Settings::default());
-                    let (m, _) = train_step(m, &mut optimizer(cfg), cfg, &shard, 0.01, None, gpu).unwrap();
+                    let group = Group::new(std::sync::Arc::new(rank), Settings::default());
+                    let (m, _) = train_step(m, &mut optimizer(cfg), cfg, &shard, 0.01, None, gpu, &group).unwrap();
                     snapshot(&m)
                 })
             })

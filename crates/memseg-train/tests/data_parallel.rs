@@ -19,7 +19,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::ModuleOptimizer;
 use burn::tensor::{Device, Tensor, TensorData};
 use memseg_data::loader::Batch;
-use memseg_dist::{Collective, Settings, Solo, ThreadGroup};
+use memseg_dist::{Collective, Group, Settings, ThreadGroup};
 use memseg_models::Segmentor;
 use memseg_train::Config;
 use memseg_train::checkpoint::{self, CheckpointMeta, build_model};
@@ -27,7 +27,7 @@ use memseg_train::trainer::{optimizer, train_step};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
-use std::rc::Rc;
+use std::sync::Arc;
 
 const STEPS: usize = 3;
 const LR: f64 = 0.01;
@@ -149,10 +149,10 @@ struct Run {
     steps: Vec<(Snapshot, Snapshot, Option<Snapshot>)>,
 }
 
-fn train(rank: usize, world: usize) -> Run {
+fn train(group: &Group) -> Run {
     let cfg = config();
     let device = Device::flex().autodiff();
-    train_from(model(&cfg, &device), rank, world)
+    train_from(model(&cfg, &device), group)
 }
 
 /// One process's step from a copy of this rank's state, on the whole batch.
@@ -160,14 +160,14 @@ fn reference_step(m: &Segmentor, optim: &ModuleOptimizer, cfg: &Config, batch: &
     let dir = tempfile::tempdir().unwrap();
     let meta = CheckpointMeta::untrained(cfg);
     checkpoint::save_state(dir.path(), m, Some(optim), &meta).unwrap();
-    let _alone = memseg_dist::install(Rc::new(Solo), Settings::default());
     let (mut copy, mut copy_optim, _) = checkpoint::load_state(dir.path(), device, optimizer(cfg)).unwrap();
     no_dropout(&mut copy);
-    let (after, _) = train_step(copy, &mut copy_optim, cfg, batch, LR, None, device).unwrap();
+    let (after, _) = train_step(copy, &mut copy_optim, cfg, batch, LR, None, device, &Group::solo()).unwrap();
     snapshot(&after)
 }
 
-fn train_from(mut m: Segmentor, rank: usize, world: usize) -> Run {
+fn train_from(mut m: Segmentor, group: &Group) -> Run {
+    let (rank, world) = (group.rank(), group.world());
     let cfg = config();
     let device = Device::flex().autodiff();
     let mut optim = optimizer(&cfg);
@@ -176,7 +176,17 @@ fn train_from(mut m: Segmentor, rank: usize, world: usize) -> Run {
         let global = global_batch(i);
         let before = snapshot(&m);
         let reference = (rank == 0 && world > 1).then(|| reference_step(&m, &optim, &cfg, &global, &device));
-        let (next, _) = train_step(m, &mut optim, &cfg, &shard(&global, rank, world), LR, None, &device).unwrap();
+        let (next, _) = train_step(
+            m,
+            &mut optim,
+            &cfg,
+            &shard(&global, rank, world),
+            LR,
+            None,
+            &device,
+            group,
+        )
+        .unwrap();
         m = next;
         steps.push((before, snapshot(&m), reference));
     }
@@ -279,13 +289,7 @@ fn in_threads(world: usize, settings: Settings) -> Vec<Run> {
     let handles: Vec<_> = ThreadGroup::new(world)
         .into_iter()
         .zip(models)
-        .map(|(rank, m)| {
-            std::thread::spawn(move || {
-                let r = rank.rank();
-                let _installed = memseg_dist::install(Rc::new(rank), settings);
-                train_from(m, r, world)
-            })
-        })
+        .map(|(rank, m)| std::thread::spawn(move || train_from(m, &Group::new(Arc::new(rank), settings))))
         .collect();
     handles.into_iter().map(|h| h.join().unwrap()).collect()
 }
@@ -330,9 +334,9 @@ fn mpi_rank() {
         return;
     };
     let world = memseg_dist::mpi::MpiWorld::init().expect("MPI");
-    let (rank, size) = (world.rank(), world.world());
-    let _installed = memseg_dist::install(Rc::new(world), Settings::default());
-    let json = serde_json::to_vec(&summarize(&train(rank, size))).unwrap();
+    let rank = world.rank();
+    let group = Group::new(Arc::new(world), Settings::default());
+    let json = serde_json::to_vec(&summarize(&train(&group))).unwrap();
     std::fs::write(Path::new(&out).join(format!("rank{rank}.json")), json).unwrap();
 }
 

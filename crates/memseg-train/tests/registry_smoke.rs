@@ -5,6 +5,7 @@
 use burn::tensor::Device;
 use memseg_data::loader::Batch;
 use memseg_models::registry::all_names;
+use memseg_nn::dist::Group;
 use memseg_train::Config;
 use memseg_train::checkpoint::build_model;
 use memseg_train::trainer::{compute_loss, optimizer, train_step};
@@ -59,13 +60,13 @@ fn every_registered_network_learns_a_fixed_batch() {
         let mut model = build_model(&cfg, &device).unwrap();
         let measure = |m: &memseg_models::Segmentor| {
             device.seed(11);
-            compute_loss(m, &cfg, &batch, None, &device).1.main
+            compute_loss(m, &cfg, &batch, None, &device, &Group::solo()).1.main
         };
         let _ = measure(&model); // materialise lazily initialised parameters first
         let before = measure(&model);
         let mut optim = optimizer(&cfg);
         for _ in 0..3 {
-            model = train_step(model, &mut optim, &cfg, &batch, 0.01, None, &device)
+            model = train_step(model, &mut optim, &cfg, &batch, 0.01, None, &device, &Group::solo())
                 .unwrap()
                 .0;
         }

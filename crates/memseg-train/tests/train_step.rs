@@ -6,6 +6,7 @@ use memseg_data::loader::Batch;
 use memseg_models::Segmentor;
 use memseg_models::heads::Decoder;
 use memseg_models::segmentor::Encoder;
+use memseg_nn::dist::Group;
 use memseg_test_support::f32_values as values;
 use memseg_train::Config;
 use memseg_train::checkpoint::build_model;
@@ -63,7 +64,17 @@ fn gamma_moves_only_when_trained() {
         let model = build_model(&cfg, &device).unwrap();
         let before = values(model.memory.as_ref().unwrap().gamma.val())[0];
         assert!((before - 0.1).abs() < 1e-7);
-        let (model, _) = train_step(model, &mut optimizer(&cfg), &cfg, &batch(), 0.01, None, &device).unwrap();
+        let (model, _) = train_step(
+            model,
+            &mut optimizer(&cfg),
+            &cfg,
+            &batch(),
+            0.01,
+            None,
+            &device,
+            &Group::solo(),
+        )
+        .unwrap();
         let after = values(model.memory.as_ref().unwrap().gamma.val())[0];
         assert_eq!(
             before != after,
@@ -83,15 +94,25 @@ fn step_installs_written_items_and_applies_ten_times_the_rate_to_heads() {
     let model = build_model(&cfg, &device).unwrap();
     // Parameters initialise lazily from the same generator as dropout: materialise them first,
     // then give the probe and the step the same dropout masks.
-    let _ = compute_loss(&model, &cfg, &batch(), None, &device);
+    let _ = compute_loss(&model, &cfg, &batch(), None, &device, &Group::solo());
     device.seed(7);
-    let (loss, _, expected_items) = compute_loss(&model, &cfg, &batch(), None, &device);
+    let (loss, _, expected_items) = compute_loss(&model, &cfg, &batch(), None, &device, &Group::solo());
     let grads = loss.backward();
     let g_stem = values(stem(&model).grad(&grads).unwrap());
     let g_cls = values(classifier(&model).grad(&grads).unwrap());
     let (w_stem, w_cls) = (values(stem(&model)), values(classifier(&model)));
     device.seed(7);
-    let (model, parts) = train_step(model, &mut optimizer(&cfg), &cfg, &batch(), lr, None, &device).unwrap();
+    let (model, parts) = train_step(
+        model,
+        &mut optimizer(&cfg),
+        &cfg,
+        &batch(),
+        lr,
+        None,
+        &device,
+        &Group::solo(),
+    )
+    .unwrap();
     assert!(parts.all_finite());
     let items = values(model.memory.as_ref().unwrap().items.val());
     let expected = values(expected_items.unwrap());

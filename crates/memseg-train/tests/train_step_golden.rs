@@ -14,6 +14,7 @@ use memseg_data::loader::Batch;
 use memseg_models::formula::{fill_by_formula, tensor_ids};
 use memseg_models::heads::Decoder;
 use memseg_nn::compare::agreement_f64;
+use memseg_nn::dist::Group;
 use memseg_test_support::{floats, parse_fixture};
 use memseg_train::Config;
 use memseg_train::checkpoint::{build_model, pack_tensors};
@@ -220,7 +221,7 @@ fn two_steps_match_pytorch() {
             "poly LR of step {step}"
         );
         let w0 = weights(&model);
-        let grads = gradients(&model, &cfg, &batch, None, &device).unwrap();
+        let grads = gradients(&model, &cfg, &batch, None, &device, &Group::solo()).unwrap();
         for (i, key) in ["loss", "main", "aux", "triplet", "compact"].iter().enumerate() {
             let want = reference[*key].as_f64().unwrap();
             note("losses", key, (grads.parts.to_array()[i] - want).abs() / want.abs());

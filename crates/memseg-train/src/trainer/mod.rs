@@ -33,6 +33,7 @@ use memseg_data::SegDataset;
 use memseg_data::loader::{Batch, TrainLoader, batches_per_epoch};
 use memseg_data::palette::Palette;
 use memseg_models::Segmentor;
+use memseg_nn::dist::{Collective, Group, Solo};
 pub use run_dir::{checkpoint_bytes_needed, preflight};
 pub use run_log::{RUN_LOG_FILE, RunLog};
 use sinks::{Console, MetricsSink};
@@ -57,6 +58,10 @@ pub struct TrainOptions {
     pub batch_hook: Option<Box<dyn Fn(usize, &mut Batch) + Send + Sync>>,
     /// Where to train (default: the CPU, Burn Flex); autodiff is added here.
     pub device: Option<Device>,
+    /// The data-parallel rank this run is ([`crate::launch::train_data_parallel`]'s threads, or
+    /// an MPI process); `None`: one process. What the ranks synchronise is the config's
+    /// (`train.sync_batch_norm`, `train.sync_memory`).
+    pub collective: Option<Arc<dyn Collective>>,
 }
 
 /// The outcome of [`train`].
@@ -138,8 +143,9 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
     memseg_nn::alloc::keep_freed_memory();
     // Data-parallel ranks (memseg_dist): each trains on its share of every global batch; rank 0
     // alone writes the run folder, and every rank reads the same checkpoint to resume.
-    let collective = memseg_nn::dist::current();
-    let (rank, world) = (collective.rank(), collective.world());
+    let collective = opts.collective.clone().unwrap_or_else(|| Arc::new(Solo));
+    let group = Group::new(collective, cfg.train.distributed());
+    let (rank, world) = (group.rank(), group.world());
     let lead = rank == 0;
     if cfg.train.batch_size < world {
         bail!(
@@ -174,10 +180,10 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         )?;
     }
     // Every rank has checked the folder before rank 0 changes it.
-    collective.barrier();
+    group.barrier();
     let start = start::starting_state(cfg, run_dir, opts, initial, &device, lead)?;
     // Every rank starts from rank 0's state (a no-op with one rank).
-    let model = crate::parallel::broadcast_from_rank0(start.model);
+    let model = crate::parallel::broadcast_from_rank0(start.model, &group);
     let mut runlog = if lead { RunLog::open(run_dir)? } else { RunLog::silent() };
     for n in &start.notes {
         runlog.info(n);
@@ -204,7 +210,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         &model,
         train.len(),
         per_epoch,
-        world,
+        &group,
         pos.iteration,
     ));
     let bar = if lead {
@@ -228,8 +234,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         run_dir,
         opts,
         lead,
-        rank,
-        world,
+        group: group.clone(),
         base,
         device,
         model: Some(model),
@@ -259,7 +264,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
     // one process (the demo's six) do not pile up their heaps.
     memseg_nn::alloc::release_freed_memory();
     // No rank returns (and, under MPI, finalises) before rank 0 has written the results.
-    collective.barrier();
+    group.barrier();
     Ok(result)
 }
 
@@ -269,9 +274,10 @@ fn describe_start(
     model: &Segmentor,
     images: usize,
     per_epoch: usize,
-    world: usize,
+    group: &Group,
     iteration: usize,
 ) -> String {
+    let world = group.world();
     format!(
         "training {} ({} trainable parameters) on {images} images: {} epochs x {per_epoch} iterations, batch {}{}, crop {:?}{}",
         cfg.model.name,
@@ -279,7 +285,7 @@ fn describe_start(
         cfg.train.epochs,
         cfg.train.batch_size,
         if world > 1 {
-            let s = memseg_nn::dist::settings();
+            let s = group.settings();
             format!(
                 " over {world} data-parallel ranks ({} batch norm, {} memory write)",
                 if s.sync_batch_norm { "synchronised" } else { "per-rank" },
@@ -304,8 +310,8 @@ struct Run<'a> {
     run_dir: &'a Path,
     opts: &'a TrainOptions,
     lead: bool,
-    rank: usize,
-    world: usize,
+    /// The data-parallel ranks this run is one of.
+    group: Group,
     /// The device without autodiff (validation runs there).
     base: Device,
     device: Device,
@@ -348,8 +354,8 @@ impl Run<'_> {
     /// rank (a signal may reach the ranks at different steps: they stop together).
     fn should_stop(&self) -> bool {
         let mut requested = self.opts.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst));
-        if self.world > 1 {
-            requested = memseg_nn::dist::sum_scalar(f64::from(u8::from(requested))) > 0.0;
+        if self.group.world() > 1 {
+            requested = memseg_nn::dist::sum_scalar(&self.group, f64::from(u8::from(requested))) > 0.0;
         }
         self.opts.stop_after.is_some_and(|n| self.pos.iteration >= n) || requested
     }
@@ -365,7 +371,7 @@ impl Run<'_> {
             self.pos.epoch,
             self.pos.batch_in_epoch,
             cfg.train.prefetch,
-            (self.rank, self.world),
+            (self.group.rank(), self.group.world()),
         );
         loop {
             if self.should_stop() {
@@ -391,8 +397,9 @@ impl Run<'_> {
         let lr = poly_lr(cfg.train.base_lr, iteration, self.total, cfg.train.poly_power);
         let t1 = Instant::now();
         // Ranks other than 0 draw their own dropout masks.
-        self.device
-            .seed(step_seed(cfg.train.seed, iteration) ^ (self.rank as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        self.device.seed(
+            step_seed(cfg.train.seed, iteration) ^ (self.group.rank() as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+        );
         let model = self.model.take().expect("the model is back after every step");
         let (model, parts) = match train_step(
             model,
@@ -402,6 +409,7 @@ impl Run<'_> {
             lr,
             self.class_weights.as_ref(),
             &self.device,
+            &self.group,
         ) {
             Ok(v) => v,
             Err(e) => {
