@@ -1,6 +1,6 @@
 //! The runtime's GEMM picks its kernels at run time from the CPU's features (AVX-512, AVX2+FMA,
-//! or the SSE2 baseline every x86-64 has), so one binary runs on any x86-64. This machine has
-//! AVX-512, so the other two paths are forced by running this test binary again under
+//! or the SSE2 baseline every x86-64 has), so one binary runs on any x86-64. The native run takes
+//! this machine's widest path; the older ones are forced by running this test binary again under
 //! qemu-x86_64 with an older CPU model (Haswell: AVX2 without AVX-512; qemu64: SSE2 only). Each
 //! run checks which features the process sees and that the runtime still matches Burn.
 
@@ -9,20 +9,12 @@ use memseg_models::formula::fill_by_formula;
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_nn::compare::agreement;
 use memseg_runtime::{FastModel, Feat};
-use std::process::Command;
+use memseg_test_support::{assert_expected_cpu, rerun_on_older_cpus};
 
 /// About 20x the worst measured on any path (5.3e-7, docs/runtime.md).
 const TOL: f64 = 1e-5;
 /// Convolutions of every kind: depthwise, 1x1 on the row-chunk path, dilated im2col tiles.
 const MODELS: [&str; 2] = ["mobilenetv2-os16-upsampling-mem", "resnet18-os8-deeplabv3-mem"];
-
-fn features() -> (bool, bool, bool) {
-    (
-        std::arch::is_x86_feature_detected!("avx512f"),
-        std::arch::is_x86_feature_detected!("avx2"),
-        std::arch::is_x86_feature_detected!("fma"),
-    )
-}
 
 fn matches_burn(name: &str) -> f64 {
     let device = Device::flex();
@@ -54,13 +46,7 @@ fn matches_burn(name: &str) -> f64 {
 #[test]
 #[ignore = "run by forced_cpu_paths under qemu-x86_64"]
 fn runtime_matches_burn_on_this_cpu() {
-    let (avx512, avx2, fma) = features();
-    println!("features: avx512f={avx512} avx2={avx2} fma={fma}");
-    match std::env::var("MEMSEG_EXPECT_CPU").as_deref() {
-        Ok("avx2") => assert!(avx2 && fma && !avx512, "expected AVX2+FMA without AVX-512"),
-        Ok("baseline") => assert!(!avx2 && !fma && !avx512, "expected the SSE2 baseline only"),
-        _ => {}
-    }
+    println!("features: {}", assert_expected_cpu());
     for name in MODELS {
         let rel = matches_burn(name);
         println!("{name}: relative difference {rel:.2e}");
@@ -68,55 +54,11 @@ fn runtime_matches_burn_on_this_cpu() {
     }
 }
 
-fn qemu() -> Option<&'static str> {
-    let found = Command::new("qemu-x86_64")
-        .arg("--version")
-        .output()
-        .is_ok_and(|o| o.status.success());
-    found.then_some("qemu-x86_64")
-}
-
 #[test]
 fn forced_cpu_paths() {
     // The native run: this machine's widest path.
-    let (avx512, ..) = features();
     for name in MODELS {
         assert!(matches_burn(name) <= TOL, "{name} on the native CPU");
     }
-    let Some(qemu) = qemu() else {
-        // CI installs qemu-user and sets MEMSEG_REQUIRE_QEMU, so there this cannot be skipped.
-        assert!(
-            std::env::var_os("MEMSEG_REQUIRE_QEMU").is_none(),
-            "qemu-x86_64 not found (apt install qemu-user)"
-        );
-        eprintln!("SKIPPED the AVX2 and SSE2 paths: qemu-x86_64 not found (apt install qemu-user)");
-        return;
-    };
-    eprintln!("native: avx512f={avx512}");
-    let exe = std::env::current_exe().unwrap();
-    for (cpu, expect) in [("Haswell", "avx2"), ("qemu64", "baseline")] {
-        let out = Command::new(qemu)
-            .args(["-cpu", cpu])
-            .arg(&exe)
-            .args([
-                "--exact",
-                "runtime_matches_burn_on_this_cpu",
-                "--ignored",
-                "--nocapture",
-            ])
-            .env("MEMSEG_EXPECT_CPU", expect)
-            .output()
-            .unwrap();
-        let text = format!(
-            "{}{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        );
-        eprintln!("--- qemu -cpu {cpu}:\n{text}");
-        assert!(out.status.success(), "qemu -cpu {cpu} ({expect}) failed:\n{text}");
-        assert!(
-            text.contains("1 passed"),
-            "qemu -cpu {cpu}: the emulated test did not run:\n{text}"
-        );
-    }
+    rerun_on_older_cpus(&["--exact", "runtime_matches_burn_on_this_cpu", "--ignored"]);
 }

@@ -34,3 +34,81 @@ pub fn f64_values<const D: usize>(t: Tensor<D>) -> Vec<f64> {
         .try_to_vec::<f64>()
         .expect("a float tensor")
 }
+
+/// The older x86-64 CPU models the SIMD paths are forced on, each with the path it must take:
+/// Haswell has AVX2 and FMA without AVX-512, qemu64 only the SSE2 baseline. (This project's
+/// machines have AVX2 or AVX-512 natively; qemu's emulator offers no AVX-512 model, so that
+/// path runs only where the CPU has it.)
+pub const OLDER_CPUS: [(&str, &str); 2] = [("Haswell", "avx2"), ("qemu64", "baseline")];
+
+/// The variable that tells a test in an emulated process which path the CPU model gives it.
+pub const EXPECT_CPU: &str = "MEMSEG_EXPECT_CPU";
+
+/// In a process started by [`rerun_on_older_cpus`]: asserts that the CPU has the features of the
+/// model it was started under (a no-op in a plain run); returns what it found, for the log.
+pub fn assert_expected_cpu() -> String {
+    let (avx512, avx2, fma) = (
+        std::arch::is_x86_feature_detected!("avx512f"),
+        std::arch::is_x86_feature_detected!("avx2"),
+        std::arch::is_x86_feature_detected!("fma"),
+    );
+    match std::env::var(EXPECT_CPU).as_deref() {
+        Ok("avx2") => assert!(avx2 && fma && !avx512, "expected AVX2+FMA without AVX-512"),
+        Ok("baseline") => assert!(!avx2 && !fma && !avx512, "expected the SSE2 baseline only"),
+        _ => {}
+    }
+    format!("avx512f={avx512} avx2={avx2} fma={fma}")
+}
+
+/// Runs this test binary again under qemu-x86_64 for each of [`OLDER_CPUS`], with [`EXPECT_CPU`]
+/// set and the libtest arguments `args` (test name filters, `--exact`, `--ignored`, `--skip`),
+/// and asserts that every test those arguments select (as `--list` counts them natively) ran
+/// there and passed. Skips when qemu-x86_64 is missing, unless `MEMSEG_REQUIRE_QEMU` is set (CI
+/// sets it).
+pub fn rerun_on_older_cpus(args: &[&str]) {
+    use std::process::Command;
+    let found = Command::new("qemu-x86_64")
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !found {
+        assert!(
+            std::env::var_os("MEMSEG_REQUIRE_QEMU").is_none(),
+            "qemu-x86_64 not found (apt install qemu-user)"
+        );
+        eprintln!("SKIPPED the AVX2 and SSE2 paths: qemu-x86_64 not found (apt install qemu-user)");
+        return;
+    }
+    let exe = std::env::current_exe().expect("the test binary's path");
+    let listed = Command::new(&exe)
+        .args(args)
+        .arg("--list")
+        .output()
+        .expect("listing this binary's tests");
+    let selected = String::from_utf8_lossy(&listed.stdout)
+        .lines()
+        .filter(|l| l.ends_with(": test"))
+        .count();
+    assert!(selected > 0, "{args:?} selects no test");
+    for (cpu, expect) in OLDER_CPUS {
+        let mut cmd = Command::new("qemu-x86_64");
+        cmd.args(["-cpu", cpu]).arg(&exe).args(args).arg("--nocapture");
+        let out = cmd.env(EXPECT_CPU, expect).output().expect("running qemu-x86_64");
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        eprintln!("--- qemu -cpu {cpu}:\n{text}");
+        assert!(out.status.success(), "qemu -cpu {cpu} ({expect}) failed:\n{text}");
+        let passed = text
+            .lines()
+            .find_map(|l| l.strip_prefix("test result: ok. "))
+            .and_then(|rest| rest.split(' ').next()?.parse::<usize>().ok())
+            .unwrap_or(0);
+        assert_eq!(
+            passed, selected,
+            "qemu -cpu {cpu}: {passed} tests passed of the {selected} selected:\n{text}"
+        );
+    }
+}
