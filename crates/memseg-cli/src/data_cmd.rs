@@ -6,17 +6,14 @@ use clap::{Args, Subcommand};
 use memseg_data::DatasetKind;
 use memseg_data::augment::AugmentConfig;
 use memseg_data::check::{check_split, class_weights_toml, enet_class_weights};
-use memseg_data::convert::{LabelTarget, convert_label, label_files};
-use memseg_data::dataset::{LabelEncoding, Sample, SegDataset};
+use memseg_data::convert::{LabelTarget, convert_label, label_files, named_palette, rellis_raw_ids};
 use memseg_data::folder::ClassFile;
-use memseg_data::io::{atomic_write, encode_png_gray, write_png_rgb};
+use memseg_data::layout_frames::{FrameLayout, write_frames};
 use memseg_data::loader::TrainLoader;
-use memseg_data::palette::{IGNORE, Palette};
-use memseg_data::rellis::{self, RellisMapping};
-use memseg_data::synth::{Lighting, render_frame};
+use memseg_data::rellis;
 use memseg_train::Config;
 use memseg_train::data::{palette_for, scan_splits};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -232,20 +229,10 @@ pub fn convert(a: ConvertArgs) -> Result<()> {
     } else if let Some(c) = &a.classes {
         ClassFile::load(c)?.palette
     } else {
-        match a.palette.as_str() {
-            "rugd" => Palette::rugd(),
-            "rellis" => rellis::palette(RellisMapping::Memseg),
-            "rellis-benchmark" => rellis::palette(RellisMapping::Benchmark),
-            other => bail!("--palette {other}: expected rugd, rellis or rellis-benchmark"),
-        }
+        named_palette(&a.palette).context("--palette")?
     };
     let raw = if a.rellis_raw {
-        let mapping = match a.palette.as_str() {
-            "rellis" => RellisMapping::Memseg,
-            "rellis-benchmark" => RellisMapping::Benchmark,
-            other => bail!("--rellis-raw needs --palette rellis or rellis-benchmark, not {other}"),
-        };
-        Some(rellis::id_map(mapping, false, false)?)
+        Some(rellis_raw_ids(&a.palette).context("--rellis-raw")?)
     } else {
         None
     };
@@ -320,70 +307,6 @@ fn cpu_seconds() -> Option<f64> {
 
 /// Writes `n` generated frames in the RUGD layout (PNG images, colour labels) or the RELLIS one
 /// (JPEG images, raw-id labels) and returns the dataset over them.
-fn bench_tree(dir: &Path, rellis_layout: bool, w: usize, h: usize, n: usize) -> Result<SegDataset> {
-    let rugd = Palette::rugd();
-    let light = Lighting {
-        exposure: 1.0,
-        gamma: 1.0,
-        temperature: 0.0,
-        shadow_prob: 0.3,
-        shadow_strength: 0.5,
-        bad_exposure_prob: 0.0,
-    };
-    // RUGD train id -> RELLIS raw id of the same name (dirt when RELLIS has no such class).
-    let raw_of: Vec<u8> = rugd
-        .classes
-        .iter()
-        .map(|c| rellis::CLASSES.iter().find(|r| r.2 == c.name).map_or(1, |r| r.0))
-        .collect();
-    let mut samples = Vec::new();
-    for f in 0..n {
-        let (img, ids) = render_frame(&rugd, 7, f, n, w, h, &light);
-        let stem = format!("frame{f:06}-0");
-        let (image, label) = if rellis_layout {
-            let seq = dir.join("00000");
-            let image = seq.join(rellis::IMAGE_DIR).join(format!("{stem}.jpg"));
-            let mut jpg = Vec::new();
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpg, 90)
-                .encode_image(&img)
-                .context("JPEG encoding failed")?;
-            atomic_write(&image, &jpg)?;
-            let raw: Vec<u8> = ids
-                .iter()
-                .map(|&t| if t == IGNORE { rellis::VOID } else { raw_of[t as usize] })
-                .collect();
-            let label = seq.join(rellis::LABEL_DIR).join(format!("{stem}.png"));
-            atomic_write(&label, &encode_png_gray(w as u32, h as u32, &raw)?)?;
-            (image, label)
-        } else {
-            let image = dir.join("frames").join(format!("{stem}.png"));
-            write_png_rgb(&image, &img)?;
-            let mut color = image::RgbImage::new(w as u32, h as u32);
-            for (p, &t) in color.pixels_mut().zip(&ids) {
-                p.0 = rugd.color_of(t);
-            }
-            let label = dir.join("labels").join(format!("{stem}.png"));
-            write_png_rgb(&label, &color)?;
-            (image, label)
-        };
-        samples.push(Sample { image, label });
-    }
-    let (palette, encoding) = if rellis_layout {
-        (
-            rellis::palette(RellisMapping::Memseg),
-            LabelEncoding::Remap(Arc::new(rellis::id_map(RellisMapping::Memseg, false, false)?)),
-        )
-    } else {
-        (rugd, LabelEncoding::Color)
-    };
-    Ok(SegDataset {
-        root: dir.to_path_buf(),
-        samples,
-        palette,
-        encoding,
-    })
-}
-
 pub fn bench(a: BenchDataArgs) -> Result<()> {
     if a.frames < a.batch || a.batch == 0 {
         bail!("--frames must be at least --batch (and --batch at least 1)");
@@ -398,8 +321,8 @@ pub fn bench(a: BenchDataArgs) -> Result<()> {
     };
     let mut rows = Vec::new();
     let result = (|| -> Result<()> {
-        for (layout, rellis_layout, w, h) in [("RUGD", false, 688, 550), ("RELLIS-3D", true, 1920, 1200)] {
-            let ds = Arc::new(bench_tree(&tmp.join(layout), rellis_layout, w, h, a.frames)?);
+        for (layout, w, h) in [(FrameLayout::Rugd, 688, 550), (FrameLayout::Rellis, 1920, 1200)] {
+            let ds = Arc::new(write_frames(&tmp.join(layout.name()), layout, w, h, a.frames)?);
             // One untimed pass: the files are in the page cache and every pair is known to load.
             for i in 0..ds.len() {
                 ds.load(i)?;
@@ -421,7 +344,7 @@ pub fn bench(a: BenchDataArgs) -> Result<()> {
                 let seconds = t.elapsed().as_secs_f64();
                 let cpu_utilisation = cpu0.zip(cpu_seconds()).map(|(a, b)| (b - a) / seconds);
                 rows.push(BenchRow {
-                    layout: layout.into(),
+                    layout: layout.name().into(),
                     width: w,
                     height: h,
                     threads,

@@ -4,6 +4,7 @@
 use crate::dataset::{IdMap, colors_to_ids, decode_ids, unknown_error};
 use crate::io::{RawLabel, atomic_write, encode_png_gray, read_label, write_png_rgb};
 use crate::palette::{IGNORE, Palette};
+use crate::rellis::{self, RellisMapping};
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 
@@ -14,6 +15,38 @@ pub enum LabelTarget {
     Ids,
     /// An RGB PNG of the class colours (ignore: the palette's first void colour).
     Colors,
+}
+
+/// The palettes label files can be converted with, by the names `memseg data convert
+/// --palette` takes.
+pub const PALETTE_NAMES: [&str; 3] = ["rugd", "rellis", "rellis-benchmark"];
+
+fn rellis_mapping(name: &str) -> Option<RellisMapping> {
+    match name {
+        "rellis" => Some(RellisMapping::Memseg),
+        "rellis-benchmark" => Some(RellisMapping::Benchmark),
+        _ => None,
+    }
+}
+
+/// The palette named `name` (one of [`PALETTE_NAMES`]): RUGD's 24 classes, or RELLIS-3D's 19 in
+/// memseg's or the benchmark's mapping.
+pub fn named_palette(name: &str) -> Result<Palette> {
+    if name == "rugd" {
+        return Ok(Palette::rugd());
+    }
+    match rellis_mapping(name) {
+        Some(mapping) => Ok(rellis::palette(mapping)),
+        None => bail!("palette {name}: expected {}", PALETTE_NAMES.join(", ")),
+    }
+}
+
+/// The table from RELLIS-3D's raw ids to the train ids of the RELLIS palette named `name`.
+pub fn rellis_raw_ids(name: &str) -> Result<IdMap> {
+    match rellis_mapping(name) {
+        Some(mapping) => rellis::id_map(mapping, false, false),
+        None => bail!("raw RELLIS-3D ids need the rellis or rellis-benchmark palette, not {name}"),
+    }
 }
 
 /// The label files `input` names with where each goes under `out`: every PNG under a folder
@@ -112,4 +145,21 @@ pub fn convert_label(
         p.0 = if v == IGNORE { void } else { palette.color_of(v) };
     }
     write_png_rgb(dst, &img)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn palettes_by_name_and_their_errors() {
+        assert_eq!(named_palette("rugd").unwrap().num_classes(), 24);
+        assert_eq!(named_palette("rellis").unwrap().num_classes(), 19);
+        assert_eq!(named_palette("rellis-benchmark").unwrap().num_classes(), 19);
+        let e = named_palette("cityscapes").unwrap_err().to_string();
+        assert!(e.contains("cityscapes") && e.contains("rellis-benchmark"), "{e}");
+        assert!(rellis_raw_ids("rellis").is_ok());
+        let e = rellis_raw_ids("rugd").unwrap_err().to_string();
+        assert!(e.contains("not rugd"), "{e}");
+    }
 }

@@ -7,6 +7,7 @@ pub mod dataset;
 pub mod folder;
 pub mod io;
 pub mod kind;
+pub mod layout_frames;
 pub mod loader;
 pub mod palette;
 pub mod photometric;
