@@ -192,32 +192,32 @@ fn runs(data: &[f32], c: usize, (b, ch, plane): (usize, usize, usize)) -> impl I
     (0..b).map(move |i| &data[(i * ch + c) * plane..][..plane])
 }
 
-/// One image's run of a channel in an output being written: (image, its values).
-type ImageRun<'a> = (usize, &'a mut [MaybeUninit<f32>]);
-
-/// A `b x ch x plane` tensor whose every value `f(c, image, run)` writes, channel by channel in
-/// parallel. It is not zeroed first: at training sizes that pass over memory cost as much as
-/// one of the operation's own.
-fn per_channel_write(
+/// A `b x ch x plane` tensor written channel by channel in parallel: `f(c, runs)` is handed
+/// channel `c`'s run of every image, in image order, writes every value of each, and returns
+/// the channel's result. The output is not zeroed first: at training sizes that pass over
+/// memory costs as much as one of the operation's own. One task per channel reads the channel's
+/// inputs for its statistics and again for its output, so the second read finds them in cache
+/// (a channel's share of a training tensor is a few hundred KB; the whole tensor is not).
+fn per_channel<T: Send>(
     (b, ch, plane): (usize, usize, usize),
-    f: impl Fn(usize, usize, &mut [MaybeUninit<f32>]) + Sync,
-) -> Vec<f32> {
+    f: impl Fn(usize, &mut [&mut [MaybeUninit<f32>]]) -> T + Sync,
+) -> (Vec<f32>, Vec<T>) {
     let len = b * ch * plane;
     let mut out: Vec<f32> = Vec::with_capacity(len);
     // The output's channel runs are disjoint slices; collect them per channel, then fill.
-    let mut by_channel: Vec<Vec<ImageRun>> = (0..ch).map(|_| Vec::with_capacity(b)).collect();
+    let mut by_channel: Vec<Vec<&mut [MaybeUninit<f32>]>> = (0..ch).map(|_| Vec::with_capacity(b)).collect();
     for (k, run) in out.spare_capacity_mut()[..len].chunks_mut(plane).enumerate() {
-        by_channel[k % ch].push((k / ch, run));
+        by_channel[k % ch].push(run);
     }
-    by_channel.into_par_iter().enumerate().for_each(|(c, channel_runs)| {
-        for (image, run) in channel_runs {
-            f(c, image, run);
-        }
-    });
-    // SAFETY: the runs cover all `len` values, and `f` writes each of its run's values (the
+    let results = by_channel
+        .into_par_iter()
+        .enumerate()
+        .map(|(c, mut channel_runs)| f(c, &mut channel_runs))
+        .collect();
+    // SAFETY: the runs cover all `len` values, and `f` writes each of its runs' values (the
     // callers' loops run over the whole run).
     unsafe { out.set_len(len) };
-    out
+    (out, results)
 }
 
 impl FusedBatchNorm for Flex {
@@ -233,27 +233,23 @@ impl FusedBatchNorm for Flex {
         let n = (b * plane) as f64;
         let (xs, gs, bs) = (values(&x), values(&gamma), values(&beta));
         // Per channel, sums shifted by the channel's first value (no cancellation when the
-        // mean is large against the spread): mean and biased variance.
-        let stats: Vec<(f32, f32)> = (0..ch)
-            .into_par_iter()
-            .map(|c| {
-                let shift = xs[c * plane];
-                let (mut s1, mut s2) = (0.0f64, 0.0f64);
-                for run in runs(&xs, c, dims) {
-                    let (a, q) = shifted_sums(run, shift);
-                    s1 += a;
-                    s2 += q;
-                }
-                let mean = s1 / n;
-                ((shift as f64 + mean) as f32, (s2 / n - mean * mean).max(0.0) as f32)
-            })
-            .collect();
-        let y = per_channel_write(dims, |c, image, out| {
-            let (mean, var) = stats[c];
+        // mean is large against the spread): mean and biased variance; then the output.
+        let (y, stats) = per_channel(dims, |c, outs| {
+            let shift = xs[c * plane];
+            let (mut s1, mut s2) = (0.0f64, 0.0f64);
+            for run in runs(&xs, c, dims) {
+                let (a, q) = shifted_sums(run, shift);
+                s1 += a;
+                s2 += q;
+            }
+            let m = s1 / n;
+            let (mean, var) = ((shift as f64 + m) as f32, (s2 / n - m * m).max(0.0) as f32);
             let scale = gs[c] / (var as f64 + op.epsilon).sqrt() as f32;
             let shift = bs[c] - mean * scale;
-            let src = &xs[(image * ch + c) * plane..][..plane];
-            affine_act(out, src, scale, shift, op.activation);
+            for (out, src) in outs.iter_mut().zip(runs(&xs, c, dims)) {
+                affine_act(out, src, scale, shift, op.activation);
+            }
+            (mean, var)
         });
         let (mean, var): (Vec<f32>, Vec<f32>) = stats.into_iter().unzip();
         (tensor(y, &shape), tensor(mean, &[ch]), tensor(var, &[ch]))
@@ -288,26 +284,23 @@ fn batch_norm_act_backward(
         .iter()
         .map(|&v| (1.0 / (v as f64 + op.epsilon).sqrt()) as f32)
         .collect();
-    // dz = dy where the activation passes; dβ = Σ dz, dγ = Σ dz · x̂.
-    let sums: Vec<(f64, f64)> = (0..ch)
-        .into_par_iter()
-        .map(|c| {
-            let (mut dbeta, mut dgamma) = (0.0f64, 0.0f64);
-            for ((xr, yr), dyr) in runs(&xs, c, dims).zip(runs(&ys, c, dims)).zip(runs(&dys, c, dims)) {
-                let (a, q) = gradient_sums(act, xr, yr, dyr, ms[c]);
-                dbeta += a;
-                dgamma += q;
-            }
-            (dbeta, dgamma * inv_std[c] as f64)
-        })
-        .collect();
+    // dz = dy where the activation passes; dβ = Σ dz, dγ = Σ dz · x̂; then
     // dx = γ/σ · (dz − dβ/N − x̂ · dγ/N).
-    let dx = per_channel_write(dims, |c, image, out| {
+    let (dx, sums) = per_channel(dims, |c, outs| {
         let (m, s, g) = (ms[c], inv_std[c], gs[c]);
-        let (mean_dz, mean_dzx) = ((sums[c].0 / n) as f32, (sums[c].1 / n) as f32);
-        let k = (image * ch + c) * plane;
-        let runs = (&xs[k..k + plane], &ys[k..k + plane], &dys[k..k + plane]);
-        input_gradient(out, runs, act, (g * s, mean_dz, m, s * mean_dzx));
+        let (mut dbeta, mut dgamma) = (0.0f64, 0.0f64);
+        for ((xr, yr), dyr) in runs(&xs, c, dims).zip(runs(&ys, c, dims)).zip(runs(&dys, c, dims)) {
+            let (a, q) = gradient_sums(act, xr, yr, dyr, m);
+            dbeta += a;
+            dgamma += q;
+        }
+        let dgamma = dgamma * s as f64;
+        let (mean_dz, mean_dzx) = ((dbeta / n) as f32, (dgamma / n) as f32);
+        let inputs = runs(&xs, c, dims).zip(runs(&ys, c, dims)).zip(runs(&dys, c, dims));
+        for (out, ((xr, yr), dyr)) in outs.iter_mut().zip(inputs) {
+            input_gradient(out, (xr, yr, dyr), act, (g * s, mean_dz, m, s * mean_dzx));
+        }
+        (dbeta, dgamma)
     });
     let dgamma: Vec<f32> = sums.iter().map(|s| s.1 as f32).collect();
     let dbeta: Vec<f32> = sums.iter().map(|s| s.0 as f32).collect();
