@@ -5,11 +5,12 @@
 //! GEMM; with fewer, the images go one after another and each GEMM (and the column copies)
 //! is split over the pool.
 
-use super::gemm::{Operand, gemm};
+use super::gemm::{Operand, gemm, gemm_write};
 use super::geometry::{ConvDims, ConvGeometry};
 use super::im2col::{col2im_channel, im2col_channel};
 use rayon::prelude::*;
 use std::cell::RefCell;
+use std::mem::MaybeUninit;
 
 thread_local! {
     /// This thread's column matrix, kept between calls. At training sizes a column matrix is
@@ -51,10 +52,13 @@ fn im2col(image: &[f32], g: &ConvGeometry, d: &ConvDims, columns: &mut [f32], pa
     }
 }
 
-/// One image's input gradient from its column-matrix gradient.
-fn col2im(columns: &[f32], g: &ConvGeometry, d: &ConvDims, image: &mut [f32], parallel: bool) {
+/// One image's input gradient from its column-matrix gradient (`image` need not be
+/// initialised: it is zeroed, then the columns are added in).
+fn col2im(columns: &[f32], g: &ConvGeometry, d: &ConvDims, image: &mut [MaybeUninit<f32>], parallel: bool) {
     let (plane, rows) = (d.in_plane(), g.taps() * d.out_plane());
-    image.fill(0.0);
+    image.fill(MaybeUninit::new(0.0));
+    // SAFETY: every element was initialised just above.
+    let image = unsafe { &mut *(image as *mut [MaybeUninit<f32>] as *mut [f32]) };
     let each = |(c, dst): (usize, &mut [f32])| col2im_channel(&columns[c * rows..(c + 1) * rows], g, d, dst);
     if parallel {
         image.par_chunks_mut(plane).enumerate().for_each(each);
@@ -65,13 +69,17 @@ fn col2im(columns: &[f32], g: &ConvGeometry, d: &ConvDims, image: &mut [f32], pa
 
 /// Runs `per_image(b, output_b, scratch)` for every image, over the pool or serially (then
 /// `per_image` is told to parallelise inside); `scratch` holds `scratch_len` undefined values.
+/// Returns the output, `batch * out_per_image` values, each of which `per_image` must write:
+/// it is not zeroed first (at training sizes that is a pass over memory of its own).
 fn for_each_image(
     d: &ConvDims,
-    out: &mut [f32],
     out_per_image: usize,
     scratch_len: usize,
-    per_image: impl Fn(usize, &mut [f32], &mut [f32], bool) + Sync,
-) {
+    per_image: impl Fn(usize, &mut [MaybeUninit<f32>], &mut [f32], bool) + Sync,
+) -> Vec<f32> {
+    let len = d.batch * out_per_image;
+    let mut data: Vec<f32> = Vec::with_capacity(len);
+    let out = &mut data.spare_capacity_mut()[..len];
     if images_in_parallel(d) {
         out.par_chunks_mut(out_per_image)
             .enumerate()
@@ -83,15 +91,17 @@ fn for_each_image(
             }
         });
     }
+    // SAFETY: `per_image` wrote every value of every image's chunk (its contract).
+    unsafe { data.set_len(len) };
+    data
 }
 
 /// `y[b, out, oy, ox] = Σ weight[out, in, ky, kx] · x[b, in, oy·s + ky·d − p, ox·s + kx·d − p]`.
 pub fn forward(x: &[f32], weight: &[f32], g: &ConvGeometry, d: &ConvDims) -> Vec<f32> {
     let (cin, cout, plane, out_plane) = (d.in_channels, d.out_channels, d.in_plane(), d.out_plane());
     let k = cin * g.taps();
-    let mut y = vec![0.0; d.batch * cout * out_plane];
     let scratch = if g.is_pointwise() { 0 } else { k * out_plane };
-    for_each_image(d, &mut y, cout * out_plane, scratch, |b, y_b, columns, parallel| {
+    for_each_image(d, cout * out_plane, scratch, |b, y_b, columns, parallel| {
         let x_b = &x[b * cin * plane..(b + 1) * cin * plane];
         let rhs = if g.is_pointwise() {
             Operand::rows(x_b, plane)
@@ -99,40 +109,30 @@ pub fn forward(x: &[f32], weight: &[f32], g: &ConvGeometry, d: &ConvDims) -> Vec
             im2col(x_b, g, d, columns, parallel);
             Operand::rows(columns, out_plane)
         };
-        // SAFETY: weight is cout x k, rhs k x out_plane, both row-major.
-        unsafe {
-            gemm(
-                (cout, out_plane, k),
-                y_b,
-                false,
-                Operand::rows(weight, k),
-                rhs,
-                parallel,
-            )
-        };
-    });
-    y
+        // SAFETY: weight is cout x k, rhs k x out_plane, both row-major; every value of y_b
+        // is written.
+        unsafe { gemm_write((cout, out_plane, k), y_b, Operand::rows(weight, k), rhs, parallel) };
+    })
 }
 
 /// The input gradient: `weightᵀ · grad` per image, folded back onto the input positions.
 pub fn input_grad(weight: &[f32], grad: &[f32], g: &ConvGeometry, d: &ConvDims) -> Vec<f32> {
     let (cin, cout, plane, out_plane) = (d.in_channels, d.out_channels, d.in_plane(), d.out_plane());
     let k = cin * g.taps();
-    let mut dx = vec![0.0; d.batch * cin * plane];
     let scratch = if g.is_pointwise() { 0 } else { k * out_plane };
-    for_each_image(d, &mut dx, cin * plane, scratch, |b, dx_b, columns, parallel| {
+    for_each_image(d, cin * plane, scratch, |b, dx_b, columns, parallel| {
         let grad_b = Operand::rows(&grad[b * cout * out_plane..(b + 1) * cout * out_plane], out_plane);
         let weight_t = Operand::transposed(weight, k);
         if g.is_pointwise() {
-            // SAFETY: weightᵀ is cin x cout here (k = cin), grad_b cout x plane, dx_b cin x plane.
-            unsafe { gemm((cin, plane, cout), dx_b, false, weight_t, grad_b, parallel) };
+            // SAFETY: weightᵀ is cin x cout here (k = cin), grad_b cout x plane, dx_b cin x plane,
+            // every value of it written.
+            unsafe { gemm_write((cin, plane, cout), dx_b, weight_t, grad_b, parallel) };
         } else {
             // SAFETY: weightᵀ is k x cout, grad_b cout x out_plane, columns k x out_plane.
             unsafe { gemm((k, out_plane, cout), columns, false, weight_t, grad_b, parallel) };
             col2im(columns, g, d, dx_b, parallel);
         }
-    });
-    dx
+    })
 }
 
 /// The weight gradient: `Σ_b grad_b · columns_bᵀ`.

@@ -1,5 +1,7 @@
 //! One strided single-precision GEMM call, the building block of every convolution here.
 
+use std::mem::MaybeUninit;
+
 /// A matrix operand: its first element and the distance between neighbours along a row
 /// (`col_stride`) and down a column (`row_stride`), in elements. A transposed view is the same
 /// pointer with the two strides swapped.
@@ -45,12 +47,48 @@ pub(crate) unsafe fn gemm(
     parallel: bool,
 ) {
     assert!(dst.len() >= m * n, "gemm destination smaller than {m} x {n}");
+    // SAFETY: dst holds m x n initialised elements (checked) and is borrowed mutably; the
+    // operands are the caller's contract.
+    unsafe { gemm_raw((m, n, k), dst.as_mut_ptr(), accumulate, lhs, rhs, parallel) }
+}
+
+/// `dst = lhs · rhs` into a destination that need not be initialised: every one of its first
+/// m x n elements is written.
+///
+/// # Safety
+/// As [`gemm`].
+pub(crate) unsafe fn gemm_write(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [MaybeUninit<f32>],
+    lhs: Operand,
+    rhs: Operand,
+    parallel: bool,
+) {
+    assert!(dst.len() >= m * n, "gemm destination smaller than {m} x {n}");
+    // SAFETY: as in `gemm`; without accumulation the destination is only written.
+    unsafe { gemm_raw((m, n, k), dst.as_mut_ptr().cast(), false, lhs, rhs, parallel) }
+}
+
+/// # Safety
+/// `dst` points to m x n elements nothing else accesses during the call (initialised when
+/// `accumulate`), and the operands cover their matrices.
+unsafe fn gemm_raw(
+    (m, n, k): (usize, usize, usize),
+    dst: *mut f32,
+    accumulate: bool,
+    lhs: Operand,
+    rhs: Operand,
+    parallel: bool,
+) {
     if m == 0 || n == 0 {
         return;
     }
     if k == 0 {
         if !accumulate {
-            dst[..m * n].fill(0.0);
+            for i in 0..m * n {
+                // SAFETY: within the m x n elements of the contract.
+                unsafe { dst.add(i).write(0.0) };
+            }
         }
         return;
     }
@@ -59,15 +97,14 @@ pub(crate) unsafe fn gemm(
     } else {
         ::gemm::Parallelism::None
     };
-    // SAFETY: dst holds m x n elements (checked) and is borrowed mutably, so nothing else
-    // touches it; the operands are the caller's contract. dst = alpha·dst + beta·lhs·rhs with
-    // alpha = 1 when accumulating (the old value read) and 0 otherwise (dst only written).
+    // SAFETY: the contract above. dst = alpha·dst + beta·lhs·rhs with alpha = 1 when
+    // accumulating (the old value read) and 0 otherwise (dst only written).
     unsafe {
         ::gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst,
             1,
             n as isize,
             accumulate,
