@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 /// The padded, phase-split layout of one plane: `rows` rows, each `phases` runs of `len`
 /// values; run `q` of row `r` holds padded columns `q, q + s, q + 2s, ...`.
-#[derive(Clone, Copy)]
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
 struct Phased {
     rows: usize,
     phases: usize,
@@ -59,17 +59,25 @@ impl Phased {
         (x0, (x0 + self.pad[1]) / s)
     }
 
-    /// `buf` becomes `plane` (`h x w`) padded and phase-split.
-    fn fill(&self, buf: &mut Vec<f32>, plane: &[f32], [h, w]: [usize; 2]) {
-        buf.clear();
-        buf.resize(self.size(), 0.0);
+    /// `buf` becomes `plane` (`h x w`) padded and phase-split. Only the inside is written when
+    /// `buf` last held a plane of this layout: its padding is still zero.
+    fn fill(&self, buf: &mut PhasedBuf, plane: &[f32], [h, w]: [usize; 2]) {
+        if buf.zeroed_for != Some(*self) {
+            buf.data.clear();
+            buf.data.resize(self.size(), 0.0);
+            buf.zeroed_for = Some(*self);
+        }
         for (y, row) in plane.chunks_exact(w).take(h).enumerate() {
             let r = y + self.pad[0];
             for q in 0..self.phases {
                 let (x0, j0) = self.phase_columns(q);
-                let run = &mut buf[(r * self.phases + q) * self.len..][..self.len];
-                for (dst, &v) in run[j0..].iter_mut().zip(row.iter().skip(x0).step_by(self.phases)) {
-                    *dst = v;
+                let run = &mut buf.data[(r * self.phases + q) * self.len..][..self.len];
+                if self.phases == 1 {
+                    run[j0..j0 + w].copy_from_slice(row);
+                } else {
+                    for (dst, &v) in run[j0..].iter_mut().zip(row.iter().skip(x0).step_by(self.phases)) {
+                        *dst = v;
+                    }
                 }
             }
         }
@@ -110,6 +118,14 @@ impl Phased {
 struct Taps {
     first: Vec<usize>,
     row_step: usize,
+}
+
+/// One plane in a [`Phased`] layout, and the layout whose zero padding it holds (nothing but
+/// [`Phased::fill`] writes it, and that writes only the inside).
+#[derive(Default)]
+struct PhasedBuf {
+    data: Vec<f32>,
+    zeroed_for: Option<Phased>,
 }
 
 crate::multiversion! {
@@ -155,13 +171,17 @@ crate::multiversion! {
 /// `count` planes of `plane` values, each zeroed and then written by `f(index, plane, scratch)`
 /// in its own task (a plane is zeroed while it is in cache, not the whole output up front), with
 /// one scratch buffer per thread.
-fn planes_in_parallel(count: usize, plane: usize, f: impl Fn(usize, &mut [f32], &mut Vec<f32>) + Sync) -> Vec<f32> {
+fn planes_in_parallel<S: Default>(
+    count: usize,
+    plane: usize,
+    f: impl Fn(usize, &mut [f32], &mut S) + Sync,
+) -> Vec<f32> {
     let len = count * plane;
     let mut out: Vec<f32> = Vec::with_capacity(len);
     out.spare_capacity_mut()[..len]
         .par_chunks_mut(plane.max(1))
         .enumerate()
-        .for_each_init(Vec::new, |buf, (index, part)| f(index, init_zeroed(part), buf));
+        .for_each_init(S::default, |buf, (index, part)| f(index, init_zeroed(part), buf));
     // SAFETY: the chunks cover all `len` values and `init_zeroed` initialised each.
     unsafe { out.set_len(len) };
     out
@@ -171,10 +191,10 @@ pub fn forward(x: &[f32], weight: &[f32], g: &ConvGeometry, d: &ConvDims) -> Vec
     let (c, plane, out_plane, taps) = (d.in_channels, d.in_plane(), d.out_plane(), g.taps());
     let layout = Phased::new(g, d);
     let tap_table = layout.taps(g);
-    planes_in_parallel(d.batch * c, out_plane, |bc, out, buf| {
+    planes_in_parallel(d.batch * c, out_plane, |bc, out, buf: &mut PhasedBuf| {
         layout.fill(buf, &x[bc * plane..(bc + 1) * plane], d.in_size);
         let filter = &weight[(bc % c) * taps..][..taps];
-        forward_plane(&tap_table, buf, filter, out, d.out_size[1]);
+        forward_plane(&tap_table, &buf.data, filter, out, d.out_size[1]);
     })
 }
 
@@ -182,7 +202,7 @@ pub fn input_grad(weight: &[f32], grad: &[f32], g: &ConvGeometry, d: &ConvDims) 
     let (c, plane, out_plane, taps) = (d.in_channels, d.in_plane(), d.out_plane(), g.taps());
     let layout = Phased::new(g, d);
     let tap_table = layout.taps(g);
-    planes_in_parallel(d.batch * c, plane, |bc, dst_plane, buf| {
+    planes_in_parallel(d.batch * c, plane, |bc, dst_plane, buf: &mut Vec<f32>| {
         buf.clear();
         buf.resize(layout.size(), 0.0);
         let (dy, filter) = (
@@ -201,14 +221,14 @@ pub fn weight_grad(x: &[f32], grad: &[f32], g: &ConvGeometry, d: &ConvDims) -> V
     let mut dw = vec![0.0; c * taps];
     dw.par_chunks_mut(taps)
         .enumerate()
-        .for_each_init(Vec::new, |buf, (ch, filter_grad)| {
+        .for_each_init(PhasedBuf::default, |buf, (ch, filter_grad)| {
             // f64 partial sums: each tap sums batch x out_plane products.
             let mut sums = vec![0.0f64; taps];
             for b in 0..d.batch {
                 let bc = b * c + ch;
                 layout.fill(buf, &x[bc * plane..(bc + 1) * plane], d.in_size);
                 let dy = &grad[bc * out_plane..(bc + 1) * out_plane];
-                weight_grad_plane(&tap_table, buf, dy, &mut sums, d.out_size[1]);
+                weight_grad_plane(&tap_table, &buf.data, dy, &mut sums, d.out_size[1]);
             }
             filter_grad.iter_mut().zip(&sums).for_each(|(o, s)| *o = *s as f32);
         });
@@ -269,11 +289,17 @@ mod tests {
             };
             let layout = Phased::new(&g, &d);
             let plane: Vec<f32> = (0..n * (n + 1)).map(|i| i as f32 + 1.0).collect();
-            let mut buf = Vec::new();
+            let mut buf = PhasedBuf::default();
             layout.fill(&mut buf, &plane, d.in_size);
             let mut back = vec![0.0; plane.len()];
-            layout.extract(&buf, &mut back, d.in_size);
+            layout.extract(&buf.data, &mut back, d.in_size);
             assert_eq!(back, plane);
+            // Refilled with another plane, only the inside changes: the padding stays zero.
+            let other: Vec<f32> = plane.iter().map(|v| -v).collect();
+            layout.fill(&mut buf, &other, d.in_size);
+            let mut fresh = PhasedBuf::default();
+            layout.fill(&mut fresh, &other, d.in_size);
+            assert_eq!(buf.data, fresh.data);
             for tap in 0..g.taps() {
                 for oy in 0..out[0] {
                     // Within one row's run of its phase.
