@@ -74,19 +74,9 @@ pub fn exp_nonpositive(x: f32) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    /// In the processes [`every_simd_path_passes_the_unit_tests`] starts: the CPU model gives
-    /// the path it should.
-    #[test]
-    fn the_cpu_is_the_expected_one() {
-        println!("features: {}", memseg_test_support::assert_expected_cpu());
-    }
-
-    /// Every unit test of memseg-nn (the fused cross entropy, the depthwise layout, the exp)
-    /// again on the AVX2 and the SSE2 path of the multiversioned loops (under qemu-x86_64).
-    #[test]
-    fn every_simd_path_passes_the_unit_tests() {
-        memseg_test_support::rerun_on_older_cpus(&["--skip", "every_simd_path_passes_the_unit_tests"]);
-    }
+    // Every unit test of memseg-nn (the fused cross entropy, the depthwise layout, the exp)
+    // again on the AVX2 and the SSE2 path of the multiversioned loops (under qemu-x86_64).
+    memseg_test_support::every_simd_path!();
 
     #[test]
     fn exp_nonpositive_is_exp_to_float_precision() {

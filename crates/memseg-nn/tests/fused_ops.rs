@@ -252,16 +252,5 @@ fn bilinear_resize_matches_the_definition_and_burn() {
     }
 }
 
-/// In the processes [`every_simd_path_passes_these_tests`] starts: the CPU model gives the path
-/// it should.
-#[test]
-fn the_cpu_is_the_expected_one() {
-    println!("features: {}", memseg_test_support::assert_expected_cpu());
-}
-
-/// The kernels' loops are compiled for AVX-512, AVX2+FMA and SSE2 and picked at run time: every
-/// test of this file again on the AVX2 and the SSE2 path (under qemu-x86_64).
-#[test]
-fn every_simd_path_passes_these_tests() {
-    memseg_test_support::rerun_on_older_cpus(&["--skip", "every_simd_path_passes_these_tests"]);
-}
+// Every test of this file again on the AVX2 and the SSE2 path (under qemu-x86_64).
+memseg_test_support::every_simd_path!();

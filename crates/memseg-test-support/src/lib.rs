@@ -112,3 +112,26 @@ pub fn rerun_on_older_cpus(args: &[&str]) {
         );
     }
 }
+
+/// Defines, in a test binary (or a unit-test module), the two tests that run its other tests
+/// again on the AVX2 and the SSE2 path: `the_cpu_is_the_expected_one` (which the emulated runs
+/// include, so they check the features they see) and `every_simd_path_passes_these_tests`
+/// (which starts them, [`rerun_on_older_cpus`]).
+#[macro_export]
+macro_rules! every_simd_path {
+    () => {
+        /// In the processes `every_simd_path_passes_these_tests` starts: the CPU model gives
+        /// the path it should.
+        #[test]
+        fn the_cpu_is_the_expected_one() {
+            println!("features: {}", $crate::assert_expected_cpu());
+        }
+
+        /// The loops are compiled for AVX-512, AVX2+FMA and SSE2 and picked at run time: every
+        /// other test here again on the AVX2 and the SSE2 path (under qemu-x86_64).
+        #[test]
+        fn every_simd_path_passes_these_tests() {
+            $crate::rerun_on_older_cpus(&["--skip", "every_simd_path_passes_these_tests"]);
+        }
+    };
+}
