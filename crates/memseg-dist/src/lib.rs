@@ -122,10 +122,6 @@ impl Group {
         self.world() > 1 && self.settings.sync_memory
     }
 
-    pub fn collective(&self) -> &dyn Collective {
-        self.collective.as_ref()
-    }
-
     pub fn all_reduce_sum(&self, buf: &mut [f64]) {
         self.collective.all_reduce_sum(buf);
     }
