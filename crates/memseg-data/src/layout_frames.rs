@@ -31,7 +31,6 @@ impl FrameLayout {
 /// (RUGD colours, or RELLIS-3D raw ids mapped to memseg's 19 classes; a RUGD class RELLIS-3D
 /// lacks becomes dirt).
 pub fn write_frames(dir: &Path, layout: FrameLayout, w: usize, h: usize, n: usize) -> Result<SegDataset> {
-    let rellis_layout = layout == FrameLayout::Rellis;
     let rugd = Palette::rugd();
     let light = Lighting {
         exposure: 1.0,
@@ -51,41 +50,43 @@ pub fn write_frames(dir: &Path, layout: FrameLayout, w: usize, h: usize, n: usiz
     for f in 0..n {
         let (img, ids) = render_frame(&rugd, 7, f, n, w, h, &light);
         let stem = format!("frame{f:06}-0");
-        let (image, label) = if rellis_layout {
-            let seq = dir.join("00000");
-            let image = seq.join(rellis::IMAGE_DIR).join(format!("{stem}.jpg"));
-            let mut jpg = Vec::new();
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpg, 90)
-                .encode_image(&img)
-                .context("JPEG encoding failed")?;
-            atomic_write(&image, &jpg)?;
-            let raw: Vec<u8> = ids
-                .iter()
-                .map(|&t| if t == IGNORE { rellis::VOID } else { raw_of[t as usize] })
-                .collect();
-            let label = seq.join(rellis::LABEL_DIR).join(format!("{stem}.png"));
-            atomic_write(&label, &encode_png_gray(w as u32, h as u32, &raw)?)?;
-            (image, label)
-        } else {
-            let image = dir.join("frames").join(format!("{stem}.png"));
-            write_png_rgb(&image, &img)?;
-            let mut color = image::RgbImage::new(w as u32, h as u32);
-            for (p, &t) in color.pixels_mut().zip(&ids) {
-                p.0 = rugd.color_of(t);
+        let (image, label) = match layout {
+            FrameLayout::Rellis => {
+                let seq = dir.join("00000");
+                let image = seq.join(rellis::IMAGE_DIR).join(format!("{stem}.jpg"));
+                let mut jpg = Vec::new();
+                image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpg, 90)
+                    .encode_image(&img)
+                    .context("JPEG encoding failed")?;
+                atomic_write(&image, &jpg)?;
+                let raw: Vec<u8> = ids
+                    .iter()
+                    .map(|&t| if t == IGNORE { rellis::VOID } else { raw_of[t as usize] })
+                    .collect();
+                let label = seq.join(rellis::LABEL_DIR).join(format!("{stem}.png"));
+                atomic_write(&label, &encode_png_gray(w as u32, h as u32, &raw)?)?;
+                (image, label)
             }
-            let label = dir.join("labels").join(format!("{stem}.png"));
-            write_png_rgb(&label, &color)?;
-            (image, label)
+            FrameLayout::Rugd => {
+                let image = dir.join("frames").join(format!("{stem}.png"));
+                write_png_rgb(&image, &img)?;
+                let mut color = image::RgbImage::new(w as u32, h as u32);
+                for (p, &t) in color.pixels_mut().zip(&ids) {
+                    p.0 = rugd.color_of(t);
+                }
+                let label = dir.join("labels").join(format!("{stem}.png"));
+                write_png_rgb(&label, &color)?;
+                (image, label)
+            }
         };
         samples.push(Sample { image, label });
     }
-    let (palette, encoding) = if rellis_layout {
-        (
+    let (palette, encoding) = match layout {
+        FrameLayout::Rellis => (
             rellis::palette(RellisMapping::Memseg),
             LabelEncoding::Remap(Arc::new(rellis::id_map(RellisMapping::Memseg, false, false)?)),
-        )
-    } else {
-        (rugd, LabelEncoding::Color)
+        ),
+        FrameLayout::Rugd => (rugd, LabelEncoding::Color),
     };
     Ok(SegDataset {
         root: dir.to_path_buf(),

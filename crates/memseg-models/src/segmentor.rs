@@ -189,28 +189,32 @@ impl Segmentor {
 
     /// Inference: logits at the input size (memory read only).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        // Inference reduces across nothing: one rank.
-        let group = &Group::solo();
         let [_, _, h, w] = x.dims();
-        let (_, features) = self.encoder.forward(x, group);
-        let features = match &self.memory {
-            Some(m) => m.read(features),
-            None => features,
-        };
-        resize_bilinear(self.decoder.forward(features, group), [h, w], LOGIT_ALIGN_CORNERS)
+        // Inference reduces across nothing: one rank.
+        let (_, features) = self.encoder.forward(x, &Group::solo());
+        self.read_and_decode(features, [h, w])
     }
 
     /// [`Self::forward`]'s logits and [`Self::addressing`]'s items from one encoder pass.
     pub fn forward_and_addressing(&self, x: Tensor<4>) -> (Tensor<4>, Option<Tensor<3, Int>>) {
-        let group = &Group::solo();
         let [_, _, h, w] = x.dims();
-        let (_, features) = self.encoder.forward(x, group);
-        let (features, addressing) = match &self.memory {
-            Some(m) => (m.read(features.clone()), Some(m.addressing(features))),
-            None => (features, None),
+        let (_, features) = self.encoder.forward(x, &Group::solo());
+        let addressing = self.memory.as_ref().map(|m| m.addressing(features.clone()));
+        (self.read_and_decode(features, [h, w]), addressing)
+    }
+
+    /// Inference logits at `size` from encoder features: the memory read (with memory), the
+    /// decoder, the final resize.
+    fn read_and_decode(&self, features: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
+        let features = match &self.memory {
+            Some(m) => m.read(features),
+            None => features,
         };
-        let logits = resize_bilinear(self.decoder.forward(features, group), [h, w], LOGIT_ALIGN_CORNERS);
-        (logits, addressing)
+        resize_bilinear(
+            self.decoder.forward(features, &Group::solo()),
+            size,
+            LOGIT_ALIGN_CORNERS,
+        )
     }
 
     /// Training: main and aux logits at the input size, memory losses and the written items

@@ -331,14 +331,8 @@ impl FastModel {
     pub fn logits_and_addressing(&self, x: &Feat) -> (Feat, Option<Vec<u32>>) {
         let e = &mut Native;
         let f = self.encode(e, x);
-        let (g, addressing) = match &self.memory {
-            Some(m) => {
-                let ids = m.nearest(&f);
-                (e.memory_read(m, f), Some(ids))
-            }
-            None => (f, None),
-        };
-        let d = self.decode(e, &g);
+        let addressing = self.memory.as_ref().map(|m| m.nearest(&f));
+        let d = self.read_and_decode(e, f);
         (e.resize_like(&d, x, LOGIT_ALIGN_CORNERS), addressing)
     }
 
@@ -368,6 +362,11 @@ impl FastModel {
 
     pub(crate) fn run_decoder_logits<E: Exec>(&self, e: &mut E, x: &E::T) -> E::T {
         let f = self.encode(e, x);
+        self.read_and_decode(e, f)
+    }
+
+    /// Decoder logits from encoder features: the memory read (with memory), then the decoder.
+    fn read_and_decode<E: Exec>(&self, e: &mut E, f: E::T) -> E::T {
         let g = match &self.memory {
             Some(m) => e.memory_read(m, f),
             None => f,

@@ -5,9 +5,9 @@
 
 use anyhow::{Result, bail};
 use burn::tensor::activation::softmax;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 use image::RgbImage;
-use memseg_data::augment::{MEAN, linear_taps, normalize_hwc, resize_bilinear};
+use memseg_data::augment::{MEAN, linear_taps, normalize_hwc, normalize_rgb, resize_bilinear};
 use memseg_models::Segmentor;
 use serde::{Deserialize, Serialize};
 
@@ -98,6 +98,35 @@ pub trait Engine {
     fn logits_and_addressing(&self, x: Tensor<4>) -> (Tensor<4>, Option<Vec<u32>>) {
         (self.logits(x), None)
     }
+
+    /// The addressing alone (the encoder and the memory's scores, no decoder).
+    fn addressing(&self, _x: Tensor<4>) -> Option<Vec<u32>> {
+        None
+    }
+}
+
+/// Item ids of an addressing tensor, in (n, y, x) order.
+fn item_ids(addressing: Tensor<3, Int>) -> Vec<u32> {
+    let ids = addressing
+        .into_data()
+        .convert::<i64>()
+        .try_to_vec::<i64>()
+        .expect("int ids");
+    ids.into_iter().map(|i| i as u32).collect()
+}
+
+/// A tensor as the runtime's NHWC map, and the device to return results to.
+fn to_feat(x: Tensor<4>) -> (memseg_runtime::Feat, Device) {
+    let [n, c, h, w] = x.dims();
+    let device = x.device();
+    let values = x.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 input");
+    (memseg_runtime::Feat::from_nchw(n, c, h, w, &values), device)
+}
+
+/// The runtime's NHWC map as an NCHW tensor on `device`.
+fn from_feat(out: memseg_runtime::Feat, device: &Device) -> Tensor<4> {
+    let [n, c, h, w] = [out.n, out.c, out.h, out.w];
+    Tensor::from_data(TensorData::new(out.to_nchw(), [n, c, h, w]), device)
 }
 
 impl Engine for Segmentor {
@@ -111,11 +140,11 @@ impl Engine for Segmentor {
 
     fn logits_and_addressing(&self, x: Tensor<4>) -> (Tensor<4>, Option<Vec<u32>>) {
         let (logits, addressing) = self.forward_and_addressing(x);
-        let ids = addressing.map(|a| {
-            let ids = a.into_data().convert::<i64>().try_to_vec::<i64>().expect("int ids");
-            ids.into_iter().map(|i| i as u32).collect()
-        });
-        (logits, ids)
+        (logits, addressing.map(item_ids))
+    }
+
+    fn addressing(&self, x: Tensor<4>) -> Option<Vec<u32>> {
+        Segmentor::addressing(self, x).map(item_ids)
     }
 }
 
@@ -125,23 +154,18 @@ impl Engine for memseg_runtime::FastModel {
     }
 
     fn logits(&self, x: Tensor<4>) -> Tensor<4> {
-        let [n, c, h, w] = x.dims();
-        let device = x.device();
-        let values = x.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 input");
-        let out = memseg_runtime::FastModel::logits(self, &memseg_runtime::Feat::from_nchw(n, c, h, w, &values));
-        Tensor::from_data(TensorData::new(out.to_nchw(), [n, out.c, h, w]), &device)
+        let (x, device) = to_feat(x);
+        from_feat(memseg_runtime::FastModel::logits(self, &x), &device)
     }
 
     fn logits_and_addressing(&self, x: Tensor<4>) -> (Tensor<4>, Option<Vec<u32>>) {
-        let [n, c, h, w] = x.dims();
-        let device = x.device();
-        let values = x.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 input");
-        let (out, ids) = memseg_runtime::FastModel::logits_and_addressing(
-            self,
-            &memseg_runtime::Feat::from_nchw(n, c, h, w, &values),
-        );
-        let logits = Tensor::from_data(TensorData::new(out.to_nchw(), [n, out.c, h, w]), &device);
-        (logits, ids)
+        let (x, device) = to_feat(x);
+        let (out, ids) = memseg_runtime::FastModel::logits_and_addressing(self, &x);
+        (from_feat(out, &device), ids)
+    }
+
+    fn addressing(&self, x: Tensor<4>) -> Option<Vec<u32>> {
+        self.memory_addressing(&to_feat(x).0)
     }
 }
 
@@ -183,6 +207,13 @@ impl Engine for Net<'_> {
         match self {
             Net::Burn(m) => Engine::logits_and_addressing(*m, x),
             Net::Fast(f) => Engine::logits_and_addressing(f.as_ref(), x),
+        }
+    }
+
+    fn addressing(&self, x: Tensor<4>) -> Option<Vec<u32>> {
+        match self {
+            Net::Burn(m) => Engine::addressing(*m, x),
+            Net::Fast(f) => Engine::addressing(f.as_ref(), x),
         }
     }
 }
@@ -262,13 +293,9 @@ pub fn argmax_ids(p: Tensor<4>) -> Vec<u8> {
         .collect()
 }
 
-/// Softmax probabilities (K x h x w) of an H x W x 3 image on the 0-255 scale.
-fn net_probabilities(model: &dyn Engine, hwc: &[f32], h: usize, w: usize, flip: bool, device: &Device) -> Vec<f32> {
-    net_probabilities_addressed(model, hwc, h, w, flip, false, device).0
-}
-
-/// [`net_probabilities`], and with `addressed` the unflipped pass's item addressing.
-fn net_probabilities_addressed(
+/// Softmax probabilities (K x h x w) of an H x W x 3 image on the 0-255 scale, and with
+/// `addressed` the unflipped pass's item addressing.
+fn net_probabilities(
     model: &dyn Engine,
     hwc: &[f32],
     h: usize,
@@ -332,7 +359,7 @@ fn slide_probabilities(
                 let s = ((y0 + y) * nw + x0) * 3;
                 win[y * cw * 3..(y + 1) * cw * 3].copy_from_slice(&padded[s..s + cw * 3]);
             }
-            let p = net_probabilities(model, &win, ch, cw, cfg.flip, device);
+            let (p, _) = net_probabilities(model, &win, ch, cw, cfg.flip, false, device);
             for c in 0..k {
                 for y in 0..ch {
                     for x in 0..cw {
@@ -396,7 +423,7 @@ pub fn infer_probabilities_and_addressing(
             slide_probabilities(model, &img, h, w, k, cfg, device)
         } else {
             let native = (h, w) == (h0, w0) && native_addressing.is_none();
-            let (p, addressing) = net_probabilities_addressed(model, &img, h, w, cfg.flip, native, device);
+            let (p, addressing) = net_probabilities(model, &img, h, w, cfg.flip, native, device);
             native_addressing = native_addressing.or(addressing);
             p
         };
@@ -410,13 +437,14 @@ pub fn infer_probabilities_and_addressing(
     (total, native_addressing)
 }
 
-/// The item each encoder position addresses most for an H x W x 3 image on the 0-255 scale at
-/// its own size (`None` without memory).
+/// The item each encoder position addresses most for an image at its own size (`None` without
+/// memory): the encoder and the memory's scores only.
 pub fn native_addressing(model: &dyn Engine, image: &RgbImage, device: &Device) -> Option<Vec<u32>> {
     let (h, w) = (image.height() as usize, image.width() as usize);
-    let hwc: Vec<f32> = image.as_raw().iter().map(|&v| v as f32).collect();
-    let x = Tensor::<4>::from_data(TensorData::new(normalize_hwc(&hwc), [1, 3, h, w]), device);
-    model.logits_and_addressing(x).1
+    model.addressing(Tensor::<4>::from_data(
+        TensorData::new(normalize_rgb(image), [1, 3, h, w]),
+        device,
+    ))
 }
 
 /// Arg-max class per pixel of K x H x W probabilities.
