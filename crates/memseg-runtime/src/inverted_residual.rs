@@ -58,11 +58,12 @@ impl InvertedResidual {
     pub(crate) fn fusable(&self) -> bool {
         self.expand
             .as_ref()
-            .is_none_or(|e| e.pointwise() && !e.depthwise && e.winograd.is_none())
+            .is_none_or(|e| e.pointwise() && !e.depthwise && e.winograd.is_none() && e.int8.is_none())
             && self.depthwise.depthwise
             && self.project.pointwise()
             && !self.project.depthwise
             && self.project.winograd.is_none()
+            && self.project.int8.is_none()
     }
 
     /// Whether fusing pays on `x` ([`FUSE_MIN_FLOATS`]).

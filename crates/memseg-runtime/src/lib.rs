@@ -9,6 +9,7 @@ pub mod model;
 pub mod onnx;
 pub mod ops;
 pub mod profile;
+pub mod quant;
 mod simd;
 pub mod tensor;
 pub mod winograd;

@@ -6,6 +6,7 @@ use crate::conv::{Act, Conv, WinogradPolicy};
 use crate::exec::{Exec, Native};
 use crate::inverted_residual::InvertedResidual;
 use crate::ops::{self, MemoryRead};
+use crate::quant::{self, ActQuant, Calibration, Recorder};
 use crate::tensor::Feat;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
@@ -317,6 +318,174 @@ impl FastModel {
             decoder,
             classes: model.classes,
         }
+    }
+
+    /// Every convolution of the network, in a fixed order (the order of a
+    /// [`Calibration`]'s ranges).
+    pub fn convs_mut(&mut self) -> Vec<&mut Conv> {
+        let mut all: Vec<&mut Conv> = Vec::new();
+        fn blocks<'a>(all: &mut Vec<&'a mut Conv>, bs: &'a mut [FastBlock]) {
+            for b in bs {
+                match b {
+                    FastBlock::Basic {
+                        conv1,
+                        conv2,
+                        downsample,
+                    } => all.extend([conv1, conv2].into_iter().chain(downsample.as_mut())),
+                    FastBlock::Bottleneck {
+                        conv1,
+                        conv2,
+                        conv3,
+                        downsample,
+                    } => all.extend([conv1, conv2, conv3].into_iter().chain(downsample.as_mut())),
+                }
+            }
+        }
+        match &mut self.encoder {
+            FastEncoder::ResNet(r) => {
+                all.extend(r.stem.iter_mut());
+                for s in &mut r.stages {
+                    blocks(&mut all, s);
+                }
+            }
+            FastEncoder::MobileNetV2 { stem, blocks } => {
+                all.push(stem);
+                for b in blocks {
+                    all.extend(b.expand.as_mut());
+                    all.push(&mut b.depthwise);
+                    all.push(&mut b.project);
+                }
+            }
+            FastEncoder::HrNet(h) => {
+                all.extend(h.stem.iter_mut());
+                blocks(&mut all, &mut h.layer1);
+                for t in &mut h.transitions {
+                    all.extend(t.iter_mut().flatten());
+                }
+                for m in h.stages.iter_mut().flatten() {
+                    for b in &mut m.branches {
+                        blocks(&mut all, b);
+                    }
+                    for path in m.fuse.iter_mut().flatten() {
+                        match path {
+                            FastFuse::Identity => {}
+                            FastFuse::Up(c) => all.push(c),
+                            FastFuse::Down(steps) => all.extend(steps.iter_mut()),
+                        }
+                    }
+                }
+            }
+        }
+        match &mut self.decoder {
+            FastDecoder::Classifier(c) => all.extend([&mut c.conv, &mut c.classifier]),
+            FastDecoder::DeepLabV3 {
+                branch1x1,
+                atrous,
+                pooling,
+                project,
+                cls,
+            } => {
+                all.push(branch1x1);
+                all.extend(atrous.iter_mut());
+                all.extend([pooling, project, &mut cls.conv, &mut cls.classifier]);
+            }
+            FastDecoder::PspNet { stages, cls } => {
+                all.extend(stages.iter_mut().map(|(_, c)| c));
+                all.extend([&mut cls.conv, &mut cls.classifier]);
+            }
+            FastDecoder::DaNet {
+                reduce_position,
+                reduce_channel,
+                query,
+                key,
+                value,
+                after_position,
+                after_channel,
+                classifier,
+                ..
+            } => all.extend([
+                reduce_position,
+                reduce_channel,
+                query,
+                key,
+                value,
+                after_position,
+                after_channel,
+                classifier,
+            ]),
+            FastDecoder::Pointwise { conv, classifier } => all.extend([conv, classifier]),
+        }
+        all
+    }
+
+    /// The input range of every dense convolution over `images` (NHWC, normalised as for
+    /// [`Self::logits`]), from the f32 network run operator by operator.
+    pub fn calibrate<'a>(&mut self, images: impl IntoIterator<Item = &'a Feat>) -> Calibration {
+        let mut rec = Recorder::default();
+        let mut count = 0;
+        for x in images {
+            self.run_decoder_logits(&mut rec, x);
+            count += 1;
+        }
+        let stay_f32 = self.fused_block_convs();
+        let ranges = self
+            .convs_mut()
+            .into_iter()
+            .map(|c| {
+                let key = &*c as *const Conv as usize;
+                let quantize = quant::quantizable(c) && !stay_f32.contains(&key);
+                rec.ranges.get(&key).copied().filter(|_| quantize)
+            })
+            .collect();
+        Calibration { ranges, images: count }
+    }
+
+    /// The convolutions (by address) of the MobileNetV2 blocks that stay f32 in an int8 network:
+    /// those whose expand layer's reduction is below [`quant::MIN_REDUCTION`] (or that have
+    /// none). They are the thin blocks on the large maps, which run fused
+    /// ([`InvertedResidual::forward_fused`]) only while both 1x1 layers are f32.
+    fn fused_block_convs(&mut self) -> std::collections::HashSet<usize> {
+        let mut keep = std::collections::HashSet::new();
+        if let FastEncoder::MobileNetV2 { blocks, .. } = &self.encoder {
+            for b in blocks {
+                if b.expand.as_ref().is_none_or(|e| !quant::quantizable(e)) {
+                    keep.extend(b.expand.iter().chain([&b.project]).map(|c| c as *const Conv as usize));
+                }
+            }
+        }
+        keep
+    }
+
+    /// Switches every convolution with a range in `calibration` to int8. The model must be
+    /// compiled with [`WinogradPolicy::Off`] (see [`Self::compile_int8`]).
+    pub fn apply_calibration(&mut self, calibration: &Calibration) -> Result<(), String> {
+        let mut convs = self.convs_mut();
+        if convs.len() != calibration.ranges.len() {
+            return Err(format!(
+                "the calibration has {} convolutions, the network {}",
+                calibration.ranges.len(),
+                convs.len()
+            ));
+        }
+        for (i, (c, r)) in convs.iter_mut().zip(&calibration.ranges).enumerate() {
+            let Some((lo, hi)) = *r else { continue };
+            if !quant::quantizable(c) || c.winograd.is_some() {
+                return Err(format!("convolution {i} has a range but cannot be quantised"));
+            }
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                return Err(format!("convolution {i}: bad range [{lo}, {hi}]"));
+            }
+            c.quantize(ActQuant::from_range(lo, hi));
+        }
+        Ok(())
+    }
+
+    /// The int8 network: compiled without Winograd, its dense convolutions quantised by
+    /// `calibration`.
+    pub fn compile_int8(model: &Segmentor, calibration: &Calibration) -> Result<Self, String> {
+        let mut m = Self::compile_with(model, WinogradPolicy::Off);
+        m.apply_calibration(calibration)?;
+        Ok(m)
     }
 
     /// The item each encoder position addresses most, in (n, y, x) order at the encoder's

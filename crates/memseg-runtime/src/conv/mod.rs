@@ -16,6 +16,7 @@ pub(crate) use depthwise::depthwise_row;
 pub use gemm::gemm_rows;
 pub(crate) use gemm::{epilogue_rows, gemm_raw, gemm_strided};
 
+use crate::quant::{ActQuant, Int8Conv};
 use crate::tensor::Feat;
 use crate::winograd::{Tile, Winograd};
 use rayon::prelude::*;
@@ -55,6 +56,8 @@ pub struct Conv {
     pub act: Act,
     /// Stride-1 3x3 convolutions: the weights in the Winograd domain as well.
     pub winograd: Option<Winograd>,
+    /// The int8 form, once quantised ([`Conv::quantize`]): it then replaces the f32 weights.
+    pub int8: Option<Box<Int8Conv>>,
 }
 
 /// Which stride-1 3x3 convolutions run as Winograd F(m x m, 3 x 3) (the others use im2col).
@@ -175,7 +178,21 @@ impl Conv {
             bias,
             act,
             winograd,
+            int8: None,
         }
+    }
+
+    /// Switches a dense convolution to int8 for inputs of `input`'s quantisation (its f32
+    /// weights are dropped). Panics on a depthwise or Winograd convolution: quantised models are
+    /// compiled with [`WinogradPolicy::Off`], and depthwise ones stay f32.
+    pub fn quantize(&mut self, input: ActQuant) {
+        assert!(
+            crate::quant::quantizable(self) && self.winograd.is_none(),
+            "only dense, non-Winograd convolutions are quantised"
+        );
+        let taps = self.k * self.k;
+        self.int8 = Some(Box::new(Int8Conv::new(&self.weight, taps, self.cin, self.cout, input)));
+        self.weight = Vec::new();
     }
 
     pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
@@ -190,7 +207,13 @@ impl Conv {
         crate::profile::timed(
             || {
                 let kind = if self.depthwise { "depthwise" } else { "conv" };
-                let wino = if self.winograd.is_some() { " winograd" } else { "" };
+                let wino = if self.winograd.is_some() {
+                    " winograd".to_string()
+                } else if self.int8.is_some() {
+                    format!(" int8 {}->{} at {}x{}", self.cin, self.cout, x.h, x.w)
+                } else {
+                    String::new()
+                };
                 format!("{kind} {0}x{0} s{1} d{2}{wino}", self.k, self.stride, self.dilation)
             },
             || self.forward_untimed(x),
@@ -199,7 +222,9 @@ impl Conv {
 
     fn forward_untimed(&self, x: &Feat) -> Feat {
         assert_eq!(x.c, self.cin, "conv input channels");
-        if let Some(w) = &self.winograd {
+        if let Some(q) = &self.int8 {
+            q.forward(self, x)
+        } else if let Some(w) = &self.winograd {
             w.forward(x, self.dilation, self.pad, &self.bias, self.act)
         } else if self.depthwise {
             self.forward_depthwise(x)
@@ -227,7 +252,7 @@ impl Conv {
 
     /// Input position of tap `t` for output pixel (oy, ox), before bounds checks.
     #[inline]
-    fn source(&self, oy: usize, ox: usize, t: usize) -> (isize, isize) {
+    pub(crate) fn source(&self, oy: usize, ox: usize, t: usize) -> (isize, isize) {
         let (ky, kx) = (t / self.k, t % self.k);
         (
             (oy * self.stride + ky * self.dilation) as isize - self.pad as isize,

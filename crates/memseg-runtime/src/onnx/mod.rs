@@ -10,6 +10,7 @@ use crate::FastModel;
 use crate::conv::{Act, Conv};
 use crate::exec::Exec;
 use crate::ops::MemoryRead;
+use crate::quant::Int8Conv;
 use proto::Message;
 
 /// What the exported graph returns.
@@ -40,6 +41,8 @@ const OPSET: i64 = 17;
 const IR_VERSION: i64 = 8;
 const FLOAT: i64 = 1;
 const UINT8: i64 = 2;
+const INT8: i64 = 3;
+const INT32: i64 = 6;
 const INT64: i64 = 7;
 
 /// A value of the graph: its name, channels, and spatial size when the input size is fixed.
@@ -152,6 +155,45 @@ impl Recorder {
         Value { name, channels, hw }
     }
 
+    /// An int8 convolution's operands in QDQ form (what ONNX Runtime, OpenVINO and TensorRT
+    /// turn into int8 kernels): the input through QuantizeLinear → DequantizeLinear with its u8
+    /// scale and zero point, the int8 weights and the int32 bias (scale input x weight scale,
+    /// per output channel) through DequantizeLinear.
+    fn qdq_operands(&mut self, c: &Conv, q: &Int8Conv, x: &Value) -> (String, String, String) {
+        let scale = self.scalar("x_scale", q.input.scale);
+        let zero = self.tensor("x_zero_point", &[], UINT8, vec![q.input.zero_point]);
+        let xq = self.node("QuantizeLinear", &[&x.name, &scale, &zero], &[]);
+        let xdq = self.node("DequantizeLinear", &[&xq, &scale, &zero], &[]);
+        let taps = c.k * c.k;
+        let wq = q.weights_oihw(c.cout, c.cin, taps);
+        let wq = self.tensor(
+            "weight_q",
+            &[c.cout, c.cin, c.k, c.k],
+            INT8,
+            wq.iter().map(|&v| v as u8).collect(),
+        );
+        let w_scale = self.floats("weight_scale", &[c.cout], &q.weight_scale);
+        let w_zero = self.tensor("weight_zero_point", &[c.cout], INT8, vec![0; c.cout]);
+        let wdq = self.node("DequantizeLinear", &[&wq, &w_scale, &w_zero], &[Attr::Int("axis", 0)]);
+        let b_scales: Vec<f32> = q.weight_scale.iter().map(|s| s * q.input.scale).collect();
+        let bq: Vec<i32> = c
+            .bias
+            .iter()
+            .zip(&b_scales)
+            .map(|(b, s)| (b / s).round_ties_even().clamp(i32::MIN as f32, i32::MAX as f32) as i32)
+            .collect();
+        let bq = self.tensor(
+            "bias_q",
+            &[c.cout],
+            INT32,
+            bq.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        );
+        let b_scale = self.floats("bias_scale", &[c.cout], &b_scales);
+        let b_zero = self.tensor("bias_zero_point", &[c.cout], INT32, vec![0; 4 * c.cout]);
+        let bdq = self.node("DequantizeLinear", &[&bq, &b_scale, &b_zero], &[Attr::Int("axis", 0)]);
+        (xdq, wdq, bdq)
+    }
+
     /// Flattens N x C x H x W to N x C x (H*W).
     fn flatten_spatial(&mut self, x: &Value) -> String {
         let shape = self.shared("flat_shape", |r, k| r.ints(k, &[0, 0, -1]));
@@ -210,18 +252,21 @@ impl Exec for Recorder {
     type T = Value;
 
     fn conv(&mut self, c: &Conv, x: &Value) -> Value {
-        if c.weight.is_empty() {
+        let (input, w, b) = if let Some(q) = &c.int8 {
+            self.qdq_operands(c, q, x)
+        } else if c.weight.is_empty() {
             self.winograd_convs += 1;
             return self.value(x.name.clone(), c.cout, x.hw.map(|(h, w)| c.out_size(h, w)));
-        }
-        let (w, dims) = oihw(c);
-        let w = self.floats("weight", &dims, &w);
-        let b = self.floats("bias", &[c.cout], &c.bias);
+        } else {
+            let (w, dims) = oihw(c);
+            let w = self.floats("weight", &dims, &w);
+            (x.name.clone(), w, self.floats("bias", &[c.cout], &c.bias))
+        };
         let (k, s, d, p) = (c.k as i64, c.stride as i64, c.dilation as i64, c.pad as i64);
         let group = if c.depthwise { c.cout as i64 } else { 1 };
         let y = self.node(
             "Conv",
-            &[&x.name, &w, &b],
+            &[&input, &w, &b],
             &[
                 Attr::Ints("kernel_shape", &[k, k]),
                 Attr::Ints("strides", &[s, s]),

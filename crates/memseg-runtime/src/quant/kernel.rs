@@ -1,0 +1,320 @@
+//! The u8 x s8 → s32 dot products of the int8 convolutions: a tile of up to [`MR`] output pixels
+//! of one output row by one block of [`NR`] output channels, its reduction running over the
+//! taps (implicit GEMM: each tap is an offset into the padded u8 input, no im2col copy) and,
+//! within a tap, over the input channels four at a time.
+//!
+//! The AVX2 path multiplies with `vpmaddubsw`, which adds two u8 x s8 products into a saturating
+//! s16: weights are quantised to [-63, 63] ([`super::WEIGHT_MAX`]) so that 2 x 255 x 63 = 32130
+//! never saturates, and every path gives the same exact s32 sums.
+
+use crate::conv::Act;
+
+/// Output pixels per tile.
+pub(crate) const MR: usize = 4;
+/// Output channels per weight block.
+pub(crate) const NR: usize = 16;
+
+/// Weights of one convolution packed for the tiles: per block of [`NR`] output channels, per
+/// tap, per group of four input channels, `NR x 4` bytes (channel-major, its four inputs
+/// contiguous). Missing channels (past `cout`, past `cin` up to the multiple of four) are zero.
+#[derive(Clone, Debug)]
+pub(crate) struct PackedWeights {
+    pub(crate) data: Vec<i8>,
+    /// Bytes of one channel block: taps x groups x NR x 4.
+    pub(crate) block_len: usize,
+    pub(crate) groups: usize,
+}
+
+impl PackedWeights {
+    /// From quantised weights `q[co][tap][ci]` of `cout` channels, `taps` taps, `cin` inputs.
+    pub(crate) fn new(q: &[i8], cout: usize, taps: usize, cin: usize) -> Self {
+        let groups = cin.div_ceil(4);
+        let block_len = taps * groups * NR * 4;
+        let blocks = cout.div_ceil(NR);
+        let mut data = vec![0i8; blocks * block_len];
+        for co in 0..cout {
+            let (blk, lane) = (co / NR, co % NR);
+            for t in 0..taps {
+                for ci in 0..cin {
+                    let (g, q4) = (ci / 4, ci % 4);
+                    data[blk * block_len + ((t * groups + g) * NR + lane) * 4 + q4] = q[(co * taps + t) * cin + ci];
+                }
+            }
+        }
+        Self {
+            data,
+            block_len,
+            groups,
+        }
+    }
+}
+
+/// One tile's inputs: `rows` pixels starting at `a`, `row_step` bytes apart, each reading tap
+/// `t` at byte offset `taps[t]` from its own start; the weights of one channel block.
+pub(crate) struct Tile<'a> {
+    pub(crate) a: &'a [u8],
+    pub(crate) row_step: usize,
+    pub(crate) rows: usize,
+    pub(crate) taps: &'a [usize],
+    pub(crate) weights: &'a [i8],
+    pub(crate) groups: usize,
+}
+
+/// One task of an int8 convolution: output pixels `0..ow` of one output row, channel blocks
+/// `blocks`, written as f32 (`(sum - offset) * multiplier + bias`, then the activation) to `out`
+/// (the row's first pixel, `cout` floats per pixel).
+pub(crate) struct RowJob<'a> {
+    /// The padded input from the row's first tap position on.
+    pub(crate) a: &'a [u8],
+    /// Bytes between consecutive output pixels' inputs (stride x padded channels).
+    pub(crate) pixel_step: usize,
+    pub(crate) ow: usize,
+    pub(crate) taps: &'a [usize],
+    pub(crate) weights: &'a PackedWeights,
+    pub(crate) blocks: std::ops::Range<usize>,
+    pub(crate) cout: usize,
+    pub(crate) offset: &'a [i32],
+    pub(crate) multiplier: &'a [f32],
+    pub(crate) bias: &'a [f32],
+    pub(crate) act: Act,
+}
+
+/// Runs `job` into `out` on the widest path the CPU has.
+///
+/// # Safety
+/// `out` points to `ow x cout` writable floats whose channels of `job.blocks` nothing else
+/// accesses during the call (other tasks may write the row's other blocks).
+pub(crate) unsafe fn run_row(job: &RowJob, out: *mut f32) {
+    let reach = (job.ow - 1) * job.pixel_step + job.taps.iter().max().copied().unwrap_or(0) + job.weights.groups * 4;
+    assert!(job.ow >= 1 && reach <= job.a.len(), "int8 row input bounds");
+    assert!(job.blocks.end <= job.cout.div_ceil(NR), "int8 row channel blocks");
+    assert!(
+        job.blocks.end * job.weights.block_len <= job.weights.data.len()
+            && job.weights.block_len >= job.taps.len() * job.weights.groups * NR * 4,
+        "int8 row weight bounds"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above); the reads were checked above, the
+        // writes are the caller's contract.
+        unsafe { avx2::row(job, out) };
+        return;
+    }
+    // SAFETY: as above.
+    unsafe { row_body(job, out, dot_tile_scalar) };
+}
+
+/// The row's loop, with `dot` for the tiles' sums: inlined into each path, so that the
+/// epilogue is compiled for that path's instruction set too.
+///
+/// # Safety
+/// As for [`run_row`].
+#[inline(always)]
+unsafe fn row_body(job: &RowJob, out: *mut f32, dot: impl Fn(&Tile, &mut [[i32; NR]; MR])) {
+    let mut acc = [[0i32; NR]; MR];
+    for blk in job.blocks.clone() {
+        let weights = &job.weights.data[blk * job.weights.block_len..][..job.weights.block_len];
+        let (c0, lanes) = (blk * NR, NR.min(job.cout - blk * NR));
+        let (offset, multiplier, bias) = (
+            &job.offset[c0..c0 + lanes],
+            &job.multiplier[c0..c0 + lanes],
+            &job.bias[c0..c0 + lanes],
+        );
+        for ox in (0..job.ow).step_by(MR) {
+            let rows = MR.min(job.ow - ox);
+            let tile = Tile {
+                a: &job.a[ox * job.pixel_step..],
+                row_step: job.pixel_step,
+                rows,
+                taps: job.taps,
+                weights,
+                groups: job.weights.groups,
+            };
+            dot(&tile, &mut acc);
+            for (r, sums) in acc.iter().enumerate().take(rows) {
+                // SAFETY: pixel ox + r < ow, channels c0..c0 + lanes of this task's blocks.
+                let dst = unsafe { std::slice::from_raw_parts_mut(out.add((ox + r) * job.cout + c0), lanes) };
+                for ((((d, &s), &o), &m), &b) in dst.iter_mut().zip(sums).zip(offset).zip(multiplier).zip(bias) {
+                    *d = job.act.apply((s - o) as f32 * m + b);
+                }
+            }
+        }
+    }
+}
+
+/// The tile's s32 sums, `[pixel][channel]`, on the widest path the CPU has.
+#[cfg(test)]
+pub(crate) fn dot_tile(t: &Tile, out: &mut [[i32; NR]; MR]) {
+    let reach = (t.rows - 1) * t.row_step + t.taps.iter().max().copied().unwrap_or(0) + t.groups * 4;
+    assert!(
+        t.rows >= 1 && t.rows <= MR && reach <= t.a.len(),
+        "int8 tile input bounds"
+    );
+    assert!(
+        t.weights.len() >= t.taps.len() * t.groups * NR * 4,
+        "int8 tile weight bounds"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above); the bounds were checked above.
+        unsafe { avx2::dot(t, out) };
+        return;
+    }
+    dot_tile_scalar(t, out);
+}
+
+/// The definition, in plain integer arithmetic (the baseline path, and the tests' reference).
+pub(crate) fn dot_tile_scalar(t: &Tile, out: &mut [[i32; NR]; MR]) {
+    for (r, acc) in out.iter_mut().enumerate().take(t.rows) {
+        *acc = [0; NR];
+        for (ti, &off) in t.taps.iter().enumerate() {
+            let a = &t.a[r * t.row_step + off..];
+            for g in 0..t.groups {
+                let w = &t.weights[(ti * t.groups + g) * NR * 4..][..NR * 4];
+                let a4 = &a[g * 4..g * 4 + 4];
+                for (lane, s) in acc.iter_mut().enumerate() {
+                    for q in 0..4 {
+                        *s += a4[q] as i32 * w[lane * 4 + q] as i32;
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{MR, NR, RowJob, Tile, row_body};
+    use std::arch::x86_64::*;
+
+    /// # Safety
+    /// The CPU has AVX2, and the row's reads and writes are in bounds (`run_row`'s contract).
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn row(job: &RowJob, out: *mut f32) {
+        // SAFETY: every tile of the row lies within the bounds run_row checked.
+        unsafe { row_body(job, out, |t, acc| dot(t, acc)) };
+    }
+
+    /// # Safety
+    /// The CPU has AVX2, and the tile's reads are in bounds.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn dot(t: &Tile, out: &mut [[i32; NR]; MR]) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            match t.rows {
+                4 => tile::<4>(t, out),
+                3 => tile::<3>(t, out),
+                2 => tile::<2>(t, out),
+                _ => tile::<1>(t, out),
+            }
+        }
+    }
+
+    /// # Safety
+    /// The CPU has AVX2, and the tile's reads are in bounds.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn tile<const R: usize>(t: &Tile, out: &mut [[i32; NR]; MR]) {
+        let ones = _mm256_set1_epi16(1);
+        let mut acc = [[_mm256_setzero_si256(); 2]; R];
+        let a = t.a.as_ptr();
+        let mut w = t.weights.as_ptr();
+        for &off in t.taps {
+            // SAFETY: every read of the loop lies within the bounds run_row (or dot_tile) checked.
+            unsafe {
+                let base = a.add(off);
+                for g in 0..t.groups {
+                    let w0 = _mm256_loadu_si256(w as *const __m256i);
+                    let w1 = _mm256_loadu_si256(w.add(32) as *const __m256i);
+                    w = w.add(64);
+                    for (r, acc) in acc.iter_mut().enumerate() {
+                        let a4 = (base.add(r * t.row_step + g * 4) as *const i32).read_unaligned();
+                        let av = _mm256_set1_epi32(a4);
+                        let p0 = _mm256_maddubs_epi16(av, w0);
+                        let p1 = _mm256_maddubs_epi16(av, w1);
+                        acc[0] = _mm256_add_epi32(acc[0], _mm256_madd_epi16(p0, ones));
+                        acc[1] = _mm256_add_epi32(acc[1], _mm256_madd_epi16(p1, ones));
+                    }
+                }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            // SAFETY: out[r] holds NR = 16 i32, two 256-bit stores.
+            unsafe {
+                let dst = out[r].as_mut_ptr() as *mut __m256i;
+                _mm256_storeu_si256(dst, acc[0]);
+                _mm256_storeu_si256(dst.add(1), acc[1]);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn bytes(n: usize, seed: u64) -> Vec<u8> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (s >> 56) as u8
+            })
+            .collect()
+    }
+
+    /// Every row count, taps at irregular offsets, extreme values (255 x ±63, where a
+    /// saturating s16 pair would show): the dispatched path equals the integer definition.
+    #[test]
+    fn tiles_equal_the_integer_definition() {
+        crate::quant::tests::log_cpu();
+        let (groups, taps) = (7, [0usize, 5, 40, 93]);
+        let q: Vec<i8> = bytes(NR * taps.len() * groups * 4, 3)
+            .into_iter()
+            .map(|b| (b as i32 % 127 - 63) as i8)
+            .collect();
+        let packed = PackedWeights::new(&q, NR, taps.len(), groups * 4);
+        for (a, label) in [(bytes(400, 11), "random"), (vec![255u8; 400], "all 255")] {
+            for w in [
+                packed.data.clone(),
+                vec![63i8; packed.data.len()],
+                vec![-63i8; packed.data.len()],
+            ] {
+                for rows in 1..=MR {
+                    let tile = Tile {
+                        a: &a,
+                        row_step: 9,
+                        rows,
+                        taps: &taps,
+                        weights: &w,
+                        groups,
+                    };
+                    let (mut got, mut want) = ([[0; NR]; MR], [[0; NR]; MR]);
+                    dot_tile(&tile, &mut got);
+                    dot_tile_scalar(&tile, &mut want);
+                    assert_eq!(got[..rows], want[..rows], "{label}, {rows} rows");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn packing_places_each_weight_once() {
+        // 18 channels (two blocks, the second partial), 2 taps, 5 inputs (two groups).
+        let (cout, taps, cin) = (18, 2, 5);
+        let q: Vec<i8> = (0..cout * taps * cin).map(|i| (i % 120) as i8 - 60).collect();
+        let p = PackedWeights::new(&q, cout, taps, cin);
+        assert_eq!((p.groups, p.block_len), (2, 2 * 2 * NR * 4));
+        for co in 0..cout {
+            for t in 0..taps {
+                for ci in 0..cin {
+                    let at = (co / NR) * p.block_len + ((t * 2 + ci / 4) * NR + co % NR) * 4 + ci % 4;
+                    assert_eq!(p.data[at], q[(co * taps + t) * cin + ci]);
+                }
+            }
+        }
+        let nonzero = p.data.iter().filter(|&&v| v != 0).count();
+        assert_eq!(nonzero, q.iter().filter(|&&v| v != 0).count());
+    }
+}

@@ -1,0 +1,313 @@
+//! Post-training int8 quantisation of the dense convolutions: weights symmetric per output
+//! channel, each convolution's input asymmetric u8 per tensor from a calibrated range, s32
+//! sums, and the output dequantised in the epilogue with the bias and the activation (the
+//! operators between convolutions stay f32). This is what an ONNX QDQ graph of
+//! QuantizeLinear → DequantizeLinear → Conv means, computed with integer products.
+
+mod calibrate;
+pub(crate) mod kernel;
+
+pub use calibrate::Calibration;
+pub(crate) use calibrate::Recorder;
+
+use crate::conv::Conv;
+use crate::tensor::{Feat, SendPtr};
+use kernel::{NR, PackedWeights, RowJob};
+use rayon::prelude::*;
+
+/// Largest weight magnitude after quantisation: 7 bits, so that the AVX2 kernel's saturating
+/// s16 pair sums are exact (see [`kernel`]).
+pub const WEIGHT_MAX: i32 = 63;
+
+/// An activation's u8 quantisation: `q = clamp(round_half_even(x / scale) + zero_point, 0, 255)`,
+/// `x ≈ (q - zero_point) * scale` (ONNX QuantizeLinear / DequantizeLinear).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ActQuant {
+    pub scale: f32,
+    pub zero_point: u8,
+}
+
+impl ActQuant {
+    /// The quantisation of the range `[min, max]`, widened to hold 0 so that zero (the padding)
+    /// is represented exactly.
+    pub fn from_range(min: f32, max: f32) -> Self {
+        let (lo, hi) = (min.min(0.0), max.max(0.0));
+        let scale = if hi > lo && (hi - lo).is_finite() {
+            (hi - lo) / 255.0
+        } else {
+            1.0
+        };
+        let zero_point = (-lo / scale).round_ties_even().clamp(0.0, 255.0) as u8;
+        Self { scale, zero_point }
+    }
+
+    #[inline(always)]
+    pub fn quantize(self, x: f32) -> u8 {
+        ((x / self.scale).round_ties_even() + self.zero_point as f32).clamp(0.0, 255.0) as u8
+    }
+}
+
+crate::simd::multiversion! {
+    /// `src`'s pixels of `c` channels quantised into `dst`'s pixels of `c4 >= c` (the rest of
+    /// each `dst` pixel is left as it is).
+    fn quantize_pixels(dst: &mut [u8], src: &[f32], c: usize, q: ActQuant) {
+        let c4 = c.next_multiple_of(4);
+        for (px, s) in dst.chunks_exact_mut(c4).zip(src.chunks_exact(c)) {
+            for (d, &v) in px.iter_mut().zip(s) {
+                *d = q.quantize(v);
+            }
+        }
+    }
+}
+
+/// The int8 form of one dense convolution (its geometry, bias and activation stay on [`Conv`]).
+#[derive(Clone, Debug)]
+pub struct Int8Conv {
+    pub input: ActQuant,
+    /// Per output channel: weight ≈ q * weight_scale.
+    pub weight_scale: Vec<f32>,
+    packed: PackedWeights,
+    /// Per output channel: `input.scale * weight_scale`.
+    multiplier: Vec<f32>,
+    /// Per output channel: `zero_point * Σ q` over its taps and inputs, the zero point's share of
+    /// the s32 sum.
+    offset: Vec<i32>,
+}
+
+impl Int8Conv {
+    /// Quantises `weight` (`[tap][cin][cout]`, the folded f32 weights of [`Conv`]) for inputs in
+    /// `input`'s quantisation.
+    pub(crate) fn new(weight: &[f32], taps: usize, cin: usize, cout: usize, input: ActQuant) -> Self {
+        assert_eq!(weight.len(), taps * cin * cout, "int8 conv weight size");
+        let mut q = vec![0i8; cout * taps * cin];
+        let mut weight_scale = vec![0.0f32; cout];
+        let mut offset = vec![0i32; cout];
+        for co in 0..cout {
+            let at = |t: usize, ci: usize| weight[(t * cin + ci) * cout + co];
+            let max = (0..taps * cin)
+                .map(|i| at(i / cin, i % cin).abs())
+                .fold(0.0f32, f32::max);
+            let s = if max > 0.0 { max / WEIGHT_MAX as f32 } else { 1.0 };
+            weight_scale[co] = s;
+            let mut sum = 0i32;
+            for t in 0..taps {
+                for ci in 0..cin {
+                    let v = (at(t, ci) / s)
+                        .round_ties_even()
+                        .clamp(-WEIGHT_MAX as f32, WEIGHT_MAX as f32) as i8;
+                    q[(co * taps + t) * cin + ci] = v;
+                    sum += v as i32;
+                }
+            }
+            offset[co] = sum * input.zero_point as i32;
+        }
+        Self {
+            input,
+            multiplier: weight_scale.iter().map(|s| s * input.scale).collect(),
+            packed: PackedWeights::new(&q, cout, taps, cin),
+            weight_scale,
+            offset,
+        }
+    }
+
+    /// The quantised weights in PyTorch's layout `[cout][cin][ky][kx]` (for the QDQ export).
+    pub fn weights_oihw(&self, cout: usize, cin: usize, taps: usize) -> Vec<i8> {
+        let p = &self.packed;
+        let mut w = vec![0i8; cout * cin * taps];
+        for co in 0..cout {
+            for ci in 0..cin {
+                for t in 0..taps {
+                    let at = (co / NR) * p.block_len + ((t * p.groups + ci / 4) * NR + co % NR) * 4 + ci % 4;
+                    w[(co * cin + ci) * taps + t] = p.data[at];
+                }
+            }
+        }
+        w
+    }
+
+    /// The input quantised into a zero-padded NHWC u8 map whose channels are rounded up to a
+    /// multiple of four (the padding holds the zero point: the value 0).
+    fn quantize_input(&self, x: &Feat, pad: usize) -> (Vec<u8>, usize, usize, usize) {
+        let q = self.input;
+        let c4 = x.c.next_multiple_of(4);
+        let (hp, wp) = (x.h + 2 * pad, x.w + 2 * pad);
+        let mut buf = vec![q.zero_point; x.n * hp * wp * c4];
+        buf.par_chunks_mut(wp * c4).enumerate().for_each(|(row, dst)| {
+            let (b, y) = (row / hp, row % hp);
+            if y < pad || y >= pad + x.h {
+                return;
+            }
+            let src = &x.data[(b * x.h + y - pad) * x.w * x.c..][..x.w * x.c];
+            quantize_pixels(&mut dst[pad * c4..], src, x.c, q);
+        });
+        (buf, hp, wp, c4)
+    }
+
+    /// `conv`'s output on `x`, computed with this quantisation.
+    pub(crate) fn forward(&self, conv: &Conv, x: &Feat) -> Feat {
+        assert_eq!(x.c, conv.cin, "int8 conv input channels");
+        let (buf, hp, wp, c4) = self.quantize_input(x, conv.pad);
+        let (oh, ow) = conv.out_size(x.h, x.w);
+        let (k, d, cout) = (conv.k, conv.dilation, conv.cout);
+        let taps: Vec<usize> = (0..k * k).map(|t| ((t / k) * d * wp + (t % k) * d) * c4).collect();
+        let mut out = Feat::zeros(x.n, oh, ow, cout);
+        let blocks = cout.div_ceil(NR);
+        // One task per output row and group of channel blocks: enough tasks for every core on
+        // the small maps, each block's weights reused across the row.
+        let block_group = if x.n * oh >= 4 * rayon::current_num_threads() {
+            blocks
+        } else {
+            blocks.div_ceil(4).max(1)
+        };
+        let groups = blocks.div_ceil(block_group);
+        let dst = SendPtr(out.data.as_mut_ptr());
+        let dst = &dst;
+        (0..x.n * oh * groups).into_par_iter().for_each(|task| {
+            let (row, gi) = (task / groups, task % groups);
+            let (b, oy) = (row / oh, row % oh);
+            let job = RowJob {
+                a: &buf[(b * hp + oy * conv.stride) * wp * c4..],
+                pixel_step: conv.stride * c4,
+                ow,
+                taps: &taps,
+                weights: &self.packed,
+                blocks: gi * block_group..((gi + 1) * block_group).min(blocks),
+                cout,
+                offset: &self.offset,
+                multiplier: &self.multiplier,
+                bias: &conv.bias,
+                act: conv.act,
+            };
+            // SAFETY: the row's ow x cout floats lie inside the output, and this task writes
+            // only its own channel blocks of them (tasks of one row differ in their blocks).
+            unsafe { kernel::run_row(&job, dst.0.add(row * ow * cout)) };
+        });
+        out
+    }
+}
+
+/// Reductions (input channels x taps) below this stay f32: the u8 quantisation of the input
+/// and the dequantising epilogue cost more than the int8 products save. On MobileNetV2 at
+/// 688x512 (2-core AMD EPYC, AVX2) the thin layers ran at 9-23 GMAC/s in int8, against 55-70 in
+/// f32.
+pub const MIN_REDUCTION: usize = 64;
+
+/// Whether a convolution takes an int8 form: the dense ones with a reduction of at least
+/// [`MIN_REDUCTION`].
+pub(crate) fn quantizable(c: &Conv) -> bool {
+    !c.depthwise && c.cin * c.k * c.k >= MIN_REDUCTION
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::conv::tests::lcg;
+    use crate::conv::{Act, WinogradPolicy};
+
+    memseg_test_support::every_simd_path!();
+
+    pub(crate) fn log_cpu() {
+        eprintln!("cpu: {}", memseg_test_support::assert_expected_cpu());
+    }
+
+    #[test]
+    fn activation_quantisation_is_onnx_quantize_linear() {
+        let q = ActQuant::from_range(-1.0, 3.0);
+        assert_eq!(q.scale, 4.0 / 255.0);
+        assert_eq!(q.zero_point, 64);
+        assert_eq!(q.quantize(0.0), 64);
+        assert_eq!(q.quantize(-5.0), 0);
+        assert_eq!(q.quantize(5.0), 255);
+        // Half-way cases round to even.
+        assert_eq!(q.quantize(0.5 * q.scale), 64);
+        assert_eq!(q.quantize(1.5 * q.scale), 66);
+        // A range that excludes 0 is widened to hold it; an empty one gets scale 1.
+        assert_eq!(ActQuant::from_range(2.0, 4.0).zero_point, 0);
+        assert_eq!(
+            ActQuant::from_range(0.0, 0.0),
+            ActQuant {
+                scale: 1.0,
+                zero_point: 0
+            }
+        );
+    }
+
+    /// The int8 convolution equals the f32 convolution on the dequantised input and weights,
+    /// computed in f64 (the QDQ graph's meaning), up to the epilogue's f32 rounding; and stays
+    /// within quantisation error of the f32 convolution itself. Strides, dilations, paddings,
+    /// channel counts that are no multiple of 4 or 16, and both paddings of the input range.
+    #[test]
+    fn int8_conv_is_the_dequantised_convolution() {
+        log_cpu();
+        for &(cin, cout, k, stride, d, pad, act, lo) in &[
+            (3, 16, 3, 2, 1, 1, Act::Relu, -1.0f32),
+            (24, 40, 1, 1, 1, 0, Act::None, 0.0),
+            (13, 21, 3, 1, 2, 2, Act::Relu6, -0.5),
+            (32, 17, 3, 1, 1, 1, Act::None, -0.25),
+            (8, 33, 1, 2, 1, 0, Act::Relu, 0.0),
+        ] {
+            let (n, h, w) = (2, 9, 11);
+            let w_oihw = lcg(cout * cin * k * k, 7 + cin as u64);
+            let bias = lcg(cout, 3);
+            let conv = Conv::new(
+                &w_oihw,
+                Some(&bias),
+                (cout, cin, k),
+                1,
+                stride,
+                d,
+                pad,
+                None,
+                act,
+                WinogradPolicy::Off,
+            );
+            let x = Feat::new(
+                n,
+                h,
+                w,
+                cin,
+                lcg(n * h * w * cin, 5)
+                    .iter()
+                    .map(|v| (v + 0.5) * (0.5 - lo) + lo)
+                    .collect(),
+            );
+            let aq = ActQuant::from_range(lo, 0.5);
+            let q = Int8Conv::new(&conv.weight, k * k, cin, cout, aq);
+            let got = q.forward(&conv, &x);
+            // The reference: dequantised values, f64 sums.
+            let taps = k * k;
+            let wq = q.weights_oihw(cout, cin, taps);
+            let (oh, ow) = conv.out_size(h, w);
+            let mut want = Vec::with_capacity(got.data.len());
+            for b in 0..n {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        for co in 0..cout {
+                            let mut s = 0.0f64;
+                            for t in 0..taps {
+                                let (iy, ix) = conv.source(oy, ox, t);
+                                if iy < 0 || ix < 0 || iy as usize >= h || ix as usize >= w {
+                                    continue;
+                                }
+                                let px = ((b * h + iy as usize) * w + ix as usize) * cin;
+                                for ci in 0..cin {
+                                    let xq =
+                                        (aq.quantize(x.data[px + ci]) as f64 - aq.zero_point as f64) * aq.scale as f64;
+                                    let wv = wq[(co * cin + ci) * taps + t] as f64 * q.weight_scale[co] as f64;
+                                    s += xq * wv;
+                                }
+                            }
+                            want.push(act.apply((s + conv.bias[co] as f64) as f32) as f64);
+                        }
+                    }
+                }
+            }
+            let c = memseg_nn::compare::agreement(&got.data, &want);
+            assert!(c.relative < 1e-6, "{cin}->{cout} k{k} s{stride} d{d}: {c:?}");
+            let exact = conv.forward(&x);
+            let exact: Vec<f64> = exact.data.iter().map(|&v| v as f64).collect();
+            let e = memseg_nn::compare::agreement(&got.data, &exact);
+            assert!(e.relative < 0.03, "{cin}->{cout} k{k}: int8 against f32 {e:?}");
+        }
+    }
+}

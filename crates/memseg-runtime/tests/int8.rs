@@ -1,0 +1,108 @@
+//! The int8 runtime on registry networks: calibrated on two inputs, its logits stay within
+//! quantisation error of the f32 runtime's per tensor and its masks mostly agree; the QDQ ONNX
+//! export, run by an independent runtime (tract), computes what the int8 runtime computes.
+
+use burn::tensor::Device;
+use memseg_models::formula::fill_by_formula;
+use memseg_models::registry::all_names;
+use memseg_models::{BuildOptions, Segmentor, lookup};
+use memseg_nn::compare::agreement;
+use memseg_runtime::onnx::{OnnxOptions, OnnxOutput};
+use memseg_runtime::{FastModel, Feat, WinogradPolicy};
+use tract_onnx::prelude::*;
+
+/// Largest relative difference of the int8 logits from the f32 ones, per tensor.
+const TOL: f64 = 0.03;
+
+fn input(n: usize, h: usize, w: usize, phase: f32) -> Feat {
+    let x: Vec<f32> = (0..n * 3 * h * w)
+        .map(|i| (i as f32 * 0.13 + phase).sin() + 0.5 * (i as f32 * 0.05).cos())
+        .collect();
+    Feat::from_nchw(n, 3, h, w, &x)
+}
+
+fn model(name: &str) -> Segmentor {
+    let (spec, _) = lookup(name).unwrap();
+    let mut options = BuildOptions::new(5);
+    options.memory_items = 6;
+    fill_by_formula(Segmentor::new(spec, &options, &Device::flex()))
+}
+
+/// (f32 runtime, int8 runtime calibrated on two inputs other than the test input).
+fn pair(name: &str, (h, w): (usize, usize)) -> (FastModel, FastModel) {
+    let m = model(name);
+    let f32 = FastModel::compile_with(&m, WinogradPolicy::Off);
+    let mut q = FastModel::compile_with(&m, WinogradPolicy::Off);
+    let calibration = q.calibrate([&input(1, h, w, 1.0), &input(1, h, w, 2.0)]);
+    assert_eq!(calibration.images, 2);
+    q.apply_calibration(&calibration).unwrap();
+    (f32, q)
+}
+
+/// Every registry network with memory (so every encoder, decoder and output stride).
+#[test]
+fn int8_logits_stay_within_quantisation_error() {
+    let (h, w) = (33, 45);
+    for name in all_names().into_iter().filter(|n| n.ends_with("-mem")) {
+        let (f32, q) = pair(&name, (h, w));
+        let x = input(1, h, w, 0.2);
+        let want: Vec<f64> = f32.logits(&x).data.iter().map(|&v| v as f64).collect();
+        let a = agreement(&q.logits(&x).data, &want);
+        let (m32, m8) = (f32.predict(&x), q.predict(&x));
+        let same = m32.iter().zip(&m8).filter(|(a, b)| a == b).count() as f64 / m32.len() as f64;
+        eprintln!(
+            "{name}: int8 logits against f32 {a:?}, masks equal on {:.2}%",
+            100.0 * same
+        );
+        assert!(a.relative < TOL, "{name}: {a:?}");
+        assert!(same >= 0.99, "{name}: masks equal on only {same}");
+    }
+}
+
+#[test]
+fn calibration_that_does_not_fit_is_refused() {
+    let (_, q) = pair("mobilenetv2-os16-upsampling", (32, 32));
+    let mut other = FastModel::compile_with(&model("resnet18-os16-deeplabv3"), WinogradPolicy::Off);
+    let mut calibration = other.calibrate([&input(1, 32, 32, 0.0)]);
+    drop(q);
+    let mut mv2 = FastModel::compile_with(&model("mobilenetv2-os16-upsampling"), WinogradPolicy::Off);
+    let err = mv2.apply_calibration(&calibration).unwrap_err();
+    assert!(err.contains("convolutions"), "{err}");
+    let n = calibration.ranges.len();
+    calibration.ranges[n - 1] = Some((1.0, f32::NAN));
+    let err = other.apply_calibration(&calibration).unwrap_err();
+    assert!(err.contains("bad range"), "{err}");
+}
+
+#[test]
+fn qdq_export_runs_in_tract_as_the_int8_runtime_computes() {
+    let (h, w) = (40, 56);
+    for name in ["mobilenetv2-os16-upsampling-mem", "resnet18-os16-deeplabv3-mem"] {
+        let (f32, q) = pair(name, (h, w));
+        let options = OnnxOptions {
+            size: Some((h, w)),
+            batch: Some(1),
+            output: OnnxOutput::Logits,
+            normalize: None,
+            metadata: vec![],
+        };
+        let bytes = q.to_onnx(&options).unwrap();
+        let x = input(1, h, w, 0.2);
+        let plan = tract_onnx::onnx()
+            .model_for_read(&mut &bytes[..])
+            .expect("tract reads the QDQ file")
+            .into_optimized()
+            .expect("tract optimises the QDQ graph")
+            .into_runnable()
+            .unwrap();
+        let t = Tensor::from_shape(&[1, 3, h, w], &x.to_nchw()).unwrap();
+        let out = plan.run(tvec!(t.into())).expect("tract runs the QDQ graph");
+        let theirs: Vec<f32> = out[0].to_plain_array_view::<f32>().unwrap().iter().copied().collect();
+        let ours: Vec<f64> = q.logits(&x).to_nchw().iter().map(|&v| v as f64).collect();
+        let exact: Vec<f64> = f32.logits(&x).to_nchw().iter().map(|&v| v as f64).collect();
+        let a = agreement(&theirs, &ours);
+        let e = agreement(&theirs, &exact);
+        eprintln!("{name}: tract's QDQ logits against the int8 runtime {a:?}, against f32 {e:?}");
+        assert!(a.relative < 1e-2, "{name}: {a:?}");
+    }
+}
