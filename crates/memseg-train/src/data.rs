@@ -1,7 +1,7 @@
 //! Opening the dataset a config names.
 
 use crate::config::Config;
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use memseg_data::DatasetKind;
 use memseg_data::dataset::{LabelEncoding, SegDataset};
 use memseg_data::folder::{self, ClassFile};
@@ -15,6 +15,18 @@ pub struct Splits {
     pub train: SegDataset,
     pub val: Option<SegDataset>,
     pub test: SegDataset,
+}
+
+impl Splits {
+    /// The split a `--split`-style flag names: `train`, `val` or `test`.
+    pub fn take(self, name: &str) -> Result<SegDataset> {
+        match name {
+            "train" => Ok(self.train),
+            "val" => self.val.context("this dataset has no val list"),
+            "test" => Ok(self.test),
+            other => bail!("split {other}: expected train, val or test"),
+        }
+    }
 }
 
 /// One split as listed, with the faults found while listing it (see `memseg data check`).

@@ -12,6 +12,7 @@ pub mod parallel;
 pub mod plot;
 pub mod predict;
 pub mod progress;
+pub mod quantize;
 pub mod report;
 pub mod runs;
 pub mod schedule;
