@@ -7,7 +7,7 @@ use image::{Rgb, RgbImage};
 use memseg_data::io::{atomic_write, read_rgb, write_png_rgb};
 use memseg_train::data::open_splits;
 use memseg_train::evaluate::evaluate_with;
-use memseg_train::inference::{InferenceConfig, Net};
+use memseg_train::inference::InferenceConfig;
 use memseg_train::metrics::mean_sd;
 use memseg_train::shifts::ShiftKind;
 use memseg_train::{MiouConvention, checkpoint, plot};
@@ -30,7 +30,7 @@ pub struct RobustnessArgs {
     /// Average with the mirrored image.
     #[arg(long)]
     pub flip: bool,
-    /// `fast` (memseg's CPU runtime) or `burn`.
+    /// `fast` (memseg's CPU runtime), `int8` (quantised by `memseg quantize`) or `burn`.
     #[arg(long, default_value = "fast")]
     pub engine: String,
     #[arg(long, default_value = "out/robustness")]
@@ -67,13 +67,7 @@ pub fn robustness(a: RobustnessArgs) -> Result<()> {
         let (m, meta) = checkpoint::load(c, &device)?;
         models.push((c.clone(), m, meta));
     }
-    let splits = open_splits(&models[0].2.config)?;
-    let ds = match a.split.as_str() {
-        "val" => splits.val.context("this dataset has no val list")?,
-        "test" => splits.test,
-        "train" => splits.train,
-        other => bail!("--split {other}: expected train, val or test"),
-    };
+    let ds = open_splits(&models[0].2.config)?.take(&a.split)?;
     // Runs of the same model are one arm: its mean is plotted and its spread printed.
     let mut arms: Vec<String> = Vec::new();
     for (_, _, meta) in &models {
@@ -105,7 +99,8 @@ pub fn robustness(a: RobustnessArgs) -> Result<()> {
         let mut per_model = serde_json::Map::new();
         let mut results: Vec<(String, Vec<f64>)> = Vec::new();
         for (path, model, meta) in &models {
-            let net = Net::new(model, &a.engine, crate::settings::winograd())?;
+            let engine = crate::device::engine(&a.engine, "cpu")?;
+            let net = crate::device::net(model, engine, path, &meta.config.model.name)?;
             let mut values = Vec::new();
             for &s in &strengths {
                 let cm = evaluate_with(&net, &ds, &InferenceConfig::whole(a.flip), Some((kind, s)), &device)?;

@@ -23,7 +23,8 @@ pub struct BenchArgs {
     /// Input HxW.
     #[arg(long, default_value = "688x512")]
     pub input: String,
-    /// `burn` (Burn Flex), `fast` (memseg's runtime) or `both`.
+    /// `burn` (Burn Flex), `fast` (memseg's runtime), `int8` (the runtime quantised, calibrated
+    /// on the benchmark's input) or `both` (burn and fast); a comma-separated list for several.
     #[arg(long, default_value = "both")]
     pub engine: String,
     /// `cpu` or `cuda[:N]` (Burn's CUDA backend, a build with `--features cuda`; Burn engine only).
@@ -198,6 +199,16 @@ impl OnnxFiles {
     /// `model` exported as memseg's deployment file for `name` (the mask at the benchmark's
     /// size, batch 1, the weights as trained: no Winograd transform).
     fn write(&self, name: &str, model: &Segmentor, (h, w): (usize, usize)) -> Result<PathBuf> {
+        self.write_compiled(
+            name,
+            &FastModel::compile_with(model, WinogradPolicy::Off),
+            (h, w),
+            "mask",
+        )
+    }
+
+    /// An exported file of a compiled network (`tag` tells the variants' files apart).
+    fn write_compiled(&self, name: &str, fast: &FastModel, (h, w): (usize, usize), tag: &str) -> Result<PathBuf> {
         let options = OnnxOptions {
             size: Some((h, w)),
             batch: Some(1),
@@ -205,10 +216,10 @@ impl OnnxFiles {
             normalize: None,
             metadata: vec![("model".into(), name.into())],
         };
-        let bytes = FastModel::compile_with(model, WinogradPolicy::Off)
+        let bytes = fast
             .to_onnx(&options)
             .map_err(|e| anyhow::anyhow!("{name}: cannot export ONNX for the peers: {e}"))?;
-        let path = self.0.join(format!("{name}-{h}x{w}-mask.onnx"));
+        let path = self.0.join(format!("{name}-{h}x{w}-{tag}.onnx"));
         memseg_data::io::atomic_write(&path, &bytes)?;
         Ok(path)
     }
@@ -391,6 +402,29 @@ impl Setup<'_> {
         Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &self.device)
     }
 
+    /// memseg's runtime for `engine`: `fast`, or `int8` calibrated on the benchmark's own input
+    /// (its speed does not depend on the ranges).
+    fn compile(&self, model: &Segmentor, engine: &str, input: &memseg_runtime::Feat) -> FastModel {
+        if engine != "int8" {
+            return FastModel::compile_with(model, crate::settings::winograd());
+        }
+        let mut fast = FastModel::compile_with(model, WinogradPolicy::Off);
+        let calibration = fast.calibrate([input]);
+        fast.apply_calibration(&calibration)
+            .expect("a calibration of this very network applies");
+        fast
+    }
+
+    /// The deployment peers' labels: each runtime on the f32 file, and with the int8 engine
+    /// also on the int8 (QDQ) file.
+    fn peer_labels(&self) -> Vec<String> {
+        let mut labels: Vec<String> = self.peers.onnx.iter().map(|p| p.to_string()).collect();
+        if self.engines.contains(&"int8") {
+            labels.extend(self.peers.onnx.iter().map(|p| format!("{p} int8")));
+        }
+        labels
+    }
+
     fn fast_input(&self, x: Tensor<4>) -> memseg_runtime::Feat {
         let (h, w) = self.hw;
         let v = x.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 input");
@@ -401,16 +435,25 @@ impl Setup<'_> {
 pub fn bench(a: BenchArgs) -> Result<()> {
     let [h, w] = crate::commands::parse_hw("--input", &a.input)?;
     let cpu = a.device.trim() == "cpu";
-    let engines: Vec<&'static str> = match (a.engine.as_str(), cpu) {
-        ("both", true) => vec!["burn", "fast"],
-        ("both", false) | ("burn", _) => vec!["burn"],
-        ("fast", true) => vec!["fast"],
-        ("fast", false) => bail!(
-            "--engine fast is memseg's CPU runtime; with --device {} use --engine burn",
-            a.device
-        ),
-        (other, _) => bail!("--engine {other}: expected burn, fast or both"),
-    };
+    let mut engines: Vec<&'static str> = Vec::new();
+    for e in a.engine.split(',').map(str::trim) {
+        let add: &[&'static str] = match (e, cpu) {
+            ("both", true) => &["burn", "fast"],
+            ("both", false) | ("burn", _) => &["burn"],
+            ("fast", true) => &["fast"],
+            ("int8", true) => &["int8"],
+            ("fast" | "int8", false) => bail!(
+                "--engine {e} is memseg's CPU runtime; with --device {} use --engine burn",
+                a.device
+            ),
+            (other, _) => bail!("--engine {other}: expected burn, fast, int8 or both (or a comma-separated list)"),
+        };
+        for &x in add {
+            if !engines.contains(&x) {
+                engines.push(x);
+            }
+        }
+    }
     let peers = Peers::parse(&a)?;
     if a.iters == 0 || (peers.any() && a.rounds == 0) {
         bail!("--iters and --rounds must be at least 1");
@@ -447,8 +490,8 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                     let _ = model.forward(x.clone()).into_data(); // wait for the result
                 })
             } else {
-                let fast = FastModel::compile_with(&model, crate::settings::winograd());
                 let input = s.fast_input(x);
+                let fast = s.compile(&model, engine, &input);
                 drop(model);
                 reset_peak_rss();
                 let t = timings(a.warmup, a.iters, || {
@@ -458,7 +501,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 let runs = (a.warmup + a.iters) as f64;
                 for (kind, secs, calls) in report {
                     eprintln!(
-                        "  {name} fast: {kind:<28} {:>8.1} ms/forward ({} calls)",
+                        "  {name} {engine}: {kind:<28} {:>8.1} ms/forward ({} calls)",
                         1e3 * secs / runs,
                         calls as f64 / runs
                     );
@@ -547,6 +590,20 @@ fn start_turns<'a>(s: &'a Setup, files: &OnnxFiles, threads: usize) -> Result<Ve
                 let server = Server::start(&a.python, "bench_onnx.py", &args, threads)?;
                 turns.push(Turn::new(name, peer, Runner::Peer(server)));
             }
+            if s.engines.contains(&"int8") {
+                let int8 = s.compile(&model, "int8", &s.fast_input(s.input()));
+                let path = files.write_compiled(name, &int8, (h, w), "int8-qdq-mask")?;
+                for &peer in &s.peers.onnx {
+                    let args = [
+                        peer.to_string(),
+                        path.display().to_string(),
+                        format!("{h}x{w}"),
+                        a.warmup.to_string(),
+                    ];
+                    let server = Server::start(&a.python, "bench_onnx.py", &args, threads)?;
+                    turns.push(Turn::new(name, &format!("{peer} int8"), Runner::Peer(server)));
+                }
+            }
         }
         for &engine in &s.engines {
             let x = s.input();
@@ -556,8 +613,8 @@ fn start_turns<'a>(s: &'a Setup, files: &OnnxFiles, threads: usize) -> Result<Ve
                     let _ = model.forward(x.clone()).into_data();
                 })
             } else {
-                let fast = FastModel::compile_with(&model, crate::settings::winograd());
                 let feat = s.fast_input(x);
+                let fast = s.compile(&model, engine, &feat);
                 Box::new(move || {
                     let _ = fast.predict(&feat);
                 })
@@ -623,15 +680,20 @@ fn derived_rows(s: &Setup, turns: &[Turn]) -> Vec<Row> {
         references.push(("pytorch fp32 best".into(), [fp32_best.clone(), fp32_best]));
         references.push(("pytorch bf16".into(), [bf16.clone(), bf16]));
     }
-    for &peer in &s.peers.onnx {
-        references.push((peer.to_string(), names.clone().map(|n| medians_of(&n, peer))));
+    let labels = s.peer_labels();
+    for peer in &labels {
+        references.push((peer.clone(), names.clone().map(|n| medians_of(&n, peer))));
     }
-    if s.peers.onnx.len() > 1 {
-        let best = names.clone().map(|n| {
-            let series: Vec<Vec<f64>> = s.peers.onnx.iter().map(|p| medians_of(&n, p)).collect();
-            per_round_min(&series)
-        });
-        references.push((format!("best of {}", s.peers.onnx.join(", ")), best));
+    let fp32: Vec<String> = s.peers.onnx.iter().map(|p| p.to_string()).collect();
+    let int8: Vec<String> = labels[fp32.len()..].to_vec();
+    for group in [fp32, int8] {
+        if group.len() > 1 {
+            let best = names.clone().map(|n| {
+                let series: Vec<Vec<f64>> = group.iter().map(|p| medians_of(&n, p)).collect();
+                per_round_min(&series)
+            });
+            references.push((format!("best of {}", group.join(", ")), best));
+        }
     }
     let mut rows = Vec::new();
     for (v, name) in names.iter().enumerate() {
@@ -651,7 +713,7 @@ fn derived_rows(s: &Setup, turns: &[Turn]) -> Vec<Row> {
     // What the memory module adds, per round: the two variants ran seconds apart there, where
     // the alone pass timed them a whole variant apart. The deployment peers run both variants
     // too, so their cost is shown beside ours.
-    for &engine in s.peers.onnx.iter().chain(engines) {
+    for engine in labels.iter().map(String::as_str).chain(engines.iter().copied()) {
         let (base, mem) = (medians_of(&names[0], engine), medians_of(&names[1], engine));
         let per_round_ms: Vec<f64> = base.iter().zip(&mem).map(|(b, m)| 1e3 * (m - b)).collect();
         let mut per_round_pct: Vec<f64> = base.iter().zip(&mem).map(|(b, m)| 100.0 * (m / b - 1.0)).collect();

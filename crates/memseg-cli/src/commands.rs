@@ -10,7 +10,6 @@ use memseg_models::{BuildOptions, Segmentor};
 use memseg_train::checkpoint;
 use memseg_train::data::open_splits;
 use memseg_train::evaluate::evaluate_with;
-use memseg_train::inference::Net;
 use memseg_train::metrics::mean_sd;
 use memseg_train::predict::{PredictJob, collect_inputs, predict_images};
 use memseg_train::trainer::TrainOptions;
@@ -253,7 +252,8 @@ pub struct EvalArgs {
     /// checkpoints, a subfolder per checkpoint).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// `auto` (memseg's fast runtime on the CPU, Burn on a GPU), `fast` or `burn` (to compare).
+    /// `auto` (memseg's fast runtime on the CPU, Burn on a GPU), `fast`, `int8` (the fast runtime
+    /// quantised by `memseg quantize`) or `burn` (to compare).
     #[arg(long, default_value = "auto")]
     pub engine: String,
     /// `cpu` or `cuda[:N]` (a build with `--features cuda`).
@@ -267,13 +267,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     let mut groups: Vec<(String, Vec<f64>)> = Vec::new();
     for (n, ckpt) in a.checkpoints.iter().enumerate() {
         let (model, meta) = checkpoint::load(ckpt, &device)?;
-        let splits = open_splits(&meta.config)?;
-        let ds = match a.split.as_str() {
-            "train" => splits.train,
-            "val" => splits.val.context("this dataset has no val list")?,
-            "test" => splits.test,
-            other => bail!("--split {other}: expected train, val or test"),
-        };
+        let ds = open_splits(&meta.config)?.take(&a.split)?;
         let conv_name = a.miou.clone().unwrap_or(meta.config.eval.miou.clone());
         let convention = MiouConvention::parse(&conv_name)
             .with_context(|| format!("--miou {conv_name}: expected official, present, rellis19 or rellis18"))?;
@@ -294,7 +288,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         }
         icfg.validate()?;
         let cm = evaluate_with(
-            &Net::new(&model, engine, crate::settings::winograd())?,
+            &crate::device::net(&model, engine, ckpt, &meta.config.model.name)?,
             &ds,
             &icfg,
             None,
@@ -364,7 +358,7 @@ pub struct PredictArgs {
     #[arg(long, default_value_t = 4)]
     pub batch: usize,
     /// `auto` (memseg's fast runtime on the CPU, its final upsampling fused with the argmax;
-    /// Burn on a GPU), `fast` or `burn`.
+    /// Burn on a GPU), `fast`, `int8` (quantised by `memseg quantize`) or `burn`.
     #[arg(long, default_value = "auto")]
     pub engine: String,
     /// `cpu` or `cuda[:N]` (a build with `--features cuda`).
@@ -375,11 +369,8 @@ pub struct PredictArgs {
 pub fn predict(a: PredictArgs) -> Result<()> {
     let device = crate::device::parse(&a.device)?;
     let (model, meta) = checkpoint::load(&a.checkpoint, &device)?;
-    let net = Net::new(
-        &model,
-        crate::device::engine(&a.engine, &a.device)?,
-        crate::settings::winograd(),
-    )?;
+    let engine = crate::device::engine(&a.engine, &a.device)?;
+    let net = crate::device::net(&model, engine, &a.checkpoint, &meta.config.model.name)?;
     let palette = meta.palette()?;
     let inputs = collect_inputs(&a.input)?;
     let job = PredictJob {

@@ -8,14 +8,16 @@ use burn::module::Module;
 use burn::tensor::Device;
 use clap::Args;
 use memseg_data::io::{atomic_write, write_png_rgb};
+use memseg_models::Segmentor;
 use memseg_train::bootstrap::paired_miou_difference;
 use memseg_train::data::{Splits, open_splits};
 use memseg_train::evaluate::{evaluate, evaluate_frames, majority_baseline, predict_sample};
-use memseg_train::inference::InferenceConfig;
+use memseg_train::inference::{InferenceConfig, Net};
 use memseg_train::metrics::mean_sd;
+use memseg_train::quantize;
 use memseg_train::{Config, ConfusionMatrix, MiouConvention, Scores, checkpoint, plot, trainer, visual};
 use std::fmt::Write as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 #[derive(Args)]
@@ -48,6 +50,49 @@ struct RunResult {
     seconds: f64,
     run_dir: PathBuf,
     item_similarity: Option<f64>,
+    int8: Int8Result,
+}
+
+/// The run's network quantised to int8 (calibrated on the val split), beside the f32 runtime,
+/// on the test split.
+struct Int8Result {
+    f32_miou: f64,
+    int8_miou: f64,
+    equal_pixels: f64,
+}
+
+/// Images of the val split the demo calibrates each run's int8 network on.
+const CALIBRATION_IMAGES: usize = 32;
+
+/// Calibrates `model` on the val split (the train split where there is none), writes the
+/// calibration beside the run's final checkpoint and compares the int8 runtime with the f32 one
+/// on the test split.
+fn quantize_run(model: &Segmentor, splits: &Splits, run_dir: &Path, flip: bool, device: &Device) -> Result<Int8Result> {
+    let calibrate_on = splits.val.as_ref().unwrap_or(&splits.train);
+    let calibration = quantize::calibrate(model, calibrate_on, CALIBRATION_IMAGES, || {})?;
+    let path = quantize::calibration_path(run_dir);
+    let name = checkpoint::load_meta(run_dir)?.config.model.name;
+    let source = format!(
+        "{} images of the {} split",
+        calibration.images,
+        if splits.val.is_some() { "val" } else { "train" }
+    );
+    quantize::save(&calibration, &name, &source, &path)?;
+    let f32_net = Net::new(model, "fast", memseg_runtime::WinogradPolicy::Auto)?;
+    let int8_net = Net::Fast(Box::new(quantize::compile(model, &calibration, &path)?));
+    let cmp = quantize::compare(
+        &f32_net,
+        &int8_net,
+        &splits.test,
+        &InferenceConfig::whole(flip),
+        device,
+        || {},
+    )?;
+    Ok(Int8Result {
+        f32_miou: cmp.f32.miou(MiouConvention::Present),
+        int8_miou: cmp.int8.miou(MiouConvention::Present),
+        equal_pixels: cmp.equal_share(),
+    })
 }
 
 fn base_config(a: &DemoArgs) -> Config {
@@ -122,6 +167,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
                 )),
                 None => None,
             };
+            let int8 = quantize_run(&model, &splits, &run_dir, cfg.eval.flip, &device)?;
             let item_similarity = model
                 .memory
                 .as_ref()
@@ -136,6 +182,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
                 seconds: r.seconds,
                 run_dir,
                 item_similarity,
+                int8,
             });
         }
     }
@@ -236,6 +283,7 @@ fn write_report(
     let (_, bs) = arm_stats("baseline", &|r| Some(100.0 * r.test.miou));
     let (_, ms) = arm_stats("memory", &|r| Some(100.0 * r.test.miou));
     writeln!(md, "{}", difference_paragraph(results, splits.test.len(), bs, ms))?;
+    writeln!(md, "{}", int8_section(results))?;
     writeln!(md, "## Per-class IoU on the test split (seed 0)\n")?;
     writeln!(md, "| class | baseline | memory |\n|---|---|---|")?;
     let first = |arm: &str| results.iter().find(|r| r.arm == arm && r.seed == 0);
@@ -305,6 +353,46 @@ const BOOTSTRAP_SEED: u64 = 0;
 
 /// The report's verdict: memory minus baseline on the test split, with a paired bootstrap 95%
 /// interval over the test frames (the same resampled frames for both arms), said plainly.
+/// Every run's int8 network beside its f32 one on the test split.
+fn int8_section(results: &[RunResult]) -> String {
+    let mut md = String::from(
+        "## int8 (post-training quantisation)\n\n\
+         Each run's network, its dense convolutions quantised to int8 (`memseg quantize`: weights per \
+         output channel, input ranges from 32 val images; depthwise convolutions and the memory read \
+         stay f32), against the same network in the f32 runtime, on the test split (whole images, \
+         as above). The calibration is in each run's `final/int8-calibration.json`, for \
+         `--engine int8`.\n\n\
+         | arm | seed | f32 runtime test mIoU (%) | int8 test mIoU (%) | int8 - f32 (points) | mask pixels equal (%) |\n\
+         |---|---|---|---|---|---|\n",
+    );
+    let mut diffs = Vec::new();
+    for r in results {
+        let q = &r.int8;
+        let d = 100.0 * (q.int8_miou - q.f32_miou);
+        diffs.push(d);
+        let _ = writeln!(
+            md,
+            "| {} | {} | {:.2} | {:.2} | {d:+.2} | {:.2} |",
+            r.arm,
+            r.seed,
+            100.0 * q.f32_miou,
+            100.0 * q.int8_miou,
+            100.0 * q.equal_pixels
+        );
+    }
+    let (mean, _) = mean_sd(&diffs);
+    let worst = diffs
+        .iter()
+        .copied()
+        .fold(0.0f64, |w, d| if d.abs() > w.abs() { d } else { w });
+    let _ = writeln!(
+        md,
+        "\nint8 minus f32 over the {} runs: mean {mean:+.2} points, largest {worst:+.2}.\n",
+        diffs.len()
+    );
+    md
+}
+
 fn difference_paragraph(results: &[RunResult], frames: usize, baseline_sd: f64, memory_sd: f64) -> String {
     let arm = |name: &str| -> Vec<Vec<ConfusionMatrix>> {
         results

@@ -70,13 +70,34 @@ fn cuda(_index: usize, spec: &str) -> Result<Device> {
     )
 }
 
-/// The engine a command runs: `auto` is memseg's fast runtime on the CPU and Burn elsewhere.
+/// The engine a command runs: `auto` is memseg's fast runtime on the CPU and Burn elsewhere;
+/// `int8` is the fast runtime with the checkpoint's int8 calibration (`memseg quantize`).
 pub fn engine(engine: &str, device: &str) -> Result<&'static str> {
     let cpu = device.trim() == "cpu";
     match (engine, cpu) {
         ("auto", true) | ("fast", true) => Ok("fast"),
+        ("int8", true) => Ok("int8"),
         ("auto", false) | ("burn", _) => Ok("burn"),
-        ("fast", false) => bail!("--engine fast is memseg's CPU runtime; with --device {device} use --engine burn"),
-        (other, _) => bail!("--engine {other}: expected auto, fast or burn"),
+        ("fast" | "int8", false) => {
+            bail!("--engine {engine} is memseg's CPU runtime; with --device {device} use --engine burn")
+        }
+        (other, _) => bail!("--engine {other}: expected auto, fast, int8 or burn"),
     }
+}
+
+/// The network `engine` (from [`engine`]) runs for the checkpoint at `checkpoint`.
+pub fn net<'a>(
+    model: &'a memseg_models::Segmentor,
+    engine: &str,
+    checkpoint: &std::path::Path,
+    name: &str,
+) -> Result<memseg_train::inference::Net<'a>> {
+    use memseg_train::quantize;
+    if engine == "int8" {
+        let path = quantize::calibration_path(checkpoint);
+        let calibration = quantize::load(&path, name)?;
+        let fast = quantize::compile(model, &calibration, &path)?;
+        return Ok(memseg_train::inference::Net::Fast(Box::new(fast)));
+    }
+    memseg_train::inference::Net::new(model, engine, crate::settings::winograd())
 }

@@ -56,6 +56,11 @@ pub struct OnnxArgs {
     /// memseg computes for it, to check another runtime's conversion (TensorRT, ONNX Runtime).
     #[arg(long)]
     pub write_sample: bool,
+    /// The int8 network in QDQ form (QuantizeLinear/DequantizeLinear around each dense
+    /// convolution, int8 weights per output channel), from the checkpoint's calibration
+    /// (`memseg quantize`): for ONNX Runtime's, OpenVINO's and TensorRT's int8 kernels.
+    #[arg(long, requires = "checkpoint")]
+    pub int8: bool,
 }
 
 /// A little-endian `.npy` file (format 1.0) of `data` with `shape`.
@@ -169,7 +174,15 @@ fn onnx(a: OnnxArgs) -> Result<()> {
         metadata,
     };
     // The file holds the weights as trained: no Winograd transform.
-    let fast = FastModel::compile_with(&model, WinogradPolicy::Off);
+    let fast = match (&a.checkpoint, a.int8) {
+        (Some(ckpt), true) => {
+            let path = memseg_train::quantize::calibration_path(ckpt);
+            let name = checkpoint::load_meta(ckpt)?.config.model.name;
+            let calibration = memseg_train::quantize::load(&path, &name)?;
+            memseg_train::quantize::compile(&model, &calibration, &path)?
+        }
+        _ => FastModel::compile_with(&model, WinogradPolicy::Off),
+    };
     let bytes = fast.to_onnx(&options).map_err(anyhow::Error::msg)?;
     atomic_write(&a.out, &bytes)?;
     if a.write_sample {
@@ -186,8 +199,9 @@ fn onnx(a: OnnxArgs) -> Result<()> {
         OnnxOutput::Mask => format!("mask uint8 [{n}, {h}, {w}]"),
     };
     println!(
-        "wrote {} ({:.1} MB, opset 17): input image float [{n}, 3, {h}, {w}] ({}), output {output}",
+        "wrote {}{} ({:.1} MB, opset 17): input image float [{n}, 3, {h}, {w}] ({}), output {output}",
         a.out.display(),
+        if a.int8 { " (int8 QDQ)" } else { "" },
         bytes.len() as f64 / 1e6,
         if a.raw_rgb { "RGB 0..255" } else { "normalised RGB" },
     );

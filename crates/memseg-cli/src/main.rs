@@ -10,6 +10,7 @@ mod demo;
 mod device;
 mod export_cmd;
 mod peers;
+mod quantize_cmd;
 mod ros_cmd;
 mod settings;
 mod train_bench;
@@ -59,6 +60,8 @@ enum Command {
     Data(data_cmd::DataArgs),
     /// Pretrained weights: import torchvision / semseg / HRNet / official MemSeg / mmseg checkpoints, export to safetensors.
     Weights(weights_cmd::WeightsArgs),
+    /// Post-training int8 quantisation: calibrate a checkpoint on images of a split (for `--engine int8`).
+    Quantize(quantize_cmd::QuantizeArgs),
     /// Deployment formats: ONNX (for TensorRT, OpenVINO, ONNX Runtime, tract).
     Export(export_cmd::ExportArgs),
     /// ROS 2 segmentation node over Zenoh (rmw_zenoh conventions, no ROS install); --bench for its latency.
@@ -107,6 +110,7 @@ fn main() -> ExitCode {
         Command::BenchTrain(a) => train_bench::run(a),
         Command::Data(a) => data_cmd::run(a),
         Command::Weights(a) => weights_cmd::run(a),
+        Command::Quantize(a) => quantize_cmd::run(a),
         Command::Export(a) => export_cmd::run(a),
         Command::Ros(a) => ros_cmd::run(a),
     };

@@ -28,6 +28,9 @@ pub struct RosArgs {
     /// Override a key of --config, e.g. --set model.name=resnet18-os16-deeplabv3 (repeatable).
     #[arg(long = "set", requires = "config")]
     pub overrides: Vec<String>,
+    /// `fast` (memseg's CPU runtime, f32) or `int8` (quantised by `memseg quantize`; needs --run).
+    #[arg(long, default_value = "fast")]
+    pub engine: String,
     /// Camera topic (sensor_msgs/msg/Image: rgb8, bgr8 or mono8).
     #[arg(long, default_value = "/camera/image_raw")]
     pub input: String,
@@ -104,12 +107,27 @@ impl Segmenter for FastSegmenter {
 
 fn load_segmenter(a: &RosArgs) -> Result<FastSegmenter> {
     let device = Device::flex();
+    let int8 = match a.engine.as_str() {
+        "fast" => false,
+        "int8" => true,
+        other => bail!("--engine {other}: expected fast or int8"),
+    };
     let (model, palette, what) = match (&a.run, &a.config) {
         (Some(run), _) => {
             let (model, meta) = checkpoint::load(run, &device)?;
             let what = format!("{} from {}", meta.config.model.name, checkpoint::resolve(run).display());
+            if int8 {
+                let path = memseg_train::quantize::calibration_path(run);
+                let calibration = memseg_train::quantize::load(&path, &meta.config.model.name)?;
+                tracing::info!("compiling {what} for the int8 CPU runtime ({})", path.display());
+                return Ok(FastSegmenter {
+                    model: memseg_train::quantize::compile(&model, &calibration, &path)?,
+                    palette: meta.palette()?,
+                });
+            }
             (model, meta.palette()?, what)
         }
+        (None, Some(_)) if int8 => bail!("--engine int8 needs --run (a checkpoint calibrated by `memseg quantize`)"),
         (None, Some(cfg)) => {
             let cfg = Config::load(cfg)?.with_overrides(&a.overrides)?;
             let palette = memseg_train::data::palette_for(&cfg)?;

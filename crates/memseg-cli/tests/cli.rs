@@ -1114,7 +1114,7 @@ fn fast_engine_agrees_with_burn_on_a_trained_run() {
     assert_eq!(scores[0], scores[1]);
     assert_clean_failure(
         &["eval", "--checkpoint", run.to_str().unwrap(), "--engine", "tpu"],
-        &["--engine tpu", "expected auto, fast or burn"],
+        &["--engine tpu", "expected auto, fast, int8 or burn"],
     );
     // Without the `cuda` feature a GPU device is refused with the rebuild command.
     #[cfg(not(feature = "cuda"))]
@@ -1134,6 +1134,81 @@ fn fast_engine_agrees_with_burn_on_a_trained_run() {
     assert_clean_failure(
         &["eval", "--checkpoint", run.to_str().unwrap(), "--device", "tpu"],
         &["--device tpu", "expected cpu or cuda[:N]"],
+    );
+    int8_engine_on_a_trained_run(dir.path(), &run, &test_dir);
+}
+
+/// `memseg quantize` on a trained run, then the int8 engine in eval and predict, and the QDQ
+/// export; the missing and the corrupt calibration are named.
+fn int8_engine_on_a_trained_run(dir: &Path, run: &Path, test_dir: &Path) {
+    let run_s = run.to_str().unwrap();
+    assert_clean_failure(
+        &["eval", "--checkpoint", run_s, "--engine", "int8"],
+        &["int8-calibration.json", "memseg quantize"],
+    );
+    let (ok, out, err) = memseg(&[
+        "quantize",
+        "--checkpoint",
+        run_s,
+        "--calibrate",
+        "train",
+        "--images",
+        "4",
+        "--check",
+        "test",
+    ]);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("convolutions int8") && out.contains("image of the train split"),
+        "{out}"
+    );
+    let line = out.lines().find(|l| l.contains("mIoU f32")).expect("the check line");
+    let number = |key: &str| -> f64 {
+        let rest = &line[line.find(key).unwrap() + key.len()..];
+        rest.trim_start()
+            .split([' ', ',', '%'])
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    let (f32_miou, int8_miou) = (number("mIoU f32"), number("int8"));
+    let equal = number("masks equal on");
+    assert!((f32_miou - int8_miou).abs() <= 2.0, "{line}");
+    assert!(equal >= 95.0, "{line}");
+    let (ok, out, err) = memseg(&["eval", "--checkpoint", run_s, "--engine", "int8"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("mIoU"), "{out}");
+    let pred = dir.join("pred-int8");
+    let (ok, _, err) = memseg(&[
+        "predict",
+        "--checkpoint",
+        run_s,
+        "--input",
+        test_dir.to_str().unwrap(),
+        "--out",
+        pred.to_str().unwrap(),
+        "--engine",
+        "int8",
+    ]);
+    assert!(ok, "{err}");
+    let onnx = dir.join("int8.onnx");
+    let (ok, out, err) = memseg(&[
+        "export",
+        "onnx",
+        "--checkpoint",
+        run_s,
+        "--int8",
+        "--out",
+        onnx.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("int8 QDQ") && onnx.exists(), "{out}");
+    let calibration = memseg_train::quantize::calibration_path(run);
+    std::fs::write(&calibration, "{ not json").unwrap();
+    assert_clean_failure(
+        &["eval", "--checkpoint", run_s, "--engine", "int8"],
+        &["int8-calibration.json", "not an int8 calibration file"],
     );
 }
 
