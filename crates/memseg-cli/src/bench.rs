@@ -579,20 +579,13 @@ fn start_turns<'a>(s: &'a Setup, files: &OnnxFiles, threads: usize) -> Result<Ve
     for name in names {
         let model = s.model(name)?;
         if !s.peers.onnx.is_empty() {
-            let path = files.write(name, &model, (h, w))?;
-            for &peer in &s.peers.onnx {
-                let args = [
-                    peer.to_string(),
-                    path.display().to_string(),
-                    format!("{h}x{w}"),
-                    a.warmup.to_string(),
-                ];
-                let server = Server::start(&a.python, "bench_onnx.py", &args, threads)?;
-                turns.push(Turn::new(name, peer, Runner::Peer(server)));
-            }
+            // The f32 file, and with the int8 engine the QDQ file of the network it runs.
+            let mut exported = vec![(files.write(name, &model, (h, w))?, "")];
             if s.engines.contains(&"int8") {
                 let int8 = s.compile(&model, "int8", &s.fast_input(s.input()));
-                let path = files.write_compiled(name, &int8, (h, w), "int8-qdq-mask")?;
+                exported.push((files.write_compiled(name, &int8, (h, w), "int8-qdq-mask")?, " int8"));
+            }
+            for (path, suffix) in &exported {
                 for &peer in &s.peers.onnx {
                     let args = [
                         peer.to_string(),
@@ -601,7 +594,7 @@ fn start_turns<'a>(s: &'a Setup, files: &OnnxFiles, threads: usize) -> Result<Ve
                         a.warmup.to_string(),
                     ];
                     let server = Server::start(&a.python, "bench_onnx.py", &args, threads)?;
-                    turns.push(Turn::new(name, &format!("{peer} int8"), Runner::Peer(server)));
+                    turns.push(Turn::new(name, &format!("{peer}{suffix}"), Runner::Peer(server)));
                 }
             }
         }
