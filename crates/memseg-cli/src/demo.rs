@@ -67,17 +67,23 @@ const CALIBRATION_IMAGES: usize = 32;
 /// Calibrates `model` on the val split (the train split where there is none), writes the
 /// calibration beside the run's final checkpoint and compares the int8 runtime with the f32 one
 /// on the test split.
-fn quantize_run(model: &Segmentor, splits: &Splits, run_dir: &Path, flip: bool, device: &Device) -> Result<Int8Result> {
+fn quantize_run(
+    model: &Segmentor,
+    cfg: &Config,
+    splits: &Splits,
+    run_dir: &Path,
+    device: &Device,
+) -> Result<Int8Result> {
+    let (name, flip) = (&cfg.model.name, cfg.eval.flip);
     let calibrate_on = splits.val.as_ref().unwrap_or(&splits.train);
     let calibration = quantize::calibrate(model, calibrate_on, CALIBRATION_IMAGES, || {})?;
     let path = quantize::calibration_path(run_dir);
-    let name = checkpoint::load_meta(run_dir)?.config.model.name;
     let source = format!(
         "{} images of the {} split",
         calibration.images,
         if splits.val.is_some() { "val" } else { "train" }
     );
-    quantize::save(&calibration, &name, &source, &path)?;
+    quantize::save(&calibration, name, &source, &path)?;
     let f32_net = Net::new(model, "fast", memseg_runtime::WinogradPolicy::Auto)?;
     let int8_net = Net::Fast(Box::new(quantize::compile(model, &calibration, &path)?));
     let cmp = quantize::compare(
@@ -167,7 +173,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
                 )),
                 None => None,
             };
-            let int8 = quantize_run(&model, &splits, &run_dir, cfg.eval.flip, &device)?;
+            let int8 = quantize_run(&model, &cfg, &splits, &run_dir, &device)?;
             let item_similarity = model
                 .memory
                 .as_ref()

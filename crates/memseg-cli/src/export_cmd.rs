@@ -177,8 +177,13 @@ fn onnx(a: OnnxArgs) -> Result<()> {
     let fast = match (&a.checkpoint, a.int8) {
         (Some(ckpt), true) => {
             let path = memseg_train::quantize::calibration_path(ckpt);
-            let name = checkpoint::load_meta(ckpt)?.config.model.name;
-            let calibration = memseg_train::quantize::load(&path, &name)?;
+            // The network's name, as the checkpoint's metadata above gave it.
+            let name = options
+                .metadata
+                .iter()
+                .find(|(k, _)| k == "model")
+                .map_or("", |(_, v)| v.as_str());
+            let calibration = memseg_train::quantize::load(&path, name)?;
             memseg_train::quantize::compile(&model, &calibration, &path)?
         }
         _ => FastModel::compile_with(&model, WinogradPolicy::Off),
