@@ -150,7 +150,9 @@ impl Int8Conv {
         let (oh, ow) = conv.out_size(x.h, x.w);
         let (k, d, cout) = (conv.k, conv.dilation, conv.cout);
         let taps: Vec<usize> = (0..k * k).map(|t| ((t / k) * d * wp + (t % k) * d) * c4).collect();
-        let mut out = Feat::zeros(x.n, oh, ow, cout);
+        // Every element is written by exactly one task below: no zero fill.
+        let len = x.n * oh * ow * cout;
+        let mut out: Vec<f32> = Vec::with_capacity(len);
         let blocks = cout.div_ceil(NR);
         // One task per output row and group of channel blocks: enough tasks for every core on
         // the small maps, each block's weights reused across the row.
@@ -160,7 +162,7 @@ impl Int8Conv {
             blocks.div_ceil(4).max(1)
         };
         let groups = blocks.div_ceil(block_group);
-        let dst = SendPtr(out.data.as_mut_ptr());
+        let dst = SendPtr(out.as_mut_ptr());
         let dst = &dst;
         (0..x.n * oh * groups).into_par_iter().for_each(|task| {
             let (row, gi) = (task / groups, task % groups);
@@ -182,7 +184,9 @@ impl Int8Conv {
             // only its own channel blocks of them (tasks of one row differ in their blocks).
             unsafe { kernel::run_row(&job, dst.0.add(row * ow * cout)) };
         });
-        out
+        // SAFETY: the tasks wrote every (row, channel block) of the len floats.
+        unsafe { out.set_len(len) };
+        Feat::new(x.n, oh, ow, cout, out)
     }
 }
 
