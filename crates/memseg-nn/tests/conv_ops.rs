@@ -7,9 +7,10 @@
 use burn::module::Param;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{DType, Device, Tensor, TensorData};
 use memseg_nn::compare::{agreement, assert_close};
 use memseg_nn::conv::{ConvKind, conv2d, plan};
+use memseg_nn::precision::{Precision, autocast};
 
 // f32 sums against an f64 definition: outputs and input gradients sum a few hundred products,
 // weight gradients batch x positions of them.
@@ -252,3 +253,72 @@ fn grouped_and_asymmetric_convolutions_keep_burns_path() {
 
 // Every test of this file again on the AVX2 and the SSE2 path (under qemu-x86_64).
 memseg_test_support::every_simd_path!();
+
+/// `v` rounded to `precision`'s type and back (round to nearest, ties to even).
+fn rounded(v: &[f32], precision: Precision) -> Vec<f32> {
+    match precision {
+        Precision::F32 => v.to_vec(),
+        Precision::Bf16 => v.iter().map(|&x| burn::tensor::bf16::from_f32(x).to_f32()).collect(),
+        Precision::F16 => v.iter().map(|&x| burn::tensor::f16::from_f32(x).to_f32()).collect(),
+    }
+}
+
+/// Inside `autocast`, a convolution computes on its operands rounded to the compute type and
+/// rounds its output there, forward and backward (the gradient reaching it is rounded too);
+/// the output and both gradients come back as f32. The reference: the f64 definition on the
+/// rounded operands. Each result differs from the unrounded f32 definition by more than f32
+/// sums would: the convolution really ran in the narrow type. Tolerances: about twice what was
+/// measured (bf16 1.4-1.7e-3, the output's rounding to 8 bits of mantissa; f16 3-8e-4, Flex
+/// summing f16 products in f16).
+#[test]
+fn autocast_convolutions_compute_in_the_narrow_type() {
+    for (precision, tol) in [(Precision::Bf16, 4e-3), (Precision::F16, 2e-3)] {
+        for (depthwise, k, stride, pad, dilation) in [
+            (false, 3, 2, 1, 1),
+            (true, 3, 2, 1, 1),
+            (false, 1, 1, 0, 1),
+            (true, 3, 1, 2, 2),
+            (false, 3, 1, 2, 2),
+            (true, 3, 1, 1, 1),
+        ] {
+            let c = Case {
+                depthwise,
+                bias: true,
+                ..case(2, 6, if depthwise { 6 } else { 5 }, (9, 7), k, stride, pad, dilation)
+            };
+            let per_group = if c.depthwise { 1 } else { c.cin };
+            let x = values(c.batch * c.cin * c.h * c.w, 0.1);
+            let w = values(c.cout * per_group * c.k * c.k, 0.7);
+            let bias = values(c.cout, 1.9);
+            let r = values(c.batch * c.cout * out_size(c.h, &c) * out_size(c.w, &c), 2.3);
+            let round = |v: &[f32]| rounded(v, precision);
+            let (y_ref, dx_ref, dw_ref) = reference(&c, &round(&x), &round(&w), &round(&bias), &round(&r));
+            let (y_exact, dx_exact, dw_exact) = reference(&c, &x, &w, &bias, &r);
+            let device = Device::flex().autodiff();
+            let conv = layer(&c, &w, &bias, &device);
+            let xt =
+                Tensor::<4>::from_data(TensorData::new(x.clone(), [c.batch, c.cin, c.h, c.w]), &device).require_grad();
+            let y = autocast(precision, || conv2d(&conv, xt.clone()));
+            let rt = Tensor::<4>::from_data(TensorData::new(r.clone(), y.dims()), &device);
+            let grads = (y.clone() * rt).sum().backward();
+            let dx = xt.grad(&grads).expect("input gradient");
+            let dw = conv.weight.val().grad(&grads).expect("weight gradient");
+            for t in [y.dtype(), dx.dtype(), dw.dtype()] {
+                assert_eq!(t, DType::F32, "{precision}: results come back as f32");
+            }
+            let name = format!("{precision} {c:?}");
+            for (what, ours, reference, exact) in [
+                ("y", to_vec(y), &y_ref, &y_exact),
+                ("dx", to_vec(dx), &dx_ref, &dx_exact),
+                ("dw", to_vec(dw), &dw_ref, &dw_exact),
+            ] {
+                assert_close(&format!("{name} {what}"), &ours, reference, tol);
+                let off = agreement(&ours, exact).relative;
+                assert!(
+                    off > 1e-4,
+                    "{name} {what}: {off:.2e} from the f32 definition: no rounding happened"
+                );
+            }
+        }
+    }
+}

@@ -25,9 +25,10 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
+use burn::module::Param;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
-use burn::tensor::{DType, Tensor};
+use burn::tensor::{DType, FloatDType, Tensor};
 
 /// Which kernel family a convolution takes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -73,6 +74,11 @@ pub fn plan(conv: &Conv2d, channels: usize) -> Option<ConvPlan> {
 /// `conv.forward(x)`, through memseg's kernels where they apply (training in f32 on Flex), else
 /// through Burn's.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    if let Some(dtype) = crate::precision::compute_dtype()
+        && x.dtype() == DType::F32
+    {
+        return conv2d_in(conv, x, dtype);
+    }
     let plan = plan(conv, x.dims()[1]);
     // Training only: inference keeps Burn's forward (and the goldens measured against it).
     let Some(plan) =
@@ -93,6 +99,19 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         }
         None => y,
     }
+}
+
+/// `conv` computed in `dtype` (inside [`crate::precision::autocast`]): input, weight and bias
+/// cast there, the output cast back to f32. Burn's convolution runs it (memseg's kernels are
+/// f32 ones); the casts carry the gradients back to f32.
+fn conv2d_in(conv: &Conv2d, x: Tensor<4>, dtype: FloatDType) -> Tensor<4> {
+    let mut low = conv.clone();
+    low.weight = Param::initialized(conv.weight.id, conv.weight.val().cast(dtype));
+    low.bias = conv
+        .bias
+        .as_ref()
+        .map(|b| Param::initialized(b.id, b.val().cast(dtype)));
+    low.forward(x.cast(dtype)).cast(FloatDType::F32)
 }
 
 /// memseg's convolution as a backend operation (its gradients run inside the backward pass).
