@@ -6,14 +6,14 @@
 use crate::bench::{cpu_description, peak_rss, reset_peak_rss};
 use crate::peers::{Server, alternate_rounds, median_p90, median_range};
 use anyhow::{Context, Result, bail};
-use burn::optim::ModuleOptimizer;
 use burn::tensor::Device;
 use clap::Args;
 use memseg_data::loader::Batch;
 use memseg_models::Segmentor;
+use memseg_nn::precision::Precision;
 use memseg_train::Config;
 use memseg_train::checkpoint::build_model;
-use memseg_train::trainer::{optimizer, train_step};
+use memseg_train::trainer::{Optimizer, optimizer, train_step};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -58,6 +58,14 @@ pub struct TrainBenchArgs {
     /// norm + activation, resize), to see what the kernels give.
     #[arg(long)]
     pub burn_ops: bool,
+    /// memseg's training precision (`train.precision`): `f32`, or mixed `bf16` / `f16`
+    /// convolutions (PyTorch's side stays fp32).
+    #[arg(long, default_value = "f32", value_parser = parse_precision)]
+    pub precision: Precision,
+}
+
+fn parse_precision(s: &str) -> std::result::Result<Precision, String> {
+    Precision::parse(s).ok_or_else(|| format!("expected one of {}", Precision::NAMES.join(", ")))
 }
 
 /// Step times of one variant on one side.
@@ -143,7 +151,7 @@ struct OurTrainer {
     name: String,
     cfg: Config,
     model: Option<Segmentor>,
-    optim: ModuleOptimizer,
+    optim: Optimizer,
     batch: Batch,
     device: Device,
     steps: usize,
@@ -157,6 +165,7 @@ impl OurTrainer {
         cfg.model.memory_items = a.classes;
         cfg.train.batch_size = a.batch;
         cfg.train.crop = [h, w];
+        cfg.train.precision = a.precision;
         let device = device.clone().autodiff();
         Ok(Self {
             name: name.to_string(),
@@ -226,9 +235,13 @@ pub fn run(a: TrainBenchArgs) -> Result<()> {
     let variants = [(base.clone(), false), (format!("{base}-mem"), true)];
     memseg_nn::set_cpu_kernels(!a.burn_ops);
     let ours_framework = format!(
-        "memseg {}{}",
+        "memseg {}{}{}",
         env!("CARGO_PKG_VERSION"),
-        if a.burn_ops { " (Burn's ops)" } else { "" }
+        if a.burn_ops { " (Burn's ops)" } else { "" },
+        match a.precision {
+            Precision::F32 => String::new(),
+            p => format!(" ({p} convolutions)"),
+        }
     );
     let bar = memseg_train::progress::bar((2 * a.warmup.max(1)) as u64, "warm-up steps");
     let mut runners = Vec::new();

@@ -70,6 +70,7 @@ fn tiny_checkpoint(dir: &Path) -> PathBuf {
         best_miou: None,
         best_iteration: None,
         finished: true,
+        loss_scale: None,
     };
     let out = dir.join("ckpt");
     checkpoint::save(&out, &model, &meta).unwrap();

@@ -8,9 +8,10 @@
 //! `best/` (the best model by validation mIoU) and `checkpoint/` (the final model).
 
 use crate::config::Config;
+use crate::loss_scale::LossScale;
+use crate::step::Optimizer;
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
-use burn::optim::ModuleOptimizer;
 use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device};
 use memseg_data::io::atomic_write;
@@ -49,6 +50,9 @@ pub struct CheckpointMeta {
     /// Whether the run completed all its epochs.
     #[serde(default)]
     pub finished: bool,
+    /// f16 training's loss scale at this point (training states only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss_scale: Option<LossScale>,
 }
 
 impl CheckpointMeta {
@@ -80,6 +84,7 @@ impl CheckpointMeta {
             best_miou: None,
             best_iteration: None,
             finished: false,
+            loss_scale: None,
         }
     }
 }
@@ -109,27 +114,30 @@ impl burn::module::ModuleVisitor for Materialize {
     }
 }
 
-fn write_files(dir: &Path, model: &Segmentor, optim: Option<&ModuleOptimizer>, meta: &CheckpointMeta) -> Result<()> {
+fn write_files(dir: &Path, model: &Segmentor, optim: Option<&Optimizer>, meta: &CheckpointMeta) -> Result<()> {
     let bytes = model
         .valid()
         .into_record()
         .into_bytes()
         .context("serialising the model")?;
     atomic_write(&dir.join(MODEL_FILE), &bytes)?;
+    let mut meta = meta.clone();
     if let Some(o) = optim {
+        meta.loss_scale = o.loss_scale.dynamic.then_some(o.loss_scale);
         let bytes = o
+            .sgd
             .into_bytes()
             .map_err(|e| anyhow::anyhow!("serialising the optimiser state: {e:?}"))?;
         atomic_write(&dir.join(OPTIMIZER_FILE), &bytes)?;
     }
-    let json = serde_json::to_string_pretty(meta).context("checkpoint metadata to JSON")?;
+    let json = serde_json::to_string_pretty(&meta).context("checkpoint metadata to JSON")?;
     atomic_write(&dir.join(META_FILE), json.as_bytes())?;
     Ok(())
 }
 
 /// Writes a checkpoint folder `dir` (model, optimiser state if given, metadata) atomically: into
 /// a temporary sibling first, then renamed over `dir`.
-pub fn save_state(dir: &Path, model: &Segmentor, optim: Option<&ModuleOptimizer>, meta: &CheckpointMeta) -> Result<()> {
+pub fn save_state(dir: &Path, model: &Segmentor, optim: Option<&Optimizer>, meta: &CheckpointMeta) -> Result<()> {
     let parent = dir.parent().unwrap_or(Path::new("."));
     let name = dir
         .file_name()
@@ -232,13 +240,10 @@ pub fn load(path: &Path, device: &Device) -> Result<(Segmentor, CheckpointMeta)>
     Ok((model, meta))
 }
 
-/// Loads a training state: the model, the optimiser with its momentum buffers, the metadata.
-/// Parameter ids travel with the model file, so the buffers find their parameters again.
-pub fn load_state(
-    dir: &Path,
-    device: &Device,
-    fresh: ModuleOptimizer,
-) -> Result<(Segmentor, ModuleOptimizer, CheckpointMeta)> {
+/// Loads a training state: the model, the optimiser with its momentum buffers (and f16's loss
+/// scale), the metadata. Parameter ids travel with the model file, so the buffers find their
+/// parameters again.
+pub fn load_state(dir: &Path, device: &Device, fresh: Optimizer) -> Result<(Segmentor, Optimizer, CheckpointMeta)> {
     let (model, meta) = load(dir, device)?;
     let path = dir.join(OPTIMIZER_FILE);
     if !path.exists() {
@@ -249,10 +254,16 @@ pub fn load_state(
     }
     let bytes = std::fs::read(&path).with_context(|| format!("{}: cannot read", path.display()))?;
     stage_optimizer_state_for(device);
-    let optim = fresh
+    let sgd = fresh
+        .sgd
         .from_bytes(Bytes::from_bytes_vec(bytes))
         .map_err(|e| anyhow::anyhow!("{}: corrupt optimiser state ({e:?})", path.display()))?;
-    Ok((model, optim, meta))
+    // A state saved at another precision resumes with this run's fresh scale.
+    let loss_scale = match meta.loss_scale {
+        Some(s) if fresh.loss_scale.dynamic => s,
+        _ => fresh.loss_scale,
+    };
+    Ok((model, Optimizer { sgd, loss_scale }, meta))
 }
 
 /// Burn's optimiser loading creates the momentum buffers on `Device::default()` and moves them

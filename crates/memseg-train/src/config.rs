@@ -7,6 +7,7 @@ use memseg_data::augment::AugmentConfig;
 use memseg_data::photometric::PhotometricConfig;
 use memseg_data::synth::SynthConfig;
 use memseg_nn::memory::MemoryOptions;
+use memseg_nn::precision::Precision;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -187,6 +188,9 @@ pub struct TrainConfig {
     /// Data-parallel runs only: one memory write from the global batch, so that every rank
     /// holds the same items (true), or the official code's per-GPU writes, which diverge (false).
     pub sync_memory: bool,
+    /// `"f32"`, or mixed precision: `"bf16"` or `"f16"` convolutions with f32 weights, batch
+    /// norm, memory and losses (`memseg_nn::precision`); `"f16"` adds a dynamic loss scale.
+    pub precision: Precision,
 }
 
 impl Default for TrainConfig {
@@ -219,6 +223,7 @@ impl Default for TrainConfig {
             photometric: PhotometricConfig::default(),
             sync_batch_norm: true,
             sync_memory: true,
+            precision: Precision::F32,
         }
     }
 }

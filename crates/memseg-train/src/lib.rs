@@ -7,6 +7,7 @@ pub mod data;
 pub mod evaluate;
 pub mod inference;
 pub mod launch;
+pub mod loss_scale;
 pub mod metrics;
 pub mod parallel;
 pub mod plot;

@@ -4,6 +4,7 @@
 //! read. Non-finite losses or gradients stop before any weight moves.
 
 use crate::config::Config;
+use crate::loss_scale::LossScale;
 use anyhow::{Result, bail};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::decay::WeightDecayConfig;
@@ -71,9 +72,23 @@ pub struct StepLog {
     pub step_s: f64,
 }
 
+/// The optimiser of a run: SGD, and the loss scale of f16 training ([`LossScale::NONE`]
+/// otherwise).
+pub struct Optimizer {
+    pub sgd: ModuleOptimizer,
+    pub loss_scale: LossScale,
+}
+
 /// SGD as the official recipe: momentum 0.9 with dampening 0 (Burn's default is 0.1), weight
-/// decay added to the gradient.
-pub fn optimizer(cfg: &Config) -> ModuleOptimizer {
+/// decay added to the gradient; with `train.precision`'s loss scale.
+pub fn optimizer(cfg: &Config) -> Optimizer {
+    Optimizer {
+        sgd: sgd(cfg),
+        loss_scale: LossScale::for_precision(cfg.train.precision),
+    }
+}
+
+fn sgd(cfg: &Config) -> ModuleOptimizer {
     SgdConfig::new()
         .with_momentum(Some(MomentumConfig {
             momentum: cfg.train.momentum,
@@ -114,7 +129,7 @@ pub fn compute_loss(
     group: &Group,
 ) -> (Tensor<1>, LossParts, Option<Tensor<2>>) {
     let (x, y) = batch_tensors(batch, device);
-    let out = model.forward_train(x, group);
+    let out = memseg_nn::autocast(cfg.train.precision, || model.forward_train(x, group));
     // Data-parallel ranks normalise by the global count of (weighted) labelled pixels, so that
     // the sum of their losses, and of their gradients, is the loss of the global batch. Main
     // and aux CE share labels and weights, hence one global count.
@@ -167,6 +182,18 @@ pub struct StepGradients {
     pub new_items: Option<Tensor<2>>,
 }
 
+/// What the backward pass of a step gave. One per step, moved once: boxing the gradients
+/// would buy nothing.
+#[allow(clippy::large_enum_variant)]
+pub enum Backward {
+    Gradients(StepGradients),
+    /// A gradient is non-finite at a finite loss (`parameter` is the first such one).
+    Overflow {
+        parts: LossParts,
+        parameter: String,
+    },
+}
+
 /// Forward, loss and backward of one batch, the gradients summed over `group`'s ranks; fails on
 /// a non-finite loss or gradient before any weight moves.
 pub fn gradients(
@@ -177,6 +204,32 @@ pub fn gradients(
     device: &Device,
     group: &Group,
 ) -> Result<StepGradients> {
+    match scaled_gradients(model, cfg, batch, class_weights, device, group, 1.0)? {
+        Backward::Gradients(g) => Ok(g),
+        Backward::Overflow { parts, parameter } => Err(non_finite_gradient(&parameter, &parts, batch)),
+    }
+}
+
+fn non_finite_gradient(parameter: &str, parts: &LossParts, batch: &Batch) -> anyhow::Error {
+    anyhow::anyhow!(
+        "non-finite gradient of {parameter} at a finite loss {:.6} on samples {:?}; stopping before the weights move, the last checkpoint is kept",
+        parts.total,
+        batch.indices
+    )
+}
+
+/// [`gradients`] of the loss times `loss_scale`, divided by it again after the ranks' sum; a
+/// non-finite gradient is reported, not an error (f16's loss scaling skips such a step).
+#[allow(clippy::too_many_arguments)]
+pub fn scaled_gradients(
+    model: &Segmentor,
+    cfg: &Config,
+    batch: &Batch,
+    class_weights: Option<&Tensor<1>>,
+    device: &Device,
+    group: &Group,
+    loss_scale: f64,
+) -> Result<Backward> {
     let (loss, parts, new_items) = compute_loss(model, cfg, batch, class_weights, device, group);
     if !parts.all_finite() {
         bail!(
@@ -189,6 +242,11 @@ pub fn gradients(
             batch.indices
         );
     }
+    let loss = if loss_scale == 1.0 {
+        loss
+    } else {
+        loss.mul_scalar(loss_scale)
+    };
     let mut grads = loss.backward();
     let backbone = GradientsParams::from_module(&mut grads, &model.encoder);
     let mut heads = GradientsParams::from_grads(grads, model);
@@ -199,31 +257,48 @@ pub fn gradients(
     }
     let (mut backbone, mut heads) = (backbone, heads);
     crate::parallel::all_reduce_gradients(model, &mut [&mut backbone, &mut heads], group);
-    if let Some(name) = first_non_finite_gradient(model, &[&backbone, &heads]) {
-        bail!(
-            "non-finite gradient of {name} at a finite loss {:.6} on samples {:?}; stopping before the weights move, the last checkpoint is kept",
-            parts.total,
-            batch.indices
-        );
+    if loss_scale != 1.0 {
+        divide_gradients(model, &mut [&mut backbone, &mut heads], loss_scale);
     }
-    Ok(StepGradients {
+    if let Some(parameter) = first_non_finite_gradient(model, &[&backbone, &heads]) {
+        return Ok(Backward::Overflow { parts, parameter });
+    }
+    Ok(Backward::Gradients(StepGradients {
         backbone,
         heads,
         parts,
         new_items,
-    })
+    }))
+}
+
+/// Every gradient of `model`'s parameters in `groups` divided by `by`.
+fn divide_gradients(model: &Segmentor, groups: &mut [&mut GradientsParams], by: f64) {
+    struct Divide<'a, 'b> {
+        groups: &'a mut [&'b mut GradientsParams],
+        by: f64,
+    }
+    impl ModuleVisitor for Divide<'_, '_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            for g in self.groups.iter_mut() {
+                if let Some(t) = g.remove::<D>(param.id) {
+                    g.register(param.id, t.div_scalar(self.by));
+                }
+            }
+        }
+    }
+    model.visit(&mut Divide { groups, by });
 }
 
 /// The SGD update of both groups at the backbone rate `lr`, then the memory write.
 pub fn apply_gradients(
     model: Segmentor,
-    optim: &mut ModuleOptimizer,
+    optim: &mut Optimizer,
     cfg: &Config,
     grads: StepGradients,
     lr: f64,
 ) -> Segmentor {
-    let mut model = optim.step(lr, model, grads.backbone);
-    model = optim.step(lr * cfg.train.head_lr_mult, model, grads.heads);
+    let mut model = optim.sgd.step(lr, model, grads.backbone);
+    model = optim.sgd.step(lr * cfg.train.head_lr_mult, model, grads.heads);
     if let (Some(m), Some(items)) = (model.memory.as_mut(), grads.new_items) {
         m.set_items(items);
     }
@@ -231,11 +306,13 @@ pub fn apply_gradients(
 }
 
 /// One optimisation step, data-parallel over `group` (`Group::solo()` for one process). Returns
-/// the new model and the loss components.
+/// the new model and the loss components. With f16's dynamic loss scale, a step whose
+/// gradients overflow leaves the weights, momentum and memory items as they were and halves
+/// the scale; otherwise a non-finite gradient stops the run.
 #[allow(clippy::too_many_arguments)]
 pub fn train_step(
     model: Segmentor,
-    optim: &mut ModuleOptimizer,
+    optim: &mut Optimizer,
     cfg: &Config,
     batch: &Batch,
     lr: f64,
@@ -243,9 +320,25 @@ pub fn train_step(
     device: &Device,
     group: &Group,
 ) -> Result<(Segmentor, LossParts)> {
-    let grads = gradients(&model, cfg, batch, class_weights, device, group)?;
-    let parts = grads.parts;
-    Ok((apply_gradients(model, optim, cfg, grads, lr), parts))
+    let scale = optim.loss_scale.scale;
+    match scaled_gradients(&model, cfg, batch, class_weights, device, group, scale)? {
+        Backward::Gradients(grads) => {
+            optim.loss_scale.after_step(true)?;
+            let parts = grads.parts;
+            Ok((apply_gradients(model, optim, cfg, grads, lr), parts))
+        }
+        Backward::Overflow { parts, parameter } => {
+            if !optim.loss_scale.dynamic {
+                return Err(non_finite_gradient(&parameter, &parts, batch));
+            }
+            optim.loss_scale.after_step(false)?;
+            tracing::warn!(
+                "f16 gradient of {parameter} overflowed at loss scale {scale}: step skipped, the scale is now {}",
+                optim.loss_scale.scale
+            );
+            Ok((model, parts))
+        }
+    }
 }
 
 /// The first parameter (by module path) whose gradient holds a NaN or an infinity. One

@@ -16,14 +16,13 @@
 //! and 6), and none of seeds 4, 5 and 7 did. Seed 7 is the one used.
 
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::optim::ModuleOptimizer;
 use burn::tensor::{Device, Tensor, TensorData};
 use memseg_data::loader::Batch;
 use memseg_dist::{Collective, Group, Settings, ThreadGroup};
 use memseg_models::Segmentor;
 use memseg_train::Config;
 use memseg_train::checkpoint::{self, CheckpointMeta, build_model};
-use memseg_train::trainer::{optimizer, train_step};
+use memseg_train::trainer::{Optimizer, optimizer, train_step};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
@@ -156,7 +155,7 @@ fn train(group: &Group) -> Run {
 }
 
 /// One process's step from a copy of this rank's state, on the whole batch.
-fn reference_step(m: &Segmentor, optim: &ModuleOptimizer, cfg: &Config, batch: &Batch, device: &Device) -> Snapshot {
+fn reference_step(m: &Segmentor, optim: &Optimizer, cfg: &Config, batch: &Batch, device: &Device) -> Snapshot {
     let dir = tempfile::tempdir().unwrap();
     let meta = CheckpointMeta::untrained(cfg);
     checkpoint::save_state(dir.path(), m, Some(optim), &meta).unwrap();

@@ -246,7 +246,7 @@ fn two_steps_match_pytorch() {
         }
         model = apply_gradients(model, &mut optim, &cfg, grads, lr);
         let w1 = weights(&model);
-        let momentum: BTreeMap<u64, Vec<f64>> = pack_tensors(optim.into_bytes().unwrap().to_vec())
+        let momentum: BTreeMap<u64, Vec<f64>> = pack_tensors(optim.sgd.into_bytes().unwrap().to_vec())
             .unwrap()
             .into_iter()
             .filter(|(n, _, _)| n.contains(".momentum."))

@@ -21,12 +21,11 @@ use crate::config::Config;
 use crate::data::{self, Splits};
 use crate::schedule::poly_lr;
 pub use crate::step::{
-    LossParts, StepLog, batch_tensors, compute_loss, first_non_finite_gradient, optimizer, train_step,
+    LossParts, Optimizer, StepLog, batch_tensors, compute_loss, first_non_finite_gradient, optimizer, train_step,
 };
 use crate::validate::{Validation, validate};
 use anyhow::{Result, bail};
 use burn::module::Module;
-use burn::optim::ModuleOptimizer;
 use burn::tensor::{Device, Tensor, TensorData};
 use indicatif::ProgressBar;
 use memseg_data::SegDataset;
@@ -131,6 +130,7 @@ impl<'a> Position<'a> {
             best_miou: self.best.map(|b| b.0),
             best_iteration: self.best.map(|b| b.1),
             finished: self.finished,
+            loss_scale: None,
         }
     }
 }
@@ -168,6 +168,12 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &TrainOptions) -> Result<TrainR
         // backend, and for the GPU one in a `cuda` build.
         bail!(
             "train.sync_batch_norm = true on --device {base:?} needs a build with --features cuda; or set train.sync_batch_norm = false (per-device batch norm, as in the paper's runs)"
+        );
+    }
+    if cfg.train.precision != memseg_nn::Precision::F32 && base == Device::flex() {
+        tracing::warn!(
+            "train.precision = \"{}\" on the CPU: Burn's CPU backend computes these convolutions through f32 conversions, without memseg's CPU kernels, so a step is slower than in f32; mixed precision pays on GPUs",
+            cfg.train.precision
         );
     }
     let device = base.clone().autodiff();
@@ -279,7 +285,7 @@ fn describe_start(
 ) -> String {
     let world = group.world();
     format!(
-        "training {} ({} trainable parameters) on {images} images: {} epochs x {per_epoch} iterations, batch {}{}, crop {:?}{}",
+        "training {} ({} trainable parameters) on {images} images: {} epochs x {per_epoch} iterations, batch {}{}, crop {:?}{}{}",
         cfg.model.name,
         model.num_trainable_params(),
         cfg.train.epochs,
@@ -295,6 +301,10 @@ fn describe_start(
             String::new()
         },
         cfg.train.crop,
+        match cfg.train.precision {
+            memseg_nn::Precision::F32 => String::new(),
+            p => format!(", {p} convolutions (f32 weights)"),
+        },
         if iteration > 0 {
             format!(", from iteration {iteration}")
         } else {
@@ -317,7 +327,7 @@ struct Run<'a> {
     device: Device,
     /// `None` only inside a step, which takes the model and gives the updated one back.
     model: Option<Segmentor>,
-    optim: ModuleOptimizer,
+    optim: Optimizer,
     class_weights: Option<Tensor<1>>,
     pos: Position<'a>,
     total: usize,

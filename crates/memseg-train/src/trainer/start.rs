@@ -4,17 +4,16 @@
 use super::{TrainOptions, run_dir};
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::config::Config;
-use crate::step::optimizer;
+use crate::step::{Optimizer, optimizer};
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
-use burn::optim::ModuleOptimizer;
 use burn::tensor::{Device, Tensor, TensorData};
 use memseg_models::Segmentor;
 use std::path::{Path, PathBuf};
 
 pub(super) struct Start {
     pub model: Segmentor,
-    pub optim: ModuleOptimizer,
+    pub optim: Optimizer,
     /// The resumed checkpoint's metadata (its position in the run).
     pub resumed: Option<CheckpointMeta>,
     /// What was loaded, for the run log.
@@ -28,7 +27,7 @@ pub(super) struct Start {
 pub(super) enum Initial {
     Resumed {
         model: Segmentor,
-        optim: ModuleOptimizer,
+        optim: Optimizer,
         meta: CheckpointMeta,
         from: PathBuf,
     },
