@@ -70,6 +70,12 @@ pub struct StepLog {
     pub compact: f64,
     pub data_wait_s: f64,
     pub step_s: f64,
+    /// f16 training: the loss scale this step ran at.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss_scale: Option<f64>,
+    /// f16 training: the step's gradients overflowed, so it moved no weight.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub skipped: bool,
 }
 
 /// The optimiser of a run: SGD, and the loss scale of f16 training ([`LossScale::NONE`]
@@ -332,7 +338,8 @@ pub fn train_step(
                 return Err(non_finite_gradient(&parameter, &parts, batch));
             }
             optim.loss_scale.after_step(false)?;
-            tracing::warn!(
+            // The trainer logs the skip in the run's log; here it is a debug line.
+            tracing::debug!(
                 "f16 gradient of {parameter} overflowed at loss scale {scale}: step skipped, the scale is now {}",
                 optim.loss_scale.scale
             );

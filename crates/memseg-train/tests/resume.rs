@@ -182,4 +182,52 @@ fn stop_mid_epoch_and_resume_matches_the_straight_run() {
     .unwrap()
     .to_string();
     assert!(err.contains("already finished"), "{err}");
+
+    // f16 with its dynamic loss scale: the first steps overflow at the initial scale and are
+    // skipped (in train.log and metrics.jsonl); the scale travels with the training state, so the
+    // resumed run skips and scales as the straight one and ends at the same state.
+    let mut f16 = cfg.clone();
+    f16.train.precision = memseg_nn::Precision::F16;
+    let (straight, split) = (dir.path().join("straight-f16"), dir.path().join("split-f16"));
+    trainer::train(&f16, &straight, &Default::default()).unwrap();
+    let stop = trainer::TrainOptions {
+        stop_after: Some(3),
+        ..Default::default()
+    };
+    trainer::train(&f16, &split, &stop).unwrap();
+    let resume = trainer::TrainOptions {
+        resume: true,
+        ..Default::default()
+    };
+    assert!(trainer::train(&f16, &split, &resume).unwrap().finished);
+    assert_same("f16 final state", &at(&straight, 6), &at(&split, 6));
+    let scales = |run: &Path| -> Vec<(f64, bool)> {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                (
+                    v["loss_scale"].as_f64().unwrap(),
+                    v["skipped"].as_bool().unwrap_or(false),
+                )
+            })
+            .collect()
+    };
+    let (a, b) = (scales(&straight), scales(&split));
+    println!("f16 loss scales and skips: {a:?}");
+    assert_eq!(a, b, "the resumed run scales as the straight one");
+    assert!(
+        a[0] == (memseg_train::loss_scale::INITIAL, true),
+        "the first step overflows: {a:?}"
+    );
+    assert!(a.iter().any(|&(_, skipped)| !skipped), "some steps train: {a:?}");
+    let log = std::fs::read_to_string(straight.join("train.log")).unwrap();
+    assert!(log.contains("f16 gradients overflowed at loss scale 65536"), "{log}");
+    let meta = checkpoint::load_meta(&checkpoint::state_dir(&split, 3)).unwrap();
+    assert_eq!(
+        meta.loss_scale.map(|s| s.scale),
+        Some(a[3].0),
+        "the state at the stop holds the scale"
+    );
 }

@@ -411,6 +411,7 @@ impl Run<'_> {
             step_seed(cfg.train.seed, iteration) ^ (self.group.rank() as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
         );
         let model = self.model.take().expect("the model is back after every step");
+        let scale = self.optim.loss_scale;
         let (model, parts) = match train_step(
             model,
             &mut self.optim,
@@ -429,6 +430,13 @@ impl Run<'_> {
             }
         };
         self.model = Some(model);
+        let skipped = self.optim.loss_scale.scale < scale.scale;
+        if skipped {
+            self.runlog.info(&format!(
+                "iteration {iteration}: f16 gradients overflowed at loss scale {}; step skipped, the scale is now {}",
+                scale.scale, self.optim.loss_scale.scale
+            ));
+        }
         let entry = StepLog {
             epoch,
             iteration,
@@ -440,6 +448,8 @@ impl Run<'_> {
             compact: parts.compact,
             data_wait_s: waited,
             step_s: t1.elapsed().as_secs_f64(),
+            loss_scale: scale.dynamic.then_some(scale.scale),
+            skipped,
         };
         for sink in &mut self.sinks {
             sink.step(&entry)?;

@@ -113,19 +113,20 @@ struct TensorBoard(EventWriter);
 
 impl MetricsSink for TensorBoard {
     fn step(&mut self, e: &StepLog) -> Result<()> {
-        self.0.scalars(
-            e.iteration,
-            &[
-                ("loss/total", e.loss as f32),
-                ("loss/main", e.main as f32),
-                ("loss/aux", e.aux as f32),
-                ("loss/triplet", e.triplet as f32),
-                ("loss/compact", e.compact as f32),
-                ("lr", e.lr as f32),
-                ("time/step_s", e.step_s as f32),
-                ("time/data_wait_s", e.data_wait_s as f32),
-            ],
-        )
+        let mut scalars = vec![
+            ("loss/total", e.loss as f32),
+            ("loss/main", e.main as f32),
+            ("loss/aux", e.aux as f32),
+            ("loss/triplet", e.triplet as f32),
+            ("loss/compact", e.compact as f32),
+            ("lr", e.lr as f32),
+            ("time/step_s", e.step_s as f32),
+            ("time/data_wait_s", e.data_wait_s as f32),
+        ];
+        if let Some(scale) = e.loss_scale {
+            scalars.push(("loss_scale", scale as f32));
+        }
+        self.0.scalars(e.iteration, &scalars)
     }
 
     fn validation(&mut self, v: &Validation) -> Result<()> {
