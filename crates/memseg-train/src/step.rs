@@ -1,7 +1,8 @@
 //! One optimisation step of the recipe: main CE + aux CE + triplet + compactness, backward, the
 //! backbone at the base rate and the heads (decoder, aux head, memory gamma) at `head_lr_mult`
 //! times it (SGD with momentum and weight decay), then the memory write with the items this step
-//! read. Non-finite losses or gradients stop before any weight moves.
+//! read. A non-finite loss stops the run before any weight moves, and so does a non-finite
+//! gradient, except under f16's dynamic loss scale ([`crate::loss_scale`]), which skips the step.
 
 use crate::config::Config;
 use crate::loss_scale::LossScale;
