@@ -8,7 +8,7 @@
 //! are projected straight into the output with the bias and the skip. The first block, which
 //! has no expand layer, runs its depthwise convolution on its input rows the same way.
 
-use crate::conv::{Conv, depthwise_row, epilogue_rows, gemm_raw};
+use crate::conv::{Conv, depthwise_row, gemm_bias_act};
 use crate::exec::Exec;
 use crate::tensor::{Feat, SendPtr};
 use rayon::prelude::*;
@@ -26,10 +26,14 @@ pub(crate) struct InvertedResidual {
 /// Floats of expanded rows a thread keeps in its window: about 512 KB, a core's L2 share.
 const WINDOW_FLOATS: usize = 1 << 17;
 /// Blocks whose depthwise input (the expanded map, over the whole batch) is smaller than this
-/// run unfused: their maps stay in the last-level cache anyway, and the operators' larger GEMMs,
-/// with no rows recomputed between bands, are faster. On MobileNetV2 at 688x512 (2-core AMD
-/// EPYC) fusing only above 6 MB took 63.6 ms against 66.0 ms fusing every block, and 64.0 and
-/// 67.5 ms at 12 and 20 MB.
+/// run unfused, unless their expand layer's reduction is short enough for the short-GEMM kernel
+/// ([`crate::conv::takes_short_kernel`]): their maps stay in the last-level cache anyway, and
+/// the operators' larger GEMMs, with no rows recomputed between bands, are faster. On
+/// MobileNetV2 at 688x512 (2-core AMD EPYC) fusing only above 6 MB took 63.6 ms against 66.0 ms
+/// fusing every block, and 64.0 and 67.5 ms at 12 and 20 MB. With the short-GEMM kernel, the
+/// 1/8-map blocks (32 -> 192 channels, 4.2 MB) run faster fused: per band the kernel packs
+/// nothing, and their expanded map no longer goes through memory (0.91x the forward's time,
+/// median of 24 interleaved pairs of runs on that CPU).
 const FUSE_MIN_FLOATS: usize = 6_000_000 / 4;
 /// Fewest pixels per projection GEMM: thinner ones spend more time packing the weights than
 /// multiplying.
@@ -68,7 +72,12 @@ impl InvertedResidual {
 
     /// Whether fusing pays on `x` ([`FUSE_MIN_FLOATS`]).
     pub(crate) fn fuses_on(&self, x: &Feat) -> bool {
-        self.fusable() && x.pixels() * self.depthwise.cin >= FUSE_MIN_FLOATS
+        self.fusable()
+            && (x.pixels() * self.depthwise.cin >= FUSE_MIN_FLOATS
+                || self
+                    .expand
+                    .as_ref()
+                    .is_some_and(|e| crate::conv::takes_short_kernel(e.cin, e.cout)))
     }
 
     /// The fused block (see the module's comment); the same operations as
@@ -162,8 +171,13 @@ impl InvertedResidual {
                     if new > 0 {
                         let rows = &image[first_new * x.w * x.c..(first_new + new) * x.w * x.c];
                         let dst = &mut window[at * row_floats..(at + new) * row_floats];
-                        gemm_raw(rows, new * x.w, x.c, &expand.weight, hidden, dst.as_mut_ptr(), false);
-                        epilogue_rows(dst, &expand.bias, expand.act);
+                        let epilogue = (&expand.bias[..], expand.act);
+                        gemm_bias_act(
+                            (rows, new * x.w, x.c),
+                            (&expand.weight, hidden),
+                            epilogue,
+                            dst.as_mut_ptr(),
+                        );
                     }
                     (have0, have1) = (lo, hi);
                     (&window[..], lo)
@@ -180,10 +194,15 @@ impl InvertedResidual {
             // SAFETY: rows a..c of image b are this band's alone (see `forward_fused`), and
             // the GEMM writes all of their pixels x cout values.
             let dst = unsafe {
-                gemm_raw(dws, pixels, hidden, &project.weight, cout, out.add(first * cout), false);
+                let epilogue = (&project.bias[..], project.act);
+                gemm_bias_act(
+                    (dws, pixels, hidden),
+                    (&project.weight, cout),
+                    epilogue,
+                    out.add(first * cout),
+                );
                 std::slice::from_raw_parts_mut(out.add(first * cout), pixels * cout)
             };
-            epilogue_rows(dst, &project.bias, project.act);
             if self.residual {
                 let skip = &skip.data[first * cout..(first + pixels) * cout];
                 for (v, s) in dst.iter_mut().zip(skip) {

@@ -2,7 +2,8 @@
 //! layers) in per-thread chunks of output rows, large ones in bounded tiles with a parallel GEMM.
 
 use super::Conv;
-use super::gemm::{epilogue_rows, gemm_raw, gemm_rows};
+use super::gemm::gemm_rows;
+use super::short_gemm::gemm_bias_act;
 use crate::tensor::Feat;
 use rayon::prelude::*;
 
@@ -24,8 +25,8 @@ pub(super) fn tile_rows(k: usize) -> usize {
 impl Conv {
     /// Convolutions with a small reduction (1x1, the 3-channel stems, MobileNetV2's thin
     /// layers) are memory-bound: each thread takes chunks of output rows and does im2col (when
-    /// needed), a serial GEMM and the bias/activation epilogue while the chunk is in cache, so
-    /// the output is written once. The output is never zero-filled: every element is written.
+    /// needed), a serial GEMM and the bias/activation epilogue while the chunk is in cache (in
+    /// one pass for short reductions: [`gemm_bias_act`]), so the output is written once. The output is never zero-filled: every element is written.
     pub(super) fn forward_row_chunks(&self, x: &Feat) -> Feat {
         let (oh, ow) = self.out_size(x.h, x.w);
         let rows = x.n * oh * ow;
@@ -46,26 +47,17 @@ impl Conv {
                 let start = i * chunk;
                 let m = dst.len() / c;
                 let dst_ptr = dst.as_mut_ptr() as *mut f32;
+                let (bias, act) = (&self.bias, self.act);
                 if direct {
-                    gemm_raw(
-                        &x.data[start * kk..(start + m) * kk],
-                        m,
-                        kk,
-                        &self.weight,
-                        c,
-                        dst_ptr,
-                        false,
-                    );
+                    let rows = &x.data[start * kk..(start + m) * kk];
+                    gemm_bias_act((rows, m, kk), (&self.weight, c), (bias, act), dst_ptr);
                 } else {
                     let mut col = vec![0.0f32; m * kk];
                     for (r, d) in col.chunks_exact_mut(kk).enumerate() {
                         self.im2col_row_all(x, oh, ow, start + r, d);
                     }
-                    gemm_raw(&col, m, kk, &self.weight, c, dst_ptr, false);
+                    gemm_bias_act((&col, m, kk), (&self.weight, c), (bias, act), dst_ptr);
                 }
-                // SAFETY: the GEMM above wrote all m x c elements of this chunk.
-                let out = unsafe { std::slice::from_raw_parts_mut(dst_ptr, m * c) };
-                epilogue_rows(out, &self.bias, self.act);
             });
         // SAFETY: every chunk of the first rows * c elements was written above.
         unsafe { data.set_len(rows * c) };

@@ -5,16 +5,19 @@
 //! multiply only the taps in bounds, rectangle by rectangle of the output.
 //!
 //! One file per way of running them: [`im2col`] (row chunks, tiles), [`rectangles`] (dilated
-//! ones), [`depthwise`], and [`gemm`] (the GEMM calls and the bias/activation epilogue).
+//! ones), [`depthwise`], [`gemm`] (the GEMM calls and the bias/activation epilogue) and
+//! [`short_gemm`] (GEMMs with a short reduction, the epilogue fused).
 
 mod depthwise;
 mod gemm;
 mod im2col;
 mod rectangles;
+mod short_gemm;
 
 pub(crate) use depthwise::depthwise_row;
 pub use gemm::gemm_rows;
-pub(crate) use gemm::{epilogue_rows, gemm_raw, gemm_strided};
+pub(crate) use gemm::{epilogue_rows, gemm_strided};
+pub(crate) use short_gemm::{gemm_bias_act, takes_kernel as takes_short_kernel};
 
 use crate::quant::{ActQuant, Int8Conv};
 use crate::tensor::Feat;
