@@ -278,6 +278,15 @@ pub(crate) mod tests {
             .collect()
     }
 
+    /// The activation in float64.
+    pub(crate) fn act_f64(act: Act, s: f64) -> f64 {
+        match act {
+            Act::None => s,
+            Act::Relu => s.max(0.0),
+            Act::Relu6 => s.clamp(0.0, 6.0),
+        }
+    }
+
     /// The convolution in float64, straight from the definition (OIHW weights, NHWC maps).
     pub(crate) fn direct_f64(
         x: &Feat,
@@ -310,11 +319,7 @@ pub(crate) mod tests {
                                 }
                             }
                         }
-                        out.push(match act {
-                            Act::None => s,
-                            Act::Relu => s.max(0.0),
-                            Act::Relu6 => s.clamp(0.0, 6.0),
-                        });
+                        out.push(act_f64(act, s));
                     }
                 }
             }

@@ -82,50 +82,34 @@ pub(super) mod avx2 {
         let (a, b, bias) = (lhs.as_ptr(), rhs.as_ptr(), bias.as_ptr());
         for i0 in (0..m).step_by(BLOCK_ROWS) {
             let rows = BLOCK_ROWS.min(m - i0);
+            let lhs = (a.wrapping_add(i0 * k), rows, k);
             let mut j = 0;
-            // SAFETY: rows i0..i0 + rows and columns j..j + 16 (or + 8) lie inside the operands
-            // and dst (n is a multiple of 8).
-            unsafe {
-                while j + 16 <= n {
-                    panel::<2>(
-                        a.add(i0 * k),
-                        rows,
-                        k,
-                        b.add(j),
-                        n,
-                        bias.add(j),
-                        act,
-                        dst.add(i0 * n + j),
-                    );
-                    j += 16;
+            while j < n {
+                let (rhs, epilogue, c) = (
+                    (b.wrapping_add(j), n),
+                    (bias.wrapping_add(j), act),
+                    dst.wrapping_add(i0 * n + j),
+                );
+                // SAFETY: rows i0..i0 + rows and columns j..j + 16 (or + 8) lie inside the
+                // operands and dst (n is a multiple of 8).
+                unsafe {
+                    if j + 16 <= n {
+                        panel::<2>(lhs, rhs, epilogue, c);
+                    } else {
+                        panel::<1>(lhs, rhs, epilogue, c);
+                    }
                 }
-                if j < n {
-                    panel::<1>(
-                        a.add(i0 * k),
-                        rows,
-                        k,
-                        b.add(j),
-                        n,
-                        bias.add(j),
-                        act,
-                        dst.add(i0 * n + j),
-                    );
-                }
+                j += if j + 16 <= n { 16 } else { 8 };
             }
         }
     }
 
     /// `rows` rows of one panel of 8·V columns, in tiles of 6 rows and one shorter tile.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     unsafe fn panel<const V: usize>(
-        a: *const f32,
-        rows: usize,
-        k: usize,
-        b: *const f32,
-        n: usize,
-        bias: *const f32,
-        act: Act,
+        (a, rows, k): (*const f32, usize, usize),
+        (b, n): (*const f32, usize),
+        (bias, act): (*const f32, Act),
         c: *mut f32,
     ) {
         let mut i = 0;
@@ -200,7 +184,7 @@ pub(super) mod avx2 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::conv::tests::lcg;
+    use crate::conv::tests::{act_f64, lcg};
     use memseg_nn::compare::agreement;
 
     fn definition(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, bias: &[f32], act: Act) -> Vec<f64> {
@@ -208,11 +192,7 @@ mod tests {
         for i in 0..m {
             for j in 0..n {
                 let s = (0..k).fold(bias[j] as f64, |s, p| s + lhs[i * k + p] as f64 * rhs[p * n + j] as f64);
-                out.push(match act {
-                    Act::None => s,
-                    Act::Relu => s.max(0.0),
-                    Act::Relu6 => s.clamp(0.0, 6.0),
-                });
+                out.push(act_f64(act, s));
             }
         }
         out
