@@ -54,6 +54,15 @@ pub struct BenchArgs {
     pub warmup: usize,
     #[arg(long, default_value_t = 7)]
     pub iters: usize,
+    /// Instead of `--iters` forwards, run forwards back to back for this many seconds per
+    /// variant and engine, and report the latency's tail (p99, max) and its drift (the last
+    /// tenth of the forwards against the first): what a robot's node sees over minutes, such as
+    /// a fanless computer slowing as it heats. memseg's engines only (no `--vs`).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// With `--duration`: a PNG chart of every forward's latency over the run.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
     #[arg(long, default_value_t = 24)]
     pub classes: usize,
     #[arg(long)]
@@ -258,6 +267,9 @@ struct LatencyRow {
     threads: usize,
     /// The host CPU's model and vector extensions.
     cpu: String,
+    /// With `--duration`: the sustained run's tail and drift.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sustained: Option<crate::sustained::Sustained>,
 }
 
 /// One of our engines' round medians over a peer's, round by round.
@@ -376,6 +388,7 @@ impl<'a> Turn<'a> {
             round_medians_ms: Some(round_medians.iter().map(|t| t * 1e3).collect()),
             threads,
             cpu: cpu_description(),
+            sustained: None,
         })
     }
 }
@@ -458,6 +471,13 @@ pub fn bench(a: BenchArgs) -> Result<()> {
     if a.iters == 0 || (peers.any() && a.rounds == 0) {
         bail!("--iters and --rounds must be at least 1");
     }
+    let duration = a.duration.map(crate::sustained::parse_duration).transpose()?;
+    if duration.is_some() && peers.any() {
+        bail!("--duration times memseg's engines alone: leave out --vs and --vs-pytorch");
+    }
+    if a.plot.is_some() && duration.is_none() {
+        bail!("--plot draws a sustained run's latencies: give --duration too");
+    }
     if let Some(n) = a.threads {
         if n == 0 {
             bail!("--threads must be at least 1");
@@ -477,6 +497,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
         peers,
     };
     let mut rows = Vec::new();
+    let mut traces: Vec<(String, crate::sustained::Trace)> = Vec::new();
     let threads = rayon::current_num_threads();
     // Alone: each variant by itself, so that its peak RSS is its own.
     for name in &s.names {
@@ -484,9 +505,21 @@ pub fn bench(a: BenchArgs) -> Result<()> {
             let model = s.model(name)?;
             let gmacs = model.cost([h, w]).total() as f64 / 1e9;
             let x = s.input();
-            let (median, p90) = if engine == "burn" {
+            // Per forward (seconds) for --iters; the whole trace for --duration.
+            let measure = |run: &mut dyn FnMut()| match duration {
+                Some(d) => {
+                    for _ in 0..a.warmup {
+                        run();
+                    }
+                    let trace = crate::sustained::run_for(d, run);
+                    let mut times: Vec<f64> = trace.iter().map(|&(_, ms)| ms / 1e3).collect();
+                    (median_p90(&mut times), Some(trace))
+                }
+                None => (timings(a.warmup, a.iters, run), None),
+            };
+            let ((median, p90), trace) = if engine == "burn" {
                 reset_peak_rss();
-                timings(a.warmup, a.iters, || {
+                measure(&mut || {
                     let _ = model.forward(x.clone()).into_data(); // wait for the result
                 })
             } else {
@@ -494,11 +527,12 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 let fast = s.compile(&model, engine, &input);
                 drop(model);
                 reset_peak_rss();
-                let t = timings(a.warmup, a.iters, || {
+                let t = measure(&mut || {
                     let _ = fast.predict(&input);
                 });
                 let report = memseg_runtime::profile::take_report();
-                let runs = (a.warmup + a.iters) as f64;
+                let timed = t.1.as_ref().map_or(a.iters, Vec::len);
+                let runs = (a.warmup + timed) as f64;
                 for (kind, secs, calls) in report {
                     eprintln!(
                         "  {name} {engine}: {kind:<28} {:>8.1} ms/forward ({} calls)",
@@ -508,13 +542,17 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 }
                 t
             };
+            let sustained = trace.as_deref().map(crate::sustained::summarise);
+            if let Some(trace) = trace {
+                traces.push((format!("{name} {engine}"), trace));
+            }
             rows.push(Row::Latency(LatencyRow {
                 kind: "alone",
                 model: name.clone(),
                 engine: engine.to_string(),
                 framework: None,
                 input: [h, w],
-                iterations: a.iters,
+                iterations: sustained.as_ref().map_or(a.iters, |s| s.forwards),
                 warmup: Some(a.warmup),
                 rounds: None,
                 median_ms: median * 1e3,
@@ -525,8 +563,13 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 round_medians_ms: None,
                 threads,
                 cpu: cpu_description(),
+                sustained,
             }));
         }
+    }
+    if let Some(path) = &a.plot {
+        let title = format!("{base}: latency of every forward, 3x{h}x{w}, {threads} threads");
+        crate::sustained::plot(path, &traces, &title)?;
     }
     if s.peers.any() {
         rows.extend(interleaved(&s, &rows, threads)?);
@@ -741,13 +784,24 @@ fn print_tables(s: &Setup, rows: &[Row], threads: usize) {
             );
         }
     };
+    let timed = match a.duration {
+        Some(d) => format!("forwards back to back for {d} s"),
+        None => format!("{} timed forwards", a.iters),
+    };
     println!(
-        "{}, batch 1, 3x{h}x{w}, {} warm-up + {} timed forwards, {threads} threads",
+        "{}, batch 1, 3x{h}x{w}, {} warm-up + {timed}, {threads} threads",
         cpu_description(),
         a.warmup,
-        a.iters
     );
     table("alone");
+    for r in rows.iter().filter_map(|r| r.latency("alone")) {
+        if let Some(sus) = &r.sustained {
+            println!("{} {}: {}", r.model, r.engine, crate::sustained::describe(sus));
+        }
+    }
+    if let Some(path) = &a.plot {
+        println!("latency over the run: {}", path.display());
+    }
     let find = |model: &str, engine: &str| {
         rows.iter()
             .filter_map(|r| r.latency("alone"))

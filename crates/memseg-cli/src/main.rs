@@ -13,6 +13,7 @@ mod peers;
 mod quantize_cmd;
 mod ros_cmd;
 mod settings;
+mod sustained;
 mod train_bench;
 mod weights_cmd;
 

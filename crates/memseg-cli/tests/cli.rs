@@ -1712,6 +1712,102 @@ fn bench_refuses_an_unknown_peer() {
     );
 }
 
+/// `--duration`: forwards back to back for the given time per variant, the tail and drift of
+/// their latencies in the JSON and the report, and `--plot`'s chart of every forward.
+#[test]
+fn bench_duration_reports_the_tail_and_drift_and_plots_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("latency.png");
+    let args = |json: bool| {
+        let mut v = vec![
+            "bench",
+            "--model",
+            "mobilenetv2-os16-upsampling",
+            "--input",
+            "32x48",
+            "--engine",
+            "fast",
+            "--warmup",
+            "1",
+            "--duration",
+            "0.5",
+            "--plot",
+            png.to_str().unwrap(),
+        ];
+        if json {
+            v.push("--json");
+        }
+        v
+    };
+    let (ok, stdout, err) = memseg(&args(true));
+    assert!(ok, "{err}");
+    let rows: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 2, "both variants: {stdout}");
+    for r in rows {
+        let s = &r["sustained"];
+        let f = |k: &str| s[k].as_f64().unwrap_or_else(|| panic!("{k} in {r}"));
+        let forwards = s["forwards"].as_u64().unwrap();
+        assert!(forwards >= 2, "{r}");
+        assert_eq!(r["iterations"].as_u64(), Some(forwards));
+        assert!(f("seconds") >= 0.5, "{r}");
+        assert!(
+            f("p50_ms") <= f("p90_ms") && f("p90_ms") <= f("p99_ms") && f("p99_ms") <= f("max_ms"),
+            "{r}"
+        );
+        assert_eq!(r["median_ms"].as_f64(), Some(f("p50_ms")), "{r}");
+        assert!(f("first_tenth_ms") > 0.0 && f("last_tenth_ms") > 0.0, "{r}");
+        let drift = 100.0 * (f("last_tenth_ms") - f("first_tenth_ms")) / f("first_tenth_ms");
+        assert!((drift - f("drift_percent")).abs() < 1e-9, "{r}");
+    }
+    let img = image::open(&png).unwrap().to_rgb8();
+    assert_eq!(img.dimensions(), (800, 450));
+    // Drawn on: more than the white background and the axes.
+    let colours: std::collections::HashSet<[u8; 3]> = img.pixels().map(|p| p.0).collect();
+    assert!(colours.len() > 10, "{} colours", colours.len());
+    let (ok, stdout, err) = memseg(&args(false));
+    assert!(ok, "{err}");
+    assert!(stdout.contains("forwards back to back for 0.5 s"), "{stdout}");
+    for variant in [
+        "mobilenetv2-os16-upsampling fast:",
+        "mobilenetv2-os16-upsampling-mem fast:",
+    ] {
+        let line = stdout
+            .lines()
+            .find(|l| l.starts_with(variant))
+            .unwrap_or_else(|| panic!("{stdout}"));
+        assert!(
+            line.contains(" p99 ") && line.contains("median of the first tenth"),
+            "{line}"
+        );
+    }
+    assert!(
+        stdout.contains(&format!("latency over the run: {}", png.display())),
+        "{stdout}"
+    );
+}
+
+#[test]
+fn bench_duration_refuses_bad_values_and_peers() {
+    let base = [
+        "bench",
+        "--model",
+        "mobilenetv2-os16-upsampling",
+        "--input",
+        "32x32",
+        "--engine",
+        "fast",
+    ];
+    let with = |extra: &[&'static str]| -> Vec<&'static str> { base.iter().chain(extra).copied().collect() };
+    assert_clean_failure(&with(&["--duration", "0"]), &["--duration 0", "above 0"]);
+    assert_clean_failure(&with(&["--duration", "nan"]), &["--duration NaN"]);
+    assert_clean_failure(
+        &with(&["--duration", "1", "--vs", "onnxruntime"]),
+        &["--duration", "--vs"],
+    );
+    assert_clean_failure(&with(&["--plot", "x.png"]), &["--plot", "--duration"]);
+}
+
 /// A bad `MEMSEG_WINOGRAD` is one clear error at start-up, before any work, never a panic.
 #[test]
 fn a_bad_winograd_policy_is_an_error_before_any_work() {
