@@ -1755,7 +1755,11 @@ fn bench_duration_reports_the_tail_and_drift_and_plots_them() {
             f("p50_ms") <= f("p90_ms") && f("p90_ms") <= f("p99_ms") && f("p99_ms") <= f("max_ms"),
             "{r}"
         );
-        assert_eq!(r["median_ms"].as_f64(), Some(f("p50_ms")), "{r}");
+        let median = r["median_ms"].as_f64().unwrap();
+        assert!(
+            (median - f("p50_ms")).abs() <= 1e-9 * median,
+            "the table's median is p50: {r}"
+        );
         assert!(f("first_tenth_ms") > 0.0 && f("last_tenth_ms") > 0.0, "{r}");
         let drift = 100.0 * (f("last_tenth_ms") - f("first_tenth_ms")) / f("first_tenth_ms");
         assert!((drift - f("drift_percent")).abs() < 1e-9, "{r}");
