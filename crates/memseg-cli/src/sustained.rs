@@ -5,8 +5,7 @@
 //! `--plot` draws every forward's latency over the run's time.
 
 use anyhow::{Result, bail};
-use image::Rgb;
-use memseg_train::plot::{Chart, Series, write_chart};
+use memseg_train::plot::{COLORS, Chart, Series, write_chart};
 use serde::Serialize;
 use std::path::Path;
 use std::time::Instant;
@@ -109,14 +108,6 @@ pub(crate) fn describe(s: &Sustained) -> String {
 /// The chart of every forward's latency over time, one series per (label, trace), written as a
 /// PNG (atomically).
 pub(crate) fn plot(path: &Path, runs: &[(String, Trace)], title: &str) -> Result<()> {
-    const COLORS: [Rgb<u8>; 6] = [
-        Rgb([31, 119, 180]),
-        Rgb([214, 39, 40]),
-        Rgb([44, 160, 44]),
-        Rgb([255, 127, 14]),
-        Rgb([148, 103, 189]),
-        Rgb([140, 86, 75]),
-    ];
     let mut chart = Chart::new(title, "time from the run's start (s)", "latency (ms)");
     for (i, (label, trace)) in runs.iter().enumerate() {
         let series = Series::new(label.clone(), trace.clone(), COLORS[i % COLORS.len()]);
