@@ -505,15 +505,15 @@ pub fn bench(a: BenchArgs) -> Result<()> {
             let model = s.model(name)?;
             let gmacs = model.cost([h, w]).total() as f64 / 1e9;
             let x = s.input();
-            // Per forward (seconds) for --iters; the whole trace for --duration.
+            // Median and p90 (seconds); with --duration also the trace and its summary.
             let measure = |run: &mut dyn FnMut()| match duration {
                 Some(d) => {
                     for _ in 0..a.warmup {
                         run();
                     }
                     let trace = crate::sustained::run_for(d, run);
-                    let mut times: Vec<f64> = trace.iter().map(|&(_, ms)| ms / 1e3).collect();
-                    (median_p90(&mut times), Some(trace))
+                    let summary = crate::sustained::summarise(&trace);
+                    ((summary.p50_ms / 1e3, summary.p90_ms / 1e3), Some((trace, summary)))
                 }
                 None => (timings(a.warmup, a.iters, run), None),
             };
@@ -531,7 +531,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                     let _ = fast.predict(&input);
                 });
                 let report = memseg_runtime::profile::take_report();
-                let timed = t.1.as_ref().map_or(a.iters, Vec::len);
+                let timed = t.1.as_ref().map_or(a.iters, |(_, s)| s.forwards);
                 let runs = (a.warmup + timed) as f64;
                 for (kind, secs, calls) in report {
                     eprintln!(
@@ -542,10 +542,10 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 }
                 t
             };
-            let sustained = trace.as_deref().map(crate::sustained::summarise);
-            if let Some(trace) = trace {
+            let sustained = trace.map(|(trace, summary)| {
                 traces.push((format!("{name} {engine}"), trace));
-            }
+                summary
+            });
             rows.push(Row::Latency(LatencyRow {
                 kind: "alone",
                 model: name.clone(),

@@ -191,11 +191,16 @@ pub(crate) fn alternate_rounds(
     Ok(())
 }
 
-/// Median and p90 of `times` (sorted in place).
+/// Median (the upper middle value) and p90 of `times` (sorted in place).
 pub(crate) fn median_p90(times: &mut [f64]) -> (f64, f64) {
     times.sort_by(|p, q| p.total_cmp(q));
-    let p90 = times[((times.len() as f64 * 0.9).ceil() as usize).min(times.len()) - 1];
-    (times[times.len() / 2], p90)
+    (times[times.len() / 2], nearest_rank(times, 0.9))
+}
+
+/// `sorted[ceil(q·n) - 1]`: the nearest-rank percentile of sorted values (q in (0, 1]).
+pub(crate) fn nearest_rank(sorted: &[f64], q: f64) -> f64 {
+    let rank = (q * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1]
 }
 
 /// Median (the mean of the middle two for an even count), smallest and largest of `values`.

@@ -4,6 +4,7 @@
 //! fanless computer that throttles as it heats runs slower at the end than at the start).
 //! `--plot` draws every forward's latency over the run's time.
 
+use crate::peers::{median_p90, nearest_rank};
 use anyhow::{Result, bail};
 use memseg_train::plot::{COLORS, Chart, Series, write_chart};
 use serde::Serialize;
@@ -45,34 +46,22 @@ pub(crate) struct Sustained {
     pub drift_percent: f64,
 }
 
-/// `sorted[ceil(q·n) - 1]`: the nearest-rank percentile (q in (0, 1]).
-fn nearest_rank(sorted: &[f64], q: f64) -> f64 {
-    let rank = (q * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
-}
-
-/// The median as the benchmark's tables take it (the upper middle value).
-fn median(values: &[f64]) -> f64 {
-    let mut v = values.to_vec();
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
 /// The summary of a non-empty trace.
 pub(crate) fn summarise(trace: &[(f64, f64)]) -> Sustained {
     assert!(!trace.is_empty(), "a sustained run has at least one forward");
-    let mut sorted: Vec<f64> = trace.iter().map(|&(_, ms)| ms).collect();
-    sorted.sort_by(f64::total_cmp);
     let n = trace.len();
     let tenth = n.div_ceil(10);
     let latencies: Vec<f64> = trace.iter().map(|&(_, ms)| ms).collect();
+    let median = |v: &[f64]| median_p90(&mut v.to_vec()).0;
     let (first, last) = (median(&latencies[..tenth]), median(&latencies[n - tenth..]));
+    let mut sorted = latencies;
+    let (p50, p90) = median_p90(&mut sorted);
     let (t_last, ms_last) = trace[n - 1];
     Sustained {
         seconds: t_last + ms_last / 1e3,
         forwards: n,
-        p50_ms: sorted[n / 2],
-        p90_ms: nearest_rank(&sorted, 0.9),
+        p50_ms: p50,
+        p90_ms: p90,
         p99_ms: nearest_rank(&sorted, 0.99),
         max_ms: sorted[n - 1],
         first_tenth_ms: first,

@@ -26,7 +26,8 @@ impl Conv {
     /// Convolutions with a small reduction (1x1, the 3-channel stems, MobileNetV2's thin
     /// layers) are memory-bound: each thread takes chunks of output rows and does im2col (when
     /// needed), a serial GEMM and the bias/activation epilogue while the chunk is in cache (in
-    /// one pass for short reductions: [`gemm_bias_act`]), so the output is written once. The output is never zero-filled: every element is written.
+    /// one pass for short reductions: [`gemm_bias_act`]), so the output is written once. The
+    /// output is never zero-filled: every element is written.
     pub(super) fn forward_row_chunks(&self, x: &Feat) -> Feat {
         let (oh, ow) = self.out_size(x.h, x.w);
         let rows = x.n * oh * ow;

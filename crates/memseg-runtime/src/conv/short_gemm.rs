@@ -90,16 +90,17 @@ pub(super) mod avx2 {
                     (bias.wrapping_add(j), act),
                     dst.wrapping_add(i0 * n + j),
                 );
+                let wide = j + 16 <= n;
                 // SAFETY: rows i0..i0 + rows and columns j..j + 16 (or + 8) lie inside the
                 // operands and dst (n is a multiple of 8).
                 unsafe {
-                    if j + 16 <= n {
+                    if wide {
                         panel::<2>(lhs, rhs, epilogue, c);
                     } else {
                         panel::<1>(lhs, rhs, epilogue, c);
                     }
                 }
-                j += if j + 16 <= n { 16 } else { 8 };
+                j += if wide { 16 } else { 8 };
             }
         }
     }
