@@ -49,6 +49,37 @@ impl PackedWeights {
     }
 }
 
+/// The byte offsets of a convolution's taps into the padded u8 input (`c4` bytes per pixel,
+/// `wp` pixels per row) and the groups of four inputs read at each.
+///
+/// Without dilation, the `k` taps of a kernel row are `c4` bytes apart, i.e. back to back, and
+/// the packed weights hold them in that order too (tap-major, then group): they become one tap
+/// of `k` times the groups. The tile loops then run `k` times longer and restart `k` times
+/// less often, which matters most where a tap holds few groups (the 3-channel stems: one).
+#[derive(Debug, PartialEq)]
+pub(crate) struct Taps {
+    pub(crate) offsets: Vec<usize>,
+    pub(crate) groups: usize,
+}
+
+impl Taps {
+    pub(crate) fn new(k: usize, dilation: usize, wp: usize, c4: usize) -> Self {
+        let groups = c4 / 4;
+        if dilation == 1 {
+            return Self {
+                offsets: (0..k).map(|ky| ky * wp * c4).collect(),
+                groups: k * groups,
+            };
+        }
+        Self {
+            offsets: (0..k * k)
+                .map(|t| ((t / k) * dilation * wp + (t % k) * dilation) * c4)
+                .collect(),
+            groups,
+        }
+    }
+}
+
 /// One tile's inputs: `rows` pixels starting at `a`, `row_step` bytes apart, each reading tap
 /// `t` at byte offset `taps[t]` from its own start; the weights of one channel block.
 pub(crate) struct Tile<'a> {
@@ -70,6 +101,9 @@ pub(crate) struct RowJob<'a> {
     pub(crate) pixel_step: usize,
     pub(crate) ow: usize,
     pub(crate) taps: &'a [usize],
+    /// Groups of four inputs read at each tap: the weights' own, or a multiple of it where
+    /// consecutive taps lie back to back in the input (see [`Taps`]).
+    pub(crate) groups: usize,
     pub(crate) weights: &'a PackedWeights,
     pub(crate) blocks: std::ops::Range<usize>,
     pub(crate) cout: usize,
@@ -85,12 +119,12 @@ pub(crate) struct RowJob<'a> {
 /// `out` points to `ow x cout` writable floats whose channels of `job.blocks` nothing else
 /// accesses during the call (other tasks may write the row's other blocks).
 pub(crate) unsafe fn run_row(job: &RowJob, out: *mut f32) {
-    let reach = (job.ow - 1) * job.pixel_step + job.taps.iter().max().copied().unwrap_or(0) + job.weights.groups * 4;
+    let reach = (job.ow - 1) * job.pixel_step + job.taps.iter().max().copied().unwrap_or(0) + job.groups * 4;
     assert!(job.ow >= 1 && reach <= job.a.len(), "int8 row input bounds");
     assert!(job.blocks.end <= job.cout.div_ceil(NR), "int8 row channel blocks");
     assert!(
         job.blocks.end * job.weights.block_len <= job.weights.data.len()
-            && job.weights.block_len >= job.taps.len() * job.weights.groups * NR * 4,
+            && job.weights.block_len >= job.taps.len() * job.groups * NR * 4,
         "int8 row weight bounds"
     );
     #[cfg(target_arch = "x86_64")]
@@ -128,7 +162,7 @@ unsafe fn row_body(job: &RowJob, out: *mut f32, dot: impl Fn(&Tile, &mut [[i32; 
                 rows,
                 taps: job.taps,
                 weights,
-                groups: job.weights.groups,
+                groups: job.groups,
             };
             dot(&tile, &mut acc);
             for (r, sums) in acc.iter().enumerate().take(rows) {
@@ -296,6 +330,26 @@ mod tests {
                     assert_eq!(got[..rows], want[..rows], "{label}, {rows} rows");
                 }
             }
+        }
+    }
+
+    /// Merged or not, the taps read the same bytes in the order the packed weights hold them:
+    /// tap-major, then group.
+    #[test]
+    fn merged_taps_read_what_the_weights_expect() {
+        for (k, d, wp, c4) in [(3, 1, 11, 16), (7, 1, 20, 4), (1, 1, 5, 8), (3, 2, 11, 8)] {
+            let taps = Taps::new(k, d, wp, c4);
+            let read: Vec<usize> = taps
+                .offsets
+                .iter()
+                .flat_map(|&o| (0..taps.groups).map(move |g| o + g * 4))
+                .collect();
+            let want: Vec<usize> = (0..k * k)
+                .flat_map(|t| (0..c4 / 4).map(move |g| ((t / k) * d * wp + (t % k) * d) * c4 + g * 4))
+                .collect();
+            assert_eq!(read, want, "k{k} d{d}");
+            let merged = d == 1;
+            assert_eq!(taps.offsets.len(), if merged { k } else { k * k }, "k{k} d{d}");
         }
     }
 

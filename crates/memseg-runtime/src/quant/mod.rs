@@ -12,7 +12,7 @@ pub(crate) use calibrate::Recorder;
 
 use crate::conv::Conv;
 use crate::tensor::{Feat, SendPtr};
-use kernel::{NR, PackedWeights, RowJob};
+use kernel::{NR, PackedWeights, RowJob, Taps};
 use rayon::prelude::*;
 
 /// Largest weight magnitude after quantisation: 7 bits, so that the AVX2 kernel's saturating
@@ -47,17 +47,74 @@ impl ActQuant {
     }
 }
 
-crate::simd::multiversion! {
-    /// `src`'s pixels of `c` channels quantised into `dst`'s pixels of `c4 >= c` (the rest of
-    /// each `dst` pixel is left as it is).
-    fn quantize_pixels(dst: &mut [u8], src: &[f32], c: usize, q: ActQuant) {
-        let c4 = c.next_multiple_of(4);
-        for (px, s) in dst.chunks_exact_mut(c4).zip(src.chunks_exact(c)) {
-            for (d, &v) in px.iter_mut().zip(s) {
-                *d = q.quantize(v);
-            }
+/// `src`'s pixels of `c` channels quantised into `dst`'s pixels of `c4 >= c` (the rest of
+/// each `dst` pixel is left as it is). Where `c` is a multiple of four the pixels are contiguous
+/// on both sides and the whole run takes the vector path; otherwise (the 3-channel stems) the
+/// run is quantised contiguously first and then spread into the wider pixels.
+fn quantize_pixels(dst: &mut [u8], src: &[f32], c: usize, q: ActQuant) {
+    let c4 = c.next_multiple_of(4);
+    if c == c4 {
+        let n = src.len().min(dst.len());
+        quantize_run(&mut dst[..n], &src[..n], q);
+        return;
+    }
+    let mut packed = vec![0u8; src.len()];
+    quantize_run(&mut packed, src, q);
+    for (px, s) in dst.chunks_exact_mut(c4).zip(packed.chunks_exact(c)) {
+        px[..c].copy_from_slice(s);
+    }
+}
+
+/// `dst[i] = q.quantize(src[i])`, eight at a time on AVX2 (the same division, rounding half to
+/// even, and clamp, so the same bytes as [`ActQuant::quantize`], NaN giving 0 included).
+fn quantize_run(dst: &mut [u8], src: &[f32], q: ActQuant) {
+    assert_eq!(dst.len(), src.len(), "quantize_run lengths");
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        let done = unsafe { quantize_run_avx2(dst, src, q) };
+        for (d, &v) in dst[done..].iter_mut().zip(&src[done..]) {
+            *d = q.quantize(v);
+        }
+        return;
+    }
+    for (d, &v) in dst.iter_mut().zip(src) {
+        *d = q.quantize(v);
+    }
+}
+
+/// The whole groups of eight of [`quantize_run`]; returns how many values it wrote.
+///
+/// # Safety
+/// The CPU has AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn quantize_run_avx2(dst: &mut [u8], src: &[f32], q: ActQuant) -> usize {
+    use std::arch::x86_64::*;
+    let scale = _mm256_set1_ps(q.scale);
+    let zero_point = _mm256_set1_ps(q.zero_point as f32);
+    let (lo, hi) = (_mm256_setzero_ps(), _mm256_set1_ps(255.0));
+    let whole = src.len() / 8 * 8;
+    for (d, s) in dst[..whole].chunks_exact_mut(8).zip(src[..whole].chunks_exact(8)) {
+        // SAFETY: eight floats read from `s`, eight bytes written to `d`.
+        unsafe {
+            let v = _mm256_div_ps(_mm256_loadu_ps(s.as_ptr()), scale);
+            let v = _mm256_add_ps(
+                _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(v),
+                zero_point,
+            );
+            // max(v, 0) gives 0 for NaN (the second operand), as `NaN as u8` does.
+            let v = _mm256_min_ps(_mm256_max_ps(v, lo), hi);
+            let i = _mm256_cvtps_epi32(v);
+            // 8 x i32 in 0..=255 → 8 bytes: pack to i16 within lanes, then to u8, then gather
+            // the two lanes' four bytes.
+            let w = _mm256_packus_epi32(i, i);
+            let b = _mm256_packus_epi16(w, w);
+            let b = _mm256_permutevar8x32_epi32(b, _mm256_setr_epi32(0, 4, 0, 4, 0, 4, 0, 4));
+            (d.as_mut_ptr() as *mut i64).write_unaligned(_mm256_extract_epi64::<0>(b));
         }
     }
+    whole
 }
 
 /// The int8 form of one dense convolution (its geometry, bias and activation stay on [`Conv`]).
@@ -149,7 +206,7 @@ impl Int8Conv {
         let (buf, hp, wp, c4) = self.quantize_input(x, conv.pad);
         let (oh, ow) = conv.out_size(x.h, x.w);
         let (k, d, cout) = (conv.k, conv.dilation, conv.cout);
-        let taps: Vec<usize> = (0..k * k).map(|t| ((t / k) * d * wp + (t % k) * d) * c4).collect();
+        let taps = Taps::new(k, d, wp, c4);
         // Every element is written by exactly one task below: no zero fill.
         let len = x.n * oh * ow * cout;
         let mut out: Vec<f32> = Vec::with_capacity(len);
@@ -171,7 +228,8 @@ impl Int8Conv {
                 a: &buf[(b * hp + oy * conv.stride) * wp * c4..],
                 pixel_step: conv.stride * c4,
                 ow,
-                taps: &taps,
+                taps: &taps.offsets,
+                groups: taps.groups,
                 weights: &self.packed,
                 blocks: gi * block_group..((gi + 1) * block_group).min(blocks),
                 cout,
@@ -234,6 +292,43 @@ pub(crate) mod tests {
                 zero_point: 0
             }
         );
+    }
+
+    /// The vector quantisation gives the scalar definition's bytes: ties, the clamps, NaN and
+    /// the infinities, and lengths that leave a scalar tail.
+    #[test]
+    fn vector_quantisation_equals_the_definition() {
+        log_cpu();
+        let q = ActQuant::from_range(-1.0, 3.0);
+        let mut src: Vec<f32> = lcg(203, 9).iter().map(|v| v * 10.0).collect();
+        for k in -4..=4 {
+            src.push((k as f32 + 0.5) * q.scale);
+        }
+        src.extend([
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            1e30,
+            -1e30,
+            0.0,
+            -0.0,
+            3.0,
+            -1.0,
+        ]);
+        for len in [0, 5, 8, 17, src.len()] {
+            let mut got = vec![7u8; len];
+            quantize_run(&mut got, &src[..len], q);
+            let want: Vec<u8> = src[..len].iter().map(|&v| q.quantize(v)).collect();
+            assert_eq!(got, want, "{len} values");
+        }
+        // Pixels of 3 channels into pixels of 4: the fourth byte is left alone.
+        let mut got = vec![7u8; src.len() / 3 * 4];
+        let whole = src.len() / 3 * 3;
+        quantize_pixels(&mut got, &src[..whole], 3, q);
+        for (px, s) in got.chunks_exact(4).zip(src.chunks_exact(3)) {
+            let want: Vec<u8> = s.iter().map(|&v| q.quantize(v)).collect();
+            assert_eq!((&px[..3], px[3]), (&want[..], 7));
+        }
     }
 
     /// The int8 convolution equals the f32 convolution on the dequantised input and weights,
