@@ -142,6 +142,24 @@ fn timings(warmup: usize, iters: usize, run: impl FnMut()) -> (f64, f64) {
     median_p90(&mut timed_runs(warmup, iters, run))
 }
 
+/// The median time (ms) of `fast`'s memory read by itself on the encoder's features of `input`
+/// (`None` without memory). The read works in place, so each run gets a fresh copy of the
+/// features, made outside the timed span.
+fn memory_read_alone(fast: &FastModel, input: &memseg_runtime::Feat, warmup: usize, iters: usize) -> Option<f64> {
+    let read = fast.memory_read()?;
+    let features = fast.encoder_features(input);
+    let mut times: Vec<f64> = (0..warmup + iters)
+        .map(|_| {
+            let f = features.clone();
+            let t = Instant::now();
+            std::hint::black_box(read.forward(f));
+            t.elapsed().as_secs_f64()
+        })
+        .skip(warmup)
+        .collect();
+    Some(1e3 * median_p90(&mut times).0)
+}
+
 /// One side of the interleaved comparison: memseg's forwards run here, a peer's in a server
 /// (a reference script kept loaded).
 enum Runner<'a> {
@@ -270,6 +288,10 @@ struct LatencyRow {
     /// With `--duration`: the sustained run's tail and drift.
     #[serde(skip_serializing_if = "Option::is_none")]
     sustained: Option<crate::sustained::Sustained>,
+    /// memseg's engines with memory: the median time of the memory read by itself, on the
+    /// encoder's features of the same input.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    memory_read_ms: Option<f64>,
 }
 
 /// One of our engines' round medians over a peer's, round by round.
@@ -389,6 +411,7 @@ impl<'a> Turn<'a> {
             threads,
             cpu: cpu_description(),
             sustained: None,
+            memory_read_ms: None,
         })
     }
 }
@@ -517,6 +540,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 }
                 None => (timings(a.warmup, a.iters, run), None),
             };
+            let mut memory_read_ms = None;
             let ((median, p90), trace) = if engine == "burn" {
                 reset_peak_rss();
                 measure(&mut || {
@@ -540,6 +564,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                         calls as f64 / runs
                     );
                 }
+                memory_read_ms = memory_read_alone(&fast, &input, a.warmup, a.iters.max(1));
                 t
             };
             let sustained = trace.map(|(trace, summary)| {
@@ -564,6 +589,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 threads,
                 cpu: cpu_description(),
                 sustained,
+                memory_read_ms,
             }));
         }
     }
@@ -814,6 +840,18 @@ fn print_tables(s: &Setup, rows: &[Row], threads: usize) {
                 "{engine}: memory adds {:+.1} ms ({:+.1}%) to the median latency (timed apart)",
                 t1 - t0,
                 100.0 * (t1 - t0) / t0
+            );
+        }
+    }
+    // The difference of two noisy medians can be larger than the read itself: its own time is
+    // the cost that does not move with the machine's noise.
+    for r in rows.iter().filter_map(|r| r.latency("alone")) {
+        if let Some(read) = r.memory_read_ms {
+            println!(
+                "{} {}: the memory read itself takes {read:.2} ms, {:.2}% of the median forward (timed alone on the encoder's features)",
+                r.model,
+                r.engine,
+                100.0 * read / r.median_ms
             );
         }
     }

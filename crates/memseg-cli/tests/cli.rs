@@ -315,6 +315,16 @@ fn robustness_memory_and_bench_on_a_tiny_run() {
         vec![(false, "burn"), (false, "fast"), (true, "burn"), (true, "fast")]
     );
     assert!(rows.iter().all(|r| r["median_ms"].as_f64().unwrap() > 0.0));
+    // The memory read timed by itself: on the fast runtime's variant with memory only, and a
+    // part of its forward.
+    for r in rows {
+        let with_memory = r["model"].as_str().unwrap().ends_with("-mem") && r["engine"] == "fast";
+        let read = r.get("memory_read_ms").and_then(|v| v.as_f64());
+        assert_eq!(read.is_some(), with_memory, "{r}");
+        if let Some(read) = read {
+            assert!(read > 0.0 && read < r["median_ms"].as_f64().unwrap(), "{r}");
+        }
+    }
 }
 
 #[test]

@@ -48,7 +48,10 @@ mod probe {
                 acc[1] = _mm256_add_epi32(acc[1], _mm256_madd_epi16(_mm256_maddubs_epi16(a, w1), ones));
             }
         }
-        let sum = acc.iter().flatten().fold(_mm256_setzero_si256(), |t, &s| _mm256_add_epi32(t, s));
+        let sum = acc
+            .iter()
+            .flatten()
+            .fold(_mm256_setzero_si256(), |t, &s| _mm256_add_epi32(t, s));
         _mm256_cvtsi256_si32(sum)
     }
 }
@@ -60,7 +63,9 @@ fn main() {
         println!("this CPU has no AVX2 and FMA: the runtime's vector kernels do not run here");
         return;
     }
-    let rounds: usize = std::env::args().nth(1).map_or(7, |s| s.parse().expect("ROUNDS: a number"));
+    let rounds: usize = std::env::args()
+        .nth(1)
+        .map_or(7, |s| s.parse().expect("ROUNDS: a number"));
     let steps = 20_000_000;
     let (mut f32_rates, mut int8_rates, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
     for round in 0..rounds {
@@ -85,7 +90,10 @@ fn main() {
             let q = rate(true);
             (rate(false), q)
         };
-        println!("round {round}: f32 {f:.1} GMAC/s, int8 {q:.1} GMAC/s, int8/f32 {:.2}x", q / f);
+        println!(
+            "round {round}: f32 {f:.1} GMAC/s, int8 {q:.1} GMAC/s, int8/f32 {:.2}x",
+            q / f
+        );
         f32_rates.push(f);
         int8_rates.push(q);
         ratios.push(q / f);

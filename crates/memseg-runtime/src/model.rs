@@ -488,6 +488,16 @@ impl FastModel {
         Ok(m)
     }
 
+    /// The encoder's output on `x`: the memory read's input, for timing the read by itself.
+    pub fn encoder_features(&self, x: &Feat) -> Feat {
+        self.encode(&mut Native, x)
+    }
+
+    /// The memory read (`None` without memory).
+    pub fn memory_read(&self) -> Option<&MemoryRead> {
+        self.memory.as_ref()
+    }
+
     /// The item each encoder position addresses most, in (n, y, x) order at the encoder's
     /// resolution (`None` without memory): what `Segmentor::addressing` gives, on this runtime.
     pub fn memory_addressing(&self, x: &Feat) -> Option<Vec<u32>> {
