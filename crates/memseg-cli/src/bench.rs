@@ -287,7 +287,7 @@ struct LatencyRow {
     cpu: String,
     /// With `--duration`: the sustained run's tail and drift.
     #[serde(skip_serializing_if = "Option::is_none")]
-    sustained: Option<crate::sustained::Sustained>,
+    sustained: Option<Box<crate::sustained::Sustained>>,
     /// memseg's engines with memory: the median time of the memory read by itself, on the
     /// encoder's features of the same input.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -569,7 +569,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
             };
             let sustained = trace.map(|(trace, summary)| {
                 traces.push((format!("{name} {engine}"), trace));
-                summary
+                Box::new(summary)
             });
             rows.push(Row::Latency(LatencyRow {
                 kind: "alone",

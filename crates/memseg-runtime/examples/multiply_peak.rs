@@ -70,7 +70,7 @@ fn main() {
     let (mut f32_rates, mut int8_rates, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
     for round in 0..rounds {
         // Alternate the order, so that a change of clock speed hits both sides alike.
-        let mut rate = |int8: bool| {
+        let rate = |int8: bool| {
             let t = Instant::now();
             // SAFETY: AVX2 and FMA were checked above.
             let (sink, macs) = unsafe {
