@@ -564,7 +564,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                         calls as f64 / runs
                     );
                 }
-                memory_read_ms = memory_read_alone(&fast, &input, a.warmup, a.iters.max(1));
+                memory_read_ms = memory_read_alone(&fast, &input, a.warmup, a.iters);
                 t
             };
             let sustained = trace.map(|(trace, summary)| {

@@ -70,15 +70,15 @@ fn quantize_pixels(dst: &mut [u8], src: &[f32], c: usize, q: ActQuant) {
 fn quantize_run(dst: &mut [u8], src: &[f32], q: ActQuant) {
     assert_eq!(dst.len(), src.len(), "quantize_run lengths");
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    let done = if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2, checked just above.
-        let done = unsafe { quantize_run_avx2(dst, src, q) };
-        for (d, &v) in dst[done..].iter_mut().zip(&src[done..]) {
-            *d = q.quantize(v);
-        }
-        return;
-    }
-    for (d, &v) in dst.iter_mut().zip(src) {
+        unsafe { quantize_run_avx2(dst, src, q) }
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0;
+    for (d, &v) in dst[done..].iter_mut().zip(&src[done..]) {
         *d = q.quantize(v);
     }
 }
