@@ -26,8 +26,8 @@ pub(crate) struct InvertedResidual {
 /// Floats of expanded rows a thread keeps in its window: about 512 KB, a core's L2 share.
 const WINDOW_FLOATS: usize = 1 << 17;
 /// Blocks whose depthwise input (the expanded map, over the whole batch) is smaller than this
-/// run unfused, unless their expand layer's reduction is short enough for the short-GEMM kernel
-/// ([`crate::conv::takes_short_kernel`]): their maps stay in the last-level cache anyway, and
+/// run unfused, unless their expand layer has a short reduction ([`SHORT_EXPAND`]) on packed
+/// weights ([`crate::conv::Panels`]): their maps stay in the last-level cache anyway, and
 /// the operators' larger GEMMs, with no rows recomputed between bands, are faster. On
 /// MobileNetV2 at 688x512 (2-core AMD EPYC) fusing only above 6 MB took 63.6 ms against 66.0 ms
 /// fusing every block, and 64.0 and 67.5 ms at 12 and 20 MB. With the short-GEMM kernel, the
@@ -35,6 +35,8 @@ const WINDOW_FLOATS: usize = 1 << 17;
 /// nothing, and their expanded map no longer goes through memory (0.91x the forward's time,
 /// median of 24 interleaved pairs of runs on that CPU).
 const FUSE_MIN_FLOATS: usize = 6_000_000 / 4;
+/// The longest expand reduction that fuses below [`FUSE_MIN_FLOATS`].
+const SHORT_EXPAND: usize = 48;
 /// Fewest pixels per projection GEMM: thinner ones spend more time packing the weights than
 /// multiplying.
 const MIN_GEMM_ROWS: usize = 128;
@@ -77,7 +79,7 @@ impl InvertedResidual {
                 || self
                     .expand
                     .as_ref()
-                    .is_some_and(|e| crate::conv::takes_short_kernel(e.cin, e.cout)))
+                    .is_some_and(|e| e.cin <= SHORT_EXPAND && e.panels.is_some()))
     }
 
     /// The fused block (see the module's comment); the same operations as
@@ -174,7 +176,7 @@ impl InvertedResidual {
                         let epilogue = (&expand.bias[..], expand.act);
                         gemm_bias_act(
                             (rows, new * x.w, x.c),
-                            (&expand.weight, hidden),
+                            expand.gemm_weights(),
                             epilogue,
                             dst.as_mut_ptr(),
                         );
@@ -197,7 +199,7 @@ impl InvertedResidual {
                 let epilogue = (&project.bias[..], project.act);
                 gemm_bias_act(
                     (dws, pixels, hidden),
-                    (&project.weight, cout),
+                    project.gemm_weights(),
                     epilogue,
                     out.add(first * cout),
                 );

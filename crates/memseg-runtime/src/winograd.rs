@@ -509,7 +509,7 @@ mod tests {
             let c = memseg_nn::compare::agreement(&want.data, &exact);
             assert!(c.relative < 1e-6, "im2col: {c:?}");
             for tile in [Tile::F2, Tile::F4] {
-                let wino = Winograd::new(&plain.weight, cin, cout, tile);
+                let wino = Winograd::new(&plain.dense_weight(), cin, cout, tile);
                 let got = wino.forward(&x, d, pad, &plain.bias, act);
                 assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c));
                 let c = memseg_nn::compare::agreement(&got.data, &exact);

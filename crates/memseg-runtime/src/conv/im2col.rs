@@ -2,8 +2,8 @@
 //! layers) in per-thread chunks of output rows, large ones in bounded tiles with a parallel GEMM.
 
 use super::Conv;
+use super::fused_gemm::gemm_bias_act;
 use super::gemm::gemm_rows;
-use super::short_gemm::gemm_bias_act;
 use crate::tensor::Feat;
 use rayon::prelude::*;
 
@@ -26,8 +26,8 @@ impl Conv {
     /// Convolutions with a small reduction (1x1, the 3-channel stems, MobileNetV2's thin
     /// layers) are memory-bound: each thread takes chunks of output rows and does im2col (when
     /// needed), a serial GEMM and the bias/activation epilogue while the chunk is in cache (in
-    /// one pass for short reductions: [`gemm_bias_act`]), so the output is written once. The
-    /// output is never zero-filled: every element is written.
+    /// the same pass where the weights are packed in panels: [`gemm_bias_act`]), so the output
+    /// is written once. The output is never zero-filled: every element is written.
     pub(super) fn forward_row_chunks(&self, x: &Feat) -> Feat {
         let (oh, ow) = self.out_size(x.h, x.w);
         let rows = x.n * oh * ow;
@@ -51,13 +51,13 @@ impl Conv {
                 let (bias, act) = (&self.bias, self.act);
                 if direct {
                     let rows = &x.data[start * kk..(start + m) * kk];
-                    gemm_bias_act((rows, m, kk), (&self.weight, c), (bias, act), dst_ptr);
+                    gemm_bias_act((rows, m, kk), self.gemm_weights(), (bias, act), dst_ptr);
                 } else {
                     let mut col = vec![0.0f32; m * kk];
                     for (r, d) in col.chunks_exact_mut(kk).enumerate() {
                         self.im2col_row_all(x, oh, ow, start + r, d);
                     }
-                    gemm_bias_act((&col, m, kk), (&self.weight, c), (bias, act), dst_ptr);
+                    gemm_bias_act((&col, m, kk), self.gemm_weights(), (bias, act), dst_ptr);
                 }
             });
         // SAFETY: every chunk of the first rows * c elements was written above.

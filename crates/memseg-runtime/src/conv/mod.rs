@@ -5,19 +5,20 @@
 //! multiply only the taps in bounds, rectangle by rectangle of the output.
 //!
 //! One file per way of running them: [`im2col`] (row chunks, tiles), [`rectangles`] (dilated
-//! ones), [`depthwise`], [`gemm`] (the GEMM calls and the bias/activation epilogue) and
-//! [`short_gemm`] (GEMMs with a short reduction, the epilogue fused).
+//! ones), [`depthwise`], [`gemm`] (the `gemm` crate's calls and the bias/activation epilogue)
+//! and [`fused_gemm`] (the row-chunk GEMMs with the epilogue fused, on weights packed in
+//! panels where this CPU has the kernel).
 
 mod depthwise;
+mod fused_gemm;
 mod gemm;
 mod im2col;
 mod rectangles;
-mod short_gemm;
 
 pub(crate) use depthwise::depthwise_row;
+pub(crate) use fused_gemm::{GemmWeights, Panels, gemm_bias_act};
 pub use gemm::gemm_rows;
 pub(crate) use gemm::{epilogue_rows, gemm_strided};
-pub(crate) use short_gemm::{gemm_bias_act, takes_kernel as takes_short_kernel};
 
 use crate::quant::{ActQuant, Int8Conv};
 use crate::tensor::Feat;
@@ -53,7 +54,8 @@ pub struct Conv {
     pub pad: usize,
     pub depthwise: bool,
     /// General: `[tap][cin][cout]` (K x cout, tap = ky*k + kx). Depthwise: `[tap][c]`. Empty
-    /// where `winograd` holds the weights instead.
+    /// where `winograd`, `panels` or `int8` holds the weights instead ([`Conv::dense_weight`]
+    /// gives them in this layout whichever holds them).
     pub weight: Vec<f32>,
     pub bias: Vec<f32>,
     pub act: Act,
@@ -61,6 +63,10 @@ pub struct Conv {
     pub winograd: Option<Winograd>,
     /// The int8 form, once quantised ([`Conv::quantize`]): it then replaces the f32 weights.
     pub int8: Option<Box<Int8Conv>>,
+    /// The weights packed for this CPU's fused GEMM kernel, for the convolutions that run as
+    /// one GEMM on rows ([`Conv::runs_row_chunks`]) where the kernel applies: they then
+    /// replace `weight`.
+    pub(crate) panels: Option<Panels>,
 }
 
 /// Which stride-1 3x3 convolutions run as Winograd F(m x m, 3 x 3) (the others use im2col).
@@ -166,10 +172,10 @@ impl Conv {
                     && cin.min(cout) >= WINOGRAD_MIN_CHANNELS
             })
             .map(|t| Winograd::new(&weight, cin, cout, t));
-        // The transformed weights replace the plain ones: keeping both would cost their memory
-        // twice for nothing (the export compiles with `WinogradPolicy::Off`).
+        // The transformed or packed weights replace the plain ones: keeping both would cost
+        // their memory twice for nothing.
         let weight = if winograd.is_some() { Vec::new() } else { weight };
-        Self {
+        let mut conv = Self {
             cin,
             cout,
             k,
@@ -182,7 +188,36 @@ impl Conv {
             act,
             winograd,
             int8: None,
+            panels: None,
+        };
+        if !depthwise && conv.winograd.is_none() && conv.runs_row_chunks() && fused_gemm::packs_panels(cout) {
+            conv.panels = Some(Panels::pack(&conv.weight, taps * cin, cout));
+            conv.weight = Vec::new();
         }
+        conv
+    }
+
+    /// The f32 weights in `weight`'s layout, unpacked from the panels where they are held there
+    /// (for the ONNX export and the int8 quantiser). Empty for Winograd and int8 convolutions.
+    pub fn dense_weight(&self) -> std::borrow::Cow<'_, [f32]> {
+        match &self.panels {
+            Some(p) => std::borrow::Cow::Owned(p.unpack()),
+            None => std::borrow::Cow::Borrowed(&self.weight),
+        }
+    }
+
+    /// The GEMM operand of the row-chunk path.
+    pub(crate) fn gemm_weights(&self) -> GemmWeights<'_> {
+        match &self.panels {
+            Some(p) => GemmWeights::Panels(p),
+            None => GemmWeights::RowMajor(&self.weight),
+        }
+    }
+
+    /// Whether a dense convolution runs as one GEMM per chunk of output rows
+    /// ([`Conv::forward_row_chunks`]): a short reduction, or 1x1 stride 1 (straight on the input).
+    pub(crate) fn runs_row_chunks(&self) -> bool {
+        self.k * self.k * self.cin <= im2col::SMALL_K || self.pointwise()
     }
 
     /// Switches a dense convolution to int8 for inputs of `input`'s quantisation (its f32
@@ -194,8 +229,15 @@ impl Conv {
             "only dense, non-Winograd convolutions are quantised"
         );
         let taps = self.k * self.k;
-        self.int8 = Some(Box::new(Int8Conv::new(&self.weight, taps, self.cin, self.cout, input)));
+        self.int8 = Some(Box::new(Int8Conv::new(
+            &self.dense_weight(),
+            taps,
+            self.cin,
+            self.cout,
+            input,
+        )));
         self.weight = Vec::new();
+        self.panels = None;
     }
 
     pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
@@ -214,6 +256,8 @@ impl Conv {
                     " winograd".to_string()
                 } else if self.int8.is_some() {
                     format!(" int8 {}->{} at {}x{}", self.cin, self.cout, x.h, x.w)
+                } else if self.pointwise() {
+                    format!(" {}->{} at {}x{}", self.cin, self.cout, x.h, x.w)
                 } else {
                     String::new()
                 };
@@ -231,7 +275,7 @@ impl Conv {
             w.forward(x, self.dilation, self.pad, &self.bias, self.act)
         } else if self.depthwise {
             self.forward_depthwise(x)
-        } else if self.k * self.k * self.cin <= im2col::SMALL_K || self.pointwise() {
+        } else if self.runs_row_chunks() {
             self.forward_row_chunks(x)
         } else {
             if self.dilation > 1 {

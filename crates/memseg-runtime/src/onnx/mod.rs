@@ -232,6 +232,7 @@ impl Recorder {
 fn oihw(c: &Conv) -> (Vec<f32>, [usize; 4]) {
     let taps = c.k * c.k;
     let per_out = if c.depthwise { 1 } else { c.cin };
+    let dense = c.dense_weight();
     let mut w = vec![0.0; c.cout * per_out * taps];
     for co in 0..c.cout {
         for ci in 0..per_out {
@@ -241,7 +242,7 @@ fn oihw(c: &Conv) -> (Vec<f32>, [usize; 4]) {
                 } else {
                     (t * c.cin + ci) * c.cout + co
                 };
-                w[(co * per_out + ci) * taps + t] = c.weight[src];
+                w[(co * per_out + ci) * taps + t] = dense[src];
             }
         }
     }
@@ -254,7 +255,7 @@ impl Exec for Recorder {
     fn conv(&mut self, c: &Conv, x: &Value) -> Value {
         let (input, w, b) = if let Some(q) = &c.int8 {
             self.qdq_operands(c, q, x)
-        } else if c.weight.is_empty() {
+        } else if c.winograd.is_some() {
             self.winograd_convs += 1;
             return self.value(x.name.clone(), c.cout, x.hw.map(|(h, w)| c.out_size(h, w)));
         } else {

@@ -371,7 +371,7 @@ pub(crate) mod tests {
                     .collect(),
             );
             let aq = ActQuant::from_range(lo, 0.5);
-            let q = Int8Conv::new(&conv.weight, k * k, cin, cout, aq);
+            let q = Int8Conv::new(&conv.dense_weight(), k * k, cin, cout, aq);
             let got = q.forward(&conv, &x);
             // The reference: dequantised values, f64 sums.
             let taps = k * k;

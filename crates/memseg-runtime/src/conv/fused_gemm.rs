@@ -1,0 +1,394 @@
+//! `dst = act(lhs · W + bias)` for the convolutions that are one GEMM on NHWC rows (1x1, and
+//! the row-chunk im2col path: stems, MobileNetV2's thin layers), with the bias and activation
+//! in the same pass as the multiply.
+//!
+//! On AVX2 + FMA without AVX-512 the weights are packed once, when the network is compiled,
+//! into panels of 16 output channels ([`Panels`]), and our kernel runs on them: a tile of 6
+//! pixels x 16 channels stays in twelve registers over a block of the reduction, starts from
+//! the bias, and is stored once per block, with the activation after the last. The `gemm`
+//! crate, which the other CPUs keep, packs both operands again on every call (the weights of a
+//! 160 -> 960 layer, 600 KB, once per row chunk) and leaves the bias and activation to a second
+//! pass over an output that no longer fits the core's L2 (see docs/runtime.md for the figures).
+
+use super::Act;
+use super::gemm::{epilogue_rows, gemm_raw};
+
+/// Output channels per panel; a layer whose channel count is an odd multiple of 8 ends with an
+/// 8-wide one.
+const PANEL: usize = 16;
+
+/// The weights of a K x N GEMM (row-major `[k][n]` in the source) as consecutive panels of 16
+/// columns, each K x 16 contiguous (the last K x 8 when N is an odd multiple of 8): the kernel
+/// reads each panel as one stream instead of K rows N floats apart.
+#[derive(Clone, Debug)]
+pub(crate) struct Panels {
+    data: Vec<f32>,
+    k: usize,
+    n: usize,
+}
+
+impl Panels {
+    /// Packs a row-major K x N matrix; `n` must be a multiple of 8.
+    pub(crate) fn pack(w: &[f32], k: usize, n: usize) -> Self {
+        assert!(
+            n.is_multiple_of(8) && w.len() == k * n,
+            "panel packing needs K x N with N a multiple of 8"
+        );
+        let mut data = Vec::with_capacity(k * n);
+        for j0 in (0..n).step_by(PANEL) {
+            let width = PANEL.min(n - j0);
+            for row in w.chunks_exact(n) {
+                data.extend_from_slice(&row[j0..j0 + width]);
+            }
+        }
+        Self { data, k, n }
+    }
+
+    /// The row-major K x N matrix back (for the ONNX export and the int8 quantiser).
+    pub(crate) fn unpack(&self) -> Vec<f32> {
+        let (k, n) = (self.k, self.n);
+        let mut w = vec![0.0; k * n];
+        for j0 in (0..n).step_by(PANEL) {
+            let width = PANEL.min(n - j0);
+            let panel = &self.data[j0 * k..j0 * k + k * width];
+            for (row, src) in w.chunks_exact_mut(n).zip(panel.chunks_exact(width)) {
+                row[j0..j0 + width].copy_from_slice(src);
+            }
+        }
+        w
+    }
+}
+
+/// Whether this CPU runs the panel kernel on a GEMM into `n` channels (which decides, when a
+/// network is compiled, whether its weights are packed into [`Panels`]).
+pub(crate) fn packs_panels(n: usize) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        n > 0
+            && n.is_multiple_of(8)
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+            && !std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = n;
+        false
+    }
+}
+
+/// The weights of a GEMM convolution, in the form this CPU's kernel reads.
+#[derive(Clone, Debug)]
+pub(crate) enum GemmWeights<'a> {
+    RowMajor(&'a [f32]),
+    Panels(&'a Panels),
+}
+
+/// `dst[m x n] = act(lhs[m x k] · W + bias)`, `lhs` row-major, on the calling thread. Every
+/// element of `dst` is written (it may be uninitialised).
+pub(crate) fn gemm_bias_act(
+    (lhs, m, k): (&[f32], usize, usize),
+    w: GemmWeights,
+    (bias, act): (&[f32], Act),
+    dst: *mut f32,
+) {
+    let n = bias.len();
+    assert!(lhs.len() >= m * k, "gemm_bias_act lhs size");
+    match w {
+        GemmWeights::Panels(p) => {
+            assert!(p.k == k && p.n == n, "gemm_bias_act panel sizes");
+            #[cfg(target_arch = "x86_64")]
+            if packs_panels(n) {
+                // SAFETY: the CPU has AVX2 and FMA (packs_panels), lhs holds m x k floats and
+                // the panels k x n (checked above), dst m x n floats (the caller's contract).
+                unsafe { avx2::gemm_panels((lhs.as_ptr(), m, k), p, (bias, act), dst) };
+                return;
+            }
+            // Panels are only packed where the kernel runs; this keeps other builds correct.
+            let w = p.unpack();
+            gemm_raw(lhs, m, k, &w, n, dst, false);
+        }
+        GemmWeights::RowMajor(w) => {
+            assert!(w.len() >= k * n, "gemm_bias_act weight size");
+            gemm_raw(lhs, m, k, w, n, dst, false);
+        }
+    }
+    // SAFETY: gemm_raw wrote all m x n elements of dst.
+    let out = unsafe { std::slice::from_raw_parts_mut(dst, m * n) };
+    epilogue_rows(out, bias, act);
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(super) mod avx2 {
+    use super::{Act, PANEL, Panels};
+    use std::arch::x86_64::*;
+
+    /// Pixels per register tile.
+    const TILE_ROWS: usize = 6;
+    /// Longest block of the reduction: a tile's inputs over a block (6 x 512 floats, 12 KB)
+    /// stay in L1 while it runs over the block's panels.
+    const MAX_BLOCK_K: usize = 512;
+    /// Floats of weights one column block holds (128 KB, in L2 with the rows it multiplies).
+    const BLOCK_WEIGHTS: usize = 1 << 15;
+
+    /// # Safety
+    /// The CPU has AVX2 and FMA; `a` points to m x k floats (row-major), `bias` holds the
+    /// panels' n floats, `dst` m x n writable floats nothing else accesses.
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn gemm_panels(
+        (a, m, k): (*const f32, usize, usize),
+        w: &Panels,
+        (bias, act): (&[f32], Act),
+        dst: *mut f32,
+    ) {
+        let n = w.n;
+        debug_assert!(bias.len() == n && n.is_multiple_of(8));
+        if k == 0 {
+            // An empty reduction: the bias alone.
+            for i in 0..m {
+                for (j, &b) in bias.iter().enumerate() {
+                    // SAFETY: dst holds m x n floats.
+                    unsafe { dst.add(i * n + j).write(act.apply(b)) };
+                }
+            }
+            return;
+        }
+        // Equal blocks of the reduction, each at most MAX_BLOCK_K long.
+        let k_blocks = k.div_ceil(MAX_BLOCK_K);
+        let kb_max = k.div_ceil(k_blocks);
+        // Columns per block: whole panels whose weights fit BLOCK_WEIGHTS.
+        let cols = (BLOCK_WEIGHTS / kb_max / PANEL).max(1) * PANEL;
+        let mut k0 = 0;
+        while k0 < k {
+            let kb = kb_max.min(k - k0);
+            let (first, last) = (k0 == 0, k0 + kb == k);
+            for j0 in (0..n).step_by(cols) {
+                let j1 = (j0 + cols).min(n);
+                let block = Block {
+                    w,
+                    k,
+                    k0,
+                    kb,
+                    j0,
+                    j1,
+                    bias: bias.as_ptr(),
+                    act,
+                    first,
+                    last,
+                };
+                let mut i = 0;
+                // SAFETY: rows i..i + R of a and dst, and the block's columns, lie inside the
+                // operands (the caller's contract).
+                unsafe {
+                    while i + TILE_ROWS <= m {
+                        block.rows::<TILE_ROWS>(a.add(i * k), dst.add(i * n));
+                        i += TILE_ROWS;
+                    }
+                    let (a, c) = (a.add(i * k), dst.add(i * n));
+                    match m - i {
+                        5 => block.rows::<5>(a, c),
+                        4 => block.rows::<4>(a, c),
+                        3 => block.rows::<3>(a, c),
+                        2 => block.rows::<2>(a, c),
+                        1 => block.rows::<1>(a, c),
+                        _ => {}
+                    }
+                }
+            }
+            k0 += kb;
+        }
+    }
+
+    /// One block of the GEMM: reduction steps `k0..k0 + kb`, columns `j0..j1` (whole panels).
+    struct Block<'a> {
+        w: &'a Panels,
+        k: usize,
+        k0: usize,
+        kb: usize,
+        j0: usize,
+        j1: usize,
+        bias: *const f32,
+        act: Act,
+        /// The first block starts from the bias, later ones from what the previous stored.
+        first: bool,
+        /// The last block applies the activation.
+        last: bool,
+    }
+
+    impl Block<'_> {
+        /// R pixels (rows of `a`, k apart; of `c`, n apart) over the block's panels.
+        #[inline(always)]
+        unsafe fn rows<const R: usize>(&self, a: *const f32, c: *mut f32) {
+            let (k, n) = (self.k, self.w.n);
+            let mut j = self.j0;
+            while j < self.j1 {
+                let width = PANEL.min(n - j);
+                // SAFETY: panel j starts j·k floats in and holds k x width floats; the block's
+                // rows and columns are inside a, c and the bias (the caller's bounds).
+                unsafe {
+                    let b = self.w.data.as_ptr().add(j * k + self.k0 * width);
+                    let (a, c, bias) = (a.add(self.k0), c.add(j), self.bias.add(j));
+                    if width == PANEL {
+                        self.tile::<R, 2>(a, b, bias, c);
+                    } else {
+                        self.tile::<R, 1>(a, b, bias, c);
+                    }
+                }
+                j += width;
+            }
+        }
+
+        /// R pixels x 8·V channels over the block's reduction steps, in order (one FMA each).
+        #[inline(always)]
+        unsafe fn tile<const R: usize, const V: usize>(
+            &self,
+            a: *const f32,
+            b: *const f32,
+            bias: *const f32,
+            c: *mut f32,
+        ) {
+            let (k, n, width) = (self.k, self.w.n, 8 * V);
+            // SAFETY: rows 0..R of a (kb floats each, k apart) and c (8·V floats, n apart),
+            // kb x 8·V floats of b and 8·V of bias: the caller's bounds.
+            unsafe {
+                let mut acc = [[_mm256_setzero_ps(); V]; R];
+                for (r, row) in acc.iter_mut().enumerate() {
+                    for (v, s) in row.iter_mut().enumerate() {
+                        *s = if self.first {
+                            _mm256_loadu_ps(bias.add(8 * v))
+                        } else {
+                            _mm256_loadu_ps(c.add(r * n + 8 * v))
+                        };
+                    }
+                }
+                for kk in 0..self.kb {
+                    let mut bv = [_mm256_setzero_ps(); V];
+                    for (v, w) in bv.iter_mut().enumerate() {
+                        *w = _mm256_loadu_ps(b.add(kk * width + 8 * v));
+                    }
+                    for (r, row) in acc.iter_mut().enumerate() {
+                        let av = _mm256_broadcast_ss(&*a.add(r * k + kk));
+                        for (s, w) in row.iter_mut().zip(bv) {
+                            *s = _mm256_fmadd_ps(av, w, *s);
+                        }
+                    }
+                }
+                let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
+                for (r, row) in acc.iter().enumerate() {
+                    for (v, &s) in row.iter().enumerate() {
+                        let y = match (self.last, self.act) {
+                            (false, _) | (true, Act::None) => s,
+                            (true, Act::Relu) => _mm256_max_ps(s, zero),
+                            (true, Act::Relu6) => _mm256_min_ps(_mm256_max_ps(s, zero), six),
+                        };
+                        _mm256_storeu_ps(c.add(r * n + 8 * v), y);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv::tests::{act_f64, lcg};
+    use memseg_nn::compare::agreement;
+
+    fn definition(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, bias: &[f32], act: Act) -> Vec<f64> {
+        let mut out = Vec::with_capacity(m * n);
+        for i in 0..m {
+            for j in 0..n {
+                let s = (0..k).fold(bias[j] as f64, |s, p| s + lhs[i * k + p] as f64 * rhs[p * n + j] as f64);
+                out.push(act_f64(act, s));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn panels_unpack_to_the_matrix_they_packed() {
+        for (k, n) in [(1, 8), (3, 16), (5, 24), (7, 40), (2, 64)] {
+            let w = lcg(k * n, (k * n) as u64);
+            let p = Panels::pack(&w, k, n);
+            assert_eq!(p.data.len(), k * n);
+            assert_eq!(p.unpack(), w, "k{k} n{n}");
+            // Panel 1 starts after 16 columns of k rows, its rows `width` apart.
+            if n > PANEL {
+                let width = PANEL.min(n - PANEL);
+                assert_eq!(p.data[PANEL * k + width + 1], w[n + PANEL + 1], "k{k} n{n}");
+            }
+        }
+    }
+
+    /// Every row tail (m mod 6), both panel widths and a mixed one (n = 8, 16, 24, 40), short
+    /// reductions (the stem, MobileNetV2's expand layers), ones split into blocks (513, 960:
+    /// the bias taken once, the activation only after the last block), columns split into
+    /// blocks (n = 528 at k = 96), an empty reduction, each activation: within 1e-6 of the
+    /// float64 definition per tensor, from row-major and from packed weights (which take the
+    /// kernel where this CPU has it).
+    #[test]
+    fn fused_gemms_match_the_definition() {
+        println!("this CPU packs panels: {}", packs_panels(16));
+        let mut worst = (0.0f64, 0.0f64);
+        for (m, k, n) in [
+            (13, 16, 96),
+            (7, 24, 24),
+            (1, 27, 32),
+            (12, 32, 16),
+            (11, 48, 40),
+            (5, 1, 8),
+            (9, 160, 16),
+            (8, 513, 24),
+            (3, 960, 8),
+            (14, 96, 528),
+            (2, 0, 16),
+            (4, 3, 12),
+        ] {
+            let (lhs, rhs) = (lcg(m * k, (m * k) as u64), lcg(k * n, (k + n) as u64));
+            let bias: Vec<f32> = lcg(n, 7).iter().map(|b| b * 4.0).collect();
+            for act in [Act::None, Act::Relu, Act::Relu6] {
+                // Scaled so that Relu6 clips some values.
+                let lhs: Vec<f32> = lhs.iter().map(|v| v * 8.0).collect();
+                let want = definition(&lhs, m, k, &rhs, n, &bias, act);
+                let mut runs = Vec::new();
+                let mut got = vec![f32::NAN; m * n];
+                gemm_bias_act(
+                    (&lhs, m, k),
+                    GemmWeights::RowMajor(&rhs),
+                    (&bias, act),
+                    got.as_mut_ptr(),
+                );
+                runs.push(("row-major", got));
+                if n.is_multiple_of(8) {
+                    let panels = Panels::pack(&rhs, k, n);
+                    let mut got = vec![f32::NAN; m * n];
+                    gemm_bias_act(
+                        (&lhs, m, k),
+                        GemmWeights::Panels(&panels),
+                        (&bias, act),
+                        got.as_mut_ptr(),
+                    );
+                    runs.push(("panels", got));
+                }
+                for (path, got) in runs {
+                    let a = agreement(&got, &want);
+                    assert!(
+                        a.relative <= 1e-6,
+                        "{path} m{m} k{k} n{n} {act:?}: relative {:.2e}, max abs {:.2e}",
+                        a.relative,
+                        a.max_abs
+                    );
+                    worst = (worst.0.max(a.relative), worst.1.max(a.max_abs));
+                }
+            }
+        }
+        println!("worst relative difference {:.2e}, max abs {:.2e}", worst.0, worst.1);
+    }
+
+    #[test]
+    fn only_whole_vectors_of_channels_are_packed() {
+        assert!(!packs_panels(12));
+        assert!(!packs_panels(0));
+    }
+}
