@@ -51,11 +51,22 @@ pub(crate) struct RowTap {
     dx: isize,
 }
 
+/// One output row of a depthwise convolution into `dst` (ow x c), from the input rows of width
+/// `w_in` that `taps` names in `src` ([`Conv::row_taps`]): per pixel and block of channels, the
+/// accumulators stay in registers over the taps.
+pub(crate) fn depthwise_row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2::takes_kernel(conv.cout) {
+        avx2::depthwise_row(conv, src, w_in, taps, dst);
+        return;
+    }
+    depthwise_row_portable(conv, src, w_in, taps, dst);
+}
+
 crate::simd::multiversion! {
-    /// One output row of a depthwise convolution into `dst` (ow x c), from the input rows of
-    /// width `w_in` that `taps` names in `src` ([`Conv::row_taps`]): per pixel and block of
-    /// channels, the accumulators stay in registers over the taps.
-    pub(crate) fn depthwise_row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
+    /// [`depthwise_row`] for any channel count and CPU: bias first, then the taps in order, with
+    /// separate multiplies and adds (the same sums in every build).
+    fn depthwise_row_portable(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
         let c = conv.cout;
         for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
             let mut c0 = 0;
@@ -74,7 +85,7 @@ crate::simd::multiversion! {
 }
 
 /// Channels `c0..c0 + N` of one depthwise output pixel; returns N. Bias first, then the taps in
-/// order (the same sums in every build).
+/// order.
 #[inline(always)]
 fn depthwise_block<const N: usize>(
     conv: &Conv,
@@ -107,4 +118,230 @@ fn depthwise_block<const N: usize>(
         *d = conv.act.apply(a);
     }
     N
+}
+
+/// The AVX2 + FMA kernel (CPUs without AVX-512, like the other kernels of our own): the
+/// portable loop, compiled for AVX2, multiplies and adds separately, reloads both operands
+/// for every tap, and runs 32-channel maps in two 16-channel passes. Here each tap is one
+/// fused multiply-add per 8 channels with the input read in the instruction, and a pixel's
+/// channels are taken in as few blocks of up to 64 as there are (see docs/runtime.md for the
+/// figures).
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{Conv, RowTap};
+    use crate::conv::Act;
+    use std::arch::x86_64::*;
+
+    /// Whether this CPU runs the kernel on `c` channels (whole 8-lane vectors).
+    pub(super) fn takes_kernel(c: usize) -> bool {
+        c.is_multiple_of(8)
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+            && !std::arch::is_x86_feature_detected!("avx512f")
+    }
+
+    pub(super) fn depthwise_row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
+        let c = conv.cout;
+        assert!(c.is_multiple_of(8) && dst.len().is_multiple_of(c), "depthwise row size");
+        assert!(
+            conv.weight.len() >= conv.k * conv.k * c && conv.bias.len() == c,
+            "depthwise weights"
+        );
+        // Every tap's input row must hold w_in pixels: the kernel reads src unchecked.
+        assert!(
+            taps.iter().all(|t| t.row + w_in * c <= src.len()),
+            "depthwise input rows"
+        );
+        assert!(
+            taps.iter().all(|t| t.weights + c <= conv.weight.len()),
+            "depthwise tap weights"
+        );
+        // SAFETY: the CPU has AVX2 and FMA (takes_kernel, checked by the caller), and the
+        // sizes were checked above.
+        unsafe { row(conv, src, w_in, taps, dst) }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
+        let c = conv.cout;
+        let (src, w) = (src.as_ptr(), conv.weight.as_ptr());
+        for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
+            let x0 = (ox * conv.stride) as isize;
+            let mut c0 = 0;
+            // SAFETY: channels c0..c0 + 8·V of the pixel, of each tap's input pixel (in bounds:
+            // checked per tap in `block`) and of the weights lie inside the slices (the sizes
+            // checked in depthwise_row).
+            unsafe {
+                while c - c0 >= 64 {
+                    block::<8>(conv, (src, w), x0, w_in, taps, c0, px);
+                    c0 += 64;
+                }
+                match (c - c0) / 8 {
+                    7 => block::<7>(conv, (src, w), x0, w_in, taps, c0, px),
+                    6 => block::<6>(conv, (src, w), x0, w_in, taps, c0, px),
+                    5 => block::<5>(conv, (src, w), x0, w_in, taps, c0, px),
+                    4 => block::<4>(conv, (src, w), x0, w_in, taps, c0, px),
+                    3 => block::<3>(conv, (src, w), x0, w_in, taps, c0, px),
+                    2 => block::<2>(conv, (src, w), x0, w_in, taps, c0, px),
+                    1 => block::<1>(conv, (src, w), x0, w_in, taps, c0, px),
+                    _ => {}
+                }
+            }
+        }
+    }
+
+    /// Channels c0..c0 + 8·V of one output pixel: the bias, one FMA per in-bounds tap and
+    /// vector, the activation, one store.
+    #[inline(always)]
+    unsafe fn block<const V: usize>(
+        conv: &Conv,
+        (src, w): (*const f32, *const f32),
+        x0: isize,
+        w_in: usize,
+        taps: &[RowTap],
+        c0: usize,
+        px: &mut [f32],
+    ) {
+        let c = conv.cout;
+        // SAFETY: the caller's bounds; input columns outside 0..w_in are skipped.
+        unsafe {
+            let mut acc = [_mm256_setzero_ps(); V];
+            for (v, a) in acc.iter_mut().enumerate() {
+                *a = _mm256_loadu_ps(conv.bias.as_ptr().add(c0 + 8 * v));
+            }
+            for tap in taps {
+                let ix = x0 + tap.dx;
+                if ix < 0 || ix as usize >= w_in {
+                    continue;
+                }
+                let s = src.add(tap.row + ix as usize * c + c0);
+                let wt = w.add(tap.weights + c0);
+                for (v, a) in acc.iter_mut().enumerate() {
+                    *a = _mm256_fmadd_ps(_mm256_loadu_ps(s.add(8 * v)), _mm256_loadu_ps(wt.add(8 * v)), *a);
+                }
+            }
+            let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
+            for (v, &a) in acc.iter().enumerate() {
+                let y = match conv.act {
+                    Act::None => a,
+                    Act::Relu => _mm256_max_ps(a, zero),
+                    Act::Relu6 => _mm256_min_ps(_mm256_max_ps(a, zero), six),
+                };
+                _mm256_storeu_ps(px.as_mut_ptr().add(c0 + 8 * v), y);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv::tests::{act_f64, lcg};
+    use crate::conv::{Act, WinogradPolicy};
+    use memseg_nn::compare::agreement;
+
+    /// The depthwise 3x3 convolution in float64, from the definition (weights `[c][3][3]`).
+    fn definition(x: &Feat, w: &[f32], bias: &[f32], (stride, d, pad): (usize, usize, usize), act: Act) -> Vec<f64> {
+        let c = x.c;
+        let span = 2 * d + 1;
+        let (oh, ow) = ((x.h + 2 * pad - span) / stride + 1, (x.w + 2 * pad - span) / stride + 1);
+        let mut out = Vec::with_capacity(x.n * oh * ow * c);
+        for b in 0..x.n {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    for ch in 0..c {
+                        let mut s = bias[ch] as f64;
+                        for t in 0..9 {
+                            let iy = (oy * stride + (t / 3) * d) as isize - pad as isize;
+                            let ix = (ox * stride + (t % 3) * d) as isize - pad as isize;
+                            if iy >= 0 && ix >= 0 && (iy as usize) < x.h && (ix as usize) < x.w {
+                                let v = x.data[((b * x.h + iy as usize) * x.w + ix as usize) * c + ch];
+                                s += v as f64 * w[ch * 9 + t] as f64;
+                            }
+                        }
+                        out.push(act_f64(act, s));
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Channel counts that take every block width of the AVX2 kernel (8 to 64 lanes and a
+    /// 64 + 8·r split: 8, 24, 32, 56, 72, 136) and one that is not a whole number of vectors (12,
+    /// the portable loop), with strides 1 and 2, dilations 1 and 2, padding 0 to 2 and each
+    /// activation: within 1e-6 of the float64 definition per tensor, through the dispatch (the
+    /// kernel where this CPU has it) and through the portable loop.
+    #[test]
+    fn depthwise_matches_the_definition() {
+        println!(
+            "this CPU runs the AVX2 depthwise kernel: {}",
+            cfg!(target_arch = "x86_64") && avx2_kernel(32)
+        );
+        let mut worst = (0.0f64, 0.0f64);
+        for (c, (h, w), (stride, d, pad)) in [
+            (8, (5, 7), (1, 1, 1)),
+            (24, (6, 9), (2, 1, 1)),
+            (32, (7, 6), (1, 2, 2)),
+            (56, (4, 5), (1, 1, 0)),
+            (72, (5, 8), (2, 2, 2)),
+            (136, (3, 4), (1, 1, 1)),
+            (12, (5, 5), (1, 1, 1)),
+        ] {
+            let weights: Vec<f32> = lcg(c * 9, c as u64).iter().map(|v| v * 2.0).collect();
+            let bias = lcg(c, 3);
+            let x = Feat::new(
+                2,
+                h,
+                w,
+                c,
+                lcg(2 * h * w * c, (h * w) as u64).iter().map(|v| v * 8.0).collect(),
+            );
+            for act in [Act::None, Act::Relu, Act::Relu6] {
+                let conv = Conv::new(
+                    &weights,
+                    Some(&bias),
+                    (c, c, 3),
+                    c,
+                    stride,
+                    d,
+                    pad,
+                    None,
+                    act,
+                    WinogradPolicy::Off,
+                );
+                let want = definition(&x, &weights, &bias, (stride, d, pad), act);
+                let (oh, ow) = conv.out_size(h, w);
+                let mut portable = vec![f32::NAN; 2 * oh * ow * c];
+                for (row, dst) in portable.chunks_exact_mut(ow * c).enumerate() {
+                    let (b, oy) = (row / oh, row % oh);
+                    let taps = conv.row_taps(oy, h, |iy| (b * h + iy) * w * c);
+                    depthwise_row_portable(&conv, &x.data, w, &taps, dst);
+                }
+                for (path, got) in [("dispatch", conv.forward(&x).data), ("portable", portable)] {
+                    let a = agreement(&got, &want);
+                    assert!(
+                        a.relative <= 1e-6,
+                        "{path} c{c} {h}x{w} s{stride} d{d} p{pad} {act:?}: relative {:.2e}, max abs {:.2e}",
+                        a.relative,
+                        a.max_abs
+                    );
+                    worst = (worst.0.max(a.relative), worst.1.max(a.max_abs));
+                }
+            }
+        }
+        println!("worst relative difference {:.2e}, max abs {:.2e}", worst.0, worst.1);
+    }
+
+    fn avx2_kernel(c: usize) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            avx2::takes_kernel(c)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = c;
+            false
+        }
+    }
 }
