@@ -28,20 +28,32 @@ pub(crate) struct Panels {
 }
 
 impl Panels {
-    /// Packs a row-major K x N matrix; `n` must be a multiple of 8.
-    pub(crate) fn pack(w: &[f32], k: usize, n: usize) -> Self {
+    /// Where element (`row`, `col`) of a K x N matrix (N a multiple of 8) lies in the panels:
+    /// the panels before it hold K x 16 floats each.
+    pub(crate) fn index(k: usize, n: usize, row: usize, col: usize) -> usize {
+        let j0 = col - col % PANEL;
+        j0 * k + row * PANEL.min(n - j0) + (col - j0)
+    }
+
+    /// Weights already laid out by [`Panels::index`].
+    pub(crate) fn from_packed(data: Vec<f32>, k: usize, n: usize) -> Self {
         assert!(
-            n.is_multiple_of(8) && w.len() == k * n,
-            "panel packing needs K x N with N a multiple of 8"
+            n.is_multiple_of(8) && data.len() == k * n,
+            "panels need K x N floats with N a multiple of 8"
         );
-        let mut data = Vec::with_capacity(k * n);
-        for j0 in (0..n).step_by(PANEL) {
-            let width = PANEL.min(n - j0);
-            for row in w.chunks_exact(n) {
-                data.extend_from_slice(&row[j0..j0 + width]);
+        Self { data, k, n }
+    }
+
+    /// Packs a row-major K x N matrix (N a multiple of 8).
+    #[cfg(test)]
+    pub(crate) fn pack(w: &[f32], k: usize, n: usize) -> Self {
+        let mut data = vec![0.0; k * n];
+        for (row, r) in w.chunks_exact(n).enumerate() {
+            for (col, &v) in r.iter().enumerate() {
+                data[Self::index(k, n, row, col)] = v;
             }
         }
-        Self { data, k, n }
+        Self::from_packed(data, k, n)
     }
 
     /// The row-major K x N matrix back (for the ONNX export and the int8 quantiser).

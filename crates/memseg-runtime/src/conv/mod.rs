@@ -145,6 +145,17 @@ impl Conv {
         let (scale, shift) = affine.unwrap_or((&ones, &zeros));
         let per_out = if depthwise { 1 } else { cin };
         let taps = k * k;
+        let tile = winograd.tile(cin, cout).filter(|_| {
+            k == 3
+                && stride == 1
+                && !depthwise
+                && dilation <= WINOGRAD_MAX_DILATION
+                && cin.min(cout) >= WINOGRAD_MIN_CHANNELS
+        });
+        // Written straight in the panel layout where the fused kernel will read them: packing
+        // a copy would leave the plain buffer behind as a hole in the heap.
+        let packed =
+            !depthwise && tile.is_none() && Self::row_chunk_path(k, cin, stride, pad) && fused_gemm::packs_panels(cout);
         let mut weight = vec![0.0; taps * per_out * cout];
         for co in 0..cout {
             for ci in 0..per_out {
@@ -152,6 +163,8 @@ impl Conv {
                     let v = w_oihw[(co * per_out + ci) * taps + t] * scale[co];
                     let dst = if depthwise {
                         t * cout + co
+                    } else if packed {
+                        Panels::index(taps * cin, cout, t * cin + ci, co)
                     } else {
                         (t * cin + ci) * cout + co
                     };
@@ -162,20 +175,17 @@ impl Conv {
         let bias = (0..cout)
             .map(|co| bias.map_or(0.0, |b| b[co]) * scale[co] + shift[co])
             .collect();
-        let winograd = winograd
-            .tile(cin, cout)
-            .filter(|_| {
-                k == 3
-                    && stride == 1
-                    && !depthwise
-                    && dilation <= WINOGRAD_MAX_DILATION
-                    && cin.min(cout) >= WINOGRAD_MIN_CHANNELS
-            })
-            .map(|t| Winograd::new(&weight, cin, cout, t));
+        let winograd = tile.map(|t| Winograd::new(&weight, cin, cout, t));
         // The transformed or packed weights replace the plain ones: keeping both would cost
         // their memory twice for nothing.
-        let weight = if winograd.is_some() { Vec::new() } else { weight };
-        let mut conv = Self {
+        let (weight, panels) = if winograd.is_some() {
+            (Vec::new(), None)
+        } else if packed {
+            (Vec::new(), Some(Panels::from_packed(weight, taps * cin, cout)))
+        } else {
+            (weight, None)
+        };
+        Self {
             cin,
             cout,
             k,
@@ -188,13 +198,8 @@ impl Conv {
             act,
             winograd,
             int8: None,
-            panels: None,
-        };
-        if !depthwise && conv.winograd.is_none() && conv.runs_row_chunks() && fused_gemm::packs_panels(cout) {
-            conv.panels = Some(Panels::pack(&conv.weight, taps * cin, cout));
-            conv.weight = Vec::new();
+            panels,
         }
-        conv
     }
 
     /// The f32 weights in `weight`'s layout, unpacked from the panels where they are held there
@@ -217,7 +222,11 @@ impl Conv {
     /// Whether a dense convolution runs as one GEMM per chunk of output rows
     /// ([`Conv::forward_row_chunks`]): a short reduction, or 1x1 stride 1 (straight on the input).
     pub(crate) fn runs_row_chunks(&self) -> bool {
-        self.k * self.k * self.cin <= im2col::SMALL_K || self.pointwise()
+        Self::row_chunk_path(self.k, self.cin, self.stride, self.pad)
+    }
+
+    fn row_chunk_path(k: usize, cin: usize, stride: usize, pad: usize) -> bool {
+        k * k * cin <= im2col::SMALL_K || (k == 1 && stride == 1 && pad == 0)
     }
 
     /// Switches a dense convolution to int8 for inputs of `input`'s quantisation (its f32
