@@ -13,7 +13,7 @@
 // that visible, and the vectoriser handles them.
 #![allow(clippy::needless_range_loop)]
 
-use crate::conv::Act;
+use crate::conv::{Act, Panels, packs_panels};
 use crate::tensor::{Feat, SendPtr};
 use rayon::prelude::*;
 
@@ -107,8 +107,13 @@ pub struct Winograd {
     pub tile: Tile,
     cin: usize,
     cout: usize,
-    /// `[ξ·α + ν][cin][cout]`: the right-hand side of the GEMM of each transform point.
+    /// `[ξ·α + ν][cin][cout]`: the right-hand side of the GEMM of each transform point. Empty
+    /// where `panels` holds them.
     u: Vec<f32>,
+    /// The same, one set of panels per transform point, where this CPU runs the fused GEMM
+    /// kernel ([`crate::conv::Panels`]): that kernel reads them without packing them again on
+    /// every call.
+    panels: Vec<Panels>,
 }
 
 /// Where one tile sits: image, and the output position of its first element.
@@ -124,20 +129,53 @@ impl Winograd {
     pub fn new(weight: &[f32], cin: usize, cout: usize, tile: Tile) -> Self {
         assert_eq!(weight.len(), 9 * cin * cout, "3x3 weights");
         let (a, g) = (tile.alpha(), tile.g());
-        let mut u = vec![0.0f32; a * a * cin * cout];
-        u.par_chunks_mut(cin * cout).enumerate().for_each(|(p, dst)| {
+        let packed = packs_panels(cout);
+        // U[p][i] for weight element i = ci·cout + co, at its place in either layout.
+        let transform = |p: usize, dst: &mut [f32]| {
             let (xi, nu) = (p / a, p % a);
-            for (i, d) in dst.iter_mut().enumerate() {
+            for i in 0..cin * cout {
                 let mut s = 0.0f64;
                 for ky in 0..3 {
                     for kx in 0..3 {
                         s += g[xi][ky] * g[nu][kx] * weight[(ky * 3 + kx) * cin * cout + i] as f64;
                     }
                 }
-                *d = s as f32;
+                let at = if packed {
+                    Panels::index(cin, cout, i / cout, i % cout)
+                } else {
+                    i
+                };
+                dst[at] = s as f32;
             }
-        });
-        Self { tile, cin, cout, u }
+        };
+        if packed {
+            let panels = (0..a * a)
+                .into_par_iter()
+                .map(|p| {
+                    let mut dst = vec![0.0f32; cin * cout];
+                    transform(p, &mut dst);
+                    Panels::from_packed(dst, cin, cout)
+                })
+                .collect();
+            return Self {
+                tile,
+                cin,
+                cout,
+                u: Vec::new(),
+                panels,
+            };
+        }
+        let mut u = vec![0.0f32; a * a * cin * cout];
+        u.par_chunks_mut(cin * cout)
+            .enumerate()
+            .for_each(|(p, dst)| transform(p, dst));
+        Self {
+            tile,
+            cin,
+            cout,
+            u,
+            panels: Vec::new(),
+        }
     }
 
     /// The tile origins covering an `oh x ow` output at dilation `d`: per sub-grid phase, tiles
@@ -258,6 +296,14 @@ impl Winograd {
     unsafe fn point_gemm(&self, t: usize, p: usize, v: *const f32, m: *mut f32) {
         let points = self.tile.alpha() * self.tile.alpha();
         let (cin, cout) = (self.cin, self.cout);
+        if let Some(u) = self.panels.get(p) {
+            // SAFETY: the caller's contract: t rows of cin (of cout) values, points·cin (points·cout)
+            // apart, from the p-th run on.
+            unsafe {
+                crate::conv::gemm_panels_strided((v.add(p * cin), t, points * cin), u, (m.add(p * cout), points * cout))
+            };
+            return;
+        }
         // SAFETY: the caller's contract; U holds points cin x cout matrices.
         unsafe {
             crate::conv::gemm_strided(

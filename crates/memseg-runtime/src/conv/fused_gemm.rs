@@ -113,7 +113,7 @@ pub(crate) fn gemm_bias_act(
             if packs_panels(n) {
                 // SAFETY: the CPU has AVX2 and FMA (packs_panels), lhs holds m x k floats and
                 // the panels k x n (checked above), dst m x n floats (the caller's contract).
-                unsafe { avx2::gemm_panels((lhs.as_ptr(), m, k), p, (bias, act), dst) };
+                unsafe { avx2::gemm_panels((lhs.as_ptr(), m, k), p, (Some(bias), act), (dst, n)) };
                 return;
             }
             // Panels are only packed where the kernel runs; this keeps other builds correct.
@@ -130,6 +130,38 @@ pub(crate) fn gemm_bias_act(
     epilogue_rows(out, bias, act);
 }
 
+/// `dst = lhs · W` for `m` rows of `lhs`, `lda` floats apart, into rows of `dst`, `ldc` floats
+/// apart, on the calling thread: the Winograd point GEMMs, whose operands are interleaved by
+/// transform point.
+///
+/// # Safety
+/// `lhs` holds m rows of `w.k` floats at stride `lda`, `dst` m rows of `w.n` writable floats at
+/// stride `ldc` that nothing else accesses during the call.
+pub(crate) unsafe fn gemm_panels_strided(
+    (lhs, m, lda): (*const f32, usize, usize),
+    w: &Panels,
+    (dst, ldc): (*mut f32, usize),
+) {
+    #[cfg(target_arch = "x86_64")]
+    if packs_panels(w.n) {
+        // SAFETY: the CPU has AVX2 and FMA (packs_panels); the operands: the caller's contract.
+        unsafe { avx2::gemm_panels((lhs, m, lda), w, (None, Act::None), (dst, ldc)) };
+        return;
+    }
+    // Panels are only packed where the kernel runs; this keeps other builds correct.
+    let plain = w.unpack();
+    // SAFETY: the caller's contract; `plain` is the k x n row-major matrix.
+    unsafe {
+        super::gemm_strided(
+            (m, w.n, w.k),
+            (dst, ldc, false),
+            (lhs, lda),
+            (plain.as_ptr(), w.n),
+            false,
+        )
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 pub(super) mod avx2 {
     use super::{Act, PANEL, Panels};
@@ -143,24 +175,28 @@ pub(super) mod avx2 {
     /// Floats of weights one column block holds (128 KB, in L2 with the rows it multiplies).
     const BLOCK_WEIGHTS: usize = 1 << 15;
 
+    /// `dst = act(a · W + bias)` (no bias: 0) for m rows of `a`, `lda` floats apart, into rows of
+    /// `dst`, `ldc` floats apart.
+    ///
     /// # Safety
-    /// The CPU has AVX2 and FMA; `a` points to m x k floats (row-major), `bias` holds the
-    /// panels' n floats, `dst` m x n writable floats nothing else accesses.
+    /// The CPU has AVX2 and FMA; `a` points to m rows of the panels' k floats, `bias` holds
+    /// their n floats, `dst` m rows of n writable floats nothing else accesses.
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn gemm_panels(
-        (a, m, k): (*const f32, usize, usize),
+        (a, m, lda): (*const f32, usize, usize),
         w: &Panels,
-        (bias, act): (&[f32], Act),
-        dst: *mut f32,
+        (bias, act): (Option<&[f32]>, Act),
+        (dst, ldc): (*mut f32, usize),
     ) {
-        let n = w.n;
-        debug_assert!(bias.len() == n && n.is_multiple_of(8));
+        let (k, n) = (w.k, w.n);
+        debug_assert!(bias.is_none_or(|b| b.len() == n) && n.is_multiple_of(8));
         if k == 0 {
             // An empty reduction: the bias alone.
             for i in 0..m {
-                for (j, &b) in bias.iter().enumerate() {
-                    // SAFETY: dst holds m x n floats.
-                    unsafe { dst.add(i * n + j).write(act.apply(b)) };
+                for j in 0..n {
+                    let b = bias.map_or(0.0, |b| b[j]);
+                    // SAFETY: dst holds m rows of n floats.
+                    unsafe { dst.add(i * ldc + j).write(act.apply(b)) };
                 }
             }
             return;
@@ -178,12 +214,13 @@ pub(super) mod avx2 {
                 let j1 = (j0 + cols).min(n);
                 let block = Block {
                     w,
-                    k,
+                    lda,
+                    ldc,
                     k0,
                     kb,
                     j0,
                     j1,
-                    bias: bias.as_ptr(),
+                    bias: bias.map_or(std::ptr::null(), |b| b.as_ptr()),
                     act,
                     first,
                     last,
@@ -193,10 +230,10 @@ pub(super) mod avx2 {
                 // operands (the caller's contract).
                 unsafe {
                     while i + TILE_ROWS <= m {
-                        block.rows::<TILE_ROWS>(a.add(i * k), dst.add(i * n));
+                        block.rows::<TILE_ROWS>(a.add(i * lda), dst.add(i * ldc));
                         i += TILE_ROWS;
                     }
-                    let (a, c) = (a.add(i * k), dst.add(i * n));
+                    let (a, c) = (a.add(i * lda), dst.add(i * ldc));
                     match m - i {
                         5 => block.rows::<5>(a, c),
                         4 => block.rows::<4>(a, c),
@@ -214,11 +251,14 @@ pub(super) mod avx2 {
     /// One block of the GEMM: reduction steps `k0..k0 + kb`, columns `j0..j1` (whole panels).
     struct Block<'a> {
         w: &'a Panels,
-        k: usize,
+        /// Row strides of the input and the output.
+        lda: usize,
+        ldc: usize,
         k0: usize,
         kb: usize,
         j0: usize,
         j1: usize,
+        /// Null for none.
         bias: *const f32,
         act: Act,
         /// The first block starts from the bias, later ones from what the previous stored.
@@ -228,10 +268,10 @@ pub(super) mod avx2 {
     }
 
     impl Block<'_> {
-        /// R pixels (rows of `a`, k apart; of `c`, n apart) over the block's panels.
+        /// R pixels (rows of `a`, lda apart; of `c`, ldc apart) over the block's panels.
         #[inline(always)]
         unsafe fn rows<const R: usize>(&self, a: *const f32, c: *mut f32) {
-            let (k, n) = (self.k, self.w.n);
+            let (k, n) = (self.w.k, self.w.n);
             let mut j = self.j0;
             while j < self.j1 {
                 let width = PANEL.min(n - j);
@@ -239,7 +279,12 @@ pub(super) mod avx2 {
                 // rows and columns are inside a, c and the bias (the caller's bounds).
                 unsafe {
                     let b = self.w.data.as_ptr().add(j * k + self.k0 * width);
-                    let (a, c, bias) = (a.add(self.k0), c.add(j), self.bias.add(j));
+                    let bias = if self.bias.is_null() {
+                        self.bias
+                    } else {
+                        self.bias.add(j)
+                    };
+                    let (a, c) = (a.add(self.k0), c.add(j));
                     if width == PANEL {
                         self.tile::<R, 2>(a, b, bias, c);
                     } else {
@@ -259,17 +304,19 @@ pub(super) mod avx2 {
             bias: *const f32,
             c: *mut f32,
         ) {
-            let (k, n, width) = (self.k, self.w.n, 8 * V);
-            // SAFETY: rows 0..R of a (kb floats each, k apart) and c (8·V floats, n apart),
-            // kb x 8·V floats of b and 8·V of bias: the caller's bounds.
+            let (lda, ldc, width) = (self.lda, self.ldc, 8 * V);
+            // SAFETY: rows 0..R of a (kb floats each, lda apart) and c (8·V floats, ldc apart),
+            // kb x 8·V floats of b and 8·V of bias where there is one: the caller's bounds.
             unsafe {
                 let mut acc = [[_mm256_setzero_ps(); V]; R];
                 for (r, row) in acc.iter_mut().enumerate() {
                     for (v, s) in row.iter_mut().enumerate() {
-                        *s = if self.first {
-                            _mm256_loadu_ps(bias.add(8 * v))
+                        *s = if !self.first {
+                            _mm256_loadu_ps(c.add(r * ldc + 8 * v))
+                        } else if bias.is_null() {
+                            _mm256_setzero_ps()
                         } else {
-                            _mm256_loadu_ps(c.add(r * n + 8 * v))
+                            _mm256_loadu_ps(bias.add(8 * v))
                         };
                     }
                 }
@@ -279,7 +326,7 @@ pub(super) mod avx2 {
                         *w = _mm256_loadu_ps(b.add(kk * width + 8 * v));
                     }
                     for (r, row) in acc.iter_mut().enumerate() {
-                        let av = _mm256_broadcast_ss(&*a.add(r * k + kk));
+                        let av = _mm256_broadcast_ss(&*a.add(r * lda + kk));
                         for (s, w) in row.iter_mut().zip(bv) {
                             *s = _mm256_fmadd_ps(av, w, *s);
                         }
@@ -293,7 +340,7 @@ pub(super) mod avx2 {
                             (true, Act::Relu) => _mm256_max_ps(s, zero),
                             (true, Act::Relu6) => _mm256_min_ps(_mm256_max_ps(s, zero), six),
                         };
-                        _mm256_storeu_ps(c.add(r * n + 8 * v), y);
+                        _mm256_storeu_ps(c.add(r * ldc + 8 * v), y);
                     }
                 }
             }
@@ -396,6 +443,38 @@ mod tests {
             }
         }
         println!("worst relative difference {:.2e}, max abs {:.2e}", worst.0, worst.1);
+    }
+
+    /// The Winograd point GEMMs' form: rows of the input and output interleaved with other
+    /// points' (strides past k and n), no bias. Within 1e-6 of the definition per tensor, and
+    /// the values between the rows are left as they were.
+    #[test]
+    fn strided_gemms_write_only_their_rows() {
+        for (m, k, n, lda, ldc) in [
+            (13, 64, 64, 64 * 36, 64 * 36),
+            (7, 96, 40, 100, 45),
+            (6, 600, 16, 601, 17),
+        ] {
+            let (lhs, rhs) = (lcg(m * lda, 5), lcg(k * n, 6));
+            let panels = Panels::pack(&rhs, k, n);
+            let mut dst = vec![f32::NAN; m * ldc];
+            // SAFETY: lhs holds m rows of k floats lda apart, dst m rows of n floats ldc apart.
+            unsafe { gemm_panels_strided((lhs.as_ptr(), m, lda), &panels, (dst.as_mut_ptr(), ldc)) };
+            let rows: Vec<f32> = (0..m).flat_map(|i| lhs[i * lda..i * lda + k].to_vec()).collect();
+            let want = definition(&rows, m, k, &rhs, n, &vec![0.0; n], Act::None);
+            let got: Vec<f32> = (0..m).flat_map(|i| dst[i * ldc..i * ldc + n].to_vec()).collect();
+            let a = agreement(&got, &want);
+            assert!(
+                a.relative <= 1e-6,
+                "m{m} k{k} n{n}: relative {:.2e}, max abs {:.2e}",
+                a.relative,
+                a.max_abs
+            );
+            assert!(
+                (0..m).all(|i| dst[i * ldc + n..(i + 1) * ldc].iter().all(|v| v.is_nan())),
+                "m{m} k{k} n{n}: wrote between rows"
+            );
+        }
     }
 
     #[test]

@@ -16,7 +16,7 @@ mod im2col;
 mod rectangles;
 
 pub(crate) use depthwise::depthwise_row;
-pub(crate) use fused_gemm::{GemmWeights, Panels, gemm_bias_act};
+pub(crate) use fused_gemm::{GemmWeights, Panels, gemm_bias_act, gemm_panels_strided, packs_panels};
 pub use gemm::gemm_rows;
 pub(crate) use gemm::{epilogue_rows, gemm_strided};
 
@@ -60,7 +60,7 @@ pub struct Conv {
     pub bias: Vec<f32>,
     pub act: Act,
     /// Stride-1 3x3 convolutions: the weights in the Winograd domain as well.
-    pub winograd: Option<Winograd>,
+    pub winograd: Option<Box<Winograd>>,
     /// The int8 form, once quantised ([`Conv::quantize`]): it then replaces the f32 weights.
     pub int8: Option<Box<Int8Conv>>,
     /// The weights packed for this CPU's fused GEMM kernel, for the convolutions that run as
@@ -175,7 +175,7 @@ impl Conv {
         let bias = (0..cout)
             .map(|co| bias.map_or(0.0, |b| b[co]) * scale[co] + shift[co])
             .collect();
-        let winograd = tile.map(|t| Winograd::new(&weight, cin, cout, t));
+        let winograd = tile.map(|t| Box::new(Winograd::new(&weight, cin, cout, t)));
         // The transformed or packed weights replace the plain ones: keeping both would cost
         // their memory twice for nothing.
         let (weight, panels) = if winograd.is_some() {
