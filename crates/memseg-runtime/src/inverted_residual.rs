@@ -30,10 +30,10 @@ const WINDOW_FLOATS: usize = 1 << 17;
 /// weights ([`crate::conv::Panels`]): their maps stay in the last-level cache anyway, and
 /// the operators' larger GEMMs, with no rows recomputed between bands, are faster. On
 /// MobileNetV2 at 688x512 (2-core AMD EPYC) fusing only above 6 MB took 63.6 ms against 66.0 ms
-/// fusing every block, and 64.0 and 67.5 ms at 12 and 20 MB. With the short-GEMM kernel, the
-/// 1/8-map blocks (32 -> 192 channels, 4.2 MB) run faster fused: per band the kernel packs
-/// nothing, and their expanded map no longer goes through memory (0.91x the forward's time,
-/// median of 24 interleaved pairs of runs on that CPU).
+/// fusing every block, and 64.0 and 67.5 ms at 12 and 20 MB. On packed weights the 1/8-map
+/// blocks (32 -> 192 channels, 4.2 MB) run faster fused: per band nothing is packed, and their
+/// expanded map no longer goes through memory (0.91x the forward's time, median of 24
+/// interleaved pairs of runs on that CPU). Fusing the 1/16 map's too took 1.01-1.02x.
 const FUSE_MIN_FLOATS: usize = 6_000_000 / 4;
 /// The longest expand reduction that fuses below [`FUSE_MIN_FLOATS`].
 const SHORT_EXPAND: usize = 48;
