@@ -13,7 +13,7 @@
 // that visible, and the vectoriser handles them.
 #![allow(clippy::needless_range_loop)]
 
-use crate::conv::{Act, Panels, packs_panels};
+use crate::conv::{Act, PanelView, Panels, packs_panels};
 use crate::tensor::{Feat, SendPtr};
 use rayon::prelude::*;
 
@@ -107,13 +107,12 @@ pub struct Winograd {
     pub tile: Tile,
     cin: usize,
     cout: usize,
-    /// `[ξ·α + ν][cin][cout]`: the right-hand side of the GEMM of each transform point. Empty
-    /// where `panels` holds them.
+    /// `[ξ·α + ν][cin][cout]`: the right-hand side of the GEMM of each transform point, each
+    /// point's cin x cout block in the panel layout ([`Panels::index`]) where `packed`.
     u: Vec<f32>,
-    /// The same, one set of panels per transform point, where this CPU runs the fused GEMM
-    /// kernel ([`crate::conv::Panels`]): that kernel reads them without packing them again on
-    /// every call.
-    panels: Vec<Panels>,
+    /// Whether this CPU runs the fused GEMM kernel, which then reads each point's block as
+    /// panels without packing it again on every call.
+    packed: bool,
 }
 
 /// Where one tile sits: image, and the output position of its first element.
@@ -148,23 +147,6 @@ impl Winograd {
                 dst[at] = s as f32;
             }
         };
-        if packed {
-            let panels = (0..a * a)
-                .into_par_iter()
-                .map(|p| {
-                    let mut dst = vec![0.0f32; cin * cout];
-                    transform(p, &mut dst);
-                    Panels::from_packed(dst, cin, cout)
-                })
-                .collect();
-            return Self {
-                tile,
-                cin,
-                cout,
-                u: Vec::new(),
-                panels,
-            };
-        }
         let mut u = vec![0.0f32; a * a * cin * cout];
         u.par_chunks_mut(cin * cout)
             .enumerate()
@@ -174,7 +156,7 @@ impl Winograd {
             cin,
             cout,
             u,
-            panels: Vec::new(),
+            packed,
         }
     }
 
@@ -296,7 +278,8 @@ impl Winograd {
     unsafe fn point_gemm(&self, t: usize, p: usize, v: *const f32, m: *mut f32) {
         let points = self.tile.alpha() * self.tile.alpha();
         let (cin, cout) = (self.cin, self.cout);
-        if let Some(u) = self.panels.get(p) {
+        if self.packed {
+            let u = PanelView::new(&self.u[p * cin * cout..(p + 1) * cin * cout], cin, cout);
             // SAFETY: the caller's contract: t rows of cin (of cout) values, points·cin (points·cout)
             // apart, from the p-th run on.
             unsafe {

@@ -27,6 +27,40 @@ pub(crate) struct Panels {
     n: usize,
 }
 
+/// Panels borrowed from wherever they are stored (a convolution's own [`Panels`], or one
+/// transform point's block of a Winograd layer's weights).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct PanelView<'a> {
+    data: &'a [f32],
+    k: usize,
+    n: usize,
+}
+
+impl<'a> PanelView<'a> {
+    /// `data` laid out by [`Panels::index`] for a K x N matrix.
+    pub(crate) fn new(data: &'a [f32], k: usize, n: usize) -> Self {
+        assert!(
+            n.is_multiple_of(8) && data.len() == k * n,
+            "panels need K x N floats with N a multiple of 8"
+        );
+        Self { data, k, n }
+    }
+
+    /// The row-major K x N matrix back.
+    fn unpack(&self) -> Vec<f32> {
+        let (k, n) = (self.k, self.n);
+        let mut w = vec![0.0; k * n];
+        for j0 in (0..n).step_by(PANEL) {
+            let width = PANEL.min(n - j0);
+            let panel = &self.data[j0 * k..j0 * k + k * width];
+            for (row, src) in w.chunks_exact_mut(n).zip(panel.chunks_exact(width)) {
+                row[j0..j0 + width].copy_from_slice(src);
+            }
+        }
+        w
+    }
+}
+
 impl Panels {
     /// Where element (`row`, `col`) of a K x N matrix (N a multiple of 8) lies in the panels:
     /// the panels before it hold K x 16 floats each.
@@ -58,16 +92,15 @@ impl Panels {
 
     /// The row-major K x N matrix back (for the ONNX export and the int8 quantiser).
     pub(crate) fn unpack(&self) -> Vec<f32> {
-        let (k, n) = (self.k, self.n);
-        let mut w = vec![0.0; k * n];
-        for j0 in (0..n).step_by(PANEL) {
-            let width = PANEL.min(n - j0);
-            let panel = &self.data[j0 * k..j0 * k + k * width];
-            for (row, src) in w.chunks_exact_mut(n).zip(panel.chunks_exact(width)) {
-                row[j0..j0 + width].copy_from_slice(src);
-            }
+        self.view().unpack()
+    }
+
+    pub(crate) fn view(&self) -> PanelView<'_> {
+        PanelView {
+            data: &self.data,
+            k: self.k,
+            n: self.n,
         }
-        w
     }
 }
 
@@ -113,7 +146,7 @@ pub(crate) fn gemm_bias_act(
             if packs_panels(n) {
                 // SAFETY: the CPU has AVX2 and FMA (packs_panels), lhs holds m x k floats and
                 // the panels k x n (checked above), dst m x n floats (the caller's contract).
-                unsafe { avx2::gemm_panels((lhs.as_ptr(), m, k), p, (Some(bias), act), (dst, n)) };
+                unsafe { avx2::gemm_panels((lhs.as_ptr(), m, k), p.view(), (Some(bias), act), (dst, n)) };
                 return;
             }
             // Panels are only packed where the kernel runs; this keeps other builds correct.
@@ -139,7 +172,7 @@ pub(crate) fn gemm_bias_act(
 /// stride `ldc` that nothing else accesses during the call.
 pub(crate) unsafe fn gemm_panels_strided(
     (lhs, m, lda): (*const f32, usize, usize),
-    w: &Panels,
+    w: PanelView,
     (dst, ldc): (*mut f32, usize),
 ) {
     #[cfg(target_arch = "x86_64")]
@@ -164,7 +197,7 @@ pub(crate) unsafe fn gemm_panels_strided(
 
 #[cfg(target_arch = "x86_64")]
 pub(super) mod avx2 {
-    use super::{Act, PANEL, Panels};
+    use super::{Act, PANEL, PanelView};
     use std::arch::x86_64::*;
 
     /// Pixels per register tile.
@@ -184,7 +217,7 @@ pub(super) mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn gemm_panels(
         (a, m, lda): (*const f32, usize, usize),
-        w: &Panels,
+        w: PanelView,
         (bias, act): (Option<&[f32]>, Act),
         (dst, ldc): (*mut f32, usize),
     ) {
@@ -213,7 +246,7 @@ pub(super) mod avx2 {
             for j0 in (0..n).step_by(cols) {
                 let j1 = (j0 + cols).min(n);
                 let block = Block {
-                    w,
+                    w: &w,
                     lda,
                     ldc,
                     k0,
@@ -250,7 +283,7 @@ pub(super) mod avx2 {
 
     /// One block of the GEMM: reduction steps `k0..k0 + kb`, columns `j0..j1` (whole panels).
     struct Block<'a> {
-        w: &'a Panels,
+        w: &'a PanelView<'a>,
         /// Row strides of the input and the output.
         lda: usize,
         ldc: usize,
@@ -459,7 +492,7 @@ mod tests {
             let panels = Panels::pack(&rhs, k, n);
             let mut dst = vec![f32::NAN; m * ldc];
             // SAFETY: lhs holds m rows of k floats lda apart, dst m rows of n floats ldc apart.
-            unsafe { gemm_panels_strided((lhs.as_ptr(), m, lda), &panels, (dst.as_mut_ptr(), ldc)) };
+            unsafe { gemm_panels_strided((lhs.as_ptr(), m, lda), panels.view(), (dst.as_mut_ptr(), ldc)) };
             let rows: Vec<f32> = (0..m).flat_map(|i| lhs[i * lda..i * lda + k].to_vec()).collect();
             let want = definition(&rows, m, k, &rhs, n, &vec![0.0; n], Act::None);
             let got: Vec<f32> = (0..m).flat_map(|i| dst[i * ldc..i * ldc + n].to_vec()).collect();

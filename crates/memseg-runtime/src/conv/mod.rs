@@ -16,7 +16,7 @@ mod im2col;
 mod rectangles;
 
 pub(crate) use depthwise::depthwise_row;
-pub(crate) use fused_gemm::{GemmWeights, Panels, gemm_bias_act, gemm_panels_strided, packs_panels};
+pub(crate) use fused_gemm::{GemmWeights, PanelView, Panels, gemm_bias_act, gemm_panels_strided, packs_panels};
 pub use gemm::gemm_rows;
 pub(crate) use gemm::{epilogue_rows, gemm_strided};
 
