@@ -236,9 +236,8 @@ mod avx2 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::conv::tests::{act_f64, lcg};
+    use crate::conv::tests::{act_f64, assert_within, lcg};
     use crate::conv::{Act, WinogradPolicy};
-    use memseg_nn::compare::agreement;
 
     /// The depthwise 3x3 convolution in float64, from the definition (weights `[c][3][3]`).
     fn definition(x: &Feat, w: &[f32], bias: &[f32], (stride, d, pad): (usize, usize, usize), act: Act) -> Vec<f64> {
@@ -319,14 +318,8 @@ mod tests {
                     depthwise_row_portable(&conv, &x.data, w, &taps, dst);
                 }
                 for (path, got) in [("dispatch", conv.forward(&x).data), ("portable", portable)] {
-                    let a = agreement(&got, &want);
-                    assert!(
-                        a.relative <= 1e-6,
-                        "{path} c{c} {h}x{w} s{stride} d{d} p{pad} {act:?}: relative {:.2e}, max abs {:.2e}",
-                        a.relative,
-                        a.max_abs
-                    );
-                    worst = (worst.0.max(a.relative), worst.1.max(a.max_abs));
+                    let case = format!("{path} c{c} {h}x{w} s{stride} d{d} p{pad} {act:?}");
+                    assert_within(&case, &got, &want, 1e-6, &mut worst);
                 }
             }
         }

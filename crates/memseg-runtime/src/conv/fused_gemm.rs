@@ -384,8 +384,7 @@ pub(super) mod avx2 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::conv::tests::{act_f64, lcg};
-    use memseg_nn::compare::agreement;
+    use crate::conv::tests::{act_f64, assert_within, lcg};
 
     fn definition(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, bias: &[f32], act: Act) -> Vec<f64> {
         let mut out = Vec::with_capacity(m * n);
@@ -443,35 +442,14 @@ mod tests {
                 // Scaled so that Relu6 clips some values.
                 let lhs: Vec<f32> = lhs.iter().map(|v| v * 8.0).collect();
                 let want = definition(&lhs, m, k, &rhs, n, &bias, act);
-                let mut runs = Vec::new();
-                let mut got = vec![f32::NAN; m * n];
-                gemm_bias_act(
-                    (&lhs, m, k),
-                    GemmWeights::RowMajor(&rhs),
-                    (&bias, act),
-                    got.as_mut_ptr(),
-                );
-                runs.push(("row-major", got));
-                if n.is_multiple_of(8) {
-                    let panels = Panels::pack(&rhs, k, n);
+                let panels = n.is_multiple_of(8).then(|| Panels::pack(&rhs, k, n));
+                let mut forms = vec![("row-major", GemmWeights::RowMajor(&rhs))];
+                forms.extend(panels.as_ref().map(|p| ("panels", GemmWeights::Panels(p))));
+                for (path, weights) in forms {
                     let mut got = vec![f32::NAN; m * n];
-                    gemm_bias_act(
-                        (&lhs, m, k),
-                        GemmWeights::Panels(&panels),
-                        (&bias, act),
-                        got.as_mut_ptr(),
-                    );
-                    runs.push(("panels", got));
-                }
-                for (path, got) in runs {
-                    let a = agreement(&got, &want);
-                    assert!(
-                        a.relative <= 1e-6,
-                        "{path} m{m} k{k} n{n} {act:?}: relative {:.2e}, max abs {:.2e}",
-                        a.relative,
-                        a.max_abs
-                    );
-                    worst = (worst.0.max(a.relative), worst.1.max(a.max_abs));
+                    gemm_bias_act((&lhs, m, k), weights, (&bias, act), got.as_mut_ptr());
+                    let case = format!("{path} m{m} k{k} n{n} {act:?}");
+                    assert_within(&case, &got, &want, 1e-6, &mut worst);
                 }
             }
         }
@@ -496,13 +474,7 @@ mod tests {
             let rows: Vec<f32> = (0..m).flat_map(|i| lhs[i * lda..i * lda + k].to_vec()).collect();
             let want = definition(&rows, m, k, &rhs, n, &vec![0.0; n], Act::None);
             let got: Vec<f32> = (0..m).flat_map(|i| dst[i * ldc..i * ldc + n].to_vec()).collect();
-            let a = agreement(&got, &want);
-            assert!(
-                a.relative <= 1e-6,
-                "m{m} k{k} n{n}: relative {:.2e}, max abs {:.2e}",
-                a.relative,
-                a.max_abs
-            );
+            assert_within(&format!("m{m} k{k} n{n}"), &got, &want, 1e-6, &mut (0.0, 0.0));
             assert!(
                 (0..m).all(|i| dst[i * ldc + n..(i + 1) * ldc].iter().all(|v| v.is_nan())),
                 "m{m} k{k} n{n}: wrote between rows"

@@ -331,6 +331,19 @@ pub(crate) mod tests {
             .collect()
     }
 
+    /// Asserts `got` within `tol` of `want` per tensor (relative), naming the case, and keeps
+    /// the worst relative and absolute differences seen for the test's summary line.
+    pub(crate) fn assert_within(case: &str, got: &[f32], want: &[f64], tol: f64, worst: &mut (f64, f64)) {
+        let a = memseg_nn::compare::agreement(got, want);
+        assert!(
+            a.relative <= tol,
+            "{case}: relative {:.2e}, max abs {:.2e}",
+            a.relative,
+            a.max_abs
+        );
+        *worst = (worst.0.max(a.relative), worst.1.max(a.max_abs));
+    }
+
     /// The activation in float64.
     pub(crate) fn act_f64(act: Act, s: f64) -> f64 {
         match act {
