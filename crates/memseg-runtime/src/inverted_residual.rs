@@ -6,7 +6,9 @@
 //! needs are computed into a window that stays in cache (the rows shared with the previous
 //! step are kept, not recomputed), the depthwise convolution runs on the window, and its rows
 //! are projected straight into the output with the bias and the skip. The first block, which
-//! has no expand layer, runs its depthwise convolution on its input rows the same way.
+//! has no expand layer, runs its depthwise convolution on its input rows the same way. Blocks
+//! on maps small enough to stay in cache run the expand layer whole and only the depthwise and
+//! project layers fused ([`InvertedResidual::forward_split`]).
 
 use crate::conv::{Conv, depthwise_row, gemm_bias_act};
 use crate::exec::Exec;
@@ -215,6 +217,66 @@ impl InvertedResidual {
         }
     }
 
+    /// For the blocks that do not fuse whole ([`InvertedResidual::fuses_on`]): the expand
+    /// layer as one operator over the whole map, then the depthwise and project layers fused
+    /// per chunk of output rows. The depthwise rows go to a per-thread buffer that the
+    /// projection reads while it is in cache, so the depthwise map is never written out whole.
+    /// On MobileNetV2 at 688x512 (2-core AMD EPYC) the forward with the three operators took
+    /// 1.002-1.034x its time with this (median of 40 alternated pairs, four times).
+    pub(crate) fn forward_split(&self, x: &Feat) -> Feat {
+        let expand = self.expand.as_ref().expect("a split block has an expand layer");
+        let padded = (self.input_padding > 0).then(|| x.padded(self.input_padding));
+        let h = expand.forward(padded.as_ref().unwrap_or(x));
+        let (dw, project) = (&self.depthwise, &self.project);
+        let (oh, ow) = dw.out_size(h.h, h.w);
+        let (hidden, cout) = (dw.cout, project.cout);
+        if self.residual {
+            assert_eq!((oh, ow, cout), (x.h, x.w, x.c), "skip of an inverted residual");
+        }
+        // The fewest rows that make a projection GEMM of MIN_GEMM_ROWS pixels: each chunk
+        // reads the projection's weights once, and with chunks of 2x or 4x as many rows the
+        // forward took 1.02x and 1.07x the three operators' time (the buffer outgrows L2).
+        let step = MIN_GEMM_ROWS.div_ceil(ow.max(1)).clamp(1, oh.max(1));
+        let chunks: Vec<(usize, usize, usize)> = (0..h.n)
+            .flat_map(|b| (0..oh).step_by(step).map(move |y0| (b, y0, (y0 + step).min(oh))))
+            .collect();
+        let mut out: Vec<f32> = Vec::with_capacity(h.n * oh * ow * cout);
+        let out_ptr = SendPtr(out.as_mut_ptr());
+        chunks.par_iter().with_max_len(1).for_each_init(
+            || vec![0.0f32; step * ow * hidden],
+            |buf, &(b, y0, y1)| {
+                let o = &out_ptr;
+                let dws = &mut buf[..(y1 - y0) * ow * hidden];
+                for (r, dst) in dws.chunks_exact_mut(ow * hidden).enumerate() {
+                    let taps = dw.row_taps(y0 + r, h.h, |iy| (b * h.h + iy) * h.w * hidden);
+                    depthwise_row(dw, &h.data, h.w, &taps, dst);
+                }
+                let (first, pixels) = ((b * oh + y0) * ow, (y1 - y0) * ow);
+                // SAFETY: rows y0..y1 of image b are this chunk's alone, and the GEMM writes all
+                // of their pixels x cout values.
+                let dst = unsafe {
+                    gemm_bias_act(
+                        (dws, pixels, hidden),
+                        project.gemm_weights(),
+                        (&project.bias[..], project.act),
+                        o.0.add(first * cout),
+                    );
+                    std::slice::from_raw_parts_mut(o.0.add(first * cout), pixels * cout)
+                };
+                if self.residual {
+                    let skip = &x.data[first * cout..(first + pixels) * cout];
+                    for (v, s) in dst.iter_mut().zip(skip) {
+                        *v += s;
+                    }
+                }
+            },
+        );
+        // SAFETY: the chunks partition the output rows of every image, and each chunk wrote
+        // every value of its rows.
+        unsafe { out.set_len(h.n * oh * ow * cout) };
+        Feat::new(h.n, oh, ow, cout, out)
+    }
+
     /// The block's name in the runtime profile (`MEMSEG_RUNTIME_PROFILE`).
     pub(crate) fn profile_label(&self, x: &Feat) -> String {
         let dw = &self.depthwise;
@@ -283,10 +345,11 @@ mod tests {
         }
     }
 
-    /// The fused pass against the three operators and the skip, on odd sizes, both strides,
-    /// the dilations of MobileNetV2 at OS 8 and 16, batches of 1 to 3, narrow maps whose
-    /// windows hold one step and wide ones that slide over many, with and without the expand
-    /// layer, in both variants (the official one pads the block's input).
+    /// The fused pass, and where there is an expand layer the split one, against the three
+    /// operators and the skip, on odd sizes, both strides, the dilations of MobileNetV2 at OS 8
+    /// and 16, batches of 1 to 3, narrow maps whose windows hold one step and wide ones that
+    /// slide over many (and split into many chunks), with and without the expand layer, in both
+    /// variants (the official one pads the block's input).
     #[test]
     fn fused_block_matches_the_operators() {
         for &(cin, t, cout, stride, dilation, n, h, w, official) in &[
@@ -312,15 +375,21 @@ mod tests {
             assert!(b.fusable());
             let x = Feat::new(n, h, w, cin, lcg(n * h * w * cin, 11).iter().map(|v| 4.0 * v).collect());
             let want = b.forward_ops(&mut Native, x.clone());
-            let got = b.forward_fused(&x);
-            assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c));
             assert!(want.data.iter().any(|&v| v != 0.0));
+            let mut passes = vec![("fused", b.forward_fused(&x))];
+            if b.expand.is_some() {
+                passes.push(("split", b.forward_split(&x)));
+            }
+            let dims = (want.n, want.h, want.w, want.c);
             let want: Vec<f64> = want.data.iter().map(|&v| f64::from(v)).collect();
-            let c = memseg_nn::compare::agreement(&got.data, &want);
-            assert!(
-                c.relative < 1e-6,
-                "{cin}->{cout} s{stride} d{dilation} {n}x{h}x{w} official {official}: {c:?}"
-            );
+            for (pass, got) in passes {
+                assert_eq!((got.n, got.h, got.w, got.c), dims, "{pass}");
+                let c = memseg_nn::compare::agreement(&got.data, &want);
+                assert!(
+                    c.relative < 1e-6,
+                    "{pass} {cin}->{cout} s{stride} d{dilation} {n}x{h}x{w} official {official}: {c:?}"
+                );
+            }
         }
     }
 
