@@ -131,8 +131,8 @@ impl InvertedResidual {
         (oh, ow): (usize, usize),
         out: *mut f32,
     ) {
-        let (dw, project) = (&self.depthwise, &self.project);
-        let (hidden, cout) = (dw.cout, project.cout);
+        let dw = &self.depthwise;
+        let hidden = dw.cout;
         let (stride, span) = (dw.stride, dw.dilation * (dw.k - 1) + 1);
         let row_floats = x.w * hidden;
         // Output rows per step: as many as the window holds, but enough pixels for the GEMMs.
@@ -193,27 +193,37 @@ impl InvertedResidual {
                 let taps = dw.row_taps(a + r, x.h, |iy| (iy - first_row) * row_floats);
                 depthwise_row(dw, src, x.w, &taps, dst);
             }
-            let first = (b * oh + a) * ow;
-            let pixels = (c - a) * ow;
-            // SAFETY: rows a..c of image b are this band's alone (see `forward_fused`), and
-            // the GEMM writes all of their pixels x cout values.
-            let dst = unsafe {
-                let epilogue = (&project.bias[..], project.act);
-                gemm_bias_act(
-                    (dws, pixels, hidden),
-                    project.gemm_weights(),
-                    epilogue,
-                    out.add(first * cout),
-                );
-                std::slice::from_raw_parts_mut(out.add(first * cout), pixels * cout)
-            };
-            if self.residual {
-                let skip = &skip.data[first * cout..(first + pixels) * cout];
-                for (v, s) in dst.iter_mut().zip(skip) {
-                    *v += s;
-                }
-            }
+            // SAFETY: rows a..c of image b are this band's alone (see `forward_fused`).
+            unsafe { self.project_rows(dws, skip, (b * oh + a) * ow, out) };
             a = c;
+        }
+    }
+
+    /// Projects depthwise output pixels `dws` (hidden channels each) into `out` (the N x oh x
+    /// ow x cout output) from pixel `first` on, with the bias, the activation and, where the
+    /// block has one, the skip read from `skip` at the same pixels.
+    ///
+    /// # Safety
+    /// Those output pixels belong to the caller alone; `out` holds the whole output.
+    unsafe fn project_rows(&self, dws: &[f32], skip: &Feat, first: usize, out: *mut f32) {
+        let project = &self.project;
+        let (hidden, cout) = (project.cin, project.cout);
+        let pixels = dws.len() / hidden;
+        // SAFETY: the caller's contract; the GEMM writes all pixels x cout values.
+        let dst = unsafe {
+            gemm_bias_act(
+                (dws, pixels, hidden),
+                project.gemm_weights(),
+                (&project.bias[..], project.act),
+                out.add(first * cout),
+            );
+            std::slice::from_raw_parts_mut(out.add(first * cout), pixels * cout)
+        };
+        if self.residual {
+            let skip = &skip.data[first * cout..(first + pixels) * cout];
+            for (v, s) in dst.iter_mut().zip(skip) {
+                *v += s;
+            }
         }
     }
 
@@ -251,24 +261,8 @@ impl InvertedResidual {
                     let taps = dw.row_taps(y0 + r, h.h, |iy| (b * h.h + iy) * h.w * hidden);
                     depthwise_row(dw, &h.data, h.w, &taps, dst);
                 }
-                let (first, pixels) = ((b * oh + y0) * ow, (y1 - y0) * ow);
-                // SAFETY: rows y0..y1 of image b are this chunk's alone, and the GEMM writes all
-                // of their pixels x cout values.
-                let dst = unsafe {
-                    gemm_bias_act(
-                        (dws, pixels, hidden),
-                        project.gemm_weights(),
-                        (&project.bias[..], project.act),
-                        o.0.add(first * cout),
-                    );
-                    std::slice::from_raw_parts_mut(o.0.add(first * cout), pixels * cout)
-                };
-                if self.residual {
-                    let skip = &x.data[first * cout..(first + pixels) * cout];
-                    for (v, s) in dst.iter_mut().zip(skip) {
-                        *v += s;
-                    }
-                }
+                // SAFETY: rows y0..y1 of image b are this chunk's alone.
+                unsafe { self.project_rows(dws, x, (b * oh + y0) * ow, o.0) };
             },
         );
         // SAFETY: the chunks partition the output rows of every image, and each chunk wrote

@@ -129,8 +129,9 @@ impl Winograd {
         assert_eq!(weight.len(), 9 * cin * cout, "3x3 weights");
         let (a, g) = (tile.alpha(), tile.g());
         let packed = packs_panels(cout);
+        let mut u = vec![0.0f32; a * a * cin * cout];
         // U[p][i] for weight element i = ci·cout + co, at its place in either layout.
-        let transform = |p: usize, dst: &mut [f32]| {
+        u.par_chunks_mut(cin * cout).enumerate().for_each(|(p, dst)| {
             let (xi, nu) = (p / a, p % a);
             for i in 0..cin * cout {
                 let mut s = 0.0f64;
@@ -146,11 +147,7 @@ impl Winograd {
                 };
                 dst[at] = s as f32;
             }
-        };
-        let mut u = vec![0.0f32; a * a * cin * cout];
-        u.par_chunks_mut(cin * cout)
-            .enumerate()
-            .for_each(|(p, dst)| transform(p, dst));
+        });
         Self {
             tile,
             cin,

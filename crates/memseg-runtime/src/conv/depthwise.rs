@@ -129,7 +129,6 @@ fn depthwise_block<const N: usize>(
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{Conv, RowTap};
-    use crate::conv::Act;
     use std::arch::x86_64::*;
 
     /// Whether this CPU runs the kernel on `c` channels (whole 8-lane vectors).
@@ -220,14 +219,8 @@ mod avx2 {
                     *a = _mm256_fmadd_ps(_mm256_loadu_ps(s.add(8 * v)), _mm256_loadu_ps(wt.add(8 * v)), *a);
                 }
             }
-            let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
             for (v, &a) in acc.iter().enumerate() {
-                let y = match conv.act {
-                    Act::None => a,
-                    Act::Relu => _mm256_max_ps(a, zero),
-                    Act::Relu6 => _mm256_min_ps(_mm256_max_ps(a, zero), six),
-                };
-                _mm256_storeu_ps(px.as_mut_ptr().add(c0 + 8 * v), y);
+                _mm256_storeu_ps(px.as_mut_ptr().add(c0 + 8 * v), conv.act.apply_avx2(a));
             }
         }
     }

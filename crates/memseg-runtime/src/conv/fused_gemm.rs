@@ -71,10 +71,7 @@ impl Panels {
 
     /// Weights already laid out by [`Panels::index`].
     pub(crate) fn from_packed(data: Vec<f32>, k: usize, n: usize) -> Self {
-        assert!(
-            n.is_multiple_of(8) && data.len() == k * n,
-            "panels need K x N floats with N a multiple of 8"
-        );
+        PanelView::new(&data, k, n); // the same sizes' check
         Self { data, k, n }
     }
 
@@ -365,14 +362,9 @@ pub(super) mod avx2 {
                         }
                     }
                 }
-                let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
                 for (r, row) in acc.iter().enumerate() {
                     for (v, &s) in row.iter().enumerate() {
-                        let y = match (self.last, self.act) {
-                            (false, _) | (true, Act::None) => s,
-                            (true, Act::Relu) => _mm256_max_ps(s, zero),
-                            (true, Act::Relu6) => _mm256_min_ps(_mm256_max_ps(s, zero), six),
-                        };
+                        let y = if self.last { self.act.apply_avx2(s) } else { s };
                         _mm256_storeu_ps(c.add(r * ldc + 8 * v), y);
                     }
                 }

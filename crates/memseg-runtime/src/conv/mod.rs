@@ -41,6 +41,24 @@ impl Act {
             Act::Relu6 => v.clamp(0.0, 6.0),
         }
     }
+
+    /// [`Act::apply`] on 8 lanes, for the AVX2 kernels (inlined into their AVX2 bodies).
+    ///
+    /// # Safety
+    /// The CPU has AVX.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) unsafe fn apply_avx2(self, v: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+        use std::arch::x86_64::*;
+        // SAFETY: the caller's contract.
+        unsafe {
+            match self {
+                Act::None => v,
+                Act::Relu => _mm256_max_ps(v, _mm256_setzero_ps()),
+                Act::Relu6 => _mm256_min_ps(_mm256_max_ps(v, _mm256_setzero_ps()), _mm256_set1_ps(6.0)),
+            }
+        }
+    }
 }
 
 /// A frozen convolution.
@@ -60,7 +78,7 @@ pub struct Conv {
     pub bias: Vec<f32>,
     pub act: Act,
     /// Stride-1 3x3 convolutions: the weights in the Winograd domain as well.
-    pub winograd: Option<Box<Winograd>>,
+    pub winograd: Option<Winograd>,
     /// The int8 form, once quantised ([`Conv::quantize`]): it then replaces the f32 weights.
     pub int8: Option<Box<Int8Conv>>,
     /// The weights packed for this CPU's fused GEMM kernel, for the convolutions that run as
@@ -175,7 +193,7 @@ impl Conv {
         let bias = (0..cout)
             .map(|co| bias.map_or(0.0, |b| b[co]) * scale[co] + shift[co])
             .collect();
-        let winograd = tile.map(|t| Box::new(Winograd::new(&weight, cin, cout, t)));
+        let winograd = tile.map(|t| Winograd::new(&weight, cin, cout, t));
         // The transformed or packed weights replace the plain ones: keeping both would cost
         // their memory twice for nothing.
         let (weight, panels) = if winograd.is_some() {
@@ -226,7 +244,7 @@ impl Conv {
     }
 
     fn row_chunk_path(k: usize, cin: usize, stride: usize, pad: usize) -> bool {
-        k * k * cin <= im2col::SMALL_K || (k == 1 && stride == 1 && pad == 0)
+        k * k * cin <= im2col::SMALL_K || Self::pointwise_shape(k, stride, pad)
     }
 
     /// Switches a dense convolution to int8 for inputs of `input`'s quantisation (its f32
@@ -303,7 +321,11 @@ impl Conv {
 
     /// A 1x1 stride-1 convolution without padding: a GEMM straight on the NHWC input.
     pub(crate) fn pointwise(&self) -> bool {
-        self.k == 1 && self.stride == 1 && self.pad == 0
+        Self::pointwise_shape(self.k, self.stride, self.pad)
+    }
+
+    fn pointwise_shape(k: usize, stride: usize, pad: usize) -> bool {
+        k == 1 && stride == 1 && pad == 0
     }
 
     /// Input position of tap `t` for output pixel (oy, ox), before bounds checks.
