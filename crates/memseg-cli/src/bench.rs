@@ -446,7 +446,7 @@ impl Setup<'_> {
         }
         let mut fast = FastModel::compile_with(model, WinogradPolicy::Off);
         let calibration = fast.calibrate([input]);
-        fast.apply_calibration(&calibration)
+        fast.apply_calibration(&calibration, crate::settings::winograd())
             .expect("a calibration of this very network applies");
         fast
     }

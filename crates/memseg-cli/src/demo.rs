@@ -85,7 +85,12 @@ fn quantize_run(
     );
     quantize::save(&calibration, name, &source, &path)?;
     let f32_net = Net::new(model, "fast", memseg_runtime::WinogradPolicy::Auto)?;
-    let int8_net = Net::Fast(Box::new(quantize::compile(model, &calibration, &path)?));
+    let int8_net = Net::Fast(Box::new(quantize::compile(
+        model,
+        &calibration,
+        &path,
+        crate::settings::winograd(),
+    )?));
     let cmp = quantize::compare(
         &f32_net,
         &int8_net,

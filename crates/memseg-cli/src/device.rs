@@ -96,7 +96,7 @@ pub fn net<'a>(
     if engine == "int8" {
         let path = quantize::calibration_path(checkpoint);
         let calibration = quantize::load(&path, name)?;
-        let fast = quantize::compile(model, &calibration, &path)?;
+        let fast = quantize::compile(model, &calibration, &path, crate::settings::winograd())?;
         return Ok(memseg_train::inference::Net::Fast(Box::new(fast)));
     }
     memseg_train::inference::Net::new(model, engine, crate::settings::winograd())

@@ -184,7 +184,7 @@ fn onnx(a: OnnxArgs) -> Result<()> {
                 .find(|(k, _)| k == "model")
                 .map_or("", |(_, v)| v.as_str());
             let calibration = memseg_train::quantize::load(&path, name)?;
-            memseg_train::quantize::compile(&model, &calibration, &path)?
+            memseg_train::quantize::compile(&model, &calibration, &path, WinogradPolicy::Off)?
         }
         _ => FastModel::compile_with(&model, WinogradPolicy::Off),
     };

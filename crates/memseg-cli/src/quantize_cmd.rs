@@ -55,7 +55,12 @@ pub fn run(a: QuantizeArgs) -> Result<()> {
         .ok_or_else(|| anyhow::anyhow!("the run's eval.miou {:?} is not a convention", meta.config.eval.miou))?;
     let icfg = meta.config.eval.inference();
     let f32_net = Net::new(&model, "fast", crate::settings::winograd())?;
-    let int8_net = Net::Fast(Box::new(quantize::compile(&model, &calibration, &path)?));
+    let int8_net = Net::Fast(Box::new(quantize::compile(
+        &model,
+        &calibration,
+        &path,
+        crate::settings::winograd(),
+    )?));
     let pb = memseg_train::progress::bar(ds.len() as u64, "f32 and int8");
     let cmp = quantize::compare(&f32_net, &int8_net, &ds, &icfg, &device, || pb.inc(1))?;
     pb.finish_and_clear();

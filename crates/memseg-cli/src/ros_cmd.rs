@@ -121,7 +121,7 @@ fn load_segmenter(a: &RosArgs) -> Result<FastSegmenter> {
                 let calibration = memseg_train::quantize::load(&path, &meta.config.model.name)?;
                 tracing::info!("compiling {what} for the int8 CPU runtime ({})", path.display());
                 return Ok(FastSegmenter {
-                    model: memseg_train::quantize::compile(&model, &calibration, &path)?,
+                    model: memseg_train::quantize::compile(&model, &calibration, &path, crate::settings::winograd())?,
                     palette: meta.palette()?,
                 });
             }

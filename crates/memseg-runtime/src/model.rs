@@ -457,8 +457,11 @@ impl FastModel {
     }
 
     /// Switches every convolution with a range in `calibration` to int8. The model must be
-    /// compiled with [`WinogradPolicy::Off`] (see [`Self::compile_int8`]).
-    pub fn apply_calibration(&mut self, calibration: &Calibration) -> Result<(), String> {
+    /// compiled with [`WinogradPolicy::Off`] (see [`Self::compile_int8`]). `winograd`:
+    /// [`WinogradPolicy::Off`] runs every int8 convolution on the direct kernel, any other
+    /// policy the stride-1 3x3 ones wide enough as int8 Winograd F(2x2) (the same outputs,
+    /// bit for bit).
+    pub fn apply_calibration(&mut self, calibration: &Calibration, winograd: WinogradPolicy) -> Result<(), String> {
         let mut convs = self.convs_mut();
         if convs.len() != calibration.ranges.len() {
             return Err(format!(
@@ -475,16 +478,20 @@ impl FastModel {
             if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
                 return Err(format!("convolution {i}: bad range [{lo}, {hi}]"));
             }
-            c.quantize(ActQuant::from_range(lo, hi));
+            c.quantize(ActQuant::from_range(lo, hi), winograd != WinogradPolicy::Off);
         }
         Ok(())
     }
 
-    /// The int8 network: compiled without Winograd, its dense convolutions quantised by
-    /// `calibration`.
-    pub fn compile_int8(model: &Segmentor, calibration: &Calibration) -> Result<Self, String> {
+    /// The int8 network: compiled without f32 Winograd, its dense convolutions quantised by
+    /// `calibration`, int8 Winograd as `winograd` says ([`Self::apply_calibration`]).
+    pub fn compile_int8(
+        model: &Segmentor,
+        calibration: &Calibration,
+        winograd: WinogradPolicy,
+    ) -> Result<Self, String> {
         let mut m = Self::compile_with(model, WinogradPolicy::Off);
-        m.apply_calibration(calibration)?;
+        m.apply_calibration(calibration, winograd)?;
         Ok(m)
     }
 

@@ -12,11 +12,11 @@ pub struct Feat {
 
 /// A raw pointer into one output buffer, handed to rayon tasks that each write their own
 /// disjoint part of it (see the call sites).
-pub(crate) struct SendPtr(pub(crate) *mut f32);
+pub(crate) struct SendPtr<T = f32>(pub(crate) *mut T);
 // SAFETY: used only to hand disjoint parts of one buffer to rayon tasks.
-unsafe impl Send for SendPtr {}
+unsafe impl<T> Send for SendPtr<T> {}
 // SAFETY: as for Send: every task writes only its own part.
-unsafe impl Sync for SendPtr {}
+unsafe impl<T> Sync for SendPtr<T> {}
 
 impl Feat {
     /// An `n x h x w x c` map over `data`.

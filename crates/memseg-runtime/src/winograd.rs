@@ -117,10 +117,33 @@ pub struct Winograd {
 
 /// Where one tile sits: image, and the output position of its first element.
 #[derive(Clone, Copy)]
-struct TileAt {
-    b: usize,
-    oy: usize,
-    ox: usize,
+pub(crate) struct TileAt {
+    pub(crate) b: usize,
+    pub(crate) oy: usize,
+    pub(crate) ox: usize,
+}
+
+/// The origins of the `m x m` tiles covering an `oh x ow` output at dilation `d`: per sub-grid
+/// phase, tiles of m x m sub-grid points.
+pub(crate) fn tile_origins(n: usize, (oh, ow): (usize, usize), d: usize, m: usize) -> Vec<TileAt> {
+    let starts = |len: usize| -> Vec<usize> {
+        (0..d.min(len))
+            .flat_map(|phase| {
+                let points = (len - phase).div_ceil(d);
+                (0..points.div_ceil(m)).map(move |t| phase + d * m * t)
+            })
+            .collect()
+    };
+    let (ys, xs) = (starts(oh), starts(ow));
+    let mut out = Vec::with_capacity(n * ys.len() * xs.len());
+    for b in 0..n {
+        for &oy in &ys {
+            for &ox in &xs {
+                out.push(TileAt { b, oy, ox });
+            }
+        }
+    }
+    out
 }
 
 impl Winograd {
@@ -157,35 +180,11 @@ impl Winograd {
         }
     }
 
-    /// The tile origins covering an `oh x ow` output at dilation `d`: per sub-grid phase, tiles
-    /// of m x m sub-grid points.
-    fn tiles(&self, n: usize, oh: usize, ow: usize, d: usize) -> Vec<TileAt> {
-        let m = self.tile.m();
-        let starts = |len: usize| -> Vec<usize> {
-            (0..d.min(len))
-                .flat_map(|phase| {
-                    let points = (len - phase).div_ceil(d);
-                    (0..points.div_ceil(m)).map(move |t| phase + d * m * t)
-                })
-                .collect()
-        };
-        let (ys, xs) = (starts(oh), starts(ow));
-        let mut out = Vec::with_capacity(n * ys.len() * xs.len());
-        for b in 0..n {
-            for &oy in &ys {
-                for &ox in &xs {
-                    out.push(TileAt { b, oy, ox });
-                }
-            }
-        }
-        out
-    }
-
     /// The convolution (stride 1, dilation `d`, padding `pad`) with `bias` and `act` applied.
     pub fn forward(&self, x: &Feat, d: usize, pad: usize, bias: &[f32], act: Act) -> Feat {
         assert_eq!(x.c, self.cin, "winograd input channels");
         let (oh, ow) = (x.h + 2 * pad - 2 * d, x.w + 2 * pad - 2 * d);
-        let tiles = self.tiles(x.n, oh, ow, d);
+        let tiles = tile_origins(x.n, (oh, ow), d, self.tile.m());
         let (a, cin, cout) = (self.tile.alpha(), self.cin, self.cout);
         let points = a * a;
         let mut out: Vec<f32> = Vec::with_capacity(x.n * oh * ow * cout);
@@ -492,8 +491,7 @@ fn output_tile<const A: usize, const M: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::conv::tests::{direct_f64, lcg};
-    use crate::conv::{Conv, WinogradPolicy};
+    use crate::conv::tests::{conv3x3, direct_f64, lcg};
 
     /// Winograd against the im2col path of the same convolution, per tile size, dilation and
     /// padding, on maps whose sides are not multiples of the tile (so tiles overhang).
@@ -508,20 +506,7 @@ mod tests {
             // Wide enough for the point-parallel path (the ones above run per-thread blocks).
             (136, 144, 9, 7, 2, 2, Act::Relu),
         ] {
-            let w_oihw = lcg(cout * cin * 9, 7 + cin as u64);
-            let bias = lcg(cout, 3);
-            let mut plain = Conv::new(
-                &w_oihw,
-                Some(&bias),
-                (cout, cin, 3),
-                1,
-                1,
-                d,
-                pad,
-                None,
-                act,
-                WinogradPolicy::Off,
-            );
+            let (mut plain, w_oihw, bias) = conv3x3((cin, cout), (d, pad), act, (7 + cin as u64, 3));
             plain.winograd = None;
             let x = Feat {
                 n: 2,
@@ -553,12 +538,11 @@ mod tests {
 
     #[test]
     fn tiles_cover_each_sub_grid() {
-        let w = Winograd::new(&vec![0.0; 9 * 32 * 32], 32, 32, Tile::F4);
-        assert_eq!(w.tiles(2, 8, 8, 1).len(), 2 * 4);
+        assert_eq!(tile_origins(2, (8, 8), 1, 4).len(), 2 * 4);
         // 43 rows at dilation 2: phases of 22 and 21 points, 6 tiles of 4 each; 32 columns:
         // phases of 16, 4 tiles each.
-        assert_eq!(w.tiles(1, 43, 32, 2).len(), 12 * 8);
+        assert_eq!(tile_origins(1, (43, 32), 2, 4).len(), 12 * 8);
         // A map shorter than the dilation: one tile per phase.
-        assert_eq!(w.tiles(1, 3, 2, 6).len(), 3 * 2);
+        assert_eq!(tile_origins(1, (3, 2), 6, 4).len(), 3 * 2);
     }
 }

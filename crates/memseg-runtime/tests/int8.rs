@@ -28,26 +28,38 @@ fn model(name: &str) -> Segmentor {
     fill_by_formula(Segmentor::new(spec, &options, &Device::flex()))
 }
 
-/// (f32 runtime, int8 runtime calibrated on two inputs other than the test input).
-fn pair(name: &str, (h, w): (usize, usize)) -> (FastModel, FastModel) {
+/// (f32 runtime, int8 runtime calibrated on two inputs other than the test input, the same
+/// int8 network on the direct kernel only).
+fn pair(name: &str, (h, w): (usize, usize)) -> (FastModel, FastModel, FastModel) {
     let m = model(name);
     let f32 = FastModel::compile_with(&m, WinogradPolicy::Off);
     let mut q = FastModel::compile_with(&m, WinogradPolicy::Off);
     let calibration = q.calibrate([&input(1, h, w, 1.0), &input(1, h, w, 2.0)]);
     assert_eq!(calibration.images, 2);
-    q.apply_calibration(&calibration).unwrap();
-    (f32, q)
+    let mut direct = FastModel::compile_with(&m, WinogradPolicy::Off);
+    q.apply_calibration(&calibration, WinogradPolicy::Auto).unwrap();
+    direct.apply_calibration(&calibration, WinogradPolicy::Off).unwrap();
+    (f32, q, direct)
 }
 
-/// Every registry network with memory (so every encoder, decoder and output stride).
+/// Every registry network with memory (so every encoder, decoder and output stride): the
+/// int8 logits within quantisation error of the f32 ones, and the same bit for bit with and
+/// without int8 Winograd.
 #[test]
 fn int8_logits_stay_within_quantisation_error() {
     let (h, w) = (33, 45);
     for name in all_names().into_iter().filter(|n| n.ends_with("-mem")) {
-        let (f32, q) = pair(&name, (h, w));
+        let (f32, q, direct) = pair(&name, (h, w));
         let x = input(1, h, w, 0.2);
         let want: Vec<f64> = f32.logits(&x).data.iter().map(|&v| v as f64).collect();
-        let a = agreement(&q.logits(&x).data, &want);
+        let got = q.logits(&x).data;
+        let differing = got
+            .iter()
+            .zip(&direct.logits(&x).data)
+            .filter(|(a, b)| a.to_bits() != b.to_bits())
+            .count();
+        assert_eq!(differing, 0, "{name}: int8 Winograd changes {differing} logits");
+        let a = agreement(&got, &want);
         let (m32, m8) = (f32.predict(&x), q.predict(&x));
         let same = m32.iter().zip(&m8).filter(|(a, b)| a == b).count() as f64 / m32.len() as f64;
         eprintln!(
@@ -61,16 +73,16 @@ fn int8_logits_stay_within_quantisation_error() {
 
 #[test]
 fn calibration_that_does_not_fit_is_refused() {
-    let (_, q) = pair("mobilenetv2-os16-upsampling", (32, 32));
+    let (_, q, _) = pair("mobilenetv2-os16-upsampling", (32, 32));
     let mut other = FastModel::compile_with(&model("resnet18-os16-deeplabv3"), WinogradPolicy::Off);
     let mut calibration = other.calibrate([&input(1, 32, 32, 0.0)]);
     drop(q);
     let mut mv2 = FastModel::compile_with(&model("mobilenetv2-os16-upsampling"), WinogradPolicy::Off);
-    let err = mv2.apply_calibration(&calibration).unwrap_err();
+    let err = mv2.apply_calibration(&calibration, WinogradPolicy::Auto).unwrap_err();
     assert!(err.contains("convolutions"), "{err}");
     let n = calibration.ranges.len();
     calibration.ranges[n - 1] = Some((1.0, f32::NAN));
-    let err = other.apply_calibration(&calibration).unwrap_err();
+    let err = other.apply_calibration(&calibration, WinogradPolicy::Auto).unwrap_err();
     assert!(err.contains("bad range"), "{err}");
 }
 
@@ -78,7 +90,7 @@ fn calibration_that_does_not_fit_is_refused() {
 fn qdq_export_runs_in_tract_as_the_int8_runtime_computes() {
     let (h, w) = (40, 56);
     for name in ["mobilenetv2-os16-upsampling-mem", "resnet18-os16-deeplabv3-mem"] {
-        let (f32, q) = pair(name, (h, w));
+        let (f32, q, _) = pair(name, (h, w));
         let options = OnnxOptions {
             size: Some((h, w)),
             batch: Some(1),

@@ -117,9 +117,15 @@ pub fn load(path: &Path, model: &str) -> Result<Calibration> {
     })
 }
 
-/// The int8 runtime for `model` under `calibration`; errors name `path`.
-pub fn compile(model: &Segmentor, calibration: &Calibration, path: &Path) -> Result<FastModel> {
-    FastModel::compile_int8(model, calibration).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+/// The int8 runtime for `model` under `calibration`, int8 Winograd as `winograd` says
+/// ([`FastModel::apply_calibration`]); errors name `path`.
+pub fn compile(
+    model: &Segmentor,
+    calibration: &Calibration,
+    path: &Path,
+    winograd: WinogradPolicy,
+) -> Result<FastModel> {
+    FastModel::compile_int8(model, calibration, winograd).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
 /// The int8 engine beside the f32 one on the same frames: both confusion matrices, and how

@@ -250,18 +250,20 @@ impl Conv {
     /// Switches a dense convolution to int8 for inputs of `input`'s quantisation (its f32
     /// weights are dropped). Panics on a depthwise or Winograd convolution: quantised models are
     /// compiled with [`WinogradPolicy::Off`], and depthwise ones stay f32.
-    pub fn quantize(&mut self, input: ActQuant) {
+    pub fn quantize(&mut self, input: ActQuant, winograd: bool) {
         assert!(
             crate::quant::quantizable(self) && self.winograd.is_none(),
             "only dense, non-Winograd convolutions are quantised"
         );
         let taps = self.k * self.k;
+        let winograd = winograd && self.k == 3 && self.stride == 1 && crate::quant::Int8Winograd::takes(self.cin);
         self.int8 = Some(Box::new(Int8Conv::new(
             &self.dense_weight(),
             taps,
             self.cin,
             self.cout,
             input,
+            winograd,
         )));
         self.weight = Vec::new();
         self.panels = None;
@@ -281,8 +283,9 @@ impl Conv {
                 let kind = if self.depthwise { "depthwise" } else { "conv" };
                 let wino = if self.winograd.is_some() {
                     " winograd".to_string()
-                } else if self.int8.is_some() {
-                    format!(" int8 {}->{} at {}x{}", self.cin, self.cout, x.h, x.w)
+                } else if let Some(q) = &self.int8 {
+                    let wino = if q.is_winograd() { " winograd" } else { "" };
+                    format!(" int8{wino} {}->{} at {}x{}", self.cin, self.cout, x.h, x.w)
                 } else if self.pointwise() {
                     format!(" {}->{} at {}x{}", self.cin, self.cout, x.h, x.w)
                 } else {
@@ -342,6 +345,30 @@ impl Conv {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+
+    /// A dense stride-1 3x3 convolution (no Winograd) with lcg weights and bias from the
+    /// seeds `(weight, bias)`, and those weights (`[cout, cin, 3, 3]`) and bias.
+    pub(crate) fn conv3x3(
+        (cin, cout): (usize, usize),
+        (d, pad): (usize, usize),
+        act: Act,
+        (weight, bias): (u64, u64),
+    ) -> (Conv, Vec<f32>, Vec<f32>) {
+        let (w_oihw, bias) = (lcg(cout * cin * 9, weight), lcg(cout, bias));
+        let conv = Conv::new(
+            &w_oihw,
+            Some(&bias),
+            (cout, cin, 3),
+            1,
+            1,
+            d,
+            pad,
+            None,
+            act,
+            WinogradPolicy::Off,
+        );
+        (conv, w_oihw, bias)
+    }
 
     pub(crate) fn lcg(n: usize, seed: u64) -> Vec<f32> {
         let mut s = seed;
@@ -426,20 +453,7 @@ pub(crate) mod tests {
             (128, 16, 9, 13, 12, 12, Act::Relu6),
             (116, 8, 14, 6, 3, 1, Act::None),
         ] {
-            let w_oihw = lcg(cout * cin * 9, 5 + d as u64);
-            let bias = lcg(cout, 9);
-            let conv = Conv::new(
-                &w_oihw,
-                Some(&bias),
-                (cout, cin, 3),
-                1,
-                1,
-                d,
-                pad,
-                None,
-                act,
-                WinogradPolicy::Off,
-            );
+            let (conv, w_oihw, bias) = conv3x3((cin, cout), (d, pad), act, (5 + d as u64, 9));
             assert!(conv.winograd.is_none() && 9 * cin > im2col::SMALL_K);
             let x = Feat {
                 n: 2,

@@ -6,6 +6,7 @@
 
 mod calibrate;
 pub(crate) mod kernel;
+mod winograd;
 
 pub use calibrate::Calibration;
 pub(crate) use calibrate::Recorder;
@@ -14,6 +15,8 @@ use crate::conv::Conv;
 use crate::tensor::{Feat, SendPtr};
 use kernel::{NR, PackedWeights, RowJob, Taps};
 use rayon::prelude::*;
+pub(crate) use winograd::Int8Winograd;
+use winograd::{Epilogue, QuantizedMap};
 
 /// Largest weight magnitude after quantisation: 7 bits, so that the AVX2 kernel's saturating
 /// s16 pair sums are exact (see [`kernel`]).
@@ -117,13 +120,22 @@ unsafe fn quantize_run_avx2(dst: &mut [u8], src: &[f32], q: ActQuant) -> usize {
     whole
 }
 
+/// The quantised weights, in the form the convolution's kernel reads.
+#[derive(Clone, Debug)]
+enum Int8Weights {
+    /// For the direct kernel ([`kernel`]).
+    Direct(PackedWeights),
+    /// Stride-1 3x3 convolutions wide enough ([`Int8Winograd::takes`]): in the Winograd domain.
+    Winograd(Int8Winograd),
+}
+
 /// The int8 form of one dense convolution (its geometry, bias and activation stay on [`Conv`]).
 #[derive(Clone, Debug)]
 pub struct Int8Conv {
     pub input: ActQuant,
     /// Per output channel: weight ≈ q * weight_scale.
     pub weight_scale: Vec<f32>,
-    packed: PackedWeights,
+    weights: Int8Weights,
     /// Per output channel: `input.scale * weight_scale`.
     multiplier: Vec<f32>,
     /// Per output channel: `zero_point * Σ q` over its taps and inputs, the zero point's share of
@@ -133,8 +145,9 @@ pub struct Int8Conv {
 
 impl Int8Conv {
     /// Quantises `weight` (`[tap][cin][cout]`, the folded f32 weights of [`Conv`]) for inputs in
-    /// `input`'s quantisation.
-    pub(crate) fn new(weight: &[f32], taps: usize, cin: usize, cout: usize, input: ActQuant) -> Self {
+    /// `input`'s quantisation; `winograd`: a stride-1 3x3 convolution that runs as int8
+    /// Winograd (see [`Int8Winograd::takes`]).
+    pub(crate) fn new(weight: &[f32], taps: usize, cin: usize, cout: usize, input: ActQuant, winograd: bool) -> Self {
         assert_eq!(weight.len(), taps * cin * cout, "int8 conv weight size");
         let mut q = vec![0i8; cout * taps * cin];
         let mut weight_scale = vec![0.0f32; cout];
@@ -161,15 +174,31 @@ impl Int8Conv {
         Self {
             input,
             multiplier: weight_scale.iter().map(|s| s * input.scale).collect(),
-            packed: PackedWeights::new(&q, cout, taps, cin),
+            weights: if winograd {
+                assert!(
+                    taps == 9 && Int8Winograd::takes(cin),
+                    "int8 Winograd needs a 3x3 convolution"
+                );
+                Int8Weights::Winograd(Int8Winograd::new(&q, cin, cout))
+            } else {
+                Int8Weights::Direct(PackedWeights::new(&q, cout, taps, cin))
+            },
             weight_scale,
             offset,
         }
     }
 
+    /// Whether the convolution runs as int8 Winograd.
+    pub fn is_winograd(&self) -> bool {
+        matches!(self.weights, Int8Weights::Winograd(_))
+    }
+
     /// The quantised weights in PyTorch's layout `[cout][cin][ky][kx]` (for the QDQ export).
     pub fn weights_oihw(&self, cout: usize, cin: usize, taps: usize) -> Vec<i8> {
-        let p = &self.packed;
+        let p = match &self.weights {
+            Int8Weights::Direct(p) => p,
+            Int8Weights::Winograd(w) => return w.weights_oihw(),
+        };
         let mut w = vec![0i8; cout * cin * taps];
         for co in 0..cout {
             for ci in 0..cin {
@@ -205,6 +234,29 @@ impl Int8Conv {
         assert_eq!(x.c, conv.cin, "int8 conv input channels");
         let (buf, hp, wp, c4) = self.quantize_input(x, conv.pad);
         let (oh, ow) = conv.out_size(x.h, x.w);
+        let packed = match &self.weights {
+            Int8Weights::Direct(p) => p,
+            Int8Weights::Winograd(w) => {
+                assert!(
+                    conv.k == 3 && conv.stride == 1,
+                    "int8 Winograd on a stride-1 3x3 convolution"
+                );
+                let map = QuantizedMap {
+                    data: &buf,
+                    n: x.n,
+                    h: hp,
+                    w: wp,
+                    c4,
+                    zero_point: self.input.zero_point,
+                };
+                let e = Epilogue {
+                    multiplier: &self.multiplier,
+                    bias: &conv.bias,
+                    act: conv.act,
+                };
+                return w.forward(&map, conv.dilation, (oh, ow), &e);
+            }
+        };
         let (k, d, cout) = (conv.k, conv.dilation, conv.cout);
         let taps = Taps::new(k, d, wp, c4);
         // Every element is written by exactly one task below: no zero fill.
@@ -230,7 +282,7 @@ impl Int8Conv {
                 ow,
                 taps: &taps.offsets,
                 groups: taps.groups,
-                weights: &self.packed,
+                weights: packed,
                 blocks: gi * block_group..((gi + 1) * block_group).min(blocks),
                 cout,
                 offset: &self.offset,
@@ -263,7 +315,7 @@ pub(crate) fn quantizable(c: &Conv) -> bool {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::conv::tests::lcg;
+    use crate::conv::tests::{conv3x3, lcg};
     use crate::conv::{Act, WinogradPolicy};
 
     memseg_test_support::every_simd_path!();
@@ -371,7 +423,7 @@ pub(crate) mod tests {
                     .collect(),
             );
             let aq = ActQuant::from_range(lo, 0.5);
-            let q = Int8Conv::new(&conv.dense_weight(), k * k, cin, cout, aq);
+            let q = Int8Conv::new(&conv.dense_weight(), k * k, cin, cout, aq, false);
             let got = q.forward(&conv, &x);
             // The reference: dequantised values, f64 sums.
             let taps = k * k;
@@ -407,6 +459,133 @@ pub(crate) mod tests {
             let exact: Vec<f64> = exact.data.iter().map(|&v| v as f64).collect();
             let e = memseg_nn::compare::agreement(&got.data, &exact);
             assert!(e.relative < 0.03, "{cin}->{cout} k{k}: int8 against f32 {e:?}");
+        }
+    }
+
+    /// A quantised 3x3 convolution with its weights quantised, run both ways: direct and
+    /// int8 Winograd.
+    fn int8_both_ways(conv: &Conv, aq: ActQuant) -> (Int8Conv, Int8Conv) {
+        let (k, cin, cout) = (conv.k, conv.cin, conv.cout);
+        let direct = Int8Conv::new(&conv.dense_weight(), k * k, cin, cout, aq, false);
+        let winograd = Int8Conv::new(&conv.dense_weight(), k * k, cin, cout, aq, true);
+        assert!(winograd.is_winograd() && !direct.is_winograd());
+        (direct, winograd)
+    }
+
+    /// int8 Winograd gives the direct int8 convolution's floats bit for bit (its sums are the
+    /// direct sums exactly), and the same weights back for the QDQ export: channel counts that
+    /// are no multiple of 4 or 16, dilations and paddings of the registry's networks, odd and
+    /// even map sizes (partial tiles), a batch of 2, both zero points' extremes, and layers on
+    /// both sides of the narrow/wide split.
+    #[test]
+    fn int8_winograd_equals_the_direct_int8_convolution() {
+        log_cpu();
+        for &(cin, cout, d, pad, act, lo, (h, w)) in &[
+            (32, 16, 1, 1, Act::Relu, -1.0f32, (9, 11)),
+            (37, 21, 1, 1, Act::None, 0.0, (8, 7)),
+            (64, 64, 2, 2, Act::Relu, -0.25, (10, 13)),
+            (48, 40, 6, 6, Act::Relu6, -0.5, (15, 14)),
+            (33, 19, 12, 12, Act::None, -0.5, (13, 17)),
+            (40, 24, 1, 0, Act::Relu, -0.5, (9, 8)),
+            (272, 264, 1, 1, Act::Relu, -0.5, (7, 9)),
+            (260, 300, 2, 2, Act::None, 0.0, (6, 5)),
+        ] {
+            let n = 2;
+            let case = format!("{cin}->{cout} d{d} pad{pad} {h}x{w}");
+            let (conv, ..) = conv3x3((cin, cout), (d, pad), act, (11 + cin as u64, 4));
+            let x = Feat::new(
+                n,
+                h,
+                w,
+                cin,
+                // Past both ends of the range too: the clamped codes 0 and 255.
+                lcg(n * h * w * cin, 6 + cout as u64)
+                    .iter()
+                    .map(|v| (v * 1.2 + 0.5) * (0.5 - lo) + lo)
+                    .collect(),
+            );
+            let (direct, winograd) = int8_both_ways(&conv, ActQuant::from_range(lo, 0.5));
+            let (want, got) = (direct.forward(&conv, &x), winograd.forward(&conv, &x));
+            assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c), "{case}");
+            let differing = got
+                .data
+                .iter()
+                .zip(&want.data)
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count();
+            assert_eq!(differing, 0, "{case}: {differing} of {} outputs differ", got.data.len());
+            assert_eq!(
+                winograd.weights_oihw(cout, cin, 9),
+                direct.weights_oihw(cout, cin, 9),
+                "{case}"
+            );
+        }
+    }
+
+    /// At the widest input int8 Winograd takes, inputs at the codes' ends chosen to line up
+    /// with the weights' signs: the sums on the way pass i32's range, the result still equals
+    /// the direct kernel's.
+    #[test]
+    fn int8_winograd_is_exact_at_its_widest_input() {
+        log_cpu();
+        let (cin, cout) = (winograd::MAX_CIN, 16);
+        assert!(Int8Winograd::takes(cin) && !Int8Winograd::takes(cin + 1));
+        // Weights ±1 in a pattern: each channel's scale makes them ±63.
+        let sign = |co: usize, ci: usize, t: usize| {
+            if (co * 7 + ci * 3 + t * 5).is_multiple_of(3) {
+                -1.0
+            } else {
+                1.0
+            }
+        };
+        let mut w_oihw = vec![0.0f32; cout * cin * 9];
+        for co in 0..cout {
+            for ci in 0..cin {
+                for t in 0..9 {
+                    w_oihw[(co * cin + ci) * 9 + t] = sign(co, ci, t);
+                }
+            }
+        }
+        let conv = Conv::new(
+            &w_oihw,
+            None,
+            (cout, cin, 3),
+            1,
+            1,
+            1,
+            1,
+            None,
+            Act::None,
+            WinogradPolicy::Off,
+        );
+        for (lo, hi) in [(0.0f32, 1.0f32), (-1.0, 0.0)] {
+            // A 4x4 map, each pixel's codes at 0 or 255 by the sign of the weight that output
+            // (1, 1) of channel 0 gives it: all that sum's terms have one sign.
+            let (h, w) = (4, 4);
+            let mut x = vec![0.0f32; h * w * cin];
+            for y in 0..h {
+                for xx in 0..w {
+                    for ci in 0..cin {
+                        let t = y.min(2) * 3 + xx.min(2);
+                        x[(y * w + xx) * cin + ci] = if sign(0, ci, t) > 0.0 { hi } else { lo };
+                    }
+                }
+            }
+            let x = Feat::new(1, h, w, cin, x);
+            let (direct, winograd) = int8_both_ways(&conv, ActQuant::from_range(lo, hi));
+            let (want, got) = (direct.forward(&conv, &x), winograd.forward(&conv, &x));
+            let differing = got
+                .data
+                .iter()
+                .zip(&want.data)
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count();
+            assert_eq!(differing, 0, "range {lo}..{hi}: {differing} outputs differ");
+            let peak = want.data.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            assert!(
+                peak > 0.3 * 9.0 * cin as f32,
+                "range {lo}..{hi}: the sums stay small ({peak})"
+            );
         }
     }
 }
