@@ -6,9 +6,12 @@
 //! - int8 (AVX2): per 32 products `vpmaddubsw` (u8 x s8 into s16 pairs), `vpmaddwd` against ones
 //!   (into s32) and `vpaddd`, 4 pixels x 16 channels with each pixel's four inputs broadcast
 //!   from memory, as the int8 convolution's tile does.
+//! - i16 (AVX2): per 16 products `vpmaddwd` (i16 pairs into s32) and `vpaddd`, 6 pixels x 16
+//!   channels with each pixel's pair broadcast from memory, as the int8 Winograd GEMM's tile
+//!   does.
 //!
-//! Their ratio bounds what the int8 engine can gain over f32 on this CPU: without VNNI it is
-//! near 2x, and less where the f32 engine multiplies less (Winograd).
+//! Their ratios bound what the int8 engine can gain over f32 on this CPU: the int8 against f32
+//! where both run direct, the i16 against f32 where both run Winograd F(2x2).
 
 #[cfg(target_arch = "x86_64")]
 mod probe {
@@ -54,6 +57,30 @@ mod probe {
             .fold(_mm256_setzero_si256(), |t, &s| _mm256_add_epi32(t, s));
         _mm256_cvtsi256_si32(sum)
     }
+
+    /// `steps` x 6 pixels x 2 x 16 i16 x i16 products.
+    ///
+    /// # Safety
+    /// The CPU has AVX2.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn i16_madd(steps: usize) -> i32 {
+        let inputs: Vec<i32> = (0..1024).map(|i| i * 7 + 0x0102_0304).collect();
+        let (w0, w1) = (_mm256_set1_epi16(3), _mm256_set1_epi16(-2));
+        let mut acc = [[_mm256_setzero_si256(); 2]; 6];
+        for step in 0..steps {
+            let base = &inputs[(step * 8) & 1023..][..6];
+            for (pixel, acc) in acc.iter_mut().enumerate() {
+                let a = _mm256_set1_epi32(base[pixel]);
+                acc[0] = _mm256_add_epi32(acc[0], _mm256_madd_epi16(a, w0));
+                acc[1] = _mm256_add_epi32(acc[1], _mm256_madd_epi16(a, w1));
+            }
+        }
+        let sum = acc
+            .iter()
+            .flatten()
+            .fold(_mm256_setzero_si256(), |t, &s| _mm256_add_epi32(t, s));
+        _mm256_cvtsi256_si32(sum)
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -67,46 +94,48 @@ fn main() {
         .nth(1)
         .map_or(7, |s| s.parse().expect("ROUNDS: a number"));
     let steps = 20_000_000;
-    let (mut f32_rates, mut int8_rates, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
+    // Per round: the f32, int8 and i16 rates, and the two ratios to f32.
+    let mut rows: Vec<[f64; 5]> = Vec::new();
     for round in 0..rounds {
-        // Alternate the order, so that a change of clock speed hits both sides alike.
-        let rate = |int8: bool| {
+        let rate = |kind: usize| {
             let t = Instant::now();
             // SAFETY: AVX2 and FMA were checked above.
             let (sink, macs) = unsafe {
-                if int8 {
-                    (probe::int8_madd(steps) as f64, steps * 4 * 2 * 32)
-                } else {
-                    (probe::f32_fma(steps) as f64, steps * 12 * 8)
+                match kind {
+                    0 => (probe::f32_fma(steps) as f64, steps * 12 * 8),
+                    1 => (probe::int8_madd(steps) as f64, steps * 4 * 2 * 32),
+                    _ => (probe::i16_madd(steps) as f64, steps * 6 * 2 * 16),
                 }
             };
             std::hint::black_box(sink);
             macs as f64 / t.elapsed().as_secs_f64() / 1e9
         };
-        let (f, q) = if round % 2 == 0 {
-            let f = rate(false);
-            (f, rate(true))
-        } else {
-            let q = rate(true);
-            (rate(false), q)
-        };
+        // Rotate the order, so that a change of clock speed hits every side alike.
+        let mut r = [0.0; 3];
+        for i in 0..3 {
+            let kind = (round + i) % 3;
+            r[kind] = rate(kind);
+        }
+        let [f, q, w] = r;
         println!(
-            "round {round}: f32 {f:.1} GMAC/s, int8 {q:.1} GMAC/s, int8/f32 {:.2}x",
-            q / f
+            "round {round}: f32 {f:.1} GMAC/s, int8 {q:.1} GMAC/s ({:.2}x), i16 {w:.1} GMAC/s ({:.2}x)",
+            q / f,
+            w / f
         );
-        f32_rates.push(f);
-        int8_rates.push(q);
-        ratios.push(q / f);
+        rows.push([f, q, w, q / f, w / f]);
     }
-    let median = |v: &mut Vec<f64>| {
+    let median = |col: usize| {
+        let mut v: Vec<f64> = rows.iter().map(|r| r[col]).collect();
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
     println!(
-        "one core, median of {rounds} rounds: f32 {:.1} GMAC/s, int8 {:.1} GMAC/s, int8/f32 {:.2}x",
-        median(&mut f32_rates),
-        median(&mut int8_rates),
-        median(&mut ratios)
+        "one core, median of {rounds} rounds: f32 {:.1} GMAC/s, int8 {:.1} GMAC/s ({:.2}x f32), i16 {:.1} GMAC/s ({:.2}x f32)",
+        median(0),
+        median(1),
+        median(3),
+        median(2),
+        median(4)
     );
 }
 
