@@ -462,8 +462,12 @@ pub(crate) mod tests {
         }
     }
 
-    /// A quantised 3x3 convolution with its weights quantised, run both ways: direct and
-    /// int8 Winograd.
+    /// How many of the values differ in their bits.
+    fn bits_differing(a: &[f32], b: &[f32]) -> usize {
+        a.iter().zip(b).filter(|(a, b)| a.to_bits() != b.to_bits()).count()
+    }
+
+    /// `conv` quantised for inputs in `aq` twice: on the direct kernel and as int8 Winograd.
     fn int8_both_ways(conv: &Conv, aq: ActQuant) -> (Int8Conv, Int8Conv) {
         let (k, cin, cout) = (conv.k, conv.cin, conv.cout);
         let direct = Int8Conv::new(&conv.dense_weight(), k * k, cin, cout, aq, false);
@@ -507,12 +511,7 @@ pub(crate) mod tests {
             let (direct, winograd) = int8_both_ways(&conv, ActQuant::from_range(lo, 0.5));
             let (want, got) = (direct.forward(&conv, &x), winograd.forward(&conv, &x));
             assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c), "{case}");
-            let differing = got
-                .data
-                .iter()
-                .zip(&want.data)
-                .filter(|(a, b)| a.to_bits() != b.to_bits())
-                .count();
+            let differing = bits_differing(&got.data, &want.data);
             assert_eq!(differing, 0, "{case}: {differing} of {} outputs differ", got.data.len());
             assert_eq!(
                 winograd.weights_oihw(cout, cin, 9),
@@ -574,12 +573,7 @@ pub(crate) mod tests {
             let x = Feat::new(1, h, w, cin, x);
             let (direct, winograd) = int8_both_ways(&conv, ActQuant::from_range(lo, hi));
             let (want, got) = (direct.forward(&conv, &x), winograd.forward(&conv, &x));
-            let differing = got
-                .data
-                .iter()
-                .zip(&want.data)
-                .filter(|(a, b)| a.to_bits() != b.to_bits())
-                .count();
+            let differing = bits_differing(&got.data, &want.data);
             assert_eq!(differing, 0, "range {lo}..{hi}: {differing} outputs differ");
             let peak = want.data.iter().fold(0.0f32, |m, v| m.max(v.abs()));
             assert!(
