@@ -248,7 +248,8 @@ impl Conv {
     }
 
     /// Switches a dense convolution to int8 for inputs of `input`'s quantisation (its f32
-    /// weights are dropped). Panics on a depthwise or Winograd convolution: quantised models are
+    /// weights are dropped); with `winograd`, a stride-1 3x3 one that int8 Winograd takes runs
+    /// that way. Panics on a depthwise or f32 Winograd convolution: quantised models are
     /// compiled with [`WinogradPolicy::Off`], and depthwise ones stay f32.
     pub fn quantize(&mut self, input: ActQuant, winograd: bool) {
         assert!(
