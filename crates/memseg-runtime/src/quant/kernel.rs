@@ -3,10 +3,13 @@
 //! taps (implicit GEMM: each tap is an offset into the padded u8 input, no im2col copy) and,
 //! within a tap, over the input channels four at a time.
 //!
-//! The AVX2 path multiplies with `vpmaddubsw`, which adds two u8 x s8 products into a saturating
-//! s16: weights are quantised to [-63, 63] ([`super::WEIGHT_MAX`]) so that 2 x 255 x 63 = 32130
-//! never saturates, and every path gives the same exact s32 sums.
+//! The AVX2 and AVX-512BW paths multiply with `vpmaddubsw`, which adds two u8 x s8 products into
+//! a saturating s16: weights are quantised to [-63, 63] ([`super::WEIGHT_MAX`]) so that
+//! 2 x 255 x 63 = 32130 never saturates. The VNNI paths (`vpdpbusd`) add four products straight
+//! into the s32 accumulator. Every path ([`Isa`]) gives the same exact s32 sums.
 
+use super::isa::Isa;
+use super::lanes::Lanes16;
 use crate::conv::Act;
 
 /// Output pixels per tile.
@@ -127,15 +130,30 @@ pub(crate) unsafe fn run_row(job: &RowJob, out: *mut f32) {
             && job.weights.block_len >= job.taps.len() * job.groups * NR * 4,
         "int8 row weight bounds"
     );
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2 (checked just above); the reads were checked above, the
-        // writes are the caller's contract.
-        unsafe { avx2::row(job, out) };
-        return;
+    // SAFETY: the reads were checked above, the writes are the caller's contract.
+    unsafe { row_on(Isa::best(), job, out) };
+}
+
+/// [`run_row`] on the path `isa`, which this CPU must support.
+///
+/// # Safety
+/// As for [`run_row`], the bounds checked.
+unsafe fn row_on(isa: Isa, job: &RowJob, out: *mut f32) {
+    assert!(isa.supported(), "int8 path {isa:?} on a CPU without it");
+    // SAFETY: the CPU runs `isa` (asserted just above); the rest is the caller's contract.
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512Vnni => x86::row_avx512_vnni(job, out),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512Bw => x86::row_avx512_bw(job, out),
+            #[cfg(target_arch = "x86_64")]
+            Isa::AvxVnni => x86::row_avx_vnni(job, out),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => x86::row_avx2(job, out),
+            _ => row_body(job, out, dot_tile_scalar),
+        }
     }
-    // SAFETY: as above.
-    unsafe { row_body(job, out, dot_tile_scalar) };
 }
 
 /// The row's loop, with `dot` for the tiles' sums: inlined into each path, so that the
@@ -176,9 +194,9 @@ unsafe fn row_body(job: &RowJob, out: *mut f32, dot: impl Fn(&Tile, &mut [[i32; 
     }
 }
 
-/// The tile's s32 sums, `[pixel][channel]`, on the widest path the CPU has.
+/// The tile's s32 sums, `[pixel][channel]`, on the path `isa` (which this CPU must support).
 #[cfg(test)]
-pub(crate) fn dot_tile(t: &Tile, out: &mut [[i32; NR]; MR]) {
+pub(crate) fn dot_tile(isa: Isa, t: &Tile, out: &mut [[i32; NR]; MR]) {
     let reach = (t.rows - 1) * t.row_step + t.taps.iter().max().copied().unwrap_or(0) + t.groups * 4;
     assert!(
         t.rows >= 1 && t.rows <= MR && reach <= t.a.len(),
@@ -188,13 +206,21 @@ pub(crate) fn dot_tile(t: &Tile, out: &mut [[i32; NR]; MR]) {
         t.weights.len() >= t.taps.len() * t.groups * NR * 4,
         "int8 tile weight bounds"
     );
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2 (checked just above); the bounds were checked above.
-        unsafe { avx2::dot(t, out) };
-        return;
+    assert!(isa.supported(), "int8 path {isa:?} on a CPU without it");
+    // SAFETY: the CPU runs `isa` and the bounds hold (both asserted just above).
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512Vnni => x86::dot_avx512_vnni(t, out),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512Bw => x86::dot_avx512_bw(t, out),
+            #[cfg(target_arch = "x86_64")]
+            Isa::AvxVnni => x86::dot_avx_vnni(t, out),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => x86::dot_avx2(t, out),
+            _ => dot_tile_scalar(t, out),
+        }
     }
-    dot_tile_scalar(t, out);
 }
 
 /// The definition, in plain integer arithmetic (the baseline path, and the tests' reference).
@@ -216,42 +242,176 @@ pub(crate) fn dot_tile_scalar(t: &Tile, out: &mut [[i32; NR]; MR]) {
     }
 }
 
+/// The 512-bit tiles' body, over any [`Lanes16`] (the intrinsics, or the tests' emulation):
+/// the whole block of 16 channels in one vector (a group's weights are 16 channels x 4 bytes),
+/// `madd(acc, four u8 in every lane, weights)`.
+///
+/// # Safety
+/// The CPU runs `V`'s and `madd`'s instructions, and the tile's reads are in bounds.
+#[inline(always)]
+unsafe fn tile_lanes16<V: Lanes16>(t: &Tile, out: &mut [[i32; NR]; MR], madd: impl Fn(V, V, V) -> V) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        match t.rows {
+            4 => tile_lanes16_rows::<V, 4>(t, out, &madd),
+            3 => tile_lanes16_rows::<V, 3>(t, out, &madd),
+            2 => tile_lanes16_rows::<V, 2>(t, out, &madd),
+            _ => tile_lanes16_rows::<V, 1>(t, out, &madd),
+        }
+    }
+}
+
+/// R pixels. Even and odd groups go to separate accumulators: twice the independent chains.
+///
+/// # Safety
+/// As [`tile_lanes16`].
+#[inline(always)]
+unsafe fn tile_lanes16_rows<V: Lanes16, const R: usize>(
+    t: &Tile,
+    out: &mut [[i32; NR]; MR],
+    madd: &impl Fn(V, V, V) -> V,
+) {
+    // SAFETY: the caller's contract: the CPU runs V's instructions.
+    let mut acc = [[unsafe { V::zero() }; 2]; R];
+    let a = t.a.as_ptr();
+    let mut w = t.weights.as_ptr() as *const u8;
+    for &off in t.taps {
+        // SAFETY: every read of the loop lies within the bounds run_row (or dot_tile) checked.
+        unsafe {
+            let base = a.add(off);
+            let splat = |r: usize, g: usize| V::splat(base.add(r * t.row_step + g * 4));
+            let mut g = 0;
+            while g + 2 <= t.groups {
+                let (w0, w1) = (V::load(w), V::load(w.add(64)));
+                w = w.add(128);
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    acc[0] = madd(acc[0], splat(r, g), w0);
+                    acc[1] = madd(acc[1], splat(r, g + 1), w1);
+                }
+                g += 2;
+            }
+            if g < t.groups {
+                let w0 = V::load(w);
+                w = w.add(64);
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    acc[0] = madd(acc[0], splat(r, g), w0);
+                }
+            }
+        }
+    }
+    for (r, acc) in acc.iter().enumerate() {
+        // SAFETY: out[r] holds NR = 16 i32; the CPU runs V's instructions.
+        unsafe { acc[0].add(acc[1]).store(out[r].as_mut_ptr()) };
+    }
+}
+
+/// The SIMD tiles: one body per register width, instantiated per instruction set with its
+/// multiply-accumulate `madd(acc, four u8 broadcast, weights)` (inlined, so each instantiation
+/// is compiled for its own target features).
 #[cfg(target_arch = "x86_64")]
-mod avx2 {
-    use super::{MR, NR, RowJob, Tile, row_body};
+mod x86 {
+    use super::{MR, NR, RowJob, Tile, row_body, tile_lanes16};
     use std::arch::x86_64::*;
 
     /// # Safety
     /// The CPU has AVX2, and the row's reads and writes are in bounds (`run_row`'s contract).
     #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn row(job: &RowJob, out: *mut f32) {
+    pub(super) unsafe fn row_avx2(job: &RowJob, out: *mut f32) {
         // SAFETY: every tile of the row lies within the bounds run_row checked.
-        unsafe { row_body(job, out, |t, acc| dot(t, acc)) };
+        unsafe { row_body(job, out, |t, acc| dot_avx2(t, acc)) };
     }
 
     /// # Safety
     /// The CPU has AVX2, and the tile's reads are in bounds.
     #[inline]
     #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn dot(t: &Tile, out: &mut [[i32; NR]; MR]) {
+    pub(super) unsafe fn dot_avx2(t: &Tile, out: &mut [[i32; NR]; MR]) {
+        let ones = _mm256_set1_epi16(1);
+        let madd = |acc, a, w| _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(a, w), ones));
+        // SAFETY: the caller's contract.
+        unsafe { tile256(t, out, madd) }
+    }
+
+    /// # Safety
+    /// The CPU has AVX2 and AVX-VNNI, and the row's reads and writes are in bounds.
+    #[target_feature(enable = "avx2,avxvnni")]
+    pub(super) unsafe fn row_avx_vnni(job: &RowJob, out: *mut f32) {
+        // SAFETY: every tile of the row lies within the bounds run_row checked.
+        unsafe { row_body(job, out, |t, acc| dot_avx_vnni(t, acc)) };
+    }
+
+    /// # Safety
+    /// The CPU has AVX2 and AVX-VNNI, and the tile's reads are in bounds.
+    #[inline]
+    #[target_feature(enable = "avx2,avxvnni")]
+    pub(super) unsafe fn dot_avx_vnni(t: &Tile, out: &mut [[i32; NR]; MR]) {
+        // SAFETY: the caller's contract.
+        unsafe { tile256(t, out, |acc, a, w| _mm256_dpbusd_avx_epi32(acc, a, w)) }
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F and BW, and the row's reads and writes are in bounds.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) unsafe fn row_avx512_bw(job: &RowJob, out: *mut f32) {
+        // SAFETY: every tile of the row lies within the bounds run_row checked.
+        unsafe { row_body(job, out, |t, acc| dot_avx512_bw(t, acc)) };
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F and BW, and the tile's reads are in bounds.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) unsafe fn dot_avx512_bw(t: &Tile, out: &mut [[i32; NR]; MR]) {
+        let ones = _mm512_set1_epi16(1);
+        let madd = |acc, a, w| _mm512_add_epi32(acc, _mm512_madd_epi16(_mm512_maddubs_epi16(a, w), ones));
+        // SAFETY: the caller's contract.
+        unsafe { tile_lanes16::<__m512i>(t, out, madd) }
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F, BW and VNNI, and the row's reads and writes are in bounds.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    pub(super) unsafe fn row_avx512_vnni(job: &RowJob, out: *mut f32) {
+        // SAFETY: every tile of the row lies within the bounds run_row checked.
+        unsafe { row_body(job, out, |t, acc| dot_avx512_vnni(t, acc)) };
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F, BW and VNNI, and the tile's reads are in bounds.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    pub(super) unsafe fn dot_avx512_vnni(t: &Tile, out: &mut [[i32; NR]; MR]) {
+        // SAFETY: the caller's contract.
+        unsafe { tile_lanes16::<__m512i>(t, out, |acc, a, w| _mm512_dpbusd_epi32(acc, a, w)) }
+    }
+
+    /// # Safety
+    /// The CPU runs `madd`'s instructions, and the tile's reads are in bounds.
+    #[inline(always)]
+    unsafe fn tile256(t: &Tile, out: &mut [[i32; NR]; MR], madd: impl Fn(__m256i, __m256i, __m256i) -> __m256i) {
         // SAFETY: the caller's contract.
         unsafe {
             match t.rows {
-                4 => tile::<4>(t, out),
-                3 => tile::<3>(t, out),
-                2 => tile::<2>(t, out),
-                _ => tile::<1>(t, out),
+                4 => tile256_rows::<4>(t, out, &madd),
+                3 => tile256_rows::<3>(t, out, &madd),
+                2 => tile256_rows::<2>(t, out, &madd),
+                _ => tile256_rows::<1>(t, out, &madd),
             }
         }
     }
 
+    /// R pixels, each the two halves of the block (8 channels a vector).
+    ///
     /// # Safety
-    /// The CPU has AVX2, and the tile's reads are in bounds.
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    unsafe fn tile<const R: usize>(t: &Tile, out: &mut [[i32; NR]; MR]) {
-        let ones = _mm256_set1_epi16(1);
-        let mut acc = [[_mm256_setzero_si256(); 2]; R];
+    /// As [`tile256`].
+    #[inline(always)]
+    unsafe fn tile256_rows<const R: usize>(
+        t: &Tile,
+        out: &mut [[i32; NR]; MR],
+        madd: &impl Fn(__m256i, __m256i, __m256i) -> __m256i,
+    ) {
+        // SAFETY: the caller's contract: the CPU has AVX2.
+        let mut acc = [[unsafe { _mm256_setzero_si256() }; 2]; R];
         let a = t.a.as_ptr();
         let mut w = t.weights.as_ptr();
         for &off in t.taps {
@@ -259,16 +419,14 @@ mod avx2 {
             unsafe {
                 let base = a.add(off);
                 for g in 0..t.groups {
-                    let w0 = _mm256_loadu_si256(w as *const __m256i);
-                    let w1 = _mm256_loadu_si256(w.add(32) as *const __m256i);
+                    let w0 = _mm256_loadu_si256(w.cast());
+                    let w1 = _mm256_loadu_si256(w.add(32).cast());
                     w = w.add(64);
                     for (r, acc) in acc.iter_mut().enumerate() {
                         let a4 = (base.add(r * t.row_step + g * 4) as *const i32).read_unaligned();
                         let av = _mm256_set1_epi32(a4);
-                        let p0 = _mm256_maddubs_epi16(av, w0);
-                        let p1 = _mm256_maddubs_epi16(av, w1);
-                        acc[0] = _mm256_add_epi32(acc[0], _mm256_madd_epi16(p0, ones));
-                        acc[1] = _mm256_add_epi32(acc[1], _mm256_madd_epi16(p1, ones));
+                        acc[0] = madd(acc[0], av, w0);
+                        acc[1] = madd(acc[1], av, w1);
                     }
                 }
             }
@@ -287,6 +445,7 @@ mod avx2 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::quant::lanes::Emulated;
 
     fn bytes(n: usize, seed: u64) -> Vec<u8> {
         let mut s = seed;
@@ -299,11 +458,18 @@ mod tests {
     }
 
     /// Every row count, taps at irregular offsets, extreme values (255 x ±63, where a
-    /// saturating s16 pair would show): the dispatched path equals the integer definition.
+    /// saturating s16 pair would show): every path this CPU runs equals the integer definition.
     #[test]
     fn tiles_equal_the_integer_definition() {
         crate::quant::tests::log_cpu();
-        let (groups, taps) = (7, [0usize, 5, 40, 93]);
+        let paths = Isa::available();
+        // Odd and even group counts: the 512-bit tiles take groups two at a time.
+        for (groups, taps) in [(7, [0usize, 5, 40, 93]), (8, [0, 3, 44, 90]), (1, [0, 4, 8, 12])] {
+            tiles_on_paths(&paths, groups, &taps);
+        }
+    }
+
+    fn tiles_on_paths(paths: &[Isa], groups: usize, taps: &[usize]) {
         let q: Vec<i8> = bytes(NR * taps.len() * groups * 4, 3)
             .into_iter()
             .map(|b| (b as i32 % 127 - 63) as i8)
@@ -320,14 +486,22 @@ mod tests {
                         a: &a,
                         row_step: 9,
                         rows,
-                        taps: &taps,
+                        taps,
                         weights: &w,
                         groups,
                     };
-                    let (mut got, mut want) = ([[0; NR]; MR], [[0; NR]; MR]);
-                    dot_tile(&tile, &mut got);
+                    let mut want = [[0; NR]; MR];
                     dot_tile_scalar(&tile, &mut want);
-                    assert_eq!(got[..rows], want[..rows], "{label}, {rows} rows");
+                    for &isa in paths {
+                        let mut got = [[0; NR]; MR];
+                        dot_tile(isa, &tile, &mut got);
+                        assert_eq!(got[..rows], want[..rows], "{isa:?}: {label}, {rows} rows");
+                    }
+                    // The AVX-512 tiles' loops on any CPU, over emulated lanes.
+                    let mut got = [[0; NR]; MR];
+                    // SAFETY: the emulation runs anywhere; the tile's reads are in bounds.
+                    unsafe { tile_lanes16::<Emulated>(&tile, &mut got, Emulated::dpbusd) };
+                    assert_eq!(got[..rows], want[..rows], "emulated 512-bit: {label}, {rows} rows");
                 }
             }
         }

@@ -5,7 +5,9 @@
 //! QuantizeLinear → DequantizeLinear → Conv means, computed with integer products.
 
 mod calibrate;
+mod isa;
 pub(crate) mod kernel;
+mod lanes;
 mod winograd;
 
 pub use calibrate::Calibration;

@@ -15,6 +15,8 @@
 // that visible, and the vectoriser handles them.
 #![allow(clippy::needless_range_loop)]
 
+use super::isa::Isa;
+use super::lanes::Lanes16;
 use crate::conv::Act;
 use crate::tensor::{Feat, SendPtr};
 use crate::winograd::{TileAt, tile_origins};
@@ -237,21 +239,50 @@ impl Int8Winograd {
         // SAFETY: the caller's contract: t rows of c4 (of n16) values, POINTS·c4 (POINTS·n16)
         // apart, from the p-th run on.
         unsafe {
-            let (a, c) = ((v.add(p * c4), t, POINTS * c4), (m.add(p * n16), POINTS * n16));
-            #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx2") {
-                avx2::gemm(a, u, (c4, n16), c);
-                return;
-            }
-            gemm_portable(a, u, (c4, n16), c);
+            gemm_on(
+                Isa::best(),
+                (v.add(p * c4), t, POINTS * c4),
+                u,
+                (c4, n16),
+                (m.add(p * n16), POINTS * n16),
+            )
         }
     }
 }
 
-/// The point GEMM in plain integer arithmetic (the baseline path).
+/// `c[r] = a[r] · U` for `rows` rows of `a` (k i16 each, lda apart) into rows of `c` (n16 s32,
+/// ldc apart), U one point's panels (k x n16 in [`Int8Winograd::index`]'s order), on the path
+/// `isa`, which this CPU must support. The products are `vpmaddwd`'s (or `vpdpwssd`'s) pairs,
+/// the sums wrap: every path gives the same s32 values.
 ///
 /// # Safety
-/// As [`avx2::gemm`].
+/// `a` and `c` hold those rows, `u` k x n16 values, k is even and n16 a multiple of [`NR`].
+unsafe fn gemm_on(isa: Isa, a: (*const i16, usize, usize), u: &[i16], (k, n16): (usize, usize), c: (*mut i32, usize)) {
+    assert!(isa.supported(), "int8 path {isa:?} on a CPU without it");
+    assert!(
+        u.len() == k * n16 && k.is_multiple_of(2) && n16.is_multiple_of(NR),
+        "int8 Winograd GEMM shape"
+    );
+    // SAFETY: the CPU runs `isa` (asserted above); the rest is the caller's contract.
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512Vnni => x86::gemm_avx512_vnni(a, u, (k, n16), c),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512Bw => x86::gemm_avx512_bw(a, u, (k, n16), c),
+            #[cfg(target_arch = "x86_64")]
+            Isa::AvxVnni => x86::gemm_avx_vnni(a, u, (k, n16), c),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => x86::gemm_avx2(a, u, (k, n16), c),
+            _ => gemm_portable(a, u, (k, n16), c),
+        }
+    }
+}
+
+/// The point GEMM in plain integer arithmetic (the baseline path, and the tests' reference).
+///
+/// # Safety
+/// As [`gemm_on`].
 unsafe fn gemm_portable(
     (a, rows, lda): (*const i16, usize, usize),
     u: &[i16],
@@ -273,75 +304,247 @@ unsafe fn gemm_portable(
     }
 }
 
+/// Rows of the 512-bit register tile: 12 accumulators of a whole panel each, its weight vector
+/// and a broadcast fit AVX-512's 32 registers.
+const ROWS_512: usize = 12;
+
+type Gemm<'a> = ((*const i16, usize, usize), &'a [i16], (usize, usize), (*mut i32, usize));
+
+/// The loops over column blocks (of about [`BLOCK_BYTES`] of weights) and row tiles of
+/// `TILE` rows; `tile(a, lda, u, (k, j0, j1), c, ldc, rows)` computes `rows <= TILE` rows.
+///
+/// # Safety
+/// [`gemm_on`]'s bounds.
+#[inline(always)]
+#[allow(clippy::type_complexity)]
+unsafe fn blocks<const TILE: usize>(
+    ((a, rows, lda), u, (k, n16), (c, ldc)): Gemm,
+    tile: impl Fn(*const i16, usize, &[i16], (usize, usize, usize), *mut i32, usize, usize),
+) {
+    let panel = k * NR;
+    let cols = (BLOCK_BYTES / (2 * panel)).max(1) * NR;
+    for j0 in (0..n16).step_by(cols) {
+        let j1 = (j0 + cols).min(n16);
+        for i in (0..rows).step_by(TILE) {
+            // SAFETY: rows i..i + TILE (or to the end) of a and c, and panels j0..j1 of u:
+            // the caller's bounds.
+            unsafe {
+                tile(
+                    a.add(i * lda),
+                    lda,
+                    u,
+                    (k, j0, j1),
+                    c.add(i * ldc),
+                    ldc,
+                    TILE.min(rows - i),
+                )
+            };
+        }
+    }
+}
+
+/// The 512-bit GEMMs' register tiles, over any [`Lanes16`] (the intrinsics, or the tests'
+/// emulation): `rows` (up to [`ROWS_512`]) rows over the panels of columns j0..j1.
+///
+/// # Safety
+/// The CPU runs `V`'s and `madd`'s instructions; the rows and panels are in bounds.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn panels_lanes16<V: Lanes16>(
+    a: *const i16,
+    lda: usize,
+    u: &[i16],
+    cols: (usize, usize, usize),
+    c: *mut i32,
+    ldc: usize,
+    rows: usize,
+    madd: impl Fn(V, V, V) -> V,
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        match rows {
+            12 => panels_lanes16_rows::<V, 12>(a, lda, u, cols, c, ldc, &madd),
+            11 => panels_lanes16_rows::<V, 11>(a, lda, u, cols, c, ldc, &madd),
+            10 => panels_lanes16_rows::<V, 10>(a, lda, u, cols, c, ldc, &madd),
+            9 => panels_lanes16_rows::<V, 9>(a, lda, u, cols, c, ldc, &madd),
+            8 => panels_lanes16_rows::<V, 8>(a, lda, u, cols, c, ldc, &madd),
+            7 => panels_lanes16_rows::<V, 7>(a, lda, u, cols, c, ldc, &madd),
+            6 => panels_lanes16_rows::<V, 6>(a, lda, u, cols, c, ldc, &madd),
+            5 => panels_lanes16_rows::<V, 5>(a, lda, u, cols, c, ldc, &madd),
+            4 => panels_lanes16_rows::<V, 4>(a, lda, u, cols, c, ldc, &madd),
+            3 => panels_lanes16_rows::<V, 3>(a, lda, u, cols, c, ldc, &madd),
+            2 => panels_lanes16_rows::<V, 2>(a, lda, u, cols, c, ldc, &madd),
+            _ => panels_lanes16_rows::<V, 1>(a, lda, u, cols, c, ldc, &madd),
+        }
+    }
+}
+
+/// R rows over the panels of columns j0..j1: per pair of inputs, one vector holds the
+/// whole panel's 16 weight pairs.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn panels_lanes16_rows<V: Lanes16, const R: usize>(
+    a: *const i16,
+    lda: usize,
+    u: &[i16],
+    (k, j0, j1): (usize, usize, usize),
+    c: *mut i32,
+    ldc: usize,
+    madd: &impl Fn(V, V, V) -> V,
+) {
+    for j in (j0..j1).step_by(NR) {
+        // SAFETY: panel j/NR holds k x NR values of u; rows 0..R of a hold k values and of
+        // c j + NR (the caller's bounds); the CPU runs V's instructions.
+        unsafe {
+            let w = u.as_ptr().add(j * k);
+            let mut acc = [V::zero(); R];
+            for kk in 0..k / 2 {
+                let wv = V::load(w.add(kk * 2 * NR).cast());
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    *acc = madd(*acc, V::splat(a.add(r * lda + 2 * kk).cast()), wv);
+                }
+            }
+            for (r, acc) in acc.iter().enumerate() {
+                acc.store(c.add(r * ldc + j));
+            }
+        }
+    }
+}
+
+/// The SIMD point GEMMs: one body per register width, instantiated per instruction set with its
+/// multiply-accumulate `madd(acc, a pair broadcast, weight pairs)`.
 #[cfg(target_arch = "x86_64")]
-mod avx2 {
-    use super::{BLOCK_BYTES, NR};
+mod x86 {
+    use super::{NR, ROWS_512, blocks, panels_lanes16};
     use std::arch::x86_64::*;
 
-    /// Pixels per register tile: 6 x 2 accumulators, 2 weight vectors, a broadcast.
-    const TILE_ROWS: usize = 6;
+    /// Pixels per register tile at 256 bits: 6 x 2 accumulators, 2 weight vectors, a broadcast.
+    const ROWS_256: usize = 6;
 
-    /// `c[r] = a[r] · U` for `rows` rows of `a` (k i16 each, lda apart) into rows of `c` (n16
-    /// s32, ldc apart), U one point's panels (k x n16 in [`super::Int8Winograd::index`]'s order).
+    /// # Safety
+    /// The CPU has AVX2; [`super::gemm_on`]'s bounds.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn gemm_avx2(a: (*const i16, usize, usize), u: &[i16], kn: (usize, usize), c: (*mut i32, usize)) {
+        let madd = |acc, a, w| _mm256_add_epi32(acc, _mm256_madd_epi16(a, w));
+        // SAFETY: the caller's contract.
+        unsafe {
+            blocks::<ROWS_256>((a, u, kn, c), |a, lda, u, cols, c, ldc, rows| {
+                panels256(a, lda, u, cols, c, ldc, rows, madd)
+            })
+        }
+    }
+
+    /// # Safety
+    /// The CPU has AVX2 and AVX-VNNI; [`super::gemm_on`]'s bounds.
+    #[target_feature(enable = "avx2,avxvnni")]
+    pub(super) unsafe fn gemm_avx_vnni(
+        a: (*const i16, usize, usize),
+        u: &[i16],
+        kn: (usize, usize),
+        c: (*mut i32, usize),
+    ) {
+        let madd = |acc, a, w| _mm256_dpwssd_avx_epi32(acc, a, w);
+        // SAFETY: the caller's contract.
+        unsafe {
+            blocks::<ROWS_256>((a, u, kn, c), |a, lda, u, cols, c, ldc, rows| {
+                panels256(a, lda, u, cols, c, ldc, rows, madd)
+            })
+        }
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F and BW; [`super::gemm_on`]'s bounds.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) unsafe fn gemm_avx512_bw(
+        a: (*const i16, usize, usize),
+        u: &[i16],
+        kn: (usize, usize),
+        c: (*mut i32, usize),
+    ) {
+        let madd = |acc, a, w| _mm512_add_epi32(acc, _mm512_madd_epi16(a, w));
+        // SAFETY: the caller's contract.
+        unsafe {
+            blocks::<ROWS_512>((a, u, kn, c), |a, lda, u, cols, c, ldc, rows| {
+                panels_lanes16::<__m512i>(a, lda, u, cols, c, ldc, rows, madd)
+            })
+        }
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F, BW and VNNI; [`super::gemm_on`]'s bounds.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    pub(super) unsafe fn gemm_avx512_vnni(
+        a: (*const i16, usize, usize),
+        u: &[i16],
+        kn: (usize, usize),
+        c: (*mut i32, usize),
+    ) {
+        let madd = |acc, a, w| _mm512_dpwssd_epi32(acc, a, w);
+        // SAFETY: the caller's contract.
+        unsafe {
+            blocks::<ROWS_512>((a, u, kn, c), |a, lda, u, cols, c, ldc, rows| {
+                panels_lanes16::<__m512i>(a, lda, u, cols, c, ldc, rows, madd)
+            })
+        }
+    }
+
+    /// `rows` (up to [`ROWS_256`]) rows over the panels of columns j0..j1, the register tile's
+    /// height fixed at compile time for each.
     ///
     /// # Safety
-    /// The CPU has AVX2; `a` and `c` hold those rows, `u` k x n16 values, k is even.
-    #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn gemm(
-        (a, rows, lda): (*const i16, usize, usize),
+    /// The CPU runs `madd`'s instructions and has AVX2; the rows and panels are in bounds.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn panels256(
+        a: *const i16,
+        lda: usize,
         u: &[i16],
-        (k, n16): (usize, usize),
-        (c, ldc): (*mut i32, usize),
+        cols: (usize, usize, usize),
+        c: *mut i32,
+        ldc: usize,
+        rows: usize,
+        madd: impl Fn(__m256i, __m256i, __m256i) -> __m256i,
     ) {
-        debug_assert!(u.len() == k * n16 && k.is_multiple_of(2) && n16.is_multiple_of(NR));
-        let panel = k * NR;
-        let cols = (BLOCK_BYTES / (2 * panel)).max(1) * NR;
-        for j0 in (0..n16).step_by(cols) {
-            let j1 = (j0 + cols).min(n16);
-            let mut i = 0;
-            // SAFETY: rows i..i + R of a and c, and panels j0..j1 of u: the caller's bounds.
-            unsafe {
-                while i + TILE_ROWS <= rows {
-                    panels::<TILE_ROWS>(a.add(i * lda), lda, u, (k, j0, j1), c.add(i * ldc), ldc);
-                    i += TILE_ROWS;
-                }
-                let (a, c) = (a.add(i * lda), c.add(i * ldc));
-                match rows - i {
-                    5 => panels::<5>(a, lda, u, (k, j0, j1), c, ldc),
-                    4 => panels::<4>(a, lda, u, (k, j0, j1), c, ldc),
-                    3 => panels::<3>(a, lda, u, (k, j0, j1), c, ldc),
-                    2 => panels::<2>(a, lda, u, (k, j0, j1), c, ldc),
-                    1 => panels::<1>(a, lda, u, (k, j0, j1), c, ldc),
-                    _ => {}
-                }
+        // SAFETY: the caller's contract.
+        unsafe {
+            match rows {
+                6 => panels256_rows::<6>(a, lda, u, cols, c, ldc, &madd),
+                5 => panels256_rows::<5>(a, lda, u, cols, c, ldc, &madd),
+                4 => panels256_rows::<4>(a, lda, u, cols, c, ldc, &madd),
+                3 => panels256_rows::<3>(a, lda, u, cols, c, ldc, &madd),
+                2 => panels256_rows::<2>(a, lda, u, cols, c, ldc, &madd),
+                _ => panels256_rows::<1>(a, lda, u, cols, c, ldc, &madd),
             }
         }
     }
 
-    /// R rows over the panels of columns j0..j1, each over the whole reduction.
+    /// R rows over the panels of columns j0..j1, each over the whole reduction: per pair of
+    /// inputs, two vectors of 8 channels' weight pairs.
     #[inline(always)]
-    unsafe fn panels<const R: usize>(
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn panels256_rows<const R: usize>(
         a: *const i16,
         lda: usize,
         u: &[i16],
         (k, j0, j1): (usize, usize, usize),
         c: *mut i32,
         ldc: usize,
+        madd: &impl Fn(__m256i, __m256i, __m256i) -> __m256i,
     ) {
         for j in (j0..j1).step_by(NR) {
             // SAFETY: panel j/NR holds k x NR values of u; rows 0..R of a hold k values and of
-            // c j + NR (the caller's bounds).
+            // c j + NR (the caller's bounds); the CPU has AVX2.
             unsafe {
                 let w = u.as_ptr().add(j * k);
                 let mut acc = [[_mm256_setzero_si256(); 2]; R];
                 for kk in 0..k / 2 {
-                    let w0 = _mm256_loadu_si256(w.add(kk * 2 * NR) as *const __m256i);
-                    let w1 = _mm256_loadu_si256(w.add(kk * 2 * NR + NR) as *const __m256i);
+                    let w0 = _mm256_loadu_si256(w.add(kk * 2 * NR).cast());
+                    let w1 = _mm256_loadu_si256(w.add(kk * 2 * NR + NR).cast());
                     for (r, acc) in acc.iter_mut().enumerate() {
                         let pair = (a.add(r * lda + 2 * kk) as *const i32).read_unaligned();
                         let av = _mm256_set1_epi32(pair);
-                        acc[0] = _mm256_add_epi32(acc[0], _mm256_madd_epi16(av, w0));
-                        acc[1] = _mm256_add_epi32(acc[1], _mm256_madd_epi16(av, w1));
+                        acc[0] = madd(acc[0], av, w0);
+                        acc[1] = madd(acc[1], av, w1);
                     }
                 }
                 for (r, acc) in acc.iter().enumerate() {
@@ -473,6 +676,60 @@ crate::simd::multiversion! {
                     }
                 }
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::quant::lanes::Emulated;
+
+    fn values(n: usize, seed: u64, max: i32) -> Vec<i16> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((s >> 33) as i64 % (2 * max as i64 + 1) - max as i64) as i16
+            })
+            .collect()
+    }
+
+    /// Every path this CPU runs gives the portable GEMM's values: row counts around each
+    /// register tile's height, several column blocks, and a reduction long enough at the
+    /// transforms' extremes (|V| = 1020, |U| = 567) that the sums wrap.
+    #[test]
+    fn point_gemms_equal_the_integer_definition() {
+        crate::quant::tests::log_cpu();
+        for (rows, k, n16, extreme) in [(29, 74, 48, false), (13, 8, 16, false), (3, 7600, 48, true)] {
+            let (a, u) = if extreme {
+                (vec![1020i16; rows * k], vec![567i16; k * n16])
+            } else {
+                (values(rows * k, 5 + rows as u64, 1020), values(k * n16, 9, 567))
+            };
+            let mut want = vec![0i32; rows * n16];
+            // SAFETY: a holds rows x k, u k x n16, want rows x n16; k is even.
+            unsafe { gemm_portable((a.as_ptr(), rows, k), &u, (k, n16), (want.as_mut_ptr(), n16)) };
+            if extreme {
+                let exact = 1020i64 * 567 * k as i64;
+                assert!(exact > i32::MAX as i64 && want[0] == exact as i32, "the sums wrap");
+            }
+            for isa in Isa::available() {
+                let mut got = vec![0i32; rows * n16];
+                // SAFETY: as above; the path is one this CPU runs.
+                unsafe { gemm_on(isa, (a.as_ptr(), rows, k), &u, (k, n16), (got.as_mut_ptr(), n16)) };
+                assert!(got == want, "{isa:?}: {rows} x {k} x {n16}");
+            }
+            // The AVX-512 GEMMs' loops on any CPU, over emulated lanes.
+            let mut got = vec![0i32; rows * n16];
+            let gemm = ((a.as_ptr(), rows, k), &u[..], (k, n16), (got.as_mut_ptr(), n16));
+            // SAFETY: as above; the emulation runs anywhere.
+            unsafe {
+                blocks::<ROWS_512>(gemm, |a, lda, u, cols, c, ldc, rows| {
+                    panels_lanes16::<Emulated>(a, lda, u, cols, c, ldc, rows, Emulated::dpwssd)
+                })
+            };
+            assert!(got == want, "emulated 512-bit: {rows} x {k} x {n16}");
         }
     }
 }
