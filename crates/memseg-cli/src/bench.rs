@@ -70,14 +70,16 @@ pub struct BenchArgs {
 }
 
 /// The CPU's model and the vector extensions the kernels dispatch on, e.g. "AMD EPYC (AVX2, FMA;
-/// no AVX-512)", for benchmark reports: figures from different CPUs are not comparable.
+/// no AVX-512, no VNNI)", for benchmark reports: figures from different CPUs are not comparable.
 pub(crate) fn cpu_description() -> String {
     static DESCRIPTION: std::sync::OnceLock<String> = std::sync::OnceLock::new();
-    DESCRIPTION.get_or_init(read_cpu_description).clone()
+    DESCRIPTION
+        .get_or_init(|| describe_cpu(&std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default()))
+        .clone()
 }
 
-fn read_cpu_description() -> String {
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+/// [`cpu_description`] from the text of `/proc/cpuinfo` (its first processor).
+fn describe_cpu(info: &str) -> String {
     let field = |name: &str| {
         info.lines()
             .find(|l| l.split(':').next().is_some_and(|k| k.trim() == name))
@@ -90,19 +92,36 @@ fn read_cpu_description() -> String {
         .split_whitespace()
         .map(str::to_string)
         .collect();
-    let has = |f: &str| flags.iter().any(|x| x == f);
-    let mut isa: Vec<&str> = [("avx512f", "AVX-512"), ("avx2", "AVX2"), ("fma", "FMA")]
-        .into_iter()
-        .filter(|(flag, _)| has(flag))
-        .map(|(_, name)| name)
-        .collect();
     if flags.is_empty() {
         return model;
     }
-    if !has("avx512f") {
-        isa.push("no AVX-512");
+    let has = |f: &str| flags.iter().any(|x| x == f);
+    let mut isa: Vec<&str> = [
+        ("avx512f", "AVX-512"),
+        ("avx512_vnni", "AVX-512 VNNI"),
+        ("avx2", "AVX2"),
+        ("avx_vnni", "AVX-VNNI"),
+        ("fma", "FMA"),
+    ]
+    .into_iter()
+    .filter(|(flag, _)| has(flag))
+    .map(|(_, name)| name)
+    .collect();
+    let missing: Vec<&str> = [
+        (!has("avx512f"), "no AVX-512"),
+        (!has("avx512_vnni") && !has("avx_vnni"), "no VNNI"),
+    ]
+    .into_iter()
+    .filter(|(absent, _)| *absent)
+    .map(|(_, name)| name)
+    .collect();
+    if missing.is_empty() {
+        return format!("{model} ({})", isa.join(", "));
     }
-    format!("{model} ({})", isa.join(", ").replacen(", no", "; no", 1))
+    if isa.is_empty() {
+        isa.push("SSE2");
+    }
+    format!("{model} ({}; {})", isa.join(", "), missing.join(", "))
 }
 
 /// Peak resident set size of this process so far, in bytes (Linux).
@@ -900,5 +919,43 @@ fn print_tables(s: &Setup, rows: &[Row], threads: usize) {
             }
             Row::Latency(_) => {}
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::describe_cpu;
+
+    fn cpuinfo(model: &str, flags: &str) -> String {
+        format!("processor\t: 0\nmodel name\t: {model}\nflags\t\t: {flags}\n\nprocessor\t: 1\nflags\t\t: sse2\n")
+    }
+
+    #[test]
+    fn the_cpu_description_names_the_paths_the_kernels_dispatch_on() {
+        let zen1 = cpuinfo("AMD EPYC", "fpu sse2 avx fma avx2 bmi2");
+        assert_eq!(describe_cpu(&zen1), "AMD EPYC (AVX2, FMA; no AVX-512, no VNNI)");
+        let alder = cpuinfo("12th Gen Intel(R) Core(TM) i7-1265U", "sse2 avx2 fma avx_vnni");
+        assert_eq!(
+            describe_cpu(&alder),
+            "12th Gen Intel(R) Core(TM) i7-1265U (AVX2, AVX-VNNI, FMA; no AVX-512)"
+        );
+        let ice = cpuinfo(
+            "Intel(R) Xeon(R) Platinum 8375C",
+            "avx2 fma avx512f avx512bw avx512_vnni",
+        );
+        assert_eq!(
+            describe_cpu(&ice),
+            "Intel(R) Xeon(R) Platinum 8375C (AVX-512, AVX-512 VNNI, AVX2, FMA)"
+        );
+        let skx = cpuinfo("Intel(R) Xeon(R) Gold 6148", "avx2 fma avx512f avx512bw");
+        assert_eq!(
+            describe_cpu(&skx),
+            "Intel(R) Xeon(R) Gold 6148 (AVX-512, AVX2, FMA; no VNNI)"
+        );
+        assert_eq!(
+            describe_cpu(&cpuinfo("Old", "fpu sse2")),
+            "Old (SSE2; no AVX-512, no VNNI)"
+        );
+        assert_eq!(describe_cpu("model name\t: Bare\n"), "Bare");
     }
 }
