@@ -313,77 +313,50 @@ mod x86 {
     use super::{MR, NR, RowJob, Tile, row_body, tile_lanes16};
     use std::arch::x86_64::*;
 
-    /// # Safety
-    /// The CPU has AVX2, and the row's reads and writes are in bounds (`run_row`'s contract).
-    #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn row_avx2(job: &RowJob, out: *mut f32) {
-        // SAFETY: every tile of the row lies within the bounds run_row checked.
-        unsafe { row_body(job, out, |t, acc| dot_avx2(t, acc)) };
+    /// One path: `$row` (a row job) and `$dot` (a tile), compiled for `$features`, running
+    /// `$tile` with the multiply-accumulate `madd(acc, four u8 in every lane, weights)`.
+    macro_rules! int8_path {
+        ($row:ident, $dot:ident, $features:literal, $tile:expr, $madd:expr) => {
+            /// # Safety
+            /// The CPU has the features named, and the row's reads and writes are in bounds
+            /// (`run_row`'s contract).
+            #[target_feature(enable = $features)]
+            pub(super) unsafe fn $row(job: &RowJob, out: *mut f32) {
+                // SAFETY: every tile of the row lies within the bounds run_row checked.
+                unsafe { row_body(job, out, |t, acc| $dot(t, acc)) };
+            }
+
+            /// # Safety
+            /// The CPU has the features named, and the tile's reads are in bounds.
+            #[inline]
+            #[target_feature(enable = $features)]
+            pub(super) unsafe fn $dot(t: &Tile, out: &mut [[i32; NR]; MR]) {
+                // SAFETY: the caller's contract.
+                unsafe { $tile(t, out, $madd) }
+            }
+        };
     }
 
-    /// # Safety
-    /// The CPU has AVX2, and the tile's reads are in bounds.
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn dot_avx2(t: &Tile, out: &mut [[i32; NR]; MR]) {
-        let ones = _mm256_set1_epi16(1);
-        let madd = |acc, a, w| _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(a, w), ones));
-        // SAFETY: the caller's contract.
-        unsafe { tile256(t, out, madd) }
-    }
-
-    /// # Safety
-    /// The CPU has AVX2 and AVX-VNNI, and the row's reads and writes are in bounds.
-    #[target_feature(enable = "avx2,avxvnni")]
-    pub(super) unsafe fn row_avx_vnni(job: &RowJob, out: *mut f32) {
-        // SAFETY: every tile of the row lies within the bounds run_row checked.
-        unsafe { row_body(job, out, |t, acc| dot_avx_vnni(t, acc)) };
-    }
-
-    /// # Safety
-    /// The CPU has AVX2 and AVX-VNNI, and the tile's reads are in bounds.
-    #[inline]
-    #[target_feature(enable = "avx2,avxvnni")]
-    pub(super) unsafe fn dot_avx_vnni(t: &Tile, out: &mut [[i32; NR]; MR]) {
-        // SAFETY: the caller's contract.
-        unsafe { tile256(t, out, |acc, a, w| _mm256_dpbusd_avx_epi32(acc, a, w)) }
-    }
-
-    /// # Safety
-    /// The CPU has AVX-512F and BW, and the row's reads and writes are in bounds.
-    #[target_feature(enable = "avx512f,avx512bw")]
-    pub(super) unsafe fn row_avx512_bw(job: &RowJob, out: *mut f32) {
-        // SAFETY: every tile of the row lies within the bounds run_row checked.
-        unsafe { row_body(job, out, |t, acc| dot_avx512_bw(t, acc)) };
-    }
-
-    /// # Safety
-    /// The CPU has AVX-512F and BW, and the tile's reads are in bounds.
-    #[inline]
-    #[target_feature(enable = "avx512f,avx512bw")]
-    pub(super) unsafe fn dot_avx512_bw(t: &Tile, out: &mut [[i32; NR]; MR]) {
-        let ones = _mm512_set1_epi16(1);
-        let madd = |acc, a, w| _mm512_add_epi32(acc, _mm512_madd_epi16(_mm512_maddubs_epi16(a, w), ones));
-        // SAFETY: the caller's contract.
-        unsafe { tile_lanes16::<__m512i>(t, out, madd) }
-    }
-
-    /// # Safety
-    /// The CPU has AVX-512F, BW and VNNI, and the row's reads and writes are in bounds.
-    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    pub(super) unsafe fn row_avx512_vnni(job: &RowJob, out: *mut f32) {
-        // SAFETY: every tile of the row lies within the bounds run_row checked.
-        unsafe { row_body(job, out, |t, acc| dot_avx512_vnni(t, acc)) };
-    }
-
-    /// # Safety
-    /// The CPU has AVX-512F, BW and VNNI, and the tile's reads are in bounds.
-    #[inline]
-    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    pub(super) unsafe fn dot_avx512_vnni(t: &Tile, out: &mut [[i32; NR]; MR]) {
-        // SAFETY: the caller's contract.
-        unsafe { tile_lanes16::<__m512i>(t, out, |acc, a, w| _mm512_dpbusd_epi32(acc, a, w)) }
-    }
+    int8_path!(row_avx2, dot_avx2, "avx2", tile256, |acc, a, w| {
+        _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(a, w), _mm256_set1_epi16(1)))
+    });
+    int8_path!(row_avx_vnni, dot_avx_vnni, "avx2,avxvnni", tile256, |acc, a, w| {
+        _mm256_dpbusd_avx_epi32(acc, a, w)
+    });
+    int8_path!(
+        row_avx512_bw,
+        dot_avx512_bw,
+        "avx512f,avx512bw",
+        tile_lanes16::<__m512i>,
+        |acc, a, w| { _mm512_add_epi32(acc, _mm512_madd_epi16(_mm512_maddubs_epi16(a, w), _mm512_set1_epi16(1))) }
+    );
+    int8_path!(
+        row_avx512_vnni,
+        dot_avx512_vnni,
+        "avx512f,avx512bw,avx512vnni",
+        tile_lanes16::<__m512i>,
+        |acc, a, w| { _mm512_dpbusd_epi32(acc, a, w) }
+    );
 
     /// # Safety
     /// The CPU runs `madd`'s instructions, and the tile's reads are in bounds.

@@ -421,72 +421,50 @@ mod x86 {
     /// Pixels per register tile at 256 bits: 6 x 2 accumulators, 2 weight vectors, a broadcast.
     const ROWS_256: usize = 6;
 
-    /// # Safety
-    /// The CPU has AVX2; [`super::gemm_on`]'s bounds.
-    #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn gemm_avx2(a: (*const i16, usize, usize), u: &[i16], kn: (usize, usize), c: (*mut i32, usize)) {
-        let madd = |acc, a, w| _mm256_add_epi32(acc, _mm256_madd_epi16(a, w));
-        // SAFETY: the caller's contract.
-        unsafe {
-            blocks::<ROWS_256>((a, u, kn, c), |a, lda, u, cols, c, ldc, rows| {
-                panels256(a, lda, u, cols, c, ldc, rows, madd)
-            })
-        }
+    /// One path's GEMM: `$name`, compiled for `$features`, running [`super::blocks`] of `$rows`
+    /// rows with `$tile` and the multiply-accumulate `$madd`.
+    macro_rules! gemm_path {
+        ($name:ident, $features:literal, $rows:expr, $tile:expr, $madd:expr) => {
+            /// # Safety
+            /// The CPU has the features named; [`super::gemm_on`]'s bounds.
+            #[target_feature(enable = $features)]
+            pub(super) unsafe fn $name(
+                a: (*const i16, usize, usize),
+                u: &[i16],
+                kn: (usize, usize),
+                c: (*mut i32, usize),
+            ) {
+                let madd = $madd;
+                // SAFETY: the caller's contract.
+                unsafe {
+                    blocks::<{ $rows }>((a, u, kn, c), |a, lda, u, cols, c, ldc, rows| {
+                        $tile(a, lda, u, cols, c, ldc, rows, madd)
+                    })
+                }
+            }
+        };
     }
 
-    /// # Safety
-    /// The CPU has AVX2 and AVX-VNNI; [`super::gemm_on`]'s bounds.
-    #[target_feature(enable = "avx2,avxvnni")]
-    pub(super) unsafe fn gemm_avx_vnni(
-        a: (*const i16, usize, usize),
-        u: &[i16],
-        kn: (usize, usize),
-        c: (*mut i32, usize),
-    ) {
-        let madd = |acc, a, w| _mm256_dpwssd_avx_epi32(acc, a, w);
-        // SAFETY: the caller's contract.
-        unsafe {
-            blocks::<ROWS_256>((a, u, kn, c), |a, lda, u, cols, c, ldc, rows| {
-                panels256(a, lda, u, cols, c, ldc, rows, madd)
-            })
-        }
-    }
-
-    /// # Safety
-    /// The CPU has AVX-512F and BW; [`super::gemm_on`]'s bounds.
-    #[target_feature(enable = "avx512f,avx512bw")]
-    pub(super) unsafe fn gemm_avx512_bw(
-        a: (*const i16, usize, usize),
-        u: &[i16],
-        kn: (usize, usize),
-        c: (*mut i32, usize),
-    ) {
-        let madd = |acc, a, w| _mm512_add_epi32(acc, _mm512_madd_epi16(a, w));
-        // SAFETY: the caller's contract.
-        unsafe {
-            blocks::<ROWS_512>((a, u, kn, c), |a, lda, u, cols, c, ldc, rows| {
-                panels_lanes16::<__m512i>(a, lda, u, cols, c, ldc, rows, madd)
-            })
-        }
-    }
-
-    /// # Safety
-    /// The CPU has AVX-512F, BW and VNNI; [`super::gemm_on`]'s bounds.
-    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    pub(super) unsafe fn gemm_avx512_vnni(
-        a: (*const i16, usize, usize),
-        u: &[i16],
-        kn: (usize, usize),
-        c: (*mut i32, usize),
-    ) {
-        let madd = |acc, a, w| _mm512_dpwssd_epi32(acc, a, w);
-        // SAFETY: the caller's contract.
-        unsafe {
-            blocks::<ROWS_512>((a, u, kn, c), |a, lda, u, cols, c, ldc, rows| {
-                panels_lanes16::<__m512i>(a, lda, u, cols, c, ldc, rows, madd)
-            })
-        }
-    }
+    gemm_path!(gemm_avx2, "avx2", ROWS_256, panels256, |acc, a, w| {
+        _mm256_add_epi32(acc, _mm256_madd_epi16(a, w))
+    });
+    gemm_path!(gemm_avx_vnni, "avx2,avxvnni", ROWS_256, panels256, |acc, a, w| {
+        _mm256_dpwssd_avx_epi32(acc, a, w)
+    });
+    gemm_path!(
+        gemm_avx512_bw,
+        "avx512f,avx512bw",
+        ROWS_512,
+        panels_lanes16::<__m512i>,
+        |acc, a, w| { _mm512_add_epi32(acc, _mm512_madd_epi16(a, w)) }
+    );
+    gemm_path!(
+        gemm_avx512_vnni,
+        "avx512f,avx512bw,avx512vnni",
+        ROWS_512,
+        panels_lanes16::<__m512i>,
+        |acc, a, w| { _mm512_dpwssd_epi32(acc, a, w) }
+    );
 
     /// `rows` (up to [`ROWS_256`]) rows over the panels of columns j0..j1, the register tile's
     /// height fixed at compile time for each.
