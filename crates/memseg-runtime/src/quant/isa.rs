@@ -37,13 +37,16 @@ impl Isa {
         }
     }
 
-    /// The widest path this CPU runs (the feature checks are cached by the standard library).
+    /// The widest path this CPU runs, found once: the kernels ask for it per row and per GEMM.
     pub(crate) fn best() -> Isa {
-        Self::ALL
-            .into_iter()
-            .rev()
-            .find(|isa| isa.supported())
-            .unwrap_or(Isa::Portable)
+        static BEST: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+        *BEST.get_or_init(|| {
+            Self::ALL
+                .into_iter()
+                .rev()
+                .find(|isa| isa.supported())
+                .unwrap_or(Isa::Portable)
+        })
     }
 
     /// Every path this CPU runs: the tests check each against the integer definition.

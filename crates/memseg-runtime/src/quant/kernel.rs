@@ -130,19 +130,10 @@ pub(crate) unsafe fn run_row(job: &RowJob, out: *mut f32) {
             && job.weights.block_len >= job.taps.len() * job.groups * NR * 4,
         "int8 row weight bounds"
     );
-    // SAFETY: the reads were checked above, the writes are the caller's contract.
-    unsafe { row_on(Isa::best(), job, out) };
-}
-
-/// [`run_row`] on the path `isa`, which this CPU must support.
-///
-/// # Safety
-/// As for [`run_row`], the bounds checked.
-unsafe fn row_on(isa: Isa, job: &RowJob, out: *mut f32) {
-    assert!(isa.supported(), "int8 path {isa:?} on a CPU without it");
-    // SAFETY: the CPU runs `isa` (asserted just above); the rest is the caller's contract.
+    // SAFETY: the CPU runs the path `Isa::best` picks; the reads were checked above, the
+    // writes are the caller's contract.
     unsafe {
-        match isa {
+        match Isa::best() {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512Vnni => x86::row_avx512_vnni(job, out),
             #[cfg(target_arch = "x86_64")]
