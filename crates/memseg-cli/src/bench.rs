@@ -78,6 +78,11 @@ pub(crate) fn cpu_description() -> String {
         .clone()
 }
 
+/// The kernel path of memseg's int8 engine, for its rows.
+fn int8_kernels(engine: &str) -> Option<&'static str> {
+    (engine == "int8").then(|| memseg_runtime::quant::Isa::in_use().name())
+}
+
 /// [`cpu_description`] from the text of `/proc/cpuinfo` (its first processor).
 fn describe_cpu(info: &str) -> String {
     let field = |name: &str| {
@@ -304,6 +309,9 @@ struct LatencyRow {
     threads: usize,
     /// The host CPU's model and vector extensions.
     cpu: String,
+    /// The int8 engine's kernel path (`MEMSEG_INT8_ISA`, else the widest the CPU has).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    int8_kernels: Option<&'static str>,
     /// With `--duration`: the sustained run's tail and drift.
     #[serde(skip_serializing_if = "Option::is_none")]
     sustained: Option<Box<crate::sustained::Sustained>>,
@@ -412,6 +420,7 @@ impl<'a> Turn<'a> {
                 None,
             ),
         };
+        let int8_kernels = int8_kernels(&self.engine);
         Ok(LatencyRow {
             kind: "interleaved",
             model: self.model,
@@ -429,6 +438,7 @@ impl<'a> Turn<'a> {
             round_medians_ms: Some(round_medians.iter().map(|t| t * 1e3).collect()),
             threads,
             cpu: cpu_description(),
+            int8_kernels,
             sustained: None,
             memory_read_ms: None,
         })
@@ -607,6 +617,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 round_medians_ms: None,
                 threads,
                 cpu: cpu_description(),
+                int8_kernels: int8_kernels(engine),
                 sustained,
                 memory_read_ms,
             }));
@@ -833,8 +844,14 @@ fn print_tables(s: &Setup, rows: &[Row], threads: usize) {
         Some(d) => format!("forwards back to back for {d} s"),
         None => format!("{} timed forwards", a.iters),
     };
+    let int8 = rows
+        .iter()
+        .filter_map(|r| r.latency("alone"))
+        .find_map(|r| r.int8_kernels)
+        .map(|path| format!(", int8 kernels {path}"))
+        .unwrap_or_default();
     println!(
-        "{}, batch 1, 3x{h}x{w}, {} warm-up + {timed}, {threads} threads",
+        "{}, batch 1, 3x{h}x{w}, {} warm-up + {timed}, {threads} threads{int8}",
         cpu_description(),
         a.warmup,
     );

@@ -3,18 +3,29 @@
 
 use anyhow::{Result, anyhow};
 use memseg_runtime::WinogradPolicy;
+use memseg_runtime::quant::Isa;
 use std::sync::OnceLock;
 
 static WINOGRAD: OnceLock<WinogradPolicy> = OnceLock::new();
 
 /// Reads the environment: `MEMSEG_WINOGRAD` = `auto` (the default), `f4`, `f2` or `off`, the
-/// fast runtime's Winograd policy (docs/runtime.md), and `MEMSEG_RUNTIME_PROFILE`.
+/// fast runtime's Winograd policy (docs/runtime.md), `MEMSEG_INT8_ISA` = `auto` (the default:
+/// the widest the CPU has) or one int8 kernel path (`avx512-vnni`, `avx512bw`, `avx-vnni`,
+/// `avx2`, `portable`), and `MEMSEG_RUNTIME_PROFILE`.
 pub fn init() -> Result<()> {
     let winograd = match std::env::var("MEMSEG_WINOGRAD") {
         Err(_) => WinogradPolicy::Auto,
         Ok(v) => v.parse().map_err(|e| anyhow!("MEMSEG_WINOGRAD={e}"))?,
     };
     let _ = WINOGRAD.set(winograd);
+    match std::env::var("MEMSEG_INT8_ISA") {
+        Err(_) => {}
+        Ok(v) if v == "auto" => {}
+        Ok(v) => {
+            let isa: Isa = v.parse().map_err(|e| anyhow!("MEMSEG_INT8_ISA: {e}"))?;
+            isa.choose().map_err(|e| anyhow!("MEMSEG_INT8_ISA={v}: {e}"))?;
+        }
+    }
     // `MEMSEG_RUNTIME_PROFILE` (any value): the fast runtime times its operators and `bench`
     // prints the table.
     if std::env::var_os("MEMSEG_RUNTIME_PROFILE").is_some() {

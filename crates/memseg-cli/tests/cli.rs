@@ -1822,6 +1822,38 @@ fn bench_duration_refuses_bad_values_and_peers() {
     assert_clean_failure(&with(&["--plot", "x.png"]), &["--plot", "--duration"]);
 }
 
+/// `MEMSEG_INT8_ISA` picks the int8 engine's kernel path, which the benchmark's rows name; a
+/// path that does not exist, or that this CPU lacks, is one clear error before any work.
+#[test]
+fn the_int8_kernel_path_is_chosen_by_the_environment() {
+    let bench = |isa: &str| {
+        Command::new(env!("CARGO_BIN_EXE_memseg"))
+            .args(["bench", "--model", "mobilenetv2-os16-upsampling", "--input", "32x32"])
+            .args(["--engine", "int8", "--warmup", "0", "--iters", "1", "--json"])
+            .env("MEMSEG_INT8_ISA", isa)
+            .env("MEMSEG_LOG", "warn")
+            .output()
+            .unwrap()
+    };
+    let out = bench("portable");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rows: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 2, "both variants: {stdout}");
+    for r in rows {
+        assert_eq!(r["int8_kernels"], "portable", "{r}");
+    }
+    let out = bench("avx9");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("MEMSEG_INT8_ISA") && err.contains("\"avx9\"") && err.contains("avx512-vnni"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked") && out.stdout.is_empty(), "{err}");
+}
+
 /// A bad `MEMSEG_WINOGRAD` is one clear error at start-up, before any work, never a panic.
 #[test]
 fn a_bad_winograd_policy_is_an_error_before_any_work() {

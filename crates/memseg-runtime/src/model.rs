@@ -458,10 +458,16 @@ impl FastModel {
 
     /// Switches every convolution with a range in `calibration` to int8. The model must be
     /// compiled with [`WinogradPolicy::Off`] (see [`Self::compile_int8`]). `winograd`:
-    /// [`WinogradPolicy::Off`] runs every int8 convolution on the direct kernel, any other
-    /// policy the stride-1 3x3 ones wide enough as int8 Winograd F(2x2) (the same outputs,
-    /// bit for bit).
+    /// [`WinogradPolicy::Off`] runs every int8 convolution on the direct kernel,
+    /// [`WinogradPolicy::F2`] and [`WinogradPolicy::F4`] the stride-1 3x3 ones wide enough as
+    /// int8 Winograd F(2x2) (the same outputs, bit for bit), and [`WinogradPolicy::Auto`] does
+    /// so only where the int8 kernels' path makes it pay ([`quant::Isa::winograd_pays`]).
     pub fn apply_calibration(&mut self, calibration: &Calibration, winograd: WinogradPolicy) -> Result<(), String> {
+        let int8_winograd = match winograd {
+            WinogradPolicy::Off => false,
+            WinogradPolicy::F2 | WinogradPolicy::F4 => true,
+            WinogradPolicy::Auto => quant::Isa::in_use().winograd_pays(),
+        };
         let mut convs = self.convs_mut();
         if convs.len() != calibration.ranges.len() {
             return Err(format!(
@@ -478,7 +484,7 @@ impl FastModel {
             if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
                 return Err(format!("convolution {i}: bad range [{lo}, {hi}]"));
             }
-            c.quantize(ActQuant::from_range(lo, hi), winograd != WinogradPolicy::Off);
+            c.quantize(ActQuant::from_range(lo, hi), int8_winograd);
         }
         Ok(())
     }

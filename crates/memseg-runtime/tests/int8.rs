@@ -28,8 +28,8 @@ fn model(name: &str) -> Segmentor {
     fill_by_formula(Segmentor::new(spec, &options, &Device::flex()))
 }
 
-/// (f32 runtime, int8 runtime calibrated on two inputs other than the test input, the same
-/// int8 network on the direct kernel only).
+/// (f32 runtime, int8 runtime calibrated on two inputs other than the test input with int8
+/// Winograd wherever it applies, the same int8 network on the direct kernel only).
 fn pair(name: &str, (h, w): (usize, usize)) -> (FastModel, FastModel, FastModel) {
     let m = model(name);
     let f32 = FastModel::compile_with(&m, WinogradPolicy::Off);
@@ -37,7 +37,7 @@ fn pair(name: &str, (h, w): (usize, usize)) -> (FastModel, FastModel, FastModel)
     let calibration = q.calibrate([&input(1, h, w, 1.0), &input(1, h, w, 2.0)]);
     assert_eq!(calibration.images, 2);
     let mut direct = FastModel::compile_with(&m, WinogradPolicy::Off);
-    q.apply_calibration(&calibration, WinogradPolicy::Auto).unwrap();
+    q.apply_calibration(&calibration, WinogradPolicy::F2).unwrap();
     direct.apply_calibration(&calibration, WinogradPolicy::Off).unwrap();
     (f32, q, direct)
 }

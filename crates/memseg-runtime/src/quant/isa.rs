@@ -3,10 +3,17 @@
 //! AVX-VNNI (Alder Lake and later cores without AVX-512) with `vpdpbusd`/`vpdpwssd` on 256 bits,
 //! AVX-512BW with the AVX2 sequence on 512 bits, AVX-512 VNNI (Cascade Lake, Ice Lake and
 //! later, Zen 4 and later) with `vpdpbusd`/`vpdpwssd` on 512 bits.
+//!
+//! The widest path the CPU runs is taken unless [`Isa::choose`] picked another first (the CLI's
+//! `MEMSEG_INT8_ISA`), so that the paths can be timed against each other on one machine.
+
+use std::fmt;
+use std::str::FromStr;
+use std::sync::OnceLock;
 
 /// An int8 kernel path, narrowest first.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
-pub(crate) enum Isa {
+pub enum Isa {
     /// Plain integer arithmetic: any CPU.
     Portable,
     Avx2,
@@ -15,11 +22,25 @@ pub(crate) enum Isa {
     Avx512Vnni,
 }
 
+/// The path every int8 kernel of this process runs, fixed at its first use.
+static IN_USE: OnceLock<Isa> = OnceLock::new();
+
 impl Isa {
-    const ALL: [Isa; 5] = [Isa::Portable, Isa::Avx2, Isa::AvxVnni, Isa::Avx512Bw, Isa::Avx512Vnni];
+    pub const ALL: [Isa; 5] = [Isa::Portable, Isa::Avx2, Isa::AvxVnni, Isa::Avx512Bw, Isa::Avx512Vnni];
+
+    /// The name `MEMSEG_INT8_ISA` takes and the benchmark prints.
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Portable => "portable",
+            Isa::Avx2 => "avx2",
+            Isa::AvxVnni => "avx-vnni",
+            Isa::Avx512Bw => "avx512bw",
+            Isa::Avx512Vnni => "avx512-vnni",
+        }
+    }
 
     /// Whether this CPU (and its operating system) runs the path.
-    pub(crate) fn supported(self) -> bool {
+    pub fn supported(self) -> bool {
         #[cfg(target_arch = "x86_64")]
         {
             use std::arch::is_x86_feature_detected as has;
@@ -37,16 +58,45 @@ impl Isa {
         }
     }
 
-    /// The widest path this CPU runs, found once: the kernels ask for it per row and per GEMM.
-    pub(crate) fn best() -> Isa {
-        static BEST: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
-        *BEST.get_or_init(|| {
-            Self::ALL
-                .into_iter()
-                .rev()
-                .find(|isa| isa.supported())
-                .unwrap_or(Isa::Portable)
-        })
+    /// The widest path this CPU runs.
+    pub fn widest() -> Isa {
+        Self::ALL
+            .into_iter()
+            .rev()
+            .find(|isa| isa.supported())
+            .unwrap_or(Isa::Portable)
+    }
+
+    /// Makes every int8 kernel of this process run `self`. Fails if the CPU lacks it, or if the
+    /// kernels already run another path (the choice is made once, before the first int8
+    /// convolution, and kept: the kernels ask for it per row and per GEMM).
+    pub fn choose(self) -> Result<(), String> {
+        if !self.supported() {
+            let have: Vec<&str> = Self::ALL.into_iter().filter(|i| i.supported()).map(Isa::name).collect();
+            return Err(format!("this CPU has no {self} int8 path (it has {})", have.join(", ")));
+        }
+        match *IN_USE.get_or_init(|| self) {
+            chosen if chosen == self => Ok(()),
+            chosen => Err(format!(
+                "the int8 kernels already run {chosen}; {self} must be chosen before"
+            )),
+        }
+    }
+
+    /// The path the int8 kernels run: the one [`Isa::choose`] picked, else the widest.
+    pub fn in_use() -> Isa {
+        *IN_USE.get_or_init(Self::widest)
+    }
+
+    /// Whether int8 Winograd F(2x2) is faster than the direct kernel on this path (what
+    /// [`crate::WinogradPolicy::Auto`] follows). Its point GEMMs multiply i16 pairs, 2.25x
+    /// fewer products than the direct kernel's u8 x s8 ones but at most half as many per
+    /// instruction, plus the transforms: that pays against AVX2's two-instruction u8 x s8
+    /// sequence and not against the 512-bit or VNNI paths. Measured on a 2-core AMD EPYC (Zen
+    /// 5), ResNet18-DeepLabv3 at 688x512: with Winograd 0.79x the direct kernel's time on AVX2,
+    /// 1.2x on AVX-VNNI, 1.1x on AVX-512BW and 1.3x on AVX-512 VNNI (docs/benchmarks.md).
+    pub fn winograd_pays(self) -> bool {
+        matches!(self, Isa::Portable | Isa::Avx2)
     }
 
     /// Every path this CPU runs: the tests check each against the integer definition.
@@ -56,18 +106,58 @@ impl Isa {
     }
 }
 
+impl fmt::Display for Isa {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Isa {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL.into_iter().find(|isa| isa.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = Self::ALL.into_iter().map(Isa::name).collect();
+            format!("unknown int8 path {s:?} (expected one of {})", names.join(", "))
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn the_best_path_is_the_widest_available() {
+    fn the_default_path_is_the_widest_available() {
         let available = Isa::available();
         eprintln!("int8 paths on this CPU: {available:?}");
         assert_eq!(available.first(), Some(&Isa::Portable));
-        assert_eq!(available.last(), Some(&Isa::best()));
+        assert_eq!(available.last(), Some(&Isa::widest()));
         // A VNNI path implies the plain path of its width.
         assert!(!Isa::Avx512Vnni.supported() || Isa::Avx512Bw.supported());
         assert!(!Isa::AvxVnni.supported() || Isa::Avx2.supported());
+    }
+
+    #[test]
+    fn names_parse_back() {
+        for isa in Isa::ALL {
+            assert_eq!(isa.name().parse::<Isa>(), Ok(isa));
+        }
+        let err = "avx512".parse::<Isa>().unwrap_err();
+        assert!(err.contains("avx512-vnni"), "{err}");
+    }
+
+    #[test]
+    fn a_path_the_cpu_lacks_cannot_be_chosen() {
+        if let Some(missing) = Isa::ALL.into_iter().find(|isa| !isa.supported()) {
+            let err = missing.choose().unwrap_err();
+            assert!(err.contains(missing.name()), "{err}");
+        }
+        // The path in use can always be chosen again; another one no longer can.
+        let in_use = Isa::in_use();
+        assert_eq!(in_use.choose(), Ok(()));
+        if let Some(other) = Isa::available().into_iter().find(|&isa| isa != in_use) {
+            assert!(other.choose().unwrap_err().contains("already run"));
+        }
     }
 }

@@ -52,8 +52,16 @@ impl PackedWeights {
     }
 }
 
-/// The byte offsets of a convolution's taps into the padded u8 input (`c4` bytes per pixel,
-/// `wp` pixels per row) and the groups of four inputs read at each.
+/// One tap of the implicit GEMM: its byte offset into the padded u8 input (from the pixel's
+/// own start) and where its weights begin in a channel block of [`PackedWeights`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Tap {
+    pub(crate) input: usize,
+    pub(crate) weights: usize,
+}
+
+/// The taps of a convolution on the padded u8 input (`c4` bytes per pixel, `wp` pixels per
+/// row) and the groups of four inputs read at each.
 ///
 /// Without dilation, the `k` taps of a kernel row are `c4` bytes apart, i.e. back to back, and
 /// the packed weights hold them in that order too (tap-major, then group): they become one tap
@@ -61,35 +69,70 @@ impl PackedWeights {
 /// less often, which matters most where a tap holds few groups (the 3-channel stems: one).
 #[derive(Debug, PartialEq)]
 pub(crate) struct Taps {
-    pub(crate) offsets: Vec<usize>,
+    pub(crate) taps: Vec<Tap>,
     pub(crate) groups: usize,
+    k: usize,
 }
 
 impl Taps {
     pub(crate) fn new(k: usize, dilation: usize, wp: usize, c4: usize) -> Self {
         let groups = c4 / 4;
-        if dilation == 1 {
-            return Self {
-                offsets: (0..k).map(|ky| ky * wp * c4).collect(),
-                groups: k * groups,
-            };
+        let (positions, groups) = if dilation == 1 {
+            ((0..k).map(|ky| ky * wp * c4).collect::<Vec<_>>(), k * groups)
+        } else {
+            let at = |t: usize| ((t / k) * dilation * wp + (t % k) * dilation) * c4;
+            ((0..k * k).map(at).collect(), groups)
+        };
+        let taps = positions
+            .into_iter()
+            .enumerate()
+            .map(|(i, input)| Tap {
+                input,
+                weights: i * groups * NR * 4,
+            })
+            .collect();
+        Self { taps, groups, k }
+    }
+
+    /// Whether a kernel row's taps are one merged tap (no dilation), so that columns cannot
+    /// be left out one by one.
+    pub(crate) fn merged(&self) -> bool {
+        self.taps.len() == self.k
+    }
+
+    /// The taps of the kernel rows in `rows` and the kernel columns in `cols` (bit `i`: row or
+    /// column `i`; merged taps need every column), and the kernel positions (`ky·k + kx`) they
+    /// cover: the taps that read the input rather than its padding, for outputs whose other
+    /// taps fall in the padding.
+    pub(crate) fn subset(&self, rows: u64, cols: u64) -> (Vec<Tap>, Vec<usize>) {
+        let k = self.k;
+        let all = (1u64 << k) - 1;
+        assert!(!self.merged() || cols & all == all, "merged taps keep every column");
+        let mut taps = Vec::new();
+        let mut positions = Vec::new();
+        for ky in (0..k).filter(|ky| rows >> ky & 1 == 1) {
+            let kxs = (0..k).filter(|kx| cols >> kx & 1 == 1);
+            if self.merged() {
+                taps.push(self.taps[ky]);
+                positions.extend((0..k).map(|kx| ky * k + kx));
+            } else {
+                for kx in kxs {
+                    taps.push(self.taps[ky * k + kx]);
+                    positions.push(ky * k + kx);
+                }
+            }
         }
-        Self {
-            offsets: (0..k * k)
-                .map(|t| ((t / k) * dilation * wp + (t % k) * dilation) * c4)
-                .collect(),
-            groups,
-        }
+        (taps, positions)
     }
 }
 
-/// One tile's inputs: `rows` pixels starting at `a`, `row_step` bytes apart, each reading tap
-/// `t` at byte offset `taps[t]` from its own start; the weights of one channel block.
+/// One tile's inputs: `rows` pixels starting at `a`, `row_step` bytes apart, each reading its
+/// taps ([`Tap`]) from its own start; the weights of one channel block.
 pub(crate) struct Tile<'a> {
     pub(crate) a: &'a [u8],
     pub(crate) row_step: usize,
     pub(crate) rows: usize,
-    pub(crate) taps: &'a [usize],
+    pub(crate) taps: &'a [Tap],
     pub(crate) weights: &'a [i8],
     pub(crate) groups: usize,
 }
@@ -103,13 +146,14 @@ pub(crate) struct RowJob<'a> {
     /// Bytes between consecutive output pixels' inputs (stride x padded channels).
     pub(crate) pixel_step: usize,
     pub(crate) ow: usize,
-    pub(crate) taps: &'a [usize],
+    pub(crate) taps: &'a [Tap],
     /// Groups of four inputs read at each tap: the weights' own, or a multiple of it where
     /// consecutive taps lie back to back in the input (see [`Taps`]).
     pub(crate) groups: usize,
     pub(crate) weights: &'a PackedWeights,
     pub(crate) blocks: std::ops::Range<usize>,
     pub(crate) cout: usize,
+    /// Per output channel: the zero point's share of the sum over `taps`.
     pub(crate) offset: &'a [i32],
     pub(crate) multiplier: &'a [f32],
     pub(crate) bias: &'a [f32],
@@ -122,18 +166,18 @@ pub(crate) struct RowJob<'a> {
 /// `out` points to `ow x cout` writable floats whose channels of `job.blocks` nothing else
 /// accesses during the call (other tasks may write the row's other blocks).
 pub(crate) unsafe fn run_row(job: &RowJob, out: *mut f32) {
-    let reach = (job.ow - 1) * job.pixel_step + job.taps.iter().max().copied().unwrap_or(0) + job.groups * 4;
+    let reach = (job.ow - 1) * job.pixel_step + taps_reach(job.taps, job.groups).0;
     assert!(job.ow >= 1 && reach <= job.a.len(), "int8 row input bounds");
     assert!(job.blocks.end <= job.cout.div_ceil(NR), "int8 row channel blocks");
     assert!(
         job.blocks.end * job.weights.block_len <= job.weights.data.len()
-            && job.weights.block_len >= job.taps.len() * job.groups * NR * 4,
+            && job.weights.block_len >= taps_reach(job.taps, job.groups).1,
         "int8 row weight bounds"
     );
-    // SAFETY: the CPU runs the path `Isa::best` picks; the reads were checked above, the
+    // SAFETY: the CPU runs the path `Isa::in_use` names; the reads were checked above, the
     // writes are the caller's contract.
     unsafe {
-        match Isa::best() {
+        match Isa::in_use() {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512Vnni => x86::row_avx512_vnni(job, out),
             #[cfg(target_arch = "x86_64")]
@@ -145,6 +189,14 @@ pub(crate) unsafe fn run_row(job: &RowJob, out: *mut f32) {
             _ => row_body(job, out, dot_tile_scalar),
         }
     }
+}
+
+/// The input bytes a pixel's taps reach from its start, and the weight bytes of a channel
+/// block they reach, for `groups` groups of four at each.
+fn taps_reach(taps: &[Tap], groups: usize) -> (usize, usize) {
+    let input = taps.iter().map(|t| t.input + groups * 4).max().unwrap_or(0);
+    let weights = taps.iter().map(|t| t.weights + groups * NR * 4).max().unwrap_or(0);
+    (input, weights)
 }
 
 /// The row's loop, with `dot` for the tiles' sums: inlined into each path, so that the
@@ -188,15 +240,13 @@ unsafe fn row_body(job: &RowJob, out: *mut f32, dot: impl Fn(&Tile, &mut [[i32; 
 /// The tile's s32 sums, `[pixel][channel]`, on the path `isa` (which this CPU must support).
 #[cfg(test)]
 pub(crate) fn dot_tile(isa: Isa, t: &Tile, out: &mut [[i32; NR]; MR]) {
-    let reach = (t.rows - 1) * t.row_step + t.taps.iter().max().copied().unwrap_or(0) + t.groups * 4;
+    let (input, weights) = taps_reach(t.taps, t.groups);
+    let reach = (t.rows - 1) * t.row_step + input;
     assert!(
         t.rows >= 1 && t.rows <= MR && reach <= t.a.len(),
         "int8 tile input bounds"
     );
-    assert!(
-        t.weights.len() >= t.taps.len() * t.groups * NR * 4,
-        "int8 tile weight bounds"
-    );
+    assert!(t.weights.len() >= weights, "int8 tile weight bounds");
     assert!(isa.supported(), "int8 path {isa:?} on a CPU without it");
     // SAFETY: the CPU runs `isa` and the bounds hold (both asserted just above).
     unsafe {
@@ -218,10 +268,10 @@ pub(crate) fn dot_tile(isa: Isa, t: &Tile, out: &mut [[i32; NR]; MR]) {
 pub(crate) fn dot_tile_scalar(t: &Tile, out: &mut [[i32; NR]; MR]) {
     for (r, acc) in out.iter_mut().enumerate().take(t.rows) {
         *acc = [0; NR];
-        for (ti, &off) in t.taps.iter().enumerate() {
-            let a = &t.a[r * t.row_step + off..];
+        for tap in t.taps {
+            let a = &t.a[r * t.row_step + tap.input..];
             for g in 0..t.groups {
-                let w = &t.weights[(ti * t.groups + g) * NR * 4..][..NR * 4];
+                let w = &t.weights[tap.weights + g * NR * 4..][..NR * 4];
                 let a4 = &a[g * 4..g * 4 + 4];
                 for (lane, s) in acc.iter_mut().enumerate() {
                     for q in 0..4 {
@@ -265,11 +315,11 @@ unsafe fn tile_lanes16_rows<V: Lanes16, const R: usize>(
     // SAFETY: the caller's contract: the CPU runs V's instructions.
     let mut acc = [[unsafe { V::zero() }; 2]; R];
     let a = t.a.as_ptr();
-    let mut w = t.weights.as_ptr() as *const u8;
-    for &off in t.taps {
+    for tap in t.taps {
         // SAFETY: every read of the loop lies within the bounds run_row (or dot_tile) checked.
         unsafe {
-            let base = a.add(off);
+            let base = a.add(tap.input);
+            let mut w = t.weights.as_ptr().add(tap.weights) as *const u8;
             let splat = |r: usize, g: usize| V::splat(base.add(r * t.row_step + g * 4));
             let mut g = 0;
             while g + 2 <= t.groups {
@@ -283,7 +333,6 @@ unsafe fn tile_lanes16_rows<V: Lanes16, const R: usize>(
             }
             if g < t.groups {
                 let w0 = V::load(w);
-                w = w.add(64);
                 for (r, acc) in acc.iter_mut().enumerate() {
                     acc[0] = madd(acc[0], splat(r, g), w0);
                 }
@@ -377,11 +426,11 @@ mod x86 {
         // SAFETY: the caller's contract: the CPU has AVX2.
         let mut acc = [[unsafe { _mm256_setzero_si256() }; 2]; R];
         let a = t.a.as_ptr();
-        let mut w = t.weights.as_ptr();
-        for &off in t.taps {
+        for tap in t.taps {
             // SAFETY: every read of the loop lies within the bounds run_row (or dot_tile) checked.
             unsafe {
-                let base = a.add(off);
+                let base = a.add(tap.input);
+                let mut w = t.weights.as_ptr().add(tap.weights);
                 for g in 0..t.groups {
                     let w0 = _mm256_loadu_si256(w.cast());
                     let w1 = _mm256_loadu_si256(w.add(32).cast());
@@ -428,17 +477,33 @@ mod tests {
         crate::quant::tests::log_cpu();
         let paths = Isa::available();
         // Odd and even group counts: the 512-bit tiles take groups two at a time.
-        for (groups, taps) in [(7, [0usize, 5, 40, 93]), (8, [0, 3, 44, 90]), (1, [0, 4, 8, 12])] {
-            tiles_on_paths(&paths, groups, &taps);
+        // Taps as packed (their weights back to back), and a subset of six packed ones (the
+        // taps of a kernel with some in the padding), whose weights are not.
+        for (groups, inputs, packed_as) in [
+            (7, vec![0usize, 5, 40, 93], vec![0usize, 1, 2, 3]),
+            (8, vec![0, 3, 44, 90], vec![0, 1, 2, 3]),
+            (1, vec![0, 4, 8, 12], vec![0, 1, 2, 3]),
+            (3, vec![7, 0, 61], vec![5, 1, 2]),
+        ] {
+            let taps: Vec<Tap> = inputs
+                .iter()
+                .zip(&packed_as)
+                .map(|(&input, &i)| Tap {
+                    input,
+                    weights: i * groups * NR * 4,
+                })
+                .collect();
+            let packed_taps = packed_as.iter().max().unwrap() + 1;
+            tiles_on_paths(&paths, groups, &taps, packed_taps);
         }
     }
 
-    fn tiles_on_paths(paths: &[Isa], groups: usize, taps: &[usize]) {
-        let q: Vec<i8> = bytes(NR * taps.len() * groups * 4, 3)
+    fn tiles_on_paths(paths: &[Isa], groups: usize, taps: &[Tap], packed_taps: usize) {
+        let q: Vec<i8> = bytes(NR * packed_taps * groups * 4, 3)
             .into_iter()
             .map(|b| (b as i32 % 127 - 63) as i8)
             .collect();
-        let packed = PackedWeights::new(&q, NR, taps.len(), groups * 4);
+        let packed = PackedWeights::new(&q, NR, packed_taps, groups * 4);
         for (a, label) in [(bytes(400, 11), "random"), (vec![255u8; 400], "all 255")] {
             for w in [
                 packed.data.clone(),
@@ -478,17 +543,38 @@ mod tests {
         for (k, d, wp, c4) in [(3, 1, 11, 16), (7, 1, 20, 4), (1, 1, 5, 8), (3, 2, 11, 8)] {
             let taps = Taps::new(k, d, wp, c4);
             let read: Vec<usize> = taps
-                .offsets
+                .taps
                 .iter()
-                .flat_map(|&o| (0..taps.groups).map(move |g| o + g * 4))
+                .flat_map(|t| (0..taps.groups).map(move |g| t.input + g * 4))
                 .collect();
             let want: Vec<usize> = (0..k * k)
                 .flat_map(|t| (0..c4 / 4).map(move |g| ((t / k) * d * wp + (t % k) * d) * c4 + g * 4))
                 .collect();
             assert_eq!(read, want, "k{k} d{d}");
             let merged = d == 1;
-            assert_eq!(taps.offsets.len(), if merged { k } else { k * k }, "k{k} d{d}");
+            assert_eq!(taps.taps.len(), if merged { k } else { k * k }, "k{k} d{d}");
+            // Each tap's weights follow the previous tap's.
+            for (i, t) in taps.taps.iter().enumerate() {
+                assert_eq!(t.weights, i * taps.groups * NR * 4, "k{k} d{d}");
+            }
         }
+    }
+
+    /// A subset keeps the taps of the rows and columns asked for, with their own inputs and
+    /// weights, and names the kernel positions they cover (a merged tap: its whole row).
+    #[test]
+    fn tap_subsets_keep_the_rows_and_columns_asked_for() {
+        let dilated = Taps::new(3, 2, 11, 8);
+        let (taps, positions) = dilated.subset(0b110, 0b011);
+        assert_eq!(positions, vec![3, 4, 6, 7]);
+        let want: Vec<Tap> = positions.iter().map(|&p| dilated.taps[p]).collect();
+        assert_eq!(taps, want);
+        assert_eq!(dilated.subset(0b111, 0b111).0, dilated.taps);
+        assert!(dilated.subset(0, 0b111).0.is_empty());
+        let merged = Taps::new(7, 1, 20, 4);
+        let (taps, positions) = merged.subset(0b1111000, 0b1111111);
+        assert_eq!(taps, merged.taps[3..].to_vec());
+        assert_eq!(positions, (21..49).collect::<Vec<_>>());
     }
 
     #[test]

@@ -12,10 +12,11 @@ mod winograd;
 
 pub use calibrate::Calibration;
 pub(crate) use calibrate::Recorder;
+pub use isa::Isa;
 
 use crate::conv::Conv;
 use crate::tensor::{Feat, SendPtr};
-use kernel::{NR, PackedWeights, RowJob, Taps};
+use kernel::{NR, PackedWeights, RowJob, Tap, Taps};
 use rayon::prelude::*;
 pub(crate) use winograd::Int8Winograd;
 use winograd::{Epilogue, QuantizedMap};
@@ -140,9 +141,9 @@ pub struct Int8Conv {
     weights: Int8Weights,
     /// Per output channel: `input.scale * weight_scale`.
     multiplier: Vec<f32>,
-    /// Per output channel: `zero_point * Σ q` over its taps and inputs, the zero point's share of
-    /// the s32 sum.
-    offset: Vec<i32>,
+    /// Per kernel position and output channel (`[tap][cout]`): `zero_point * Σ q` over the
+    /// inputs, the zero point's share of the s32 sum at that tap.
+    tap_offsets: Vec<i32>,
 }
 
 impl Int8Conv {
@@ -153,7 +154,7 @@ impl Int8Conv {
         assert_eq!(weight.len(), taps * cin * cout, "int8 conv weight size");
         let mut q = vec![0i8; cout * taps * cin];
         let mut weight_scale = vec![0.0f32; cout];
-        let mut offset = vec![0i32; cout];
+        let mut tap_offsets = vec![0i32; taps * cout];
         for co in 0..cout {
             let at = |t: usize, ci: usize| weight[(t * cin + ci) * cout + co];
             let max = (0..taps * cin)
@@ -161,8 +162,8 @@ impl Int8Conv {
                 .fold(0.0f32, f32::max);
             let s = if max > 0.0 { max / WEIGHT_MAX as f32 } else { 1.0 };
             weight_scale[co] = s;
-            let mut sum = 0i32;
             for t in 0..taps {
+                let mut sum = 0i32;
                 for ci in 0..cin {
                     let v = (at(t, ci) / s)
                         .round_ties_even()
@@ -170,8 +171,8 @@ impl Int8Conv {
                     q[(co * taps + t) * cin + ci] = v;
                     sum += v as i32;
                 }
+                tap_offsets[t * cout + co] = sum * input.zero_point as i32;
             }
-            offset[co] = sum * input.zero_point as i32;
         }
         Self {
             input,
@@ -186,7 +187,7 @@ impl Int8Conv {
                 Int8Weights::Direct(PackedWeights::new(&q, cout, taps, cin))
             },
             weight_scale,
-            offset,
+            tap_offsets,
         }
     }
 
@@ -261,6 +262,45 @@ impl Int8Conv {
         };
         let (k, d, cout) = (conv.k, conv.dilation, conv.cout);
         let taps = Taps::new(k, d, wp, c4);
+        // Taps that would read only padding are left out: on the ASPP's dilated convolutions
+        // of a 1/16 map that is up to half of them. The zero point's share of the sum is then
+        // taken over the taps kept, so the sums are those of every tap exactly.
+        let (pad, stride) = (conv.pad, conv.stride);
+        let inside = |o: usize, t: usize, len: usize| (pad..pad + len).contains(&(o * stride + t * d));
+        let mask = |o: usize, len: usize| (0..k).filter(|&t| inside(o, t, len)).fold(0u64, |m, t| m | 1 << t);
+        let every = (1u64 << k) - 1;
+        // Runs of output columns with one set of kernel columns inside (merged taps: all).
+        let mut segments: Vec<(usize, usize, u64)> = Vec::new();
+        for ox in 0..ow {
+            let cols = if taps.merged() { every } else { mask(ox, x.w) };
+            match segments.last_mut() {
+                Some((_, end, m)) if *m == cols => *end = ox + 1,
+                _ => segments.push((ox, ox + 1, cols)),
+            }
+        }
+        let row_masks: Vec<u64> = (0..oh).map(|oy| mask(oy, x.h)).collect();
+        let mut distinct_rows = row_masks.clone();
+        distinct_rows.sort_unstable();
+        distinct_rows.dedup();
+        // Per distinct row mask, per segment: the taps kept and their zero-point shares.
+        let subsets: Vec<Vec<(Vec<Tap>, Vec<i32>)>> = distinct_rows
+            .iter()
+            .map(|&rows| {
+                segments
+                    .iter()
+                    .map(|&(_, _, cols)| {
+                        let (kept, positions) = taps.subset(rows, cols);
+                        let mut offset = vec![0i32; cout];
+                        for p in positions {
+                            for (o, &t) in offset.iter_mut().zip(&self.tap_offsets[p * cout..(p + 1) * cout]) {
+                                *o += t;
+                            }
+                        }
+                        (kept, offset)
+                    })
+                    .collect()
+            })
+            .collect();
         // Every element is written by exactly one task below: no zero fill.
         let len = x.n * oh * ow * cout;
         let mut out: Vec<f32> = Vec::with_capacity(len);
@@ -278,23 +318,30 @@ impl Int8Conv {
         (0..x.n * oh * groups).into_par_iter().for_each(|task| {
             let (row, gi) = (task / groups, task % groups);
             let (b, oy) = (row / oh, row % oh);
-            let job = RowJob {
-                a: &buf[(b * hp + oy * conv.stride) * wp * c4..],
-                pixel_step: conv.stride * c4,
-                ow,
-                taps: &taps.offsets,
-                groups: taps.groups,
-                weights: packed,
-                blocks: gi * block_group..((gi + 1) * block_group).min(blocks),
-                cout,
-                offset: &self.offset,
-                multiplier: &self.multiplier,
-                bias: &conv.bias,
-                act: conv.act,
-            };
-            // SAFETY: the row's ow x cout floats lie inside the output, and this task writes
-            // only its own channel blocks of them (tasks of one row differ in their blocks).
-            unsafe { kernel::run_row(&job, dst.0.add(row * ow * cout)) };
+            let rows = distinct_rows
+                .binary_search(&row_masks[oy])
+                .expect("a row mask of the table");
+            let a = &buf[(b * hp + oy * stride) * wp * c4..];
+            for (&(x0, x1, _), (kept, offset)) in segments.iter().zip(&subsets[rows]) {
+                let job = RowJob {
+                    a: &a[x0 * stride * c4..],
+                    pixel_step: stride * c4,
+                    ow: x1 - x0,
+                    taps: kept,
+                    groups: taps.groups,
+                    weights: packed,
+                    blocks: gi * block_group..((gi + 1) * block_group).min(blocks),
+                    cout,
+                    offset,
+                    multiplier: &self.multiplier,
+                    bias: &conv.bias,
+                    act: conv.act,
+                };
+                // SAFETY: the segment's (x1 - x0) x cout floats lie inside the output row, and
+                // this task writes only its own channel blocks of them (tasks of one row
+                // differ in their blocks, segments in their pixels).
+                unsafe { kernel::run_row(&job, dst.0.add((row * ow + x0) * cout)) };
+            }
         });
         // SAFETY: the tasks wrote every (row, channel block) of the len floats.
         unsafe { out.set_len(len) };
@@ -398,6 +445,12 @@ pub(crate) mod tests {
             (13, 21, 3, 1, 2, 2, Act::Relu6, -0.5),
             (32, 17, 3, 1, 1, 1, Act::None, -0.25),
             (8, 33, 1, 2, 1, 0, Act::Relu, 0.0),
+            // Dilations that put some taps of the border outputs, or all but the centre of
+            // every output, in the padding (the taps left out), strided and not; a 7x7 stem.
+            (16, 24, 3, 1, 4, 4, Act::None, -1.0),
+            (12, 16, 3, 2, 3, 3, Act::Relu, -0.5),
+            (8, 16, 3, 1, 12, 12, Act::None, -0.75),
+            (3, 16, 7, 2, 1, 3, Act::Relu, -1.0),
         ] {
             let (n, h, w) = (2, 9, 11);
             let w_oihw = lcg(cout * cin * k * k, 7 + cin as u64);

@@ -240,7 +240,7 @@ impl Int8Winograd {
         // apart, from the p-th run on.
         unsafe {
             gemm_on(
-                Isa::best(),
+                Isa::in_use(),
                 (v.add(p * c4), t, POINTS * c4),
                 u,
                 (c4, n16),
