@@ -358,7 +358,11 @@ fn two_mpi_processes_equal_one_process_on_the_whole_batch() {
         .arg(&exe)
         .args(["--exact", "mpi_rank", "--nocapture", "--test-threads", "1"])
         .env(CHILD_OUT, dir.path())
-        .env("RAYON_NUM_THREADS", "1")
+        // Two threads per rank, as in the thread-rank test: with one, the one-process step's
+        // summation order on a 2-core Zen 5 (AVX-512) puts a cancelling BN-shift gradient
+        // (layer1.1 conv1 beta, step 1) 1.3e-2 apart from the two ranks', rounding and not a
+        // collective's error (docs/history/training.md).
+        .env("RAYON_NUM_THREADS", "2")
         .output()
         .unwrap();
     assert!(
