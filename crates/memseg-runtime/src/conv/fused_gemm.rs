@@ -2,13 +2,15 @@
 //! the row-chunk im2col path: stems, MobileNetV2's thin layers), with the bias and activation
 //! in the same pass as the multiply.
 //!
-//! On AVX2 + FMA without AVX-512 the weights are packed once, when the network is compiled,
-//! into panels of 16 output channels ([`Panels`]), and our kernel runs on them: a tile of 6
-//! pixels x 16 channels stays in twelve registers over a block of the reduction, starts from
-//! the bias, and is stored once per block, with the activation after the last. The `gemm`
-//! crate, which the other CPUs keep, packs both operands again on every call (the weights of a
-//! 160 -> 960 layer, 600 KB, once per row chunk) and leaves the bias and activation to a second
-//! pass over an output that no longer fits the core's L2 (see docs/runtime.md for the figures).
+//! On CPUs with AVX2 + FMA the weights are packed once, when the network is compiled, into
+//! panels of 16 output channels ([`Panels`]), and our kernel runs on them: a tile of 6 pixels x
+//! 16 channels (AVX2: twelve 8-float registers) or of 8 pixels x 32 channels (AVX-512: sixteen
+//! 16-float registers; 12 pixels made LLVM store the accumulators on every step) stays in
+//! registers over a block of the reduction, starts from the bias, and is stored once per
+//! block, with the activation after the last. The `gemm` crate, which other CPUs keep, packs
+//! both operands again on every call (the weights of a 160 -> 960 layer, 600 KB, once per row
+//! chunk) and leaves the bias and activation to a second pass over an output that no longer
+//! fits the core's L2 (see docs/runtime.md for the figures).
 
 use super::Act;
 use super::gemm::{epilogue_rows, gemm_raw};
@@ -101,22 +103,44 @@ impl Panels {
     }
 }
 
-/// Whether this CPU runs the panel kernel on a GEMM into `n` channels (which decides, when a
+/// The instruction set of a panel kernel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum PanelIsa {
+    /// Tiles of 6 pixels x 16 channels in 8-float registers.
+    Avx2,
+    /// Tiles of 8 pixels x 32 channels in 16-float registers.
+    Avx512,
+}
+
+impl PanelIsa {
+    /// Whether this CPU runs the kernel.
+    pub(crate) fn supported(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            has!("avx2") && has!("fma") && (self == PanelIsa::Avx2 || has!("avx512f"))
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    /// The widest kernel this CPU runs, found once.
+    pub(crate) fn best() -> Option<PanelIsa> {
+        static BEST: std::sync::OnceLock<Option<PanelIsa>> = std::sync::OnceLock::new();
+        *BEST.get_or_init(|| {
+            [PanelIsa::Avx512, PanelIsa::Avx2]
+                .into_iter()
+                .find(|isa| isa.supported())
+        })
+    }
+}
+
+/// Whether this CPU runs a panel kernel on a GEMM into `n` channels (which decides, when a
 /// network is compiled, whether its weights are packed into [`Panels`]).
 pub(crate) fn packs_panels(n: usize) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        n > 0
-            && n.is_multiple_of(8)
-            && std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma")
-            && !std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = n;
-        false
-    }
+    n > 0 && n.is_multiple_of(8) && PanelIsa::best().is_some()
 }
 
 /// The weights of a GEMM convolution, in the form this CPU's kernel reads.
@@ -140,10 +164,10 @@ pub(crate) fn gemm_bias_act(
         GemmWeights::Panels(p) => {
             assert!(p.k == k && p.n == n, "gemm_bias_act panel sizes");
             #[cfg(target_arch = "x86_64")]
-            if packs_panels(n) {
-                // SAFETY: the CPU has AVX2 and FMA (packs_panels), lhs holds m x k floats and
-                // the panels k x n (checked above), dst m x n floats (the caller's contract).
-                unsafe { avx2::gemm_panels((lhs.as_ptr(), m, k), p.view(), (Some(bias), act), (dst, n)) };
+            if let Some(isa) = PanelIsa::best().filter(|_| packs_panels(n)) {
+                // SAFETY: the CPU runs `isa` (best), lhs holds m x k floats and the panels
+                // k x n (checked above), dst m x n floats (the caller's contract).
+                unsafe { x86::gemm_panels(isa, (lhs.as_ptr(), m, k), p.view(), (Some(bias), act), (dst, n)) };
                 return;
             }
             // Panels are only packed where the kernel runs; this keeps other builds correct.
@@ -173,9 +197,9 @@ pub(crate) unsafe fn gemm_panels_strided(
     (dst, ldc): (*mut f32, usize),
 ) {
     #[cfg(target_arch = "x86_64")]
-    if packs_panels(w.n) {
-        // SAFETY: the CPU has AVX2 and FMA (packs_panels); the operands: the caller's contract.
-        unsafe { avx2::gemm_panels((lhs, m, lda), w, (None, Act::None), (dst, ldc)) };
+    if let Some(isa) = PanelIsa::best().filter(|_| packs_panels(w.n)) {
+        // SAFETY: the CPU runs `isa` (best); the operands: the caller's contract.
+        unsafe { x86::gemm_panels(isa, (lhs, m, lda), w, (None, Act::None), (dst, ldc)) };
         return;
     }
     // Panels are only packed where the kernel runs; this keeps other builds correct.
@@ -193,30 +217,108 @@ pub(crate) unsafe fn gemm_panels_strided(
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(super) mod avx2 {
-    use super::{Act, PANEL, PanelView};
+pub(super) mod x86 {
+    use super::{Act, PANEL, PanelIsa, PanelView};
     use std::arch::x86_64::*;
 
-    /// Pixels per register tile.
-    const TILE_ROWS: usize = 6;
-    /// Longest block of the reduction: a tile's inputs over a block (6 x 512 floats, 12 KB)
-    /// stay in L1 while it runs over the block's panels.
+    /// Longest block of the reduction: a tile's inputs over a block (up to 12 x 512 floats,
+    /// 24 KB) stay in L1 while it runs over the block's panels.
     const MAX_BLOCK_K: usize = 512;
     /// Floats of weights one column block holds (128 KB, in L2 with the rows it multiplies).
     const BLOCK_WEIGHTS: usize = 1 << 15;
 
     /// `dst = act(a · W + bias)` (no bias: 0) for m rows of `a`, `lda` floats apart, into rows of
-    /// `dst`, `ldc` floats apart.
+    /// `dst`, `ldc` floats apart, on `isa`'s tiles.
     ///
     /// # Safety
-    /// The CPU has AVX2 and FMA; `a` points to m rows of the panels' k floats, `bias` holds
-    /// their n floats, `dst` m rows of n writable floats nothing else accesses.
-    #[target_feature(enable = "avx2,fma")]
+    /// The CPU runs `isa` ([`PanelIsa::supported`]); `a` points to m rows of the panels' k
+    /// floats, `bias` holds their n floats, `dst` m rows of n writable floats nothing else
+    /// accesses.
     pub(crate) unsafe fn gemm_panels(
+        isa: PanelIsa,
+        a: (*const f32, usize, usize),
+        w: PanelView,
+        epilogue: (Option<&[f32]>, Act),
+        dst: (*mut f32, usize),
+    ) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            match isa {
+                PanelIsa::Avx2 => gemm_avx2(a, w, epilogue, dst),
+                PanelIsa::Avx512 => gemm_avx512(a, w, epilogue, dst),
+            }
+        }
+    }
+
+    /// 6 pixels x 16 channels per register tile (twelve 8-float registers).
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn gemm_avx2(a: (*const f32, usize, usize), w: PanelView, e: (Option<&[f32]>, Act), d: (*mut f32, usize)) {
+        // SAFETY: the caller's contract; the CPU has AVX2 and FMA.
+        unsafe { drive(a, w, e, d, 6, rows_avx2) }
+    }
+
+    /// 8 pixels x 32 channels per register tile (sixteen 16-float registers).
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    unsafe fn gemm_avx512(a: (*const f32, usize, usize), w: PanelView, e: (Option<&[f32]>, Act), d: (*mut f32, usize)) {
+        // SAFETY: the caller's contract; the CPU has AVX-512F, AVX2 and FMA.
+        unsafe { drive(a, w, e, d, 8, rows_avx512) }
+    }
+
+    /// `rows` (1 to 6) pixels of `block` on the AVX2 tiles. A function of its own (not a
+    /// closure) so that the tiles are compiled with its target features.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA; the rows lie inside the operands.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn rows_avx2(block: &Block, rows: usize, a: *const f32, c: *mut f32) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            match rows {
+                6 => block.rows_avx2::<6>(a, c),
+                5 => block.rows_avx2::<5>(a, c),
+                4 => block.rows_avx2::<4>(a, c),
+                3 => block.rows_avx2::<3>(a, c),
+                2 => block.rows_avx2::<2>(a, c),
+                _ => block.rows_avx2::<1>(a, c),
+            }
+        }
+    }
+
+    /// `rows` (1 to 8) pixels of `block` on the AVX-512 tiles.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F, AVX2 and FMA; the rows lie inside the operands.
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    unsafe fn rows_avx512(block: &Block, rows: usize, a: *const f32, c: *mut f32) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            match rows {
+                8 => block.rows_avx512::<8>(a, c),
+                7 => block.rows_avx512::<7>(a, c),
+                6 => block.rows_avx512::<6>(a, c),
+                5 => block.rows_avx512::<5>(a, c),
+                4 => block.rows_avx512::<4>(a, c),
+                3 => block.rows_avx512::<3>(a, c),
+                2 => block.rows_avx512::<2>(a, c),
+                _ => block.rows_avx512::<1>(a, c),
+            }
+        }
+    }
+
+    /// The blocking both tile widths share: equal blocks of the reduction, columns in blocks
+    /// whose weights stay in L2, rows `tile_rows` at a time (`rows(block, r, a, c)` runs r of
+    /// them, compiled for its path's features).
+    ///
+    /// # Safety
+    /// As [`gemm_panels`]; `rows` runs the tiles of a CPU feature set the caller has.
+    #[inline(always)]
+    unsafe fn drive(
         (a, m, lda): (*const f32, usize, usize),
         w: PanelView,
         (bias, act): (Option<&[f32]>, Act),
         (dst, ldc): (*mut f32, usize),
+        tile_rows: usize,
+        rows: unsafe fn(&Block, usize, *const f32, *mut f32),
     ) {
         let (k, n) = (w.k, w.n);
         debug_assert!(bias.is_none_or(|b| b.len() == n) && n.is_multiple_of(8));
@@ -241,7 +343,6 @@ pub(super) mod avx2 {
             let kb = kb_max.min(k - k0);
             let (first, last) = (k0 == 0, k0 + kb == k);
             for j0 in (0..n).step_by(cols) {
-                let j1 = (j0 + cols).min(n);
                 let block = Block {
                     w: &w,
                     lda,
@@ -249,29 +350,19 @@ pub(super) mod avx2 {
                     k0,
                     kb,
                     j0,
-                    j1,
+                    j1: (j0 + cols).min(n),
                     bias: bias.map_or(std::ptr::null(), |b| b.as_ptr()),
                     act,
                     first,
                     last,
                 };
                 let mut i = 0;
-                // SAFETY: rows i..i + R of a and dst, and the block's columns, lie inside the
-                // operands (the caller's contract).
-                unsafe {
-                    while i + TILE_ROWS <= m {
-                        block.rows::<TILE_ROWS>(a.add(i * lda), dst.add(i * ldc));
-                        i += TILE_ROWS;
-                    }
-                    let (a, c) = (a.add(i * lda), dst.add(i * ldc));
-                    match m - i {
-                        5 => block.rows::<5>(a, c),
-                        4 => block.rows::<4>(a, c),
-                        3 => block.rows::<3>(a, c),
-                        2 => block.rows::<2>(a, c),
-                        1 => block.rows::<1>(a, c),
-                        _ => {}
-                    }
+                while i < m {
+                    let r = tile_rows.min(m - i);
+                    // SAFETY: rows i..i + r of a and dst, and the block's columns, lie inside
+                    // the operands (the caller's contract).
+                    unsafe { rows(&block, r, a.add(i * lda), dst.add(i * ldc)) };
+                    i += r;
                 }
             }
             k0 += kb;
@@ -298,36 +389,72 @@ pub(super) mod avx2 {
     }
 
     impl Block<'_> {
-        /// R pixels (rows of `a`, lda apart; of `c`, ldc apart) over the block's panels.
-        #[inline(always)]
-        unsafe fn rows<const R: usize>(&self, a: *const f32, c: *mut f32) {
+        /// Panel `j`'s weights from the block's first reduction step, and its width.
+        fn panel(&self, j: usize) -> (*const f32, usize) {
             let (k, n) = (self.w.k, self.w.n);
+            let width = PANEL.min(n - j);
+            // Panel j starts j·k floats in and holds k x width floats.
+            (self.w.data[j * k + self.k0 * width..].as_ptr(), width)
+        }
+
+        /// The bias of channels `j..`, or null.
+        fn bias_at(&self, j: usize) -> *const f32 {
+            if self.bias.is_null() {
+                self.bias
+            } else {
+                // SAFETY: j < n, and the bias holds n floats.
+                unsafe { self.bias.add(j) }
+            }
+        }
+
+        /// R pixels (rows of `a`, lda apart; of `c`, ldc apart) over the block's panels, 8 or
+        /// 16 channels a tile.
+        #[inline(always)]
+        unsafe fn rows_avx2<const R: usize>(&self, a: *const f32, c: *mut f32) {
             let mut j = self.j0;
             while j < self.j1 {
-                let width = PANEL.min(n - j);
-                // SAFETY: panel j starts j·k floats in and holds k x width floats; the block's
-                // rows and columns are inside a, c and the bias (the caller's bounds).
+                let (b, width) = self.panel(j);
+                // SAFETY: the block's rows and columns are inside a, c and the bias (the
+                // caller's bounds); the CPU has AVX2 and FMA.
                 unsafe {
-                    let b = self.w.data.as_ptr().add(j * k + self.k0 * width);
-                    let bias = if self.bias.is_null() {
-                        self.bias
-                    } else {
-                        self.bias.add(j)
-                    };
                     let (a, c) = (a.add(self.k0), c.add(j));
                     if width == PANEL {
-                        self.tile::<R, 2>(a, b, bias, c);
+                        self.tile_avx2::<R, 2>(a, b, self.bias_at(j), c);
                     } else {
-                        self.tile::<R, 1>(a, b, bias, c);
+                        self.tile_avx2::<R, 1>(a, b, self.bias_at(j), c);
                     }
                 }
                 j += width;
             }
         }
 
+        /// R pixels over the block's panels, two 16-channel panels a tile where there are two
+        /// (an 8-channel last panel on the AVX2 tile).
+        #[inline(always)]
+        unsafe fn rows_avx512<const R: usize>(&self, a: *const f32, c: *mut f32) {
+            let mut j = self.j0;
+            while j < self.j1 {
+                let (b, width) = self.panel(j);
+                // SAFETY: as in rows_avx2; the CPU has AVX-512F too.
+                unsafe {
+                    let (a, c) = (a.add(self.k0), c.add(j));
+                    if width == PANEL && j + 2 * PANEL <= self.j1 {
+                        self.tile_avx512::<R, 2>(a, [b, self.panel(j + PANEL).0], self.bias_at(j), c);
+                        j += 2 * PANEL;
+                    } else if width == PANEL {
+                        self.tile_avx512::<R, 1>(a, [b, b], self.bias_at(j), c);
+                        j += PANEL;
+                    } else {
+                        self.tile_avx2::<R, 1>(a, b, self.bias_at(j), c);
+                        j += width;
+                    }
+                }
+            }
+        }
+
         /// R pixels x 8·V channels over the block's reduction steps, in order (one FMA each).
         #[inline(always)]
-        unsafe fn tile<const R: usize, const V: usize>(
+        unsafe fn tile_avx2<const R: usize, const V: usize>(
             &self,
             a: *const f32,
             b: *const f32,
@@ -370,6 +497,54 @@ pub(super) mod avx2 {
                 }
             }
         }
+
+        /// R pixels x 16·P channels (P whole panels, `b[p]` from the block's first step) over
+        /// the block's reduction steps, in order (one FMA each).
+        #[inline(always)]
+        unsafe fn tile_avx512<const R: usize, const P: usize>(
+            &self,
+            a: *const f32,
+            b: [*const f32; 2],
+            bias: *const f32,
+            c: *mut f32,
+        ) {
+            let (lda, ldc) = (self.lda, self.ldc);
+            // SAFETY: rows 0..R of a (kb floats each, lda apart) and c (16·P floats, ldc
+            // apart), kb x 16 floats of each b[p] and 16·P of bias where there is one: the
+            // caller's bounds.
+            unsafe {
+                let mut acc = [[_mm512_setzero_ps(); P]; R];
+                for (r, row) in acc.iter_mut().enumerate() {
+                    for (p, s) in row.iter_mut().enumerate() {
+                        *s = if !self.first {
+                            _mm512_loadu_ps(c.add(r * ldc + PANEL * p))
+                        } else if bias.is_null() {
+                            _mm512_setzero_ps()
+                        } else {
+                            _mm512_loadu_ps(bias.add(PANEL * p))
+                        };
+                    }
+                }
+                for kk in 0..self.kb {
+                    let mut bv = [_mm512_setzero_ps(); P];
+                    for (p, w) in bv.iter_mut().enumerate() {
+                        *w = _mm512_loadu_ps(b[p].add(kk * PANEL));
+                    }
+                    for (r, row) in acc.iter_mut().enumerate() {
+                        let av = _mm512_set1_ps(*a.add(r * lda + kk));
+                        for (s, w) in row.iter_mut().zip(bv) {
+                            *s = _mm512_fmadd_ps(av, w, *s);
+                        }
+                    }
+                }
+                for (r, row) in acc.iter().enumerate() {
+                    for (p, &s) in row.iter().enumerate() {
+                        let y = if self.last { self.act.apply_avx512(s) } else { s };
+                        _mm512_storeu_ps(c.add(r * ldc + PANEL * p), y);
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -404,7 +579,7 @@ mod tests {
         }
     }
 
-    /// Every row tail (m mod 6), both panel widths and a mixed one (n = 8, 16, 24, 40), short
+    /// Every row tail (m mod 6 and mod 8), both panel widths and a mixed one (n = 8, 16, 24, 40), short
     /// reductions (the stem, MobileNetV2's expand layers), ones split into blocks (513, 960:
     /// the bias taken once, the activation only after the last block), columns split into
     /// blocks (n = 528 at k = 96), an empty reduction, each activation: within 1e-6 of the
@@ -412,7 +587,7 @@ mod tests {
     /// kernel where this CPU has it).
     #[test]
     fn fused_gemms_match_the_definition() {
-        println!("this CPU packs panels: {}", packs_panels(16));
+        println!("this CPU's panel kernel: {:?}", PanelIsa::best());
         let mut worst = (0.0f64, 0.0f64);
         for (m, k, n) in [
             (13, 16, 96),
@@ -441,6 +616,24 @@ mod tests {
                     let mut got = vec![f32::NAN; m * n];
                     gemm_bias_act((&lhs, m, k), weights, (&bias, act), got.as_mut_ptr());
                     let case = format!("{path} m{m} k{k} n{n} {act:?}");
+                    assert_within(&case, &got, &want, 1e-6, &mut worst);
+                }
+                // Each panel kernel this CPU runs, not only the one it picks.
+                #[cfg(target_arch = "x86_64")]
+                for isa in [PanelIsa::Avx2, PanelIsa::Avx512].into_iter().filter(|i| i.supported()) {
+                    let Some(p) = &panels else { continue };
+                    let mut got = vec![f32::NAN; m * n];
+                    // SAFETY: the CPU runs `isa`; lhs holds m x k floats, p k x n, got m x n.
+                    unsafe {
+                        x86::gemm_panels(
+                            isa,
+                            (lhs.as_ptr(), m, k),
+                            p.view(),
+                            (Some(&bias), act),
+                            (got.as_mut_ptr(), n),
+                        )
+                    };
+                    let case = format!("{isa:?} m{m} k{k} n{n} {act:?}");
                     assert_within(&case, &got, &want, 1e-6, &mut worst);
                 }
             }

@@ -59,6 +59,24 @@ impl Act {
             }
         }
     }
+
+    /// [`Act::apply`] on 16 floats, with the same operations as [`Act::apply_avx2`].
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) unsafe fn apply_avx512(self, v: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+        use std::arch::x86_64::*;
+        // SAFETY: the caller's contract.
+        unsafe {
+            match self {
+                Act::None => v,
+                Act::Relu => _mm512_max_ps(v, _mm512_setzero_ps()),
+                Act::Relu6 => _mm512_min_ps(_mm512_max_ps(v, _mm512_setzero_ps()), _mm512_set1_ps(6.0)),
+            }
+        }
+    }
 }
 
 /// A frozen convolution.
