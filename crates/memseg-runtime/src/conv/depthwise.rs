@@ -56,11 +56,37 @@ pub(crate) struct RowTap {
 /// accumulators stay in registers over the taps.
 pub(crate) fn depthwise_row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
+    if avx512::takes_kernel(conv.cout) {
+        avx512::depthwise_row(conv, src, w_in, taps, dst);
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
     if avx2::takes_kernel(conv.cout) {
         avx2::depthwise_row(conv, src, w_in, taps, dst);
         return;
     }
     depthwise_row_portable(conv, src, w_in, taps, dst);
+}
+
+/// The sizes the explicit kernels read unchecked: `c` a multiple of 8, every tap's input row
+/// and weights inside the slices.
+#[cfg(target_arch = "x86_64")]
+fn check_row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &[f32]) {
+    let c = conv.cout;
+    assert!(c.is_multiple_of(8) && dst.len().is_multiple_of(c), "depthwise row size");
+    assert!(
+        conv.weight.len() >= conv.k * conv.k * c && conv.bias.len() == c,
+        "depthwise weights"
+    );
+    // Every tap's input row must hold w_in pixels: the kernels read src unchecked.
+    assert!(
+        taps.iter().all(|t| t.row + w_in * c <= src.len()),
+        "depthwise input rows"
+    );
+    assert!(
+        taps.iter().all(|t| t.weights + c <= conv.weight.len()),
+        "depthwise tap weights"
+    );
 }
 
 crate::simd::multiversion! {
@@ -120,7 +146,7 @@ fn depthwise_block<const N: usize>(
     N
 }
 
-/// The AVX2 + FMA kernel (CPUs without AVX-512, like the other kernels of our own): the
+/// The AVX2 + FMA kernel (for CPUs without AVX-512; those with it take [`avx512`]'s): the
 /// portable loop, compiled for AVX2, multiplies and adds separately, reloads both operands
 /// for every tap, and runs 32-channel maps in two 16-channel passes. Here each tap is one
 /// fused multiply-add per 8 channels with the input read in the instruction, and a pixel's
@@ -133,28 +159,11 @@ mod avx2 {
 
     /// Whether this CPU runs the kernel on `c` channels (whole 8-lane vectors).
     pub(super) fn takes_kernel(c: usize) -> bool {
-        c.is_multiple_of(8)
-            && std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma")
-            && !std::arch::is_x86_feature_detected!("avx512f")
+        c.is_multiple_of(8) && std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
     }
 
     pub(super) fn depthwise_row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
-        let c = conv.cout;
-        assert!(c.is_multiple_of(8) && dst.len().is_multiple_of(c), "depthwise row size");
-        assert!(
-            conv.weight.len() >= conv.k * conv.k * c && conv.bias.len() == c,
-            "depthwise weights"
-        );
-        // Every tap's input row must hold w_in pixels: the kernel reads src unchecked.
-        assert!(
-            taps.iter().all(|t| t.row + w_in * c <= src.len()),
-            "depthwise input rows"
-        );
-        assert!(
-            taps.iter().all(|t| t.weights + c <= conv.weight.len()),
-            "depthwise tap weights"
-        );
+        super::check_row(conv, src, w_in, taps, dst);
         // SAFETY: the CPU has AVX2 and FMA (takes_kernel, checked by the caller), and the
         // sizes were checked above.
         unsafe { row(conv, src, w_in, taps, dst) }
@@ -192,7 +201,7 @@ mod avx2 {
     /// Channels c0..c0 + 8·V of one output pixel: the bias, one FMA per in-bounds tap and
     /// vector, the activation, one store.
     #[inline(always)]
-    unsafe fn block<const V: usize>(
+    pub(super) unsafe fn block<const V: usize>(
         conv: &Conv,
         (src, w): (*const f32, *const f32),
         x0: isize,
@@ -221,6 +230,96 @@ mod avx2 {
             }
             for (v, &a) in acc.iter().enumerate() {
                 _mm256_storeu_ps(px.as_mut_ptr().add(c0 + 8 * v), conv.act.apply_avx2(a));
+            }
+        }
+    }
+}
+
+/// The AVX-512 kernel: the AVX2 kernel's loop on 16-channel registers, a pixel's channels in
+/// blocks of up to 128 (an 8-channel rest on the AVX2 block).
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{Conv, RowTap};
+    use std::arch::x86_64::*;
+
+    /// Whether this CPU runs the kernel on `c` channels (whole 8-lane vectors).
+    pub(super) fn takes_kernel(c: usize) -> bool {
+        use std::arch::is_x86_feature_detected as has;
+        c.is_multiple_of(8) && has!("avx512f") && has!("avx2") && has!("fma")
+    }
+
+    pub(super) fn depthwise_row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
+        super::check_row(conv, src, w_in, taps, dst);
+        // SAFETY: the CPU has AVX-512F, AVX2 and FMA (takes_kernel, checked by the caller),
+        // and the sizes were checked above.
+        unsafe { row(conv, src, w_in, taps, dst) }
+    }
+
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    unsafe fn row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
+        let c = conv.cout;
+        let (src, w) = (src.as_ptr(), conv.weight.as_ptr());
+        for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
+            let x0 = (ox * conv.stride) as isize;
+            let mut c0 = 0;
+            // SAFETY: as in the AVX2 kernel: channels c0.. of the pixel, of each tap's input
+            // pixel (in bounds: checked per tap in `block`) and of the weights lie inside the
+            // slices (the sizes checked in depthwise_row).
+            unsafe {
+                while c - c0 >= 128 {
+                    block::<8>(conv, (src, w), x0, w_in, taps, c0, px);
+                    c0 += 128;
+                }
+                match (c - c0) / 16 {
+                    7 => block::<7>(conv, (src, w), x0, w_in, taps, c0, px),
+                    6 => block::<6>(conv, (src, w), x0, w_in, taps, c0, px),
+                    5 => block::<5>(conv, (src, w), x0, w_in, taps, c0, px),
+                    4 => block::<4>(conv, (src, w), x0, w_in, taps, c0, px),
+                    3 => block::<3>(conv, (src, w), x0, w_in, taps, c0, px),
+                    2 => block::<2>(conv, (src, w), x0, w_in, taps, c0, px),
+                    1 => block::<1>(conv, (src, w), x0, w_in, taps, c0, px),
+                    _ => {}
+                }
+                c0 += (c - c0) / 16 * 16;
+                if c0 < c {
+                    super::avx2::block::<1>(conv, (src, w), x0, w_in, taps, c0, px);
+                }
+            }
+        }
+    }
+
+    /// Channels c0..c0 + 16·V of one output pixel: the bias, one FMA per in-bounds tap and
+    /// vector, the activation, one store.
+    #[inline(always)]
+    unsafe fn block<const V: usize>(
+        conv: &Conv,
+        (src, w): (*const f32, *const f32),
+        x0: isize,
+        w_in: usize,
+        taps: &[RowTap],
+        c0: usize,
+        px: &mut [f32],
+    ) {
+        let c = conv.cout;
+        // SAFETY: the caller's bounds; input columns outside 0..w_in are skipped.
+        unsafe {
+            let mut acc = [_mm512_setzero_ps(); V];
+            for (v, a) in acc.iter_mut().enumerate() {
+                *a = _mm512_loadu_ps(conv.bias.as_ptr().add(c0 + 16 * v));
+            }
+            for tap in taps {
+                let ix = x0 + tap.dx;
+                if ix < 0 || ix as usize >= w_in {
+                    continue;
+                }
+                let s = src.add(tap.row + ix as usize * c + c0);
+                let wt = w.add(tap.weights + c0);
+                for (v, a) in acc.iter_mut().enumerate() {
+                    *a = _mm512_fmadd_ps(_mm512_loadu_ps(s.add(16 * v)), _mm512_loadu_ps(wt.add(16 * v)), *a);
+                }
+            }
+            for (v, &a) in acc.iter().enumerate() {
+                _mm512_storeu_ps(px.as_mut_ptr().add(c0 + 16 * v), conv.act.apply_avx512(a));
             }
         }
     }
@@ -266,10 +365,7 @@ mod tests {
     /// kernel where this CPU has it) and through the portable loop.
     #[test]
     fn depthwise_matches_the_definition() {
-        println!(
-            "this CPU runs the AVX2 depthwise kernel: {}",
-            cfg!(target_arch = "x86_64") && avx2_kernel(32)
-        );
+        println!("explicit depthwise kernels on this CPU: {:?}", kernels(32));
         let mut worst = (0.0f64, 0.0f64);
         for (c, (h, w), (stride, d, pad)) in [
             (8, (5, 7), (1, 1, 1)),
@@ -278,6 +374,7 @@ mod tests {
             (56, (4, 5), (1, 1, 0)),
             (72, (5, 8), (2, 2, 2)),
             (136, (3, 4), (1, 1, 1)),
+            (160, (3, 5), (2, 1, 1)),
             (12, (5, 5), (1, 1, 1)),
         ] {
             let weights: Vec<f32> = lcg(c * 9, c as u64).iter().map(|v| v * 2.0).collect();
@@ -304,13 +401,30 @@ mod tests {
                 );
                 let want = definition(&x, &weights, &bias, (stride, d, pad), act);
                 let (oh, ow) = conv.out_size(h, w);
-                let mut portable = vec![f32::NAN; 2 * oh * ow * c];
-                for (row, dst) in portable.chunks_exact_mut(ow * c).enumerate() {
-                    let (b, oy) = (row / oh, row % oh);
-                    let taps = conv.row_taps(oy, h, |iy| (b * h + iy) * w * c);
-                    depthwise_row_portable(&conv, &x.data, w, &taps, dst);
+                let by_rows = |kernel: &dyn Fn(&[RowTap], &mut [f32])| {
+                    let mut out = vec![f32::NAN; 2 * oh * ow * c];
+                    for (row, dst) in out.chunks_exact_mut(ow * c).enumerate() {
+                        let (b, oy) = (row / oh, row % oh);
+                        kernel(&conv.row_taps(oy, h, |iy| (b * h + iy) * w * c), dst);
+                    }
+                    out
+                };
+                let mut paths = vec![
+                    ("dispatch", conv.forward(&x).data),
+                    (
+                        "portable",
+                        by_rows(&|taps, dst| depthwise_row_portable(&conv, &x.data, w, taps, dst)),
+                    ),
+                ];
+                #[cfg(target_arch = "x86_64")]
+                for kernel in kernels(c) {
+                    let row = |taps: &[RowTap], dst: &mut [f32]| match kernel {
+                        "avx512" => avx512::depthwise_row(&conv, &x.data, w, taps, dst),
+                        _ => avx2::depthwise_row(&conv, &x.data, w, taps, dst),
+                    };
+                    paths.push((kernel, by_rows(&row)));
                 }
-                for (path, got) in [("dispatch", conv.forward(&x).data), ("portable", portable)] {
+                for (path, got) in paths {
                     let case = format!("{path} c{c} {h}x{w} s{stride} d{d} p{pad} {act:?}");
                     assert_within(&case, &got, &want, 1e-6, &mut worst);
                 }
@@ -319,15 +433,20 @@ mod tests {
         println!("worst relative difference {:.2e}, max abs {:.2e}", worst.0, worst.1);
     }
 
-    fn avx2_kernel(c: usize) -> bool {
+    /// The explicit kernels this CPU runs on `c` channels.
+    fn kernels(c: usize) -> Vec<&'static str> {
         #[cfg(target_arch = "x86_64")]
         {
-            avx2::takes_kernel(c)
+            [("avx512", avx512::takes_kernel(c)), ("avx2", avx2::takes_kernel(c))]
+                .into_iter()
+                .filter(|(_, runs)| *runs)
+                .map(|(name, _)| name)
+                .collect()
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
             let _ = c;
-            false
+            Vec::new()
         }
     }
 }
