@@ -88,6 +88,15 @@ impl Isa {
         *IN_USE.get_or_init(Self::widest)
     }
 
+    /// Output pixels per tile of the direct kernel on this path (at most
+    /// [`super::kernel::MR`]): 8 on the 512-bit paths, 4 on the others.
+    pub(crate) fn tile_rows(self) -> usize {
+        match self {
+            Isa::Avx512Bw | Isa::Avx512Vnni => 8,
+            Isa::Portable | Isa::Avx2 | Isa::AvxVnni => 4,
+        }
+    }
+
     /// Whether int8 Winograd F(2x2) is faster than the direct kernel on this path (what
     /// [`crate::WinogradPolicy::Auto`] follows). Its point GEMMs multiply i16 pairs, 2.25x
     /// fewer products than the direct kernel's u8 x s8 ones but at most half as many per

@@ -12,8 +12,12 @@ use super::isa::Isa;
 use super::lanes::Lanes16;
 use crate::conv::Act;
 
-/// Output pixels per tile.
-pub(crate) const MR: usize = 4;
+/// Most output pixels per tile: the 512-bit paths' tiles ([`Isa::tile_rows`]). Each pixel's
+/// 16 channels take two registers (even and odd input groups), so 8 pixels fill 16 of the 32
+/// 512-bit registers, and every weight vector loaded serves 8 pixels instead of 4 (on a Zen 5,
+/// ResNet18-DeepLabv3's int8 network took about 0.9x the time it took with 4). The 256-bit
+/// paths, with 16 registers, keep 4.
+pub(crate) const MR: usize = 8;
 /// Output channels per weight block.
 pub(crate) const NR: usize = 16;
 
@@ -186,7 +190,7 @@ pub(crate) unsafe fn run_row(job: &RowJob, out: *mut f32) {
             Isa::AvxVnni => x86::row_avx_vnni(job, out),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => x86::row_avx2(job, out),
-            _ => row_body(job, out, dot_tile_scalar),
+            _ => row_body(job, out, Isa::Portable.tile_rows(), dot_tile_scalar),
         }
     }
 }
@@ -205,7 +209,7 @@ fn taps_reach(taps: &[Tap], groups: usize) -> (usize, usize) {
 /// # Safety
 /// As for [`run_row`].
 #[inline(always)]
-unsafe fn row_body(job: &RowJob, out: *mut f32, dot: impl Fn(&Tile, &mut [[i32; NR]; MR])) {
+unsafe fn row_body(job: &RowJob, out: *mut f32, tile_rows: usize, dot: impl Fn(&Tile, &mut [[i32; NR]; MR])) {
     let mut acc = [[0i32; NR]; MR];
     for blk in job.blocks.clone() {
         let weights = &job.weights.data[blk * job.weights.block_len..][..job.weights.block_len];
@@ -215,8 +219,8 @@ unsafe fn row_body(job: &RowJob, out: *mut f32, dot: impl Fn(&Tile, &mut [[i32; 
             &job.multiplier[c0..c0 + lanes],
             &job.bias[c0..c0 + lanes],
         );
-        for ox in (0..job.ow).step_by(MR) {
-            let rows = MR.min(job.ow - ox);
+        for ox in (0..job.ow).step_by(tile_rows) {
+            let rows = tile_rows.min(job.ow - ox);
             let tile = Tile {
                 a: &job.a[ox * job.pixel_step..],
                 row_step: job.pixel_step,
@@ -243,7 +247,7 @@ pub(crate) fn dot_tile(isa: Isa, t: &Tile, out: &mut [[i32; NR]; MR]) {
     let (input, weights) = taps_reach(t.taps, t.groups);
     let reach = (t.rows - 1) * t.row_step + input;
     assert!(
-        t.rows >= 1 && t.rows <= MR && reach <= t.a.len(),
+        t.rows >= 1 && t.rows <= isa.tile_rows() && reach <= t.a.len(),
         "int8 tile input bounds"
     );
     assert!(t.weights.len() >= weights, "int8 tile weight bounds");
@@ -294,6 +298,10 @@ unsafe fn tile_lanes16<V: Lanes16>(t: &Tile, out: &mut [[i32; NR]; MR], madd: im
     // SAFETY: the caller's contract.
     unsafe {
         match t.rows {
+            8 => tile_lanes16_rows::<V, 8>(t, out, &madd),
+            7 => tile_lanes16_rows::<V, 7>(t, out, &madd),
+            6 => tile_lanes16_rows::<V, 6>(t, out, &madd),
+            5 => tile_lanes16_rows::<V, 5>(t, out, &madd),
             4 => tile_lanes16_rows::<V, 4>(t, out, &madd),
             3 => tile_lanes16_rows::<V, 3>(t, out, &madd),
             2 => tile_lanes16_rows::<V, 2>(t, out, &madd),
@@ -350,20 +358,20 @@ unsafe fn tile_lanes16_rows<V: Lanes16, const R: usize>(
 /// is compiled for its own target features).
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{MR, NR, RowJob, Tile, row_body, tile_lanes16};
+    use super::{Isa, MR, NR, RowJob, Tile, row_body, tile_lanes16};
     use std::arch::x86_64::*;
 
     /// One path: `$row` (a row job) and `$dot` (a tile), compiled for `$features`, running
     /// `$tile` with the multiply-accumulate `madd(acc, four u8 in every lane, weights)`.
     macro_rules! int8_path {
-        ($row:ident, $dot:ident, $features:literal, $tile:expr, $madd:expr) => {
+        ($row:ident, $dot:ident, $features:literal, $isa:expr, $tile:expr, $madd:expr) => {
             /// # Safety
             /// The CPU has the features named, and the row's reads and writes are in bounds
             /// (`run_row`'s contract).
             #[target_feature(enable = $features)]
             pub(super) unsafe fn $row(job: &RowJob, out: *mut f32) {
                 // SAFETY: every tile of the row lies within the bounds run_row checked.
-                unsafe { row_body(job, out, |t, acc| $dot(t, acc)) };
+                unsafe { row_body(job, out, $isa.tile_rows(), |t, acc| $dot(t, acc)) };
             }
 
             /// # Safety
@@ -377,16 +385,22 @@ mod x86 {
         };
     }
 
-    int8_path!(row_avx2, dot_avx2, "avx2", tile256, |acc, a, w| {
+    int8_path!(row_avx2, dot_avx2, "avx2", Isa::Avx2, tile256, |acc, a, w| {
         _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(a, w), _mm256_set1_epi16(1)))
     });
-    int8_path!(row_avx_vnni, dot_avx_vnni, "avx2,avxvnni", tile256, |acc, a, w| {
-        _mm256_dpbusd_avx_epi32(acc, a, w)
-    });
+    int8_path!(
+        row_avx_vnni,
+        dot_avx_vnni,
+        "avx2,avxvnni",
+        Isa::AvxVnni,
+        tile256,
+        |acc, a, w| { _mm256_dpbusd_avx_epi32(acc, a, w) }
+    );
     int8_path!(
         row_avx512_bw,
         dot_avx512_bw,
         "avx512f,avx512bw",
+        Isa::Avx512Bw,
         tile_lanes16::<__m512i>,
         |acc, a, w| { _mm512_add_epi32(acc, _mm512_madd_epi16(_mm512_maddubs_epi16(a, w), _mm512_set1_epi16(1))) }
     );
@@ -394,6 +408,7 @@ mod x86 {
         row_avx512_vnni,
         dot_avx512_vnni,
         "avx512f,avx512bw,avx512vnni",
+        Isa::Avx512Vnni,
         tile_lanes16::<__m512i>,
         |acc, a, w| { _mm512_dpbusd_epi32(acc, a, w) }
     );
@@ -402,6 +417,7 @@ mod x86 {
     /// The CPU runs `madd`'s instructions, and the tile's reads are in bounds.
     #[inline(always)]
     unsafe fn tile256(t: &Tile, out: &mut [[i32; NR]; MR], madd: impl Fn(__m256i, __m256i, __m256i) -> __m256i) {
+        debug_assert!(t.rows <= 4, "256-bit int8 tiles of at most 4 pixels");
         // SAFETY: the caller's contract.
         unsafe {
             match t.rows {
@@ -521,7 +537,7 @@ mod tests {
                     };
                     let mut want = [[0; NR]; MR];
                     dot_tile_scalar(&tile, &mut want);
-                    for &isa in paths {
+                    for &isa in paths.iter().filter(|isa| rows <= isa.tile_rows()) {
                         let mut got = [[0; NR]; MR];
                         dot_tile(isa, &tile, &mut got);
                         assert_eq!(got[..rows], want[..rows], "{isa:?}: {label}, {rows} rows");
