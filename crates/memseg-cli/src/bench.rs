@@ -176,8 +176,12 @@ fn memory_read_alone(fast: &FastModel, input: &memseg_runtime::Feat, warmup: usi
         .map(|_| {
             let f = features.clone();
             let t = Instant::now();
-            std::hint::black_box(read.forward(f));
-            t.elapsed().as_secs_f64()
+            let g = std::hint::black_box(read.forward(f));
+            let elapsed = t.elapsed().as_secs_f64();
+            // Freed after the clock stops: in a forward the read's map lives on (it is read in
+            // place and passed to the decoder).
+            drop(g);
+            elapsed
         })
         .skip(warmup)
         .collect();
