@@ -221,8 +221,8 @@ pub(super) mod x86 {
     use super::{Act, PANEL, PanelIsa, PanelView};
     use std::arch::x86_64::*;
 
-    /// Longest block of the reduction: a tile's inputs over a block (up to 12 x 512 floats,
-    /// 24 KB) stay in L1 while it runs over the block's panels.
+    /// Longest block of the reduction: a tile's inputs over a block (up to 8 x 512 floats,
+    /// 16 KB) stay in L1 while it runs over the block's panels.
     const MAX_BLOCK_K: usize = 512;
     /// Floats of weights one column block holds (128 KB, in L2 with the rows it multiplies).
     const BLOCK_WEIGHTS: usize = 1 << 15;
@@ -264,8 +264,8 @@ pub(super) mod x86 {
         unsafe { drive(a, w, e, d, 8, rows_avx512) }
     }
 
-    /// `rows` (1 to 6) pixels of `block` on the AVX2 tiles. A function of its own (not a
-    /// closure) so that the tiles are compiled with its target features.
+    /// `rows` (1 to 6) pixels of `block` on the AVX2 tiles (`drive` gets it as a constant
+    /// function pointer, which LLVM inlines: the release build has no call per tile).
     ///
     /// # Safety
     /// The CPU has AVX2 and FMA; the rows lie inside the operands.
