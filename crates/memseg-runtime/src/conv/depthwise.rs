@@ -146,6 +146,32 @@ fn depthwise_block<const N: usize>(
     N
 }
 
+/// A pixel's channels in blocks of `$lanes`-float vectors, up to 8 vectors a block:
+/// `$block::<V>(conv, ptrs, x0, w_in, taps, c0, px)` on each; evaluates to the channels done
+/// (the rest, fewer than `$lanes`, is left to the caller).
+#[cfg(target_arch = "x86_64")]
+macro_rules! channel_blocks {
+    ($block:ident, $lanes:expr, ($conv:expr, $ptrs:expr, $x0:expr, $w_in:expr, $taps:expr, $px:expr)) => {{
+        let c = $conv.cout;
+        let mut c0 = 0;
+        while c - c0 >= 8 * $lanes {
+            $block::<8>($conv, $ptrs, $x0, $w_in, $taps, c0, $px);
+            c0 += 8 * $lanes;
+        }
+        match (c - c0) / $lanes {
+            7 => $block::<7>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
+            6 => $block::<6>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
+            5 => $block::<5>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
+            4 => $block::<4>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
+            3 => $block::<3>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
+            2 => $block::<2>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
+            1 => $block::<1>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
+            _ => {}
+        }
+        c0 + (c - c0) / $lanes * $lanes
+    }};
+}
+
 /// The AVX2 + FMA kernel (for CPUs without AVX-512; those with it take [`avx512`]'s): the
 /// portable loop, compiled for AVX2, multiplies and adds separately, reloads both operands
 /// for every tap, and runs 32-channel maps in two 16-channel passes. Here each tap is one
@@ -175,26 +201,11 @@ mod avx2 {
         let (src, w) = (src.as_ptr(), conv.weight.as_ptr());
         for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
             let x0 = (ox * conv.stride) as isize;
-            let mut c0 = 0;
             // SAFETY: channels c0..c0 + 8·V of the pixel, of each tap's input pixel (in bounds:
             // checked per tap in `block`) and of the weights lie inside the slices (the sizes
             // checked in depthwise_row).
-            unsafe {
-                while c - c0 >= 64 {
-                    block::<8>(conv, (src, w), x0, w_in, taps, c0, px);
-                    c0 += 64;
-                }
-                match (c - c0) / 8 {
-                    7 => block::<7>(conv, (src, w), x0, w_in, taps, c0, px),
-                    6 => block::<6>(conv, (src, w), x0, w_in, taps, c0, px),
-                    5 => block::<5>(conv, (src, w), x0, w_in, taps, c0, px),
-                    4 => block::<4>(conv, (src, w), x0, w_in, taps, c0, px),
-                    3 => block::<3>(conv, (src, w), x0, w_in, taps, c0, px),
-                    2 => block::<2>(conv, (src, w), x0, w_in, taps, c0, px),
-                    1 => block::<1>(conv, (src, w), x0, w_in, taps, c0, px),
-                    _ => {}
-                }
-            }
+            let done = unsafe { channel_blocks!(block, 8, (conv, (src, w), x0, w_in, taps, px)) };
+            debug_assert_eq!(done, c, "whole 8-channel vectors");
         }
     }
 
@@ -261,26 +272,11 @@ mod avx512 {
         let (src, w) = (src.as_ptr(), conv.weight.as_ptr());
         for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
             let x0 = (ox * conv.stride) as isize;
-            let mut c0 = 0;
             // SAFETY: as in the AVX2 kernel: channels c0.. of the pixel, of each tap's input
             // pixel (in bounds: checked per tap in `block`) and of the weights lie inside the
             // slices (the sizes checked in depthwise_row).
             unsafe {
-                while c - c0 >= 128 {
-                    block::<8>(conv, (src, w), x0, w_in, taps, c0, px);
-                    c0 += 128;
-                }
-                match (c - c0) / 16 {
-                    7 => block::<7>(conv, (src, w), x0, w_in, taps, c0, px),
-                    6 => block::<6>(conv, (src, w), x0, w_in, taps, c0, px),
-                    5 => block::<5>(conv, (src, w), x0, w_in, taps, c0, px),
-                    4 => block::<4>(conv, (src, w), x0, w_in, taps, c0, px),
-                    3 => block::<3>(conv, (src, w), x0, w_in, taps, c0, px),
-                    2 => block::<2>(conv, (src, w), x0, w_in, taps, c0, px),
-                    1 => block::<1>(conv, (src, w), x0, w_in, taps, c0, px),
-                    _ => {}
-                }
-                c0 += (c - c0) / 16 * 16;
+                let c0 = channel_blocks!(block, 16, (conv, (src, w), x0, w_in, taps, px));
                 if c0 < c {
                     super::avx2::block::<1>(conv, (src, w), x0, w_in, taps, c0, px);
                 }
