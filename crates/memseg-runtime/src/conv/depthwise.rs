@@ -209,40 +209,19 @@ mod avx2 {
         }
     }
 
-    /// Channels c0..c0 + 8·V of one output pixel: the bias, one FMA per in-bounds tap and
-    /// vector, the activation, one store.
+    /// Channels c0..c0 + 8·V of one output pixel.
     #[inline(always)]
     pub(super) unsafe fn block<const V: usize>(
         conv: &Conv,
-        (src, w): (*const f32, *const f32),
+        ptrs: (*const f32, *const f32),
         x0: isize,
         w_in: usize,
         taps: &[RowTap],
         c0: usize,
         px: &mut [f32],
     ) {
-        let c = conv.cout;
-        // SAFETY: the caller's bounds; input columns outside 0..w_in are skipped.
-        unsafe {
-            let mut acc = [_mm256_setzero_ps(); V];
-            for (v, a) in acc.iter_mut().enumerate() {
-                *a = _mm256_loadu_ps(conv.bias.as_ptr().add(c0 + 8 * v));
-            }
-            for tap in taps {
-                let ix = x0 + tap.dx;
-                if ix < 0 || ix as usize >= w_in {
-                    continue;
-                }
-                let s = src.add(tap.row + ix as usize * c + c0);
-                let wt = w.add(tap.weights + c0);
-                for (v, a) in acc.iter_mut().enumerate() {
-                    *a = _mm256_fmadd_ps(_mm256_loadu_ps(s.add(8 * v)), _mm256_loadu_ps(wt.add(8 * v)), *a);
-                }
-            }
-            for (v, &a) in acc.iter().enumerate() {
-                _mm256_storeu_ps(px.as_mut_ptr().add(c0 + 8 * v), conv.act.apply_avx2(a));
-            }
-        }
+        // SAFETY: the caller's contract; the CPU has AVX2 and FMA.
+        unsafe { super::vector_block::<__m256, V>(conv, ptrs, (x0, w_in), taps, c0, px) }
     }
 }
 
@@ -284,39 +263,118 @@ mod avx512 {
         }
     }
 
-    /// Channels c0..c0 + 16·V of one output pixel: the bias, one FMA per in-bounds tap and
-    /// vector, the activation, one store.
+    /// Channels c0..c0 + 16·V of one output pixel.
     #[inline(always)]
     unsafe fn block<const V: usize>(
         conv: &Conv,
-        (src, w): (*const f32, *const f32),
+        ptrs: (*const f32, *const f32),
         x0: isize,
         w_in: usize,
         taps: &[RowTap],
         c0: usize,
         px: &mut [f32],
     ) {
-        let c = conv.cout;
-        // SAFETY: the caller's bounds; input columns outside 0..w_in are skipped.
-        unsafe {
-            let mut acc = [_mm512_setzero_ps(); V];
+        // SAFETY: the caller's contract; the CPU has AVX-512F.
+        unsafe { super::vector_block::<__m512, V>(conv, ptrs, (x0, w_in), taps, c0, px) }
+    }
+}
+
+/// The float vectors the explicit kernels run on: 8 (AVX2) or 16 (AVX-512) lanes.
+#[cfg(target_arch = "x86_64")]
+trait Vector: Copy {
+    const LANES: usize;
+    /// # Safety
+    /// The CPU has the vector's instructions; `p` holds LANES floats.
+    unsafe fn load(p: *const f32) -> Self;
+    /// `a · b + c`.
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions and FMA.
+    unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self;
+    /// `act(self)` into LANES floats at `p`.
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions; `p` holds LANES writable floats.
+    unsafe fn store_act(self, p: *mut f32, act: crate::conv::Act);
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Vector for std::arch::x86_64::__m256 {
+    const LANES: usize = 8;
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        // SAFETY: the caller's contract.
+        unsafe { std::arch::x86_64::_mm256_loadu_ps(p) }
+    }
+    #[inline(always)]
+    unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self {
+        // SAFETY: the caller's contract.
+        unsafe { std::arch::x86_64::_mm256_fmadd_ps(a, b, c) }
+    }
+    #[inline(always)]
+    unsafe fn store_act(self, p: *mut f32, act: crate::conv::Act) {
+        // SAFETY: the caller's contract.
+        unsafe { std::arch::x86_64::_mm256_storeu_ps(p, act.apply_avx2(self)) }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Vector for std::arch::x86_64::__m512 {
+    const LANES: usize = 16;
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        // SAFETY: the caller's contract.
+        unsafe { std::arch::x86_64::_mm512_loadu_ps(p) }
+    }
+    #[inline(always)]
+    unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self {
+        // SAFETY: the caller's contract.
+        unsafe { std::arch::x86_64::_mm512_fmadd_ps(a, b, c) }
+    }
+    #[inline(always)]
+    unsafe fn store_act(self, p: *mut f32, act: crate::conv::Act) {
+        // SAFETY: the caller's contract.
+        unsafe { std::arch::x86_64::_mm512_storeu_ps(p, act.apply_avx512(self)) }
+    }
+}
+
+/// Channels c0..c0 + LANES·V of one output pixel on vectors `F`: the bias, one FMA per in-bounds
+/// tap and vector, the activation, one store. Inlined into each kernel, so that it is compiled
+/// with that kernel's instruction set.
+///
+/// # Safety
+/// The CPU has `F`'s instructions and FMA; the channels lie inside the pixel, each tap's input
+/// pixel and the weights (input columns outside 0..w_in are skipped here).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn vector_block<F: Vector, const V: usize>(
+    conv: &Conv,
+    (src, w): (*const f32, *const f32),
+    (x0, w_in): (isize, usize),
+    taps: &[RowTap],
+    c0: usize,
+    px: &mut [f32],
+) {
+    let c = conv.cout;
+    // SAFETY: the caller's contract.
+    unsafe {
+        let mut acc = [F::load(conv.bias.as_ptr().add(c0)); V];
+        for (v, a) in acc.iter_mut().enumerate().skip(1) {
+            *a = F::load(conv.bias.as_ptr().add(c0 + F::LANES * v));
+        }
+        for tap in taps {
+            let ix = x0 + tap.dx;
+            if ix < 0 || ix as usize >= w_in {
+                continue;
+            }
+            let s = src.add(tap.row + ix as usize * c + c0);
+            let wt = w.add(tap.weights + c0);
             for (v, a) in acc.iter_mut().enumerate() {
-                *a = _mm512_loadu_ps(conv.bias.as_ptr().add(c0 + 16 * v));
+                *a = F::fmadd(F::load(s.add(F::LANES * v)), F::load(wt.add(F::LANES * v)), *a);
             }
-            for tap in taps {
-                let ix = x0 + tap.dx;
-                if ix < 0 || ix as usize >= w_in {
-                    continue;
-                }
-                let s = src.add(tap.row + ix as usize * c + c0);
-                let wt = w.add(tap.weights + c0);
-                for (v, a) in acc.iter_mut().enumerate() {
-                    *a = _mm512_fmadd_ps(_mm512_loadu_ps(s.add(16 * v)), _mm512_loadu_ps(wt.add(16 * v)), *a);
-                }
-            }
-            for (v, &a) in acc.iter().enumerate() {
-                _mm512_storeu_ps(px.as_mut_ptr().add(c0 + 16 * v), conv.act.apply_avx512(a));
-            }
+        }
+        for (v, &a) in acc.iter().enumerate() {
+            a.store_act(px.as_mut_ptr().add(c0 + F::LANES * v), conv.act);
         }
     }
 }
