@@ -115,12 +115,11 @@ impl Taps {
         let mut taps = Vec::new();
         let mut positions = Vec::new();
         for ky in (0..k).filter(|ky| rows >> ky & 1 == 1) {
-            let kxs = (0..k).filter(|kx| cols >> kx & 1 == 1);
             if self.merged() {
                 taps.push(self.taps[ky]);
                 positions.extend((0..k).map(|kx| ky * k + kx));
             } else {
-                for kx in kxs {
+                for kx in (0..k).filter(|kx| cols >> kx & 1 == 1) {
                     taps.push(self.taps[ky * k + kx]);
                     positions.push(ky * k + kx);
                 }

@@ -123,6 +123,16 @@ unsafe fn quantize_run_avx2(dst: &mut [u8], src: &[f32], q: ActQuant) -> usize {
     whole
 }
 
+/// Which taps each output of a direct int8 convolution keeps ([`Int8Conv::kept_taps`]).
+struct KeptTaps {
+    /// Runs of output columns `x0..x1` whose outputs keep the same kernel columns.
+    segments: Vec<(usize, usize)>,
+    /// Per output row: its set of kernel rows, an index into `subsets`.
+    row_kind: Vec<usize>,
+    /// Per set of kernel rows, per segment: the taps kept and their zero-point shares.
+    subsets: Vec<Vec<(Vec<Tap>, Vec<i32>)>>,
+}
+
 /// The quantised weights, in the form the convolution's kernel reads.
 #[derive(Clone, Debug)]
 enum Int8Weights {
@@ -232,6 +242,67 @@ impl Int8Conv {
         (buf, hp, wp, c4)
     }
 
+    /// The taps each output of the direct kernel keeps: those that read the `h` x `w` input
+    /// rather than only its padding (on the ASPP's dilated convolutions of a 1/16 map, up to
+    /// half of them are not), with the zero point's share of the sum taken over the taps kept,
+    /// so that the sums are those over every tap exactly.
+    fn kept_taps(&self, conv: &Conv, taps: &Taps, (h, w): (usize, usize), (oh, ow): (usize, usize)) -> KeptTaps {
+        let (k, d, pad, stride, cout) = (conv.k, conv.dilation, conv.pad, conv.stride, conv.cout);
+        // Bit t: kernel row (or column) t of output o reads the input of length `len`.
+        let mask = |o: usize, len: usize| {
+            (0..k)
+                .filter(|&t| (pad..pad + len).contains(&(o * stride + t * d)))
+                .fold(0u64, |m, t| m | 1 << t)
+        };
+        let every = (1u64 << k) - 1;
+        // Runs of output columns with one set of kernel columns inside (merged taps: all).
+        let mut segments: Vec<(usize, usize)> = Vec::new();
+        let mut cols: Vec<u64> = Vec::new();
+        for ox in 0..ow {
+            let m = if taps.merged() { every } else { mask(ox, w) };
+            match (segments.last_mut(), cols.last()) {
+                (Some((_, end)), Some(&last)) if last == m => *end = ox + 1,
+                _ => {
+                    segments.push((ox, ox + 1));
+                    cols.push(m);
+                }
+            }
+        }
+        // The distinct sets of kernel rows over the output rows, and each row's.
+        let mut row_sets: Vec<u64> = Vec::new();
+        let row_kind = (0..oh)
+            .map(|oy| {
+                let m = mask(oy, h);
+                row_sets.iter().position(|&r| r == m).unwrap_or_else(|| {
+                    row_sets.push(m);
+                    row_sets.len() - 1
+                })
+            })
+            .collect();
+        let subsets = row_sets
+            .iter()
+            .map(|&rows| {
+                cols.iter()
+                    .map(|&cols| {
+                        let (kept, positions) = taps.subset(rows, cols);
+                        let mut offset = vec![0i32; cout];
+                        for p in positions {
+                            for (o, &t) in offset.iter_mut().zip(&self.tap_offsets[p * cout..(p + 1) * cout]) {
+                                *o += t;
+                            }
+                        }
+                        (kept, offset)
+                    })
+                    .collect()
+            })
+            .collect();
+        KeptTaps {
+            segments,
+            row_kind,
+            subsets,
+        }
+    }
+
     /// `conv`'s output on `x`, computed with this quantisation.
     pub(crate) fn forward(&self, conv: &Conv, x: &Feat) -> Feat {
         assert_eq!(x.c, conv.cin, "int8 conv input channels");
@@ -260,47 +331,9 @@ impl Int8Conv {
                 return w.forward(&map, conv.dilation, (oh, ow), &e);
             }
         };
-        let (k, d, cout) = (conv.k, conv.dilation, conv.cout);
+        let (k, d, stride, cout) = (conv.k, conv.dilation, conv.stride, conv.cout);
         let taps = Taps::new(k, d, wp, c4);
-        // Taps that would read only padding are left out: on the ASPP's dilated convolutions
-        // of a 1/16 map that is up to half of them. The zero point's share of the sum is then
-        // taken over the taps kept, so the sums are those of every tap exactly.
-        let (pad, stride) = (conv.pad, conv.stride);
-        let inside = |o: usize, t: usize, len: usize| (pad..pad + len).contains(&(o * stride + t * d));
-        let mask = |o: usize, len: usize| (0..k).filter(|&t| inside(o, t, len)).fold(0u64, |m, t| m | 1 << t);
-        let every = (1u64 << k) - 1;
-        // Runs of output columns with one set of kernel columns inside (merged taps: all).
-        let mut segments: Vec<(usize, usize, u64)> = Vec::new();
-        for ox in 0..ow {
-            let cols = if taps.merged() { every } else { mask(ox, x.w) };
-            match segments.last_mut() {
-                Some((_, end, m)) if *m == cols => *end = ox + 1,
-                _ => segments.push((ox, ox + 1, cols)),
-            }
-        }
-        let row_masks: Vec<u64> = (0..oh).map(|oy| mask(oy, x.h)).collect();
-        let mut distinct_rows = row_masks.clone();
-        distinct_rows.sort_unstable();
-        distinct_rows.dedup();
-        // Per distinct row mask, per segment: the taps kept and their zero-point shares.
-        let subsets: Vec<Vec<(Vec<Tap>, Vec<i32>)>> = distinct_rows
-            .iter()
-            .map(|&rows| {
-                segments
-                    .iter()
-                    .map(|&(_, _, cols)| {
-                        let (kept, positions) = taps.subset(rows, cols);
-                        let mut offset = vec![0i32; cout];
-                        for p in positions {
-                            for (o, &t) in offset.iter_mut().zip(&self.tap_offsets[p * cout..(p + 1) * cout]) {
-                                *o += t;
-                            }
-                        }
-                        (kept, offset)
-                    })
-                    .collect()
-            })
-            .collect();
+        let kept = self.kept_taps(conv, &taps, (x.h, x.w), (oh, ow));
         // Every element is written by exactly one task below: no zero fill.
         let len = x.n * oh * ow * cout;
         let mut out: Vec<f32> = Vec::with_capacity(len);
@@ -318,16 +351,13 @@ impl Int8Conv {
         (0..x.n * oh * groups).into_par_iter().for_each(|task| {
             let (row, gi) = (task / groups, task % groups);
             let (b, oy) = (row / oh, row % oh);
-            let rows = distinct_rows
-                .binary_search(&row_masks[oy])
-                .expect("a row mask of the table");
             let a = &buf[(b * hp + oy * stride) * wp * c4..];
-            for (&(x0, x1, _), (kept, offset)) in segments.iter().zip(&subsets[rows]) {
+            for (&(x0, x1), (taps_kept, offset)) in kept.segments.iter().zip(&kept.subsets[kept.row_kind[oy]]) {
                 let job = RowJob {
                     a: &a[x0 * stride * c4..],
                     pixel_step: stride * c4,
                     ow: x1 - x0,
-                    taps: kept,
+                    taps: taps_kept,
                     groups: taps.groups,
                     weights: packed,
                     blocks: gi * block_group..((gi + 1) * block_group).min(blocks),
