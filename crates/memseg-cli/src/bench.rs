@@ -166,12 +166,17 @@ fn timings(warmup: usize, iters: usize, run: impl FnMut()) -> (f64, f64) {
     median_p90(&mut timed_runs(warmup, iters, run))
 }
 
+/// Runs of the memory read timed by itself, after as many untimed: it takes a hundredth of a
+/// forward, so a median of a few runs moves with every hiccup of the machine.
+const MEMORY_READ_RUNS: usize = 100;
+
 /// The median time (ms) of `fast`'s memory read by itself on the encoder's features of `input`
-/// (`None` without memory). The read works in place, so each run gets a fresh copy of the
-/// features, made outside the timed span.
-fn memory_read_alone(fast: &FastModel, input: &memseg_runtime::Feat, warmup: usize, iters: usize) -> Option<f64> {
+/// (`None` without memory), over [`MEMORY_READ_RUNS`] runs. The read works in place, so each run
+/// gets a fresh copy of the features, made outside the timed span.
+fn memory_read_alone(fast: &FastModel, input: &memseg_runtime::Feat) -> Option<f64> {
     let read = fast.memory_read()?;
     let features = fast.encoder_features(input);
+    let (warmup, iters) = (MEMORY_READ_RUNS, MEMORY_READ_RUNS);
     let mut times: Vec<f64> = (0..warmup + iters)
         .map(|_| {
             let f = features.clone();
@@ -583,6 +588,8 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 let input = s.fast_input(x);
                 let fast = s.compile(&model, engine, &input);
                 drop(model);
+                // The int8 engine's calibration forward is not one of the timed ones.
+                let _ = memseg_runtime::profile::take_report();
                 reset_peak_rss();
                 let t = measure(&mut || {
                     let _ = fast.predict(&input);
@@ -597,7 +604,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                         calls as f64 / runs
                     );
                 }
-                memory_read_ms = memory_read_alone(&fast, &input, a.warmup, a.iters);
+                memory_read_ms = memory_read_alone(&fast, &input);
                 t
             };
             let sustained = trace.map(|(trace, summary)| {

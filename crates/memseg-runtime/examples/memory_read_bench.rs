@@ -3,7 +3,7 @@
 //! --example memory_read_bench [H W D K]`.
 
 use memseg_runtime::Feat;
-use memseg_runtime::ops::MemoryRead;
+use memseg_runtime::memory_read::MemoryRead;
 use std::time::Instant;
 
 fn main() {

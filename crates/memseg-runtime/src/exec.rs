@@ -4,7 +4,8 @@
 
 use crate::conv::Conv;
 use crate::inverted_residual::InvertedResidual;
-use crate::ops::{self, MemoryRead};
+use crate::memory_read::MemoryRead;
+use crate::ops;
 use crate::tensor::Feat;
 
 pub(crate) trait Exec {

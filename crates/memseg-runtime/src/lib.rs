@@ -5,6 +5,7 @@
 pub mod conv;
 mod exec;
 mod inverted_residual;
+pub mod memory_read;
 pub mod model;
 pub mod onnx;
 pub mod ops;

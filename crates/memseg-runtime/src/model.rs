@@ -5,7 +5,8 @@
 use crate::conv::{Act, Conv, WinogradPolicy};
 use crate::exec::{Exec, Native};
 use crate::inverted_residual::InvertedResidual;
-use crate::ops::{self, MemoryRead};
+use crate::memory_read::MemoryRead;
+use crate::ops;
 use crate::quant::{self, ActQuant, Calibration, Recorder};
 use crate::tensor::Feat;
 use burn::nn::PaddingConfig2d;

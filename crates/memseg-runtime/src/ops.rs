@@ -1,9 +1,8 @@
 //! The non-convolution operators, on NHWC maps: max pooling, average pooling, bilinear resizing
-//! (and the final resize fused with the argmax), DANet's two attentions, the memory read.
+//! (and the final resize fused with the argmax), DANet's two attentions.
 
 use crate::conv::gemm_rows;
 use crate::tensor::Feat;
-use memseg_nn::simd::exp_nonpositive;
 use rayon::prelude::*;
 
 /// 3x3 max pooling, stride 2, padding 1 (the ResNet stem's), padding never wins.
@@ -212,21 +211,6 @@ pub fn softmax_rows(m: &mut [f32], cols: usize) {
     });
 }
 
-/// Σ v², in 16 interleaved partial sums: a single running sum is a chain of dependent adds
-/// that cannot vectorise, and took most of the memory read's time.
-#[inline(always)]
-fn sum_of_squares(v: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 16];
-    let chunks = v.chunks_exact(16);
-    let tail: f32 = chunks.remainder().iter().map(|x| x * x).sum();
-    for c in chunks {
-        for l in 0..16 {
-            acc[l] += c[l] * c[l];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
-
 /// Transpose of a row-major `rows x cols` matrix.
 pub fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
     let mut t = vec![0.0; m.len()];
@@ -287,183 +271,6 @@ pub fn channel_attention(x: &Feat, gamma: f32) -> Feat {
     out
 }
 
-/// The memory read with the items baked in: G = base + gamma * softmax(unit(F) M^T) M, base =
-/// unit(F) when the query is normalised (the official code), F otherwise.
-#[derive(Clone, Debug)]
-pub struct MemoryRead {
-    /// K x D, row-major.
-    pub items: Vec<f32>,
-    /// D x K: the transposed items for the similarity product.
-    pub items_t: Vec<f32>,
-    pub k: usize,
-    pub d: usize,
-    pub gamma: f32,
-    pub normalize_query: bool,
-}
-
-/// Lanes of the softmax's registers: each pixel's K scores are stored padded to a multiple.
-const LANES: usize = 16;
-
-impl MemoryRead {
-    pub fn new(items: Vec<f32>, k: usize, d: usize, gamma: f32, normalize_query: bool) -> Self {
-        assert_eq!(items.len(), k * d, "memory items size");
-        let items_t = transpose(&items, k, d);
-        Self {
-            items,
-            items_t,
-            k,
-            d,
-            gamma,
-            normalize_query,
-        }
-    }
-
-    /// The read for every pixel, in place: G = F + γ·softmax(F̂·Mᵀ)·M (F̂ = F / ‖F‖, and G
-    /// starts from F̂ instead of F with `normalize_query`). Rows are taken in per-thread chunks
-    /// that run all steps while the chunk is in cache; F's buffer becomes G's, so the map is
-    /// neither copied nor a second one allocated.
-    pub fn forward(&self, mut f: Feat) -> Feat {
-        assert_eq!(f.c, self.d, "memory dimension");
-        let rows = f.pixels();
-        let chunk = rows.div_ceil(4 * rayon::current_num_threads().max(1)).clamp(16, 256);
-        f.data.par_chunks_mut(chunk * self.d).for_each(|x| read_rows(self, x));
-        f
-    }
-}
-
-impl MemoryRead {
-    /// The item each pixel addresses most (argmax of its scores, Eq. 1-2), in (n, y, x) order.
-    /// The cosine's 1/|f| is a positive factor of a pixel's every score, so the argmax of the
-    /// plain products is the argmax of the cosines. Ties go to the lower index.
-    pub fn nearest(&self, f: &Feat) -> Vec<u32> {
-        assert_eq!(f.c, self.d, "memory dimension");
-        let rows = f.pixels();
-        let mut scores = vec![0.0f32; rows * self.k];
-        gemm_rows(&f.data, rows, self.d, &self.items_t, self.k, &mut scores);
-        scores
-            .chunks_exact(self.k)
-            .map(|s| {
-                let mut best = 0;
-                for (j, &v) in s.iter().enumerate() {
-                    if v > s[best] {
-                        best = j;
-                    }
-                }
-                best as u32
-            })
-            .collect()
-    }
-}
-
-crate::simd::multiversion! {
-    /// The read of a chunk of pixels, in place. Cosine similarity = (x · item) / ‖x‖ (the
-    /// items are unit vectors), so each pixel's K scores are scaled rather than its d values;
-    /// γ is folded into the softmax weights, and the weighted sum accumulates onto the base.
-    /// Every score is taken before the first pixel is overwritten.
-    ///
-    /// Plain loops only: a closure handed to an iterator adaptor is compiled as a function of
-    /// its own, without this body's instruction set, and ran several times slower.
-    fn read_rows(m: &MemoryRead, x: &mut [f32]) {
-        let (d, k) = (m.d, m.k);
-        let kp = k.next_multiple_of(LANES);
-        let rows = x.len() / d;
-        let mut inv_norms = vec![0.0f32; rows];
-        for r in 0..rows {
-            inv_norms[r] = 1.0 / sum_of_squares(&x[r * d..(r + 1) * d]).sqrt().max(1e-12);
-        }
-        let mut weights = vec![0.0f32; rows * kp];
-        // SAFETY: x is rows x d, items_t d x k, weights rows x kp (k used).
-        unsafe {
-            crate::conv::gemm_strided(
-                (rows, k, d),
-                (weights.as_mut_ptr(), kp, false),
-                (x.as_ptr(), d),
-                (m.items_t.as_ptr(), k),
-                false,
-            );
-        }
-        for r in 0..rows {
-            softmax_scaled(&mut weights[r * kp..(r + 1) * kp], k, inv_norms[r], m.gamma);
-        }
-        if m.normalize_query {
-            for r in 0..rows {
-                let s = inv_norms[r];
-                for v in x[r * d..(r + 1) * d].iter_mut() {
-                    *v *= s;
-                }
-            }
-        }
-        // SAFETY: weights is rows x kp (k used), items k x d, x rows x d; the scores that
-        // needed x are all taken, so x is the accumulated destination now.
-        unsafe {
-            crate::conv::gemm_strided(
-                (rows, d, k),
-                (x.as_mut_ptr(), d, true),
-                (weights.as_ptr(), kp),
-                (m.items.as_ptr(), d),
-                false,
-            );
-        }
-    }
-}
-
-/// `row[..k] = gamma · softmax(row[..k] · scale)` and `row[k..] = 0`, on whole registers of
-/// 16 lanes (`row.len()` is a multiple of 16): a libm `exp` per score cost as much as both
-/// products together.
-#[inline(always)]
-fn softmax_scaled(row: &mut [f32], k: usize, scale: f32, gamma: f32) {
-    let mut max = [f32::NEG_INFINITY; 16];
-    for (b, block) in row.chunks_exact_mut(16).enumerate() {
-        for l in 0..16 {
-            // Padding lanes become -inf, so they never win the maximum and weigh 0 below.
-            block[l] = if b * 16 + l < k {
-                block[l] * scale
-            } else {
-                f32::NEG_INFINITY
-            };
-            max[l] = max[l].max(block[l]);
-        }
-    }
-    let max = lanes_max(max);
-    let mut sum = [0.0f32; 16];
-    for block in row.chunks_exact_mut(16) {
-        for l in 0..16 {
-            block[l] = exp_nonpositive(block[l] - max);
-            sum[l] += block[l];
-        }
-    }
-    let norm = gamma / lanes_sum(sum);
-    for v in row.iter_mut() {
-        *v *= norm;
-    }
-}
-
-/// The largest of 16 lanes, as a tree (the same order in every build).
-#[inline(always)]
-fn lanes_max(mut v: [f32; 16]) -> f32 {
-    let mut width = 8;
-    while width > 0 {
-        for l in 0..width {
-            v[l] = v[l].max(v[l + width]);
-        }
-        width /= 2;
-    }
-    v[0]
-}
-
-/// The sum of 16 lanes, as a tree (the same order in every build).
-#[inline(always)]
-fn lanes_sum(mut v: [f32; 16]) -> f32 {
-    let mut width = 8;
-    while width > 0 {
-        for l in 0..width {
-            v[l] += v[l + width];
-        }
-        width /= 2;
-    }
-    v[0]
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -505,44 +312,6 @@ mod tests {
                     differ, 0,
                     "{n}x{h}x{w}x{c} to {oh}x{ow}, align {align_corners}, rounded {round}"
                 );
-            }
-        }
-    }
-
-    #[test]
-    fn memory_read_matches_its_definition() {
-        // G = F + γ·softmax(F̂·Mᵀ)·M per pixel, in float64, for both query conventions; K
-        // below one register of scores and across two, one chunk of pixels and several.
-        for (k, d, px) in [(5, 37, 23), (24, 40, 70)] {
-            let items: Vec<f32> = (0..k * d).map(|i| ((i * 7 % 13) as f32 - 6.0) / 9.0).collect();
-            let f = crate::tensor::Feat {
-                n: 1,
-                h: 1,
-                w: px,
-                c: d,
-                data: (0..px * d).map(|i| ((i * 11 % 17) as f32 - 8.0) / 5.0).collect(),
-            };
-            for normalize_query in [false, true] {
-                let read = super::MemoryRead::new(items.clone(), k, d, 0.3, normalize_query).forward(f.clone());
-                let mut want = Vec::new();
-                for x in f.data.chunks(d) {
-                    let norm = x.iter().map(|&v| (v as f64).powi(2)).sum::<f64>().sqrt().max(1e-12);
-                    let unit: Vec<f64> = x.iter().map(|&v| v as f64 / norm).collect();
-                    let s: Vec<f64> = items
-                        .chunks(d)
-                        .map(|m| m.iter().zip(&unit).map(|(&a, b)| a as f64 * b).sum())
-                        .collect();
-                    let top = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-                    let e: Vec<f64> = s.iter().map(|v| (v - top).exp()).collect();
-                    let z: f64 = e.iter().sum();
-                    for c in 0..d {
-                        let r: f64 = (0..k).map(|j| e[j] / z * items[j * d + c] as f64).sum();
-                        let base = if normalize_query { unit[c] } else { x[c] as f64 };
-                        want.push(base + 0.3 * r);
-                    }
-                }
-                let c = memseg_nn::compare::agreement(&read.data, &want);
-                assert!(c.relative < 1e-6, "k {k}, normalize_query {normalize_query}: {c:?}");
             }
         }
     }

@@ -3,3 +3,250 @@
 //! the baseline and picks the widest the CPU has at each call.
 
 pub(crate) use memseg_nn::multiversion;
+
+/// The float vectors the explicit kernels run on: 8 (AVX2) or 16 (AVX-512) lanes. Every
+/// method is `inline(always)`, so a generic kernel body is compiled with the instruction set
+/// of the `target_feature` function that calls it.
+#[cfg(target_arch = "x86_64")]
+pub(crate) trait Vector: Copy {
+    const LANES: usize;
+    /// # Safety
+    /// The CPU has the vector's instructions.
+    unsafe fn zero() -> Self;
+    /// Every lane `v`.
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions.
+    unsafe fn splat(v: f32) -> Self;
+    /// # Safety
+    /// The CPU has the vector's instructions; `p` holds LANES floats.
+    unsafe fn load(p: *const f32) -> Self;
+    /// # Safety
+    /// The CPU has the vector's instructions; `p` holds LANES writable floats.
+    unsafe fn store(self, p: *mut f32);
+    /// `a · b + c`.
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions and FMA.
+    unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self;
+    /// # Safety
+    /// The CPU has the vector's instructions.
+    unsafe fn add(a: Self, b: Self) -> Self;
+    /// # Safety
+    /// The CPU has the vector's instructions.
+    unsafe fn sub(a: Self, b: Self) -> Self;
+    /// # Safety
+    /// The CPU has the vector's instructions.
+    unsafe fn mul(a: Self, b: Self) -> Self;
+    /// # Safety
+    /// The CPU has the vector's instructions.
+    unsafe fn max(a: Self, b: Self) -> Self;
+    /// The sum of the lanes.
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions.
+    unsafe fn reduce_add(self) -> f32;
+    /// The largest lane.
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions.
+    unsafe fn reduce_max(self) -> f32;
+    /// 2ⁿ from `n + 1.5·2²³` (n an integer in f32, |n| < 2²²), built in the exponent bits.
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions.
+    unsafe fn pow2_of_rounded(shifted: Self) -> Self;
+    /// `self` where `x ≥ limit`, 0 where `x < limit` (or `x` is -inf).
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions.
+    unsafe fn zero_where_below(self, x: Self, limit: f32) -> Self;
+    /// `act(self)` into LANES floats at `p`.
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions; `p` holds LANES writable floats.
+    unsafe fn store_act(self, p: *mut f32, act: crate::conv::Act);
+}
+
+/// One impl per vector type: the intrinsics named for each method.
+#[cfg(target_arch = "x86_64")]
+macro_rules! impl_vector {
+    (
+        $ty:ty, $lanes:expr, $zero:ident, $splat:ident, $load:ident, $store:ident, $fmadd:ident, $act:ident,
+        [$add:ident, $sub:ident, $mul:ident, $max:ident],
+        { $($own:item)* }
+    ) => {
+        impl Vector for $ty {
+            const LANES: usize = $lanes;
+            #[inline(always)]
+            unsafe fn zero() -> Self {
+                // SAFETY: the caller's contract.
+                unsafe { std::arch::x86_64::$zero() }
+            }
+            #[inline(always)]
+            unsafe fn splat(v: f32) -> Self {
+                // SAFETY: the caller's contract.
+                unsafe { std::arch::x86_64::$splat(v) }
+            }
+            #[inline(always)]
+            unsafe fn load(p: *const f32) -> Self {
+                // SAFETY: the caller's contract.
+                unsafe { std::arch::x86_64::$load(p) }
+            }
+            #[inline(always)]
+            unsafe fn store(self, p: *mut f32) {
+                // SAFETY: the caller's contract.
+                unsafe { std::arch::x86_64::$store(p, self) }
+            }
+            #[inline(always)]
+            unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self {
+                // SAFETY: the caller's contract.
+                unsafe { std::arch::x86_64::$fmadd(a, b, c) }
+            }
+            #[inline(always)]
+            unsafe fn add(a: Self, b: Self) -> Self {
+                // SAFETY: the caller's contract.
+                unsafe { std::arch::x86_64::$add(a, b) }
+            }
+            #[inline(always)]
+            unsafe fn sub(a: Self, b: Self) -> Self {
+                // SAFETY: the caller's contract.
+                unsafe { std::arch::x86_64::$sub(a, b) }
+            }
+            #[inline(always)]
+            unsafe fn mul(a: Self, b: Self) -> Self {
+                // SAFETY: the caller's contract.
+                unsafe { std::arch::x86_64::$mul(a, b) }
+            }
+            #[inline(always)]
+            unsafe fn max(a: Self, b: Self) -> Self {
+                // SAFETY: the caller's contract.
+                unsafe { std::arch::x86_64::$max(a, b) }
+            }
+            $($own)*
+            #[inline(always)]
+            unsafe fn store_act(self, p: *mut f32, act: crate::conv::Act) {
+                // SAFETY: the caller's contract.
+                unsafe { std::arch::x86_64::$store(p, act.$act(self)) }
+            }
+        }
+    };
+}
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+#[cfg(target_arch = "x86_64")]
+impl_vector!(
+    __m256,
+    8,
+    _mm256_setzero_ps,
+    _mm256_set1_ps,
+    _mm256_loadu_ps,
+    _mm256_storeu_ps,
+    _mm256_fmadd_ps,
+    apply_avx2,
+    [_mm256_add_ps, _mm256_sub_ps, _mm256_mul_ps, _mm256_max_ps],
+    {
+        #[inline(always)]
+        unsafe fn reduce_add(self) -> f32 {
+            // SAFETY: the caller's contract.
+            unsafe {
+                let q = _mm_add_ps(_mm256_castps256_ps128(self), _mm256_extractf128_ps::<1>(self));
+                let q = _mm_add_ps(q, _mm_movehl_ps(q, q));
+                _mm_cvtss_f32(_mm_add_ss(q, _mm_movehdup_ps(q)))
+            }
+        }
+        #[inline(always)]
+        unsafe fn reduce_max(self) -> f32 {
+            // SAFETY: the caller's contract.
+            unsafe {
+                let q = _mm_max_ps(_mm256_castps256_ps128(self), _mm256_extractf128_ps::<1>(self));
+                let q = _mm_max_ps(q, _mm_movehl_ps(q, q));
+                _mm_cvtss_f32(_mm_max_ss(q, _mm_movehdup_ps(q)))
+            }
+        }
+        #[inline(always)]
+        unsafe fn pow2_of_rounded(shifted: Self) -> Self {
+            // SAFETY: the caller's contract.
+            unsafe {
+                let n = _mm256_sub_epi32(_mm256_castps_si256(shifted), _mm256_set1_epi32(ROUND.to_bits() as i32));
+                _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n, _mm256_set1_epi32(127))))
+            }
+        }
+        #[inline(always)]
+        unsafe fn zero_where_below(self, x: Self, limit: f32) -> Self {
+            // SAFETY: the caller's contract.
+            unsafe { _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(x, _mm256_set1_ps(limit)), self) }
+        }
+    }
+);
+#[cfg(target_arch = "x86_64")]
+impl_vector!(
+    __m512,
+    16,
+    _mm512_setzero_ps,
+    _mm512_set1_ps,
+    _mm512_loadu_ps,
+    _mm512_storeu_ps,
+    _mm512_fmadd_ps,
+    apply_avx512,
+    [_mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps, _mm512_max_ps],
+    {
+        #[inline(always)]
+        unsafe fn reduce_add(self) -> f32 {
+            // SAFETY: the caller's contract.
+            unsafe { _mm512_reduce_add_ps(self) }
+        }
+        #[inline(always)]
+        unsafe fn reduce_max(self) -> f32 {
+            // SAFETY: the caller's contract.
+            unsafe { _mm512_reduce_max_ps(self) }
+        }
+        #[inline(always)]
+        unsafe fn pow2_of_rounded(shifted: Self) -> Self {
+            // SAFETY: the caller's contract.
+            unsafe {
+                let n = _mm512_sub_epi32(_mm512_castps_si512(shifted), _mm512_set1_epi32(ROUND.to_bits() as i32));
+                _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n, _mm512_set1_epi32(127))))
+            }
+        }
+        #[inline(always)]
+        unsafe fn zero_where_below(self, x: Self, limit: f32) -> Self {
+            // SAFETY: the caller's contract.
+            unsafe { _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, _mm512_set1_ps(limit)), self) }
+        }
+    }
+);
+
+/// Adding and subtracting 1.5·2²³ rounds a float to the nearest integer without a rounding
+/// instruction (as [`memseg_nn::simd::exp_nonpositive`] does).
+#[cfg(target_arch = "x86_64")]
+const ROUND: f32 = 12_582_912.0;
+
+/// eˣ for x ≤ 0 (-inf gives 0) on every lane: [`memseg_nn::simd::exp_nonpositive`]'s steps on
+/// registers, so that its polynomial's relative error (under 2e-7) holds here too.
+///
+/// # Safety
+/// The CPU has `V`'s instructions and FMA.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(crate) unsafe fn exp_nonpositive<V: Vector>(x: V) -> V {
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // SAFETY: the caller's contract.
+    unsafe {
+        let clamped = V::max(x, V::splat(-87.3));
+        let shifted = V::add(V::mul(clamped, V::splat(std::f32::consts::LOG2_E)), V::splat(ROUND));
+        let n = V::sub(shifted, V::splat(ROUND));
+        let r = V::sub(
+            V::sub(clamped, V::mul(n, V::splat(LN2_HI))),
+            V::mul(n, V::splat(LN2_LO)),
+        );
+        let mut p = V::splat(1.0 / 720.0);
+        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = V::fmadd(p, r, V::splat(c));
+        }
+        V::mul(p, V::pow2_of_rounded(shifted)).zero_where_below(x, -87.3)
+    }
+}

@@ -279,65 +279,6 @@ mod avx512 {
     }
 }
 
-/// The float vectors the explicit kernels run on: 8 (AVX2) or 16 (AVX-512) lanes.
-#[cfg(target_arch = "x86_64")]
-trait Vector: Copy {
-    const LANES: usize;
-    /// # Safety
-    /// The CPU has the vector's instructions; `p` holds LANES floats.
-    unsafe fn load(p: *const f32) -> Self;
-    /// `a · b + c`.
-    ///
-    /// # Safety
-    /// The CPU has the vector's instructions and FMA.
-    unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self;
-    /// `act(self)` into LANES floats at `p`.
-    ///
-    /// # Safety
-    /// The CPU has the vector's instructions; `p` holds LANES writable floats.
-    unsafe fn store_act(self, p: *mut f32, act: crate::conv::Act);
-}
-
-#[cfg(target_arch = "x86_64")]
-impl Vector for std::arch::x86_64::__m256 {
-    const LANES: usize = 8;
-    #[inline(always)]
-    unsafe fn load(p: *const f32) -> Self {
-        // SAFETY: the caller's contract.
-        unsafe { std::arch::x86_64::_mm256_loadu_ps(p) }
-    }
-    #[inline(always)]
-    unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self {
-        // SAFETY: the caller's contract.
-        unsafe { std::arch::x86_64::_mm256_fmadd_ps(a, b, c) }
-    }
-    #[inline(always)]
-    unsafe fn store_act(self, p: *mut f32, act: crate::conv::Act) {
-        // SAFETY: the caller's contract.
-        unsafe { std::arch::x86_64::_mm256_storeu_ps(p, act.apply_avx2(self)) }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-impl Vector for std::arch::x86_64::__m512 {
-    const LANES: usize = 16;
-    #[inline(always)]
-    unsafe fn load(p: *const f32) -> Self {
-        // SAFETY: the caller's contract.
-        unsafe { std::arch::x86_64::_mm512_loadu_ps(p) }
-    }
-    #[inline(always)]
-    unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self {
-        // SAFETY: the caller's contract.
-        unsafe { std::arch::x86_64::_mm512_fmadd_ps(a, b, c) }
-    }
-    #[inline(always)]
-    unsafe fn store_act(self, p: *mut f32, act: crate::conv::Act) {
-        // SAFETY: the caller's contract.
-        unsafe { std::arch::x86_64::_mm512_storeu_ps(p, act.apply_avx512(self)) }
-    }
-}
-
 /// Channels c0..c0 + LANES·V of one output pixel on vectors `F`: the bias, one FMA per in-bounds
 /// tap and vector, the activation, one store. Inlined into each kernel, so that it is compiled
 /// with that kernel's instruction set.
@@ -347,7 +288,7 @@ impl Vector for std::arch::x86_64::__m512 {
 /// pixel and the weights (input columns outside 0..w_in are skipped here).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-unsafe fn vector_block<F: Vector, const V: usize>(
+unsafe fn vector_block<F: crate::simd::Vector, const V: usize>(
     conv: &Conv,
     (src, w): (*const f32, *const f32),
     (x0, w_in): (isize, usize),

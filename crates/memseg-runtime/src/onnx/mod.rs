@@ -9,7 +9,7 @@ mod proto;
 use crate::FastModel;
 use crate::conv::{Act, Conv};
 use crate::exec::Exec;
-use crate::ops::MemoryRead;
+use crate::memory_read::MemoryRead;
 use crate::quant::Int8Conv;
 use proto::Message;
 

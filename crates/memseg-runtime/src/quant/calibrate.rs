@@ -4,7 +4,7 @@
 use crate::conv::Conv;
 use crate::exec::{Exec, Native};
 use crate::inverted_residual::InvertedResidual;
-use crate::ops::MemoryRead;
+use crate::memory_read::MemoryRead;
 use crate::tensor::Feat;
 use std::collections::HashMap;
 

@@ -1,0 +1,506 @@
+//! The memory read with the items baked in: per pixel, the cosine similarity to each of the K
+//! items, a softmax, and the weighted sum of the items added to the base (Eq. 1-3; the base is
+//! the normalised query with the official code's option). On AVX-512 and AVX2 an explicit
+//! kernel takes a tile of pixels through all three steps while it sits in L1, its products
+//! accumulating in registers; the baseline runs the steps on the GEMM, a chunk at a time.
+
+use crate::conv::gemm_rows;
+use crate::ops::transpose;
+use crate::tensor::Feat;
+use memseg_nn::simd::exp_nonpositive;
+use rayon::prelude::*;
+
+/// The memory read with the items baked in: G = base + gamma * softmax(unit(F) M^T) M, base =
+/// unit(F) when the query is normalised (the official code), F otherwise.
+#[derive(Clone, Debug)]
+pub struct MemoryRead {
+    /// K x D, row-major.
+    pub items: Vec<f32>,
+    /// D x K: the transposed items for the similarity product.
+    pub items_t: Vec<f32>,
+    /// D x [`score_stride`](Self::score_stride): `items_t` with each row padded with zeros to
+    /// whole registers, for the explicit kernels' scores.
+    items_t_padded: Vec<f32>,
+    pub k: usize,
+    pub d: usize,
+    pub gamma: f32,
+    pub normalize_query: bool,
+}
+
+/// Lanes of the softmax's registers: each pixel's K scores are stored padded to a multiple.
+const LANES: usize = 16;
+
+impl MemoryRead {
+    pub fn new(items: Vec<f32>, k: usize, d: usize, gamma: f32, normalize_query: bool) -> Self {
+        assert_eq!(items.len(), k * d, "memory items size");
+        let items_t = transpose(&items, k, d);
+        let stride = k.next_multiple_of(LANES);
+        let mut items_t_padded = vec![0.0; d * stride];
+        for (padded, row) in items_t_padded.chunks_exact_mut(stride).zip(items_t.chunks_exact(k)) {
+            padded[..k].copy_from_slice(row);
+        }
+        Self {
+            items,
+            items_t,
+            items_t_padded,
+            k,
+            d,
+            gamma,
+            normalize_query,
+        }
+    }
+
+    /// The read for every pixel, in place: G = F + γ·softmax(F̂·Mᵀ)·M (F̂ = F / ‖F‖, and G
+    /// starts from F̂ instead of F with `normalize_query`). Rows are taken in per-thread chunks
+    /// that run all steps while the chunk is in cache; F's buffer becomes G's, so the map is
+    /// neither copied nor a second one allocated.
+    pub fn forward(&self, mut f: Feat) -> Feat {
+        assert_eq!(f.c, self.d, "memory dimension");
+        let rows = f.pixels();
+        // Whole tiles of pixels per chunk (16 is a multiple of every kernel's tile), so only the
+        // last chunk can end in a part tile.
+        let chunk = rows
+            .div_ceil(4 * rayon::current_num_threads().max(1))
+            .clamp(16, 256)
+            .next_multiple_of(16);
+        f.data.par_chunks_mut(chunk * self.d).for_each(|x| read_rows(self, x));
+        f
+    }
+
+    /// The length of a pixel's row of scores: K padded to whole registers of [`LANES`].
+    fn score_stride(&self) -> usize {
+        self.k.next_multiple_of(LANES)
+    }
+}
+
+impl MemoryRead {
+    /// The item each pixel addresses most (argmax of its scores, Eq. 1-2), in (n, y, x) order.
+    /// The cosine's 1/|f| is a positive factor of a pixel's every score, so the argmax of the
+    /// plain products is the argmax of the cosines. Ties go to the lower index.
+    pub fn nearest(&self, f: &Feat) -> Vec<u32> {
+        assert_eq!(f.c, self.d, "memory dimension");
+        let rows = f.pixels();
+        let mut scores = vec![0.0f32; rows * self.k];
+        gemm_rows(&f.data, rows, self.d, &self.items_t, self.k, &mut scores);
+        scores
+            .chunks_exact(self.k)
+            .map(|s| {
+                let mut best = 0;
+                for (j, &v) in s.iter().enumerate() {
+                    if v > s[best] {
+                        best = j;
+                    }
+                }
+                best as u32
+            })
+            .collect()
+    }
+}
+
+/// The read of a chunk of pixels (whole rows of `m.d` values), in place, on the widest path the
+/// CPU has.
+fn read_rows(m: &MemoryRead, x: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") && has!("avx2") && has!("fma") {
+            // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked just above).
+            return unsafe { x86::read_rows_avx512(m, x) };
+        }
+        if has!("avx2") && has!("fma") {
+            // SAFETY: the CPU has AVX2 and FMA (checked just above).
+            return unsafe { x86::read_rows_avx2(m, x) };
+        }
+    }
+    read_rows_on_gemm(m, x)
+}
+
+/// The explicit kernels: P pixels at a time, each step on registers of `V`.
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{MemoryRead, sum_of_squares};
+    use crate::simd::{Vector, exp_nonpositive};
+    use std::arch::x86_64::{__m256, __m512};
+
+    /// Tiles of 8 pixels; scores in pairs of registers (32 items), sums in 32 channels: 16
+    /// accumulators of the 32 registers.
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub(super) unsafe fn read_rows_avx512(m: &MemoryRead, x: &mut [f32]) {
+        read_tiles::<__m512, 8, 2, 2>(m, x)
+    }
+
+    /// Tiles of 4 pixels; scores in threes of registers (24 items), sums in 24 channels: 12
+    /// accumulators of the 16 registers.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn read_rows_avx2(m: &MemoryRead, x: &mut [f32]) {
+        read_tiles::<__m256, 4, 3, 3>(m, x)
+    }
+
+    /// Every whole tile of `P` pixels in place, then the last part tile through a zero-padded
+    /// copy (a pixel of zeros reads as zeros and is not written back). `NV`: score registers
+    /// per pass over a tile; `CB`: channel registers per pass of the weighted sum.
+    #[inline(always)]
+    fn read_tiles<V: Vector, const P: usize, const NV: usize, const CB: usize>(m: &MemoryRead, x: &mut [f32]) {
+        let d = m.d;
+        let rows = x.len() / d;
+        let mut scores = vec![0.0f32; P * m.score_stride()];
+        let whole = rows / P * P;
+        for tile in x[..whole * d].chunks_exact_mut(P * d) {
+            // SAFETY: the caller's target features; the tile holds P pixels of d values.
+            unsafe { read_tile::<V, P, NV, CB>(m, tile.as_mut_ptr(), &mut scores) };
+        }
+        if whole < rows {
+            let part = &mut x[whole * d..];
+            let mut tile = vec![0.0f32; P * d];
+            tile[..part.len()].copy_from_slice(part);
+            // SAFETY: as above, on the padded copy.
+            unsafe { read_tile::<V, P, NV, CB>(m, tile.as_mut_ptr(), &mut scores) };
+            part.copy_from_slice(&tile[..part.len()]);
+        }
+    }
+
+    /// One tile of `P` pixels at `x`: norms, every score (before any pixel is overwritten),
+    /// the softmax per pixel, then the weighted sums onto the base.
+    ///
+    /// # Safety
+    /// The CPU has `V`'s instructions and FMA; `x` holds P pixels of `m.d` values; `scores`
+    /// holds P rows of `m.score_stride()`.
+    #[inline(always)]
+    unsafe fn read_tile<V: Vector, const P: usize, const NV: usize, const CB: usize>(
+        m: &MemoryRead,
+        x: *mut f32,
+        scores: &mut [f32],
+    ) {
+        let (d, k, stride, lanes) = (m.d, m.k, m.score_stride(), V::LANES);
+        // SAFETY: the caller's contract; every offset below stays inside x, scores, items
+        // (k x d) and items_t_padded (d x stride, stride ≥ every register's last lane).
+        unsafe {
+            let mut inv_norms = [0.0f32; P];
+            for (p, inv) in inv_norms.iter_mut().enumerate() {
+                let px = std::slice::from_raw_parts(x.add(p * d), d);
+                *inv = 1.0 / sum_of_squares(px).sqrt().max(1e-12);
+            }
+            let registers = k.div_ceil(lanes);
+            let mut r = 0;
+            while r < registers {
+                let (items, out) = (
+                    m.items_t_padded.as_ptr().add(r * lanes),
+                    scores.as_mut_ptr().add(r * lanes),
+                );
+                if r + NV <= registers {
+                    scores_block::<V, P, NV>(x, d, items, stride, out);
+                    r += NV;
+                } else {
+                    scores_block::<V, P, 1>(x, d, items, stride, out);
+                    r += 1;
+                }
+            }
+            softmax_tile::<V, P>(scores.as_mut_ptr(), (stride, k), &inv_norms, m.gamma);
+            let base = if m.normalize_query { inv_norms } else { [1.0; P] };
+            let (w, items) = (scores.as_ptr(), m.items.as_ptr());
+            let mut c0 = 0;
+            while c0 + CB * lanes <= d {
+                weighted_block::<V, P, CB>((x, d, c0), (w, stride, k), items, &base);
+                c0 += CB * lanes;
+            }
+            while c0 + lanes <= d {
+                weighted_block::<V, P, 1>((x, d, c0), (w, stride, k), items, &base);
+                c0 += lanes;
+            }
+            for c in c0..d {
+                for (p, &s) in base.iter().enumerate() {
+                    let out = x.add(p * d + c);
+                    let mut acc = 0.0;
+                    for j in 0..k {
+                        acc += *w.add(p * stride + j) * *items.add(j * d + c);
+                    }
+                    *out = (*out).mul_add(s, acc);
+                }
+            }
+        }
+    }
+
+    /// Each of `P` rows of scores (stride `stride`, `k` used) in place: γ·softmax(row · scale),
+    /// on registers, the lanes past `k` set to -inf so they weigh 0. The rows are independent,
+    /// so one's chain of dependent steps overlaps the next's.
+    ///
+    /// # Safety
+    /// As [`read_tile`].
+    #[inline(always)]
+    unsafe fn softmax_tile<V: Vector, const P: usize>(
+        scores: *mut f32,
+        (stride, k): (usize, usize),
+        scales: &[f32; P],
+        gamma: f32,
+    ) {
+        let registers = k.div_ceil(V::LANES);
+        // SAFETY: the caller's contract; `registers` whole registers fit in a row.
+        unsafe {
+            for (p, &scale) in scales.iter().enumerate() {
+                let row = scores.add(p * stride);
+                for j in k..registers * V::LANES {
+                    *row.add(j) = f32::NEG_INFINITY;
+                }
+                let scale = V::splat(scale);
+                let mut max = V::splat(f32::NEG_INFINITY);
+                for r in 0..registers {
+                    let s = V::mul(V::load(row.add(r * V::LANES)), scale);
+                    s.store(row.add(r * V::LANES));
+                    max = V::max(max, s);
+                }
+                let max = V::splat(max.reduce_max());
+                let mut sum = V::zero();
+                for r in 0..registers {
+                    let e = exp_nonpositive(V::sub(V::load(row.add(r * V::LANES)), max));
+                    e.store(row.add(r * V::LANES));
+                    sum = V::add(sum, e);
+                }
+                let norm = V::splat(gamma / sum.reduce_add());
+                for r in 0..registers {
+                    V::mul(V::load(row.add(r * V::LANES)), norm).store(row.add(r * V::LANES));
+                }
+            }
+        }
+    }
+
+    /// The raw scores x · item of `P` pixels against `NV` registers of items: the items' rows
+    /// at `items` (stride `stride`), into the same columns of `out` (P rows of `stride`).
+    ///
+    /// # Safety
+    /// As [`read_tile`].
+    #[inline(always)]
+    unsafe fn scores_block<V: Vector, const P: usize, const NV: usize>(
+        x: *const f32,
+        d: usize,
+        items: *const f32,
+        stride: usize,
+        out: *mut f32,
+    ) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let mut acc = [[V::zero(); NV]; P];
+            for j in 0..d {
+                let mut b = [V::zero(); NV];
+                for (v, b) in b.iter_mut().enumerate() {
+                    *b = V::load(items.add(j * stride + v * V::LANES));
+                }
+                for (p, acc) in acc.iter_mut().enumerate() {
+                    let a = V::splat(*x.add(p * d + j));
+                    for (acc, &b) in acc.iter_mut().zip(&b) {
+                        *acc = V::fmadd(a, b, *acc);
+                    }
+                }
+            }
+            for (p, acc) in acc.iter().enumerate() {
+                for (v, a) in acc.iter().enumerate() {
+                    a.store(out.add(p * stride + v * V::LANES));
+                }
+            }
+        }
+    }
+
+    /// Channels c0..c0 + CB·LANES of `P` pixels: base · scale + Σ_j w_j · item_j, in place.
+    ///
+    /// # Safety
+    /// As [`read_tile`]; the weights' rows (stride `stride`) hold `k` weights.
+    #[inline(always)]
+    unsafe fn weighted_block<V: Vector, const P: usize, const CB: usize>(
+        (x, d, c0): (*mut f32, usize, usize),
+        (w, stride, k): (*const f32, usize, usize),
+        items: *const f32,
+        base: &[f32; P],
+    ) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let mut acc = [[V::zero(); CB]; P];
+            for j in 0..k {
+                let mut b = [V::zero(); CB];
+                for (v, b) in b.iter_mut().enumerate() {
+                    *b = V::load(items.add(j * d + c0 + v * V::LANES));
+                }
+                for (p, acc) in acc.iter_mut().enumerate() {
+                    let a = V::splat(*w.add(p * stride + j));
+                    for (acc, &b) in acc.iter_mut().zip(&b) {
+                        *acc = V::fmadd(a, b, *acc);
+                    }
+                }
+            }
+            for (p, acc) in acc.iter().enumerate() {
+                let s = V::splat(base[p]);
+                for (v, &a) in acc.iter().enumerate() {
+                    let out = x.add(p * d + c0 + v * V::LANES);
+                    V::fmadd(V::load(out), s, a).store(out);
+                }
+            }
+        }
+    }
+}
+
+crate::simd::multiversion! {
+    /// The read of a chunk of pixels, in place, on the GEMM (the baseline path). Cosine similarity = (x · item) / ‖x‖ (the
+    /// items are unit vectors), so each pixel's K scores are scaled rather than its d values;
+    /// γ is folded into the softmax weights, and the weighted sum accumulates onto the base.
+    /// Every score is taken before the first pixel is overwritten.
+    ///
+    /// Plain loops only: a closure handed to an iterator adaptor is compiled as a function of
+    /// its own, without this body's instruction set, and ran several times slower.
+    fn read_rows_on_gemm(m: &MemoryRead, x: &mut [f32]) {
+        let (d, k) = (m.d, m.k);
+        let kp = m.score_stride();
+        let rows = x.len() / d;
+        let mut inv_norms = vec![0.0f32; rows];
+        for r in 0..rows {
+            inv_norms[r] = 1.0 / sum_of_squares(&x[r * d..(r + 1) * d]).sqrt().max(1e-12);
+        }
+        let mut weights = vec![0.0f32; rows * kp];
+        // SAFETY: x is rows x d, items_t d x k, weights rows x kp (k used).
+        unsafe {
+            crate::conv::gemm_strided(
+                (rows, k, d),
+                (weights.as_mut_ptr(), kp, false),
+                (x.as_ptr(), d),
+                (m.items_t.as_ptr(), k),
+                false,
+            );
+        }
+        for r in 0..rows {
+            softmax_scaled(&mut weights[r * kp..(r + 1) * kp], k, inv_norms[r], m.gamma);
+        }
+        if m.normalize_query {
+            for r in 0..rows {
+                let s = inv_norms[r];
+                for v in x[r * d..(r + 1) * d].iter_mut() {
+                    *v *= s;
+                }
+            }
+        }
+        // SAFETY: weights is rows x kp (k used), items k x d, x rows x d; the scores that
+        // needed x are all taken, so x is the accumulated destination now.
+        unsafe {
+            crate::conv::gemm_strided(
+                (rows, d, k),
+                (x.as_mut_ptr(), d, true),
+                (weights.as_ptr(), kp),
+                (m.items.as_ptr(), d),
+                false,
+            );
+        }
+    }
+}
+
+/// Σ v², in 16 interleaved partial sums: a single running sum is a chain of dependent adds
+/// that cannot vectorise, and took most of the memory read's time.
+#[inline(always)]
+fn sum_of_squares(v: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 16];
+    let chunks = v.chunks_exact(16);
+    let tail: f32 = chunks.remainder().iter().map(|x| x * x).sum();
+    for c in chunks {
+        for l in 0..16 {
+            acc[l] += c[l] * c[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// `row[..k] = gamma · softmax(row[..k] · scale)` and `row[k..] = 0`, on whole registers of
+/// 16 lanes (`row.len()` is a multiple of 16): a libm `exp` per score cost as much as both
+/// products together.
+#[inline(always)]
+fn softmax_scaled(row: &mut [f32], k: usize, scale: f32, gamma: f32) {
+    let mut max = [f32::NEG_INFINITY; 16];
+    for (b, block) in row.chunks_exact_mut(16).enumerate() {
+        for l in 0..16 {
+            // Padding lanes become -inf, so they never win the maximum and weigh 0 below.
+            block[l] = if b * 16 + l < k {
+                block[l] * scale
+            } else {
+                f32::NEG_INFINITY
+            };
+            max[l] = max[l].max(block[l]);
+        }
+    }
+    let max = lanes_max(max);
+    let mut sum = [0.0f32; 16];
+    for block in row.chunks_exact_mut(16) {
+        for l in 0..16 {
+            block[l] = exp_nonpositive(block[l] - max);
+            sum[l] += block[l];
+        }
+    }
+    let norm = gamma / lanes_sum(sum);
+    for v in row.iter_mut() {
+        *v *= norm;
+    }
+}
+
+/// The largest of 16 lanes, as a tree (the same order in every build).
+#[inline(always)]
+fn lanes_max(mut v: [f32; 16]) -> f32 {
+    let mut width = 8;
+    while width > 0 {
+        for l in 0..width {
+            v[l] = v[l].max(v[l + width]);
+        }
+        width /= 2;
+    }
+    v[0]
+}
+
+/// The sum of 16 lanes, as a tree (the same order in every build).
+#[inline(always)]
+fn lanes_sum(mut v: [f32; 16]) -> f32 {
+    let mut width = 8;
+    while width > 0 {
+        for l in 0..width {
+            v[l] += v[l + width];
+        }
+        width /= 2;
+    }
+    v[0]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn memory_read_matches_its_definition() {
+        // G = F + γ·softmax(F̂·Mᵀ)·M per pixel, in float64, for both query conventions; K
+        // below one register of scores, across two and (40) more than one pass of registers
+        // on either path; channels in whole passes, single registers and a scalar tail;
+        // one chunk of pixels and several, each ending in a part tile or not.
+        for (k, d, px) in [(5, 37, 23), (24, 40, 70), (19, 320, 37), (40, 50, 9), (24, 64, 64)] {
+            let items: Vec<f32> = (0..k * d).map(|i| ((i * 7 % 13) as f32 - 6.0) / 9.0).collect();
+            let f = crate::tensor::Feat {
+                n: 1,
+                h: 1,
+                w: px,
+                c: d,
+                data: (0..px * d).map(|i| ((i * 11 % 17) as f32 - 8.0) / 5.0).collect(),
+            };
+            for normalize_query in [false, true] {
+                let read = MemoryRead::new(items.clone(), k, d, 0.3, normalize_query).forward(f.clone());
+                let mut want = Vec::new();
+                for x in f.data.chunks(d) {
+                    let norm = x.iter().map(|&v| (v as f64).powi(2)).sum::<f64>().sqrt().max(1e-12);
+                    let unit: Vec<f64> = x.iter().map(|&v| v as f64 / norm).collect();
+                    let s: Vec<f64> = items
+                        .chunks(d)
+                        .map(|m| m.iter().zip(&unit).map(|(&a, b)| a as f64 * b).sum())
+                        .collect();
+                    let top = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = s.iter().map(|v| (v - top).exp()).collect();
+                    let z: f64 = e.iter().sum();
+                    for c in 0..d {
+                        let r: f64 = (0..k).map(|j| e[j] / z * items[j * d + c] as f64).sum();
+                        let base = if normalize_query { unit[c] } else { x[c] as f64 };
+                        want.push(base + 0.3 * r);
+                    }
+                }
+                let c = memseg_nn::compare::agreement(&read.data, &want);
+                assert!(c.relative < 1e-6, "k {k}, normalize_query {normalize_query}: {c:?}");
+            }
+        }
+    }
+}
