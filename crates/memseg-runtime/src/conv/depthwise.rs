@@ -52,8 +52,8 @@ pub(crate) struct RowTap {
 }
 
 /// One output row of a depthwise convolution into `dst` (ow x c), from the input rows of width
-/// `w_in` that `taps` names in `src` ([`Conv::row_taps`]): per pixel and block of channels, the
-/// accumulators stay in registers over the taps.
+/// `w_in` that `taps` names in `src` ([`Conv::row_taps`]): per block of channels and pixel (or
+/// tile of pixels), the accumulators stay in registers over the taps.
 pub(crate) fn depthwise_row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if avx512::takes_kernel(conv.cout) {
@@ -146,38 +146,12 @@ fn depthwise_block<const N: usize>(
     N
 }
 
-/// A pixel's channels in blocks of `$lanes`-float vectors, up to 8 vectors a block:
-/// `$block::<V>(conv, ptrs, x0, w_in, taps, c0, px)` on each; evaluates to the channels done
-/// (the rest, fewer than `$lanes`, is left to the caller).
-#[cfg(target_arch = "x86_64")]
-macro_rules! channel_blocks {
-    ($block:ident, $lanes:expr, ($conv:expr, $ptrs:expr, $x0:expr, $w_in:expr, $taps:expr, $px:expr)) => {{
-        let c = $conv.cout;
-        let mut c0 = 0;
-        while c - c0 >= 8 * $lanes {
-            $block::<8>($conv, $ptrs, $x0, $w_in, $taps, c0, $px);
-            c0 += 8 * $lanes;
-        }
-        match (c - c0) / $lanes {
-            7 => $block::<7>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
-            6 => $block::<6>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
-            5 => $block::<5>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
-            4 => $block::<4>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
-            3 => $block::<3>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
-            2 => $block::<2>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
-            1 => $block::<1>($conv, $ptrs, $x0, $w_in, $taps, c0, $px),
-            _ => {}
-        }
-        c0 + (c - c0) / $lanes * $lanes
-    }};
-}
-
 /// The AVX2 + FMA kernel (for CPUs without AVX-512; those with it take [`avx512`]'s): the
-/// portable loop, compiled for AVX2, multiplies and adds separately, reloads both operands
-/// for every tap, and runs 32-channel maps in two 16-channel passes. Here each tap is one
-/// fused multiply-add per 8 channels with the input read in the instruction, and a pixel's
-/// channels are taken in as few blocks of up to 64 as there are (see docs/runtime.md for the
-/// figures).
+/// portable loop, compiled for AVX2, multiplies and adds separately and reloads both operands
+/// for every tap. Here each tap is one fused multiply-add per 8 channels with the input read
+/// in the instruction; a row is taken in blocks of 32 channels, each over the whole row, its
+/// inner pixels two at a time on the tap's weights loaded once ([`row_block`]; see
+/// docs/runtime.md for the figures).
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{Conv, RowTap};
@@ -198,35 +172,29 @@ mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     unsafe fn row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
         let c = conv.cout;
-        let (src, w) = (src.as_ptr(), conv.weight.as_ptr());
-        for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
-            let x0 = (ox * conv.stride) as isize;
-            // SAFETY: channels c0..c0 + 8·V of the pixel, of each tap's input pixel (in bounds:
-            // checked per tap in `block`) and of the weights lie inside the slices (the sizes
-            // checked in depthwise_row).
-            let done = unsafe { channel_blocks!(block, 8, (conv, (src, w), x0, w_in, taps, px)) };
-            debug_assert_eq!(done, c, "whole 8-channel vectors");
+        let ptrs = (src.as_ptr(), conv.weight.as_ptr());
+        let mut c0 = 0;
+        // SAFETY: channels c0..c0 + 8·V of each pixel, of each tap's input pixel (in bounds:
+        // see `row_block`) and of the weights lie inside the slices (the sizes checked in
+        // depthwise_row). Up to 12 accumulators of the 16 registers.
+        unsafe {
+            while c - c0 >= 32 {
+                super::row_block::<__m256, 4, 2>(conv, ptrs, w_in, taps, c0, dst);
+                c0 += 32;
+            }
+            match (c - c0) / 8 {
+                3 => super::row_block::<__m256, 3, 3>(conv, ptrs, w_in, taps, c0, dst),
+                2 => super::row_block::<__m256, 2, 4>(conv, ptrs, w_in, taps, c0, dst),
+                1 => super::row_block::<__m256, 1, 4>(conv, ptrs, w_in, taps, c0, dst),
+                _ => {}
+            }
         }
-    }
-
-    /// Channels c0..c0 + 8·V of one output pixel.
-    #[inline(always)]
-    pub(super) unsafe fn block<const V: usize>(
-        conv: &Conv,
-        ptrs: (*const f32, *const f32),
-        x0: isize,
-        w_in: usize,
-        taps: &[RowTap],
-        c0: usize,
-        px: &mut [f32],
-    ) {
-        // SAFETY: the caller's contract; the CPU has AVX2 and FMA.
-        unsafe { super::vector_block::<__m256, V>(conv, ptrs, (x0, w_in), taps, c0, px) }
+        debug_assert!(c.is_multiple_of(8), "whole 8-channel vectors");
     }
 }
 
-/// The AVX-512 kernel: the AVX2 kernel's loop on 16-channel registers, a pixel's channels in
-/// blocks of up to 128 (an 8-channel rest on the AVX2 block).
+/// The AVX-512 kernel: the AVX2 kernel's loop on 16-channel registers, a row in blocks of 64
+/// channels with its inner pixels four at a time (an 8-channel rest on the AVX2 registers).
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::{Conv, RowTap};
@@ -248,34 +216,130 @@ mod avx512 {
     #[target_feature(enable = "avx512f,avx2,fma")]
     unsafe fn row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
         let c = conv.cout;
-        let (src, w) = (src.as_ptr(), conv.weight.as_ptr());
-        for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
-            let x0 = (ox * conv.stride) as isize;
-            // SAFETY: as in the AVX2 kernel: channels c0.. of the pixel, of each tap's input
-            // pixel (in bounds: checked per tap in `block`) and of the weights lie inside the
-            // slices (the sizes checked in depthwise_row).
-            unsafe {
-                let c0 = channel_blocks!(block, 16, (conv, (src, w), x0, w_in, taps, px));
-                if c0 < c {
-                    super::avx2::block::<1>(conv, (src, w), x0, w_in, taps, c0, px);
-                }
+        let ptrs = (src.as_ptr(), conv.weight.as_ptr());
+        let mut c0 = 0;
+        // SAFETY: as in the AVX2 kernel: channels c0.. of each pixel, of each tap's input pixel
+        // (in bounds: see `row_block`) and of the weights lie inside the slices (the sizes
+        // checked in depthwise_row). 16 accumulators of the 32 registers.
+        unsafe {
+            while c - c0 >= 64 {
+                super::row_block::<__m512, 4, 4>(conv, ptrs, w_in, taps, c0, dst);
+                c0 += 64;
+            }
+            match (c - c0) / 16 {
+                3 => super::row_block::<__m512, 3, 4>(conv, ptrs, w_in, taps, c0, dst),
+                2 => super::row_block::<__m512, 2, 4>(conv, ptrs, w_in, taps, c0, dst),
+                1 => super::row_block::<__m512, 1, 4>(conv, ptrs, w_in, taps, c0, dst),
+                _ => {}
+            }
+            c0 += (c - c0) / 16 * 16;
+            if c0 < c {
+                super::row_block::<__m256, 1, 4>(conv, ptrs, w_in, taps, c0, dst);
             }
         }
     }
+}
 
-    /// Channels c0..c0 + 16·V of one output pixel.
-    #[inline(always)]
-    unsafe fn block<const V: usize>(
-        conv: &Conv,
-        ptrs: (*const f32, *const f32),
-        x0: isize,
-        w_in: usize,
-        taps: &[RowTap],
-        c0: usize,
-        px: &mut [f32],
-    ) {
-        // SAFETY: the caller's contract; the CPU has AVX-512F.
-        unsafe { super::vector_block::<__m512, V>(conv, ptrs, (x0, w_in), taps, c0, px) }
+/// The output columns `lo..hi` of a row whose every tap reads inside the input row's `w_in`
+/// pixels (the rest read the padding on one side).
+#[cfg(target_arch = "x86_64")]
+fn interior(stride: usize, w_in: usize, taps: &[RowTap], ow: usize) -> (usize, usize) {
+    let (min_dx, max_dx) = taps
+        .iter()
+        .fold((0isize, 0isize), |(lo, hi), t| (lo.min(t.dx), hi.max(t.dx)));
+    let lo = ((-min_dx) as usize).div_ceil(stride).min(ow);
+    let room = w_in as isize - max_dx;
+    let hi = if room <= 0 {
+        0
+    } else {
+        ((room as usize - 1) / stride + 1).min(ow)
+    };
+    (lo, hi.max(lo))
+}
+
+/// Channels c0..c0 + LANES·V of a whole output row `dst`: the pixels whose taps all read
+/// inside the input row in tiles of `PX` ([`pixel_tile`]), the edge pixels one by one
+/// ([`vector_block`], which skips their taps in the padding). A block's weights (up to 9 taps
+/// of V vectors) stay in L1 while it walks the row.
+///
+/// # Safety
+/// As [`vector_block`], for every pixel of `dst`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn row_block<F: crate::simd::Vector, const V: usize, const PX: usize>(
+    conv: &Conv,
+    ptrs: (*const f32, *const f32),
+    w_in: usize,
+    taps: &[RowTap],
+    c0: usize,
+    dst: &mut [f32],
+) {
+    let (c, stride) = (conv.cout, conv.stride);
+    let ow = dst.len() / c;
+    let (lo, hi) = interior(stride, w_in, taps, ow);
+    let mut ox = 0;
+    // SAFETY: the caller's contract; the tiles' pixels lie in lo..hi.
+    unsafe {
+        while ox < ow {
+            if ox >= lo && ox + PX <= hi {
+                pixel_tile::<F, V, PX>(conv, ptrs, taps, (ox, c0), dst.as_mut_ptr());
+                ox += PX;
+            } else {
+                let x0 = (ox * stride) as isize;
+                vector_block::<F, V>(conv, ptrs, (x0, w_in), taps, c0, &mut dst[ox * c..(ox + 1) * c]);
+                ox += 1;
+            }
+        }
+    }
+}
+
+/// Channels c0..c0 + LANES·V of output pixels ox0..ox0 + PX, all of whose taps read inside
+/// the input row: per tap its V weight vectors are loaded once for the PX pixels, and the
+/// inputs are read in the FMAs, with no bounds check. The same operations in the same order
+/// as [`vector_block`] per output value.
+///
+/// # Safety
+/// The CPU has `F`'s instructions and FMA; every tap's input pixels `ox·stride + dx` lie
+/// inside its input row; the channels lie inside the pixels and the weights; `dst` is the
+/// row's output.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn pixel_tile<F: crate::simd::Vector, const V: usize, const PX: usize>(
+    conv: &Conv,
+    (src, w): (*const f32, *const f32),
+    taps: &[RowTap],
+    (ox0, c0): (usize, usize),
+    dst: *mut f32,
+) {
+    let (c, stride, lanes) = (conv.cout, conv.stride, F::LANES);
+    // SAFETY: the caller's contract.
+    unsafe {
+        let mut acc = [[F::zero(); V]; PX];
+        for v in 0..V {
+            let b = F::load(conv.bias.as_ptr().add(c0 + lanes * v));
+            for a in acc.iter_mut() {
+                a[v] = b;
+            }
+        }
+        for tap in taps {
+            let mut wt = [F::zero(); V];
+            for (v, wt) in wt.iter_mut().enumerate() {
+                *wt = F::load(w.add(tap.weights + c0 + lanes * v));
+            }
+            let first = ((ox0 * stride) as isize + tap.dx) as usize;
+            let row = src.add(tap.row + first * c + c0);
+            for (p, acc) in acc.iter_mut().enumerate() {
+                let s = row.add(p * stride * c);
+                for (v, a) in acc.iter_mut().enumerate() {
+                    *a = F::fmadd(F::load(s.add(lanes * v)), wt[v], *a);
+                }
+            }
+        }
+        for (p, acc) in acc.iter().enumerate() {
+            for (v, &a) in acc.iter().enumerate() {
+                a.store_act(dst.add((ox0 + p) * c + c0 + lanes * v), conv.act);
+            }
+        }
     }
 }
 
@@ -371,6 +435,14 @@ mod tests {
             (136, (3, 4), (1, 1, 1)),
             (160, (3, 5), (2, 1, 1)),
             (12, (5, 5), (1, 1, 1)),
+            // Rows wide enough for tiles of pixels between the edges, on every channel block
+            // of both kernels (64 + 16 + 8, 4 x 16, 2 x 16 + 8, 144 = 2 x 64 + 16, 24 = 3 x 8).
+            (88, (3, 43), (1, 2, 2)),
+            (64, (4, 23), (1, 1, 1)),
+            (40, (3, 29), (2, 1, 1)),
+            (144, (4, 19), (1, 1, 0)),
+            (24, (3, 37), (1, 4, 4)),
+            (48, (2, 45), (2, 2, 2)),
         ] {
             let weights: Vec<f32> = lcg(c * 9, c as u64).iter().map(|v| v * 2.0).collect();
             let bias = lcg(c, 3);
