@@ -5,15 +5,16 @@
 //! multiply only the taps in bounds, rectangle by rectangle of the output.
 //!
 //! One file per way of running them: [`im2col`] (row chunks, tiles), [`rectangles`] (dilated
-//! ones), [`depthwise`], [`gemm`] (the `gemm` crate's calls and the bias/activation epilogue)
-//! and [`fused_gemm`] (the row-chunk GEMMs with the epilogue fused, on weights packed in
-//! panels where this CPU has the kernel).
+//! ones), [`depthwise`], [`thin_input`] (the 3-channel stems, direct), [`gemm`] (the `gemm`
+//! crate's calls and the bias/activation epilogue) and [`fused_gemm`] (the row-chunk GEMMs with
+//! the epilogue fused, on weights packed in panels where this CPU has the kernel).
 
 mod depthwise;
 mod fused_gemm;
 mod gemm;
 mod im2col;
 mod rectangles;
+mod thin_input;
 
 pub(crate) use depthwise::depthwise_row;
 pub(crate) use fused_gemm::{GemmWeights, PanelView, Panels, gemm_bias_act, gemm_panels_strided, packs_panels};
@@ -190,8 +191,11 @@ impl Conv {
         });
         // Written straight in the panel layout where the fused kernel will read them: packing
         // a copy would leave the plain buffer behind as a hole in the heap.
-        let packed =
-            !depthwise && tile.is_none() && Self::row_chunk_path(k, cin, stride, pad) && fused_gemm::packs_panels(cout);
+        let packed = !depthwise
+            && tile.is_none()
+            && Self::row_chunk_path(k, cin, stride, pad)
+            && !Self::thin_input_shape(k, cin, cout, dilation, depthwise)
+            && fused_gemm::packs_panels(cout);
         let mut weight = vec![0.0; taps * per_out * cout];
         for co in 0..cout {
             for ci in 0..per_out {
@@ -324,6 +328,10 @@ impl Conv {
             w.forward(x, self.dilation, self.pad, &self.bias, self.act)
         } else if self.depthwise {
             self.forward_depthwise(x)
+        } else if self.panels.is_none()
+            && Self::thin_input_shape(self.k, self.cin, self.cout, self.dilation, self.depthwise)
+        {
+            self.forward_thin_input(x)
         } else if self.runs_row_chunks() {
             self.forward_row_chunks(x)
         } else {
