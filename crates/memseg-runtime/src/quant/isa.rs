@@ -97,6 +97,12 @@ impl Isa {
         }
     }
 
+    /// Whether the direct kernel's tiles take two blocks of output channels at once on this
+    /// path (the 512-bit ones: 8 pixels x 32 channels in 16 of the 32 registers).
+    pub(crate) fn pairs_blocks(self) -> bool {
+        matches!(self, Isa::Avx512Bw | Isa::Avx512Vnni)
+    }
+
     /// Whether int8 Winograd F(2x2) is faster than the direct kernel on this path (what
     /// [`crate::WinogradPolicy::Auto`] follows). Its point GEMMs multiply i16 pairs, 2.25x
     /// fewer products than the direct kernel's u8 x s8 ones but at most half as many per

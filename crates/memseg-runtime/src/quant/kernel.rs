@@ -21,6 +21,10 @@ pub(crate) const MR: usize = 8;
 /// Output channels per weight block.
 pub(crate) const NR: usize = 16;
 
+/// A tile's s32 sums, `[pixel][channel]`, over one block of output channels (the first [`NR`]
+/// lanes) or two ([`Isa::pairs_blocks`]).
+pub(crate) type Sums = [[i32; 2 * NR]; MR];
+
 /// Weights of one convolution packed for the tiles: per block of [`NR`] output channels, per
 /// tap, per group of four input channels, `NR x 4` bytes (channel-major, its four inputs
 /// contiguous). Missing channels (past `cout`, past `cin` up to the multiple of four) are zero.
@@ -136,8 +140,13 @@ pub(crate) struct Tile<'a> {
     pub(crate) row_step: usize,
     pub(crate) rows: usize,
     pub(crate) taps: &'a [Tap],
+    /// The tile's blocks of weights, from the first one's start.
     pub(crate) weights: &'a [i8],
     pub(crate) groups: usize,
+    /// Blocks of output channels: 1, or 2 on the paths that pair them.
+    pub(crate) blocks: usize,
+    /// Bytes from one block's weights to the next's ([`PackedWeights::block_len`]).
+    pub(crate) block_len: usize,
 }
 
 /// One task of an int8 convolution: output pixels `0..ow` of one output row, channel blocks
@@ -189,7 +198,7 @@ pub(crate) unsafe fn run_row(job: &RowJob, out: *mut f32) {
             Isa::AvxVnni => x86::row_avx_vnni(job, out),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => x86::row_avx2(job, out),
-            _ => row_body(job, out, Isa::Portable.tile_rows(), dot_tile_scalar),
+            _ => row_body(job, out, (Isa::Portable.tile_rows(), false), dot_tile_scalar),
         }
     }
 }
@@ -203,16 +212,20 @@ fn taps_reach(taps: &[Tap], groups: usize) -> (usize, usize) {
 }
 
 /// The row's loop, with `dot` for the tiles' sums: inlined into each path, so that the
-/// epilogue is compiled for that path's instruction set too.
+/// epilogue is compiled for that path's instruction set too. `(tile_rows, pairs)`: pixels per
+/// tile, and whether the tiles take two blocks of channels at once (an odd last block alone).
 ///
 /// # Safety
 /// As for [`run_row`].
 #[inline(always)]
-unsafe fn row_body(job: &RowJob, out: *mut f32, tile_rows: usize, dot: impl Fn(&Tile, &mut [[i32; NR]; MR])) {
-    let mut acc = [[0i32; NR]; MR];
-    for blk in job.blocks.clone() {
-        let weights = &job.weights.data[blk * job.weights.block_len..][..job.weights.block_len];
-        let (c0, lanes) = (blk * NR, NR.min(job.cout - blk * NR));
+unsafe fn row_body(job: &RowJob, out: *mut f32, (tile_rows, pairs): (usize, bool), dot: impl Fn(&Tile, &mut Sums)) {
+    let mut acc = [[0i32; 2 * NR]; MR];
+    let block_len = job.weights.block_len;
+    let mut blk = job.blocks.start;
+    while blk < job.blocks.end {
+        let blocks = if pairs && blk + 1 < job.blocks.end { 2 } else { 1 };
+        let weights = &job.weights.data[blk * block_len..][..blocks * block_len];
+        let (c0, lanes) = (blk * NR, (blocks * NR).min(job.cout - blk * NR));
         let (offset, multiplier, bias) = (
             &job.offset[c0..c0 + lanes],
             &job.multiplier[c0..c0 + lanes],
@@ -227,6 +240,8 @@ unsafe fn row_body(job: &RowJob, out: *mut f32, tile_rows: usize, dot: impl Fn(&
                 taps: job.taps,
                 weights,
                 groups: job.groups,
+                blocks,
+                block_len,
             };
             dot(&tile, &mut acc);
             for (r, sums) in acc.iter().enumerate().take(rows) {
@@ -237,19 +252,27 @@ unsafe fn row_body(job: &RowJob, out: *mut f32, tile_rows: usize, dot: impl Fn(&
                 }
             }
         }
+        blk += blocks;
     }
 }
 
 /// The tile's s32 sums, `[pixel][channel]`, on the path `isa` (which this CPU must support).
 #[cfg(test)]
-pub(crate) fn dot_tile(isa: Isa, t: &Tile, out: &mut [[i32; NR]; MR]) {
+pub(crate) fn dot_tile(isa: Isa, t: &Tile, out: &mut Sums) {
     let (input, weights) = taps_reach(t.taps, t.groups);
     let reach = (t.rows - 1) * t.row_step + input;
     assert!(
         t.rows >= 1 && t.rows <= isa.tile_rows() && reach <= t.a.len(),
         "int8 tile input bounds"
     );
-    assert!(t.weights.len() >= weights, "int8 tile weight bounds");
+    assert!(
+        t.blocks == 1 || (t.blocks == 2 && isa.pairs_blocks()),
+        "int8 tile blocks on {isa:?}"
+    );
+    assert!(
+        t.weights.len() >= (t.blocks - 1) * t.block_len + weights,
+        "int8 tile weight bounds"
+    );
     assert!(isa.supported(), "int8 path {isa:?} on a CPU without it");
     // SAFETY: the CPU runs `isa` and the bounds hold (both asserted just above).
     unsafe {
@@ -268,17 +291,19 @@ pub(crate) fn dot_tile(isa: Isa, t: &Tile, out: &mut [[i32; NR]; MR]) {
 }
 
 /// The definition, in plain integer arithmetic (the baseline path, and the tests' reference).
-pub(crate) fn dot_tile_scalar(t: &Tile, out: &mut [[i32; NR]; MR]) {
+pub(crate) fn dot_tile_scalar(t: &Tile, out: &mut Sums) {
     for (r, acc) in out.iter_mut().enumerate().take(t.rows) {
-        *acc = [0; NR];
-        for tap in t.taps {
-            let a = &t.a[r * t.row_step + tap.input..];
-            for g in 0..t.groups {
-                let w = &t.weights[tap.weights + g * NR * 4..][..NR * 4];
-                let a4 = &a[g * 4..g * 4 + 4];
-                for (lane, s) in acc.iter_mut().enumerate() {
-                    for q in 0..4 {
-                        *s += a4[q] as i32 * w[lane * 4 + q] as i32;
+        *acc = [0; 2 * NR];
+        for (b, acc) in acc.chunks_exact_mut(NR).take(t.blocks).enumerate() {
+            for tap in t.taps {
+                let a = &t.a[r * t.row_step + tap.input..];
+                for g in 0..t.groups {
+                    let w = &t.weights[b * t.block_len + tap.weights + g * NR * 4..][..NR * 4];
+                    let a4 = &a[g * 4..g * 4 + 4];
+                    for (lane, s) in acc.iter_mut().enumerate() {
+                        for q in 0..4 {
+                            *s += a4[q] as i32 * w[lane * 4 + q] as i32;
+                        }
                     }
                 }
             }
@@ -293,9 +318,21 @@ pub(crate) fn dot_tile_scalar(t: &Tile, out: &mut [[i32; NR]; MR]) {
 /// # Safety
 /// The CPU runs `V`'s and `madd`'s instructions, and the tile's reads are in bounds.
 #[inline(always)]
-unsafe fn tile_lanes16<V: Lanes16>(t: &Tile, out: &mut [[i32; NR]; MR], madd: impl Fn(V, V, V) -> V) {
+unsafe fn tile_lanes16<V: Lanes16>(t: &Tile, out: &mut Sums, madd: impl Fn(V, V, V) -> V) {
     // SAFETY: the caller's contract.
     unsafe {
+        if t.blocks == 2 {
+            return match t.rows {
+                8 => tile_lanes16_pair::<V, 8>(t, out, &madd),
+                7 => tile_lanes16_pair::<V, 7>(t, out, &madd),
+                6 => tile_lanes16_pair::<V, 6>(t, out, &madd),
+                5 => tile_lanes16_pair::<V, 5>(t, out, &madd),
+                4 => tile_lanes16_pair::<V, 4>(t, out, &madd),
+                3 => tile_lanes16_pair::<V, 3>(t, out, &madd),
+                2 => tile_lanes16_pair::<V, 2>(t, out, &madd),
+                _ => tile_lanes16_pair::<V, 1>(t, out, &madd),
+            };
+        }
         match t.rows {
             8 => tile_lanes16_rows::<V, 8>(t, out, &madd),
             7 => tile_lanes16_rows::<V, 7>(t, out, &madd),
@@ -314,11 +351,7 @@ unsafe fn tile_lanes16<V: Lanes16>(t: &Tile, out: &mut [[i32; NR]; MR], madd: im
 /// # Safety
 /// As [`tile_lanes16`].
 #[inline(always)]
-unsafe fn tile_lanes16_rows<V: Lanes16, const R: usize>(
-    t: &Tile,
-    out: &mut [[i32; NR]; MR],
-    madd: &impl Fn(V, V, V) -> V,
-) {
+unsafe fn tile_lanes16_rows<V: Lanes16, const R: usize>(t: &Tile, out: &mut Sums, madd: &impl Fn(V, V, V) -> V) {
     // SAFETY: the caller's contract: the CPU runs V's instructions.
     let mut acc = [[unsafe { V::zero() }; 2]; R];
     let a = t.a.as_ptr();
@@ -347,8 +380,43 @@ unsafe fn tile_lanes16_rows<V: Lanes16, const R: usize>(
         }
     }
     for (r, acc) in acc.iter().enumerate() {
-        // SAFETY: out[r] holds NR = 16 i32; the CPU runs V's instructions.
+        // SAFETY: out[r] holds at least NR = 16 i32; the CPU runs V's instructions.
         unsafe { acc[0].add(acc[1]).store(out[r].as_mut_ptr()) };
+    }
+}
+
+/// R pixels of two blocks (32 channels): each group's four inputs of a pixel broadcast once for
+/// both blocks' weights, so a group of R pixels takes R + 2 loads for 2R multiply-accumulates
+/// (the single block's tile: R + 1 for R), one accumulator per pixel and block.
+///
+/// # Safety
+/// As [`tile_lanes16`]; the tile holds two blocks of weights.
+#[inline(always)]
+unsafe fn tile_lanes16_pair<V: Lanes16, const R: usize>(t: &Tile, out: &mut Sums, madd: &impl Fn(V, V, V) -> V) {
+    // SAFETY: the caller's contract: the CPU runs V's instructions.
+    let mut acc = [[unsafe { V::zero() }; 2]; R];
+    let a = t.a.as_ptr();
+    for tap in t.taps {
+        // SAFETY: every read of the loop lies within the bounds run_row (or dot_tile) checked.
+        unsafe {
+            let base = a.add(tap.input);
+            let w = t.weights.as_ptr().add(tap.weights) as *const u8;
+            for g in 0..t.groups {
+                let (w0, w1) = (V::load(w.add(g * 64)), V::load(w.add(t.block_len + g * 64)));
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let x = V::splat(base.add(r * t.row_step + g * 4));
+                    acc[0] = madd(acc[0], x, w0);
+                    acc[1] = madd(acc[1], x, w1);
+                }
+            }
+        }
+    }
+    for (r, acc) in acc.iter().enumerate() {
+        // SAFETY: out[r] holds 2 x NR i32; the CPU runs V's instructions.
+        unsafe {
+            acc[0].store(out[r].as_mut_ptr());
+            acc[1].store(out[r].as_mut_ptr().add(NR));
+        }
     }
 }
 
@@ -357,7 +425,7 @@ unsafe fn tile_lanes16_rows<V: Lanes16, const R: usize>(
 /// is compiled for its own target features).
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Isa, MR, NR, RowJob, Tile, row_body, tile_lanes16};
+    use super::{Isa, RowJob, Sums, Tile, row_body, tile_lanes16};
     use std::arch::x86_64::*;
 
     /// One path: `$row` (a row job) and `$dot` (a tile), compiled for `$features`, running
@@ -370,14 +438,18 @@ mod x86 {
             #[target_feature(enable = $features)]
             pub(super) unsafe fn $row(job: &RowJob, out: *mut f32) {
                 // SAFETY: every tile of the row lies within the bounds run_row checked.
-                unsafe { row_body(job, out, $isa.tile_rows(), |t, acc| $dot(t, acc)) };
+                unsafe {
+                    row_body(job, out, ($isa.tile_rows(), $isa.pairs_blocks()), |t, acc| {
+                        $dot(t, acc)
+                    })
+                };
             }
 
             /// # Safety
             /// The CPU has the features named, and the tile's reads are in bounds.
             #[inline]
             #[target_feature(enable = $features)]
-            pub(super) unsafe fn $dot(t: &Tile, out: &mut [[i32; NR]; MR]) {
+            pub(super) unsafe fn $dot(t: &Tile, out: &mut Sums) {
                 // SAFETY: the caller's contract.
                 unsafe { $tile(t, out, $madd) }
             }
@@ -415,8 +487,11 @@ mod x86 {
     /// # Safety
     /// The CPU runs `madd`'s instructions, and the tile's reads are in bounds.
     #[inline(always)]
-    unsafe fn tile256(t: &Tile, out: &mut [[i32; NR]; MR], madd: impl Fn(__m256i, __m256i, __m256i) -> __m256i) {
-        debug_assert!(t.rows <= 4, "256-bit int8 tiles of at most 4 pixels");
+    unsafe fn tile256(t: &Tile, out: &mut Sums, madd: impl Fn(__m256i, __m256i, __m256i) -> __m256i) {
+        debug_assert!(
+            t.rows <= 4 && t.blocks == 1,
+            "256-bit int8 tiles of at most 4 pixels, one block"
+        );
         // SAFETY: the caller's contract.
         unsafe {
             match t.rows {
@@ -435,7 +510,7 @@ mod x86 {
     #[inline(always)]
     unsafe fn tile256_rows<const R: usize>(
         t: &Tile,
-        out: &mut [[i32; NR]; MR],
+        out: &mut Sums,
         madd: &impl Fn(__m256i, __m256i, __m256i) -> __m256i,
     ) {
         // SAFETY: the caller's contract: the CPU has AVX2.
@@ -460,7 +535,7 @@ mod x86 {
             }
         }
         for (r, acc) in acc.iter().enumerate() {
-            // SAFETY: out[r] holds NR = 16 i32, two 256-bit stores.
+            // SAFETY: out[r] holds at least NR = 16 i32, two 256-bit stores.
             unsafe {
                 let dst = out[r].as_mut_ptr() as *mut __m256i;
                 _mm256_storeu_si256(dst, acc[0]);
@@ -513,19 +588,20 @@ mod tests {
         }
     }
 
+    /// One block and two (where a path pairs them, and on the emulated lanes).
     fn tiles_on_paths(paths: &[Isa], groups: usize, taps: &[Tap], packed_taps: usize) {
-        let q: Vec<i8> = bytes(NR * packed_taps * groups * 4, 3)
+        let q: Vec<i8> = bytes(2 * NR * packed_taps * groups * 4, 3)
             .into_iter()
             .map(|b| (b as i32 % 127 - 63) as i8)
             .collect();
-        let packed = PackedWeights::new(&q, NR, packed_taps, groups * 4);
+        let packed = PackedWeights::new(&q, 2 * NR, packed_taps, groups * 4);
         for (a, label) in [(bytes(400, 11), "random"), (vec![255u8; 400], "all 255")] {
             for w in [
                 packed.data.clone(),
                 vec![63i8; packed.data.len()],
                 vec![-63i8; packed.data.len()],
             ] {
-                for rows in 1..=MR {
+                for (rows, blocks) in (1..=MR).flat_map(|r| [(r, 1), (r, 2)]) {
                     let tile = Tile {
                         a: &a,
                         row_step: 9,
@@ -533,19 +609,32 @@ mod tests {
                         taps,
                         weights: &w,
                         groups,
+                        blocks,
+                        block_len: packed.block_len,
                     };
-                    let mut want = [[0; NR]; MR];
+                    let lanes = blocks * NR;
+                    let mut want = [[0; 2 * NR]; MR];
                     dot_tile_scalar(&tile, &mut want);
-                    for &isa in paths.iter().filter(|isa| rows <= isa.tile_rows()) {
-                        let mut got = [[0; NR]; MR];
+                    let runs = |isa: &&Isa| rows <= isa.tile_rows() && (blocks == 1 || isa.pairs_blocks());
+                    for &isa in paths.iter().filter(runs) {
+                        let mut got = [[0; 2 * NR]; MR];
                         dot_tile(isa, &tile, &mut got);
-                        assert_eq!(got[..rows], want[..rows], "{isa:?}: {label}, {rows} rows");
+                        let (got, want) = (&got[..rows], &want[..rows]);
+                        for (g, w) in got.iter().zip(want) {
+                            assert_eq!(g[..lanes], w[..lanes], "{isa:?}: {label}, {rows} rows, {blocks} blocks");
+                        }
                     }
                     // The AVX-512 tiles' loops on any CPU, over emulated lanes.
-                    let mut got = [[0; NR]; MR];
+                    let mut got = [[0; 2 * NR]; MR];
                     // SAFETY: the emulation runs anywhere; the tile's reads are in bounds.
                     unsafe { tile_lanes16::<Emulated>(&tile, &mut got, Emulated::dpbusd) };
-                    assert_eq!(got[..rows], want[..rows], "emulated 512-bit: {label}, {rows} rows");
+                    for (g, w) in got[..rows].iter().zip(&want[..rows]) {
+                        assert_eq!(
+                            g[..lanes],
+                            w[..lanes],
+                            "emulated 512-bit: {label}, {rows} rows, {blocks} blocks"
+                        );
+                    }
                 }
             }
         }

@@ -342,6 +342,9 @@ impl Int8Conv {
         // the small maps, each block's weights reused across the row.
         let block_group = if x.n * oh >= 4 * rayon::current_num_threads() {
             blocks
+        } else if Isa::in_use().pairs_blocks() {
+            // Whole pairs, so that only the last block of the row can be alone.
+            blocks.div_ceil(4).next_multiple_of(2)
         } else {
             blocks.div_ceil(4).max(1)
         };
