@@ -149,8 +149,8 @@ fn depthwise_block<const N: usize>(
 /// The AVX2 + FMA kernel (for CPUs without AVX-512; those with it take [`avx512`]'s): the
 /// portable loop, compiled for AVX2, multiplies and adds separately and reloads both operands
 /// for every tap. Here each tap is one fused multiply-add per 8 channels with the input read
-/// in the instruction; a row is taken in blocks of 32 channels, each over the whole row, its
-/// inner pixels two at a time on the tap's weights loaded once ([`row_block`]; see
+/// in the instruction; a row is taken in blocks of 16 channels, each over the whole row, its
+/// inner pixels four at a time on the tap's weights loaded once ([`row_block`]; see
 /// docs/runtime.md for the figures).
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
@@ -176,17 +176,15 @@ mod avx2 {
         let mut c0 = 0;
         // SAFETY: channels c0..c0 + 8·V of each pixel, of each tap's input pixel (in bounds:
         // see `row_block`) and of the weights lie inside the slices (the sizes checked in
-        // depthwise_row). Up to 12 accumulators of the 16 registers.
+        // depthwise_row). 8 accumulators of the 16 registers: 4 pixels of 16 channels took
+        // 0.74-0.92x the time of 2 of 32 (the AVX2 kernel timed on a Zen 5, docs/history).
         unsafe {
-            while c - c0 >= 32 {
-                super::row_block::<__m256, 4, 2>(conv, ptrs, w_in, taps, c0, dst);
-                c0 += 32;
+            while c - c0 >= 16 {
+                super::row_block::<__m256, 2, 4>(conv, ptrs, w_in, taps, c0, dst);
+                c0 += 16;
             }
-            match (c - c0) / 8 {
-                3 => super::row_block::<__m256, 3, 3>(conv, ptrs, w_in, taps, c0, dst),
-                2 => super::row_block::<__m256, 2, 4>(conv, ptrs, w_in, taps, c0, dst),
-                1 => super::row_block::<__m256, 1, 4>(conv, ptrs, w_in, taps, c0, dst),
-                _ => {}
+            if c0 < c {
+                super::row_block::<__m256, 1, 4>(conv, ptrs, w_in, taps, c0, dst);
             }
         }
         debug_assert!(c.is_multiple_of(8), "whole 8-channel vectors");
