@@ -8,6 +8,12 @@
 //!
 //! Each step is compared from the same state: rank 0 copies its state (weights, BN statistics,
 //! items, momentum buffers) before the step and one process steps the copy on the whole batch.
+//! It also steps copies with the same sums in other orders, the batch's samples reversed and
+//! the kernels split over another number of threads, whose largest difference from the first
+//! is that tensor's rounding noise. A tensor passes within 1e-5 relative, or within
+//! [`NOISE_FACTOR`] times its noise where the noise is larger (a change that nearly cancels,
+//! such as a BN shift's on some steps, can differ by 1e-2 between two thread counts of one
+//! process).
 //! Free-running trajectories are not compared: the memory's top-1/top-2 item choices include
 //! near ties on an untrained model, and float rounding (the reductions sum in another order)
 //! flips one now and then, which changes that position's triplet gradient by a finite amount.
@@ -32,6 +38,8 @@ const STEPS: usize = 3;
 const LR: f64 = 0.01;
 const BATCH: usize = 4;
 const TOLERANCE: f64 = 1e-5;
+/// How far beyond its rounding noise (two summation orders of one process) a tensor may be.
+const NOISE_FACTOR: f64 = 4.0;
 /// Set in the environment of the processes `mpirun` starts: where rank r writes its result.
 const CHILD_OUT: &str = "MEMSEG_DATA_PARALLEL_OUT";
 
@@ -114,6 +122,17 @@ fn shard(batch: &Batch, rank: usize, world: usize) -> Batch {
     }
 }
 
+/// `batch` with its samples in reverse order: the same step, summed in another order.
+fn reversed(batch: &Batch) -> Batch {
+    let (img, lab) = (3 * batch.height * batch.width, batch.height * batch.width);
+    Batch {
+        images: batch.images.chunks_exact(img).rev().flatten().copied().collect(),
+        labels: batch.labels.chunks_exact(lab).rev().flatten().copied().collect(),
+        indices: batch.indices.iter().rev().copied().collect(),
+        ..batch.clone()
+    }
+}
+
 /// Every float tensor of the model by module path: weights, BN statistics, gamma, items.
 fn snapshot(m: &Segmentor) -> Snapshot {
     struct Collect {
@@ -143,9 +162,10 @@ fn snapshot(m: &Segmentor) -> Snapshot {
 
 /// Outcome of one rank's run: per step, its model before and after the step, and (rank 0
 /// only) the model after the same step taken by one process on the whole batch from the same
-/// state (weights, BN statistics, items, momentum buffers).
+/// state (weights, BN statistics, items, momentum buffers), and the same step summed in other
+/// orders (the samples reversed; the kernels on another number of threads).
 struct Run {
-    steps: Vec<(Snapshot, Snapshot, Option<Snapshot>)>,
+    steps: Vec<(Snapshot, Snapshot, Option<(Snapshot, Vec<Snapshot>)>)>,
 }
 
 fn train(group: &Group) -> Run {
@@ -174,7 +194,19 @@ fn train_from(mut m: Segmentor, group: &Group) -> Run {
     for i in 0..STEPS {
         let global = global_batch(i);
         let before = snapshot(&m);
-        let reference = (rank == 0 && world > 1).then(|| reference_step(&m, &optim, &cfg, &global, &device));
+        let reference = (rank == 0 && world > 1).then(|| {
+            // The other summation orders: the samples reversed, and the kernels split over
+            // another number of threads (1, or 2 where this pool has one).
+            let threads = if rayon::current_num_threads() > 1 { 1 } else { 2 };
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            (
+                reference_step(&m, &optim, &cfg, &global, &device),
+                vec![
+                    reference_step(&m, &optim, &cfg, &reversed(&global), &device),
+                    pool.install(|| reference_step(&m, &optim, &cfg, &global, &device)),
+                ],
+            )
+        });
         let (next, _) = train_step(
             m,
             &mut optim,
@@ -197,8 +229,20 @@ fn train_from(mut m: Segmentor, group: &Group) -> Run {
 /// be the same on every rank.
 #[derive(serde::Serialize, serde::Deserialize)]
 struct Summary {
-    worst: Vec<Option<(String, f64, f64)>>,
+    worst: Vec<Option<Worst>>,
     digests: Vec<Vec<f64>>,
+}
+
+/// The tensor furthest from one process's step, relative to what it is allowed.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Worst {
+    name: String,
+    relative: f64,
+    max_abs: f64,
+    /// The rounding noise: the two one-process steps' difference, measured the same way.
+    noise: f64,
+    /// max(TOLERANCE, NOISE_FACTOR x noise).
+    allowed: f64,
 }
 
 fn summarize(run: &Run) -> Summary {
@@ -206,9 +250,11 @@ fn summarize(run: &Run) -> Summary {
         .steps
         .iter()
         .map(|(before, after, reference)| {
-            reference
-                .as_ref()
-                .map(|r| worst(&(before.clone(), r.clone()), &(before.clone(), after.clone())))
+            reference.as_ref().map(|(r, others)| {
+                let pair = |s: &Snapshot| (before.clone(), s.clone());
+                let others: Vec<_> = others.iter().map(pair).collect();
+                worst(&pair(r), &pair(after), &others)
+            })
         })
         .collect();
     let digests = run
@@ -228,11 +274,14 @@ fn summarize(run: &Run) -> Summary {
 /// every rank's model equal to rank 0's after every step.
 fn check(ranks: &[Summary], label: &str) {
     for (i, worst) in ranks[0].worst.iter().enumerate() {
-        let (name, rel, max_abs) = worst.as_ref().expect("rank 0 records the reference");
-        println!("{label} step {i}: worst {name}: relative {rel:.2e}, max abs {max_abs:.2e}");
+        let w = worst.as_ref().expect("rank 0 records the reference");
+        let (name, rel, max_abs, noise, allowed) = (&w.name, w.relative, w.max_abs, w.noise, w.allowed);
+        println!(
+            "{label} step {i}: worst {name}: relative {rel:.2e} (max abs {max_abs:.2e}), noise {noise:.2e}, allowed {allowed:.2e}"
+        );
         assert!(
-            *rel <= TOLERANCE,
-            "{label} step {i}: {name} differs by {rel:.2e} relative (max abs {max_abs:.2e})"
+            rel <= allowed,
+            "{label} step {i}: {name} differs by {rel:.2e} relative (max abs {max_abs:.2e}); allowed {allowed:.2e} (its rounding noise {noise:.2e})"
         );
         for (r, other) in ranks.iter().enumerate().skip(1) {
             assert_eq!(
@@ -243,40 +292,56 @@ fn check(ranks: &[Summary], label: &str) {
     }
 }
 
-/// The worst relative difference over tensors: weight changes for parameters (after - before),
-/// values for state (BN statistics, memory items). Returns (name, relative, max abs).
+/// The tensor whose difference from `reference` is largest against what it is allowed: weight
+/// changes for parameters (after - before), values for state (BN statistics, memory items);
+/// each tensor's noise is the largest difference of `others` (the same step summed in other
+/// orders) from `reference`, measured the same way.
 ///
 /// A change is measured against at least 1% of the weights' norm: f32 storage rounds each
 /// weight by up to 6e-8 of its size, so a change smaller than about 0.6% of the weights cannot
 /// be resolved to 1e-5 by any two runs (two summation orders differ by more), and for such a
 /// tensor this measures the weights themselves to 1e-7.
-fn worst(reference: &(Snapshot, Snapshot), other: &(Snapshot, Snapshot)) -> (String, f64, f64) {
+fn worst(reference: &(Snapshot, Snapshot), other: &(Snapshot, Snapshot), others: &[(Snapshot, Snapshot)]) -> Worst {
     let state = |n: &str| n.ends_with("running_mean") || n.ends_with("running_var") || n.ends_with("items");
-    let mut worst = (String::new(), 0.0, 0.0);
+    let mut worst: Option<Worst> = None;
     assert_eq!(
         reference.1.keys().collect::<Vec<_>>(),
         other.1.keys().collect::<Vec<_>>()
     );
     for (name, after) in &reference.1 {
-        let (r, o): (Vec<f64>, Vec<f64>) = if state(name) {
-            (after.clone(), other.1[name].clone())
-        } else {
-            let delta = |s: &(Snapshot, Snapshot)| -> Vec<f64> {
+        let measured = |s: &(Snapshot, Snapshot)| -> Vec<f64> {
+            if state(name) {
+                s.1[name].clone()
+            } else {
                 s.1[name].iter().zip(&s.0[name]).map(|(a, b)| a - b).collect()
-            };
-            (delta(reference), delta(other))
+            }
         };
+        let (r, o) = (measured(reference), measured(other));
         let weights = after.iter().map(|v| v * v).sum::<f64>().sqrt();
         let floor = if state(name) { 0.0 } else { 0.01 * weights };
         let norm = r.iter().map(|v| v * v).sum::<f64>().sqrt().max(floor);
-        let diff = r.iter().zip(&o).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
+        let relative_to_r = |x: &[f64]| {
+            let diff = r.iter().zip(x).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
+            if norm > 0.0 { diff / norm } else { diff }
+        };
+        let relative = relative_to_r(&o);
+        let noise = others.iter().map(|s| relative_to_r(&measured(s))).fold(0.0, f64::max);
         let max_abs = r.iter().zip(&o).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-        let rel = if norm > 0.0 { diff / norm } else { diff };
-        if rel > worst.1 {
-            worst = (name.clone(), rel, max_abs);
+        let allowed = TOLERANCE.max(NOISE_FACTOR * noise);
+        if worst
+            .as_ref()
+            .is_none_or(|w| relative / allowed > w.relative / w.allowed)
+        {
+            worst = Some(Worst {
+                name: name.clone(),
+                relative,
+                max_abs,
+                noise,
+                allowed,
+            });
         }
     }
-    worst
+    worst.expect("the model has tensors")
 }
 
 fn in_threads(world: usize, settings: Settings) -> Vec<Run> {
