@@ -165,8 +165,11 @@ fn snapshot(m: &Segmentor) -> Snapshot {
 /// state (weights, BN statistics, items, momentum buffers), and the same step summed in other
 /// orders (the samples reversed; the kernels on another number of threads).
 struct Run {
-    steps: Vec<(Snapshot, Snapshot, Option<(Snapshot, Vec<Snapshot>)>)>,
+    steps: Vec<(Snapshot, Snapshot, Option<References>)>,
 }
+
+/// Rank 0's one-process steps: in order, and in the other summation orders.
+type References = (Snapshot, Vec<Snapshot>);
 
 fn train(group: &Group) -> Run {
     let cfg = config();
