@@ -516,7 +516,7 @@ mod tests {
                 data: lcg(2 * h * w * cin, 11),
             };
             let want = plain.forward(&x);
-            let exact = direct_f64(&x, &w_oihw, &bias, cout, d, pad, act);
+            let exact = direct_f64(&x, (&w_oihw, &bias), (cout, 3), (1, d, pad), act);
             let c = memseg_nn::compare::agreement(&want.data, &exact);
             assert!(c.relative < 1e-6, "im2col: {c:?}");
             for tile in [Tile::F2, Tile::F4] {

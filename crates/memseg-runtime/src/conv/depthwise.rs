@@ -3,27 +3,15 @@
 
 use super::Conv;
 use crate::tensor::Feat;
-use rayon::prelude::*;
 
 impl Conv {
     pub(super) fn forward_depthwise(&self, x: &Feat) -> Feat {
         let (oh, ow) = self.out_size(x.h, x.w);
         let c = self.cout;
-        let mut out: Vec<f32> = Vec::with_capacity(x.n * oh * ow * c);
-        out.spare_capacity_mut()[..x.n * oh * ow * c]
-            .par_chunks_mut(ow * c)
-            .enumerate()
-            .for_each(|(row, dst)| {
-                // SAFETY: f32 has no invalid bit patterns, and depthwise_row writes every
-                // element of the row before anything reads it.
-                let dst = unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut f32, dst.len()) };
-                let (b, oy) = (row / oh, row % oh);
-                let taps = self.row_taps(oy, x.h, |iy| (b * x.h + iy) * x.w * c);
-                depthwise_row(self, &x.data, x.w, &taps, dst);
-            });
-        // SAFETY: every row was written above.
-        unsafe { out.set_len(x.n * oh * ow * c) };
-        Feat::new(x.n, oh, ow, c, out)
+        self.map_by_rows((x.n, oh, ow), |b, oy, dst| {
+            let taps = self.row_taps(oy, x.h, |iy| (b * x.h + iy) * x.w * c);
+            depthwise_row(self, &x.data, x.w, &taps, dst);
+        })
     }
 
     /// The taps of output row `oy` whose input row lies inside the `h` rows of the input, each

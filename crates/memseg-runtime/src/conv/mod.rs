@@ -349,6 +349,30 @@ impl Conv {
             .for_each(|chunk| epilogue_rows(chunk, bias, act));
     }
 
+    /// An output map of `n` x `oh` x `ow` x `cout` whose rows are written in parallel:
+    /// `row(b, oy, dst)` writes every value of image `b`'s output row `oy` into `dst`. The map
+    /// is never zero-filled.
+    pub(crate) fn map_by_rows(
+        &self,
+        (n, oh, ow): (usize, usize, usize),
+        row: impl Fn(usize, usize, &mut [f32]) + Sync,
+    ) -> Feat {
+        let c = self.cout;
+        let mut out: Vec<f32> = Vec::with_capacity(n * oh * ow * c);
+        out.spare_capacity_mut()[..n * oh * ow * c]
+            .par_chunks_mut(ow * c)
+            .enumerate()
+            .for_each(|(i, dst)| {
+                // SAFETY: f32 has no invalid bit patterns, and `row` writes every element of
+                // the row before anything reads it.
+                let dst = unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut f32, dst.len()) };
+                row(i / oh, i % oh, dst);
+            });
+        // SAFETY: every row was written above.
+        unsafe { out.set_len(n * oh * ow * c) };
+        Feat::new(n, oh, ow, c, out)
+    }
+
     /// A 1x1 stride-1 convolution without padding: a GEMM straight on the NHWC input.
     pub(crate) fn pointwise(&self) -> bool {
         Self::pointwise_shape(self.k, self.stride, self.pad)
@@ -429,35 +453,35 @@ pub(crate) mod tests {
         }
     }
 
-    /// The convolution in float64, straight from the definition (OIHW weights, NHWC maps).
+    /// The convolution in float64, straight from the definition (OIHW weights, NHWC maps, zero
+    /// padding): `k` x `k` taps, stride and dilation.
     pub(crate) fn direct_f64(
         x: &Feat,
-        w: &[f32],
-        bias: &[f32],
-        cout: usize,
-        d: usize,
-        pad: usize,
+        (w, bias): (&[f32], &[f32]),
+        (cout, k): (usize, usize),
+        (stride, d, pad): (usize, usize, usize),
         act: Act,
     ) -> Vec<f64> {
-        let (oh, ow) = (x.h + 2 * pad - 2 * d, x.w + 2 * pad - 2 * d);
+        let span = d * (k - 1) + 1;
+        let (oh, ow) = ((x.h + 2 * pad - span) / stride + 1, (x.w + 2 * pad - span) / stride + 1);
         let mut out = Vec::with_capacity(x.n * oh * ow * cout);
         for b in 0..x.n {
             for oy in 0..oh {
                 for ox in 0..ow {
                     for co in 0..cout {
                         let mut s = bias[co] as f64;
-                        for ky in 0..3 {
-                            for kx in 0..3 {
+                        for ky in 0..k {
+                            for kx in 0..k {
                                 let (iy, ix) = (
-                                    (oy + ky * d) as isize - pad as isize,
-                                    (ox + kx * d) as isize - pad as isize,
+                                    (oy * stride + ky * d) as isize - pad as isize,
+                                    (ox * stride + kx * d) as isize - pad as isize,
                                 );
                                 if iy < 0 || ix < 0 || iy as usize >= x.h || ix as usize >= x.w {
                                     continue;
                                 }
                                 let px = ((b * x.h + iy as usize) * x.w + ix as usize) * x.c;
                                 for ci in 0..x.c {
-                                    s += x.data[px + ci] as f64 * w[((co * x.c + ci) * 3 + ky) * 3 + kx] as f64;
+                                    s += x.data[px + ci] as f64 * w[((co * x.c + ci) * k + ky) * k + kx] as f64;
                                 }
                             }
                         }
@@ -490,7 +514,10 @@ pub(crate) mod tests {
                 data: lcg(2 * h * w * cin, 13),
             };
             let got = conv.forward(&x);
-            let c = memseg_nn::compare::agreement(&got.data, &direct_f64(&x, &w_oihw, &bias, cout, d, pad, act));
+            let c = memseg_nn::compare::agreement(
+                &got.data,
+                &direct_f64(&x, (&w_oihw, &bias), (cout, 3), (1, d, pad), act),
+            );
             assert!(c.relative < 1e-6, "cin {cin} {h}x{w} d{d} pad {pad}: {c:?}");
         }
     }

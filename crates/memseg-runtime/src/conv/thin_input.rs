@@ -7,7 +7,6 @@
 
 use super::Conv;
 use crate::tensor::Feat;
-use rayon::prelude::*;
 
 /// Input channels up to which a convolution runs here.
 pub(super) const MAX_CIN: usize = 4;
@@ -22,22 +21,13 @@ impl Conv {
 
     /// The convolution by the direct kernel: one task per output row.
     pub(super) fn forward_thin_input(&self, x: &Feat) -> Feat {
+        assert_eq!(
+            self.weight.len(),
+            self.k * self.k * self.cin * self.cout,
+            "thin-input weights"
+        );
         let (oh, ow) = self.out_size(x.h, x.w);
-        let c = self.cout;
-        assert_eq!(self.weight.len(), self.k * self.k * self.cin * c, "thin-input weights");
-        let mut out: Vec<f32> = Vec::with_capacity(x.n * oh * ow * c);
-        out.spare_capacity_mut()[..x.n * oh * ow * c]
-            .par_chunks_mut(ow * c)
-            .enumerate()
-            .for_each(|(row, dst)| {
-                // SAFETY: f32 has no invalid bit patterns, and `thin_row` writes every element
-                // of the row before anything reads it.
-                let dst = unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut f32, dst.len()) };
-                thin_row(self, x, (row / oh, row % oh), dst);
-            });
-        // SAFETY: every row was written above.
-        unsafe { out.set_len(x.n * oh * ow * c) };
-        Feat::new(x.n, oh, ow, c, out)
+        self.map_by_rows((x.n, oh, ow), |b, oy, dst| thin_row(self, x, (b, oy), dst))
     }
 }
 
@@ -274,45 +264,8 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::conv::tests::{act_f64, assert_within, lcg};
+    use crate::conv::tests::{assert_within, direct_f64, lcg};
     use crate::conv::{Act, WinogradPolicy};
-
-    /// A k x k convolution of stride `stride` in float64, from the definition (OIHW weights,
-    /// NHWC maps, zero padding).
-    fn definition(
-        x: &Feat,
-        w: &[f32],
-        bias: &[f32],
-        (cout, k, stride, pad): (usize, usize, usize, usize),
-        act: Act,
-    ) -> Vec<f64> {
-        let (oh, ow) = ((x.h + 2 * pad - k) / stride + 1, (x.w + 2 * pad - k) / stride + 1);
-        let mut out = Vec::with_capacity(x.n * oh * ow * cout);
-        for b in 0..x.n {
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    for co in 0..cout {
-                        let mut s = bias[co] as f64;
-                        for ky in 0..k {
-                            for kx in 0..k {
-                                let iy = (oy * stride + ky) as isize - pad as isize;
-                                let ix = (ox * stride + kx) as isize - pad as isize;
-                                if iy < 0 || ix < 0 || iy as usize >= x.h || ix as usize >= x.w {
-                                    continue;
-                                }
-                                let px = ((b * x.h + iy as usize) * x.w + ix as usize) * x.c;
-                                for ci in 0..x.c {
-                                    s += x.data[px + ci] as f64 * w[((co * x.c + ci) * k + ky) * k + kx] as f64;
-                                }
-                            }
-                        }
-                        out.push(act_f64(act, s));
-                    }
-                }
-            }
-        }
-        out
-    }
 
     /// The direct kernel against the definition in float64: the stems' shapes (3x3/2 on 32
     /// channels, 7x7/2 on 64), odd sizes whose edges take the checked pixels on both sides, no
@@ -353,7 +306,7 @@ mod tests {
                     act,
                     WinogradPolicy::Off,
                 );
-                let want = definition(&x, &weights, &bias, (cout, k, stride, pad), act);
+                let want = direct_f64(&x, (&weights, &bias), (cout, k), (stride, 1, pad), act);
                 let got = conv.forward(&x);
                 let case = format!("{cin}->{cout} {k}x{k}/{stride} p{pad} {n}x{h}x{w} {act:?}");
                 assert_within(&case, &got.data, &want, 1e-6, &mut worst);
