@@ -57,12 +57,12 @@ impl MemoryRead {
     pub fn forward(&self, mut f: Feat) -> Feat {
         assert_eq!(f.c, self.d, "memory dimension");
         let rows = f.pixels();
-        // Whole tiles of pixels per chunk (16 is a multiple of every kernel's tile), so only the
-        // last chunk can end in a part tile.
+        // Whole tiles of pixels per chunk (24 is a multiple of every kernel's tile: 8 and 3),
+        // so only the last chunk can end in a part tile.
         let chunk = rows
             .div_ceil(4 * rayon::current_num_threads().max(1))
-            .clamp(16, 256)
-            .next_multiple_of(16);
+            .clamp(24, 264)
+            .next_multiple_of(24);
         f.data.par_chunks_mut(chunk * self.d).for_each(|x| read_rows(self, x));
         f
     }
@@ -129,11 +129,13 @@ mod x86 {
         read_tiles::<__m512, 8, 2, 2>(m, x)
     }
 
-    /// Tiles of 4 pixels; scores in threes of registers (24 items), sums in 24 channels: 12
-    /// accumulators of the 16 registers.
+    /// Tiles of 3 pixels; scores in threes of registers (24 items), sums in 24 channels: 9
+    /// accumulators of the 16 registers. Tiles of 4 (12 accumulators, with the 3 item
+    /// registers and the broadcast all 16) spilled and took 2.1x as long (this kernel timed on
+    /// a Zen 5 with the AVX-512 one switched off, docs/history/runtime.md).
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn read_rows_avx2(m: &MemoryRead, x: &mut [f32]) {
-        read_tiles::<__m256, 4, 3, 3>(m, x)
+        read_tiles::<__m256, 3, 3, 3>(m, x)
     }
 
     /// Every whole tile of `P` pixels in place, then the last part tile through a zero-padded
