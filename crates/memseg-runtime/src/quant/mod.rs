@@ -71,12 +71,15 @@ fn quantize_pixels(dst: &mut [u8], src: &[f32], c: usize, q: ActQuant) {
     }
 }
 
-/// `dst[i] = q.quantize(src[i])`, eight at a time on AVX2 (the same division, rounding half to
+/// `dst[i] = q.quantize(src[i])`, sixteen at a time on AVX-512, eight on AVX2 (the same division, rounding half to
 /// even, and clamp, so the same bytes as [`ActQuant::quantize`], NaN giving 0 included).
 fn quantize_run(dst: &mut [u8], src: &[f32], q: ActQuant) {
     assert_eq!(dst.len(), src.len(), "quantize_run lengths");
     #[cfg(target_arch = "x86_64")]
-    let done = if std::arch::is_x86_feature_detected!("avx2") {
+    let done = if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F, checked just above.
+        unsafe { quantize_run_avx512(dst, src, q) }
+    } else if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2, checked just above.
         unsafe { quantize_run_avx2(dst, src, q) }
     } else {
@@ -118,6 +121,37 @@ unsafe fn quantize_run_avx2(dst: &mut [u8], src: &[f32], q: ActQuant) -> usize {
             let b = _mm256_packus_epi16(w, w);
             let b = _mm256_permutevar8x32_epi32(b, _mm256_setr_epi32(0, 4, 0, 4, 0, 4, 0, 4));
             (d.as_mut_ptr() as *mut i64).write_unaligned(_mm256_extract_epi64::<0>(b));
+        }
+    }
+    whole
+}
+
+/// The whole groups of sixteen of [`quantize_run`] on AVX-512 (the same steps as
+/// [`quantize_run_avx2`], sixteen values a register, narrowed to bytes in one instruction);
+/// returns how many values it wrote.
+///
+/// # Safety
+/// The CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn quantize_run_avx512(dst: &mut [u8], src: &[f32], q: ActQuant) -> usize {
+    use std::arch::x86_64::*;
+    let scale = _mm512_set1_ps(q.scale);
+    let zero_point = _mm512_set1_ps(q.zero_point as f32);
+    let (lo, hi) = (_mm512_setzero_ps(), _mm512_set1_ps(255.0));
+    let whole = src.len() / 16 * 16;
+    for (d, s) in dst[..whole].chunks_exact_mut(16).zip(src[..whole].chunks_exact(16)) {
+        // SAFETY: sixteen floats read from `s`, sixteen bytes written to `d`.
+        unsafe {
+            let v = _mm512_div_ps(_mm512_loadu_ps(s.as_ptr()), scale);
+            let v = _mm512_add_ps(
+                _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(v),
+                zero_point,
+            );
+            // max(v, 0) gives 0 for NaN (the second operand), as `NaN as u8` does.
+            let v = _mm512_min_ps(_mm512_max_ps(v, lo), hi);
+            let bytes = _mm512_cvtepi32_epi8(_mm512_cvtps_epi32(v));
+            _mm_storeu_si128(d.as_mut_ptr() as *mut __m128i, bytes);
         }
     }
     whole
@@ -449,7 +483,7 @@ pub(crate) mod tests {
             3.0,
             -1.0,
         ]);
-        for len in [0, 5, 8, 17, src.len()] {
+        for len in [0, 5, 8, 16, 17, 33, src.len()] {
             let mut got = vec![7u8; len];
             quantize_run(&mut got, &src[..len], q);
             let want: Vec<u8> = src[..len].iter().map(|&v| q.quantize(v)).collect();
