@@ -50,14 +50,21 @@ impl ModuleMapper for ZeroClassifierBias {
 }
 
 /// A model-only checkpoint of a small untrained network (seeded, so deterministic).
+/// Burn Flex draws parameters from one process-wide generator: the two tests here build their
+/// models at the same time, and interleaved draws gave one of them other weights now and then
+/// (once a network whose label map was constant). Seeding and building hold this lock.
+static RNG_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn tiny_checkpoint(dir: &Path) -> PathBuf {
     let mut cfg = Config::default();
     cfg.model.name = "mobilenetv2-os16-upsampling".into();
     let device = Device::flex();
-    device.seed(1);
-    let model = checkpoint::build_model(&cfg, &device)
-        .unwrap()
-        .map(&mut ZeroClassifierBias(Vec::new()));
+    let model = {
+        let _lock = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+        device.seed(1);
+        checkpoint::build_model(&cfg, &device).unwrap()
+    }
+    .map(&mut ZeroClassifierBias(Vec::new()));
     let palette = Palette::rugd();
     let meta = CheckpointMeta {
         config: cfg,
