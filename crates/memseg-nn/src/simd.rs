@@ -43,28 +43,36 @@ macro_rules! multiversion {
     };
 }
 
+/// The constants of [`exp_nonpositive`], which the runtime's vector form shares.
+pub mod exp_consts {
+    /// ln 2 split in two, so that `x - n·ln 2` keeps its low bits: `x - n·HI - n·LO`.
+    pub const LN2_HI: f32 = 0.693_145_75;
+    pub const LN2_LO: f32 = 1.428_606_8e-6;
+    /// Adding and subtracting 1.5·2²³ rounds to the nearest integer without a rounding
+    /// instruction.
+    pub const ROUND: f32 = 12_582_912.0;
+    /// Below this eˣ is under f32's smallest normal: the result is 0.
+    pub const MIN: f32 = -87.3;
+    /// eʳ's Taylor coefficients from degree 6 down, for Horner's scheme.
+    pub const TAYLOR: [f32; 7] = [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0];
+}
+
 /// eˣ for x ≤ 0 (-inf gives 0), branch-free so that 16 lanes run as one register: x = n·ln 2 +
 /// r with |r| ≤ ln2/2, eʳ by its degree-6 Taylor polynomial (relative error under 2e-7 there),
 /// 2ⁿ built in the exponent bits; below -87.3 (where eˣ is under f32's smallest normal) the
 /// result is 0.
 #[inline(always)]
 pub fn exp_nonpositive(x: f32) -> f32 {
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
-    // Adding and subtracting 1.5·2²³ rounds to the nearest integer without a rounding instruction.
-    const ROUND: f32 = 12_582_912.0;
-    let underflow = x < -87.3;
-    let x = x.max(-87.3);
+    use exp_consts::*;
+    let underflow = x < MIN;
+    let x = x.max(MIN);
     let shifted = x * std::f32::consts::LOG2_E + ROUND;
     let n = shifted - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
-    let mut p = 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
+    let mut p = TAYLOR[0];
+    for c in &TAYLOR[1..] {
+        p = p * r + c;
+    }
     // `shifted`'s low mantissa bits hold n in two's complement (|n| < 2²²): 2ⁿ's exponent field
     // comes from integer arithmetic, without a (saturating, slow) float-to-int conversion.
     let n_bits = shifted.to_bits().wrapping_sub(ROUND.to_bits());

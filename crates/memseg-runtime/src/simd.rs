@@ -219,34 +219,30 @@ impl_vector!(
     }
 );
 
-/// Adding and subtracting 1.5·2²³ rounds a float to the nearest integer without a rounding
-/// instruction (as [`memseg_nn::simd::exp_nonpositive`] does).
 #[cfg(target_arch = "x86_64")]
-const ROUND: f32 = 12_582_912.0;
+use memseg_nn::simd::exp_consts::{LN2_HI, LN2_LO, MIN, ROUND, TAYLOR};
 
-/// eˣ for x ≤ 0 (-inf gives 0) on every lane: [`memseg_nn::simd::exp_nonpositive`]'s steps on
-/// registers, so that its polynomial's relative error (under 2e-7) holds here too.
+/// eˣ for x ≤ 0 (-inf gives 0) on every lane: [`memseg_nn::simd::exp_nonpositive`]'s steps and
+/// constants on registers, so that its polynomial's relative error (under 2e-7) holds here too.
 ///
 /// # Safety
 /// The CPU has `V`'s instructions and FMA.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 pub(crate) unsafe fn exp_nonpositive<V: Vector>(x: V) -> V {
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
     // SAFETY: the caller's contract.
     unsafe {
-        let clamped = V::max(x, V::splat(-87.3));
+        let clamped = V::max(x, V::splat(MIN));
         let shifted = V::add(V::mul(clamped, V::splat(std::f32::consts::LOG2_E)), V::splat(ROUND));
         let n = V::sub(shifted, V::splat(ROUND));
         let r = V::sub(
             V::sub(clamped, V::mul(n, V::splat(LN2_HI))),
             V::mul(n, V::splat(LN2_LO)),
         );
-        let mut p = V::splat(1.0 / 720.0);
-        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        let mut p = V::splat(TAYLOR[0]);
+        for &c in &TAYLOR[1..] {
             p = V::fmadd(p, r, V::splat(c));
         }
-        V::mul(p, V::pow2_of_rounded(shifted)).zero_where_below(x, -87.3)
+        V::mul(p, V::pow2_of_rounded(shifted)).zero_where_below(x, MIN)
     }
 }

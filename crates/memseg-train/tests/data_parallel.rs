@@ -126,10 +126,12 @@ fn shard(batch: &Batch, rank: usize, world: usize) -> Batch {
 fn reversed(batch: &Batch) -> Batch {
     let (img, lab) = (3 * batch.height * batch.width, batch.height * batch.width);
     Batch {
+        batch: batch.batch,
+        height: batch.height,
+        width: batch.width,
         images: batch.images.chunks_exact(img).rev().flatten().copied().collect(),
         labels: batch.labels.chunks_exact(lab).rev().flatten().copied().collect(),
         indices: batch.indices.iter().rev().copied().collect(),
-        ..batch.clone()
     }
 }
 
@@ -242,7 +244,8 @@ struct Worst {
     name: String,
     relative: f64,
     max_abs: f64,
-    /// The rounding noise: the two one-process steps' difference, measured the same way.
+    /// The rounding noise: the largest difference of the one-process step summed in other
+    /// orders from the first, measured the same way.
     noise: f64,
     /// max(TOLERANCE, NOISE_FACTOR x noise).
     allowed: f64,
@@ -252,13 +255,7 @@ fn summarize(run: &Run) -> Summary {
     let worst = run
         .steps
         .iter()
-        .map(|(before, after, reference)| {
-            reference.as_ref().map(|(r, others)| {
-                let pair = |s: &Snapshot| (before.clone(), s.clone());
-                let others: Vec<_> = others.iter().map(pair).collect();
-                worst(&pair(r), &pair(after), &others)
-            })
-        })
+        .map(|(before, after, reference)| reference.as_ref().map(|(r, others)| worst(before, r, after, others)))
         .collect();
     let digests = run
         .steps
@@ -304,19 +301,16 @@ fn check(ranks: &[Summary], label: &str) {
 /// weight by up to 6e-8 of its size, so a change smaller than about 0.6% of the weights cannot
 /// be resolved to 1e-5 by any two runs (two summation orders differ by more), and for such a
 /// tensor this measures the weights themselves to 1e-7.
-fn worst(reference: &(Snapshot, Snapshot), other: &(Snapshot, Snapshot), others: &[(Snapshot, Snapshot)]) -> Worst {
+fn worst(before: &Snapshot, reference: &Snapshot, other: &Snapshot, others: &[Snapshot]) -> Worst {
     let state = |n: &str| n.ends_with("running_mean") || n.ends_with("running_var") || n.ends_with("items");
     let mut worst: Option<Worst> = None;
-    assert_eq!(
-        reference.1.keys().collect::<Vec<_>>(),
-        other.1.keys().collect::<Vec<_>>()
-    );
-    for (name, after) in &reference.1 {
-        let measured = |s: &(Snapshot, Snapshot)| -> Vec<f64> {
+    assert_eq!(reference.keys().collect::<Vec<_>>(), other.keys().collect::<Vec<_>>());
+    for (name, after) in reference {
+        let measured = |s: &Snapshot| -> Vec<f64> {
             if state(name) {
-                s.1[name].clone()
+                s[name].clone()
             } else {
-                s.1[name].iter().zip(&s.0[name]).map(|(a, b)| a - b).collect()
+                s[name].iter().zip(&before[name]).map(|(a, b)| a - b).collect()
             }
         };
         let (r, o) = (measured(reference), measured(other));

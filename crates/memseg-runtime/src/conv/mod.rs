@@ -328,9 +328,7 @@ impl Conv {
             w.forward(x, self.dilation, self.pad, &self.bias, self.act)
         } else if self.depthwise {
             self.forward_depthwise(x)
-        } else if self.panels.is_none()
-            && Self::thin_input_shape(self.k, self.cin, self.cout, self.dilation, self.depthwise)
-        {
+        } else if Self::thin_input_shape(self.k, self.cin, self.cout, self.dilation, self.depthwise) {
             self.forward_thin_input(x)
         } else if self.runs_row_chunks() {
             self.forward_row_chunks(x)

@@ -198,7 +198,7 @@ pub(crate) unsafe fn run_row(job: &RowJob, out: *mut f32) {
             Isa::AvxVnni => x86::row_avx_vnni(job, out),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => x86::row_avx2(job, out),
-            _ => row_body(job, out, (Isa::Portable.tile_rows(), false), dot_tile_scalar),
+            _ => row_body(job, out, Isa::Portable, dot_tile_scalar),
         }
     }
 }
@@ -212,13 +212,14 @@ fn taps_reach(taps: &[Tap], groups: usize) -> (usize, usize) {
 }
 
 /// The row's loop, with `dot` for the tiles' sums: inlined into each path, so that the
-/// epilogue is compiled for that path's instruction set too. `(tile_rows, pairs)`: pixels per
-/// tile, and whether the tiles take two blocks of channels at once (an odd last block alone).
+/// epilogue is compiled for that path's instruction set too. `isa` gives the pixels per tile
+/// and whether the tiles take two blocks of channels at once (an odd last block alone).
 ///
 /// # Safety
 /// As for [`run_row`].
 #[inline(always)]
-unsafe fn row_body(job: &RowJob, out: *mut f32, (tile_rows, pairs): (usize, bool), dot: impl Fn(&Tile, &mut Sums)) {
+unsafe fn row_body(job: &RowJob, out: *mut f32, isa: Isa, dot: impl Fn(&Tile, &mut Sums)) {
+    let (tile_rows, pairs) = (isa.tile_rows(), isa.pairs_blocks());
     let mut acc = [[0i32; 2 * NR]; MR];
     let block_len = job.weights.block_len;
     let mut blk = job.blocks.start;
@@ -438,11 +439,7 @@ mod x86 {
             #[target_feature(enable = $features)]
             pub(super) unsafe fn $row(job: &RowJob, out: *mut f32) {
                 // SAFETY: every tile of the row lies within the bounds run_row checked.
-                unsafe {
-                    row_body(job, out, ($isa.tile_rows(), $isa.pairs_blocks()), |t, acc| {
-                        $dot(t, acc)
-                    })
-                };
+                unsafe { row_body(job, out, $isa, |t, acc| $dot(t, acc)) };
             }
 
             /// # Safety

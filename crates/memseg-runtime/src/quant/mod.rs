@@ -71,8 +71,9 @@ fn quantize_pixels(dst: &mut [u8], src: &[f32], c: usize, q: ActQuant) {
     }
 }
 
-/// `dst[i] = q.quantize(src[i])`, sixteen at a time on AVX-512, eight on AVX2 (the same division, rounding half to
-/// even, and clamp, so the same bytes as [`ActQuant::quantize`], NaN giving 0 included).
+/// `dst[i] = q.quantize(src[i])`, sixteen at a time on AVX-512 and eight on AVX2 (the same
+/// division, rounding half to even, and clamp, so the same bytes as [`ActQuant::quantize`], NaN
+/// giving 0 included).
 fn quantize_run(dst: &mut [u8], src: &[f32], q: ActQuant) {
     assert_eq!(dst.len(), src.len(), "quantize_run lengths");
     #[cfg(target_arch = "x86_64")]
