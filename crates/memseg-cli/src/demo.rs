@@ -369,8 +369,8 @@ fn int8_section(results: &[RunResult]) -> String {
     let mut md = String::from(
         "## int8 (post-training quantisation)\n\n\
          Each run's network, its dense convolutions quantised to int8 (`memseg quantize`: weights per \
-         output channel, input ranges from 32 val images; depthwise convolutions and the memory read \
-         stay f32), against the same network in the f32 runtime, on the test split (whole images, \
+         output channel, input ranges from 32 val images; the depthwise convolutions between two int8 \
+         layers and the memory read's two products int8 too, the thin blocks f32), against the same network in the f32 runtime, on the test split (whole images, \
          as above). The calibration is in each run's `final/int8-calibration.json`, for \
          `--engine int8`.\n\n\
          | arm | seed | f32 runtime test mIoU (%) | int8 test mIoU (%) | int8 - f32 (points) | mask pixels equal (%) |\n\

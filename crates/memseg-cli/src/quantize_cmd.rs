@@ -43,7 +43,7 @@ pub fn run(a: QuantizeArgs) -> Result<()> {
     quantize::save(&calibration, name, &source, &path)?;
     let quantised = calibration.ranges.iter().filter(|r| r.is_some()).count();
     println!(
-        "{name}: {quantised} of {} convolutions int8 (the depthwise and the thin ones stay f32), input ranges from {source}; wrote {}",
+        "{name}: {quantised} of {} convolutions int8 (the thin ones, and the depthwise ones not between two int8 layers, stay f32), input ranges from {source}; wrote {}",
         calibration.ranges.len(),
         path.display()
     );

@@ -1,6 +1,6 @@
 //! Times the runtime's memory read alone at a network's feature size (default: MobileNetV2 at
-//! 688x512, OS 16: 43x32 pixels, 320 channels, 24 items): `cargo run --release -p memseg-runtime
-//! --example memory_read_bench [H W D K]`.
+//! 688x512, OS 16: 43x32 pixels, 320 channels, 24 items), in f32 and in int8 (the int8
+//! networks' read): `cargo run --release -p memseg-runtime --example memory_read_bench [H W D K]`.
 
 use memseg_runtime::Feat;
 use memseg_runtime::memory_read::MemoryRead;
@@ -32,8 +32,11 @@ fn main() {
         c: d,
         data: (0..h * w * d).map(|_| rnd()).collect(),
     };
-    for normalize_query in [true, false] {
-        let m = MemoryRead::new(items.clone(), k, d, 0.1, normalize_query);
+    for (normalize_query, int8) in [(true, false), (false, false), (true, true), (false, true)] {
+        let mut m = MemoryRead::new(items.clone(), k, d, 0.1, normalize_query);
+        if int8 {
+            m.quantize();
+        }
         let mut times = Vec::new();
         // The read works in place: each forward takes the previous one's output.
         let mut x = f.clone();
@@ -44,7 +47,8 @@ fn main() {
         }
         times.sort_by(f64::total_cmp);
         println!(
-            "{h}x{w}x{d}, {k} items, normalize_query {normalize_query}: median {:.3} ms, p10 {:.3}, p90 {:.3} ({} threads)",
+            "{h}x{w}x{d}, {k} items, normalize_query {normalize_query}, {}: median {:.3} ms, p10 {:.3}, p90 {:.3} ({} threads)",
+            if int8 { "int8" } else { "f32" },
             times[200],
             times[40],
             times[360],

@@ -91,7 +91,9 @@ impl Exec for Native {
     }
 
     fn inverted_residual(&mut self, b: &InvertedResidual, x: Feat) -> Feat {
-        if b.fuses_on(&x) {
+        if b.runs_int8() {
+            crate::profile::timed(|| format!("{} int8", b.profile_label(&x)), || b.forward_int8(&x))
+        } else if b.fuses_on(&x) {
             crate::profile::timed(|| b.profile_label(&x), || b.forward_fused(&x))
         } else if b.fusable() && b.expand.is_some() {
             crate::profile::timed(|| format!("{} split", b.profile_label(&x)), || b.forward_split(&x))

@@ -12,6 +12,7 @@
 
 use crate::conv::{Conv, depthwise_row, gemm_bias_act};
 use crate::exec::Exec;
+use crate::quant::{CodeMap, Emit};
 use crate::tensor::{Feat, SendPtr};
 use rayon::prelude::*;
 
@@ -271,6 +272,77 @@ impl InvertedResidual {
         Feat::new(h.n, oh, ow, cout, out)
     }
 
+    /// Whether all three layers are int8, so that the block runs on u8 codes from layer to
+    /// layer ([`InvertedResidual::forward_int8`]).
+    pub(crate) fn runs_int8(&self) -> bool {
+        self.expand.as_ref().is_some_and(|e| e.int8.is_some())
+            && self.depthwise.int8.is_some()
+            && self.project.int8.is_some()
+    }
+
+    /// The int8 block: the expand layer writes the u8 codes the depthwise layer reads, and the
+    /// depthwise layer those the projection reads, so the expanded maps stay bytes (a quarter
+    /// of the f32 traffic) and are quantised in the epilogues, not in passes of their own.
+    /// Each layer writes the codes the next would quantise its f32 output to: the same bytes
+    /// and values as [`InvertedResidual::forward_ops`].
+    pub(crate) fn forward_int8(&self, x: &Feat) -> Feat {
+        let (expand, dw, project) = (
+            self.expand.as_ref().expect("an int8 block has an expand layer"),
+            &self.depthwise,
+            &self.project,
+        );
+        fn int8(c: &Conv) -> &crate::quant::Int8Conv {
+            c.int8.as_deref().expect("an int8 block's layers are int8")
+        }
+        let (qe, qd, qp) = (int8(expand), int8(dw), int8(project));
+        let padded = (self.input_padding > 0).then(|| x.padded(self.input_padding));
+        let input = padded.as_ref().unwrap_or(x);
+        let (hidden, out) = (dw.cout, project.cout);
+        let h = crate::profile::timed(
+            || format!("  int8 expand {}->{hidden} at {}x{} to codes", x.c, input.h, input.w),
+            || {
+                let codes = CodeMap::quantize(input, qe.input, expand.pad);
+                qe.run(
+                    expand,
+                    &codes,
+                    Emit::Codes {
+                        quant: qd.input,
+                        pad: dw.pad,
+                    },
+                )
+                .into_codes()
+            },
+        );
+        let d = crate::profile::timed(
+            || {
+                format!(
+                    "  int8 depthwise {hidden} at {}x{} s{} d{}",
+                    h.h, h.w, dw.stride, dw.dilation
+                )
+            },
+            || {
+                qd.run(
+                    dw,
+                    &h,
+                    Emit::Codes {
+                        quant: qp.input,
+                        pad: project.pad,
+                    },
+                )
+                .into_codes()
+            },
+        );
+        drop(h);
+        let mut y = crate::profile::timed(
+            || format!("  int8 project {hidden}->{out} at {}x{}", d.h, d.w),
+            || qp.run(project, &d, Emit::F32).into_f32(),
+        );
+        if self.residual {
+            y.add_assign(x);
+        }
+        y
+    }
+
     /// The block's name in the runtime profile (`MEMSEG_RUNTIME_PROFILE`).
     pub(crate) fn profile_label(&self, x: &Feat) -> String {
         let dw = &self.depthwise;
@@ -384,6 +456,43 @@ mod tests {
                     "{pass} {cin}->{cout} s{stride} d{dilation} {n}x{h}x{w} official {official}: {c:?}"
                 );
             }
+        }
+    }
+
+    /// With all three layers int8, the block on u8 codes gives the three int8 operators' floats
+    /// bit for bit: strides, dilations, both variants, a batch of 2, and the skip.
+    #[test]
+    fn int8_block_is_the_int8_operators() {
+        use crate::quant::{ActQuant, Recorder};
+        for &(cin, cout, stride, dilation, n, h, w, official) in &[
+            (64, 64, 1, 1, 1, 9, 11, false),
+            (64, 96, 2, 1, 2, 10, 13, false),
+            (96, 96, 1, 2, 1, 7, 6, false),
+            (64, 64, 1, 4, 1, 11, 9, true),
+            (80, 48, 1, 2, 2, 6, 8, true),
+        ] {
+            let case = format!("{cin}->{cout} s{stride} d{dilation} {n}x{h}x{w} official {official}");
+            let mut b = block((cin, 6, cout), (stride, dilation), 5 + cin as u64, official);
+            let x = Feat::new(n, h, w, cin, lcg(n * h * w * cin, 13).iter().map(|v| 4.0 * v).collect());
+            let mut rec = Recorder::default();
+            b.forward_ops(&mut rec, x.clone());
+            assert!(!b.runs_int8());
+            for c in [b.expand.as_mut().unwrap(), &mut b.depthwise, &mut b.project] {
+                let (lo, hi) = rec.ranges[&(&*c as *const Conv as usize)];
+                c.quantize(ActQuant::from_range(lo, hi), false);
+            }
+            assert!(b.runs_int8(), "{case}");
+            let want = b.forward_ops(&mut Native, x.clone());
+            let got = b.forward_int8(&x);
+            assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c), "{case}");
+            let differing = got
+                .data
+                .iter()
+                .zip(&want.data)
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count();
+            assert_eq!(differing, 0, "{case}: {differing} of {} values differ", got.data.len());
+            assert!(got.data.iter().any(|&v| v != 0.0), "{case}");
         }
     }
 

@@ -3,9 +3,12 @@
 //! the normalised query with the official code's option). On AVX-512 and AVX2 an explicit
 //! kernel takes a tile of pixels through all three steps while it sits in L1, its products
 //! accumulating in registers; the baseline runs the steps on the GEMM, a chunk at a time.
+//! The int8 networks read in int8 ([`Int8Read`]).
 
 use crate::conv::gemm_rows;
 use crate::ops::transpose;
+use crate::quant::kernel;
+use crate::quant::{ActQuant, Int8Conv, Isa, quantize_run};
 use crate::tensor::Feat;
 use memseg_nn::simd::exp_nonpositive;
 use rayon::prelude::*;
@@ -25,7 +28,35 @@ pub struct MemoryRead {
     pub d: usize,
     pub gamma: f32,
     pub normalize_query: bool,
+    /// The int8 form, once quantised ([`MemoryRead::quantize`]).
+    pub(crate) int8: Option<Box<Int8Read>>,
 }
+
+/// The read of an int8 network: its two products as int8 1x1 layers on the dense int8 kernel.
+/// The scores take the unit query's codes at the fixed scale 1/127 (zero point 128: a unit
+/// vector's components lie in [-1, 1], so no calibration is needed; [`query_code`]) against the items
+/// quantised per item (±63). The weighted sum takes the codes of exp(score - max) at 1/127
+/// (they lie in (0, 1], the largest exactly 1, so the codes use their whole range; the softmax
+/// weights themselves sit near 1/K, a few codes each) against γ·items quantised per channel
+/// at ±127 (codes below 128 keep the AVX2 kernel's pair sums exact), and is
+/// divided by the sum of the quantised exponentials: a convex combination of the items. The
+/// norms, the exponentials and the base stay f32. The QDQ export writes the same steps.
+#[derive(Clone, Debug)]
+pub(crate) struct Int8Read {
+    pub(crate) scores: Int8Conv,
+    pub(crate) weighted: Int8Conv,
+}
+
+/// The unit query's quantisation in the int8 read.
+pub(crate) const QUERY_QUANT: ActQuant = ActQuant {
+    scale: 1.0 / 127.0,
+    zero_point: 128,
+};
+/// The quantisation of the exponentials in the int8 read: in (0, 1], so codes up to 127.
+pub(crate) const WEIGHT_QUANT: ActQuant = ActQuant {
+    scale: 1.0 / 127.0,
+    zero_point: 0,
+};
 
 /// Lanes of the softmax's registers: each pixel's K scores are stored padded to a multiple.
 const LANES: usize = 16;
@@ -47,7 +78,28 @@ impl MemoryRead {
             d,
             gamma,
             normalize_query,
+            int8: None,
         }
+    }
+
+    /// Switches the read to int8 ([`Int8Read`]): what the int8 networks run.
+    pub fn quantize(&mut self) {
+        let scaled: Vec<f32> = self.items.iter().map(|v| v * self.gamma).collect();
+        self.int8 = Some(Box::new(Int8Read {
+            scores: Int8Conv::new(&self.items_t, 1, self.d, self.k, QUERY_QUANT, false),
+            // Exponentials at 7 bits (≤ 1, so codes ≤ 127) allow weights at 8.
+            weighted: Int8Conv::with_weight_max(&scaled, (1, self.k, self.d), WEIGHT_QUANT, false, 127),
+        }));
+    }
+
+    /// Whether the read runs in int8.
+    pub fn is_int8(&self) -> bool {
+        self.int8.is_some()
+    }
+
+    /// The int8 read's two products (scores, weighted sum), once quantised.
+    pub(crate) fn int8(&self) -> Option<(&Int8Conv, &Int8Conv)> {
+        self.int8.as_ref().map(|q| (&q.scores, &q.weighted))
     }
 
     /// The read for every pixel, in place: G = F + γ·softmax(F̂·Mᵀ)·M (F̂ = F / ‖F‖, and G
@@ -63,7 +115,13 @@ impl MemoryRead {
             .div_ceil(4 * rayon::current_num_threads().max(1))
             .clamp(24, 264)
             .next_multiple_of(24);
-        f.data.par_chunks_mut(chunk * self.d).for_each(|x| read_rows(self, x));
+        match &self.int8 {
+            Some(q) => f
+                .data
+                .par_chunks_mut(chunk * self.d)
+                .for_each(|x| read_rows_int8(self, q, x)),
+            None => f.data.par_chunks_mut(chunk * self.d).for_each(|x| read_rows(self, x)),
+        }
         f
     }
 
@@ -138,6 +196,69 @@ mod x86 {
         read_tiles::<__m256, 3, 3, 3>(m, x)
     }
 
+    /// `rows` rows of scores (stride `stride`, `k` used) in place: exp(score - max), the
+    /// lanes past `k` 0 (the int8 read's exponentials).
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub(super) unsafe fn exps_avx512(scores: &mut [f32], (stride, k): (usize, usize), rows: usize) {
+        // SAFETY: the caller's contract: `rows` rows of `stride` floats, whole registers.
+        unsafe {
+            for r in 0..rows {
+                softmax_tile::<__m512, 1, false>(scores.as_mut_ptr().add(r * stride), (stride, k), &[1.0], 1.0);
+            }
+        }
+    }
+
+    /// The unit query's codes of each of `rows` pixels ([`super::query_code`]), and its
+    /// 1 / ‖x‖ into `inv_norms`.
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub(super) unsafe fn query_codes_avx512(x: &[f32], d: usize, codes: (&mut [u8], usize), inv_norms: &mut [f32]) {
+        // SAFETY: the CPU has the features; the caller checked the sizes.
+        unsafe { query_codes::<__m512>(x, d, codes, inv_norms) }
+    }
+
+    /// [`query_codes_avx512`] on AVX2.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn query_codes_avx2(x: &[f32], d: usize, codes: (&mut [u8], usize), inv_norms: &mut [f32]) {
+        // SAFETY: as above.
+        unsafe { query_codes::<__m256>(x, d, codes, inv_norms) }
+    }
+
+    /// # Safety
+    /// The CPU has `V`'s instructions and FMA; `x` holds the pixels of `d` values, `codes`
+    /// (pixel stride `.1` ≥ d) and `inv_norms` one row each.
+    #[inline(always)]
+    unsafe fn query_codes<V: Vector>(x: &[f32], d: usize, (codes, step): (&mut [u8], usize), inv_norms: &mut [f32]) {
+        let whole = d / V::LANES * V::LANES;
+        // SAFETY: the caller's contract; every access lies inside a pixel's d values and its
+        // codes.
+        unsafe {
+            let zero_point = V::splat(super::QUERY_QUANT.zero_point as f32);
+            for (r, (px, inv)) in x.chunks_exact(d).zip(inv_norms.iter_mut()).enumerate() {
+                *inv = 1.0 / super::sum_of_squares(px).sqrt().max(1e-12);
+                let factor = *inv * 127.0;
+                let dst = codes.as_mut_ptr().add(r * step);
+                let f = V::splat(factor);
+                for i in (0..whole).step_by(V::LANES) {
+                    V::mul(V::load(px.as_ptr().add(i)), f).store_rounded_codes(dst.add(i), zero_point);
+                }
+                for (i, &v) in px.iter().enumerate().skip(whole) {
+                    *dst.add(i) = super::query_code(v, factor);
+                }
+            }
+        }
+    }
+
+    /// [`exps_avx512`] on AVX2.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn exps_avx2(scores: &mut [f32], (stride, k): (usize, usize), rows: usize) {
+        // SAFETY: as for exps_avx512.
+        unsafe {
+            for r in 0..rows {
+                softmax_tile::<__m256, 1, false>(scores.as_mut_ptr().add(r * stride), (stride, k), &[1.0], 1.0);
+            }
+        }
+    }
+
     /// Every whole tile of `P` pixels in place, then the last part tile through a zero-padded
     /// copy (a pixel of zeros reads as zeros and is not written back). `NV`: score registers
     /// per pass over a tile; `CB`: channel registers per pass of the weighted sum.
@@ -197,7 +318,7 @@ mod x86 {
                     r += 1;
                 }
             }
-            softmax_tile::<V, P>(scores.as_mut_ptr(), (stride, k), &inv_norms, m.gamma);
+            softmax_tile::<V, P, true>(scores.as_mut_ptr(), (stride, k), &inv_norms, m.gamma);
             let base = if m.normalize_query { inv_norms } else { [1.0; P] };
             let (w, items) = (scores.as_ptr(), m.items.as_ptr());
             let mut c0 = 0;
@@ -223,13 +344,14 @@ mod x86 {
     }
 
     /// Each of `P` rows of scores (stride `stride`, `k` used) in place: γ·softmax(row · scale),
-    /// on registers, the lanes past `k` set to -inf so they weigh 0. The rows are independent,
+    /// or without `NORMALIZE` exp(row · scale - max), on registers, the lanes past `k` set to
+    /// -inf so they weigh 0. The rows are independent,
     /// so one's chain of dependent steps overlaps the next's.
     ///
     /// # Safety
     /// As [`read_tile`].
     #[inline(always)]
-    unsafe fn softmax_tile<V: Vector, const P: usize>(
+    unsafe fn softmax_tile<V: Vector, const P: usize, const NORMALIZE: bool>(
         scores: *mut f32,
         (stride, k): (usize, usize),
         scales: &[f32; P],
@@ -256,6 +378,9 @@ mod x86 {
                     let e = exp_nonpositive(V::sub(V::load(row.add(r * V::LANES)), max));
                     e.store(row.add(r * V::LANES));
                     sum = V::add(sum, e);
+                }
+                if !NORMALIZE {
+                    continue;
                 }
                 let norm = V::splat(gamma / sum.reduce_add());
                 for r in 0..registers {
@@ -390,8 +515,181 @@ crate::simd::multiversion! {
     }
 }
 
+/// The int8 read of a chunk of pixels, in place ([`Int8Read`]), a tile of pixels at a time
+/// (the int8 kernel's tile: 8 on the 512-bit paths, 4 on the others) so that its codes, scores
+/// and sums stay in L1: the unit queries' codes, the scores on the kernel's tile, the
+/// exponentials and their codes, then per block of channels the weighted sum on the tile and
+/// base · scale + sum / Σ exponentials.
+fn read_rows_int8(m: &MemoryRead, q: &Int8Read, x: &mut [f32]) {
+    let isa = Isa::in_use();
+    let (d, k, p) = (m.d, m.k, isa.tile_rows());
+    let mut bufs = TileBuffers {
+        query: vec![QUERY_QUANT.zero_point; p * d.next_multiple_of(4)],
+        exps: vec![WEIGHT_QUANT.zero_point; p * k.next_multiple_of(4)],
+        scores: vec![0.0; p * m.score_stride()],
+        sums: [[0; 2 * kernel::NR]; kernel::MR],
+    };
+    for tile in x.chunks_mut(p * d) {
+        read_tile_int8(m, q, isa, tile, &mut bufs);
+    }
+}
+
+/// A tile's working buffers.
+struct TileBuffers {
+    /// Per pixel, the unit query's codes (d rounded up to four).
+    query: Vec<u8>,
+    /// Per pixel, the exponentials' codes (k rounded up to four).
+    exps: Vec<u8>,
+    /// Per pixel, its scores, then its exponentials (score_stride floats).
+    scores: Vec<f32>,
+    sums: kernel::Sums,
+}
+
+crate::simd::multiversion! {
+    /// One tile of [`read_rows_int8`] (`x`: up to the tile's pixels). Plain loops (see
+    /// [`read_rows_on_gemm`]) around the int8 kernel's tiles.
+    fn read_tile_int8(m: &MemoryRead, q: &Int8Read, isa: Isa, x: &mut [f32], b: &mut TileBuffers) {
+        let (d, k) = (m.d, m.k);
+        let (d4, k4) = (d.next_multiple_of(4), k.next_multiple_of(4));
+        let rows = x.len() / d;
+        let mut inv_norms = [0.0f32; kernel::MR];
+        query_codes(x, d, (&mut b.query, d4), &mut inv_norms[..rows]);
+        let tile = |a, step, weights, blocks| pointwise_tile(a, (step, rows), weights, blocks);
+        // The scores: (sum - offset) · multiplier, in one or two blocks of items at a time.
+        let (packed, offsets, multipliers) = q.scores.pointwise_parts();
+        let per = if isa.pairs_blocks() { 2 } else { 1 };
+        let mut inv_sums = [0.0f32; kernel::MR];
+        let item_blocks = k.div_ceil(kernel::NR);
+        let (scores, stride) = (&mut b.scores, m.score_stride());
+        let mut blk = 0;
+        while blk < item_blocks {
+            let n = per.min(item_blocks - blk);
+            kernel::dot_tile(isa, &tile(&b.query, d4, packed, blk..blk + n), &mut b.sums);
+            let (c0, lanes) = (blk * kernel::NR, (n * kernel::NR).min(k - blk * kernel::NR));
+            let (offsets, multipliers) = (&offsets[c0..c0 + lanes], &multipliers[c0..c0 + lanes]);
+            for r in 0..rows {
+                let dst = &mut scores[r * stride + c0..r * stride + c0 + lanes];
+                for (((d, &s), &o), &m) in dst.iter_mut().zip(&b.sums[r]).zip(offsets).zip(multipliers) {
+                    *d = (s - o) as f32 * m;
+                }
+            }
+            blk += n;
+        }
+        exps(scores, (stride, k), rows);
+        for r in 0..rows {
+            let row = &scores[r * stride..(r + 1) * stride];
+            let codes = &mut b.exps[r * k4..r * k4 + k];
+            quantize_run(codes, &row[..k], WEIGHT_QUANT);
+            let sum: u32 = codes.iter().map(|&c| c as u32).sum();
+            inv_sums[r] = 1.0 / (sum as f32 * WEIGHT_QUANT.scale);
+        }
+        // The weighted sums onto the base, a block (or pair) of channels at a time.
+        let (packed, _, multipliers) = q.weighted.pointwise_parts();
+        let channel_blocks = d.div_ceil(kernel::NR);
+        let mut blk = 0;
+        while blk < channel_blocks {
+            let n = per.min(channel_blocks - blk);
+            kernel::dot_tile(isa, &tile(&b.exps, k4, packed, blk..blk + n), &mut b.sums);
+            let (c0, lanes) = (blk * kernel::NR, (n * kernel::NR).min(d - blk * kernel::NR));
+            for r in 0..rows {
+                let s = if m.normalize_query { inv_norms[r] } else { 1.0 };
+                let inv_sum = inv_sums[r];
+                let dst = &mut x[r * d + c0..r * d + c0 + lanes];
+                for ((v, &sum), &m) in dst.iter_mut().zip(&b.sums[r]).zip(&multipliers[c0..c0 + lanes]) {
+                    let read = sum as f32 * m;
+                    *v = v.mul_add(s, read * inv_sum);
+                }
+            }
+            blk += n;
+        }
+    }
+}
+
+/// A unit query's code: `clamp(round_half_even(v · factor) + 128, 0, 255)` with factor = 127 /
+/// ‖x‖ (QuantizeLinear at scale 1/127 and zero point 128 of v / ‖x‖, one multiply instead of a
+/// division and a multiply: the two can differ only where a value falls within an ulp of a
+/// rounding tie).
+#[inline(always)]
+fn query_code(v: f32, factor: f32) -> u8 {
+    ((v * factor).round_ties_even() + QUERY_QUANT.zero_point as f32).clamp(0.0, 255.0) as u8
+}
+
+/// Each pixel's unit query codes ([`query_code`]; pixel stride `.1` in `codes`) and its 1 / ‖x‖
+/// into `inv_norms`, on the widest path.
+fn query_codes(x: &[f32], d: usize, (codes, step): (&mut [u8], usize), inv_norms: &mut [f32]) {
+    let rows = inv_norms.len();
+    assert!(
+        x.len() == rows * d && step >= d && codes.len() >= rows * step,
+        "query code rows"
+    );
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") && has!("avx2") && has!("fma") {
+            // SAFETY: the CPU has the features (checked just above); the sizes were checked.
+            return unsafe { x86::query_codes_avx512(x, d, (codes, step), inv_norms) };
+        }
+        if has!("avx2") && has!("fma") {
+            // SAFETY: as above.
+            return unsafe { x86::query_codes_avx2(x, d, (codes, step), inv_norms) };
+        }
+    }
+    for (r, (px, inv)) in x.chunks_exact(d).zip(inv_norms.iter_mut()).enumerate() {
+        *inv = 1.0 / sum_of_squares(px).sqrt().max(1e-12);
+        let factor = *inv * 127.0;
+        for (c, &v) in codes[r * step..r * step + d].iter_mut().zip(px) {
+            *c = query_code(v, factor);
+        }
+    }
+}
+
+/// `rows` rows of scores in place: exp(score - max) over each row's `k`, on the widest path.
+fn exps(scores: &mut [f32], (stride, k): (usize, usize), rows: usize) {
+    assert!(
+        scores.len() >= rows * stride && stride.is_multiple_of(LANES) && k <= stride,
+        "exponential rows"
+    );
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") && has!("avx2") && has!("fma") {
+            // SAFETY: the CPU has the features (checked just above); the rows were checked.
+            return unsafe { x86::exps_avx512(scores, (stride, k), rows) };
+        }
+        if has!("avx2") && has!("fma") {
+            // SAFETY: as above.
+            return unsafe { x86::exps_avx2(scores, (stride, k), rows) };
+        }
+    }
+    for row in scores.chunks_exact_mut(stride).take(rows) {
+        shifted_exp(row, k, 1.0);
+    }
+}
+
+/// The int8 kernel's tile of a 1x1 product: `rows` pixels of codes `step` bytes apart, the
+/// channel blocks `blocks` of `weights`.
+fn pointwise_tile<'a>(
+    a: &'a [u8],
+    (step, rows): (usize, usize),
+    weights: &'a kernel::PackedWeights,
+    blocks: std::ops::Range<usize>,
+) -> kernel::Tile<'a> {
+    const ONE_TAP: [kernel::Tap; 1] = [kernel::Tap { input: 0, weights: 0 }];
+    kernel::Tile {
+        a,
+        row_step: step,
+        rows,
+        taps: &ONE_TAP,
+        weights: &weights.data[blocks.start * weights.block_len..],
+        groups: weights.groups,
+        blocks: blocks.len(),
+        block_len: weights.block_len,
+    }
+}
+
 /// Σ v², in 16 interleaved partial sums: a single running sum is a chain of dependent adds
-/// that cannot vectorise, and took most of the memory read's time.
+/// that cannot vectorise, and took most of the memory read's time. (64 partial sums timed
+/// slower: 0.36-0.39 against 0.30-0.34 ms for the f32 read on one thread, alternated.)
 #[inline(always)]
 fn sum_of_squares(v: &[f32]) -> f32 {
     let mut acc = [0.0f32; 16];
@@ -410,15 +708,26 @@ fn sum_of_squares(v: &[f32]) -> f32 {
 /// products together.
 #[inline(always)]
 fn softmax_scaled(row: &mut [f32], k: usize, scale: f32, gamma: f32) {
+    let norm = gamma / shifted_exp(row, k, scale);
+    for v in row.iter_mut() {
+        *v *= norm;
+    }
+}
+
+/// `row[..k] = exp(row[..k] · scale - max)` and `row[k..] = 0` (as [`softmax_scaled`], before
+/// the normalisation); returns the sum.
+#[inline(always)]
+fn shifted_exp(row: &mut [f32], k: usize, scale: f32) -> f32 {
+    // Padding lanes become -inf, so they never win the maximum and weigh 0 below. (Two
+    // loops: with the select and the maximum in one, neither vectorised.)
+    let (scores, padding) = row.split_at_mut(k);
+    for v in scores.iter_mut() {
+        *v *= scale;
+    }
+    padding.fill(f32::NEG_INFINITY);
     let mut max = [f32::NEG_INFINITY; 16];
-    for (b, block) in row.chunks_exact_mut(16).enumerate() {
+    for block in row.chunks_exact(16) {
         for l in 0..16 {
-            // Padding lanes become -inf, so they never win the maximum and weigh 0 below.
-            block[l] = if b * 16 + l < k {
-                block[l] * scale
-            } else {
-                f32::NEG_INFINITY
-            };
             max[l] = max[l].max(block[l]);
         }
     }
@@ -430,10 +739,7 @@ fn softmax_scaled(row: &mut [f32], k: usize, scale: f32, gamma: f32) {
             sum[l] += block[l];
         }
     }
-    let norm = gamma / lanes_sum(sum);
-    for v in row.iter_mut() {
-        *v *= norm;
-    }
+    lanes_sum(sum)
 }
 
 /// The largest of 16 lanes, as a tree (the same order in every build).
@@ -502,6 +808,74 @@ mod tests {
                 }
                 let c = memseg_nn::compare::agreement(&read.data, &want);
                 assert!(c.relative < 1e-6, "k {k}, normalize_query {normalize_query}: {c:?}");
+            }
+        }
+    }
+
+    /// The int8 read: the f64 read on its quantised operands (the unit query's codes, the
+    /// items per item and γ·items per channel, the exponentials' codes), and within
+    /// quantisation error of the f32 read. The read's part (G minus the base) is compared,
+    /// the base being the same f32 on both sides. Shapes as above, unit items as networks
+    /// have.
+    #[test]
+    fn int8_read_is_the_read_on_quantised_operands() {
+        crate::quant::tests::log_cpu();
+        for (k, d, px) in [(5, 37, 23), (24, 40, 70), (19, 320, 37), (40, 50, 9), (24, 64, 64)] {
+            let mut items: Vec<f32> = (0..k * d).map(|i| ((i * 7 % 13) as f32 - 6.0) / 9.0).collect();
+            for m in items.chunks_mut(d) {
+                let n = m.iter().map(|v| v * v).sum::<f32>().sqrt();
+                m.iter_mut().for_each(|v| *v /= n);
+            }
+            let f = crate::tensor::Feat {
+                n: 1,
+                h: 1,
+                w: px,
+                c: d,
+                data: (0..px * d).map(|i| ((i * 11 % 17) as f32 - 8.0) / 5.0).collect(),
+            };
+            for normalize_query in [false, true] {
+                let case = format!("k {k}, d {d}, normalize_query {normalize_query}");
+                let mut m = MemoryRead::new(items.clone(), k, d, 0.3, normalize_query);
+                let exact = m.forward(f.clone());
+                m.quantize();
+                let got = m.forward(f.clone());
+                let (sq, wq) = m.int8().unwrap();
+                let (s_items, w_items) = (sq.weights_oihw(k, d, 1), wq.weights_oihw(d, k, 1));
+                let (mut want, mut got_read, mut exact_read) = (Vec::new(), Vec::new(), Vec::new());
+                for (p, x) in f.data.chunks(d).enumerate() {
+                    let inv = 1.0 / sum_of_squares(x).sqrt().max(1e-12);
+                    let codes: Vec<f64> = x.iter().map(|&v| query_code(v, inv * 127.0) as f64 - 128.0).collect();
+                    let s: Vec<f64> = (0..k)
+                        .map(|j| {
+                            let dot: f64 = (0..d).map(|i| codes[i] * s_items[j * d + i] as f64).sum();
+                            dot * sq.weight_scale[j] as f64 / 127.0
+                        })
+                        .collect();
+                    let top = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    let w: Vec<f64> = s
+                        .iter()
+                        .map(|v| WEIGHT_QUANT.quantize((v - top).exp() as f32) as f64)
+                        .collect();
+                    let z: f64 = w.iter().sum();
+                    let base = if normalize_query { inv } else { 1.0 };
+                    for c in 0..d {
+                        let r: f64 = (0..k).map(|j| w[j] * w_items[c * k + j] as f64).sum();
+                        want.push(r * wq.weight_scale[c] as f64 / z);
+                        let b = x[c] * base;
+                        got_read.push(got.data[p * d + c] - b);
+                        exact_read.push((exact.data[p * d + c] - b) as f64);
+                    }
+                }
+                let a = memseg_nn::compare::agreement(&got_read, &want);
+                let e = memseg_nn::compare::agreement(&got_read, &exact_read);
+                let exact_g: Vec<f64> = exact.data.iter().map(|&v| v as f64).collect();
+                let g = memseg_nn::compare::agreement(&got.data, &exact_g);
+                eprintln!("{case}: read part against its definition {a:?}, against the f32 read {e:?}; G {g:?}");
+                assert!(a.relative < 1e-3, "{case}: {a:?}");
+                // The quantisation's own error: a weighted sum of items that largely cancel
+                // (these items are shifts of one pattern) is small, its error not.
+                assert!(e.relative < 0.05, "{case}: int8 against f32 {e:?}");
+                assert!(g.relative < 2e-3, "{case}: G, int8 against f32 {g:?}");
             }
         }
     }

@@ -429,12 +429,13 @@ impl FastModel {
             count += 1;
         }
         let stay_f32 = self.fused_block_convs();
+        let depthwise = self.int8_depthwise_convs();
         let ranges = self
             .convs_mut()
             .into_iter()
             .map(|c| {
                 let key = &*c as *const Conv as usize;
-                let quantize = quant::quantizable(c) && !stay_f32.contains(&key);
+                let quantize = (quant::quantizable(c) && !stay_f32.contains(&key)) || depthwise.contains(&key);
                 rec.ranges.get(&key).copied().filter(|_| quantize)
             })
             .collect();
@@ -457,7 +458,23 @@ impl FastModel {
         keep
     }
 
-    /// Switches every convolution with a range in `calibration` to int8. The model must be
+    /// The depthwise convolutions (by address) that an int8 network runs in int8: those of the
+    /// MobileNetV2 blocks whose expand and project layers are int8, so that the block passes
+    /// u8 codes from layer to layer ([`InvertedResidual::forward_int8`]).
+    fn int8_depthwise_convs(&self) -> std::collections::HashSet<usize> {
+        let mut int8 = std::collections::HashSet::new();
+        if let FastEncoder::MobileNetV2 { blocks, .. } = &self.encoder {
+            for b in blocks {
+                if b.expand.as_ref().is_some_and(quant::quantizable) && quant::quantizable(&b.project) {
+                    int8.insert(&b.depthwise as *const Conv as usize);
+                }
+            }
+        }
+        int8
+    }
+
+    /// Switches every convolution with a range in `calibration` to int8, and the memory read
+    /// to its int8 form. The model must be
     /// compiled with [`WinogradPolicy::Off`] (see [`Self::compile_int8`]). `winograd`:
     /// [`WinogradPolicy::Off`] runs every int8 convolution on the direct kernel,
     /// [`WinogradPolicy::F2`] and [`WinogradPolicy::F4`] the stride-1 3x3 ones wide enough as
@@ -479,13 +496,18 @@ impl FastModel {
         }
         for (i, (c, r)) in convs.iter_mut().zip(&calibration.ranges).enumerate() {
             let Some((lo, hi)) = *r else { continue };
-            if !quant::quantizable(c) || c.winograd.is_some() {
+            if !(quant::quantizable(c) || c.depthwise) || c.winograd.is_some() {
                 return Err(format!("convolution {i} has a range but cannot be quantised"));
             }
             if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
                 return Err(format!("convolution {i}: bad range [{lo}, {hi}]"));
             }
             c.quantize(ActQuant::from_range(lo, hi), int8_winograd);
+        }
+        drop(convs);
+        // The read's codes have fixed scales (see `memory_read::Int8Read`): no range needed.
+        if let Some(m) = &mut self.memory {
+            m.quantize();
         }
         Ok(())
     }

@@ -66,6 +66,28 @@ pub(crate) trait Vector: Copy {
     /// # Safety
     /// The CPU has the vector's instructions; `p` holds LANES writable floats.
     unsafe fn store_act(self, p: *mut f32, act: crate::conv::Act);
+    /// `act(self)`.
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions.
+    unsafe fn activate(self, act: crate::conv::Act) -> Self;
+    /// LANES u8 codes at `p`, as floats.
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions; `p` holds LANES readable bytes.
+    unsafe fn load_codes(p: *const u8) -> Self;
+    /// The lanes' u8 codes `clamp(round_half_even(v / scale) + zero_point, 0, 255)` (NaN gives
+    /// 0) into LANES bytes at `p`: [`crate::quant::ActQuant::quantize`]'s steps.
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions; `p` holds LANES writable bytes.
+    unsafe fn store_codes(self, p: *mut u8, scale: Self, zero_point: Self);
+    /// [`Vector::store_codes`] of lanes already divided by the scale:
+    /// `clamp(round_half_even(v) + zero_point, 0, 255)`.
+    ///
+    /// # Safety
+    /// As for [`Vector::store_codes`].
+    unsafe fn store_rounded_codes(self, p: *mut u8, zero_point: Self);
 }
 
 /// One impl per vector type: the intrinsics named for each method.
@@ -129,6 +151,11 @@ macro_rules! impl_vector {
                 // SAFETY: the caller's contract.
                 unsafe { std::arch::x86_64::$store(p, act.$act(self)) }
             }
+            #[inline(always)]
+            unsafe fn activate(self, act: crate::conv::Act) -> Self {
+                // SAFETY: the caller's contract.
+                unsafe { act.$act(self) }
+            }
         }
     };
 }
@@ -179,6 +206,36 @@ impl_vector!(
             // SAFETY: the caller's contract.
             unsafe { _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(x, _mm256_set1_ps(limit)), self) }
         }
+        #[inline(always)]
+        unsafe fn load_codes(p: *const u8) -> Self {
+            // SAFETY: the caller's contract (8 bytes).
+            unsafe { _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(_mm_loadl_epi64(p as *const __m128i))) }
+        }
+        #[inline(always)]
+        unsafe fn store_codes(self, p: *mut u8, scale: Self, zero_point: Self) {
+            // SAFETY: the caller's contract (8 bytes).
+            unsafe { _mm256_div_ps(self, scale).store_rounded_codes(p, zero_point) }
+        }
+        #[inline(always)]
+        unsafe fn store_rounded_codes(self, p: *mut u8, zero_point: Self) {
+            // SAFETY: the caller's contract (8 bytes).
+            unsafe {
+                let v = self;
+                let v = _mm256_add_ps(
+                    _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(v),
+                    zero_point,
+                );
+                // max(v, 0) gives 0 for NaN (the second operand), as `NaN as u8` does.
+                let v = _mm256_min_ps(_mm256_max_ps(v, _mm256_setzero_ps()), _mm256_set1_ps(255.0));
+                let i = _mm256_cvtps_epi32(v);
+                // 8 x i32 in 0..=255 → 8 bytes: pack to i16 within lanes, then to u8, then
+                // gather the two lanes' four bytes.
+                let w = _mm256_packus_epi32(i, i);
+                let b = _mm256_packus_epi16(w, w);
+                let b = _mm256_permutevar8x32_epi32(b, _mm256_setr_epi32(0, 4, 0, 4, 0, 4, 0, 4));
+                (p as *mut i64).write_unaligned(_mm256_extract_epi64::<0>(b));
+            }
+        }
     }
 );
 #[cfg(target_arch = "x86_64")]
@@ -215,6 +272,30 @@ impl_vector!(
         unsafe fn zero_where_below(self, x: Self, limit: f32) -> Self {
             // SAFETY: the caller's contract.
             unsafe { _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, _mm512_set1_ps(limit)), self) }
+        }
+        #[inline(always)]
+        unsafe fn load_codes(p: *const u8) -> Self {
+            // SAFETY: the caller's contract (16 bytes).
+            unsafe { _mm512_cvtepi32_ps(_mm512_cvtepu8_epi32(_mm_loadu_si128(p as *const __m128i))) }
+        }
+        #[inline(always)]
+        unsafe fn store_codes(self, p: *mut u8, scale: Self, zero_point: Self) {
+            // SAFETY: the caller's contract (16 bytes).
+            unsafe { _mm512_div_ps(self, scale).store_rounded_codes(p, zero_point) }
+        }
+        #[inline(always)]
+        unsafe fn store_rounded_codes(self, p: *mut u8, zero_point: Self) {
+            // SAFETY: the caller's contract (16 bytes).
+            unsafe {
+                let v = self;
+                let v = _mm512_add_ps(
+                    _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(v),
+                    zero_point,
+                );
+                // max(v, 0) gives 0 for NaN (the second operand), as `NaN as u8` does.
+                let v = _mm512_min_ps(_mm512_max_ps(v, _mm512_setzero_ps()), _mm512_set1_ps(255.0));
+                _mm_storeu_si128(p as *mut __m128i, _mm512_cvtepi32_epi8(_mm512_cvtps_epi32(v)));
+            }
         }
     }
 );

@@ -30,7 +30,7 @@ struct CalibrationFile {
     source: String,
     images: usize,
     /// `[min, max]` of each convolution's input in the runtime's order, `null` for those that
-    /// stay f32.
+    /// stay f32 (a file from before the depthwise ones took ranges leaves those f32).
     ranges: Vec<Option<[f32; 2]>>,
 }
 

@@ -269,25 +269,25 @@ impl Conv {
         k * k * cin <= im2col::SMALL_K || Self::pointwise_shape(k, stride, pad)
     }
 
-    /// Switches a dense convolution to int8 for inputs of `input`'s quantisation (its f32
-    /// weights are dropped); with `winograd`, a stride-1 3x3 one that int8 Winograd takes runs
-    /// that way. Panics on a depthwise or f32 Winograd convolution: quantised models are
-    /// compiled with [`WinogradPolicy::Off`], and depthwise ones stay f32.
+    /// Switches a convolution to int8 for inputs of `input`'s quantisation (its f32 weights
+    /// are dropped); with `winograd`, a stride-1 3x3 one that int8 Winograd takes runs that
+    /// way. Dense convolutions must be [`crate::quant::quantizable`]; depthwise ones take
+    /// the int8 depthwise kernel (they pay between int8 layers: see
+    /// [`crate::FastModel::calibrate`]). Panics on an f32 Winograd convolution: quantised
+    /// models are compiled with [`WinogradPolicy::Off`].
     pub fn quantize(&mut self, input: ActQuant, winograd: bool) {
         assert!(
-            crate::quant::quantizable(self) && self.winograd.is_none(),
-            "only dense, non-Winograd convolutions are quantised"
+            (self.depthwise || crate::quant::quantizable(self)) && self.winograd.is_none(),
+            "only depthwise and dense non-Winograd convolutions are quantised"
         );
         let taps = self.k * self.k;
-        let winograd = winograd && self.k == 3 && self.stride == 1 && crate::quant::Int8Winograd::takes(self.cin);
-        self.int8 = Some(Box::new(Int8Conv::new(
-            &self.dense_weight(),
-            taps,
-            self.cin,
-            self.cout,
-            input,
-            winograd,
-        )));
+        let q = if self.depthwise {
+            Int8Conv::new_depthwise(&self.weight, taps, self.cout, input)
+        } else {
+            let winograd = winograd && self.k == 3 && self.stride == 1 && crate::quant::Int8Winograd::takes(self.cin);
+            Int8Conv::new(&self.dense_weight(), taps, self.cin, self.cout, input, winograd)
+        };
+        self.int8 = Some(Box::new(q));
         self.weight = Vec::new();
         self.panels = None;
     }
@@ -309,6 +309,8 @@ impl Conv {
                 } else if let Some(q) = &self.int8 {
                     let wino = if q.is_winograd() { " winograd" } else { "" };
                     format!(" int8{wino} {}->{} at {}x{}", self.cin, self.cout, x.h, x.w)
+                } else if self.depthwise {
+                    format!(" {} at {}x{}", self.cout, x.h, x.w)
                 } else if self.pointwise() {
                     format!(" {}->{} at {}x{}", self.cin, self.cout, x.h, x.w)
                 } else {

@@ -2,7 +2,8 @@
 //! recorded as an opset-17 graph, BatchNorm already folded and the memory items baked in as
 //! constants. Only standard operators are written (Conv, Relu, Clip, Add, MaxPool,
 //! GlobalAveragePool, MatMul, Resize, Concat, Reshape, Transpose, Softmax, ReduceL2, ReduceMax,
-//! ArgMax, Cast), so TensorRT, OpenVINO, ONNX Runtime and tract all read the file.
+//! ReduceSum, Div, Mul, ArgMax, Cast, and for int8 networks QuantizeLinear and
+//! DequantizeLinear), so TensorRT, OpenVINO, ONNX Runtime and tract all read the file.
 
 mod proto;
 
@@ -160,21 +161,8 @@ impl Recorder {
     /// scale and zero point, the int8 weights and the int32 bias (scale input x weight scale,
     /// per output channel) through DequantizeLinear.
     fn qdq_operands(&mut self, c: &Conv, q: &Int8Conv, x: &Value) -> (String, String, String) {
-        let scale = self.scalar("x_scale", q.input.scale);
-        let zero = self.tensor("x_zero_point", &[], UINT8, vec![q.input.zero_point]);
-        let xq = self.node("QuantizeLinear", &[&x.name, &scale, &zero], &[]);
-        let xdq = self.node("DequantizeLinear", &[&xq, &scale, &zero], &[]);
-        let taps = c.k * c.k;
-        let wq = q.weights_oihw(c.cout, c.cin, taps);
-        let wq = self.tensor(
-            "weight_q",
-            &[c.cout, c.cin, c.k, c.k],
-            INT8,
-            wq.iter().map(|&v| v as u8).collect(),
-        );
-        let w_scale = self.floats("weight_scale", &[c.cout], &q.weight_scale);
-        let w_zero = self.tensor("weight_zero_point", &[c.cout], INT8, vec![0; c.cout]);
-        let wdq = self.node("DequantizeLinear", &[&wq, &w_scale, &w_zero], &[Attr::Int("axis", 0)]);
+        let per_out = if c.depthwise { 1 } else { c.cin };
+        let (input, w) = self.qdq_input_and_weights(q, &x.name, (c.cout, per_out, c.k));
         let b_scales: Vec<f32> = q.weight_scale.iter().map(|s| s * q.input.scale).collect();
         let bq: Vec<i32> = c
             .bias
@@ -191,7 +179,32 @@ impl Recorder {
         let b_scale = self.floats("bias_scale", &[c.cout], &b_scales);
         let b_zero = self.tensor("bias_zero_point", &[c.cout], INT32, vec![0; 4 * c.cout]);
         let bdq = self.node("DequantizeLinear", &[&bq, &b_scale, &b_zero], &[Attr::Int("axis", 0)]);
-        (xdq, wdq, bdq)
+        (input, w, bdq)
+    }
+
+    /// The input `x` through QuantizeLinear → DequantizeLinear in `q`'s input quantisation, and
+    /// `q`'s weights (`cout x per_out x k x k`) through DequantizeLinear per output channel.
+    fn qdq_input_and_weights(
+        &mut self,
+        q: &Int8Conv,
+        x: &str,
+        (cout, per_out, k): (usize, usize, usize),
+    ) -> (String, String) {
+        let scale = self.scalar("x_scale", q.input.scale);
+        let zero = self.tensor("x_zero_point", &[], UINT8, vec![q.input.zero_point]);
+        let xq = self.node("QuantizeLinear", &[x, &scale, &zero], &[]);
+        let xdq = self.node("DequantizeLinear", &[&xq, &scale, &zero], &[]);
+        let wq = q.weights_oihw(cout, per_out, k * k);
+        let wq = self.tensor(
+            "weight_q",
+            &[cout, per_out, k, k],
+            INT8,
+            wq.iter().map(|&v| v as u8).collect(),
+        );
+        let w_scale = self.floats("weight_scale", &[cout], &q.weight_scale);
+        let w_zero = self.tensor("weight_zero_point", &[cout], INT8, vec![0; cout]);
+        let wdq = self.node("DequantizeLinear", &[&wq, &w_scale, &w_zero], &[Attr::Int("axis", 0)]);
+        (xdq, wdq)
     }
 
     /// Flattens N x C x H x W to N x C x (H*W).
@@ -415,12 +428,33 @@ impl Exec for Recorder {
         let eps = self.shared("eps", |r, k| r.scalar(k, 1e-12));
         let norm = self.node("Max", &[&norm, &eps], &[]);
         let unit = self.node("Div", &[&f.name, &norm], &[]);
-        let items = self.floats("memory_items", &[m.k, m.d, 1, 1], &m.items);
-        let scores = self.node("Conv", &[&unit, &items], &[Attr::Ints("kernel_shape", &[1, 1])]);
-        let weights = self.node("Softmax", &[&scores], &[Attr::Int("axis", 1)]);
-        let scaled: Vec<f32> = m.items_t.iter().map(|v| v * m.gamma).collect();
-        let items_t = self.floats("memory_items_t", &[m.d, m.k, 1, 1], &scaled);
-        let read = self.node("Conv", &[&weights, &items_t], &[Attr::Ints("kernel_shape", &[1, 1])]);
+        let pointwise = [Attr::Ints("kernel_shape", &[1, 1])];
+        let read = match m.int8() {
+            // The int8 read (see `memory_read::Int8Read`): the scores on the unit query's
+            // codes; the exponentials exp(s - max) = softmax / its maximum, quantised; their
+            // weighted sum of the items on those codes, divided by the codes' sum.
+            Some((scores_q, weighted_q)) => {
+                let (u, items) = self.qdq_input_and_weights(scores_q, &unit, (m.k, m.d, 1));
+                let scores = self.node("Conv", &[&u, &items], &pointwise);
+                let softmax = self.node("Softmax", &[&scores], &[Attr::Int("axis", 1)]);
+                let channels = [Attr::Ints("axes", &[1]), Attr::Int("keepdims", 1)];
+                let top = self.node("ReduceMax", &[&softmax], &channels);
+                let exps = self.node("Div", &[&softmax, &top], &[]);
+                let (e, items_t) = self.qdq_input_and_weights(weighted_q, &exps, (m.d, m.k, 1));
+                let sum = self.node("Conv", &[&e, &items_t], &pointwise);
+                let axis = self.shared("channel_axis", |r, k| r.ints(k, &[1]));
+                let total = self.node("ReduceSum", &[&e, &axis], &[Attr::Int("keepdims", 1)]);
+                self.node("Div", &[&sum, &total], &[])
+            }
+            None => {
+                let items = self.floats("memory_items", &[m.k, m.d, 1, 1], &m.items);
+                let scores = self.node("Conv", &[&unit, &items], &pointwise);
+                let weights = self.node("Softmax", &[&scores], &[Attr::Int("axis", 1)]);
+                let scaled: Vec<f32> = m.items_t.iter().map(|v| v * m.gamma).collect();
+                let items_t = self.floats("memory_items_t", &[m.d, m.k, 1, 1], &scaled);
+                self.node("Conv", &[&weights, &items_t], &pointwise)
+            }
+        };
         let base = if m.normalize_query { unit } else { f.name.clone() };
         let y = self.node("Add", &[&base, &read], &[]);
         self.value(y, f.channels, f.hw)

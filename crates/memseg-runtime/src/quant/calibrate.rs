@@ -9,7 +9,7 @@ use crate::tensor::Feat;
 use std::collections::HashMap;
 
 /// The input range `(min, max)` of each convolution of a network, in the order of
-/// [`crate::FastModel::convs_mut`]; `None` for those that stay f32 (the depthwise ones).
+/// [`crate::FastModel::convs_mut`]; `None` for those that stay f32.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Calibration {
     pub ranges: Vec<Option<(f32, f32)>>,

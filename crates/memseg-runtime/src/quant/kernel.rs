@@ -8,6 +8,7 @@
 //! 2 x 255 x 63 = 32130 never saturates. The VNNI paths (`vpdpbusd`) add four products straight
 //! into the s32 accumulator. Every path ([`Isa`]) gives the same exact s32 sums.
 
+use super::ActQuant;
 use super::isa::Isa;
 use super::lanes::Lanes16;
 use crate::conv::Act;
@@ -149,9 +150,75 @@ pub(crate) struct Tile<'a> {
     pub(crate) block_len: usize,
 }
 
+/// Where an output row of an int8 convolution goes, from its first pixel: f32 values, or the
+/// u8 codes of the next int8 layer's input quantisation (the value, then
+/// [`ActQuant::quantize`]), `pixel` elements from one pixel to the next.
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum RowOut {
+    F32 {
+        ptr: *mut f32,
+        pixel: usize,
+    },
+    Codes {
+        ptr: *mut u8,
+        pixel: usize,
+        quant: ActQuant,
+    },
+}
+
+// SAFETY: a RowOut is a destination that the tasks of one convolution share; each task writes
+// only its own pixels and channels of it (the contract of every kernel taking one).
+unsafe impl Send for RowOut {}
+// SAFETY: as for Send.
+unsafe impl Sync for RowOut {}
+
+impl RowOut {
+    /// The destination `pixels` pixels further on.
+    ///
+    /// # Safety
+    /// Those pixels lie inside the destination's allocation.
+    pub(crate) unsafe fn skip(self, pixels: usize) -> Self {
+        // SAFETY: the caller's contract.
+        unsafe {
+            match self {
+                RowOut::F32 { ptr, pixel } => RowOut::F32 {
+                    ptr: ptr.add(pixels * pixel),
+                    pixel,
+                },
+                RowOut::Codes { ptr, pixel, quant } => RowOut::Codes {
+                    ptr: ptr.add(pixels * pixel),
+                    pixel,
+                    quant,
+                },
+            }
+        }
+    }
+
+    /// Writes `values` to channels `c0..c0 + values.len()` of pixel `px` (as codes: the bytes of
+    /// [`ActQuant::quantize`], by the vector quantisation).
+    ///
+    /// # Safety
+    /// Those channels of that pixel lie inside the destination and nothing else accesses them.
+    #[inline(always)]
+    pub(crate) unsafe fn write(self, px: usize, c0: usize, values: &[f32]) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            match self {
+                RowOut::F32 { ptr, pixel } => {
+                    std::ptr::copy_nonoverlapping(values.as_ptr(), ptr.add(px * pixel + c0), values.len())
+                }
+                RowOut::Codes { ptr, pixel, quant } => {
+                    let dst = std::slice::from_raw_parts_mut(ptr.add(px * pixel + c0), values.len());
+                    super::quantize_run(dst, values, quant);
+                }
+            }
+        }
+    }
+}
+
 /// One task of an int8 convolution: output pixels `0..ow` of one output row, channel blocks
-/// `blocks`, written as f32 (`(sum - offset) * multiplier + bias`, then the activation) to `out`
-/// (the row's first pixel, `cout` floats per pixel).
+/// `blocks`, the values `(sum - offset) * multiplier + bias`, then the activation, written to
+/// a [`RowOut`] (from the row's first pixel).
 pub(crate) struct RowJob<'a> {
     /// The padded input from the row's first tap position on.
     pub(crate) a: &'a [u8],
@@ -175,9 +242,9 @@ pub(crate) struct RowJob<'a> {
 /// Runs `job` into `out` on the widest path the CPU has.
 ///
 /// # Safety
-/// `out` points to `ow x cout` writable floats whose channels of `job.blocks` nothing else
+/// `out` holds `ow` pixels of `cout` channels whose channels of `job.blocks` nothing else
 /// accesses during the call (other tasks may write the row's other blocks).
-pub(crate) unsafe fn run_row(job: &RowJob, out: *mut f32) {
+pub(crate) unsafe fn run_row(job: &RowJob, out: RowOut) {
     let reach = (job.ow - 1) * job.pixel_step + taps_reach(job.taps, job.groups).0;
     assert!(job.ow >= 1 && reach <= job.a.len(), "int8 row input bounds");
     assert!(job.blocks.end <= job.cout.div_ceil(NR), "int8 row channel blocks");
@@ -198,7 +265,7 @@ pub(crate) unsafe fn run_row(job: &RowJob, out: *mut f32) {
             Isa::AvxVnni => x86::row_avx_vnni(job, out),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => x86::row_avx2(job, out),
-            _ => row_body(job, out, Isa::Portable, dot_tile_scalar),
+            _ => row_body(job, out, (Isa::Portable, dot_tile_scalar), quantize_scalar),
         }
     }
 }
@@ -218,7 +285,12 @@ fn taps_reach(taps: &[Tap], groups: usize) -> (usize, usize) {
 /// # Safety
 /// As for [`run_row`].
 #[inline(always)]
-unsafe fn row_body(job: &RowJob, out: *mut f32, isa: Isa, dot: impl Fn(&Tile, &mut Sums)) {
+unsafe fn row_body(
+    job: &RowJob,
+    out: RowOut,
+    (isa, dot): (Isa, impl Fn(&Tile, &mut Sums)),
+    quantize: impl Fn(&mut [u8], &[f32], ActQuant),
+) {
     let (tile_rows, pairs) = (isa.tile_rows(), isa.pairs_blocks());
     let mut acc = [[0i32; 2 * NR]; MR];
     let block_len = job.weights.block_len;
@@ -245,11 +317,25 @@ unsafe fn row_body(job: &RowJob, out: *mut f32, isa: Isa, dot: impl Fn(&Tile, &m
                 block_len,
             };
             dot(&tile, &mut acc);
+            let mut values = [0.0f32; 2 * NR];
             for (r, sums) in acc.iter().enumerate().take(rows) {
-                // SAFETY: pixel ox + r < ow, channels c0..c0 + lanes of this task's blocks.
-                let dst = unsafe { std::slice::from_raw_parts_mut(out.add((ox + r) * job.cout + c0), lanes) };
-                for ((((d, &s), &o), &m), &b) in dst.iter_mut().zip(sums).zip(offset).zip(multiplier).zip(bias) {
-                    *d = job.act.apply((s - o) as f32 * m + b);
+                // f32 straight into the destination; codes through the buffer.
+                let vals = match out {
+                    // SAFETY: pixel ox + r < ow, channels c0..c0 + lanes of this task's blocks.
+                    RowOut::F32 { ptr, pixel } => unsafe {
+                        std::slice::from_raw_parts_mut(ptr.add((ox + r) * pixel + c0), lanes)
+                    },
+                    RowOut::Codes { .. } => &mut values[..lanes],
+                };
+                match job.act {
+                    Act::None => epilogue(vals, sums, (offset, multiplier, bias), |v| v),
+                    Act::Relu => epilogue(vals, sums, (offset, multiplier, bias), |v| Act::Relu.apply(v)),
+                    Act::Relu6 => epilogue(vals, sums, (offset, multiplier, bias), |v| Act::Relu6.apply(v)),
+                }
+                if let RowOut::Codes { ptr, pixel, quant } = out {
+                    // SAFETY: as above.
+                    let dst = unsafe { std::slice::from_raw_parts_mut(ptr.add((ox + r) * pixel + c0), lanes) };
+                    quantize(dst, &values[..lanes], quant);
                 }
             }
         }
@@ -257,8 +343,30 @@ unsafe fn row_body(job: &RowJob, out: *mut f32, isa: Isa, dot: impl Fn(&Tile, &m
     }
 }
 
-/// The tile's s32 sums, `[pixel][channel]`, on the path `isa` (which this CPU must support).
-#[cfg(test)]
+/// `dst[i] = q.quantize(src[i])` one at a time (the portable path's epilogue, and the vector
+/// paths' tails).
+fn quantize_scalar(dst: &mut [u8], src: &[f32], q: ActQuant) {
+    for (d, &v) in dst.iter_mut().zip(src) {
+        *d = q.quantize(v);
+    }
+}
+
+/// `values[i] = act((sums[i] - offset[i]) · multiplier[i] + bias[i])`, with the activation a
+/// constant of each instantiation (so that the loop vectorises).
+#[inline(always)]
+fn epilogue(
+    values: &mut [f32],
+    sums: &[i32],
+    (offset, multiplier, bias): (&[i32], &[f32], &[f32]),
+    act: impl Fn(f32) -> f32,
+) {
+    for ((((d, &s), &o), &m), &b) in values.iter_mut().zip(sums).zip(offset).zip(multiplier).zip(bias) {
+        *d = act((s - o) as f32 * m + b);
+    }
+}
+
+/// The tile's s32 sums, `[pixel][channel]`, on the path `isa` (which this CPU must support):
+/// the tests' entry to each path, and the int8 memory read's products.
 pub(crate) fn dot_tile(isa: Isa, t: &Tile, out: &mut Sums) {
     let (input, weights) = taps_reach(t.taps, t.groups);
     let reach = (t.rows - 1) * t.row_step + input;
@@ -426,20 +534,25 @@ unsafe fn tile_lanes16_pair<V: Lanes16, const R: usize>(t: &Tile, out: &mut Sums
 /// is compiled for its own target features).
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Isa, RowJob, Sums, Tile, row_body, tile_lanes16};
+    use super::{Isa, RowJob, RowOut, Sums, Tile, row_body, tile_lanes16};
     use std::arch::x86_64::*;
 
     /// One path: `$row` (a row job) and `$dot` (a tile), compiled for `$features`, running
     /// `$tile` with the multiply-accumulate `madd(acc, four u8 in every lane, weights)`.
     macro_rules! int8_path {
-        ($row:ident, $dot:ident, $features:literal, $isa:expr, $tile:expr, $madd:expr) => {
+        ($row:ident, $dot:ident, $features:literal, $isa:expr, $tile:expr, $madd:expr, $vector:ty) => {
             /// # Safety
             /// The CPU has the features named, and the row's reads and writes are in bounds
             /// (`run_row`'s contract).
             #[target_feature(enable = $features)]
-            pub(super) unsafe fn $row(job: &RowJob, out: *mut f32) {
+            pub(super) unsafe fn $row(job: &RowJob, out: RowOut) {
                 // SAFETY: every tile of the row lies within the bounds run_row checked.
-                unsafe { row_body(job, out, $isa, |t, acc| $dot(t, acc)) };
+                unsafe {
+                    row_body(job, out, ($isa, |t, acc| $dot(t, acc)), |d, s, q| {
+                        let done = crate::quant::quantize_run_vector::<$vector>(d, s, q);
+                        super::quantize_scalar(&mut d[done..], &s[done..], q);
+                    })
+                };
             }
 
             /// # Safety
@@ -453,16 +566,23 @@ mod x86 {
         };
     }
 
-    int8_path!(row_avx2, dot_avx2, "avx2", Isa::Avx2, tile256, |acc, a, w| {
-        _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(a, w), _mm256_set1_epi16(1)))
-    });
+    int8_path!(
+        row_avx2,
+        dot_avx2,
+        "avx2",
+        Isa::Avx2,
+        tile256,
+        |acc, a, w| { _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(a, w), _mm256_set1_epi16(1))) },
+        __m256
+    );
     int8_path!(
         row_avx_vnni,
         dot_avx_vnni,
         "avx2,avxvnni",
         Isa::AvxVnni,
         tile256,
-        |acc, a, w| { _mm256_dpbusd_avx_epi32(acc, a, w) }
+        |acc, a, w| { _mm256_dpbusd_avx_epi32(acc, a, w) },
+        __m256
     );
     int8_path!(
         row_avx512_bw,
@@ -470,7 +590,8 @@ mod x86 {
         "avx512f,avx512bw",
         Isa::Avx512Bw,
         tile_lanes16::<__m512i>,
-        |acc, a, w| { _mm512_add_epi32(acc, _mm512_madd_epi16(_mm512_maddubs_epi16(a, w), _mm512_set1_epi16(1))) }
+        |acc, a, w| { _mm512_add_epi32(acc, _mm512_madd_epi16(_mm512_maddubs_epi16(a, w), _mm512_set1_epi16(1))) },
+        __m512
     );
     int8_path!(
         row_avx512_vnni,
@@ -478,7 +599,8 @@ mod x86 {
         "avx512f,avx512bw,avx512vnni",
         Isa::Avx512Vnni,
         tile_lanes16::<__m512i>,
-        |acc, a, w| { _mm512_dpbusd_epi32(acc, a, w) }
+        |acc, a, w| { _mm512_dpbusd_epi32(acc, a, w) },
+        __m512
     );
 
     /// # Safety

@@ -5,6 +5,7 @@
 //! QuantizeLinear → DequantizeLinear → Conv means, computed with integer products.
 
 mod calibrate;
+mod depthwise;
 mod isa;
 pub(crate) mod kernel;
 mod lanes;
@@ -15,8 +16,9 @@ pub(crate) use calibrate::Recorder;
 pub use isa::Isa;
 
 use crate::conv::Conv;
-use crate::tensor::{Feat, SendPtr};
-use kernel::{NR, PackedWeights, RowJob, Tap, Taps};
+use crate::tensor::Feat;
+use depthwise::DepthwiseWeights;
+use kernel::{NR, PackedWeights, RowJob, RowOut, Tap, Taps};
 use rayon::prelude::*;
 pub(crate) use winograd::Int8Winograd;
 use winograd::{Epilogue, QuantizedMap};
@@ -24,6 +26,9 @@ use winograd::{Epilogue, QuantizedMap};
 /// Largest weight magnitude after quantisation: 7 bits, so that the AVX2 kernel's saturating
 /// s16 pair sums are exact (see [`kernel`]).
 pub const WEIGHT_MAX: i32 = 63;
+/// Largest depthwise weight magnitude after quantisation: the depthwise kernel's sums are exact
+/// in f32 at 8 bits ([`depthwise`]).
+pub const DEPTHWISE_WEIGHT_MAX: i32 = 127;
 
 /// An activation's u8 quantisation: `q = clamp(round_half_even(x / scale) + zero_point, 0, 255)`,
 /// `x ≈ (q - zero_point) * scale` (ONNX QuantizeLinear / DequantizeLinear).
@@ -71,15 +76,168 @@ fn quantize_pixels(dst: &mut [u8], src: &[f32], c: usize, q: ActQuant) {
     }
 }
 
+/// An activation map as the u8 codes of one quantisation, the form the int8 kernels read and
+/// that an int8 layer can write for the next: NHWC, `c4` bytes a pixel (`c` rounded up to a
+/// multiple of four), with `pad` pixels of zero point (the value 0) around each image.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct CodeMap {
+    pub(crate) data: Vec<u8>,
+    pub(crate) n: usize,
+    /// The map's own size, without the padding.
+    pub(crate) h: usize,
+    pub(crate) w: usize,
+    pub(crate) c: usize,
+    pub(crate) c4: usize,
+    pub(crate) pad: usize,
+    pub(crate) quant: ActQuant,
+}
+
+impl CodeMap {
+    /// A map of zero points (the value 0 everywhere).
+    pub(crate) fn zeros((n, h, w, c): (usize, usize, usize, usize), pad: usize, quant: ActQuant) -> Self {
+        let c4 = c.next_multiple_of(4);
+        Self {
+            data: vec![quant.zero_point; n * (h + 2 * pad) * (w + 2 * pad) * c4],
+            n,
+            h,
+            w,
+            c,
+            c4,
+            pad,
+            quant,
+        }
+    }
+
+    /// `x` quantised.
+    pub(crate) fn quantize(x: &Feat, quant: ActQuant, pad: usize) -> Self {
+        let mut m = Self::zeros((x.n, x.h, x.w, x.c), pad, quant);
+        let (hp, wp, c4) = (m.hp(), m.wp(), m.c4);
+        m.data.par_chunks_mut(wp * c4).enumerate().for_each(|(row, dst)| {
+            let (b, y) = (row / hp, row % hp);
+            if y < pad || y >= pad + x.h {
+                return;
+            }
+            let src = &x.data[(b * x.h + y - pad) * x.w * x.c..][..x.w * x.c];
+            quantize_pixels(&mut dst[pad * c4..], src, x.c, quant);
+        });
+        m
+    }
+
+    /// Rows with the padding.
+    pub(crate) fn hp(&self) -> usize {
+        self.h + 2 * self.pad
+    }
+
+    /// Pixels a row with the padding.
+    pub(crate) fn wp(&self) -> usize {
+        self.w + 2 * self.pad
+    }
+
+    /// Where the map's own rows go: pixel `(b, y, x)` at `b·image + y·row + x` pixels from
+    /// the first one inside the padding.
+    fn rows(&mut self) -> OutRows {
+        let (hp, wp, c4, pad) = (self.hp(), self.wp(), self.c4, self.pad);
+        let first = (pad * wp + pad) * c4;
+        // SAFETY: the first pixel inside the padding lies in the buffer (or is its end, for an
+        // empty map, which nothing writes).
+        let ptr = unsafe { self.data.as_mut_ptr().add(first.min(self.data.len())) };
+        OutRows {
+            first: RowOut::Codes {
+                ptr,
+                pixel: c4,
+                quant: self.quant,
+            },
+            row: wp,
+            image: hp * wp,
+        }
+    }
+
+    /// The values the codes stand for, without the padding (for tests).
+    #[cfg(test)]
+    pub(crate) fn dequantize(&self) -> Feat {
+        let q = self.quant;
+        let (hp, wp) = (self.hp(), self.wp());
+        let mut out = Vec::with_capacity(self.n * self.h * self.w * self.c);
+        for b in 0..self.n {
+            for y in 0..self.h {
+                for x in 0..self.w {
+                    let px = ((b * hp + y + self.pad) * wp + x + self.pad) * self.c4;
+                    out.extend(
+                        self.data[px..px + self.c]
+                            .iter()
+                            .map(|&v| (v as f32 - q.zero_point as f32) * q.scale),
+                    );
+                }
+            }
+        }
+        Feat::new(self.n, self.h, self.w, self.c, out)
+    }
+}
+
+/// The output rows of a convolution: row `(b, y)` starts `b·image + y·row` pixels after
+/// `first`.
+#[derive(Clone, Copy)]
+pub(crate) struct OutRows {
+    pub(crate) first: RowOut,
+    pub(crate) row: usize,
+    pub(crate) image: usize,
+}
+
+impl OutRows {
+    /// Pixel `x` of row `y` of image `b`.
+    ///
+    /// # Safety
+    /// The pixel lies inside the output.
+    pub(crate) unsafe fn at(self, b: usize, y: usize, x: usize) -> RowOut {
+        // SAFETY: the caller's contract.
+        unsafe { self.first.skip(b * self.image + y * self.row + x) }
+    }
+}
+
+/// What an int8 convolution writes: f32 values, or the u8 codes (in `quant`, with `pad` pixels of
+/// padding) that the next int8 layer reads.
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Emit {
+    F32,
+    Codes { quant: ActQuant, pad: usize },
+}
+
+/// An int8 convolution's output, as [`Emit`] asked.
+pub(crate) enum Produced {
+    F32(Feat),
+    Codes(CodeMap),
+}
+
+impl Produced {
+    /// The f32 output ([`Emit::F32`]).
+    pub(crate) fn into_f32(self) -> Feat {
+        match self {
+            Produced::F32(y) => y,
+            Produced::Codes(_) => panic!("an int8 convolution asked for f32 wrote codes"),
+        }
+    }
+
+    /// The codes ([`Emit::Codes`]).
+    pub(crate) fn into_codes(self) -> CodeMap {
+        match self {
+            Produced::Codes(c) => c,
+            Produced::F32(_) => panic!("an int8 convolution asked for codes wrote f32"),
+        }
+    }
+}
+
 /// `dst[i] = q.quantize(src[i])`, sixteen at a time on AVX-512 and eight on AVX2 (the same
 /// division, rounding half to even, and clamp, so the same bytes as [`ActQuant::quantize`], NaN
 /// giving 0 included).
-fn quantize_run(dst: &mut [u8], src: &[f32], q: ActQuant) {
+pub(crate) fn quantize_run(dst: &mut [u8], src: &[f32], q: ActQuant) {
     assert_eq!(dst.len(), src.len(), "quantize_run lengths");
     #[cfg(target_arch = "x86_64")]
     let done = if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F, checked just above.
-        unsafe { quantize_run_avx512(dst, src, q) }
+        // SAFETY: the CPU has AVX-512F, checked just above (and so AVX2).
+        unsafe {
+            let done = quantize_run_avx512(dst, src, q);
+            done + quantize_run_avx2(&mut dst[done..], &src[done..], q)
+        }
     } else if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2, checked just above.
         unsafe { quantize_run_avx2(dst, src, q) }
@@ -93,69 +251,43 @@ fn quantize_run(dst: &mut [u8], src: &[f32], q: ActQuant) {
     }
 }
 
-/// The whole groups of eight of [`quantize_run`]; returns how many values it wrote.
+/// The whole vectors of [`quantize_run`] on `V` ([`crate::simd::Vector::store_codes`]);
+/// returns how many values it wrote.
 ///
+/// # Safety
+/// The CPU has `V`'s instructions.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(crate) unsafe fn quantize_run_vector<V: crate::simd::Vector>(dst: &mut [u8], src: &[f32], q: ActQuant) -> usize {
+    let whole = src.len() / V::LANES * V::LANES;
+    // SAFETY: the caller's contract.
+    let (scale, zero_point) = unsafe { (V::splat(q.scale), V::splat(q.zero_point as f32)) };
+    for (d, s) in dst[..whole]
+        .chunks_exact_mut(V::LANES)
+        .zip(src[..whole].chunks_exact(V::LANES))
+    {
+        // SAFETY: LANES floats read from `s`, LANES bytes written to `d`.
+        unsafe { V::load(s.as_ptr()).store_codes(d.as_mut_ptr(), scale, zero_point) };
+    }
+    whole
+}
+
 /// # Safety
 /// The CPU has AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn quantize_run_avx2(dst: &mut [u8], src: &[f32], q: ActQuant) -> usize {
-    use std::arch::x86_64::*;
-    let scale = _mm256_set1_ps(q.scale);
-    let zero_point = _mm256_set1_ps(q.zero_point as f32);
-    let (lo, hi) = (_mm256_setzero_ps(), _mm256_set1_ps(255.0));
-    let whole = src.len() / 8 * 8;
-    for (d, s) in dst[..whole].chunks_exact_mut(8).zip(src[..whole].chunks_exact(8)) {
-        // SAFETY: eight floats read from `s`, eight bytes written to `d`.
-        unsafe {
-            let v = _mm256_div_ps(_mm256_loadu_ps(s.as_ptr()), scale);
-            let v = _mm256_add_ps(
-                _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(v),
-                zero_point,
-            );
-            // max(v, 0) gives 0 for NaN (the second operand), as `NaN as u8` does.
-            let v = _mm256_min_ps(_mm256_max_ps(v, lo), hi);
-            let i = _mm256_cvtps_epi32(v);
-            // 8 x i32 in 0..=255 → 8 bytes: pack to i16 within lanes, then to u8, then gather
-            // the two lanes' four bytes.
-            let w = _mm256_packus_epi32(i, i);
-            let b = _mm256_packus_epi16(w, w);
-            let b = _mm256_permutevar8x32_epi32(b, _mm256_setr_epi32(0, 4, 0, 4, 0, 4, 0, 4));
-            (d.as_mut_ptr() as *mut i64).write_unaligned(_mm256_extract_epi64::<0>(b));
-        }
-    }
-    whole
+    // SAFETY: the CPU has AVX2.
+    unsafe { quantize_run_vector::<std::arch::x86_64::__m256>(dst, src, q) }
 }
 
-/// The whole groups of sixteen of [`quantize_run`] on AVX-512 (the same steps as
-/// [`quantize_run_avx2`], sixteen values a register, narrowed to bytes in one instruction);
-/// returns how many values it wrote.
-///
 /// # Safety
 /// The CPU has AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn quantize_run_avx512(dst: &mut [u8], src: &[f32], q: ActQuant) -> usize {
-    use std::arch::x86_64::*;
-    let scale = _mm512_set1_ps(q.scale);
-    let zero_point = _mm512_set1_ps(q.zero_point as f32);
-    let (lo, hi) = (_mm512_setzero_ps(), _mm512_set1_ps(255.0));
-    let whole = src.len() / 16 * 16;
-    for (d, s) in dst[..whole].chunks_exact_mut(16).zip(src[..whole].chunks_exact(16)) {
-        // SAFETY: sixteen floats read from `s`, sixteen bytes written to `d`.
-        unsafe {
-            let v = _mm512_div_ps(_mm512_loadu_ps(s.as_ptr()), scale);
-            let v = _mm512_add_ps(
-                _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(v),
-                zero_point,
-            );
-            // max(v, 0) gives 0 for NaN (the second operand), as `NaN as u8` does.
-            let v = _mm512_min_ps(_mm512_max_ps(v, lo), hi);
-            let bytes = _mm512_cvtepi32_epi8(_mm512_cvtps_epi32(v));
-            _mm_storeu_si128(d.as_mut_ptr() as *mut __m128i, bytes);
-        }
-    }
-    whole
+    // SAFETY: the CPU has AVX-512F.
+    unsafe { quantize_run_vector::<std::arch::x86_64::__m512>(dst, src, q) }
 }
 
 /// Which taps each output of a direct int8 convolution keeps ([`Int8Conv::kept_taps`]).
@@ -175,6 +307,8 @@ enum Int8Weights {
     Direct(PackedWeights),
     /// Stride-1 3x3 convolutions wide enough ([`Int8Winograd::takes`]): in the Winograd domain.
     Winograd(Int8Winograd),
+    /// Depthwise convolutions ([`depthwise`]).
+    Depthwise(DepthwiseWeights),
 }
 
 /// The int8 form of one dense convolution (its geometry, bias and activation stay on [`Conv`]).
@@ -196,7 +330,21 @@ impl Int8Conv {
     /// `input`'s quantisation; `winograd`: a stride-1 3x3 convolution that runs as int8
     /// Winograd (see [`Int8Winograd::takes`]).
     pub(crate) fn new(weight: &[f32], taps: usize, cin: usize, cout: usize, input: ActQuant, winograd: bool) -> Self {
+        Self::with_weight_max(weight, (taps, cin, cout), input, winograd, WEIGHT_MAX)
+    }
+
+    /// [`Int8Conv::new`] with weights in [-`weight_max`, `weight_max`]: above [`WEIGHT_MAX`]
+    /// only where the input codes stay below 128, so that the AVX2 kernel's pair sums
+    /// (2 x 127 x 127 = 32258) still fit an s16.
+    pub(crate) fn with_weight_max(
+        weight: &[f32],
+        (taps, cin, cout): (usize, usize, usize),
+        input: ActQuant,
+        winograd: bool,
+        weight_max: i32,
+    ) -> Self {
         assert_eq!(weight.len(), taps * cin * cout, "int8 conv weight size");
+        assert!((1..=127).contains(&weight_max), "int8 weight range");
         let mut q = vec![0i8; cout * taps * cin];
         let mut weight_scale = vec![0.0f32; cout];
         let mut tap_offsets = vec![0i32; taps * cout];
@@ -205,14 +353,14 @@ impl Int8Conv {
             let max = (0..taps * cin)
                 .map(|i| at(i / cin, i % cin).abs())
                 .fold(0.0f32, f32::max);
-            let s = if max > 0.0 { max / WEIGHT_MAX as f32 } else { 1.0 };
+            let s = if max > 0.0 { max / weight_max as f32 } else { 1.0 };
             weight_scale[co] = s;
             for t in 0..taps {
                 let mut sum = 0i32;
                 for ci in 0..cin {
                     let v = (at(t, ci) / s)
                         .round_ties_even()
-                        .clamp(-WEIGHT_MAX as f32, WEIGHT_MAX as f32) as i8;
+                        .clamp(-weight_max as f32, weight_max as f32) as i8;
                     q[(co * taps + t) * cin + ci] = v;
                     sum += v as i32;
                 }
@@ -236,16 +384,63 @@ impl Int8Conv {
         }
     }
 
+    /// Quantises the weights of a depthwise convolution (`[tap][c]`, the folded f32 weights of
+    /// [`Conv`]) for inputs in `input`'s quantisation: per channel, symmetric, in
+    /// [-[`DEPTHWISE_WEIGHT_MAX`], [`DEPTHWISE_WEIGHT_MAX`]].
+    pub(crate) fn new_depthwise(weight: &[f32], taps: usize, c: usize, input: ActQuant) -> Self {
+        assert_eq!(weight.len(), taps * c, "int8 depthwise weight size");
+        let mut q = vec![0i8; taps * c];
+        let mut weight_scale = vec![0.0f32; c];
+        let mut tap_offsets = vec![0i32; taps * c];
+        for ch in 0..c {
+            let max = (0..taps).map(|t| weight[t * c + ch].abs()).fold(0.0f32, f32::max);
+            let s = if max > 0.0 {
+                max / DEPTHWISE_WEIGHT_MAX as f32
+            } else {
+                1.0
+            };
+            weight_scale[ch] = s;
+            for t in 0..taps {
+                let v = (weight[t * c + ch] / s)
+                    .round_ties_even()
+                    .clamp(-DEPTHWISE_WEIGHT_MAX as f32, DEPTHWISE_WEIGHT_MAX as f32) as i8;
+                q[t * c + ch] = v;
+                tap_offsets[t * c + ch] = v as i32 * input.zero_point as i32;
+            }
+        }
+        Self {
+            input,
+            multiplier: weight_scale.iter().map(|s| s * input.scale).collect(),
+            weights: Int8Weights::Depthwise(DepthwiseWeights::new(&q, &tap_offsets, c)),
+            weight_scale,
+            tap_offsets,
+        }
+    }
+
+    /// A 1x1 layer's operands on the direct kernel: the packed weights, the zero point's share
+    /// of each output's sum, and each output's multiplier.
+    pub(crate) fn pointwise_parts(&self) -> (&PackedWeights, &[i32], &[f32]) {
+        let Int8Weights::Direct(packed) = &self.weights else {
+            panic!("a pointwise int8 layer on the direct kernel");
+        };
+        (packed, &self.tap_offsets, &self.multiplier)
+    }
+
     /// Whether the convolution runs as int8 Winograd.
     pub fn is_winograd(&self) -> bool {
         matches!(self.weights, Int8Weights::Winograd(_))
     }
 
-    /// The quantised weights in PyTorch's layout `[cout][cin][ky][kx]` (for the QDQ export).
+    /// The quantised weights in PyTorch's layout `[cout][cin][ky][kx]` (for the QDQ export; `cin`
+    /// is 1 for a depthwise convolution).
     pub fn weights_oihw(&self, cout: usize, cin: usize, taps: usize) -> Vec<i8> {
         let p = match &self.weights {
             Int8Weights::Direct(p) => p,
             Int8Weights::Winograd(w) => return w.weights_oihw(),
+            Int8Weights::Depthwise(d) => {
+                assert_eq!(cin, 1, "a depthwise convolution's weights have one input each");
+                return d.weights_oihw(cout, taps);
+            }
         };
         let mut w = vec![0i8; cout * cin * taps];
         for co in 0..cout {
@@ -257,24 +452,6 @@ impl Int8Conv {
             }
         }
         w
-    }
-
-    /// The input quantised into a zero-padded NHWC u8 map whose channels are rounded up to a
-    /// multiple of four (the padding holds the zero point: the value 0).
-    fn quantize_input(&self, x: &Feat, pad: usize) -> (Vec<u8>, usize, usize, usize) {
-        let q = self.input;
-        let c4 = x.c.next_multiple_of(4);
-        let (hp, wp) = (x.h + 2 * pad, x.w + 2 * pad);
-        let mut buf = vec![q.zero_point; x.n * hp * wp * c4];
-        buf.par_chunks_mut(wp * c4).enumerate().for_each(|(row, dst)| {
-            let (b, y) = (row / hp, row % hp);
-            if y < pad || y >= pad + x.h {
-                return;
-            }
-            let src = &x.data[(b * x.h + y - pad) * x.w * x.c..][..x.w * x.c];
-            quantize_pixels(&mut dst[pad * c4..], src, x.c, q);
-        });
-        (buf, hp, wp, c4)
     }
 
     /// The taps each output of the direct kernel keeps: those that read the `h` x `w` input
@@ -341,21 +518,56 @@ impl Int8Conv {
     /// `conv`'s output on `x`, computed with this quantisation.
     pub(crate) fn forward(&self, conv: &Conv, x: &Feat) -> Feat {
         assert_eq!(x.c, conv.cin, "int8 conv input channels");
-        let (buf, hp, wp, c4) = self.quantize_input(x, conv.pad);
-        let (oh, ow) = conv.out_size(x.h, x.w);
-        let packed = match &self.weights {
-            Int8Weights::Direct(p) => p,
+        self.run(conv, &CodeMap::quantize(x, self.input, conv.pad), Emit::F32)
+            .into_f32()
+    }
+
+    /// `conv`'s output on `input` (quantised in this convolution's input quantisation, padded
+    /// by the convolution's padding), written as `emit` asks.
+    pub(crate) fn run(&self, conv: &Conv, input: &CodeMap, emit: Emit) -> Produced {
+        assert!(
+            input.c == conv.cin && input.pad == conv.pad && input.quant == self.input,
+            "int8 conv input: {} channels padded by {} in {:?}, the convolution takes {} padded by {} in {:?}",
+            input.c,
+            input.pad,
+            input.quant,
+            conv.cin,
+            conv.pad,
+            self.input
+        );
+        let (oh, ow) = conv.out_size(input.h, input.w);
+        let dims = (input.n, oh, ow, conv.cout);
+        let len = input.n * oh * ow * conv.cout;
+        let mut values: Vec<f32> = Vec::new();
+        let mut codes = None;
+        let rows = match emit {
+            Emit::F32 => {
+                values.reserve_exact(len);
+                OutRows {
+                    first: RowOut::F32 {
+                        ptr: values.as_mut_ptr(),
+                        pixel: conv.cout,
+                    },
+                    row: ow,
+                    image: oh * ow,
+                }
+            }
+            Emit::Codes { quant, pad } => codes.insert(CodeMap::zeros(dims, pad, quant)).rows(),
+        };
+        match &self.weights {
+            Int8Weights::Direct(p) => self.direct(conv, p, input, rows),
+            Int8Weights::Depthwise(d) => d.forward(conv, self, input, rows),
             Int8Weights::Winograd(w) => {
                 assert!(
                     conv.k == 3 && conv.stride == 1,
                     "int8 Winograd on a stride-1 3x3 convolution"
                 );
                 let map = QuantizedMap {
-                    data: &buf,
-                    n: x.n,
-                    h: hp,
-                    w: wp,
-                    c4,
+                    data: &input.data,
+                    n: input.n,
+                    h: input.hp(),
+                    w: input.wp(),
+                    c4: input.c4,
                     zero_point: self.input.zero_point,
                 };
                 let e = Epilogue {
@@ -363,19 +575,35 @@ impl Int8Conv {
                     bias: &conv.bias,
                     act: conv.act,
                 };
-                return w.forward(&map, conv.dilation, (oh, ow), &e);
+                let y = w.forward(&map, conv.dilation, (oh, ow), &e);
+                return match emit {
+                    Emit::F32 => Produced::F32(y),
+                    Emit::Codes { quant, pad } => Produced::Codes(CodeMap::quantize(&y, quant, pad)),
+                };
             }
-        };
+        }
+        match codes {
+            Some(c) => Produced::Codes(c),
+            None => {
+                // SAFETY: the kernels wrote every one of the len floats.
+                unsafe { values.set_len(len) };
+                Produced::F32(Feat::new(input.n, oh, ow, conv.cout, values))
+            }
+        }
+    }
+
+    /// The direct kernel's rows into `rows`.
+    fn direct(&self, conv: &Conv, packed: &PackedWeights, input: &CodeMap, rows: OutRows) {
+        let (hp, wp, c4, n) = (input.hp(), input.wp(), input.c4, input.n);
+        let buf = &input.data;
+        let (oh, ow) = conv.out_size(input.h, input.w);
         let (k, d, stride, cout) = (conv.k, conv.dilation, conv.stride, conv.cout);
         let taps = Taps::new(k, d, wp, c4);
-        let kept = self.kept_taps(conv, &taps, (x.h, x.w), (oh, ow));
-        // Every element is written by exactly one task below: no zero fill.
-        let len = x.n * oh * ow * cout;
-        let mut out: Vec<f32> = Vec::with_capacity(len);
+        let kept = self.kept_taps(conv, &taps, (input.h, input.w), (oh, ow));
         let blocks = cout.div_ceil(NR);
         // One task per output row and group of channel blocks: enough tasks for every core on
         // the small maps, each block's weights reused across the row.
-        let block_group = if x.n * oh >= 4 * rayon::current_num_threads() {
+        let block_group = if n * oh >= 4 * rayon::current_num_threads() {
             blocks
         } else if Isa::in_use().pairs_blocks() {
             // Whole pairs, so that only the last block of the row can be alone.
@@ -384,9 +612,7 @@ impl Int8Conv {
             blocks.div_ceil(4).max(1)
         };
         let groups = blocks.div_ceil(block_group);
-        let dst = SendPtr(out.as_mut_ptr());
-        let dst = &dst;
-        (0..x.n * oh * groups).into_par_iter().for_each(|task| {
+        (0..n * oh * groups).into_par_iter().for_each(|task| {
             let (row, gi) = (task / groups, task % groups);
             let (b, oy) = (row / oh, row % oh);
             let a = &buf[(b * hp + oy * stride) * wp * c4..];
@@ -405,15 +631,12 @@ impl Int8Conv {
                     bias: &conv.bias,
                     act: conv.act,
                 };
-                // SAFETY: the segment's (x1 - x0) x cout floats lie inside the output row, and
-                // this task writes only its own channel blocks of them (tasks of one row
-                // differ in their blocks, segments in their pixels).
-                unsafe { kernel::run_row(&job, dst.0.add((row * ow + x0) * cout)) };
+                // SAFETY: the segment's x1 - x0 pixels lie inside the output row, and this
+                // task writes only its own channel blocks of them (tasks of one row differ in
+                // their blocks, segments in their pixels).
+                unsafe { kernel::run_row(&job, rows.at(b, oy, x0)) };
             }
         });
-        // SAFETY: the tasks wrote every (row, channel block) of the len floats.
-        unsafe { out.set_len(len) };
-        Feat::new(x.n, oh, ow, cout, out)
     }
 }
 
@@ -582,6 +805,17 @@ pub(crate) mod tests {
             let exact: Vec<f64> = exact.data.iter().map(|&v| v as f64).collect();
             let e = memseg_nn::compare::agreement(&got.data, &exact);
             assert!(e.relative < 0.03, "{cin}->{cout} k{k}: int8 against f32 {e:?}");
+            // Asked for a next layer's codes, the bytes its f32 output quantises to.
+            let next = ActQuant::from_range(-0.25, 2.0);
+            let codes = q
+                .run(
+                    &conv,
+                    &CodeMap::quantize(&x, aq, pad),
+                    Emit::Codes { quant: next, pad: 2 },
+                )
+                .into_codes();
+            assert_eq!(codes, CodeMap::quantize(&got, next, 2), "{cin}->{cout} k{k}: codes");
+            assert_eq!(codes.dequantize().data.len(), got.data.len());
         }
     }
 

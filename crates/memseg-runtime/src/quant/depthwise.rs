@@ -1,0 +1,376 @@
+//! The int8 depthwise convolution: the u8 codes of a map padded with its zero point
+//! ([`CodeMap`]) times s8 weights per channel. A product is an integer of magnitude at most
+//! 255 x 127 and an output sums nine of them (3x3), far below 2²⁴: those sums are exact in
+//! f32, so the vector kernels convert the codes to floats and multiply-add them with the
+//! weights (held as floats), and get the integers a plain integer sum gets (the portable
+//! path's). The padding holds the zero point, so every output reads all its taps and the zero
+//! point's share of its sum is one offset per channel. The epilogue is the dense kernels':
+//! `(sum - offset) · multiplier + bias`, the activation, then f32 or the next layer's codes.
+//!
+//! Between two int8 1x1 layers (MobileNetV2's blocks on the small maps) this keeps the
+//! expanded maps as bytes: a quarter of the f32 traffic, and no quantisation pass before the
+//! projection.
+
+use super::{CodeMap, DEPTHWISE_WEIGHT_MAX, Int8Conv, Isa, OutRows, RowOut};
+use crate::conv::{Act, Conv};
+use rayon::prelude::*;
+
+/// The quantised weights of a depthwise convolution.
+#[derive(Clone, Debug)]
+pub(crate) struct DepthwiseWeights {
+    /// `[tap][c]`: integers in [-DEPTHWISE_WEIGHT_MAX, DEPTHWISE_WEIGHT_MAX], as floats.
+    q: Vec<f32>,
+    /// Per channel: the zero point's share of every sum, `zero_point · Σ_taps q` (an integer).
+    offset: Vec<f32>,
+}
+
+impl DepthwiseWeights {
+    /// From the weights `q[tap][c]` and the zero point's share of each (`tap_offsets`, the
+    /// same layout).
+    pub(crate) fn new(q: &[i8], tap_offsets: &[i32], c: usize) -> Self {
+        assert_eq!(q.len(), tap_offsets.len(), "int8 depthwise offsets");
+        let mut offset = vec![0i32; c];
+        for row in tap_offsets.chunks_exact(c) {
+            for (o, &t) in offset.iter_mut().zip(row) {
+                *o += t;
+            }
+        }
+        debug_assert!(q.iter().all(|&v| (v as i32).abs() <= DEPTHWISE_WEIGHT_MAX));
+        Self {
+            q: q.iter().map(|&v| v as f32).collect(),
+            offset: offset.iter().map(|&o| o as f32).collect(),
+        }
+    }
+
+    /// The weights in PyTorch's layout `[c][1][ky][kx]`.
+    pub(crate) fn weights_oihw(&self, c: usize, taps: usize) -> Vec<i8> {
+        let mut w = vec![0i8; c * taps];
+        for ch in 0..c {
+            for t in 0..taps {
+                w[ch * taps + t] = self.q[t * c + ch] as i8;
+            }
+        }
+        w
+    }
+
+    /// `conv`'s output rows on `input` into `rows` (every pixel and channel of them).
+    pub(crate) fn forward(&self, conv: &Conv, int8: &Int8Conv, input: &CodeMap, rows: OutRows) {
+        let (k, d, stride, c) = (conv.k, conv.dilation, conv.stride, conv.cout);
+        assert_eq!(self.q.len(), k * k * c, "int8 depthwise weights");
+        assert!(input.pad == conv.pad && input.c == c, "int8 depthwise input");
+        let (hp, wp, c4) = (input.hp(), input.wp(), input.c4);
+        let (oh, ow) = conv.out_size(input.h, input.w);
+        let taps: Vec<usize> = (0..k * k).map(|t| ((t / k) * d * wp + (t % k) * d) * c4).collect();
+        (0..input.n * oh).into_par_iter().for_each(|row| {
+            let (b, oy) = (row / oh, row % oh);
+            let job = Row {
+                src: &input.data[(b * hp + oy * stride) * wp * c4..(b + 1) * hp * wp * c4],
+                taps: &taps,
+                pixel_step: stride * c4,
+                ow,
+                c,
+                weights: &self.q,
+                offset: &self.offset,
+                multiplier: &int8.multiplier,
+                bias: &conv.bias,
+                act: conv.act,
+            };
+            // SAFETY: row oy of image b lies inside the output, and this task alone writes it.
+            unsafe { run_row(&job, rows.at(b, oy, 0)) };
+        });
+    }
+}
+
+/// One output row: pixel `x` reads tap `t` at `src[x · pixel_step + taps[t]..]`.
+struct Row<'a> {
+    src: &'a [u8],
+    taps: &'a [usize],
+    pixel_step: usize,
+    ow: usize,
+    c: usize,
+    weights: &'a [f32],
+    offset: &'a [f32],
+    multiplier: &'a [f32],
+    bias: &'a [f32],
+    act: Act,
+}
+
+/// Pixels per tile of the vector kernels: each tap's weight vectors serve four pixels.
+#[cfg(target_arch = "x86_64")]
+const PX: usize = 4;
+
+/// Runs `job` into `out` on the widest path the int8 kernels run ([`Isa::in_use`]) that takes
+/// its channel count.
+///
+/// # Safety
+/// `out` holds the row's `ow` pixels of `c` channels, and nothing else accesses them.
+unsafe fn run_row(job: &Row, out: RowOut) {
+    let reach = job.taps.iter().max().map_or(0, |t| t + job.c);
+    assert!(
+        job.ow == 0 || (job.ow - 1) * job.pixel_step + reach <= job.src.len(),
+        "int8 depthwise row input bounds"
+    );
+    assert!(
+        job.weights.len() == job.taps.len() * job.c
+            && [job.offset.len(), job.multiplier.len(), job.bias.len()] == [job.c; 3],
+        "int8 depthwise row operands"
+    );
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        let wide = matches!(Isa::in_use(), Isa::Avx512Bw | Isa::Avx512Vnni);
+        let narrow = wide || matches!(Isa::in_use(), Isa::Avx2 | Isa::AvxVnni);
+        if wide && job.c.is_multiple_of(16) && has!("fma") {
+            // SAFETY: the path in use has AVX-512F, and FMA was checked; the reads were
+            // checked above, the writes are the caller's contract.
+            return unsafe { x86::row_avx512(job, out) };
+        }
+        if narrow && job.c.is_multiple_of(8) && has!("fma") {
+            // SAFETY: as above, with AVX2.
+            return unsafe { x86::row_avx2(job, out) };
+        }
+    }
+    // SAFETY: the caller's contract.
+    unsafe { row_portable(job, out) }
+}
+
+/// The definition in integer arithmetic, any CPU and channel count.
+///
+/// # Safety
+/// As for [`run_row`].
+unsafe fn row_portable(job: &Row, out: RowOut) {
+    let mut values = vec![0.0f32; job.c];
+    for ox in 0..job.ow {
+        let px = &job.src[ox * job.pixel_step..];
+        for (ch, v) in values.iter_mut().enumerate() {
+            let sum: i32 = job
+                .taps
+                .iter()
+                .enumerate()
+                .map(|(t, &at)| px[at + ch] as i32 * job.weights[t * job.c + ch] as i32)
+                .sum();
+            *v = job
+                .act
+                .apply((sum - job.offset[ch] as i32) as f32 * job.multiplier[ch] + job.bias[ch]);
+        }
+        // SAFETY: pixel ox of the row, all its channels: the caller's contract.
+        unsafe { out.write(ox, 0, &values) };
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{PX, Row, RowOut};
+    use crate::simd::Vector;
+    use std::arch::x86_64::*;
+
+    /// # Safety
+    /// The CPU has AVX-512F and FMA, `c` is a multiple of 16, and [`super::run_row`]'s checks
+    /// and contract hold.
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub(super) unsafe fn row_avx512(job: &Row, out: RowOut) {
+        let mut c0 = 0;
+        // SAFETY: the caller's contract; blocks of whole 16-channel vectors inside c.
+        unsafe {
+            while c0 < job.c {
+                c0 += match (job.c - c0) / 16 {
+                    1 => block::<__m512, 1>(job, c0, out),
+                    2 => block::<__m512, 2>(job, c0, out),
+                    3 => block::<__m512, 3>(job, c0, out),
+                    _ => block::<__m512, 4>(job, c0, out),
+                };
+            }
+        }
+    }
+
+    /// # Safety
+    /// The CPU has AVX2 and FMA, `c` is a multiple of 8, and [`super::run_row`]'s checks and
+    /// contract hold.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn row_avx2(job: &Row, out: RowOut) {
+        let mut c0 = 0;
+        // SAFETY: the caller's contract; blocks of whole 8-channel vectors inside c.
+        unsafe {
+            while c0 < job.c {
+                c0 += if job.c - c0 >= 16 {
+                    block::<__m256, 2>(job, c0, out)
+                } else {
+                    block::<__m256, 1>(job, c0, out)
+                };
+            }
+        }
+    }
+
+    /// Channels `c0..c0 + V·LANES` of the whole row, in tiles of [`PX`] pixels and then one by
+    /// one; returns how many channels.
+    ///
+    /// # Safety
+    /// As for the row functions, with the channels inside `c`.
+    #[inline(always)]
+    unsafe fn block<F: Vector, const V: usize>(job: &Row, c0: usize, out: RowOut) -> usize {
+        let mut ox = 0;
+        // SAFETY: the caller's contract, for pixels inside the row.
+        unsafe {
+            while ox + PX <= job.ow {
+                tile::<F, V, PX>(job, (ox, c0), out);
+                ox += PX;
+            }
+            while ox < job.ow {
+                tile::<F, V, 1>(job, (ox, c0), out);
+                ox += 1;
+            }
+        }
+        V * F::LANES
+    }
+
+    /// Channels `c0..c0 + V·LANES` of pixels `ox0..ox0 + P`: each tap's weight vectors loaded
+    /// once for the P pixels, the codes converted to floats in the multiply-adds (exact sums:
+    /// see the module's comment), then the epilogue on the registers.
+    ///
+    /// # Safety
+    /// As for [`block`], with the pixels inside the row.
+    #[inline(always)]
+    unsafe fn tile<F: Vector, const V: usize, const P: usize>(job: &Row, (ox0, c0): (usize, usize), out: RowOut) {
+        let (c, lanes) = (job.c, F::LANES);
+        // SAFETY: every read lies inside the row's input (checked by run_row) and the
+        // operands (c channels each); the writes are the caller's.
+        unsafe {
+            let src = job.src.as_ptr().add(ox0 * job.pixel_step + c0);
+            let mut acc = [[F::zero(); V]; P];
+            for (t, &at) in job.taps.iter().enumerate() {
+                let mut wt = [F::zero(); V];
+                for (v, wt) in wt.iter_mut().enumerate() {
+                    *wt = F::load(job.weights.as_ptr().add(t * c + c0 + lanes * v));
+                }
+                for (p, acc) in acc.iter_mut().enumerate() {
+                    let s = src.add(p * job.pixel_step + at);
+                    for (v, a) in acc.iter_mut().enumerate() {
+                        *a = F::fmadd(F::load_codes(s.add(lanes * v)), wt[v], *a);
+                    }
+                }
+            }
+            for v in 0..V {
+                let ch = c0 + lanes * v;
+                let offset = F::load(job.offset.as_ptr().add(ch));
+                let multiplier = F::load(job.multiplier.as_ptr().add(ch));
+                let bias = F::load(job.bias.as_ptr().add(ch));
+                for (p, acc) in acc.iter().enumerate() {
+                    // (sum - offset) is exact; then the multiply and the add rounded apart, as
+                    // the scalar epilogue does.
+                    let y = F::add(F::mul(F::sub(acc[v], offset), multiplier), bias).activate(job.act);
+                    match out {
+                        RowOut::F32 { ptr, pixel } => y.store(ptr.add((ox0 + p) * pixel + ch)),
+                        RowOut::Codes { ptr, pixel, quant } => y.store_codes(
+                            ptr.add((ox0 + p) * pixel + ch),
+                            F::splat(quant.scale),
+                            F::splat(quant.zero_point as f32),
+                        ),
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::tests::log_cpu;
+    use super::super::{ActQuant, CodeMap, Emit};
+    use crate::conv::tests::lcg;
+    use crate::conv::{Act, Conv, WinogradPolicy};
+    use crate::tensor::Feat;
+
+    fn depthwise(c: usize, (k, stride, d, pad): (usize, usize, usize, usize), act: Act, seed: u64) -> Conv {
+        let (w, bias) = (lcg(c * k * k, seed), lcg(c, seed + 1));
+        Conv::new(
+            &w,
+            Some(&bias),
+            (c, c, k),
+            c,
+            stride,
+            d,
+            pad,
+            None,
+            act,
+            WinogradPolicy::Off,
+        )
+    }
+
+    /// The int8 depthwise convolution equals the f32 one on the dequantised input and weights in
+    /// f64 (the QDQ graph's meaning) up to the epilogue's rounding, and stays within
+    /// quantisation error of the f32 convolution; asked for codes, it writes the bytes its f32
+    /// output quantises to. Channel counts that take the 512-bit, the 256-bit and the portable
+    /// paths (multiples of 64 and 16, of 8 only, neither), strides, dilations, paddings, part
+    /// tiles of pixels, a batch of 2, codes at both ends of the range.
+    #[test]
+    fn int8_depthwise_is_the_dequantised_convolution() {
+        log_cpu();
+        for &(c, k, stride, d, pad, act, (h, w)) in &[
+            (64, 3, 1, 1, 1, Act::Relu6, (9, 11)),
+            (96, 3, 2, 1, 1, Act::Relu6, (10, 13)),
+            (48, 3, 1, 2, 2, Act::None, (7, 9)),
+            (24, 3, 1, 4, 4, Act::Relu, (6, 5)),
+            (40, 3, 2, 2, 0, Act::Relu6, (12, 11)),
+            (13, 3, 1, 1, 1, Act::Relu6, (5, 7)),
+            (16, 5, 1, 1, 2, Act::None, (8, 6)),
+            (8, 3, 1, 1, 1, Act::Relu, (3, 2)),
+        ] {
+            let n = 2;
+            let case = format!("{c} ch k{k} s{stride} d{d} pad{pad} {h}x{w}");
+            let conv = depthwise(c, (k, stride, d, pad), act, 17 + c as u64);
+            let lo = -0.5f32;
+            let x = Feat::new(
+                n,
+                h,
+                w,
+                c,
+                lcg(n * h * w * c, 3 + c as u64)
+                    .iter()
+                    .map(|v| (v * 1.2 + 0.5) * (1.5 - lo) + lo)
+                    .collect(),
+            );
+            let aq = ActQuant::from_range(lo, 1.5);
+            let mut q = conv.clone();
+            q.quantize(aq, false);
+            let int8 = q.int8.as_deref().unwrap();
+            let got = q.forward(&x);
+            let taps = k * k;
+            let wq = int8.weights_oihw(c, 1, taps);
+            let (oh, ow) = conv.out_size(h, w);
+            let mut want = Vec::with_capacity(got.data.len());
+            for b in 0..n {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        for ch in 0..c {
+                            let mut s = 0.0f64;
+                            for t in 0..taps {
+                                let (iy, ix) = conv.source(oy, ox, t);
+                                if iy < 0 || ix < 0 || iy as usize >= h || ix as usize >= w {
+                                    continue;
+                                }
+                                let v = x.data[((b * h + iy as usize) * w + ix as usize) * c + ch];
+                                let xq = (aq.quantize(v) as f64 - aq.zero_point as f64) * aq.scale as f64;
+                                s += xq * wq[ch * taps + t] as f64 * int8.weight_scale[ch] as f64;
+                            }
+                            want.push(act.apply((s + conv.bias[ch] as f64) as f32) as f64);
+                        }
+                    }
+                }
+            }
+            let a = memseg_nn::compare::agreement(&got.data, &want);
+            assert!(a.relative < 1e-6, "{case}: {a:?}");
+            // Against f32 on the input clamped to the range (past it, the codes saturate).
+            let mut clamped = x.clone();
+            clamped.data.iter_mut().for_each(|v| *v = v.clamp(lo, 1.5));
+            let exact: Vec<f64> = conv.forward(&clamped).data.iter().map(|&v| v as f64).collect();
+            let e = memseg_nn::compare::agreement(&got.data, &exact);
+            assert!(e.relative < 0.02, "{case}: int8 against f32 {e:?}");
+            // Codes for a next layer with its own range and padding.
+            let next = ActQuant::from_range(0.0, 1.0);
+            let codes = int8
+                .run(&q, &CodeMap::quantize(&x, aq, pad), Emit::Codes { quant: next, pad: 1 })
+                .into_codes();
+            assert_eq!(codes, CodeMap::quantize(&got, next, 1), "{case}: codes");
+        }
+    }
+}
