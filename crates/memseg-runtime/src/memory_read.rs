@@ -772,21 +772,30 @@ fn lanes_sum(mut v: [f32; 16]) -> f32 {
 mod tests {
     use super::*;
 
+    /// (items, pixels, features): K below one register of scores, across two and (40) more
+    /// than one pass of registers on either path; channels in whole passes, single registers
+    /// and a scalar tail; one chunk of pixels and several, each ending in a part tile or not.
+    const SHAPES: [(usize, usize, usize); 5] = [(5, 37, 23), (24, 40, 70), (19, 320, 37), (40, 50, 9), (24, 64, 64)];
+
+    /// K items of d values and a row of `px` pixels, in patterns.
+    fn case(k: usize, d: usize, px: usize) -> (Vec<f32>, crate::tensor::Feat) {
+        let items = (0..k * d).map(|i| ((i * 7 % 13) as f32 - 6.0) / 9.0).collect();
+        let f = crate::tensor::Feat {
+            n: 1,
+            h: 1,
+            w: px,
+            c: d,
+            data: (0..px * d).map(|i| ((i * 11 % 17) as f32 - 8.0) / 5.0).collect(),
+        };
+        (items, f)
+    }
+
     #[test]
     fn memory_read_matches_its_definition() {
-        // G = F + γ·softmax(F̂·Mᵀ)·M per pixel, in float64, for both query conventions; K
-        // below one register of scores, across two and (40) more than one pass of registers
-        // on either path; channels in whole passes, single registers and a scalar tail;
-        // one chunk of pixels and several, each ending in a part tile or not.
-        for (k, d, px) in [(5, 37, 23), (24, 40, 70), (19, 320, 37), (40, 50, 9), (24, 64, 64)] {
-            let items: Vec<f32> = (0..k * d).map(|i| ((i * 7 % 13) as f32 - 6.0) / 9.0).collect();
-            let f = crate::tensor::Feat {
-                n: 1,
-                h: 1,
-                w: px,
-                c: d,
-                data: (0..px * d).map(|i| ((i * 11 % 17) as f32 - 8.0) / 5.0).collect(),
-            };
+        // G = F + γ·softmax(F̂·Mᵀ)·M per pixel, in float64, for both query conventions, on
+        // every shape of SHAPES.
+        for (k, d, px) in SHAPES {
+            let (items, f) = case(k, d, px);
             for normalize_query in [false, true] {
                 let read = MemoryRead::new(items.clone(), k, d, 0.3, normalize_query).forward(f.clone());
                 let mut want = Vec::new();
@@ -820,19 +829,12 @@ mod tests {
     #[test]
     fn int8_read_is_the_read_on_quantised_operands() {
         crate::quant::tests::log_cpu();
-        for (k, d, px) in [(5, 37, 23), (24, 40, 70), (19, 320, 37), (40, 50, 9), (24, 64, 64)] {
-            let mut items: Vec<f32> = (0..k * d).map(|i| ((i * 7 % 13) as f32 - 6.0) / 9.0).collect();
+        for (k, d, px) in SHAPES {
+            let (mut items, f) = case(k, d, px);
             for m in items.chunks_mut(d) {
                 let n = m.iter().map(|v| v * v).sum::<f32>().sqrt();
                 m.iter_mut().for_each(|v| *v /= n);
             }
-            let f = crate::tensor::Feat {
-                n: 1,
-                h: 1,
-                w: px,
-                c: d,
-                data: (0..px * d).map(|i| ((i * 11 % 17) as f32 - 8.0) / 5.0).collect(),
-            };
             for normalize_query in [false, true] {
                 let case = format!("k {k}, d {d}, normalize_query {normalize_query}");
                 let mut m = MemoryRead::new(items.clone(), k, d, 0.3, normalize_query);
