@@ -71,6 +71,48 @@ fn int8_logits_stay_within_quantisation_error() {
     }
 }
 
+/// A calibration without ranges for the depthwise layers (a file from before they took them)
+/// still applies: those layers stay f32 between int8 1x1 layers, the logits stay within
+/// quantisation error of f32, and they differ from the fully int8 blocks' logits.
+#[test]
+fn depthwise_layers_without_ranges_stay_f32() {
+    let (h, w) = (33, 45);
+    let name = "mobilenetv2-os16-upsampling-mem";
+    let m = model(name);
+    let f32 = FastModel::compile_with(&m, WinogradPolicy::Off);
+    let mut q = FastModel::compile_with(&m, WinogradPolicy::Off);
+    let mut calibration = q.calibrate([&input(1, h, w, 1.0), &input(1, h, w, 2.0)]);
+    let depthwise: Vec<usize> = q
+        .convs_mut()
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.depthwise)
+        .map(|(i, _)| i)
+        .collect();
+    let ranged = depthwise.iter().filter(|&&i| calibration.ranges[i].is_some()).count();
+    assert!(
+        ranged > 0,
+        "the calibration gives the depthwise layers between int8 layers ranges"
+    );
+    let mut full = FastModel::compile_with(&m, WinogradPolicy::Off);
+    full.apply_calibration(&calibration, WinogradPolicy::Off).unwrap();
+    for &i in &depthwise {
+        calibration.ranges[i] = None;
+    }
+    q.apply_calibration(&calibration, WinogradPolicy::Off).unwrap();
+    assert!(q.convs_mut().iter().filter(|c| c.depthwise).all(|c| c.int8.is_none()));
+    let x = input(1, h, w, 0.2);
+    let want: Vec<f64> = f32.logits(&x).data.iter().map(|&v| v as f64).collect();
+    let (mixed, int8) = (q.logits(&x).data, full.logits(&x).data);
+    let a = agreement(&mixed, &want);
+    eprintln!("{name}: f32 depthwise layers ({ranged} left f32) against f32 {a:?}");
+    assert!(a.relative < TOL, "{a:?}");
+    assert!(
+        mixed.iter().zip(&int8).any(|(a, b)| a != b),
+        "the depthwise layers made no difference"
+    );
+}
+
 #[test]
 fn calibration_that_does_not_fit_is_refused() {
     let (_, q, _) = pair("mobilenetv2-os16-upsampling", (32, 32));
