@@ -92,11 +92,6 @@ impl MemoryRead {
         }));
     }
 
-    /// Whether the read runs in int8.
-    pub fn is_int8(&self) -> bool {
-        self.int8.is_some()
-    }
-
     /// The int8 read's two products (scores, weighted sum), once quantised.
     pub(crate) fn int8(&self) -> Option<(&Int8Conv, &Int8Conv)> {
         self.int8.as_ref().map(|q| (&q.scores, &q.weighted))
@@ -559,13 +554,9 @@ crate::simd::multiversion! {
         let (packed, offsets, multipliers) = q.scores.pointwise_parts();
         let per = if isa.pairs_blocks() { 2 } else { 1 };
         let mut inv_sums = [0.0f32; kernel::MR];
-        let item_blocks = k.div_ceil(kernel::NR);
         let (scores, stride) = (&mut b.scores, m.score_stride());
-        let mut blk = 0;
-        while blk < item_blocks {
-            let n = per.min(item_blocks - blk);
-            kernel::dot_tile(isa, &tile(&b.query, d4, packed, blk..blk + n), &mut b.sums);
-            let (c0, lanes) = (blk * kernel::NR, (n * kernel::NR).min(k - blk * kernel::NR));
+        for (blocks, c0, lanes) in block_runs(k, per) {
+            kernel::dot_tile(isa, &tile(&b.query, d4, packed, blocks), &mut b.sums);
             let (offsets, multipliers) = (&offsets[c0..c0 + lanes], &multipliers[c0..c0 + lanes]);
             for r in 0..rows {
                 let dst = &mut scores[r * stride + c0..r * stride + c0 + lanes];
@@ -573,7 +564,6 @@ crate::simd::multiversion! {
                     *d = (s - o) as f32 * m;
                 }
             }
-            blk += n;
         }
         exps(scores, (stride, k), rows);
         for r in 0..rows {
@@ -585,12 +575,8 @@ crate::simd::multiversion! {
         }
         // The weighted sums onto the base, a block (or pair) of channels at a time.
         let (packed, _, multipliers) = q.weighted.pointwise_parts();
-        let channel_blocks = d.div_ceil(kernel::NR);
-        let mut blk = 0;
-        while blk < channel_blocks {
-            let n = per.min(channel_blocks - blk);
-            kernel::dot_tile(isa, &tile(&b.exps, k4, packed, blk..blk + n), &mut b.sums);
-            let (c0, lanes) = (blk * kernel::NR, (n * kernel::NR).min(d - blk * kernel::NR));
+        for (blocks, c0, lanes) in block_runs(d, per) {
+            kernel::dot_tile(isa, &tile(&b.exps, k4, packed, blocks), &mut b.sums);
             for r in 0..rows {
                 let s = if m.normalize_query { inv_norms[r] } else { 1.0 };
                 let inv_sum = inv_sums[r];
@@ -600,9 +586,19 @@ crate::simd::multiversion! {
                     *v = v.mul_add(s, read * inv_sum);
                 }
             }
-            blk += n;
         }
     }
+}
+
+/// The kernel's channel blocks over `len` outputs, `per` at a time (1, or 2 where the tiles
+/// pair them): each run's blocks, its first output and how many outputs it covers.
+fn block_runs(len: usize, per: usize) -> impl Iterator<Item = (std::ops::Range<usize>, usize, usize)> {
+    let blocks = len.div_ceil(kernel::NR);
+    (0..blocks).step_by(per).map(move |b| {
+        let end = (b + per).min(blocks);
+        let c0 = b * kernel::NR;
+        (b..end, c0, ((end - b) * kernel::NR).min(len - c0))
+    })
 }
 
 /// A unit query's code: `clamp(round_half_even(v · factor) + 128, 0, 255)` with factor = 127 /
@@ -718,16 +714,15 @@ fn softmax_scaled(row: &mut [f32], k: usize, scale: f32, gamma: f32) {
 /// the normalisation); returns the sum.
 #[inline(always)]
 fn shifted_exp(row: &mut [f32], k: usize, scale: f32) -> f32 {
-    // Padding lanes become -inf, so they never win the maximum and weigh 0 below. (Two
-    // loops: with the select and the maximum in one, neither vectorised.)
-    let (scores, padding) = row.split_at_mut(k);
-    for v in scores.iter_mut() {
-        *v *= scale;
-    }
-    padding.fill(f32::NEG_INFINITY);
     let mut max = [f32::NEG_INFINITY; 16];
-    for block in row.chunks_exact(16) {
+    for (b, block) in row.chunks_exact_mut(16).enumerate() {
         for l in 0..16 {
+            // Padding lanes become -inf, so they never win the maximum and weigh 0 below.
+            block[l] = if b * 16 + l < k {
+                block[l] * scale
+            } else {
+                f32::NEG_INFINITY
+            };
             max[l] = max[l].max(block[l]);
         }
     }

@@ -325,6 +325,42 @@ pub struct Int8Conv {
     tap_offsets: Vec<i32>,
 }
 
+/// Weights `[tap][cin][cout]` quantised symmetrically per output channel into
+/// [-`weight_max`, `weight_max`] for inputs in `input`: the codes `[cout][tap][cin]`, each
+/// output's scale, and the zero point's share of each output's sum per tap (`[tap][cout]`).
+fn quantize_weights(
+    weight: &[f32],
+    (taps, cin, cout): (usize, usize, usize),
+    input: ActQuant,
+    weight_max: i32,
+) -> (Vec<i8>, Vec<f32>, Vec<i32>) {
+    assert_eq!(weight.len(), taps * cin * cout, "int8 conv weight size");
+    assert!((1..=127).contains(&weight_max), "int8 weight range");
+    let mut q = vec![0i8; cout * taps * cin];
+    let mut weight_scale = vec![0.0f32; cout];
+    let mut tap_offsets = vec![0i32; taps * cout];
+    for co in 0..cout {
+        let at = |t: usize, ci: usize| weight[(t * cin + ci) * cout + co];
+        let max = (0..taps * cin)
+            .map(|i| at(i / cin, i % cin).abs())
+            .fold(0.0f32, f32::max);
+        let s = if max > 0.0 { max / weight_max as f32 } else { 1.0 };
+        weight_scale[co] = s;
+        for t in 0..taps {
+            let mut sum = 0i32;
+            for ci in 0..cin {
+                let v = (at(t, ci) / s)
+                    .round_ties_even()
+                    .clamp(-weight_max as f32, weight_max as f32) as i8;
+                q[(co * taps + t) * cin + ci] = v;
+                sum += v as i32;
+            }
+            tap_offsets[t * cout + co] = sum * input.zero_point as i32;
+        }
+    }
+    (q, weight_scale, tap_offsets)
+}
+
 impl Int8Conv {
     /// Quantises `weight` (`[tap][cin][cout]`, the folded f32 weights of [`Conv`]) for inputs in
     /// `input`'s quantisation; `winograd`: a stride-1 3x3 convolution that runs as int8
@@ -343,30 +379,7 @@ impl Int8Conv {
         winograd: bool,
         weight_max: i32,
     ) -> Self {
-        assert_eq!(weight.len(), taps * cin * cout, "int8 conv weight size");
-        assert!((1..=127).contains(&weight_max), "int8 weight range");
-        let mut q = vec![0i8; cout * taps * cin];
-        let mut weight_scale = vec![0.0f32; cout];
-        let mut tap_offsets = vec![0i32; taps * cout];
-        for co in 0..cout {
-            let at = |t: usize, ci: usize| weight[(t * cin + ci) * cout + co];
-            let max = (0..taps * cin)
-                .map(|i| at(i / cin, i % cin).abs())
-                .fold(0.0f32, f32::max);
-            let s = if max > 0.0 { max / weight_max as f32 } else { 1.0 };
-            weight_scale[co] = s;
-            for t in 0..taps {
-                let mut sum = 0i32;
-                for ci in 0..cin {
-                    let v = (at(t, ci) / s)
-                        .round_ties_even()
-                        .clamp(-weight_max as f32, weight_max as f32) as i8;
-                    q[(co * taps + t) * cin + ci] = v;
-                    sum += v as i32;
-                }
-                tap_offsets[t * cout + co] = sum * input.zero_point as i32;
-            }
-        }
+        let (q, weight_scale, tap_offsets) = quantize_weights(weight, (taps, cin, cout), input, weight_max);
         Self {
             input,
             multiplier: weight_scale.iter().map(|s| s * input.scale).collect(),
@@ -388,26 +401,10 @@ impl Int8Conv {
     /// [`Conv`]) for inputs in `input`'s quantisation: per channel, symmetric, in
     /// [-[`DEPTHWISE_WEIGHT_MAX`], [`DEPTHWISE_WEIGHT_MAX`]].
     pub(crate) fn new_depthwise(weight: &[f32], taps: usize, c: usize, input: ActQuant) -> Self {
-        assert_eq!(weight.len(), taps * c, "int8 depthwise weight size");
-        let mut q = vec![0i8; taps * c];
-        let mut weight_scale = vec![0.0f32; c];
-        let mut tap_offsets = vec![0i32; taps * c];
-        for ch in 0..c {
-            let max = (0..taps).map(|t| weight[t * c + ch].abs()).fold(0.0f32, f32::max);
-            let s = if max > 0.0 {
-                max / DEPTHWISE_WEIGHT_MAX as f32
-            } else {
-                1.0
-            };
-            weight_scale[ch] = s;
-            for t in 0..taps {
-                let v = (weight[t * c + ch] / s)
-                    .round_ties_even()
-                    .clamp(-DEPTHWISE_WEIGHT_MAX as f32, DEPTHWISE_WEIGHT_MAX as f32) as i8;
-                q[t * c + ch] = v;
-                tap_offsets[t * c + ch] = v as i32 * input.zero_point as i32;
-            }
-        }
+        // `[tap][c]` is the dense layout `[tap][cin][cout]` with one input per output.
+        let (q, weight_scale, tap_offsets) = quantize_weights(weight, (taps, 1, c), input, DEPTHWISE_WEIGHT_MAX);
+        // `q` is `[c][tap]`; the depthwise kernel reads `[tap][c]`.
+        let q: Vec<i8> = (0..taps * c).map(|i| q[(i % c) * taps + i / c]).collect();
         Self {
             input,
             multiplier: weight_scale.iter().map(|s| s * input.scale).collect(),
