@@ -265,7 +265,9 @@ pub(crate) unsafe fn run_row(job: &RowJob, out: RowOut) {
             Isa::AvxVnni => x86::row_avx_vnni(job, out),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => x86::row_avx2(job, out),
-            _ => row_body(job, out, (Isa::Portable, dot_tile_scalar), quantize_scalar),
+            _ => row_body(job, out, (Isa::Portable, dot_tile_scalar), quantize_scalar, |_, _| {
+                false
+            }),
         }
     }
 }
@@ -278,9 +280,24 @@ fn taps_reach(taps: &[Tap], groups: usize) -> (usize, usize) {
     (input, weights)
 }
 
+/// The epilogue of one tile on the paths that run it on the accumulators while they are still
+/// in registers ([`x86::finish`]): the tile's first pixel and channel in the row's output,
+/// the operands of its channels (from its first on), and the destination.
+pub(crate) struct Finish<'a> {
+    out: RowOut,
+    ox: usize,
+    c0: usize,
+    offset: &'a [i32],
+    multiplier: &'a [f32],
+    bias: &'a [f32],
+    act: Act,
+}
+
 /// The row's loop, with `dot` for the tiles' sums: inlined into each path, so that the
 /// epilogue is compiled for that path's instruction set too. `isa` gives the pixels per tile
 /// and whether the tiles take two blocks of channels at once (an odd last block alone).
+/// `fused` runs a tile whose channels are all inside the output with its epilogue on the
+/// registers, and says whether it did; the other tiles go through [`Sums`].
 ///
 /// # Safety
 /// As for [`run_row`].
@@ -290,6 +307,7 @@ unsafe fn row_body(
     out: RowOut,
     (isa, dot): (Isa, impl Fn(&Tile, &mut Sums)),
     quantize: impl Fn(&mut [u8], &[f32], ActQuant),
+    fused: impl Fn(&Tile, &Finish) -> bool,
 ) {
     let (tile_rows, pairs) = (isa.tile_rows(), isa.pairs_blocks());
     let mut acc = [[0i32; 2 * NR]; MR];
@@ -316,6 +334,18 @@ unsafe fn row_body(
                 blocks,
                 block_len,
             };
+            let finish = Finish {
+                out,
+                ox,
+                c0,
+                offset,
+                multiplier,
+                bias,
+                act: job.act,
+            };
+            if lanes == blocks * NR && fused(&tile, &finish) {
+                continue;
+            }
             dot(&tile, &mut acc);
             let mut values = [0.0f32; 2 * NR];
             for (r, sums) in acc.iter().enumerate().take(rows) {
@@ -422,35 +452,37 @@ pub(crate) fn dot_tile_scalar(t: &Tile, out: &mut Sums) {
 
 /// The 512-bit tiles' body, over any [`Lanes16`] (the intrinsics, or the tests' emulation):
 /// the whole block of 16 channels in one vector (a group's weights are 16 channels x 4 bytes),
-/// `madd(acc, four u8 in every lane, weights)`.
+/// `madd(acc, four u8 in every lane, weights)`. Each finished accumulator goes to
+/// `fin(pixel, first channel of the tile's, sums)`: into [`Sums`], or straight through an
+/// epilogue ([`x86::finish`]) while still in a register.
 ///
 /// # Safety
 /// The CPU runs `V`'s and `madd`'s instructions, and the tile's reads are in bounds.
 #[inline(always)]
-unsafe fn tile_lanes16<V: Lanes16>(t: &Tile, out: &mut Sums, madd: impl Fn(V, V, V) -> V) {
+unsafe fn tile_lanes16<V: Lanes16>(t: &Tile, fin: &mut impl FnMut(usize, usize, V), madd: impl Fn(V, V, V) -> V) {
     // SAFETY: the caller's contract.
     unsafe {
         if t.blocks == 2 {
             return match t.rows {
-                8 => tile_lanes16_pair::<V, 8>(t, out, &madd),
-                7 => tile_lanes16_pair::<V, 7>(t, out, &madd),
-                6 => tile_lanes16_pair::<V, 6>(t, out, &madd),
-                5 => tile_lanes16_pair::<V, 5>(t, out, &madd),
-                4 => tile_lanes16_pair::<V, 4>(t, out, &madd),
-                3 => tile_lanes16_pair::<V, 3>(t, out, &madd),
-                2 => tile_lanes16_pair::<V, 2>(t, out, &madd),
-                _ => tile_lanes16_pair::<V, 1>(t, out, &madd),
+                8 => tile_lanes16_pair::<V, 8>(t, fin, &madd),
+                7 => tile_lanes16_pair::<V, 7>(t, fin, &madd),
+                6 => tile_lanes16_pair::<V, 6>(t, fin, &madd),
+                5 => tile_lanes16_pair::<V, 5>(t, fin, &madd),
+                4 => tile_lanes16_pair::<V, 4>(t, fin, &madd),
+                3 => tile_lanes16_pair::<V, 3>(t, fin, &madd),
+                2 => tile_lanes16_pair::<V, 2>(t, fin, &madd),
+                _ => tile_lanes16_pair::<V, 1>(t, fin, &madd),
             };
         }
         match t.rows {
-            8 => tile_lanes16_rows::<V, 8>(t, out, &madd),
-            7 => tile_lanes16_rows::<V, 7>(t, out, &madd),
-            6 => tile_lanes16_rows::<V, 6>(t, out, &madd),
-            5 => tile_lanes16_rows::<V, 5>(t, out, &madd),
-            4 => tile_lanes16_rows::<V, 4>(t, out, &madd),
-            3 => tile_lanes16_rows::<V, 3>(t, out, &madd),
-            2 => tile_lanes16_rows::<V, 2>(t, out, &madd),
-            _ => tile_lanes16_rows::<V, 1>(t, out, &madd),
+            8 => tile_lanes16_rows::<V, 8>(t, fin, &madd),
+            7 => tile_lanes16_rows::<V, 7>(t, fin, &madd),
+            6 => tile_lanes16_rows::<V, 6>(t, fin, &madd),
+            5 => tile_lanes16_rows::<V, 5>(t, fin, &madd),
+            4 => tile_lanes16_rows::<V, 4>(t, fin, &madd),
+            3 => tile_lanes16_rows::<V, 3>(t, fin, &madd),
+            2 => tile_lanes16_rows::<V, 2>(t, fin, &madd),
+            _ => tile_lanes16_rows::<V, 1>(t, fin, &madd),
         }
     }
 }
@@ -460,7 +492,11 @@ unsafe fn tile_lanes16<V: Lanes16>(t: &Tile, out: &mut Sums, madd: impl Fn(V, V,
 /// # Safety
 /// As [`tile_lanes16`].
 #[inline(always)]
-unsafe fn tile_lanes16_rows<V: Lanes16, const R: usize>(t: &Tile, out: &mut Sums, madd: &impl Fn(V, V, V) -> V) {
+unsafe fn tile_lanes16_rows<V: Lanes16, const R: usize>(
+    t: &Tile,
+    fin: &mut impl FnMut(usize, usize, V),
+    madd: &impl Fn(V, V, V) -> V,
+) {
     // SAFETY: the caller's contract: the CPU runs V's instructions.
     let mut acc = [[unsafe { V::zero() }; 2]; R];
     let a = t.a.as_ptr();
@@ -489,8 +525,8 @@ unsafe fn tile_lanes16_rows<V: Lanes16, const R: usize>(t: &Tile, out: &mut Sums
         }
     }
     for (r, acc) in acc.iter().enumerate() {
-        // SAFETY: out[r] holds at least NR = 16 i32; the CPU runs V's instructions.
-        unsafe { acc[0].add(acc[1]).store(out[r].as_mut_ptr()) };
+        // SAFETY: the CPU runs V's instructions.
+        fin(r, 0, unsafe { acc[0].add(acc[1]) });
     }
 }
 
@@ -501,7 +537,11 @@ unsafe fn tile_lanes16_rows<V: Lanes16, const R: usize>(t: &Tile, out: &mut Sums
 /// # Safety
 /// As [`tile_lanes16`]; the tile holds two blocks of weights.
 #[inline(always)]
-unsafe fn tile_lanes16_pair<V: Lanes16, const R: usize>(t: &Tile, out: &mut Sums, madd: &impl Fn(V, V, V) -> V) {
+unsafe fn tile_lanes16_pair<V: Lanes16, const R: usize>(
+    t: &Tile,
+    fin: &mut impl FnMut(usize, usize, V),
+    madd: &impl Fn(V, V, V) -> V,
+) {
     // SAFETY: the caller's contract: the CPU runs V's instructions.
     let mut acc = [[unsafe { V::zero() }; 2]; R];
     let a = t.a.as_ptr();
@@ -521,11 +561,8 @@ unsafe fn tile_lanes16_pair<V: Lanes16, const R: usize>(t: &Tile, out: &mut Sums
         }
     }
     for (r, acc) in acc.iter().enumerate() {
-        // SAFETY: out[r] holds 2 x NR i32; the CPU runs V's instructions.
-        unsafe {
-            acc[0].store(out[r].as_mut_ptr());
-            acc[1].store(out[r].as_mut_ptr().add(NR));
-        }
+        fin(r, 0, acc[0]);
+        fin(r, NR, acc[1]);
     }
 }
 
@@ -534,24 +571,105 @@ unsafe fn tile_lanes16_pair<V: Lanes16, const R: usize>(t: &Tile, out: &mut Sums
 /// is compiled for its own target features).
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Isa, RowJob, RowOut, Sums, Tile, row_body, tile_lanes16};
+    use super::{Finish, Isa, RowJob, RowOut, Sums, Tile, row_body, tile_lanes16};
+    use crate::simd::Vector;
     use std::arch::x86_64::*;
 
+    /// A register of s32 sums and the float vector of the same lanes.
+    pub(super) trait SumVector: Copy {
+        type Float: Vector;
+        /// `(self - offset) as f32` lane by lane (the subtraction exact in s32).
+        ///
+        /// # Safety
+        /// The CPU has the vectors' instructions; `offset` holds LANES i32.
+        unsafe fn minus_as_float(self, offset: *const i32) -> Self::Float;
+        /// # Safety
+        /// As above; `p` holds LANES writable i32.
+        unsafe fn store_sums(self, p: *mut i32);
+    }
+
+    impl SumVector for __m512i {
+        type Float = __m512;
+        #[inline(always)]
+        unsafe fn minus_as_float(self, offset: *const i32) -> __m512 {
+            // SAFETY: the caller's contract.
+            unsafe { _mm512_cvtepi32_ps(_mm512_sub_epi32(self, _mm512_loadu_si512(offset.cast()))) }
+        }
+        #[inline(always)]
+        unsafe fn store_sums(self, p: *mut i32) {
+            // SAFETY: the caller's contract.
+            unsafe { _mm512_storeu_si512(p.cast(), self) }
+        }
+    }
+
+    impl SumVector for __m256i {
+        type Float = __m256;
+        #[inline(always)]
+        unsafe fn minus_as_float(self, offset: *const i32) -> __m256 {
+            // SAFETY: the caller's contract.
+            unsafe { _mm256_cvtepi32_ps(_mm256_sub_epi32(self, _mm256_loadu_si256(offset.cast()))) }
+        }
+        #[inline(always)]
+        unsafe fn store_sums(self, p: *mut i32) {
+            // SAFETY: the caller's contract.
+            unsafe { _mm256_storeu_si256(p.cast(), self) }
+        }
+    }
+
+    /// The epilogue of the sums of pixel `r`, channels `ch..ch + LANES` of the tile `f`
+    /// describes, on the register: `(sums - offset) · multiplier + bias` (multiply and add
+    /// rounded apart, as the scalar epilogue does), the activation, then f32 or codes (the
+    /// quantisation's steps, [`Vector::store_codes`]). The same values as the epilogue through
+    /// [`Sums`], without the round trip through memory.
+    ///
+    /// # Safety
+    /// The CPU has the vectors' instructions; the channels lie inside `f`'s operands and the
+    /// pixel's channels inside the destination, which nothing else accesses.
+    #[inline(always)]
+    pub(super) unsafe fn finish<S: SumVector>(f: &Finish, r: usize, ch: usize, sums: S) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let v = sums.minus_as_float(f.offset.as_ptr().add(ch));
+            let v = S::Float::mul(v, S::Float::load(f.multiplier.as_ptr().add(ch)));
+            let y = S::Float::add(v, S::Float::load(f.bias.as_ptr().add(ch))).activate(f.act);
+            match f.out {
+                RowOut::F32 { ptr, pixel } => y.store(ptr.add((f.ox + r) * pixel + f.c0 + ch)),
+                RowOut::Codes { ptr, pixel, quant } => y.store_codes(
+                    ptr.add((f.ox + r) * pixel + f.c0 + ch),
+                    S::Float::splat(quant.scale),
+                    S::Float::splat(quant.zero_point as f32),
+                ),
+            }
+        }
+    }
+
     /// One path: `$row` (a row job) and `$dot` (a tile), compiled for `$features`, running
-    /// `$tile` with the multiply-accumulate `madd(acc, four u8 in every lane, weights)`.
+    /// `$tile` with the multiply-accumulate `madd(acc, four u8 in every lane, weights)` on
+    /// `$sums` registers.
     macro_rules! int8_path {
-        ($row:ident, $dot:ident, $features:literal, $isa:expr, $tile:expr, $madd:expr, $vector:ty) => {
+        ($row:ident, $dot:ident, $features:literal, $isa:expr, $tile:expr, $madd:expr, $sums:ty) => {
             /// # Safety
             /// The CPU has the features named, and the row's reads and writes are in bounds
             /// (`run_row`'s contract).
             #[target_feature(enable = $features)]
             pub(super) unsafe fn $row(job: &RowJob, out: RowOut) {
-                // SAFETY: every tile of the row lies within the bounds run_row checked.
+                type Float = <$sums as SumVector>::Float;
+                // SAFETY: every tile of the row lies within the bounds run_row checked; a
+                // fused tile's channels lie inside the output (row_body's condition).
                 unsafe {
-                    row_body(job, out, ($isa, |t, acc| $dot(t, acc)), |d, s, q| {
-                        let done = crate::quant::quantize_run_vector::<$vector>(d, s, q);
-                        super::quantize_scalar(&mut d[done..], &s[done..], q);
-                    })
+                    row_body(
+                        job,
+                        out,
+                        ($isa, |t, acc| $dot(t, acc)),
+                        |d, s, q| {
+                            let done = crate::quant::quantize_run_vector::<Float>(d, s, q);
+                            super::quantize_scalar(&mut d[done..], &s[done..], q);
+                        },
+                        |t, f| {
+                            $tile(t, &mut |r, ch, sums: $sums| finish(f, r, ch, sums), $madd);
+                            true
+                        },
+                    )
                 };
             }
 
@@ -560,8 +678,14 @@ mod x86 {
             #[inline]
             #[target_feature(enable = $features)]
             pub(super) unsafe fn $dot(t: &Tile, out: &mut Sums) {
-                // SAFETY: the caller's contract.
-                unsafe { $tile(t, out, $madd) }
+                // SAFETY: the caller's contract: out holds 2 x NR i32 per pixel.
+                unsafe {
+                    $tile(
+                        t,
+                        &mut |r, ch, sums: $sums| sums.store_sums(out[r].as_mut_ptr().add(ch)),
+                        $madd,
+                    )
+                }
             }
         };
     }
@@ -573,7 +697,7 @@ mod x86 {
         Isa::Avx2,
         tile256,
         |acc, a, w| { _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(a, w), _mm256_set1_epi16(1))) },
-        __m256
+        __m256i
     );
     int8_path!(
         row_avx_vnni,
@@ -582,7 +706,7 @@ mod x86 {
         Isa::AvxVnni,
         tile256,
         |acc, a, w| { _mm256_dpbusd_avx_epi32(acc, a, w) },
-        __m256
+        __m256i
     );
     int8_path!(
         row_avx512_bw,
@@ -591,7 +715,7 @@ mod x86 {
         Isa::Avx512Bw,
         tile_lanes16::<__m512i>,
         |acc, a, w| { _mm512_add_epi32(acc, _mm512_madd_epi16(_mm512_maddubs_epi16(a, w), _mm512_set1_epi16(1))) },
-        __m512
+        __m512i
     );
     int8_path!(
         row_avx512_vnni,
@@ -600,13 +724,17 @@ mod x86 {
         Isa::Avx512Vnni,
         tile_lanes16::<__m512i>,
         |acc, a, w| { _mm512_dpbusd_epi32(acc, a, w) },
-        __m512
+        __m512i
     );
 
     /// # Safety
     /// The CPU runs `madd`'s instructions, and the tile's reads are in bounds.
     #[inline(always)]
-    unsafe fn tile256(t: &Tile, out: &mut Sums, madd: impl Fn(__m256i, __m256i, __m256i) -> __m256i) {
+    unsafe fn tile256(
+        t: &Tile,
+        fin: &mut impl FnMut(usize, usize, __m256i),
+        madd: impl Fn(__m256i, __m256i, __m256i) -> __m256i,
+    ) {
         debug_assert!(
             t.rows <= 4 && t.blocks == 1,
             "256-bit int8 tiles of at most 4 pixels, one block"
@@ -614,10 +742,10 @@ mod x86 {
         // SAFETY: the caller's contract.
         unsafe {
             match t.rows {
-                4 => tile256_rows::<4>(t, out, &madd),
-                3 => tile256_rows::<3>(t, out, &madd),
-                2 => tile256_rows::<2>(t, out, &madd),
-                _ => tile256_rows::<1>(t, out, &madd),
+                4 => tile256_rows::<4>(t, fin, &madd),
+                3 => tile256_rows::<3>(t, fin, &madd),
+                2 => tile256_rows::<2>(t, fin, &madd),
+                _ => tile256_rows::<1>(t, fin, &madd),
             }
         }
     }
@@ -629,7 +757,7 @@ mod x86 {
     #[inline(always)]
     unsafe fn tile256_rows<const R: usize>(
         t: &Tile,
-        out: &mut Sums,
+        fin: &mut impl FnMut(usize, usize, __m256i),
         madd: &impl Fn(__m256i, __m256i, __m256i) -> __m256i,
     ) {
         // SAFETY: the caller's contract: the CPU has AVX2.
@@ -654,12 +782,8 @@ mod x86 {
             }
         }
         for (r, acc) in acc.iter().enumerate() {
-            // SAFETY: out[r] holds at least NR = 16 i32, two 256-bit stores.
-            unsafe {
-                let dst = out[r].as_mut_ptr() as *mut __m256i;
-                _mm256_storeu_si256(dst, acc[0]);
-                _mm256_storeu_si256(dst.add(1), acc[1]);
-            }
+            fin(r, 0, acc[0]);
+            fin(r, 8, acc[1]);
         }
     }
 }
@@ -746,7 +870,13 @@ mod tests {
                     // The AVX-512 tiles' loops on any CPU, over emulated lanes.
                     let mut got = [[0; 2 * NR]; MR];
                     // SAFETY: the emulation runs anywhere; the tile's reads are in bounds.
-                    unsafe { tile_lanes16::<Emulated>(&tile, &mut got, Emulated::dpbusd) };
+                    unsafe {
+                        tile_lanes16::<Emulated>(
+                            &tile,
+                            &mut |r, ch, sums: Emulated| sums.store(got[r].as_mut_ptr().add(ch)),
+                            Emulated::dpbusd,
+                        )
+                    };
                     for (g, w) in got[..rows].iter().zip(&want[..rows]) {
                         assert_eq!(
                             g[..lanes],
@@ -755,6 +885,89 @@ mod tests {
                         );
                     }
                 }
+            }
+        }
+    }
+
+    /// The epilogue on the registers (the vector paths' tiles whose channels all lie inside
+    /// the output) writes the bits and bytes the scalar epilogue through [`Sums`] writes: rows
+    /// of whole tiles and a part tile, channel counts whose last block is whole (16, 48: a pair
+    /// and a single block on the 512-bit paths) and part (40, which falls back), f32 and codes,
+    /// every activation, values past the ends of the codes' range.
+    #[test]
+    fn register_epilogue_equals_the_scalar_one() {
+        crate::quant::tests::log_cpu();
+        let (cin, ow) = (24, 11);
+        let groups = cin / 4;
+        let input = bytes(ow * cin, 5);
+        let taps = [Tap { input: 0, weights: 0 }];
+        for cout in [16, 48, 40] {
+            let q: Vec<i8> = bytes(cout * cin, 9)
+                .into_iter()
+                .map(|b| (b as i32 % 127 - 63) as i8)
+                .collect();
+            let weights = PackedWeights::new(&q, cout, 1, cin);
+            let offset: Vec<i32> = (0..cout as i32).map(|c| c * 37 - 500).collect();
+            let multiplier: Vec<f32> = (0..cout).map(|c| 1e-4 * (1 + c % 7) as f32).collect();
+            let bias: Vec<f32> = (0..cout).map(|c| (c as f32 - 20.0) * 0.05).collect();
+            for act in [Act::None, Act::Relu, Act::Relu6] {
+                let job = RowJob {
+                    a: &input,
+                    pixel_step: cin,
+                    ow,
+                    taps: &taps,
+                    groups,
+                    weights: &weights,
+                    blocks: 0..cout.div_ceil(NR),
+                    cout,
+                    offset: &offset,
+                    multiplier: &multiplier,
+                    bias: &bias,
+                    act,
+                };
+                let case = format!("{cout} channels, {act:?}, {:?}", Isa::in_use());
+                let (mut got, mut want) = (vec![0.0f32; ow * cout], vec![0.0f32; ow * cout]);
+                let f32_out = |v: &mut Vec<f32>| RowOut::F32 {
+                    ptr: v.as_mut_ptr(),
+                    pixel: cout,
+                };
+                // SAFETY: both destinations hold the row's ow x cout values.
+                unsafe {
+                    run_row(&job, f32_out(&mut got));
+                    row_body(
+                        &job,
+                        f32_out(&mut want),
+                        (Isa::Portable, dot_tile_scalar),
+                        quantize_scalar,
+                        |_, _| false,
+                    );
+                }
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "{case}: f32");
+                let quant = ActQuant::from_range(-0.5, 0.75);
+                let (mut got, mut want) = (vec![0u8; ow * cout], vec![0u8; ow * cout]);
+                let codes_out = |v: &mut Vec<u8>| RowOut::Codes {
+                    ptr: v.as_mut_ptr(),
+                    pixel: cout,
+                    quant,
+                };
+                // SAFETY: as above, in bytes.
+                unsafe {
+                    run_row(&job, codes_out(&mut got));
+                    row_body(
+                        &job,
+                        codes_out(&mut want),
+                        (Isa::Portable, dot_tile_scalar),
+                        quantize_scalar,
+                        |_, _| false,
+                    );
+                }
+                assert_eq!(got, want, "{case}: codes");
+                // Values past the range's top, and (without an activation) past its bottom.
+                assert!(
+                    want.contains(&255) && (!matches!(act, Act::None) || want.contains(&0)),
+                    "{case}: the ends of the range"
+                );
             }
         }
     }
