@@ -14,7 +14,6 @@ use crate::conv::{Conv, depthwise_row, gemm_bias_act};
 use crate::exec::Exec;
 use crate::quant::{CodeMap, Emit};
 use crate::tensor::{Feat, SendPtr};
-use rayon::prelude::*;
 
 pub(crate) struct InvertedResidual {
     pub(crate) expand: Option<Conv>,
@@ -112,7 +111,8 @@ impl InvertedResidual {
             .collect();
         let mut out: Vec<f32> = Vec::with_capacity(x.n * oh * ow * cout);
         let out_ptr = SendPtr(out.as_mut_ptr());
-        bands.par_iter().with_max_len(1).for_each(|&(b, y0, y1)| {
+        crate::pool::for_each(bands.len(), |i| {
+            let (b, y0, y1) = bands[i];
             let o = &out_ptr;
             self.band((src, x), b, (y0, y1), (oh, ow), o.0);
         });
@@ -253,9 +253,11 @@ impl InvertedResidual {
             .collect();
         let mut out: Vec<f32> = Vec::with_capacity(h.n * oh * ow * cout);
         let out_ptr = SendPtr(out.as_mut_ptr());
-        chunks.par_iter().with_max_len(1).for_each_init(
+        crate::pool::for_each_init(
+            chunks.len(),
             || vec![0.0f32; step * ow * hidden],
-            |buf, &(b, y0, y1)| {
+            |buf, i| {
+                let (b, y0, y1) = chunks[i];
                 let o = &out_ptr;
                 let dws = &mut buf[..(y1 - y0) * ow * hidden];
                 for (r, dst) in dws.chunks_exact_mut(ow * hidden).enumerate() {

@@ -9,6 +9,7 @@ pub mod memory_read;
 pub mod model;
 pub mod onnx;
 pub mod ops;
+pub mod pool;
 pub mod profile;
 pub mod quant;
 mod simd;

@@ -11,7 +11,6 @@ use crate::quant::kernel;
 use crate::quant::{ActQuant, Int8Conv, Isa, quantize_run};
 use crate::tensor::Feat;
 use memseg_nn::simd::exp_nonpositive;
-use rayon::prelude::*;
 
 /// The memory read with the items baked in: G = base + gamma * softmax(unit(F) M^T) M, base =
 /// unit(F) when the query is normalised (the official code), F otherwise.
@@ -111,11 +110,8 @@ impl MemoryRead {
             .clamp(24, 264)
             .next_multiple_of(24);
         match &self.int8 {
-            Some(q) => f
-                .data
-                .par_chunks_mut(chunk * self.d)
-                .for_each(|x| read_rows_int8(self, q, x)),
-            None => f.data.par_chunks_mut(chunk * self.d).for_each(|x| read_rows(self, x)),
+            Some(q) => crate::pool::chunks_mut(&mut f.data, chunk * self.d, |_, x| read_rows_int8(self, q, x)),
+            None => crate::pool::chunks_mut(&mut f.data, chunk * self.d, |_, x| read_rows(self, x)),
         }
         f
     }

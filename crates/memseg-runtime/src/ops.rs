@@ -3,14 +3,13 @@
 
 use crate::conv::gemm_rows;
 use crate::tensor::Feat;
-use rayon::prelude::*;
 
 /// 3x3 max pooling, stride 2, padding 1 (the ResNet stem's), padding never wins.
 pub fn max_pool_3x3_s2(x: &Feat) -> Feat {
     let (oh, ow) = ((x.h + 2 - 3) / 2 + 1, (x.w + 2 - 3) / 2 + 1);
     let c = x.c;
     let mut out = Feat::zeros(x.n, oh, ow, c);
-    out.data.par_chunks_mut(ow * c).enumerate().for_each(|(row, dst)| {
+    crate::pool::chunks_mut(&mut out.data, ow * c, |row, dst| {
         let (b, oy) = (row / oh, row % oh);
         for ox in 0..ow {
             let acc = &mut dst[ox * c..(ox + 1) * c];
@@ -92,7 +91,7 @@ pub fn resize_bilinear(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> F
     let (ty, tx) = (taps(x.h, oh, align_corners), taps(x.w, ow, align_corners));
     let c = x.c;
     let mut out = Feat::zeros(x.n, oh, ow, c);
-    out.data.par_chunks_mut(ow * c).enumerate().for_each(|(row, dst)| {
+    crate::pool::chunks_mut(&mut out.data, ow * c, |row, dst| {
         let (b, oy) = (row / oh, row % oh);
         let (y0, y1, fy) = ty[oy];
         let r0 = &x.data[(b * x.h + y0) * x.w * c..(b * x.h + y0 + 1) * x.w * c];
@@ -130,7 +129,7 @@ pub fn resize_argmax(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> Vec
     let rows = x.n * oh;
     let per_task = rows.div_ceil(4 * rayon::current_num_threads().max(1)).max(1);
     let mut out = vec![0u8; rows * ow];
-    out.par_chunks_mut(ow * per_task).enumerate().for_each(|(task, dst)| {
+    crate::pool::chunks_mut(&mut out, ow * per_task, |task, dst| {
         // The two source rows last interpolated along x: (image row, values).
         let mut slots: [(usize, Vec<f32>); 2] =
             [(usize::MAX, vec![0.0; c * stride]), (usize::MAX, vec![0.0; c * stride])];
@@ -197,7 +196,7 @@ crate::simd::multiversion! {
 
 /// Softmax of each row of a row-major matrix, in place.
 pub fn softmax_rows(m: &mut [f32], cols: usize) {
-    m.par_chunks_mut(cols).for_each(|row| {
+    crate::pool::chunks_mut(m, cols, |_, row| {
         let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut sum = 0.0;
         for v in row.iter_mut() {

@@ -10,10 +10,10 @@ pub struct Feat {
     pub data: Vec<f32>,
 }
 
-/// A raw pointer into one output buffer, handed to rayon tasks that each write their own
+/// A raw pointer into one output buffer, handed to parallel tasks that each write their own
 /// disjoint part of it (see the call sites).
 pub(crate) struct SendPtr<T = f32>(pub(crate) *mut T);
-// SAFETY: used only to hand disjoint parts of one buffer to rayon tasks.
+// SAFETY: used only to hand disjoint parts of one buffer to parallel tasks.
 unsafe impl<T> Send for SendPtr<T> {}
 // SAFETY: as for Send: every task writes only its own part.
 unsafe impl<T> Sync for SendPtr<T> {}
@@ -92,12 +92,11 @@ impl Feat {
 
     /// The map with `p` zero pixels added on each side of every image.
     pub fn padded(&self, p: usize) -> Feat {
-        use rayon::prelude::*;
         let (h, w, c) = (self.h + 2 * p, self.w + 2 * p, self.c);
         let mut out = Feat::zeros(self.n, h, w, c);
         let row = self.w * c;
         // One output row per task: a copied image row between zero margins, or zeros.
-        out.data.par_chunks_mut(w * c).enumerate().for_each(|(r, dst)| {
+        crate::pool::chunks_mut(&mut out.data, w * c, |r, dst| {
             let (b, y) = (r / h, r % h);
             if (p..p + self.h).contains(&y) {
                 let src = ((b * self.h + y - p) * self.w) * c;

@@ -15,7 +15,6 @@
 
 use crate::conv::{Act, PanelView, Panels, packs_panels};
 use crate::tensor::{Feat, SendPtr};
-use rayon::prelude::*;
 
 /// Output tile side: 2 (α = 4 input points) or 4 (α = 6).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -154,7 +153,7 @@ impl Winograd {
         let packed = packs_panels(cout);
         let mut u = vec![0.0f32; a * a * cin * cout];
         // U[p][i] for weight element i = ci·cout + co, at its place in either layout.
-        u.par_chunks_mut(cin * cout).enumerate().for_each(|(p, dst)| {
+        crate::pool::chunks_mut(&mut u, cin * cout, |p, dst| {
             let (xi, nu) = (p / a, p % a);
             for i in 0..cin * cout {
                 let mut s = 0.0f64;
@@ -194,9 +193,11 @@ impl Winograd {
             // Narrow layers: each thread takes small blocks of tiles through all three steps,
             // so V, M and the transformed weights stay in its L2 cache.
             let block = ((1usize << 18) / (points * (cin + cout))).max(8);
-            tiles.par_chunks(block).for_each_init(
+            crate::pool::for_each_init(
+                tiles.len().div_ceil(block),
                 || (vec![0.0f32; block * points * cin], vec![0.0f32; block * points * cout]),
-                |(v, mm), chunk| {
+                |(v, mm), i| {
+                    let chunk = &tiles[i * block..((i + 1) * block).min(tiles.len())];
                     let (v, mm) = (
                         &mut v[..chunk.len() * points * cin],
                         &mut mm[..chunk.len() * points * cout],
@@ -228,17 +229,13 @@ impl Winograd {
                 let mm = &mut mm[..t * points * cout];
                 crate::profile::timed(
                     || format!("  winograd input transform c{cin}"),
-                    || {
-                        v.par_chunks_mut(points * cin)
-                            .zip(chunk.par_iter())
-                            .for_each(|(dst, at)| self.input_tile(x, *at, d, pad, dst))
-                    },
+                    || crate::pool::chunks_mut(v, points * cin, |i, dst| self.input_tile(x, chunk[i], d, pad, dst)),
                 );
                 let (vp, mp) = (SendPtr(v.as_mut_ptr()), SendPtr(mm.as_mut_ptr()));
                 crate::profile::timed(
                     || format!("  winograd GEMMs c{cin}"),
                     || {
-                        (0..points).into_par_iter().for_each(|p| {
+                        crate::pool::for_each(points, |p| {
                             let (vp, mp) = (&vp, &mp);
                             // SAFETY: point p reads the p-th cin-run of every tile's V and
                             // writes the p-th cout-run of every tile's M: the tasks touch
@@ -250,12 +247,11 @@ impl Winograd {
                 crate::profile::timed(
                     || format!("  winograd output transform c{cin}"),
                     || {
-                        mm.par_chunks(points * cout)
-                            .zip(chunk.par_iter())
-                            .for_each(|(src, at)| {
-                                let o = &out_ptr;
-                                self.output_tile(src, *at, d, hw, bias, act, o.0);
-                            })
+                        crate::pool::for_each(t, |i| {
+                            let o = &out_ptr;
+                            let src = &mm[i * points * cout..(i + 1) * points * cout];
+                            self.output_tile(src, chunk[i], d, hw, bias, act, o.0);
+                        })
                     },
                 );
             }

@@ -2,6 +2,7 @@
 //! itself) and the bias/activation epilogue that follows them.
 
 use super::Act;
+use crate::tensor::SendPtr;
 
 crate::simd::multiversion! {
     /// `v = act(v + bias)` over rows of `bias.len()` channels.
@@ -15,8 +16,8 @@ crate::simd::multiversion! {
 }
 
 /// `dst (+)= lhs · rhs` for row-major matrices with row strides: `(m, n, k)`, `(dst, its row
-/// stride, accumulate)`, `(lhs, its row stride)`, `(rhs, its row stride)`, on the rayon pool
-/// when `parallel`.
+/// stride, accumulate)`, `(lhs, its row stride)`, `(rhs, its row stride)`, split by rows over
+/// the runtime's team ([`crate::pool`]) when `parallel`.
 ///
 /// # Safety
 /// Each pointer covers its matrix at its stride, and nothing else accesses `dst`'s elements
@@ -28,11 +29,31 @@ pub(crate) unsafe fn gemm_strided(
     (rhs, rhs_rs): (*const f32, usize),
     parallel: bool,
 ) {
-    let threads = if parallel {
-        gemm::Parallelism::Rayon(rayon::current_num_threads())
+    let tasks = if parallel {
+        rayon::current_num_threads().min(m)
     } else {
-        gemm::Parallelism::None
+        1
     };
+    if tasks > 1 {
+        let rows = m.div_ceil(tasks);
+        let (d, l, r) = (SendPtr(dst), SendPtr(lhs as *mut f32), SendPtr(rhs as *mut f32));
+        crate::pool::for_each(m.div_ceil(rows), |t| {
+            let (r0, r1) = (t * rows, ((t + 1) * rows).min(m));
+            let (d, l, r) = (&d, &l, &r);
+            // SAFETY: rows r0..r1 of dst and lhs lie inside theirs (the caller's contract),
+            // and the tasks' rows of dst are disjoint.
+            unsafe {
+                gemm_strided(
+                    (r1 - r0, n, k),
+                    (d.0.add(r0 * dst_rs), dst_rs, accumulate),
+                    (l.0.add(r0 * lhs_rs), lhs_rs),
+                    (r.0 as *const f32, rhs_rs),
+                    false,
+                )
+            };
+        });
+        return;
+    }
     // SAFETY: the caller's contract. With `accumulate`, dst = 1·dst + 1·lhs·rhs; without,
     // dst = lhs·rhs and dst is only written.
     unsafe {
@@ -55,7 +76,7 @@ pub(crate) unsafe fn gemm_strided(
             false,
             false,
             false,
-            threads,
+            gemm::Parallelism::None,
         );
     }
 }
@@ -67,7 +88,7 @@ pub fn gemm_rows(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, dst: &m
 }
 
 /// [`gemm_rows`] into a raw destination of at least m x n elements (which may be uninitialised:
-/// every element is written), optionally on the rayon pool.
+/// every element is written), optionally split over the runtime's team.
 pub(crate) fn gemm_raw(lhs: &[f32], m: usize, k: usize, rhs: &[f32], n: usize, dst: *mut f32, parallel: bool) {
     assert!(lhs.len() >= m * k && rhs.len() >= k * n, "gemm operand sizes");
     if m == 0 || n == 0 {

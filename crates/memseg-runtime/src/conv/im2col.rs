@@ -5,7 +5,6 @@ use super::Conv;
 use super::fused_gemm::gemm_bias_act;
 use super::gemm::gemm_rows;
 use crate::tensor::Feat;
-use rayon::prelude::*;
 
 /// Reductions up to this size, and every 1x1 stride-1 convolution (a GEMM straight on the
 /// input), take the row-chunk path ([`Conv::forward_row_chunks`]).
@@ -41,25 +40,22 @@ impl Conv {
         let chunks = rows.div_ceil(row_chunk(kk, c)).div_ceil(threads) * threads;
         let chunk = rows.div_ceil(chunks).max(1);
         let mut data: Vec<f32> = Vec::with_capacity(rows * c);
-        data.spare_capacity_mut()[..rows * c]
-            .par_chunks_mut(chunk * c)
-            .enumerate()
-            .for_each(|(i, dst)| {
-                let start = i * chunk;
-                let m = dst.len() / c;
-                let dst_ptr = dst.as_mut_ptr() as *mut f32;
-                let (bias, act) = (&self.bias, self.act);
-                if direct {
-                    let rows = &x.data[start * kk..(start + m) * kk];
-                    gemm_bias_act((rows, m, kk), self.gemm_weights(), (bias, act), dst_ptr);
-                } else {
-                    let mut col = vec![0.0f32; m * kk];
-                    for (r, d) in col.chunks_exact_mut(kk).enumerate() {
-                        self.im2col_row_all(x, oh, ow, start + r, d);
-                    }
-                    gemm_bias_act((&col, m, kk), self.gemm_weights(), (bias, act), dst_ptr);
+        crate::pool::chunks_mut(&mut data.spare_capacity_mut()[..rows * c], chunk * c, |i, dst| {
+            let start = i * chunk;
+            let m = dst.len() / c;
+            let dst_ptr = dst.as_mut_ptr() as *mut f32;
+            let (bias, act) = (&self.bias, self.act);
+            if direct {
+                let rows = &x.data[start * kk..(start + m) * kk];
+                gemm_bias_act((rows, m, kk), self.gemm_weights(), (bias, act), dst_ptr);
+            } else {
+                let mut col = vec![0.0f32; m * kk];
+                for (r, d) in col.chunks_exact_mut(kk).enumerate() {
+                    self.im2col_row_all(x, oh, ow, start + r, d);
                 }
-            });
+                gemm_bias_act((&col, m, kk), self.gemm_weights(), (bias, act), dst_ptr);
+            }
+        });
         // SAFETY: every chunk of the first rows * c elements was written above.
         unsafe { data.set_len(rows * c) };
         Feat::new(x.n, oh, ow, c, data)
@@ -128,9 +124,7 @@ impl Conv {
         while start < rows {
             let m = tile.min(rows - start);
             let col = &mut col[..m * kk];
-            col.par_chunks_mut(kk)
-                .enumerate()
-                .for_each(|(r, dst)| self.im2col_row_all(x, oh, ow, start + r, dst));
+            crate::pool::chunks_mut(col, kk, |r, dst| self.im2col_row_all(x, oh, ow, start + r, dst));
             let dst = &mut out.data[start * self.cout..(start + m) * self.cout];
             gemm_rows(col, m, kk, &self.weight, self.cout, dst);
             self.epilogue(dst);

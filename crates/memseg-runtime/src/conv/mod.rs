@@ -24,7 +24,6 @@ pub(crate) use gemm::{epilogue_rows, gemm_strided};
 use crate::quant::{ActQuant, Int8Conv};
 use crate::tensor::Feat;
 use crate::winograd::{Tile, Winograd};
-use rayon::prelude::*;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Act {
@@ -345,8 +344,7 @@ impl Conv {
 
     fn epilogue(&self, rows: &mut [f32]) {
         let (bias, act, c) = (&self.bias, self.act, self.cout);
-        rows.par_chunks_mut(c * 64)
-            .for_each(|chunk| epilogue_rows(chunk, bias, act));
+        crate::pool::chunks_mut(rows, c * 64, |_, chunk| epilogue_rows(chunk, bias, act));
     }
 
     /// An output map of `n` x `oh` x `ow` x `cout` whose rows are written in parallel:
@@ -359,15 +357,12 @@ impl Conv {
     ) -> Feat {
         let c = self.cout;
         let mut out: Vec<f32> = Vec::with_capacity(n * oh * ow * c);
-        out.spare_capacity_mut()[..n * oh * ow * c]
-            .par_chunks_mut(ow * c)
-            .enumerate()
-            .for_each(|(i, dst)| {
-                // SAFETY: f32 has no invalid bit patterns, and `row` writes every element of
-                // the row before anything reads it.
-                let dst = unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut f32, dst.len()) };
-                row(i / oh, i % oh, dst);
-            });
+        crate::pool::chunks_mut(&mut out.spare_capacity_mut()[..n * oh * ow * c], ow * c, |i, dst| {
+            // SAFETY: f32 has no invalid bit patterns, and `row` writes every element of
+            // the row before anything reads it.
+            let dst = unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut f32, dst.len()) };
+            row(i / oh, i % oh, dst);
+        });
         // SAFETY: every row was written above.
         unsafe { out.set_len(n * oh * ow * c) };
         Feat::new(n, oh, ow, c, out)

@@ -5,7 +5,6 @@ use super::Conv;
 use super::gemm::{epilogue_rows, gemm_strided};
 use super::im2col::tile_rows;
 use crate::tensor::{Feat, SendPtr};
-use rayon::prelude::*;
 
 /// A piece of one rectangle of [`Conv::forward_rectangles`]: the output rows and columns of the
 /// rectangle with their live-tap masks, and the piece's pixels (`start..start + len` in the
@@ -83,9 +82,9 @@ impl Conv {
         pieces.sort_by_key(|p| std::cmp::Reverse(p.work()));
         let mut out: Vec<f32> = Vec::with_capacity(x.n * oh * ow * cout);
         let out_ptr = SendPtr(out.as_mut_ptr());
-        pieces.par_iter().with_max_len(1).for_each(|p| {
+        crate::pool::for_each(pieces.len(), |i| {
             let o = &out_ptr;
-            self.rectangle_piece(x, (oh, ow), p, o.0);
+            self.rectangle_piece(x, (oh, ow), &pieces[i], o.0);
         });
         // SAFETY: the rectangles partition the output, their pieces partition each rectangle's
         // pixels, and every piece wrote all cout values of each of its pixels.

@@ -13,7 +13,6 @@
 
 use super::{CodeMap, DEPTHWISE_WEIGHT_MAX, Int8Conv, Isa, OutRows, RowOut};
 use crate::conv::{Act, Conv};
-use rayon::prelude::*;
 
 /// The quantised weights of a depthwise convolution.
 #[derive(Clone, Debug)]
@@ -61,7 +60,7 @@ impl DepthwiseWeights {
         let (hp, wp, c4) = (input.hp(), input.wp(), input.c4);
         let (oh, ow) = conv.out_size(input.h, input.w);
         let taps: Vec<usize> = (0..k * k).map(|t| ((t / k) * d * wp + (t % k) * d) * c4).collect();
-        (0..input.n * oh).into_par_iter().for_each(|row| {
+        crate::pool::for_each(input.n * oh, |row| {
             let (b, oy) = (row / oh, row % oh);
             let job = Row {
                 src: &input.data[(b * hp + oy * stride) * wp * c4..(b + 1) * hp * wp * c4],

@@ -19,7 +19,6 @@ use crate::conv::Conv;
 use crate::tensor::Feat;
 use depthwise::DepthwiseWeights;
 use kernel::{NR, PackedWeights, RowJob, RowOut, Tap, Taps};
-use rayon::prelude::*;
 pub(crate) use winograd::Int8Winograd;
 use winograd::{Epilogue, QuantizedMap};
 
@@ -112,7 +111,7 @@ impl CodeMap {
     pub(crate) fn quantize(x: &Feat, quant: ActQuant, pad: usize) -> Self {
         let mut m = Self::zeros((x.n, x.h, x.w, x.c), pad, quant);
         let (hp, wp, c4) = (m.hp(), m.wp(), m.c4);
-        m.data.par_chunks_mut(wp * c4).enumerate().for_each(|(row, dst)| {
+        crate::pool::chunks_mut(&mut m.data, wp * c4, |row, dst| {
             let (b, y) = (row / hp, row % hp);
             if y < pad || y >= pad + x.h {
                 return;
@@ -609,7 +608,7 @@ impl Int8Conv {
             blocks.div_ceil(4).max(1)
         };
         let groups = blocks.div_ceil(block_group);
-        (0..n * oh * groups).into_par_iter().for_each(|task| {
+        crate::pool::for_each(n * oh * groups, |task| {
             let (row, gi) = (task / groups, task % groups);
             let (b, oy) = (row / oh, row % oh);
             let a = &buf[(b * hp + oy * stride) * wp * c4..];

@@ -20,7 +20,6 @@ use super::lanes::Lanes16;
 use crate::conv::Act;
 use crate::tensor::{Feat, SendPtr};
 use crate::winograd::{TileAt, tile_origins};
-use rayon::prelude::*;
 
 /// Transform points per tile (α = 4).
 const POINTS: usize = 16;
@@ -182,9 +181,11 @@ impl Int8Winograd {
         if POINTS * c4 * n16 * 2 <= NARROW_BYTES {
             // Each thread takes small blocks of tiles through the three steps, in its L2.
             let block = ((1usize << 19) / tile_bytes).max(8);
-            tiles.par_chunks(block).for_each_init(
+            crate::pool::for_each_init(
+                tiles.len().div_ceil(block),
                 || (vec![0i16; block * v_len], vec![0i32; block * m_len]),
-                |(v, m), chunk| {
+                |(v, m), i| {
+                    let chunk = &tiles[i * block..((i + 1) * block).min(tiles.len())];
                     let (v, m) = (&mut v[..chunk.len() * v_len], &mut m[..chunk.len() * m_len]);
                     for (dst, at) in v.chunks_exact_mut(v_len).zip(chunk) {
                         input_tile(map, *at, d, dst);
@@ -207,19 +208,15 @@ impl Int8Winograd {
             for chunk in tiles.chunks(block) {
                 let t = chunk.len();
                 let (v, m) = (&mut v[..t * v_len], &mut m[..t * m_len]);
-                v.par_chunks_mut(v_len)
-                    .zip(chunk.par_iter())
-                    .for_each(|(dst, at)| input_tile(map, *at, d, dst));
+                crate::pool::chunks_mut(v, v_len, |i, dst| input_tile(map, chunk[i], d, dst));
                 let (vp, mp) = (SendPtr(v.as_mut_ptr()), SendPtr(m.as_mut_ptr()));
-                (0..POINTS).into_par_iter().for_each(|p| {
+                crate::pool::for_each(POINTS, |p| {
                     let (vp, mp) = (&vp, &mp);
                     // SAFETY: point p reads the p-th run of every tile's V and writes the p-th
                     // run of every tile's M: the tasks touch disjoint elements.
                     unsafe { self.point_gemm(p, (vp.0 as *const i16, t), mp.0) };
                 });
-                m.par_chunks(m_len)
-                    .zip(chunk.par_iter())
-                    .for_each(|(src, at)| output(src, at));
+                crate::pool::for_each(t, |i| output(&m[i * m_len..(i + 1) * m_len], &chunk[i]));
             }
         }
         // SAFETY: the tiles cover every output pixel, and each pixel's cout values were written
