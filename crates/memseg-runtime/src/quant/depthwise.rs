@@ -257,14 +257,7 @@ mod x86 {
                     // (sum - offset) is exact; then the multiply and the add rounded apart, as
                     // the scalar epilogue does.
                     let y = F::add(F::mul(F::sub(acc[v], offset), multiplier), bias).activate(job.act);
-                    match out {
-                        RowOut::F32 { ptr, pixel } => y.store(ptr.add((ox0 + p) * pixel + ch)),
-                        RowOut::Codes { ptr, pixel, quant } => y.store_codes(
-                            ptr.add((ox0 + p) * pixel + ch),
-                            F::splat(quant.scale),
-                            F::splat(quant.zero_point as f32),
-                        ),
-                    }
+                    out.store_vector(ox0 + p, ch, y);
                 }
             }
         }

@@ -194,6 +194,28 @@ impl RowOut {
         }
     }
 
+    /// Writes the lanes of `y` to channels `ch..ch + LANES` of pixel `px` (as codes: the bytes
+    /// of [`ActQuant::quantize`], by [`crate::simd::Vector::store_codes`]).
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions; those channels of that pixel lie inside the
+    /// destination and nothing else accesses them.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) unsafe fn store_vector<F: crate::simd::Vector>(self, px: usize, ch: usize, y: F) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            match self {
+                RowOut::F32 { ptr, pixel } => y.store(ptr.add(px * pixel + ch)),
+                RowOut::Codes { ptr, pixel, quant } => y.store_codes(
+                    ptr.add(px * pixel + ch),
+                    F::splat(quant.scale),
+                    F::splat(quant.zero_point as f32),
+                ),
+            }
+        }
+    }
+
     /// Writes `values` to channels `c0..c0 + values.len()` of pixel `px` (as codes: the bytes of
     /// [`ActQuant::quantize`], by the vector quantisation).
     ///
@@ -632,14 +654,7 @@ mod x86 {
             let v = sums.minus_as_float(f.offset.as_ptr().add(ch));
             let v = S::Float::mul(v, S::Float::load(f.multiplier.as_ptr().add(ch)));
             let y = S::Float::add(v, S::Float::load(f.bias.as_ptr().add(ch))).activate(f.act);
-            match f.out {
-                RowOut::F32 { ptr, pixel } => y.store(ptr.add((f.ox + r) * pixel + f.c0 + ch)),
-                RowOut::Codes { ptr, pixel, quant } => y.store_codes(
-                    ptr.add((f.ox + r) * pixel + f.c0 + ch),
-                    S::Float::splat(quant.scale),
-                    S::Float::splat(quant.zero_point as f32),
-                ),
-            }
+            f.out.store_vector(f.ox + r, f.c0 + ch, y);
         }
     }
 
