@@ -168,8 +168,36 @@ fn read_rows(m: &MemoryRead, x: &mut [f32]) {
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{MemoryRead, sum_of_squares};
+    use crate::quant::kernel::{SumVector, TileEpilogue};
     use crate::simd::{Vector, exp_nonpositive};
     use std::arch::x86_64::{__m256, __m512};
+
+    /// The int8 read's weighted sums of one tile's pixels onto their base, on the kernel's
+    /// registers: `v = v · scale + (sum · multiplier) · inv_sum` per value, the operations of
+    /// [`super::read_tile_int8`]'s loop in its order (the same bits). `x` is the tile's first
+    /// pixel (`d` values a pixel), the run's channels start at `c0`, `multipliers` from there.
+    pub(super) struct WeightedOnto<'a> {
+        pub(super) x: *mut f32,
+        pub(super) d: usize,
+        pub(super) c0: usize,
+        pub(super) scale: &'a [f32],
+        pub(super) inv_sums: &'a [f32],
+        pub(super) multipliers: &'a [f32],
+    }
+
+    impl TileEpilogue for WeightedOnto<'_> {
+        #[inline(always)]
+        unsafe fn apply<S: SumVector>(&self, r: usize, ch: usize, sums: S) {
+            // SAFETY: the caller's contract: pixel r of the tile and channels c0 + ch ..
+            // + LANES lie inside x's pixels and the run's multipliers.
+            unsafe {
+                let read = S::Float::mul(sums.as_float(), S::Float::load(self.multipliers.as_ptr().add(ch)));
+                let read = S::Float::mul(read, S::Float::splat(self.inv_sums[r]));
+                let p = self.x.add(r * self.d + self.c0 + ch);
+                S::Float::fmadd(S::Float::load(p), S::Float::splat(self.scale[r]), read).store(p);
+            }
+        }
+    }
 
     /// Tiles of 8 pixels; scores in pairs of registers (32 items), sums in 32 channels: 16
     /// accumulators of the 32 registers.
@@ -512,7 +540,12 @@ crate::simd::multiversion! {
 /// exponentials and their codes, then per block of channels the weighted sum on the tile and
 /// base · scale + sum / Σ exponentials.
 fn read_rows_int8(m: &MemoryRead, q: &Int8Read, x: &mut [f32]) {
-    let isa = Isa::in_use();
+    read_rows_int8_on(m, q, Isa::in_use(), x);
+}
+
+/// [`read_rows_int8`] on the path `isa` (the portable one takes every tile through
+/// [`kernel::Sums`] and plain loops).
+fn read_rows_int8_on(m: &MemoryRead, q: &Int8Read, isa: Isa, x: &mut [f32]) {
     let (d, k, p) = (m.d, m.k, isa.tile_rows());
     let mut bufs = TileBuffers {
         query: vec![QUERY_QUANT.zero_point; p * d.next_multiple_of(4)],
@@ -569,13 +602,32 @@ crate::simd::multiversion! {
             let sum: u32 = codes.iter().map(|&c| c as u32).sum();
             inv_sums[r] = 1.0 / (sum as f32 * WEIGHT_QUANT.scale);
         }
-        // The weighted sums onto the base, a block (or pair) of channels at a time.
+        // The weighted sums onto the base, a block (or pair) of channels at a time: on the
+        // registers where the run's channels are whole vectors, through the sums elsewhere.
         let (packed, _, multipliers) = q.weighted.pointwise_parts();
+        let mut scale = [1.0f32; kernel::MR];
+        if m.normalize_query {
+            scale = inv_norms;
+        }
         for (blocks, c0, lanes) in block_runs(d, per) {
-            kernel::dot_tile(isa, &tile(&b.exps, k4, packed, blocks), &mut b.sums);
+            let t = tile(&b.exps, k4, packed, blocks.clone());
+            #[cfg(target_arch = "x86_64")]
+            if lanes == blocks.len() * kernel::NR {
+                let onto = x86::WeightedOnto {
+                    x: x.as_mut_ptr(),
+                    d,
+                    c0,
+                    scale: &scale,
+                    inv_sums: &inv_sums,
+                    multipliers: &multipliers[c0..c0 + lanes],
+                };
+                if kernel::dot_tile_into(isa, &t, &onto) {
+                    continue;
+                }
+            }
+            kernel::dot_tile(isa, &t, &mut b.sums);
             for r in 0..rows {
-                let s = if m.normalize_query { inv_norms[r] } else { 1.0 };
-                let inv_sum = inv_sums[r];
+                let (s, inv_sum) = (scale[r], inv_sums[r]);
                 let dst = &mut x[r * d + c0..r * d + c0 + lanes];
                 for ((v, &sum), &m) in dst.iter_mut().zip(&b.sums[r]).zip(&multipliers[c0..c0 + lanes]) {
                     let read = sum as f32 * m;
@@ -869,6 +921,36 @@ mod tests {
                 // (these items are shifts of one pattern) is small, its error not.
                 assert!(e.relative < 0.05, "{case}: int8 against f32 {e:?}");
                 assert!(g.relative < 2e-3, "{case}: G, int8 against f32 {g:?}");
+            }
+        }
+    }
+
+    /// The weighted sums' epilogue on the kernel's registers (runs of whole channel vectors)
+    /// gives the bits of the loop through the sums (the portable path's tiles, the same
+    /// exponentials): channel counts of whole vectors (64, 320) and not (37, 40, 50), both
+    /// query modes.
+    #[test]
+    fn int8_read_on_registers_is_the_read_through_sums() {
+        for (k, d, px) in SHAPES {
+            let (items, f) = case(k, d, px);
+            for normalize_query in [false, true] {
+                let mut m = MemoryRead::new(items.clone(), k, d, 0.3, normalize_query);
+                m.quantize();
+                let got = m.forward(f.clone());
+                let mut want = f.data.clone();
+                read_rows_int8_on(&m, m.int8.as_ref().unwrap(), Isa::Portable, &mut want);
+                let differing = got
+                    .data
+                    .iter()
+                    .zip(&want)
+                    .filter(|(a, b)| a.to_bits() != b.to_bits())
+                    .count();
+                assert_eq!(
+                    differing,
+                    0,
+                    "k {k}, d {d}, normalize_query {normalize_query}, {:?}: values whose bits differ",
+                    Isa::in_use()
+                );
             }
         }
     }

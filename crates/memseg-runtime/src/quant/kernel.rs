@@ -303,7 +303,7 @@ fn taps_reach(taps: &[Tap], groups: usize) -> (usize, usize) {
 }
 
 /// The epilogue of one tile on the paths that run it on the accumulators while they are still
-/// in registers ([`x86::finish`]): the tile's first pixel and channel in the row's output,
+/// in registers ([`TileEpilogue`]): the tile's first pixel and channel in the row's output,
 /// the operands of its channels (from its first on), and the destination.
 pub(crate) struct Finish<'a> {
     out: RowOut,
@@ -420,6 +420,60 @@ fn epilogue(
 /// The tile's s32 sums, `[pixel][channel]`, on the path `isa` (which this CPU must support):
 /// the tests' entry to each path, and the int8 memory read's products.
 pub(crate) fn dot_tile(isa: Isa, t: &Tile, out: &mut Sums) {
+    check_tile(isa, t);
+    // SAFETY: the CPU runs `isa` and the bounds hold (both checked just above).
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512Vnni => x86::dot_avx512_vnni(t, out),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512Bw => x86::dot_avx512_bw(t, out),
+            #[cfg(target_arch = "x86_64")]
+            Isa::AvxVnni => x86::dot_avx_vnni(t, out),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => x86::dot_avx2(t, out),
+            _ => dot_tile_scalar(t, out),
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) use x86::SumVector;
+
+/// An epilogue that the vector paths run on a tile's sums while they are still in registers
+/// ([`dot_tile_into`], and the convolutions' own, [`Finish`]).
+#[cfg(target_arch = "x86_64")]
+pub(crate) trait TileEpilogue {
+    /// Pixel `r`'s sums of the tile's channels `ch..ch + LANES` (counted from the tile's first).
+    ///
+    /// # Safety
+    /// The CPU has `S`'s instructions; what the implementation touches for those channels of
+    /// that pixel lies inside its buffers and is not accessed by anything else meanwhile.
+    unsafe fn apply<S: SumVector>(&self, r: usize, ch: usize, sums: S);
+}
+
+/// The tile's sums (all its channels inside its weights' blocks) through `epilogue` on the
+/// registers, on the path `isa` (which this CPU must support); `false`, with nothing done, on
+/// the portable path, where the caller goes through [`dot_tile`].
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn dot_tile_into(isa: Isa, t: &Tile, epilogue: &impl TileEpilogue) -> bool {
+    check_tile(isa, t);
+    // SAFETY: the CPU runs `isa` and the bounds hold (both checked just above); the
+    // epilogue's accesses are its own contract.
+    unsafe {
+        match isa {
+            Isa::Avx512Vnni => x86::into_avx512_vnni(t, epilogue),
+            Isa::Avx512Bw => x86::into_avx512_bw(t, epilogue),
+            Isa::AvxVnni => x86::into_avx_vnni(t, epilogue),
+            Isa::Avx2 => x86::into_avx2(t, epilogue),
+            Isa::Portable => return false,
+        }
+    }
+    true
+}
+
+/// Panics unless `t`'s reads lie in its buffers and `isa` runs on this CPU and takes its shape.
+fn check_tile(isa: Isa, t: &Tile) {
     let (input, weights) = taps_reach(t.taps, t.groups);
     let reach = (t.rows - 1) * t.row_step + input;
     assert!(
@@ -435,20 +489,6 @@ pub(crate) fn dot_tile(isa: Isa, t: &Tile, out: &mut Sums) {
         "int8 tile weight bounds"
     );
     assert!(isa.supported(), "int8 path {isa:?} on a CPU without it");
-    // SAFETY: the CPU runs `isa` and the bounds hold (both asserted just above).
-    unsafe {
-        match isa {
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512Vnni => x86::dot_avx512_vnni(t, out),
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512Bw => x86::dot_avx512_bw(t, out),
-            #[cfg(target_arch = "x86_64")]
-            Isa::AvxVnni => x86::dot_avx_vnni(t, out),
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => x86::dot_avx2(t, out),
-            _ => dot_tile_scalar(t, out),
-        }
-    }
 }
 
 /// The definition, in plain integer arithmetic (the baseline path, and the tests' reference).
@@ -476,7 +516,7 @@ pub(crate) fn dot_tile_scalar(t: &Tile, out: &mut Sums) {
 /// the whole block of 16 channels in one vector (a group's weights are 16 channels x 4 bytes),
 /// `madd(acc, four u8 in every lane, weights)`. Each finished accumulator goes to
 /// `fin(pixel, first channel of the tile's, sums)`: into [`Sums`], or straight through an
-/// epilogue ([`x86::finish`]) while still in a register.
+/// epilogue ([`TileEpilogue`]) while still in a register.
 ///
 /// # Safety
 /// The CPU runs `V`'s and `madd`'s instructions, and the tile's reads are in bounds.
@@ -593,13 +633,18 @@ unsafe fn tile_lanes16_pair<V: Lanes16, const R: usize>(
 /// is compiled for its own target features).
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Finish, Isa, RowJob, RowOut, Sums, Tile, row_body, tile_lanes16};
+    use super::{Finish, Isa, RowJob, RowOut, Sums, Tile, TileEpilogue, row_body, tile_lanes16};
     use crate::simd::Vector;
     use std::arch::x86_64::*;
 
     /// A register of s32 sums and the float vector of the same lanes.
-    pub(super) trait SumVector: Copy {
+    pub(crate) trait SumVector: Copy {
         type Float: Vector;
+        /// The lanes as f32.
+        ///
+        /// # Safety
+        /// The CPU has the vectors' instructions.
+        unsafe fn as_float(self) -> Self::Float;
         /// `(self - offset) as f32` lane by lane (the subtraction exact in s32).
         ///
         /// # Safety
@@ -612,6 +657,11 @@ mod x86 {
 
     impl SumVector for __m512i {
         type Float = __m512;
+        #[inline(always)]
+        unsafe fn as_float(self) -> __m512 {
+            // SAFETY: the caller's contract.
+            unsafe { _mm512_cvtepi32_ps(self) }
+        }
         #[inline(always)]
         unsafe fn minus_as_float(self, offset: *const i32) -> __m512 {
             // SAFETY: the caller's contract.
@@ -627,6 +677,11 @@ mod x86 {
     impl SumVector for __m256i {
         type Float = __m256;
         #[inline(always)]
+        unsafe fn as_float(self) -> __m256 {
+            // SAFETY: the caller's contract.
+            unsafe { _mm256_cvtepi32_ps(self) }
+        }
+        #[inline(always)]
         unsafe fn minus_as_float(self, offset: *const i32) -> __m256 {
             // SAFETY: the caller's contract.
             unsafe { _mm256_cvtepi32_ps(_mm256_sub_epi32(self, _mm256_loadu_si256(offset.cast()))) }
@@ -638,23 +693,21 @@ mod x86 {
         }
     }
 
-    /// The epilogue of the sums of pixel `r`, channels `ch..ch + LANES` of the tile `f`
-    /// describes, on the register: `(sums - offset) · multiplier + bias` (multiply and add
-    /// rounded apart, as the scalar epilogue does), the activation, then f32 or codes (the
-    /// quantisation's steps, [`Vector::store_codes`]). The same values as the epilogue through
-    /// [`Sums`], without the round trip through memory.
-    ///
-    /// # Safety
-    /// The CPU has the vectors' instructions; the channels lie inside `f`'s operands and the
-    /// pixel's channels inside the destination, which nothing else accesses.
-    #[inline(always)]
-    pub(super) unsafe fn finish<S: SumVector>(f: &Finish, r: usize, ch: usize, sums: S) {
-        // SAFETY: the caller's contract.
-        unsafe {
-            let v = sums.minus_as_float(f.offset.as_ptr().add(ch));
-            let v = S::Float::mul(v, S::Float::load(f.multiplier.as_ptr().add(ch)));
-            let y = S::Float::add(v, S::Float::load(f.bias.as_ptr().add(ch))).activate(f.act);
-            f.out.store_vector(f.ox + r, f.c0 + ch, y);
+    /// The convolutions' epilogue on the sums of pixel `r`, channels `ch..ch + LANES` of the
+    /// tile: `(sums - offset) · multiplier + bias` (multiply and add rounded apart, as the
+    /// scalar epilogue does), the activation, then f32 or codes ([`RowOut::store_vector`]). The
+    /// same values as the epilogue through [`Sums`], without the round trip through memory.
+    impl TileEpilogue for Finish<'_> {
+        #[inline(always)]
+        unsafe fn apply<S: SumVector>(&self, r: usize, ch: usize, sums: S) {
+            // SAFETY: the caller's contract: the channels lie inside the operands and the
+            // destination.
+            unsafe {
+                let v = sums.minus_as_float(self.offset.as_ptr().add(ch));
+                let v = S::Float::mul(v, S::Float::load(self.multiplier.as_ptr().add(ch)));
+                let y = S::Float::add(v, S::Float::load(self.bias.as_ptr().add(ch))).activate(self.act);
+                self.out.store_vector(self.ox + r, self.c0 + ch, y);
+            }
         }
     }
 
@@ -662,7 +715,7 @@ mod x86 {
     /// `$tile` with the multiply-accumulate `madd(acc, four u8 in every lane, weights)` on
     /// `$sums` registers.
     macro_rules! int8_path {
-        ($row:ident, $dot:ident, $features:literal, $isa:expr, $tile:expr, $madd:expr, $sums:ty) => {
+        ($row:ident, $dot:ident, $into:ident, $features:literal, $isa:expr, $tile:expr, $madd:expr, $sums:ty) => {
             /// # Safety
             /// The CPU has the features named, and the row's reads and writes are in bounds
             /// (`run_row`'s contract).
@@ -681,11 +734,21 @@ mod x86 {
                             super::quantize_scalar(&mut d[done..], &s[done..], q);
                         },
                         |t, f| {
-                            $tile(t, &mut |r, ch, sums: $sums| finish(f, r, ch, sums), $madd);
+                            $tile(t, &mut |r, ch, sums: $sums| f.apply(r, ch, sums), $madd);
                             true
                         },
                     )
                 };
+            }
+
+            /// # Safety
+            /// The CPU has the features named, the tile's reads are in bounds, and the
+            /// epilogue's contract holds for each of the tile's pixels and channels.
+            #[inline]
+            #[target_feature(enable = $features)]
+            pub(super) unsafe fn $into(t: &Tile, epilogue: &impl TileEpilogue) {
+                // SAFETY: the caller's contract (and the epilogue's own).
+                unsafe { $tile(t, &mut |r, ch, sums: $sums| epilogue.apply(r, ch, sums), $madd) }
             }
 
             /// # Safety
@@ -708,6 +771,7 @@ mod x86 {
     int8_path!(
         row_avx2,
         dot_avx2,
+        into_avx2,
         "avx2",
         Isa::Avx2,
         tile256,
@@ -717,6 +781,7 @@ mod x86 {
     int8_path!(
         row_avx_vnni,
         dot_avx_vnni,
+        into_avx_vnni,
         "avx2,avxvnni",
         Isa::AvxVnni,
         tile256,
@@ -726,6 +791,7 @@ mod x86 {
     int8_path!(
         row_avx512_bw,
         dot_avx512_bw,
+        into_avx512_bw,
         "avx512f,avx512bw",
         Isa::Avx512Bw,
         tile_lanes16::<__m512i>,
@@ -735,6 +801,7 @@ mod x86 {
     int8_path!(
         row_avx512_vnni,
         dot_avx512_vnni,
+        into_avx512_vnni,
         "avx512f,avx512bw,avx512vnni",
         Isa::Avx512Vnni,
         tile_lanes16::<__m512i>,
