@@ -92,12 +92,25 @@ struct Team {
     wake: Condvar,
 }
 
-/// How long idle workers stay awake: `MEMSEG_SPIN_US`, else [`DEFAULT_SPIN`].
+/// How long idle workers stay awake: `MEMSEG_SPIN_US` (microseconds), else [`DEFAULT_SPIN`].
 pub fn spin() -> Duration {
-    std::env::var("MEMSEG_SPIN_US")
-        .ok()
-        .and_then(|v| v.trim().parse().ok())
-        .map_or(DEFAULT_SPIN, Duration::from_micros)
+    spin_from(std::env::var("MEMSEG_SPIN_US").ok().as_deref())
+}
+
+/// [`spin`] from the variable's value; one that is no number of microseconds is ignored, with
+/// a warning.
+fn spin_from(value: Option<&str>) -> Duration {
+    match value.map(|v| v.trim().parse::<u64>()) {
+        None => DEFAULT_SPIN,
+        Some(Ok(us)) => Duration::from_micros(us),
+        Some(Err(e)) => {
+            tracing::warn!(
+                "MEMSEG_SPIN_US={:?} is no number of microseconds ({e}): {DEFAULT_SPIN:?}",
+                value.unwrap_or("")
+            );
+            DEFAULT_SPIN
+        }
+    }
 }
 
 /// The team, started on first use with rayon's thread count (`--threads`, RAYON_NUM_THREADS,
@@ -271,6 +284,14 @@ pub(crate) fn chunks_mut<T: Send>(data: &mut [T], size: usize, f: impl Fn(usize,
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn spin_time_comes_from_the_variable() {
+        assert_eq!(spin_from(None), DEFAULT_SPIN);
+        assert_eq!(spin_from(Some("0")), Duration::ZERO);
+        assert_eq!(spin_from(Some(" 500 ")), Duration::from_micros(500));
+        assert_eq!(spin_from(Some("fast")), DEFAULT_SPIN);
+    }
 
     #[test]
     fn every_task_runs_once() {
