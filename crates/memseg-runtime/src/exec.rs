@@ -35,6 +35,15 @@ pub(crate) trait Exec {
     {
         b.forward_ops(self, x)
     }
+    /// MobileNetV2's stem and first block: the stem, then the block, unless the executor
+    /// fuses them (the runtime does where the stem runs row by row).
+    fn stem_and_block(&mut self, stem: &Conv, b: &InvertedResidual, x: &Self::T) -> Self::T
+    where
+        Self: Sized,
+    {
+        let y = self.conv(stem, x);
+        self.inverted_residual(b, y)
+    }
 }
 
 /// Runs the operators on NHWC maps.
@@ -88,6 +97,15 @@ impl Exec for Native {
 
     fn memory_read(&mut self, m: &MemoryRead, f: Feat) -> Feat {
         crate::profile::timed(|| "memory read".into(), || m.forward(f))
+    }
+
+    fn stem_and_block(&mut self, stem: &Conv, b: &InvertedResidual, x: &Feat) -> Feat {
+        if b.fuses_after_stem(stem) {
+            crate::profile::timed(|| b.stem_profile_label(stem, x), || b.forward_fused_after_stem(stem, x))
+        } else {
+            let y = self.conv(stem, x);
+            self.inverted_residual(b, y)
+        }
     }
 
     fn inverted_residual(&mut self, b: &InvertedResidual, x: Feat) -> Feat {

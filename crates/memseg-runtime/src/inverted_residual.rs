@@ -6,7 +6,9 @@
 //! needs are computed into a window that stays in cache (the rows shared with the previous
 //! step are kept, not recomputed), the depthwise convolution runs on the window, and its rows
 //! are projected straight into the output with the bias and the skip. The first block, which
-//! has no expand layer, runs its depthwise convolution on its input rows the same way. Blocks
+//! has no expand layer, runs its depthwise convolution on its input rows the same way, or,
+//! after a stem on the direct kernel, on the stem's output rows computed into the window
+//! ([`InvertedResidual::forward_fused_after_stem`]: that map is never written whole). Blocks
 //! on maps small enough to stay in cache run the expand layer whole and only the depthwise and
 //! project layers fused ([`InvertedResidual::forward_split`]).
 
@@ -42,6 +44,56 @@ const SHORT_EXPAND: usize = 48;
 /// Fewest pixels per projection GEMM: thinner ones spend more time packing the weights than
 /// multiplying.
 const MIN_GEMM_ROWS: usize = 128;
+
+/// Where the fused bands' depthwise input rows come from.
+#[derive(Clone, Copy)]
+enum DwInput<'a> {
+    /// The (padded) block input itself (a block without an expand layer).
+    Map(&'a Feat),
+    /// The expand layer on the (padded) block input's rows.
+    Expand(&'a Conv, &'a Feat),
+    /// The stem convolution on the network's input image: its output rows, computed as the
+    /// bands need them.
+    Stem(&'a Conv, &'a Feat),
+}
+
+impl DwInput<'_> {
+    /// The depthwise input's batch, height and width.
+    fn size(&self) -> (usize, usize, usize) {
+        match *self {
+            DwInput::Map(x) | DwInput::Expand(_, x) => (x.n, x.h, x.w),
+            DwInput::Stem(stem, image) => {
+                let (h, w) = stem.out_size(image.h, image.w);
+                (image.n, h, w)
+            }
+        }
+    }
+
+    /// Rows `first..` of image `b`'s depthwise input into `dst` (whole rows of the hidden
+    /// channels) for the window; a [`DwInput::Map`] is read in place and has none to make.
+    fn fill(&self, b: usize, first: usize, dst: &mut [f32]) {
+        match *self {
+            DwInput::Map(_) => unreachable!("a block input is read in place"),
+            DwInput::Expand(expand, x) => {
+                let pixels = dst.len() / expand.cout;
+                let at = (b * x.h + first) * x.w * x.c;
+                let epilogue = (&expand.bias[..], expand.act);
+                gemm_bias_act(
+                    (&x.data[at..at + pixels * x.c], pixels, x.c),
+                    expand.gemm_weights(),
+                    epilogue,
+                    dst.as_mut_ptr(),
+                );
+            }
+            DwInput::Stem(stem, image) => {
+                let (_, w) = stem.out_size(image.h, image.w);
+                for (r, row) in dst.chunks_exact_mut(w * stem.cout).enumerate() {
+                    stem.thin_input_row(image, (b, first + r), row);
+                }
+            }
+        }
+    }
+}
 
 impl InvertedResidual {
     /// The block as separate operators (what the ONNX exporter records, and the reference of
@@ -94,9 +146,42 @@ impl InvertedResidual {
         // the block's own input.
         let padded = (self.input_padding > 0).then(|| x.padded(self.input_padding));
         let src = padded.as_ref().unwrap_or(x);
-        let (oh, ow) = self.depthwise.out_size(src.h, src.w);
+        let rows = match &self.expand {
+            Some(expand) => DwInput::Expand(expand, src),
+            None => DwInput::Map(src),
+        };
+        self.fused_bands(rows, Some(x))
+    }
+
+    /// Whether the block can run fused on the output of `stem` without that map being
+    /// written ([`InvertedResidual::forward_fused_after_stem`]): MobileNetV2's first block (no
+    /// expand layer, skip or padding) after a stem on the direct kernel.
+    pub(crate) fn fuses_after_stem(&self, stem: &Conv) -> bool {
+        self.fusable()
+            && self.expand.is_none()
+            && !self.residual
+            && self.input_padding == 0
+            && stem.runs_thin_input()
+            && stem.cout == self.depthwise.cin
+    }
+
+    /// `stem` on `image`, then the block, fused: each band computes the stem's output rows its
+    /// depthwise convolution needs into its window, so that map (MobileNetV2's largest, 32
+    /// channels at half the input's size) never goes through memory. The same values as the
+    /// stem's forward followed by [`InvertedResidual::forward_fused`].
+    pub(crate) fn forward_fused_after_stem(&self, stem: &Conv, image: &Feat) -> Feat {
+        assert!(self.fuses_after_stem(stem), "the block does not fuse after this stem");
+        self.fused_bands(DwInput::Stem(stem, image), None)
+    }
+
+    /// The bands of [`InvertedResidual::forward_fused`] on the depthwise input `rows`, with the
+    /// skip from `skip` where the block has one.
+    fn fused_bands(&self, rows: DwInput, skip: Option<&Feat>) -> Feat {
+        let (n, h, w) = rows.size();
+        let (oh, ow) = self.depthwise.out_size(h, w);
         let cout = self.project.cout;
         if self.residual {
+            let x = skip.expect("the skip of an inverted residual");
             assert_eq!((oh, ow, cout), (x.h, x.w, x.c), "skip of an inverted residual");
         }
         // Bands of output rows, one per thread (each image whole when the batch has as many
@@ -104,29 +189,29 @@ impl InvertedResidual {
         // expanded rows two windows share, which costs more than an uneven finish would save
         // (two bands per thread were 2-10% slower on MobileNetV2 at 688x512).
         let threads = rayon::current_num_threads().max(1);
-        let per_image = threads.div_ceil(x.n).clamp(1, oh.max(1));
+        let per_image = threads.div_ceil(n).clamp(1, oh.max(1));
         let band = oh.div_ceil(per_image).max(1);
-        let bands: Vec<(usize, usize, usize)> = (0..x.n)
+        let bands: Vec<(usize, usize, usize)> = (0..n)
             .flat_map(|b| (0..oh).step_by(band).map(move |y0| (b, y0, (y0 + band).min(oh))))
             .collect();
-        let mut out: Vec<f32> = Vec::with_capacity(x.n * oh * ow * cout);
+        let mut out: Vec<f32> = Vec::with_capacity(n * oh * ow * cout);
         let out_ptr = SendPtr(out.as_mut_ptr());
         crate::pool::for_each(bands.len(), |i| {
             let (b, y0, y1) = bands[i];
             let o = &out_ptr;
-            self.band((src, x), b, (y0, y1), (oh, ow), o.0);
+            self.band((rows, skip), b, (y0, y1), (oh, ow), o.0);
         });
         // SAFETY: the bands partition the output rows of every image, and each band wrote
         // every value of its rows.
-        unsafe { out.set_len(x.n * oh * ow * cout) };
-        Feat::new(x.n, oh, ow, cout, out)
+        unsafe { out.set_len(n * oh * ow * cout) };
+        Feat::new(n, oh, ow, cout, out)
     }
 
     /// Output rows `y0..y1` of image `b`, written into `out` (the N x oh x ow x cout output),
-    /// from the (padded) input `x` and the block's own input `skip`.
+    /// from the depthwise input `rows` and the block's own input `skip`.
     fn band(
         &self,
-        (x, skip): (&Feat, &Feat),
+        (rows, skip): (DwInput, Option<&Feat>),
         b: usize,
         (y0, y1): (usize, usize),
         (oh, ow): (usize, usize),
@@ -135,7 +220,8 @@ impl InvertedResidual {
         let dw = &self.depthwise;
         let hidden = dw.cout;
         let (stride, span) = (dw.stride, dw.dilation * (dw.k - 1) + 1);
-        let row_floats = x.w * hidden;
+        let (_, h, w) = rows.size();
+        let row_floats = w * hidden;
         // Output rows per step: as many as the window holds, but enough pixels for the GEMMs.
         let by_cache = (WINDOW_FLOATS / row_floats.max(1)).saturating_sub(span) / stride + 1;
         let step = by_cache.max(MIN_GEMM_ROWS.div_ceil(ow.max(1))).min(y1 - y0).max(1);
@@ -143,16 +229,14 @@ impl InvertedResidual {
         let needed = |a: usize, c: usize| -> (usize, usize) {
             let lo = (a * stride) as isize - dw.pad as isize;
             let hi = ((c - 1) * stride + span) as isize - dw.pad as isize;
-            (lo.clamp(0, x.h as isize) as usize, hi.clamp(0, x.h as isize) as usize)
+            (lo.clamp(0, h as isize) as usize, hi.clamp(0, h as isize) as usize)
         };
-        let image = &x.data[b * x.h * x.w * x.c..(b + 1) * x.h * x.w * x.c];
-        let capacity = ((step - 1) * stride + span).min(x.h);
+        let capacity = ((step - 1) * stride + span).min(h);
         let mut window = vec![
             0.0f32;
-            if self.expand.is_some() {
-                capacity * row_floats
-            } else {
-                0
+            match rows {
+                DwInput::Map(_) => 0,
+                _ => capacity * row_floats,
             }
         ];
         let mut depthwise = vec![0.0f32; step * ow * hidden];
@@ -162,8 +246,9 @@ impl InvertedResidual {
         while a < y1 {
             let c = (a + step).min(y1);
             // The depthwise input: the window of expanded rows, or the block's input itself.
-            let (src, first_row) = match &self.expand {
-                Some(expand) => {
+            let (src, first_row) = match rows {
+                DwInput::Map(x) => (&x.data[b * h * row_floats..(b + 1) * h * row_floats], 0),
+                _ => {
                     let (lo, hi) = needed(a, c);
                     // Keep the rows still needed at the window's start; expand the new ones
                     // after them.
@@ -174,27 +259,18 @@ impl InvertedResidual {
                     let first_new = lo.max(have1);
                     let (at, new) = (first_new - lo, hi.saturating_sub(first_new));
                     if new > 0 {
-                        let rows = &image[first_new * x.w * x.c..(first_new + new) * x.w * x.c];
-                        let dst = &mut window[at * row_floats..(at + new) * row_floats];
-                        let epilogue = (&expand.bias[..], expand.act);
-                        gemm_bias_act(
-                            (rows, new * x.w, x.c),
-                            expand.gemm_weights(),
-                            epilogue,
-                            dst.as_mut_ptr(),
-                        );
+                        rows.fill(b, first_new, &mut window[at * row_floats..(at + new) * row_floats]);
                     }
                     (have0, have1) = (lo, hi);
                     (&window[..], lo)
                 }
-                None => (image, 0),
             };
             let dws = &mut depthwise[..(c - a) * ow * hidden];
             for (r, dst) in dws.chunks_exact_mut(ow * hidden).enumerate() {
-                let taps = dw.row_taps(a + r, x.h, |iy| (iy - first_row) * row_floats);
-                depthwise_row(dw, src, x.w, &taps, dst);
+                let taps = dw.row_taps(a + r, h, |iy| (iy - first_row) * row_floats);
+                depthwise_row(dw, src, w, &taps, dst);
             }
-            // SAFETY: rows a..c of image b are this band's alone (see `forward_fused`).
+            // SAFETY: rows a..c of image b are this band's alone (see `fused_bands`).
             unsafe { self.project_rows(dws, skip, (b * oh + a) * ow, out) };
             a = c;
         }
@@ -206,7 +282,7 @@ impl InvertedResidual {
     ///
     /// # Safety
     /// Those output pixels belong to the caller alone; `out` holds the whole output.
-    unsafe fn project_rows(&self, dws: &[f32], skip: &Feat, first: usize, out: *mut f32) {
+    unsafe fn project_rows(&self, dws: &[f32], skip: Option<&Feat>, first: usize, out: *mut f32) {
         let project = &self.project;
         let (hidden, cout) = (project.cin, project.cout);
         let pixels = dws.len() / hidden;
@@ -221,6 +297,7 @@ impl InvertedResidual {
             std::slice::from_raw_parts_mut(out.add(first * cout), pixels * cout)
         };
         if self.residual {
+            let skip = skip.expect("the skip of an inverted residual");
             let skip = &skip.data[first * cout..(first + pixels) * cout];
             for (v, s) in dst.iter_mut().zip(skip) {
                 *v += s;
@@ -265,7 +342,7 @@ impl InvertedResidual {
                     depthwise_row(dw, &h.data, h.w, &taps, dst);
                 }
                 // SAFETY: rows y0..y1 of image b are this chunk's alone.
-                unsafe { self.project_rows(dws, x, (b * oh + y0) * ow, o.0) };
+                unsafe { self.project_rows(dws, Some(x), (b * oh + y0) * ow, o.0) };
             },
         );
         // SAFETY: the chunks partition the output rows of every image, and each chunk wrote
@@ -347,10 +424,21 @@ impl InvertedResidual {
 
     /// The block's name in the runtime profile (`MEMSEG_RUNTIME_PROFILE`).
     pub(crate) fn profile_label(&self, x: &Feat) -> String {
+        self.label_at((x.h, x.w, x.c))
+    }
+
+    /// The name of the block fused after `stem` on `image` in the runtime profile.
+    pub(crate) fn stem_profile_label(&self, stem: &Conv, image: &Feat) -> String {
+        let (h, w) = stem.out_size(image.h, image.w);
+        let at = self.label_at((h, w, stem.cout));
+        format!("stem {}x{} s{} + {at}", stem.k, stem.k, stem.stride)
+    }
+
+    fn label_at(&self, (h, w, c): (usize, usize, usize)) -> String {
         let dw = &self.depthwise;
         format!(
-            "inverted residual {}x{} {}->{}->{} s{} d{}",
-            x.h, x.w, x.c, dw.cout, self.project.cout, dw.stride, dw.dilation
+            "inverted residual {h}x{w} {c}->{}->{} s{} d{}",
+            dw.cout, self.project.cout, dw.stride, dw.dilation
         )
     }
 }
@@ -459,6 +547,59 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// MobileNetV2's stem and first block fused give the stem's output and then the fused block
+    /// bit for bit: the stem's shape (3x3, stride 2, 3 channels in), odd and even image sizes
+    /// (windows of one step and of many), batches of 1 and 2, both strides of the block; it
+    /// does not take blocks with an expand layer, a skip or the official padding, nor a stem
+    /// the direct kernel does not run.
+    #[test]
+    fn stem_fused_with_the_first_block_is_the_two_passes() {
+        for &(cout, stride, n, h, w) in &[
+            (16, 1, 1, 37, 29),
+            (16, 1, 2, 400, 300),
+            (24, 2, 1, 36, 30),
+            (16, 1, 1, 1, 1),
+        ] {
+            let stem = conv(32, 3, (3, 1), (2, 1), Act::Relu6, (5, true));
+            let b = block((32, 1, cout), (stride, 1), 9, false);
+            if !stem.runs_thin_input() {
+                // A CPU without AVX2 and FMA runs the stem on im2col: nothing fuses.
+                assert!(!b.fuses_after_stem(&stem));
+                return;
+            }
+            assert!(b.fuses_after_stem(&stem));
+            let image = Feat::new(n, h, w, 3, lcg(n * h * w * 3, 13).iter().map(|v| 2.0 * v).collect());
+            let want = b.forward_fused(&stem.forward(&image));
+            let got = b.forward_fused_after_stem(&stem, &image);
+            assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c));
+            let differing = got
+                .data
+                .iter()
+                .zip(&want.data)
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count();
+            assert_eq!(
+                differing, 0,
+                "{cout} out, s{stride}, {n}x{h}x{w}: values whose bits differ"
+            );
+        }
+        let stem = conv(32, 3, (3, 1), (2, 1), Act::Relu6, (5, true));
+        assert!(
+            !block((32, 6, 32), (1, 1), 9, false).fuses_after_stem(&stem),
+            "an expand layer"
+        );
+        assert!(!block((32, 1, 32), (1, 1), 9, false).fuses_after_stem(&stem), "a skip");
+        assert!(
+            !block((32, 1, 16), (1, 1), 9, true).fuses_after_stem(&stem),
+            "the official padding"
+        );
+        let wide = conv(32, 8, (3, 1), (2, 1), Act::Relu6, (5, true));
+        assert!(
+            !block((32, 1, 16), (1, 1), 9, false).fuses_after_stem(&wide),
+            "an 8-channel stem"
+        );
     }
 
     /// With all three layers int8, the block on u8 codes gives the three int8 operators' floats

@@ -611,8 +611,9 @@ impl FastModel {
                 x
             }
             FastEncoder::MobileNetV2 { stem, blocks } => {
-                let mut x = e.conv(stem, x);
-                for b in blocks {
+                let (first, rest) = blocks.split_first().expect("MobileNetV2 has blocks");
+                let mut x = e.stem_and_block(stem, first, x);
+                for b in rest {
                     x = e.inverted_residual(b, x);
                 }
                 x

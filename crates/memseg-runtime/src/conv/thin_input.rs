@@ -19,6 +19,20 @@ impl Conv {
         !depthwise && k > 1 && cin <= MAX_CIN && dilation == 1 && cout.is_multiple_of(8) && has_kernel()
     }
 
+    /// Whether [`Conv::forward`] runs this convolution on the direct kernel, so that its rows
+    /// can be computed one by one ([`Conv::thin_input_row`]).
+    pub(crate) fn runs_thin_input(&self) -> bool {
+        self.int8.is_none()
+            && self.winograd.is_none()
+            && Self::thin_input_shape(self.k, self.cin, self.cout, self.dilation, self.depthwise)
+    }
+
+    /// Output row `oy` of image `b` on `x` into `dst` (ow x cout): the values
+    /// [`Conv::forward`] gives there, where [`Conv::runs_thin_input`].
+    pub(crate) fn thin_input_row(&self, x: &Feat, (b, oy): (usize, usize), dst: &mut [f32]) {
+        thin_row(self, x, (b, oy), dst)
+    }
+
     /// The convolution by the direct kernel: one task per output row.
     pub(super) fn forward_thin_input(&self, x: &Feat) -> Feat {
         assert_eq!(
