@@ -574,12 +574,7 @@ mod tests {
             let want = b.forward_fused(&stem.forward(&image));
             let got = b.forward_fused_after_stem(&stem, &image);
             assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c));
-            let differing = got
-                .data
-                .iter()
-                .zip(&want.data)
-                .filter(|(a, b)| a.to_bits() != b.to_bits())
-                .count();
+            let differing = crate::quant::tests::bits_differing(&got.data, &want.data);
             assert_eq!(
                 differing, 0,
                 "{cout} out, s{stride}, {n}x{h}x{w}: values whose bits differ"
@@ -628,12 +623,7 @@ mod tests {
             let want = b.forward_ops(&mut Native, x.clone());
             let got = b.forward_int8(&x);
             assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c), "{case}");
-            let differing = got
-                .data
-                .iter()
-                .zip(&want.data)
-                .filter(|(a, b)| a.to_bits() != b.to_bits())
-                .count();
+            let differing = crate::quant::tests::bits_differing(&got.data, &want.data);
             assert_eq!(differing, 0, "{case}: {differing} of {} values differ", got.data.len());
             assert!(got.data.iter().any(|&v| v != 0.0), "{case}");
         }

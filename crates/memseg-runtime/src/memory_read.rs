@@ -939,12 +939,7 @@ mod tests {
                 let got = m.forward(f.clone());
                 let mut want = f.data.clone();
                 read_rows_int8_on(&m, m.int8.as_ref().unwrap(), Isa::Portable, &mut want);
-                let differing = got
-                    .data
-                    .iter()
-                    .zip(&want)
-                    .filter(|(a, b)| a.to_bits() != b.to_bits())
-                    .count();
+                let differing = crate::quant::tests::bits_differing(&got.data, &want);
                 assert_eq!(
                     differing,
                     0,

@@ -816,7 +816,7 @@ pub(crate) mod tests {
     }
 
     /// How many of the values differ in their bits.
-    fn bits_differing(a: &[f32], b: &[f32]) -> usize {
+    pub(crate) fn bits_differing(a: &[f32], b: &[f32]) -> usize {
         a.iter().zip(b).filter(|(a, b)| a.to_bits() != b.to_bits()).count()
     }
 
