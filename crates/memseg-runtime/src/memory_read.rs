@@ -110,7 +110,9 @@ impl MemoryRead {
             .clamp(24, 264)
             .next_multiple_of(24);
         match &self.int8 {
-            Some(q) => crate::pool::chunks_mut(&mut f.data, chunk * self.d, |_, x| read_rows_int8(self, q, x)),
+            Some(q) => crate::pool::chunks_mut(&mut f.data, chunk * self.d, |_, x| {
+                read_rows_int8(self, q, Isa::in_use(), x)
+            }),
             None => crate::pool::chunks_mut(&mut f.data, chunk * self.d, |_, x| read_rows(self, x)),
         }
         f
@@ -538,14 +540,9 @@ crate::simd::multiversion! {
 /// (the int8 kernel's tile: 8 on the 512-bit paths, 4 on the others) so that its codes, scores
 /// and sums stay in L1: the unit queries' codes, the scores on the kernel's tile, the
 /// exponentials and their codes, then per block of channels the weighted sum on the tile and
-/// base · scale + sum / Σ exponentials.
-fn read_rows_int8(m: &MemoryRead, q: &Int8Read, x: &mut [f32]) {
-    read_rows_int8_on(m, q, Isa::in_use(), x);
-}
-
-/// [`read_rows_int8`] on the path `isa` (the portable one takes every tile through
-/// [`kernel::Sums`] and plain loops).
-fn read_rows_int8_on(m: &MemoryRead, q: &Int8Read, isa: Isa, x: &mut [f32]) {
+/// base · scale + sum / Σ exponentials, on the int8 kernels' path `isa` (the one in use; the
+/// portable one takes every tile through [`kernel::Sums`] and plain loops).
+fn read_rows_int8(m: &MemoryRead, q: &Int8Read, isa: Isa, x: &mut [f32]) {
     let (d, k, p) = (m.d, m.k, isa.tile_rows());
     let mut bufs = TileBuffers {
         query: vec![QUERY_QUANT.zero_point; p * d.next_multiple_of(4)],
@@ -605,10 +602,7 @@ crate::simd::multiversion! {
         // The weighted sums onto the base, a block (or pair) of channels at a time: on the
         // registers where the run's channels are whole vectors, through the sums elsewhere.
         let (packed, _, multipliers) = q.weighted.pointwise_parts();
-        let mut scale = [1.0f32; kernel::MR];
-        if m.normalize_query {
-            scale = inv_norms;
-        }
+        let scale = if m.normalize_query { inv_norms } else { [1.0f32; kernel::MR] };
         for (blocks, c0, lanes) in block_runs(d, per) {
             let t = tile(&b.exps, k4, packed, blocks.clone());
             #[cfg(target_arch = "x86_64")]
@@ -938,7 +932,7 @@ mod tests {
                 m.quantize();
                 let got = m.forward(f.clone());
                 let mut want = f.data.clone();
-                read_rows_int8_on(&m, m.int8.as_ref().unwrap(), Isa::Portable, &mut want);
+                read_rows_int8(&m, m.int8.as_ref().unwrap(), Isa::Portable, &mut want);
                 let differing = crate::quant::tests::bits_differing(&got.data, &want);
                 assert_eq!(
                     differing,
