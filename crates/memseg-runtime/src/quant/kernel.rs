@@ -634,6 +634,7 @@ unsafe fn tile_lanes16_pair<V: Lanes16, const R: usize>(
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{Finish, Isa, RowJob, RowOut, Sums, Tile, TileEpilogue, row_body, tile_lanes16};
+    use crate::conv::Act;
     use crate::simd::Vector;
     use std::arch::x86_64::*;
 
@@ -711,6 +712,58 @@ mod x86 {
         }
     }
 
+    /// [`Finish`] with the activation (`ACT`: 0 none, 1 ReLU, 2 ReLU6) and the kind of
+    /// destination (`CODES`: u8 codes, else f32) fixed at compile time: the same values, with no
+    /// branch and no reload per vector. On the thin layers (reductions of 16 to 32) the
+    /// epilogue takes more instructions than the products.
+    pub(super) struct FinishAs<'a, const ACT: u8, const CODES: bool> {
+        fin: &'a Finish<'a>,
+        ptr: *mut u8,
+        pixel: usize,
+        quant: crate::quant::ActQuant,
+    }
+
+    impl<'a, const ACT: u8, const CODES: bool> FinishAs<'a, ACT, CODES> {
+        #[inline(always)]
+        pub(super) fn new(fin: &'a Finish<'a>) -> Self {
+            let (ptr, pixel, quant) = match fin.out {
+                RowOut::F32 { ptr, pixel } => (ptr.cast::<u8>(), pixel, crate::quant::ActQuant::from_range(0.0, 0.0)),
+                RowOut::Codes { ptr, pixel, quant } => (ptr, pixel, quant),
+            };
+            debug_assert_eq!(CODES, matches!(fin.out, RowOut::Codes { .. }), "the destination's kind");
+            Self { fin, ptr, pixel, quant }
+        }
+    }
+
+    impl<const ACT: u8, const CODES: bool> TileEpilogue for FinishAs<'_, ACT, CODES> {
+        #[inline(always)]
+        unsafe fn apply<S: SumVector>(&self, r: usize, ch: usize, sums: S) {
+            type F<S> = <S as SumVector>::Float;
+            let f = self.fin;
+            let act = match ACT {
+                0 => Act::None,
+                1 => Act::Relu,
+                _ => Act::Relu6,
+            };
+            // SAFETY: as for Finish's epilogue.
+            unsafe {
+                let v = sums.minus_as_float(f.offset.as_ptr().add(ch));
+                let v = F::<S>::mul(v, F::<S>::load(f.multiplier.as_ptr().add(ch)));
+                let y = F::<S>::add(v, F::<S>::load(f.bias.as_ptr().add(ch))).activate(act);
+                let at = (f.ox + r) * self.pixel + f.c0 + ch;
+                if CODES {
+                    y.store_codes(
+                        self.ptr.add(at),
+                        F::<S>::splat(self.quant.scale),
+                        F::<S>::splat(self.quant.zero_point as f32),
+                    );
+                } else {
+                    y.store(self.ptr.cast::<f32>().add(at));
+                }
+            }
+        }
+    }
+
     /// One path: `$row` (a row job) and `$dot` (a tile), compiled for `$features`, running
     /// `$tile` with the multiply-accumulate `madd(acc, four u8 in every lane, weights)` on
     /// `$sums` registers.
@@ -725,19 +778,33 @@ mod x86 {
                 // SAFETY: every tile of the row lies within the bounds run_row checked; a
                 // fused tile's channels lie inside the output (row_body's condition).
                 unsafe {
-                    row_body(
-                        job,
-                        out,
-                        ($isa, |t, acc| $dot(t, acc)),
-                        |d, s, q| {
-                            let done = crate::quant::quantize_run_vector::<Float>(d, s, q);
-                            super::quantize_scalar(&mut d[done..], &s[done..], q);
-                        },
-                        |t, f| {
-                            $tile(t, &mut |r, ch, sums: $sums| f.apply(r, ch, sums), $madd);
-                            true
-                        },
-                    )
+                    // One instantiation per activation and destination kind (FinishAs).
+                    macro_rules! row_as {
+                        ($act_code:literal, $codes:literal) => {
+                            row_body(
+                                job,
+                                out,
+                                ($isa, |t, acc| $dot(t, acc)),
+                                |d, s, q| {
+                                    let done = crate::quant::quantize_run_vector::<Float>(d, s, q);
+                                    super::quantize_scalar(&mut d[done..], &s[done..], q);
+                                },
+                                |t, f| {
+                                    let e = FinishAs::<$act_code, $codes>::new(f);
+                                    $tile(t, &mut |r, ch, sums: $sums| e.apply(r, ch, sums), $madd);
+                                    true
+                                },
+                            )
+                        };
+                    }
+                    match (job.act, matches!(out, RowOut::Codes { .. })) {
+                        (Act::None, false) => row_as!(0, false),
+                        (Act::Relu, false) => row_as!(1, false),
+                        (Act::Relu6, false) => row_as!(2, false),
+                        (Act::None, true) => row_as!(0, true),
+                        (Act::Relu, true) => row_as!(1, true),
+                        (Act::Relu6, true) => row_as!(2, true),
+                    }
                 };
             }
 
