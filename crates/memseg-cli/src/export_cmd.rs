@@ -184,7 +184,14 @@ fn onnx(a: OnnxArgs) -> Result<()> {
                 .find(|(k, _)| k == "model")
                 .map_or("", |(_, v)| v.as_str());
             let calibration = memseg_train::quantize::load(&path, name)?;
-            memseg_train::quantize::compile(&model, &calibration, &path, WinogradPolicy::Off)?
+            // Every calibrated layer, whatever this CPU's int8 path: the same graph everywhere.
+            memseg_train::quantize::compile_layers(
+                &model,
+                &calibration,
+                &path,
+                WinogradPolicy::Off,
+                memseg_runtime::Int8Layers::Calibrated,
+            )?
         }
         _ => FastModel::compile_with(&model, WinogradPolicy::Off),
     };

@@ -109,7 +109,12 @@ impl Exec for Native {
     }
 
     fn inverted_residual(&mut self, b: &InvertedResidual, x: Feat) -> Feat {
-        if b.runs_int8() {
+        if b.fuses_int8_on(&x) {
+            crate::profile::timed(
+                || format!("{} int8 fused", b.profile_label(&x)),
+                || b.forward_int8_fused(&x),
+            )
+        } else if b.runs_int8() {
             crate::profile::timed(|| format!("{} int8", b.profile_label(&x)), || b.forward_int8(&x))
         } else if b.fuses_on(&x) {
             crate::profile::timed(|| b.profile_label(&x), || b.forward_fused(&x))

@@ -14,7 +14,7 @@
 
 use crate::conv::{Conv, depthwise_row, gemm_bias_act};
 use crate::exec::Exec;
-use crate::quant::{CodeMap, Emit};
+use crate::quant::{CodeMap, Emit, RowOut};
 use crate::tensor::{Feat, SendPtr};
 
 pub(crate) struct InvertedResidual {
@@ -45,6 +45,8 @@ const SHORT_EXPAND: usize = 48;
 /// multiplying.
 const MIN_GEMM_ROWS: usize = 128;
 
+/// Bytes of u8 codes a thread keeps in the int8 fused block's window.
+const WINDOW_CODES: usize = 1 << 17;
 /// Where the fused bands' depthwise input rows come from.
 #[derive(Clone, Copy)]
 enum DwInput<'a> {
@@ -92,6 +94,44 @@ impl DwInput<'_> {
                 }
             }
         }
+    }
+}
+
+/// Rows of a map that one band's steps slide down: a step's rows are `lo..hi`, and the rows it
+/// shares with the previous step are moved to the start, not made again.
+struct Window<T> {
+    data: Vec<T>,
+    /// Elements a row.
+    row: usize,
+    /// The rows held, from the first.
+    rows: (usize, usize),
+}
+
+impl<T: Copy> Window<T> {
+    /// Room for `capacity` rows of `row` elements, each `value`.
+    fn new(capacity: usize, row: usize, value: T) -> Self {
+        Self {
+            data: vec![value; capacity * row],
+            row,
+            rows: (0, 0),
+        }
+    }
+
+    /// Rows `lo..hi` (`lo` at least the previous step's), those not held yet made by
+    /// `make(first, rows)` after those kept.
+    fn slide(&mut self, (lo, hi): (usize, usize), make: impl FnOnce(usize, &mut [T])) -> &[T] {
+        let ((have0, have1), row) = (self.rows, self.row);
+        let keep0 = lo.max(have0).min(have1);
+        if keep0 < have1 && keep0 > have0 {
+            self.data.copy_within((keep0 - have0) * row..(have1 - have0) * row, 0);
+        }
+        let first_new = lo.max(have1);
+        let (at, new) = (first_new - lo, hi.saturating_sub(first_new));
+        if new > 0 {
+            make(first_new, &mut self.data[at * row..(at + new) * row]);
+        }
+        self.rows = (lo, hi);
+        &self.data[..(hi - lo) * row]
     }
 }
 
@@ -179,27 +219,40 @@ impl InvertedResidual {
     fn fused_bands(&self, rows: DwInput, skip: Option<&Feat>) -> Feat {
         let (n, h, w) = rows.size();
         let (oh, ow) = self.depthwise.out_size(h, w);
+        self.in_bands((n, oh, ow), skip, |b, ys, out| {
+            self.band((rows, skip), b, ys, (oh, ow), out)
+        })
+    }
+
+    /// The block's `n` x `oh` x `ow` output, its rows in bands that `band(b, (y0, y1), out)`
+    /// writes into `out` (the whole output): one band per thread, each sliding its own window.
+    fn in_bands(
+        &self,
+        (n, oh, ow): (usize, usize, usize),
+        skip: Option<&Feat>,
+        band: impl Fn(usize, (usize, usize), *mut f32) + Sync,
+    ) -> Feat {
         let cout = self.project.cout;
         if self.residual {
             let x = skip.expect("the skip of an inverted residual");
             assert_eq!((oh, ow, cout), (x.h, x.w, x.c), "skip of an inverted residual");
         }
         // Bands of output rows, one per thread (each image whole when the batch has as many
-        // images as threads), each sliding its own window: a band boundary recomputes the few
-        // expanded rows two windows share, which costs more than an uneven finish would save
-        // (two bands per thread were 2-10% slower on MobileNetV2 at 688x512).
+        // images as threads): a band boundary recomputes the few expanded rows two windows
+        // share, which costs more than an uneven finish would save (two bands per thread were
+        // 2-10% slower on MobileNetV2 at 688x512).
         let threads = rayon::current_num_threads().max(1);
         let per_image = threads.div_ceil(n).clamp(1, oh.max(1));
-        let band = oh.div_ceil(per_image).max(1);
+        let rows = oh.div_ceil(per_image).max(1);
         let bands: Vec<(usize, usize, usize)> = (0..n)
-            .flat_map(|b| (0..oh).step_by(band).map(move |y0| (b, y0, (y0 + band).min(oh))))
+            .flat_map(|b| (0..oh).step_by(rows).map(move |y0| (b, y0, (y0 + rows).min(oh))))
             .collect();
         let mut out: Vec<f32> = Vec::with_capacity(n * oh * ow * cout);
         let out_ptr = SendPtr(out.as_mut_ptr());
         crate::pool::for_each(bands.len(), |i| {
             let (b, y0, y1) = bands[i];
             let o = &out_ptr;
-            self.band((rows, skip), b, (y0, y1), (oh, ow), o.0);
+            band(b, (y0, y1), o.0);
         });
         // SAFETY: the bands partition the output rows of every image, and each band wrote
         // every value of its rows.
@@ -232,16 +285,9 @@ impl InvertedResidual {
             (lo.clamp(0, h as isize) as usize, hi.clamp(0, h as isize) as usize)
         };
         let capacity = ((step - 1) * stride + span).min(h);
-        let mut window = vec![
-            0.0f32;
-            match rows {
-                DwInput::Map(_) => 0,
-                _ => capacity * row_floats,
-            }
-        ];
+        let in_window = !matches!(rows, DwInput::Map(_));
+        let mut window = Window::new(if in_window { capacity } else { 0 }, row_floats, 0.0f32);
         let mut depthwise = vec![0.0f32; step * ow * hidden];
-        // The expanded input rows the window holds, from its first row.
-        let (mut have0, mut have1) = (0usize, 0usize);
         let mut a = y0;
         while a < y1 {
             let c = (a + step).min(y1);
@@ -250,19 +296,7 @@ impl InvertedResidual {
                 DwInput::Map(x) => (&x.data[b * h * row_floats..(b + 1) * h * row_floats], 0),
                 _ => {
                     let (lo, hi) = needed(a, c);
-                    // Keep the rows still needed at the window's start; expand the new ones
-                    // after them.
-                    let keep0 = lo.max(have0).min(have1);
-                    if keep0 < have1 && keep0 > have0 {
-                        window.copy_within((keep0 - have0) * row_floats..(have1 - have0) * row_floats, 0);
-                    }
-                    let first_new = lo.max(have1);
-                    let (at, new) = (first_new - lo, hi.saturating_sub(first_new));
-                    if new > 0 {
-                        rows.fill(b, first_new, &mut window[at * row_floats..(at + new) * row_floats]);
-                    }
-                    (have0, have1) = (lo, hi);
-                    (&window[..], lo)
+                    (window.slide((lo, hi), |first, dst| rows.fill(b, first, dst)), lo)
                 }
             };
             let dws = &mut depthwise[..(c - a) * ow * hidden];
@@ -296,9 +330,15 @@ impl InvertedResidual {
             );
             std::slice::from_raw_parts_mut(out.add(first * cout), pixels * cout)
         };
+        self.add_skip(dst, skip, first);
+    }
+
+    /// Adds the skip (where the block has one) to `dst`, the output from pixel `first` on.
+    fn add_skip(&self, dst: &mut [f32], skip: Option<&Feat>, first: usize) {
         if self.residual {
             let skip = skip.expect("the skip of an inverted residual");
-            let skip = &skip.data[first * cout..(first + pixels) * cout];
+            let at = first * self.project.cout;
+            let skip = &skip.data[at..at + dst.len()];
             for (v, s) in dst.iter_mut().zip(skip) {
                 *v += s;
             }
@@ -422,6 +462,127 @@ impl InvertedResidual {
         y
     }
 
+    /// Whether the int8 block runs fused ([`InvertedResidual::forward_int8_fused`]): its 1x1
+    /// layers are plain GEMMs on code rows, and, as for the f32 block ([`FUSE_MIN_FLOATS`]),
+    /// its expanded map is large or its expand layer thin. On MobileNetV2 at 688x512 (2-core
+    /// AMD EPYC, VNNI) fusing the 1/16 map's blocks too (960 channels, 1.3 M codes) made no
+    /// measurable difference.
+    pub(crate) fn fuses_int8_on(&self, x: &Feat) -> bool {
+        let pad = self.input_padding;
+        self.runs_int8()
+            && self.expand.as_ref().is_some_and(|e| {
+                e.k == 1
+                    && e.stride == 1
+                    && e.pad == 0
+                    && (e.cin <= SHORT_EXPAND || x.n * (x.h + 2 * pad) * (x.w + 2 * pad) * e.cout >= FUSE_MIN_FLOATS)
+            })
+            && self.project.k == 1
+            && self.project.stride == 1
+            && self.project.pad == 0
+    }
+
+    /// The int8 block ([`InvertedResidual::forward_int8`]) in bands, as the f32 block fuses
+    /// ([`InvertedResidual::forward_fused`]): each band quantises the input rows its step needs,
+    /// expands them into a window of u8 codes (with the depthwise layer's zero-point padding),
+    /// runs the int8 depthwise layer on the window into codes and projects those into the
+    /// output. Neither expanded map goes through memory. The same kernels on the same bytes as
+    /// [`InvertedResidual::forward_int8`]: the same values, bit for bit.
+    pub(crate) fn forward_int8_fused(&self, x: &Feat) -> Feat {
+        assert!(self.runs_int8(), "an int8 fused block needs int8 layers");
+        let padded = (self.input_padding > 0).then(|| x.padded(self.input_padding));
+        let src = padded.as_ref().unwrap_or(x);
+        let dw = &self.depthwise;
+        let (oh, ow) = dw.out_size(src.h, src.w);
+        self.in_bands((src.n, oh, ow), Some(x), |b, ys, out| {
+            self.band_int8((src, x), b, ys, (oh, ow), out)
+        })
+    }
+
+    /// Output rows `y0..y1` of image `b` of [`InvertedResidual::forward_int8_fused`] into `out`
+    /// (the whole output), from the (padded) block input `src` and the block's own input `skip`.
+    fn band_int8(
+        &self,
+        (src, skip): (&Feat, &Feat),
+        b: usize,
+        (y0, y1): (usize, usize),
+        (oh, ow): (usize, usize),
+        out: *mut f32,
+    ) {
+        let (expand, dw, project) = (
+            self.expand.as_ref().expect("an int8 block's expand"),
+            &self.depthwise,
+            &self.project,
+        );
+        fn int8(c: &Conv) -> &crate::quant::Int8Conv {
+            c.int8.as_deref().expect("an int8 block's layers are int8")
+        }
+        let (qe, qd, qp) = (int8(expand), int8(dw), int8(project));
+        let (cin, hidden, cout) = (expand.cin, dw.cout, project.cout);
+        let (cin4, c4) = (cin.next_multiple_of(4), hidden.next_multiple_of(4));
+        // The depthwise input as a padded code map: rows of wp pixels, `pad` of them (and
+        // `pad` whole rows above and below the image) the zero point.
+        let (pad, stride, span) = (dw.pad, dw.stride, dw.dilation * (dw.k - 1) + 1);
+        let (h, w) = (src.h, src.w);
+        let wp = w + 2 * pad;
+        let row_bytes = wp * c4;
+        let by_cache = (WINDOW_CODES / row_bytes.max(1)).saturating_sub(span) / stride + 1;
+        let step = by_cache.min(y1 - y0).max(1);
+        let zero = qd.input.zero_point;
+        let mut window = Window::new((step - 1) * stride + span, row_bytes, zero);
+        let mut input_codes = vec![qe.input.zero_point; w * cin4];
+        let mut depthwise = vec![qp.input.zero_point; step * ow * c4];
+        let taps = crate::quant::depthwise_tap_offsets(dw, wp, c4);
+        let mut expand_row = |y: usize, row: &mut [u8]| {
+            if y < pad || y >= pad + h {
+                row.fill(zero);
+                return;
+            }
+            let at = (b * h + y - pad) * w * cin;
+            crate::quant::quantize_pixels(&mut input_codes, &src.data[at..at + w * cin], cin, qe.input);
+            row[..pad * c4].fill(zero);
+            row[(pad + w) * c4..].fill(zero);
+            let to = RowOut::Codes {
+                ptr: row[pad * c4..].as_mut_ptr(),
+                pixel: c4,
+                quant: qd.input,
+            };
+            // SAFETY: the row holds w pixels of c4 bytes after its padding, this band's alone.
+            unsafe { qe.pointwise_pixels(expand, &input_codes, cin4, to) };
+        };
+        let mut a = y0;
+        while a < y1 {
+            let c = (a + step).min(y1);
+            // Padded rows a·stride.. of the depthwise input are those output rows a..c read.
+            let lo = a * stride;
+            let rows = window.slide((lo, (c - 1) * stride + span), |first, dst| {
+                for (r, row) in dst.chunks_exact_mut(row_bytes).enumerate() {
+                    expand_row(first + r, row);
+                }
+            });
+            let codes = &mut depthwise[..(c - a) * ow * c4];
+            for (r, dst) in codes.chunks_exact_mut(ow * c4).enumerate() {
+                let first = ((a + r) * stride - lo) * row_bytes;
+                let to = RowOut::Codes {
+                    ptr: dst.as_mut_ptr(),
+                    pixel: c4,
+                    quant: qp.input,
+                };
+                // SAFETY: the row's ow pixels of c4 bytes are `dst`.
+                unsafe { qd.depthwise_row(dw, (&rows[first..], wp, c4), &taps, to) };
+            }
+            let first = (b * oh + a) * ow;
+            // SAFETY: rows a..c of image b are this band's alone (see `in_bands`); the
+            // projection writes all their pixels x cout values.
+            let dst = unsafe {
+                let ptr = out.add(first * cout);
+                qp.pointwise_pixels(project, codes, c4, RowOut::F32 { ptr, pixel: cout });
+                std::slice::from_raw_parts_mut(ptr, (c - a) * ow * cout)
+            };
+            self.add_skip(dst, Some(skip), first);
+            a = c;
+        }
+    }
+
     /// The block's name in the runtime profile (`MEMSEG_RUNTIME_PROFILE`).
     pub(crate) fn profile_label(&self, x: &Feat) -> String {
         self.label_at((x.h, x.w, x.c))
@@ -499,6 +660,28 @@ mod tests {
             residual: stride == 1 && cin == cout,
             input_padding: if official { dilation } else { 0 },
         }
+    }
+
+    /// A block as [`block`] builds it (expansion 6), its three layers quantised with the input
+    /// ranges they see on an `n` x `h` x `w` input.
+    fn int8_block(
+        (cin, cout): (usize, usize),
+        (stride, dilation): (usize, usize),
+        official: bool,
+        (n, h, w): (usize, usize, usize),
+    ) -> InvertedResidual {
+        use crate::quant::{ActQuant, Recorder};
+        let mut b = block((cin, 6, cout), (stride, dilation), 5 + cin as u64, official);
+        let x = Feat::new(n, h, w, cin, lcg(n * h * w * cin, 13).iter().map(|v| 4.0 * v).collect());
+        let mut rec = Recorder::default();
+        b.forward_ops(&mut rec, x);
+        assert!(!b.runs_int8());
+        for c in [b.expand.as_mut().unwrap(), &mut b.depthwise, &mut b.project] {
+            let (lo, hi) = rec.ranges[&(&*c as *const Conv as usize)];
+            c.quantize(ActQuant::from_range(lo, hi), false);
+        }
+        assert!(b.runs_int8());
+        b
     }
 
     /// The fused pass, and where there is an expand layer the split one, against the three
@@ -601,7 +784,6 @@ mod tests {
     /// bit for bit: strides, dilations, both variants, a batch of 2, and the skip.
     #[test]
     fn int8_block_is_the_int8_operators() {
-        use crate::quant::{ActQuant, Recorder};
         for &(cin, cout, stride, dilation, n, h, w, official) in &[
             (64, 64, 1, 1, 1, 9, 11, false),
             (64, 96, 2, 1, 2, 10, 13, false),
@@ -610,20 +792,43 @@ mod tests {
             (80, 48, 1, 2, 2, 6, 8, true),
         ] {
             let case = format!("{cin}->{cout} s{stride} d{dilation} {n}x{h}x{w} official {official}");
-            let mut b = block((cin, 6, cout), (stride, dilation), 5 + cin as u64, official);
+            let b = int8_block((cin, cout), (stride, dilation), official, (n, h, w));
             let x = Feat::new(n, h, w, cin, lcg(n * h * w * cin, 13).iter().map(|v| 4.0 * v).collect());
-            let mut rec = Recorder::default();
-            b.forward_ops(&mut rec, x.clone());
-            assert!(!b.runs_int8());
-            for c in [b.expand.as_mut().unwrap(), &mut b.depthwise, &mut b.project] {
-                let (lo, hi) = rec.ranges[&(&*c as *const Conv as usize)];
-                c.quantize(ActQuant::from_range(lo, hi), false);
-            }
-            assert!(b.runs_int8(), "{case}");
             let want = b.forward_ops(&mut Native, x.clone());
             let got = b.forward_int8(&x);
             assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c), "{case}");
             let differing = crate::quant::tests::bits_differing(&got.data, &want.data);
+            assert_eq!(differing, 0, "{case}: {differing} of {} values differ", got.data.len());
+            assert!(got.data.iter().any(|&v| v != 0.0), "{case}");
+        }
+    }
+
+    /// The int8 block in bands gives the int8 operators' values bit for bit: the thin blocks of
+    /// the large maps and a wide one, strides, dilations, both variants, batches of 1 to 3, narrow
+    /// maps whose window holds one step and tall ones that slide over many, the skip.
+    #[test]
+    fn int8_fused_block_is_the_int8_block() {
+        use crate::quant::tests::bits_differing;
+        for &(cin, cout, stride, dilation, n, h, w, official) in &[
+            (16, 24, 2, 1, 1, 37, 29, false),
+            (24, 24, 1, 1, 2, 40, 33, false),
+            (24, 32, 2, 1, 1, 9, 8, false),
+            (32, 32, 1, 2, 3, 11, 13, false),
+            (64, 64, 1, 4, 1, 21, 17, false),
+            (16, 16, 1, 1, 1, 300, 40, false),
+            (17, 20, 1, 1, 2, 19, 23, false),
+            (16, 16, 1, 1, 1, 37, 29, true),
+            (24, 32, 2, 1, 2, 36, 30, true),
+            (32, 32, 1, 2, 1, 11, 13, true),
+            (20, 20, 2, 1, 1, 1, 1, false),
+        ] {
+            let case = format!("{cin}->{cout} s{stride} d{dilation} {n}x{h}x{w} official {official}");
+            let b = int8_block((cin, cout), (stride, dilation), official, (n, h, w));
+            let x = Feat::new(n, h, w, cin, lcg(n * h * w * cin, 17).iter().map(|v| 4.0 * v).collect());
+            let want = b.forward_int8(&x);
+            let got = b.forward_int8_fused(&x);
+            assert_eq!((got.n, got.h, got.w, got.c), (want.n, want.h, want.w, want.c), "{case}");
+            let differing = bits_differing(&got.data, &want.data);
             assert_eq!(differing, 0, "{case}: {differing} of {} values differ", got.data.len());
             assert!(got.data.iter().any(|&v| v != 0.0), "{case}");
         }

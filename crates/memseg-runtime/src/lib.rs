@@ -17,5 +17,5 @@ pub mod tensor;
 pub mod winograd;
 
 pub use conv::WinogradPolicy;
-pub use model::FastModel;
+pub use model::{FastModel, Int8Layers};
 pub use tensor::Feat;

@@ -428,49 +428,53 @@ impl FastModel {
             self.run_decoder_logits(&mut rec, x);
             count += 1;
         }
-        let stay_f32 = self.fused_block_convs();
-        let depthwise = self.int8_depthwise_convs();
+        let in_blocks = self.block_convs_int8();
         let ranges = self
             .convs_mut()
             .into_iter()
             .map(|c| {
                 let key = &*c as *const Conv as usize;
-                let quantize = (quant::quantizable(c) && !stay_f32.contains(&key)) || depthwise.contains(&key);
+                let quantize = in_blocks.get(&key).copied().unwrap_or_else(|| quant::quantizable(c));
                 rec.ranges.get(&key).copied().filter(|_| quantize)
             })
             .collect();
         Calibration { ranges, images: count }
     }
 
-    /// The convolutions (by address) of the MobileNetV2 blocks that stay f32 in an int8 network:
-    /// those whose expand layer's reduction is below [`quant::MIN_REDUCTION`] (or that have
-    /// none). They are the thin blocks on the large maps, which run fused
-    /// ([`InvertedResidual::forward_fused`]) only while both 1x1 layers are f32.
-    fn fused_block_convs(&mut self) -> std::collections::HashSet<usize> {
-        let mut keep = std::collections::HashSet::new();
+    /// Whether each convolution (by address) of the MobileNetV2 blocks runs in int8 in an int8
+    /// network: all three layers of the blocks [`int8_block`] takes, so that they pass u8 codes
+    /// from layer to layer ([`InvertedResidual::forward_int8`], fused on the large maps), and
+    /// none of the others' (the first block, fused with the stem in f32).
+    fn block_convs_int8(&self) -> std::collections::HashMap<usize, bool> {
+        let mut int8 = std::collections::HashMap::new();
         if let FastEncoder::MobileNetV2 { blocks, .. } = &self.encoder {
             for b in blocks {
-                if b.expand.as_ref().is_none_or(|e| !quant::quantizable(e)) {
-                    keep.extend(b.expand.iter().chain([&b.project]).map(|c| c as *const Conv as usize));
-                }
-            }
-        }
-        keep
-    }
-
-    /// The depthwise convolutions (by address) that an int8 network runs in int8: those of the
-    /// MobileNetV2 blocks whose expand and project layers are int8, so that the block passes
-    /// u8 codes from layer to layer ([`InvertedResidual::forward_int8`]).
-    fn int8_depthwise_convs(&self) -> std::collections::HashSet<usize> {
-        let mut int8 = std::collections::HashSet::new();
-        if let FastEncoder::MobileNetV2 { blocks, .. } = &self.encoder {
-            for b in blocks {
-                if b.expand.as_ref().is_some_and(quant::quantizable) && quant::quantizable(&b.project) {
-                    int8.insert(&b.depthwise as *const Conv as usize);
-                }
+                let layers = b.expand.iter().chain([&b.depthwise, &b.project]);
+                int8.extend(layers.map(|c| (c as *const Conv as usize, int8_block(b))));
             }
         }
         int8
+    }
+
+    /// The convolutions (by address) of the MobileNetV2 blocks that run in int8 only on the
+    /// paths where that pays ([`quant::Isa::thin_blocks_pay`]): those whose expand layer is
+    /// below [`quant::MIN_REDUCTION`].
+    fn thin_block_convs(&self) -> std::collections::HashSet<usize> {
+        let mut thin = std::collections::HashSet::new();
+        if let FastEncoder::MobileNetV2 { blocks, .. } = &self.encoder {
+            for b in blocks
+                .iter()
+                .filter(|b| int8_block(b) && b.expand.as_ref().is_some_and(|e| !quant::quantizable(e)))
+            {
+                thin.extend(
+                    b.expand
+                        .iter()
+                        .chain([&b.depthwise, &b.project])
+                        .map(|c| c as *const Conv as usize),
+                );
+            }
+        }
+        thin
     }
 
     /// Switches every convolution with a range in `calibration` to int8, and the memory read
@@ -480,11 +484,29 @@ impl FastModel {
     /// [`WinogradPolicy::F2`] and [`WinogradPolicy::F4`] the stride-1 3x3 ones wide enough as
     /// int8 Winograd F(2x2) (the same outputs, bit for bit), and [`WinogradPolicy::Auto`] does
     /// so only where the int8 kernels' path makes it pay ([`quant::Isa::winograd_pays`]).
+    /// The layers switched are those whose int8 form pays on this CPU ([`Int8Layers::Paying`]).
     pub fn apply_calibration(&mut self, calibration: &Calibration, winograd: WinogradPolicy) -> Result<(), String> {
+        self.apply_calibration_to(calibration, winograd, Int8Layers::Paying)
+    }
+
+    /// [`Self::apply_calibration`] on the layers `layers` names.
+    pub fn apply_calibration_to(
+        &mut self,
+        calibration: &Calibration,
+        winograd: WinogradPolicy,
+        layers: Int8Layers,
+    ) -> Result<(), String> {
         let int8_winograd = match winograd {
             WinogradPolicy::Off => false,
             WinogradPolicy::F2 | WinogradPolicy::F4 => true,
             WinogradPolicy::Auto => quant::Isa::in_use().winograd_pays(),
+        };
+        // The thin blocks stay f32 where their int8 form does not pay (their ranges are kept in
+        // the calibration, so that a file serves every CPU).
+        let thin = if layers == Int8Layers::Calibrated || quant::Isa::in_use().thin_blocks_pay() {
+            std::collections::HashSet::new()
+        } else {
+            self.thin_block_convs()
         };
         let mut convs = self.convs_mut();
         if convs.len() != calibration.ranges.len() {
@@ -496,7 +518,10 @@ impl FastModel {
         }
         for (i, (c, r)) in convs.iter_mut().zip(&calibration.ranges).enumerate() {
             let Some((lo, hi)) = *r else { continue };
-            if !(quant::quantizable(c) || c.depthwise) || c.winograd.is_some() {
+            if thin.contains(&(&**c as *const Conv as usize)) {
+                continue;
+            }
+            if !(quant::int8_capable(c) || c.depthwise) || c.winograd.is_some() {
                 return Err(format!("convolution {i} has a range but cannot be quantised"));
             }
             if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
@@ -519,8 +544,18 @@ impl FastModel {
         calibration: &Calibration,
         winograd: WinogradPolicy,
     ) -> Result<Self, String> {
+        Self::compile_int8_to(model, calibration, winograd, Int8Layers::Paying)
+    }
+
+    /// [`Self::compile_int8`] with the layers `layers` names in int8.
+    pub fn compile_int8_to(
+        model: &Segmentor,
+        calibration: &Calibration,
+        winograd: WinogradPolicy,
+        layers: Int8Layers,
+    ) -> Result<Self, String> {
         let mut m = Self::compile_with(model, WinogradPolicy::Off);
-        m.apply_calibration(calibration, winograd)?;
+        m.apply_calibration_to(calibration, winograd, layers)?;
         Ok(m)
     }
 
@@ -810,4 +845,65 @@ fn hrnet_forward<E: Exec>(e: &mut E, h: &FastHrNet, x: &E::T) -> E::T {
         })
         .collect();
     e.concat(&ups)
+}
+
+/// Whether a MobileNetV2 block runs in int8 in an int8 network: it has an expand layer that
+/// can ([`quant::int8_capable`]: the thin ones of the large maps run fused on codes) and a
+/// projection wide enough.
+fn int8_block(b: &InvertedResidual) -> bool {
+    b.expand.as_ref().is_some_and(quant::int8_capable) && quant::quantizable(&b.project)
+}
+
+/// Which of a calibration's layers [`FastModel::apply_calibration_to`] switches to int8.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Int8Layers {
+    /// Those whose int8 form pays on this CPU's int8 path: MobileNetV2's thin blocks only where
+    /// it has VNNI ([`quant::Isa::thin_blocks_pay`]). What the int8 engine runs.
+    Paying,
+    /// Every layer the calibration has a range for, on every CPU: what the QDQ export writes.
+    Calibrated,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Device;
+    use memseg_models::formula::fill_by_formula;
+    use memseg_models::{BuildOptions, lookup};
+
+    /// An int8 MobileNetV2 runs its thin blocks (expand layers of [`quant::MIN_FUSED_EXPAND`]
+    /// to [`quant::MIN_REDUCTION`] inputs) in int8 exactly where the int8 path says they pay,
+    /// and with [`Int8Layers::Calibrated`] everywhere; the other blocks' layers whatever the
+    /// path. With the other lib tests this runs again on the AVX2 and SSE2 paths (qemu), where
+    /// the thin blocks stay f32.
+    #[test]
+    fn thin_blocks_follow_the_int8_path() {
+        let (spec, _) = lookup("mobilenetv2-os16-upsampling").unwrap();
+        let model = fill_by_formula(Segmentor::new(spec, &BuildOptions::new(5), &Device::flex()));
+        let x = Feat::new(
+            1,
+            19,
+            23,
+            3,
+            (0..19 * 23 * 3).map(|i| (i as f32 * 0.37).sin()).collect(),
+        );
+        let calibration = FastModel::compile_with(&model, WinogradPolicy::Off).calibrate([&x]);
+        let pays = quant::Isa::in_use().thin_blocks_pay();
+        for layers in [Int8Layers::Paying, Int8Layers::Calibrated] {
+            let q = FastModel::compile_int8_to(&model, &calibration, WinogradPolicy::Off, layers).unwrap();
+            let FastEncoder::MobileNetV2 { blocks, .. } = &q.encoder else {
+                panic!("a MobileNetV2 encoder")
+            };
+            let want_thin = layers == Int8Layers::Calibrated || pays;
+            let mut thin = 0;
+            for b in blocks.iter().filter(|b| b.expand.is_some()) {
+                let expand = b.expand.as_ref().unwrap();
+                let want = expand.cin >= quant::MIN_REDUCTION || want_thin;
+                thin += usize::from(expand.cin < quant::MIN_REDUCTION);
+                assert_eq!(b.runs_int8(), want, "{layers:?}, {} inputs", expand.cin);
+            }
+            assert_eq!(thin, 6, "MobileNetV2's thin blocks");
+            assert!(q.logits(&x).data.iter().all(|v| v.is_finite()));
+        }
+    }
 }

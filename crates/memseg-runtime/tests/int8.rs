@@ -8,7 +8,8 @@ use memseg_models::registry::all_names;
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_nn::compare::agreement;
 use memseg_runtime::onnx::{OnnxOptions, OnnxOutput};
-use memseg_runtime::{FastModel, Feat, WinogradPolicy};
+use memseg_runtime::quant::Isa;
+use memseg_runtime::{FastModel, Feat, Int8Layers, WinogradPolicy};
 use tract_onnx::prelude::*;
 
 /// Largest relative difference of the int8 logits from the f32 ones, per tensor.
@@ -113,6 +114,45 @@ fn depthwise_layers_without_ranges_stay_f32() {
     );
 }
 
+/// MobileNetV2's thin blocks (expand layers of 16 to 63 inputs) run in int8 where the int8
+/// path has VNNI ([`Int8Layers::Paying`]) and, for [`Int8Layers::Calibrated`] (the QDQ
+/// export's), on every CPU: then their logits stay within quantisation error of f32's and the
+/// masks agree.
+#[test]
+fn thin_blocks_are_int8_where_it_pays() {
+    let (h, w) = (33, 45);
+    let m = model("mobilenetv2-os16-upsampling-mem");
+    let f32 = FastModel::compile_with(&m, WinogradPolicy::Off);
+    let calibration =
+        FastModel::compile_with(&m, WinogradPolicy::Off).calibrate([&input(1, h, w, 1.0), &input(1, h, w, 2.0)]);
+    let x = input(1, h, w, 0.2);
+    let want: Vec<f64> = f32.logits(&x).data.iter().map(|&v| v as f64).collect();
+    let pays = Isa::in_use().thin_blocks_pay();
+    eprintln!("int8 path {}: thin blocks in int8 {pays}", Isa::in_use());
+    for layers in [Int8Layers::Paying, Int8Layers::Calibrated] {
+        let mut q = FastModel::compile_int8_to(&m, &calibration, WinogradPolicy::Off, layers).unwrap();
+        // The thin expand layers: 1x1, six times as many outputs as inputs, 16 to 63 of those.
+        let thin: Vec<bool> = q
+            .convs_mut()
+            .iter()
+            .filter(|c| c.k == 1 && !c.depthwise && (16..64).contains(&c.cin) && c.cout == 6 * c.cin)
+            .map(|c| c.int8.is_some())
+            .collect();
+        assert_eq!(thin.len(), 6, "MobileNetV2's thin expand layers");
+        let int8 = layers == Int8Layers::Calibrated || pays;
+        assert!(thin.iter().all(|&q| q == int8), "{layers:?}: {thin:?}");
+        let a = agreement(&q.logits(&x).data, &want);
+        let (m32, m8) = (f32.predict(&x), q.predict(&x));
+        let same = m32.iter().zip(&m8).filter(|(a, b)| a == b).count() as f64 / m32.len() as f64;
+        eprintln!(
+            "{layers:?}: int8 logits against f32 {a:?}, masks equal on {:.2}%",
+            100.0 * same
+        );
+        assert!(a.relative < TOL, "{layers:?}: {a:?}");
+        assert!(same >= 0.99, "{layers:?}: masks equal on only {same}");
+    }
+}
+
 #[test]
 fn calibration_that_does_not_fit_is_refused() {
     let (_, q, _) = pair("mobilenetv2-os16-upsampling", (32, 32));
@@ -132,7 +172,12 @@ fn calibration_that_does_not_fit_is_refused() {
 fn qdq_export_runs_in_tract_as_the_int8_runtime_computes() {
     let (h, w) = (40, 56);
     for name in ["mobilenetv2-os16-upsampling-mem", "resnet18-os16-deeplabv3-mem"] {
-        let (f32, q, _) = pair(name, (h, w));
+        // The layers the export takes (`memseg export onnx --int8`): every calibrated one.
+        let m = model(name);
+        let f32 = FastModel::compile_with(&m, WinogradPolicy::Off);
+        let calibration =
+            FastModel::compile_with(&m, WinogradPolicy::Off).calibrate([&input(1, h, w, 1.0), &input(1, h, w, 2.0)]);
+        let q = FastModel::compile_int8_to(&m, &calibration, WinogradPolicy::Off, Int8Layers::Calibrated).unwrap();
         let options = OnnxOptions {
             size: Some((h, w)),
             batch: Some(1),

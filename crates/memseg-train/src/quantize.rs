@@ -12,7 +12,7 @@ use burn::tensor::Device;
 use memseg_data::dataset::SegDataset;
 use memseg_models::Segmentor;
 use memseg_runtime::quant::Calibration;
-use memseg_runtime::{FastModel, Feat, WinogradPolicy};
+use memseg_runtime::{FastModel, Feat, Int8Layers, WinogradPolicy};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -125,7 +125,19 @@ pub fn compile(
     path: &Path,
     winograd: WinogradPolicy,
 ) -> Result<FastModel> {
-    FastModel::compile_int8(model, calibration, winograd).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    compile_layers(model, calibration, path, winograd, Int8Layers::Paying)
+}
+
+/// [`compile`] with the layers `layers` names in int8 ([`FastModel::apply_calibration_to`]).
+pub fn compile_layers(
+    model: &Segmentor,
+    calibration: &Calibration,
+    path: &Path,
+    winograd: WinogradPolicy,
+    layers: Int8Layers,
+) -> Result<FastModel> {
+    FastModel::compile_int8_to(model, calibration, winograd, layers)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
 /// The int8 engine beside the f32 one on the same frames: both confusion matrices, and how

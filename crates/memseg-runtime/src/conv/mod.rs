@@ -276,7 +276,7 @@ impl Conv {
     /// models are compiled with [`WinogradPolicy::Off`].
     pub fn quantize(&mut self, input: ActQuant, winograd: bool) {
         assert!(
-            (self.depthwise || crate::quant::quantizable(self)) && self.winograd.is_none(),
+            (self.depthwise || crate::quant::int8_capable(self)) && self.winograd.is_none(),
             "only depthwise and dense non-Winograd convolutions are quantised"
         );
         let taps = self.k * self.k;

@@ -54,30 +54,58 @@ impl DepthwiseWeights {
 
     /// `conv`'s output rows on `input` into `rows` (every pixel and channel of them).
     pub(crate) fn forward(&self, conv: &Conv, int8: &Int8Conv, input: &CodeMap, rows: OutRows) {
-        let (k, d, stride, c) = (conv.k, conv.dilation, conv.stride, conv.cout);
-        assert_eq!(self.q.len(), k * k * c, "int8 depthwise weights");
-        assert!(input.pad == conv.pad && input.c == c, "int8 depthwise input");
+        assert!(input.pad == conv.pad && input.c == conv.cout, "int8 depthwise input");
         let (hp, wp, c4) = (input.hp(), input.wp(), input.c4);
-        let (oh, ow) = conv.out_size(input.h, input.w);
-        let taps: Vec<usize> = (0..k * k).map(|t| ((t / k) * d * wp + (t % k) * d) * c4).collect();
+        let (oh, _) = conv.out_size(input.h, input.w);
+        let taps = tap_offsets(conv, wp, c4);
         crate::pool::for_each(input.n * oh, |row| {
             let (b, oy) = (row / oh, row % oh);
-            let job = Row {
-                src: &input.data[(b * hp + oy * stride) * wp * c4..(b + 1) * hp * wp * c4],
-                taps: &taps,
-                pixel_step: stride * c4,
-                ow,
-                c,
-                weights: &self.q,
-                offset: &self.offset,
-                multiplier: &int8.multiplier,
-                bias: &conv.bias,
-                act: conv.act,
-            };
+            let src = &input.data[(b * hp + oy * conv.stride) * wp * c4..(b + 1) * hp * wp * c4];
             // SAFETY: row oy of image b lies inside the output, and this task alone writes it.
-            unsafe { run_row(&job, rows.at(b, oy, 0)) };
+            unsafe { self.row(conv, int8, (src, wp, c4), &taps, rows.at(b, oy, 0)) };
         });
     }
+
+    /// One output row of `conv` into `out`, from `src`: the padded input (rows of `wp` pixels
+    /// of `c4` bytes, the padding holding the zero point) from the row's first tap row on;
+    /// `taps` are [`tap_offsets`]`(conv, wp, c4)`.
+    ///
+    /// # Safety
+    /// `out` holds the row's pixels of `conv.cout` channels, and nothing else accesses them.
+    pub(crate) unsafe fn row(
+        &self,
+        conv: &Conv,
+        int8: &Int8Conv,
+        (src, wp, c4): (&[u8], usize, usize),
+        taps: &[usize],
+        out: RowOut,
+    ) {
+        let (k, stride, c) = (conv.k, conv.stride, conv.cout);
+        assert_eq!(self.q.len(), k * k * c, "int8 depthwise weights");
+        assert!(c4 >= c && taps.len() == k * k, "int8 depthwise row layout");
+        let span = conv.dilation * (k - 1) + 1;
+        let job = Row {
+            src,
+            taps,
+            pixel_step: stride * c4,
+            ow: (wp - span) / stride + 1,
+            c,
+            weights: &self.q,
+            offset: &self.offset,
+            multiplier: &int8.multiplier,
+            bias: &conv.bias,
+            act: conv.act,
+        };
+        // SAFETY: the caller's contract; `run_row` checks the reads.
+        unsafe { run_row(&job, out) };
+    }
+}
+
+/// The byte offsets of `conv`'s taps from an output pixel's first input byte, on a padded input
+/// of `wp` pixels a row and `c4` bytes a pixel.
+pub(crate) fn tap_offsets(conv: &Conv, wp: usize, c4: usize) -> Vec<usize> {
+    let (k, d) = (conv.k, conv.dilation);
+    (0..k * k).map(|t| ((t / k) * d * wp + (t % k) * d) * c4).collect()
 }
 
 /// One output row: pixel `x` reads tap `t` at `src[x · pixel_step + taps[t]..]`.

@@ -114,6 +114,17 @@ impl Isa {
         matches!(self, Isa::Portable | Isa::Avx2)
     }
 
+    /// Whether MobileNetV2's thin blocks (expand layers of [`super::MIN_FUSED_EXPAND`] to
+    /// [`super::MIN_REDUCTION`] inputs) run in int8 on this path. Their epilogues take as many
+    /// instructions as their products; VNNI's one-instruction multiply-accumulate leaves room
+    /// for them. On a 2-core AMD EPYC (Zen 5), MobileNetV2-Upsampling at 688x512 with those
+    /// blocks int8 took 0.84-0.91x the time with them f32 on AVX-512 VNNI, 0.98-1.08x on
+    /// AVX-VNNI, 0.95-1.10x on AVX-512BW and 1.09-1.12x on AVX2 (its f32 layers running AVX-512
+    /// in every case; on a CPU whose widest path is AVX-VNNI they run 256-bit too).
+    pub fn thin_blocks_pay(self) -> bool {
+        matches!(self, Isa::AvxVnni | Isa::Avx512Vnni)
+    }
+
     /// Every path this CPU runs: the tests check each against the integer definition.
     #[cfg(test)]
     pub(crate) fn available() -> Vec<Isa> {

@@ -18,7 +18,9 @@ pub use isa::Isa;
 use crate::conv::Conv;
 use crate::tensor::Feat;
 use depthwise::DepthwiseWeights;
-use kernel::{NR, PackedWeights, RowJob, RowOut, Tap, Taps};
+pub(crate) use depthwise::tap_offsets as depthwise_tap_offsets;
+pub(crate) use kernel::RowOut;
+use kernel::{NR, PackedWeights, RowJob, Tap, Taps};
 pub(crate) use winograd::Int8Winograd;
 use winograd::{Epilogue, QuantizedMap};
 
@@ -61,7 +63,7 @@ impl ActQuant {
 /// each `dst` pixel is left as it is). Where `c` is a multiple of four the pixels are contiguous
 /// on both sides and the whole run takes the vector path; otherwise (the 3-channel stems) the
 /// run is quantised contiguously first and then spread into the wider pixels.
-fn quantize_pixels(dst: &mut [u8], src: &[f32], c: usize, q: ActQuant) {
+pub(crate) fn quantize_pixels(dst: &mut [u8], src: &[f32], c: usize, q: ActQuant) {
     let c4 = c.next_multiple_of(4);
     if c == c4 {
         let n = src.len().min(dst.len());
@@ -422,6 +424,56 @@ impl Int8Conv {
         (packed, &self.tap_offsets, &self.multiplier)
     }
 
+    /// The 1x1 layer `conv` (stride 1, no padding) on the pixels of `codes` (`c4` bytes each, in
+    /// this layer's input quantisation) into `out`, pixel for pixel: the direct kernel's values.
+    ///
+    /// # Safety
+    /// `out` holds that many pixels of `conv.cout` channels, and nothing else accesses them.
+    pub(crate) unsafe fn pointwise_pixels(&self, conv: &Conv, codes: &[u8], c4: usize, out: RowOut) {
+        assert!(
+            conv.k == 1 && conv.stride == 1 && conv.pad == 0 && !conv.depthwise,
+            "int8 pointwise pixels need a 1x1 layer"
+        );
+        let (packed, offset, multiplier) = self.pointwise_parts();
+        assert!(
+            c4 >= packed.groups * 4 && codes.len().is_multiple_of(c4),
+            "int8 pointwise pixels"
+        );
+        if codes.is_empty() {
+            return;
+        }
+        let job = RowJob {
+            a: codes,
+            pixel_step: c4,
+            ow: codes.len() / c4,
+            taps: &[Tap { input: 0, weights: 0 }],
+            groups: packed.groups,
+            weights: packed,
+            blocks: 0..conv.cout.div_ceil(NR),
+            cout: conv.cout,
+            offset,
+            multiplier,
+            bias: &conv.bias,
+            act: conv.act,
+        };
+        // SAFETY: the caller's contract; `run_row` checks the reads.
+        unsafe { kernel::run_row(&job, out) };
+    }
+
+    /// One output row of the depthwise layer `conv` into `out`, from `src`: its padded input
+    /// (rows of `wp` pixels of `c4` bytes, the padding holding the zero point) from the row's
+    /// first tap row on; `taps` from [`depthwise_tap_offsets`]`(conv, wp, c4)`.
+    ///
+    /// # Safety
+    /// `out` holds the row's pixels of `conv.cout` channels, and nothing else accesses them.
+    pub(crate) unsafe fn depthwise_row(&self, conv: &Conv, src: (&[u8], usize, usize), taps: &[usize], out: RowOut) {
+        let Int8Weights::Depthwise(d) = &self.weights else {
+            panic!("a depthwise row of a layer that is not depthwise");
+        };
+        // SAFETY: the caller's contract.
+        unsafe { d.row(conv, self, src, taps, out) };
+    }
+
     /// Whether the convolution runs as int8 Winograd.
     pub fn is_winograd(&self) -> bool {
         matches!(self.weights, Int8Weights::Winograd(_))
@@ -646,6 +698,18 @@ pub const MIN_REDUCTION: usize = 64;
 /// [`MIN_REDUCTION`].
 pub(crate) fn quantizable(c: &Conv) -> bool {
     !c.depthwise && c.cin * c.k * c.k >= MIN_REDUCTION
+}
+
+/// The fewest input channels of a MobileNetV2 expand layer that runs in int8 below
+/// [`MIN_REDUCTION`]: its block then runs in bands on codes
+/// ([`crate::inverted_residual::InvertedResidual::forward_int8_fused`]), where the int8
+/// depthwise and project layers gain more than the thin expand layer loses.
+pub const MIN_FUSED_EXPAND: usize = 16;
+
+/// Whether a dense convolution can run in int8: the [`quantizable`] ones, and 1x1 layers of
+/// at least [`MIN_FUSED_EXPAND`] inputs (the thin blocks' expand layers).
+pub(crate) fn int8_capable(c: &Conv) -> bool {
+    quantizable(c) || (!c.depthwise && c.k == 1 && c.cin >= MIN_FUSED_EXPAND)
 }
 
 #[cfg(test)]
