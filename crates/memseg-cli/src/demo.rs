@@ -366,13 +366,16 @@ const BOOTSTRAP_SEED: u64 = 0;
 /// interval over the test frames (the same resampled frames for both arms), said plainly.
 /// Every run's int8 network beside its f32 one on the test split.
 fn int8_section(results: &[RunResult]) -> String {
-    let mut md = String::from(
+    let isa = memseg_runtime::quant::Isa::in_use();
+    let thin = if isa.thin_blocks_pay() { "int8" } else { "f32" };
+    let mut md = format!(
         "## int8 (post-training quantisation)\n\n\
          Each run's network, its dense convolutions quantised to int8 (`memseg quantize`: weights per \
          output channel, input ranges from 32 val images; the depthwise convolutions between two int8 \
-         layers and the memory read's two products int8 too, the thin blocks f32), against the same network in the f32 runtime, on the test split (whole images, \
-         as above). The calibration is in each run's `final/int8-calibration.json`, for \
-         `--engine int8`.\n\n\
+         layers and the memory read's two products int8 too; MobileNetV2's thin blocks {thin} on this \
+         CPU's int8 path, {isa}), against the same network in the f32 runtime, on the test split \
+         (whole images, as above). The calibration is in each run's `final/int8-calibration.json`, \
+         for `--engine int8`.\n\n\
          | arm | seed | f32 runtime test mIoU (%) | int8 test mIoU (%) | int8 - f32 (points) | mask pixels equal (%) |\n\
          |---|---|---|---|---|---|\n",
     );
