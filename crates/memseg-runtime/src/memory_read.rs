@@ -44,6 +44,10 @@ pub struct MemoryRead {
 pub(crate) struct Int8Read {
     pub(crate) scores: Int8Conv,
     pub(crate) weighted: Int8Conv,
+    /// The scores' zero-point offsets and multipliers, padded with zeros to whole blocks of
+    /// the kernel, so that a tile's epilogue can take all its lanes (those past K give 0).
+    score_offsets: Vec<i32>,
+    score_multipliers: Vec<f32>,
 }
 
 /// The unit query's quantisation in the int8 read.
@@ -84,10 +88,18 @@ impl MemoryRead {
     /// Switches the read to int8 ([`Int8Read`]): what the int8 networks run.
     pub fn quantize(&mut self) {
         let scaled: Vec<f32> = self.items.iter().map(|v| v * self.gamma).collect();
+        let scores = Int8Conv::new(&self.items_t, 1, self.d, self.k, QUERY_QUANT, false);
+        let padded = self.k.next_multiple_of(kernel::NR);
+        let (_, offsets, multipliers) = scores.pointwise_parts();
+        let (mut score_offsets, mut score_multipliers) = (offsets.to_vec(), multipliers.to_vec());
+        score_offsets.resize(padded, 0);
+        score_multipliers.resize(padded, 0.0);
         self.int8 = Some(Box::new(Int8Read {
-            scores: Int8Conv::new(&self.items_t, 1, self.d, self.k, QUERY_QUANT, false),
+            scores,
             // Exponentials at 7 bits (≤ 1, so codes ≤ 127) allow weights at 8.
             weighted: Int8Conv::with_weight_max(&scaled, (1, self.k, self.d), WEIGHT_QUANT, false, 127),
+            score_offsets,
+            score_multipliers,
         }));
     }
 
@@ -201,6 +213,31 @@ mod x86 {
         }
     }
 
+    /// The int8 read's scores of one tile's pixels into their rows (`stride` floats a pixel,
+    /// from lane `c0`), on the kernel's registers: `(sum - offset) · multiplier`, the operations
+    /// of [`super::read_tile_int8`]'s loop through the sums (the same bits); `offsets` and
+    /// `multipliers` from `c0`, padded to whole blocks.
+    pub(super) struct ScoresInto<'a> {
+        pub(super) out: *mut f32,
+        pub(super) stride: usize,
+        pub(super) c0: usize,
+        pub(super) offsets: &'a [i32],
+        pub(super) multipliers: &'a [f32],
+    }
+
+    impl TileEpilogue for ScoresInto<'_> {
+        #[inline(always)]
+        unsafe fn apply<S: SumVector>(&self, r: usize, ch: usize, sums: S) {
+            // SAFETY: the caller's contract: pixel r's row holds lanes c0 + ch .. + LANES, and
+            // the padded operands hold them too.
+            unsafe {
+                let v = sums.minus_as_float(self.offsets.as_ptr().add(ch));
+                let v = S::Float::mul(v, S::Float::load(self.multipliers.as_ptr().add(ch)));
+                v.store(self.out.add(r * self.stride + self.c0 + ch));
+            }
+        }
+    }
+
     /// Tiles of 8 pixels; scores in pairs of registers (32 items), sums in 32 channels: 16
     /// accumulators of the 32 registers.
     #[target_feature(enable = "avx512f,avx2,fma")]
@@ -254,9 +291,17 @@ mod x86 {
         // codes.
         unsafe {
             let zero_point = V::splat(super::QUERY_QUANT.zero_point as f32);
-            for (r, (px, inv)) in x.chunks_exact(d).zip(inv_norms.iter_mut()).enumerate() {
-                *inv = 1.0 / super::sum_of_squares(px).sqrt().max(1e-12);
-                let factor = *inv * 127.0;
+            match inv_norms.len() {
+                8 => inv_norms.copy_from_slice(&super::inv_norms_tile::<8>(x, d)),
+                4 => inv_norms.copy_from_slice(&super::inv_norms_tile::<4>(x, d)),
+                _ => {
+                    for (px, inv) in x.chunks_exact(d).zip(inv_norms.iter_mut()) {
+                        *inv = 1.0 / super::sum_of_squares(px).sqrt().max(1e-12);
+                    }
+                }
+            }
+            for (r, (px, &inv)) in x.chunks_exact(d).zip(inv_norms.iter()).enumerate() {
+                let factor = inv * 127.0;
                 let dst = codes.as_mut_ptr().add(r * step);
                 let f = V::splat(factor);
                 for i in (0..whole).step_by(V::LANES) {
@@ -582,7 +627,22 @@ crate::simd::multiversion! {
         let mut inv_sums = [0.0f32; kernel::MR];
         let (scores, stride) = (&mut b.scores, m.score_stride());
         for (blocks, c0, lanes) in block_runs(k, per) {
-            kernel::dot_tile(isa, &tile(&b.query, d4, packed, blocks), &mut b.sums);
+            let t = tile(&b.query, d4, packed, blocks.clone());
+            // On the registers where the scores' rows hold the run's whole blocks.
+            #[cfg(target_arch = "x86_64")]
+            if c0 + blocks.len() * kernel::NR <= stride {
+                let into = x86::ScoresInto {
+                    out: scores.as_mut_ptr(),
+                    stride,
+                    c0,
+                    offsets: &q.score_offsets[c0..],
+                    multipliers: &q.score_multipliers[c0..],
+                };
+                if kernel::dot_tile_into(isa, &t, &into) {
+                    continue;
+                }
+            }
+            kernel::dot_tile(isa, &t, &mut b.sums);
             let (offsets, multipliers) = (&offsets[c0..c0 + lanes], &multipliers[c0..c0 + lanes]);
             for r in 0..rows {
                 let dst = &mut scores[r * stride + c0..r * stride + c0 + lanes];
@@ -723,6 +783,31 @@ fn pointwise_tile<'a>(
         blocks: blocks.len(),
         block_len: weights.block_len,
     }
+}
+
+/// 1 / ‖x‖ (the norm at least 1e-12) of each of the P pixels of `d` values at `x`: each
+/// pixel's [`sum_of_squares`], in the same order, the P pixels' partial sums interleaved so that
+/// their chains of adds overlap (one pixel at a time, those chains were a quarter of the int8
+/// read's time).
+#[inline(always)]
+fn inv_norms_tile<const P: usize>(x: &[f32], d: usize) -> [f32; P] {
+    assert!(x.len() >= P * d, "norm tile");
+    let mut acc = [[0.0f32; 16]; P];
+    let whole = d / 16;
+    for c in 0..whole {
+        for (p, acc) in acc.iter_mut().enumerate() {
+            let v: &[f32; 16] = x[p * d + c * 16..p * d + c * 16 + 16].try_into().expect("16 values");
+            for l in 0..16 {
+                acc[l] += v[l] * v[l];
+            }
+        }
+    }
+    let mut inv = [0.0f32; P];
+    for (p, (inv, acc)) in inv.iter_mut().zip(&acc).enumerate() {
+        let tail: f32 = x[p * d + whole * 16..(p + 1) * d].iter().map(|x| x * x).sum();
+        *inv = 1.0 / (acc.iter().sum::<f32>() + tail).sqrt().max(1e-12);
+    }
+    inv
 }
 
 /// Σ v², in 16 interleaved partial sums: a single running sum is a chain of dependent adds
