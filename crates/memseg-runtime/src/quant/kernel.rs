@@ -488,7 +488,12 @@ fn check_tile(isa: Isa, t: &Tile) {
         t.weights.len() >= (t.blocks - 1) * t.block_len + weights,
         "int8 tile weight bounds"
     );
-    assert!(isa.supported(), "int8 path {isa:?} on a CPU without it");
+    // The path in use was checked when chosen; asking the CPU again per tile showed in the
+    // memory read's profile.
+    assert!(
+        isa == Isa::in_use() || isa.supported(),
+        "int8 path {isa:?} on a CPU without it"
+    );
 }
 
 /// The definition, in plain integer arithmetic (the baseline path, and the tests' reference).
