@@ -267,6 +267,19 @@ pub(crate) struct RowJob<'a> {
 /// `out` holds `ow` pixels of `cout` channels whose channels of `job.blocks` nothing else
 /// accesses during the call (other tasks may write the row's other blocks).
 pub(crate) unsafe fn run_row(job: &RowJob, out: RowOut) {
+    // SAFETY: the caller's contract; the path in use runs on this CPU.
+    unsafe { run_row_on(Isa::in_use(), job, out) }
+}
+
+/// [`run_row`] on the path `isa`.
+///
+/// # Safety
+/// As for [`run_row`].
+unsafe fn run_row_on(isa: Isa, job: &RowJob, out: RowOut) {
+    assert!(
+        isa == Isa::in_use() || isa.supported(),
+        "int8 path {isa:?} on a CPU without it"
+    );
     let reach = (job.ow - 1) * job.pixel_step + taps_reach(job.taps, job.groups).0;
     assert!(job.ow >= 1 && reach <= job.a.len(), "int8 row input bounds");
     assert!(job.blocks.end <= job.cout.div_ceil(NR), "int8 row channel blocks");
@@ -275,10 +288,10 @@ pub(crate) unsafe fn run_row(job: &RowJob, out: RowOut) {
             && job.weights.block_len >= taps_reach(job.taps, job.groups).1,
         "int8 row weight bounds"
     );
-    // SAFETY: the CPU runs the path `Isa::in_use` names; the reads were checked above, the
+    // SAFETY: the CPU runs the path `isa` (checked above); the reads were checked above, the
     // writes are the caller's contract.
     unsafe {
-        match Isa::in_use() {
+        match isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512Vnni => x86::row_avx512_vnni(job, out),
             #[cfg(target_arch = "x86_64")]
@@ -1047,7 +1060,7 @@ mod tests {
     /// the output) writes the bits and bytes the scalar epilogue through [`Sums`] writes: rows
     /// of whole tiles and a part tile, channel counts whose last block is whole (16, 48: a pair
     /// and a single block on the 512-bit paths) and part (40, which falls back), f32 and codes,
-    /// every activation, values past the ends of the codes' range.
+    /// every activation, values past the ends of the codes' range, on every path the CPU runs.
     #[test]
     fn register_epilogue_equals_the_scalar_one() {
         crate::quant::tests::log_cpu();
@@ -1064,7 +1077,10 @@ mod tests {
             let offset: Vec<i32> = (0..cout as i32).map(|c| c * 37 - 500).collect();
             let multiplier: Vec<f32> = (0..cout).map(|c| 1e-4 * (1 + c % 7) as f32).collect();
             let bias: Vec<f32> = (0..cout).map(|c| (c as f32 - 20.0) * 0.05).collect();
-            for act in [Act::None, Act::Relu, Act::Relu6] {
+            for (act, isa) in [Act::None, Act::Relu, Act::Relu6]
+                .into_iter()
+                .flat_map(|act| Isa::available().into_iter().map(move |isa| (act, isa)))
+            {
                 let job = RowJob {
                     a: &input,
                     pixel_step: cin,
@@ -1079,7 +1095,7 @@ mod tests {
                     bias: &bias,
                     act,
                 };
-                let case = format!("{cout} channels, {act:?}, {:?}", Isa::in_use());
+                let case = format!("{cout} channels, {act:?}, {isa:?}");
                 let (mut got, mut want) = (vec![0.0f32; ow * cout], vec![0.0f32; ow * cout]);
                 let f32_out = |v: &mut Vec<f32>| RowOut::F32 {
                     ptr: v.as_mut_ptr(),
@@ -1087,7 +1103,7 @@ mod tests {
                 };
                 // SAFETY: both destinations hold the row's ow x cout values.
                 unsafe {
-                    run_row(&job, f32_out(&mut got));
+                    run_row_on(isa, &job, f32_out(&mut got));
                     row_body(
                         &job,
                         f32_out(&mut want),
@@ -1107,7 +1123,7 @@ mod tests {
                 };
                 // SAFETY: as above, in bytes.
                 unsafe {
-                    run_row(&job, codes_out(&mut got));
+                    run_row_on(isa, &job, codes_out(&mut got));
                     row_body(
                         &job,
                         codes_out(&mut want),
