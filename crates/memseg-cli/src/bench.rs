@@ -813,6 +813,14 @@ fn derived_rows(s: &Setup, turns: &[Turn]) -> Vec<Row> {
             }
         }
     }
+    // The int8 engine against memseg's own f32 one, per round: a ratio the host's drift over
+    // the run moves less than the two medians apart.
+    if engines.contains(&"fast") && engines.contains(&"int8") {
+        for name in names.iter() {
+            let (int8, fast) = (medians_of(name, "int8"), medians_of(name, "fast"));
+            rows.push(Row::Ratio(RatioRow::new(name, "int8", "fast".into(), &int8, &fast)));
+        }
+    }
     // What the memory module adds, per round: the two variants ran seconds apart there, where
     // the alone pass timed them a whole variant apart. The deployment peers run both variants
     // too, so their cost is shown beside ours.

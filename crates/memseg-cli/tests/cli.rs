@@ -1563,6 +1563,96 @@ fn bench_vs_pytorch_reports_a_pytorch_side_that_fails() {
     assert!(!err.contains("panicked"), "{err}");
 }
 
+/// `bench --engine fast,int8 --vs onnxruntime`: the peer also runs the QDQ file of the int8
+/// network, and memseg's int8 engine is set against its own f32 engine round by round.
+#[test]
+fn bench_int8_engine_against_the_peers_and_its_own_f32() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("bench_onnx.py"),
+        stand_in_server(
+            r#"# engine file HxW warmup --serve
+[ "$5" = "--serve" ] || exit 3
+[ -s "$2" ] || { echo "no ONNX file at $2" >&2; exit 4; }
+case "$2" in *int8-qdq*) ms=60 ;; *) ms=100 ;; esac
+echo "$1 $2" >> "$REQUEST_LOG"
+echo "{\"ready\": true, \"framework\": \"stand-in $1\", \"threads\": $THREADS}""#,
+            "",
+            "",
+            r#"{"peak_rss_mb": 42}"#,
+        ),
+    )
+    .unwrap();
+    let out = with_stand_ins(
+        dir.path(),
+        &[
+            "bench",
+            "--model",
+            "mobilenetv2-os16-upsampling",
+            "--input",
+            "32x48",
+            "--engine",
+            "fast,int8",
+            "--vs",
+            "onnxruntime",
+            "--iters",
+            "2",
+            "--warmup",
+            "0",
+            "--rounds",
+            "3",
+            "--threads",
+            "1",
+            "--json",
+        ],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let rows: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    let inter = rows_of(&rows, "interleaved");
+    let engines: Vec<&str> = inter.iter().map(|r| r["engine"].as_str().unwrap()).collect();
+    assert_eq!(
+        engines,
+        [
+            "onnxruntime",
+            "onnxruntime int8",
+            "onnxruntime",
+            "onnxruntime int8",
+            "fast",
+            "int8",
+            "fast",
+            "int8"
+        ]
+    );
+    // The int8 peer loaded the QDQ files, one per variant.
+    let requests = std::fs::read_to_string(dir.path().join("requests.log")).unwrap();
+    assert_eq!(
+        requests.lines().filter(|l| l.contains("int8-qdq")).count(),
+        2,
+        "{requests}"
+    );
+    let medians = |model: &str, engine: &str| -> Vec<f64> {
+        floats_of(
+            &inter
+                .iter()
+                .find(|r| r["model"] == model && r["engine"] == engine)
+                .unwrap()["round_medians_ms"],
+        )
+    };
+    let own: Vec<&serde_json::Value> = rows_of(&rows, "ratio")
+        .into_iter()
+        .filter(|r| r["engine"] == "int8" && r["against"] == "fast")
+        .collect();
+    assert_eq!(own.len(), 2, "one per variant");
+    for r in own {
+        let model = r["model"].as_str().unwrap();
+        let (int8, fast) = (medians(model, "int8"), medians(model, "fast"));
+        for ((got, i), f) in floats_of(&r["per_round"]).iter().zip(&int8).zip(&fast) {
+            assert!((got - i / f).abs() < 1e-12, "{r}");
+        }
+    }
+}
+
 /// `bench --vs onnxruntime,openvino` with a stand-in for bench_onnx.py (a shell script speaking
 /// its `--serve` protocol, with fixed times per runtime and variant): each peer loads the ONNX
 /// file memseg exported for the variant, the sides take turns, and each ratio is ours over that
