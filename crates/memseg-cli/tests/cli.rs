@@ -1563,6 +1563,35 @@ fn bench_vs_pytorch_reports_a_pytorch_side_that_fails() {
     assert!(!err.contains("panicked"), "{err}");
 }
 
+/// `memseg bench --json` of MobileNetV2-Upsampling at 32x48 on `engine` against the ONNX peers
+/// `vs` (the stand-ins in `dir`): 3 rounds of 2 forwards, one thread; its rows.
+fn bench_vs_stand_ins(dir: &Path, engine: &str, vs: &str) -> Vec<serde_json::Value> {
+    let args = [
+        "bench",
+        "--model",
+        "mobilenetv2-os16-upsampling",
+        "--input",
+        "32x48",
+        "--engine",
+        engine,
+        "--vs",
+        vs,
+        "--iters",
+        "2",
+        "--warmup",
+        "0",
+        "--rounds",
+        "3",
+        "--threads",
+        "1",
+        "--json",
+    ];
+    let out = with_stand_ins(dir, &args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 /// `bench --engine fast,int8 --vs onnxruntime`: the peer also runs the QDQ file of the int8
 /// network, and memseg's int8 engine is set against its own f32 engine round by round.
 #[test]
@@ -1583,32 +1612,7 @@ echo "{\"ready\": true, \"framework\": \"stand-in $1\", \"threads\": $THREADS}""
         ),
     )
     .unwrap();
-    let out = with_stand_ins(
-        dir.path(),
-        &[
-            "bench",
-            "--model",
-            "mobilenetv2-os16-upsampling",
-            "--input",
-            "32x48",
-            "--engine",
-            "fast,int8",
-            "--vs",
-            "onnxruntime",
-            "--iters",
-            "2",
-            "--warmup",
-            "0",
-            "--rounds",
-            "3",
-            "--threads",
-            "1",
-            "--json",
-        ],
-    );
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{err}");
-    let rows: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = bench_vs_stand_ins(dir.path(), "fast,int8", "onnxruntime");
     let inter = rows_of(&rows, "interleaved");
     let engines: Vec<&str> = inter.iter().map(|r| r["engine"].as_str().unwrap()).collect();
     assert_eq!(
@@ -1678,32 +1682,7 @@ echo "{\"ready\": true, \"framework\": \"stand-in $1\", \"threads\": $THREADS}""
         ),
     )
     .unwrap();
-    let out = with_stand_ins(
-        dir.path(),
-        &[
-            "bench",
-            "--model",
-            "mobilenetv2-os16-upsampling",
-            "--input",
-            "32x48",
-            "--engine",
-            "fast",
-            "--vs",
-            "onnxruntime,openvino",
-            "--iters",
-            "2",
-            "--warmup",
-            "0",
-            "--rounds",
-            "3",
-            "--threads",
-            "1",
-            "--json",
-        ],
-    );
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{err}");
-    let rows: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = bench_vs_stand_ins(dir.path(), "fast", "onnxruntime,openvino");
     let inter = rows_of(&rows, "interleaved");
     let sides: Vec<(&str, &str)> = inter
         .iter()

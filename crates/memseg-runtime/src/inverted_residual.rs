@@ -399,21 +399,20 @@ impl InvertedResidual {
             && self.project.int8.is_some()
     }
 
+    /// The int8 block's expand, depthwise and project layers, each with its int8 form.
+    fn int8_layers(&self) -> [(&Conv, &crate::quant::Int8Conv); 3] {
+        let expand = self.expand.as_ref().expect("an int8 block has an expand layer");
+        [expand, &self.depthwise, &self.project]
+            .map(|c| (c, c.int8.as_deref().expect("an int8 block's layers are int8")))
+    }
+
     /// The int8 block: the expand layer writes the u8 codes the depthwise layer reads, and the
     /// depthwise layer those the projection reads, so the expanded maps stay bytes (a quarter
     /// of the f32 traffic) and are quantised in the epilogues, not in passes of their own.
     /// Each layer writes the codes the next would quantise its f32 output to: the same bytes
     /// and values as [`InvertedResidual::forward_ops`].
     pub(crate) fn forward_int8(&self, x: &Feat) -> Feat {
-        let (expand, dw, project) = (
-            self.expand.as_ref().expect("an int8 block has an expand layer"),
-            &self.depthwise,
-            &self.project,
-        );
-        fn int8(c: &Conv) -> &crate::quant::Int8Conv {
-            c.int8.as_deref().expect("an int8 block's layers are int8")
-        }
-        let (qe, qd, qp) = (int8(expand), int8(dw), int8(project));
+        let [(expand, qe), (dw, qd), (project, qp)] = self.int8_layers();
         let padded = (self.input_padding > 0).then(|| x.padded(self.input_padding));
         let input = padded.as_ref().unwrap_or(x);
         let (hidden, out) = (dw.cout, project.cout);
@@ -508,15 +507,7 @@ impl InvertedResidual {
         (oh, ow): (usize, usize),
         out: *mut f32,
     ) {
-        let (expand, dw, project) = (
-            self.expand.as_ref().expect("an int8 block's expand"),
-            &self.depthwise,
-            &self.project,
-        );
-        fn int8(c: &Conv) -> &crate::quant::Int8Conv {
-            c.int8.as_deref().expect("an int8 block's layers are int8")
-        }
-        let (qe, qd, qp) = (int8(expand), int8(dw), int8(project));
+        let [(expand, qe), (dw, qd), (project, qp)] = self.int8_layers();
         let (cin, hidden, cout) = (expand.cin, dw.cout, project.cout);
         let (cin4, c4) = (cin.next_multiple_of(4), hidden.next_multiple_of(4));
         // The depthwise input as a padded code map: rows of wp pixels, `pad` of them (and

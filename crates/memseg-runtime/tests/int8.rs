@@ -43,6 +43,21 @@ fn pair(name: &str, (h, w): (usize, usize)) -> (FastModel, FastModel, FastModel)
     (f32, q, direct)
 }
 
+/// The int8 network's logits on `x` within [`TOL`] of the f32 network's per tensor, and its
+/// masks the same on at least 99% of the pixels.
+fn assert_within_quantisation_error(case: &str, (f32, q): (&FastModel, &FastModel), x: &Feat) {
+    let want: Vec<f64> = f32.logits(x).data.iter().map(|&v| v as f64).collect();
+    let a = agreement(&q.logits(x).data, &want);
+    let (m32, m8) = (f32.predict(x), q.predict(x));
+    let same = m32.iter().zip(&m8).filter(|(a, b)| a == b).count() as f64 / m32.len() as f64;
+    eprintln!(
+        "{case}: int8 logits against f32 {a:?}, masks equal on {:.2}%",
+        100.0 * same
+    );
+    assert!(a.relative < TOL, "{case}: {a:?}");
+    assert!(same >= 0.99, "{case}: masks equal on only {same}");
+}
+
 /// Every registry network with memory (so every encoder, decoder and output stride): the
 /// int8 logits within quantisation error of the f32 ones, and the same bit for bit with and
 /// without int8 Winograd.
@@ -52,7 +67,6 @@ fn int8_logits_stay_within_quantisation_error() {
     for name in all_names().into_iter().filter(|n| n.ends_with("-mem")) {
         let (f32, q, direct) = pair(&name, (h, w));
         let x = input(1, h, w, 0.2);
-        let want: Vec<f64> = f32.logits(&x).data.iter().map(|&v| v as f64).collect();
         let got = q.logits(&x).data;
         let differing = got
             .iter()
@@ -60,15 +74,7 @@ fn int8_logits_stay_within_quantisation_error() {
             .filter(|(a, b)| a.to_bits() != b.to_bits())
             .count();
         assert_eq!(differing, 0, "{name}: int8 Winograd changes {differing} logits");
-        let a = agreement(&got, &want);
-        let (m32, m8) = (f32.predict(&x), q.predict(&x));
-        let same = m32.iter().zip(&m8).filter(|(a, b)| a == b).count() as f64 / m32.len() as f64;
-        eprintln!(
-            "{name}: int8 logits against f32 {a:?}, masks equal on {:.2}%",
-            100.0 * same
-        );
-        assert!(a.relative < TOL, "{name}: {a:?}");
-        assert!(same >= 0.99, "{name}: masks equal on only {same}");
+        assert_within_quantisation_error(&name, (&f32, &q), &x);
     }
 }
 
@@ -126,7 +132,6 @@ fn thin_blocks_are_int8_where_it_pays() {
     let calibration =
         FastModel::compile_with(&m, WinogradPolicy::Off).calibrate([&input(1, h, w, 1.0), &input(1, h, w, 2.0)]);
     let x = input(1, h, w, 0.2);
-    let want: Vec<f64> = f32.logits(&x).data.iter().map(|&v| v as f64).collect();
     let pays = Isa::in_use().thin_blocks_pay();
     eprintln!("int8 path {}: thin blocks in int8 {pays}", Isa::in_use());
     for layers in [Int8Layers::Paying, Int8Layers::Calibrated] {
@@ -141,15 +146,7 @@ fn thin_blocks_are_int8_where_it_pays() {
         assert_eq!(thin.len(), 6, "MobileNetV2's thin expand layers");
         let int8 = layers == Int8Layers::Calibrated || pays;
         assert!(thin.iter().all(|&q| q == int8), "{layers:?}: {thin:?}");
-        let a = agreement(&q.logits(&x).data, &want);
-        let (m32, m8) = (f32.predict(&x), q.predict(&x));
-        let same = m32.iter().zip(&m8).filter(|(a, b)| a == b).count() as f64 / m32.len() as f64;
-        eprintln!(
-            "{layers:?}: int8 logits against f32 {a:?}, masks equal on {:.2}%",
-            100.0 * same
-        );
-        assert!(a.relative < TOL, "{layers:?}: {a:?}");
-        assert!(same >= 0.99, "{layers:?}: masks equal on only {same}");
+        assert_within_quantisation_error(&format!("{layers:?}"), (&f32, &q), &x);
     }
 }
 
