@@ -169,11 +169,17 @@ impl InvertedResidual {
     /// Whether fusing pays on `x` ([`FUSE_MIN_FLOATS`]).
     pub(crate) fn fuses_on(&self, x: &Feat) -> bool {
         self.fusable()
-            && (x.pixels() * self.depthwise.cin >= FUSE_MIN_FLOATS
+            && (self.large_expanded_map(x)
                 || self
                     .expand
                     .as_ref()
                     .is_some_and(|e| e.cin <= SHORT_EXPAND && e.panels.is_some()))
+    }
+
+    /// Whether the depthwise input on `x` (the expanded map, over the batch) holds at least
+    /// [`FUSE_MIN_FLOATS`] values: too much to stay in the last-level cache.
+    fn large_expanded_map(&self, x: &Feat) -> bool {
+        x.pixels() * self.depthwise.cin >= FUSE_MIN_FLOATS
     }
 
     /// The fused block (see the module's comment); the same operations as
@@ -467,17 +473,12 @@ impl InvertedResidual {
     /// AMD EPYC, VNNI) fusing the 1/16 map's blocks too (960 channels, 1.3 M codes) made no
     /// measurable difference.
     pub(crate) fn fuses_int8_on(&self, x: &Feat) -> bool {
-        let pad = self.input_padding;
         self.runs_int8()
-            && self.expand.as_ref().is_some_and(|e| {
-                e.k == 1
-                    && e.stride == 1
-                    && e.pad == 0
-                    && (e.cin <= SHORT_EXPAND || x.n * (x.h + 2 * pad) * (x.w + 2 * pad) * e.cout >= FUSE_MIN_FLOATS)
-            })
-            && self.project.k == 1
-            && self.project.stride == 1
-            && self.project.pad == 0
+            && self.project.pointwise()
+            && self
+                .expand
+                .as_ref()
+                .is_some_and(|e| e.pointwise() && (e.cin <= SHORT_EXPAND || self.large_expanded_map(x)))
     }
 
     /// The int8 block ([`InvertedResidual::forward_int8`]) in bands, as the f32 block fuses
@@ -530,8 +531,8 @@ impl InvertedResidual {
             }
             let at = (b * h + y - pad) * w * cin;
             crate::quant::quantize_pixels(&mut input_codes, &src.data[at..at + w * cin], cin, qe.input);
-            row[..pad * c4].fill(zero);
-            row[(pad + w) * c4..].fill(zero);
+            // The row's padding columns hold the zero point already: the window starts so,
+            // only the columns between are written, and rows move whole.
             let to = RowOut::Codes {
                 ptr: row[pad * c4..].as_mut_ptr(),
                 pixel: c4,

@@ -181,7 +181,7 @@ fn read_rows(m: &MemoryRead, x: &mut [f32]) {
 /// The explicit kernels: P pixels at a time, each step on registers of `V`.
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{MemoryRead, sum_of_squares};
+    use super::{MemoryRead, inv_norm, sum_of_squares};
     use crate::quant::kernel::{SumVector, TileEpilogue};
     use crate::simd::{Vector, exp_nonpositive};
     use std::arch::x86_64::{__m256, __m512};
@@ -296,7 +296,7 @@ mod x86 {
                 4 => inv_norms.copy_from_slice(&super::inv_norms_tile::<4>(x, d)),
                 _ => {
                     for (px, inv) in x.chunks_exact(d).zip(inv_norms.iter_mut()) {
-                        *inv = 1.0 / super::sum_of_squares(px).sqrt().max(1e-12);
+                        *inv = super::inv_norm(super::sum_of_squares(px));
                     }
                 }
             }
@@ -367,7 +367,7 @@ mod x86 {
             let mut inv_norms = [0.0f32; P];
             for (p, inv) in inv_norms.iter_mut().enumerate() {
                 let px = std::slice::from_raw_parts(x.add(p * d), d);
-                *inv = 1.0 / sum_of_squares(px).sqrt().max(1e-12);
+                *inv = inv_norm(sum_of_squares(px));
             }
             let registers = k.div_ceil(lanes);
             let mut r = 0;
@@ -543,7 +543,7 @@ crate::simd::multiversion! {
         let rows = x.len() / d;
         let mut inv_norms = vec![0.0f32; rows];
         for r in 0..rows {
-            inv_norms[r] = 1.0 / sum_of_squares(&x[r * d..(r + 1) * d]).sqrt().max(1e-12);
+            inv_norms[r] = inv_norm(sum_of_squares(&x[r * d..(r + 1) * d]));
         }
         let mut weights = vec![0.0f32; rows * kp];
         // SAFETY: x is rows x d, items_t d x k, weights rows x kp (k used).
@@ -733,7 +733,7 @@ fn query_codes(x: &[f32], d: usize, (codes, step): (&mut [u8], usize), inv_norms
         }
     }
     for (r, (px, inv)) in x.chunks_exact(d).zip(inv_norms.iter_mut()).enumerate() {
-        *inv = 1.0 / sum_of_squares(px).sqrt().max(1e-12);
+        *inv = inv_norm(sum_of_squares(px));
         let factor = *inv * 127.0;
         for (c, &v) in codes[r * step..r * step + d].iter_mut().zip(px) {
             *c = query_code(v, factor);
@@ -805,9 +805,15 @@ fn inv_norms_tile<const P: usize>(x: &[f32], d: usize) -> [f32; P] {
     let mut inv = [0.0f32; P];
     for (p, (inv, acc)) in inv.iter_mut().zip(&acc).enumerate() {
         let tail: f32 = x[p * d + whole * 16..(p + 1) * d].iter().map(|x| x * x).sum();
-        *inv = 1.0 / (acc.iter().sum::<f32>() + tail).sqrt().max(1e-12);
+        *inv = inv_norm(acc.iter().sum::<f32>() + tail);
     }
     inv
+}
+
+/// 1 / ‖x‖ from Σ x², the norm taken as at least 1e-12 (so a zero query gives zeros, not NaN).
+#[inline(always)]
+fn inv_norm(sum_of_squares: f32) -> f32 {
+    1.0 / sum_of_squares.sqrt().max(1e-12)
 }
 
 /// Σ v², in 16 interleaved partial sums: a single running sum is a chain of dependent adds
@@ -967,7 +973,7 @@ mod tests {
                 let (s_items, w_items) = (sq.weights_oihw(k, d, 1), wq.weights_oihw(d, k, 1));
                 let (mut want, mut got_read, mut exact_read) = (Vec::new(), Vec::new(), Vec::new());
                 for (p, x) in f.data.chunks(d).enumerate() {
-                    let inv = 1.0 / sum_of_squares(x).sqrt().max(1e-12);
+                    let inv = inv_norm(sum_of_squares(x));
                     let codes: Vec<f64> = x.iter().map(|&v| query_code(v, inv * 127.0) as f64 - 128.0).collect();
                     let s: Vec<f64> = (0..k)
                         .map(|j| {

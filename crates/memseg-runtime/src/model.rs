@@ -446,35 +446,29 @@ impl FastModel {
     /// from layer to layer ([`InvertedResidual::forward_int8`], fused on the large maps), and
     /// none of the others' (the first block, fused with the stem in f32).
     fn block_convs_int8(&self) -> std::collections::HashMap<usize, bool> {
-        let mut int8 = std::collections::HashMap::new();
-        if let FastEncoder::MobileNetV2 { blocks, .. } = &self.encoder {
-            for b in blocks {
-                let layers = b.expand.iter().chain([&b.depthwise, &b.project]);
-                int8.extend(layers.map(|c| (c as *const Conv as usize, int8_block(b))));
-            }
-        }
-        int8
+        self.mobilenet_blocks()
+            .iter()
+            .flat_map(|b| block_conv_keys(b).map(move |key| (key, int8_block(b))))
+            .collect()
     }
 
     /// The convolutions (by address) of the MobileNetV2 blocks that run in int8 only on the
     /// paths where that pays ([`quant::Isa::thin_blocks_pay`]): those whose expand layer is
     /// below [`quant::MIN_REDUCTION`].
     fn thin_block_convs(&self) -> std::collections::HashSet<usize> {
-        let mut thin = std::collections::HashSet::new();
-        if let FastEncoder::MobileNetV2 { blocks, .. } = &self.encoder {
-            for b in blocks
-                .iter()
-                .filter(|b| int8_block(b) && b.expand.as_ref().is_some_and(|e| !quant::quantizable(e)))
-            {
-                thin.extend(
-                    b.expand
-                        .iter()
-                        .chain([&b.depthwise, &b.project])
-                        .map(|c| c as *const Conv as usize),
-                );
-            }
+        self.mobilenet_blocks()
+            .iter()
+            .filter(|b| int8_block(b) && b.expand.as_ref().is_some_and(|e| !quant::quantizable(e)))
+            .flat_map(block_conv_keys)
+            .collect()
+    }
+
+    /// The MobileNetV2 encoder's blocks (none for the other encoders).
+    fn mobilenet_blocks(&self) -> &[InvertedResidual] {
+        match &self.encoder {
+            FastEncoder::MobileNetV2 { blocks, .. } => blocks,
+            _ => &[],
         }
-        thin
     }
 
     /// Switches every convolution with a range in `calibration` to int8, and the memory read
@@ -852,6 +846,14 @@ fn hrnet_forward<E: Exec>(e: &mut E, h: &FastHrNet, x: &E::T) -> E::T {
 /// projection wide enough.
 fn int8_block(b: &InvertedResidual) -> bool {
     b.expand.as_ref().is_some_and(quant::int8_capable) && quant::quantizable(&b.project)
+}
+
+/// The addresses of a block's convolutions (the keys of the calibration's bookkeeping).
+fn block_conv_keys(b: &InvertedResidual) -> impl Iterator<Item = usize> + '_ {
+    b.expand
+        .iter()
+        .chain([&b.depthwise, &b.project])
+        .map(|c| c as *const Conv as usize)
 }
 
 /// Which of a calibration's layers [`FastModel::apply_calibration_to`] switches to int8.

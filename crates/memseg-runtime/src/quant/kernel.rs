@@ -317,7 +317,8 @@ fn taps_reach(taps: &[Tap], groups: usize) -> (usize, usize) {
 
 /// The epilogue of one tile on the paths that run it on the accumulators while they are still
 /// in registers ([`TileEpilogue`]): the tile's first pixel and channel in the row's output,
-/// the operands of its channels (from its first on), and the destination.
+/// the operands of its channels (from its first on), and the destination (the activation is
+/// the epilogue's own, fixed at compile time).
 pub(crate) struct Finish<'a> {
     out: RowOut,
     ox: usize,
@@ -325,7 +326,6 @@ pub(crate) struct Finish<'a> {
     offset: &'a [i32],
     multiplier: &'a [f32],
     bias: &'a [f32],
-    act: Act,
 }
 
 /// The row's loop, with `dot` for the tiles' sums: inlined into each path, so that the
@@ -376,7 +376,6 @@ unsafe fn row_body(
                 offset,
                 multiplier,
                 bias,
-                act: job.act,
             };
             if lanes == blocks * NR && fused(&tile, &finish) {
                 continue;
@@ -454,7 +453,7 @@ pub(crate) fn dot_tile(isa: Isa, t: &Tile, out: &mut Sums) {
 pub(crate) use x86::SumVector;
 
 /// An epilogue that the vector paths run on a tile's sums while they are still in registers
-/// ([`dot_tile_into`], and the convolutions' own, [`Finish`]).
+/// ([`dot_tile_into`], and the convolutions' own, `FinishAs`).
 #[cfg(target_arch = "x86_64")]
 pub(crate) trait TileEpilogue {
     /// Pixel `r`'s sums of the tile's channels `ch..ch + LANES` (counted from the tile's first).
@@ -712,28 +711,14 @@ mod x86 {
         }
     }
 
-    /// The convolutions' epilogue on the sums of pixel `r`, channels `ch..ch + LANES` of the
-    /// tile: `(sums - offset) · multiplier + bias` (multiply and add rounded apart, as the
-    /// scalar epilogue does), the activation, then f32 or codes ([`RowOut::store_vector`]). The
-    /// same values as the epilogue through [`Sums`], without the round trip through memory.
-    impl TileEpilogue for Finish<'_> {
-        #[inline(always)]
-        unsafe fn apply<S: SumVector>(&self, r: usize, ch: usize, sums: S) {
-            // SAFETY: the caller's contract: the channels lie inside the operands and the
-            // destination.
-            unsafe {
-                let v = sums.minus_as_float(self.offset.as_ptr().add(ch));
-                let v = S::Float::mul(v, S::Float::load(self.multiplier.as_ptr().add(ch)));
-                let y = S::Float::add(v, S::Float::load(self.bias.as_ptr().add(ch))).activate(self.act);
-                self.out.store_vector(self.ox + r, self.c0 + ch, y);
-            }
-        }
-    }
-
-    /// [`Finish`] with the activation (`ACT`: 0 none, 1 ReLU, 2 ReLU6) and the kind of
-    /// destination (`CODES`: u8 codes, else f32) fixed at compile time: the same values, with no
-    /// branch and no reload per vector. On the thin layers (reductions of 16 to 32) the
-    /// epilogue takes more instructions than the products.
+    /// The convolutions' epilogue of a tile's [`Finish`] on the sums of pixel `r`, channels
+    /// `ch..ch + LANES`: `(sums - offset) · multiplier + bias` (multiply and add rounded apart,
+    /// as the scalar epilogue does), the activation, then f32 or codes (the bytes of
+    /// [`crate::simd::Vector::store_codes`]); the same values as the epilogue through [`Sums`].
+    /// The activation (`ACT`: 0 none, 1 ReLU, 2 ReLU6) and the kind of destination (`CODES`:
+    /// u8 codes, else f32) are fixed at compile time, so there is no branch and no reload per
+    /// vector: on the thin layers (reductions of 16 to 32) the epilogue takes more instructions
+    /// than the products.
     pub(super) struct FinishAs<'a, const ACT: u8, const CODES: bool> {
         fin: &'a Finish<'a>,
         ptr: *mut u8,
@@ -763,7 +748,8 @@ mod x86 {
                 1 => Act::Relu,
                 _ => Act::Relu6,
             };
-            // SAFETY: as for Finish's epilogue.
+            // SAFETY: the caller's contract: the channels lie inside the operands and the
+            // destination.
             unsafe {
                 let v = sums.minus_as_float(f.offset.as_ptr().add(ch));
                 let v = F::<S>::mul(v, F::<S>::load(f.multiplier.as_ptr().add(ch)));
