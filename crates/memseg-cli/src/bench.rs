@@ -83,6 +83,12 @@ fn int8_kernels(engine: &str) -> Option<&'static str> {
     (engine == "int8").then(|| memseg_runtime::quant::Isa::in_use().name())
 }
 
+/// The float path of memseg's runtime engines (the f32 engine's, the int8 engine's f32 layers'),
+/// for their rows.
+fn float_kernels(engine: &str) -> Option<&'static str> {
+    matches!(engine, "fast" | "int8").then(|| memseg_nn::simd::FloatIsa::in_use().name())
+}
+
 /// [`cpu_description`] from the text of `/proc/cpuinfo` (its first processor).
 fn describe_cpu(info: &str) -> String {
     let field = |name: &str| {
@@ -321,6 +327,9 @@ struct LatencyRow {
     /// The int8 engine's kernel path (`MEMSEG_INT8_ISA`, else the widest the CPU has).
     #[serde(skip_serializing_if = "Option::is_none")]
     int8_kernels: Option<&'static str>,
+    /// The runtime engines' float path (`MEMSEG_F32_ISA`, else the widest the CPU has).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    float_kernels: Option<&'static str>,
     /// With `--duration`: the sustained run's tail and drift.
     #[serde(skip_serializing_if = "Option::is_none")]
     sustained: Option<Box<crate::sustained::Sustained>>,
@@ -429,7 +438,7 @@ impl<'a> Turn<'a> {
                 None,
             ),
         };
-        let int8_kernels = int8_kernels(&self.engine);
+        let (int8_kernels, float_kernels) = (int8_kernels(&self.engine), float_kernels(&self.engine));
         Ok(LatencyRow {
             kind: "interleaved",
             model: self.model,
@@ -448,6 +457,7 @@ impl<'a> Turn<'a> {
             threads,
             cpu: cpu_description(),
             int8_kernels,
+            float_kernels,
             sustained: None,
             memory_read_ms: None,
         })
@@ -629,6 +639,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
                 threads,
                 cpu: cpu_description(),
                 int8_kernels: int8_kernels(engine),
+                float_kernels: float_kernels(engine),
                 sustained,
                 memory_read_ms,
             }));
@@ -863,14 +874,17 @@ fn print_tables(s: &Setup, rows: &[Row], threads: usize) {
         Some(d) => format!("forwards back to back for {d} s"),
         None => format!("{} timed forwards", a.iters),
     };
-    let int8 = rows
-        .iter()
-        .filter_map(|r| r.latency("alone"))
+    let alone = || rows.iter().filter_map(|r| r.latency("alone"));
+    let float = alone()
+        .find_map(|r| r.float_kernels)
+        .map(|path| format!(", float kernels {path}"))
+        .unwrap_or_default();
+    let int8 = alone()
         .find_map(|r| r.int8_kernels)
         .map(|path| format!(", int8 kernels {path}"))
         .unwrap_or_default();
     println!(
-        "{}, batch 1, 3x{h}x{w}, {} warm-up + {timed}, {threads} threads{int8}",
+        "{}, batch 1, 3x{h}x{w}, {} warm-up + {timed}, {threads} threads{float}{int8}",
         cpu_description(),
         a.warmup,
     );

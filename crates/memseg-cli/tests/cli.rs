@@ -1891,36 +1891,60 @@ fn bench_duration_refuses_bad_values_and_peers() {
     assert_clean_failure(&with(&["--plot", "x.png"]), &["--plot", "--duration"]);
 }
 
+/// A tiny `memseg bench --json` of `engines` with the environment `vars`.
+fn bench_with_env(engines: &str, vars: &[(&str, &str)]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_memseg"))
+        .args(["bench", "--model", "mobilenetv2-os16-upsampling", "--input", "32x32"])
+        .args(["--engine", engines, "--warmup", "0", "--iters", "1", "--json"])
+        .envs(vars.iter().copied())
+        .env("MEMSEG_LOG", "warn")
+        .output()
+        .unwrap()
+}
+
+/// The rows of a successful `bench --json`.
+fn bench_rows(out: &std::process::Output) -> Vec<serde_json::Value> {
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rows: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    rows.as_array().unwrap().clone()
+}
+
+/// A failed run whose error names every one of `words`, with no panic and no output.
+fn assert_start_up_error(out: &std::process::Output, words: &[&str]) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(words.iter().all(|w| err.contains(w)), "{words:?} in {err}");
+    assert!(!err.contains("panicked") && out.stdout.is_empty(), "{err}");
+}
+
 /// `MEMSEG_INT8_ISA` picks the int8 engine's kernel path, which the benchmark's rows name; a
 /// path that does not exist, or that this CPU lacks, is one clear error before any work.
 #[test]
 fn the_int8_kernel_path_is_chosen_by_the_environment() {
-    let bench = |isa: &str| {
-        Command::new(env!("CARGO_BIN_EXE_memseg"))
-            .args(["bench", "--model", "mobilenetv2-os16-upsampling", "--input", "32x32"])
-            .args(["--engine", "int8", "--warmup", "0", "--iters", "1", "--json"])
-            .env("MEMSEG_INT8_ISA", isa)
-            .env("MEMSEG_LOG", "warn")
-            .output()
-            .unwrap()
-    };
-    let out = bench("portable");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let rows: serde_json::Value = serde_json::from_str(&stdout).unwrap();
-    let rows = rows.as_array().unwrap();
-    assert_eq!(rows.len(), 2, "both variants: {stdout}");
-    for r in rows {
+    let rows = bench_rows(&bench_with_env("int8", &[("MEMSEG_INT8_ISA", "portable")]));
+    assert_eq!(rows.len(), 2, "both variants: {rows:?}");
+    for r in &rows {
         assert_eq!(r["int8_kernels"], "portable", "{r}");
     }
-    let out = bench("avx9");
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
-    assert!(
-        err.contains("MEMSEG_INT8_ISA") && err.contains("\"avx9\"") && err.contains("avx512-vnni"),
-        "{err}"
-    );
-    assert!(!err.contains("panicked") && out.stdout.is_empty(), "{err}");
+    let out = bench_with_env("int8", &[("MEMSEG_INT8_ISA", "avx9")]);
+    assert_start_up_error(&out, &["MEMSEG_INT8_ISA", "\"avx9\"", "avx512-vnni"]);
+}
+
+/// `MEMSEG_F32_ISA` caps the float path of both runtime engines (what an AVX-512 machine uses to
+/// run as an AVX2-only one would), and the int8 path's default follows it; the rows name both.
+/// A bad value is one clear error before any work.
+#[test]
+fn the_float_path_is_chosen_by_the_environment() {
+    let rows = bench_rows(&bench_with_env("fast,int8", &[("MEMSEG_F32_ISA", "baseline")]));
+    assert_eq!(rows.len(), 4, "two engines, two variants: {rows:?}");
+    for r in &rows {
+        assert_eq!(r["float_kernels"], "baseline", "{r}");
+        let int8 = if r["engine"] == "int8" { "portable" } else { "none" };
+        assert_eq!(r["int8_kernels"].as_str().unwrap_or("none"), int8, "{r}");
+    }
+    let out = bench_with_env("fast", &[("MEMSEG_F32_ISA", "avx9")]);
+    assert_start_up_error(&out, &["MEMSEG_F32_ISA", "\"avx9\"", "avx512", "baseline"]);
 }
 
 /// A bad `MEMSEG_WINOGRAD` is one clear error at start-up, before any work, never a panic.

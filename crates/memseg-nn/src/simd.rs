@@ -3,12 +3,120 @@
 //!
 //! Rust's default x86-64 target allows only SSE2, so a plain loop is compiled 4 floats wide.
 //! [`multiversion!`] compiles one body three times (AVX-512, AVX2+FMA, the default) and picks
-//! the widest the CPU has at each call; other architectures get the default build only. The
-//! bodies do the same operations in the same order in every version, so the results do not
-//! depend on the path taken.
+//! the path [`FloatIsa::in_use`] names at each call: the widest the CPU has, unless
+//! [`FloatIsa::choose`] capped it first (the CLI's `MEMSEG_F32_ISA`, which lets an AVX-512
+//! machine run what an AVX2-only robot computer runs). Other architectures get the default build
+//! only. The bodies do the same operations in the same order in every version, so the results
+//! do not depend on the path taken.
+
+use std::fmt;
+use std::str::FromStr;
+use std::sync::OnceLock;
+
+/// A float vector path, narrowest first.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum FloatIsa {
+    /// What the target allows without detection (SSE2 on x86-64).
+    Baseline,
+    /// AVX2 with FMA: 8 floats per register.
+    Avx2,
+    /// AVX-512F (with AVX2 and FMA): 16 floats per register.
+    Avx512,
+}
+
+/// The float path of this process, fixed at its first use.
+static FLOAT_IN_USE: OnceLock<FloatIsa> = OnceLock::new();
+
+impl FloatIsa {
+    pub const ALL: [FloatIsa; 3] = [FloatIsa::Baseline, FloatIsa::Avx2, FloatIsa::Avx512];
+
+    /// The name `MEMSEG_F32_ISA` takes and the benchmark prints.
+    pub fn name(self) -> &'static str {
+        match self {
+            FloatIsa::Baseline => "baseline",
+            FloatIsa::Avx2 => "avx2",
+            FloatIsa::Avx512 => "avx512",
+        }
+    }
+
+    /// Whether this CPU (and its operating system) runs the path.
+    pub fn supported(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            match self {
+                FloatIsa::Baseline => true,
+                FloatIsa::Avx2 => has!("avx2") && has!("fma"),
+                FloatIsa::Avx512 => has!("avx512f") && has!("avx2") && has!("fma"),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            self == FloatIsa::Baseline
+        }
+    }
+
+    /// The widest path this CPU runs.
+    pub fn widest() -> FloatIsa {
+        Self::ALL
+            .into_iter()
+            .rev()
+            .find(|isa| isa.supported())
+            .unwrap_or(FloatIsa::Baseline)
+    }
+
+    /// Makes every float loop of this process run `self` at most. Fails if the CPU lacks it, or
+    /// if the loops already run another path (the choice is made once, before the first
+    /// dispatched loop, and kept).
+    pub fn choose(self) -> Result<(), String> {
+        if !self.supported() {
+            let have: Vec<&str> = Self::ALL.into_iter().filter(|i| i.supported()).map(FloatIsa::name).collect();
+            return Err(format!("this CPU has no {self} float path (it has {})", have.join(", ")));
+        }
+        match *FLOAT_IN_USE.get_or_init(|| self) {
+            chosen if chosen == self => Ok(()),
+            chosen => Err(format!("the float loops already run {chosen}; {self} must be chosen before")),
+        }
+    }
+
+    /// The path the float loops run: the one [`FloatIsa::choose`] picked, else the widest.
+    #[inline]
+    pub fn in_use() -> FloatIsa {
+        *FLOAT_IN_USE.get_or_init(Self::widest)
+    }
+
+    /// Whether the loops run AVX-512 (and so AVX2 and FMA).
+    #[inline]
+    pub fn avx512() -> bool {
+        Self::in_use() == FloatIsa::Avx512
+    }
+
+    /// Whether the loops run AVX2 and FMA at least.
+    #[inline]
+    pub fn avx2() -> bool {
+        Self::in_use() >= FloatIsa::Avx2
+    }
+}
+
+impl fmt::Display for FloatIsa {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for FloatIsa {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL.into_iter().find(|isa| isa.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = Self::ALL.into_iter().map(FloatIsa::name).collect();
+            format!("unknown float path {s:?} (expected one of {})", names.join(", "))
+        })
+    }
+}
 
 /// Defines `fn $name(args) [-> type]` whose body is compiled for AVX-512, AVX2+FMA and the baseline, and
-/// dispatched on the running CPU's features.
+/// dispatched on [`FloatIsa::in_use`].
 #[macro_export]
 macro_rules! multiversion {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
@@ -29,13 +137,12 @@ macro_rules! multiversion {
                 unsafe fn avx2($($arg: $ty),*) $(-> $ret)? {
                     body($($arg),*)
                 }
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has AVX-512F (checked just above).
-                    return unsafe { avx512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                    // SAFETY: the CPU has AVX2 and FMA (checked just above).
-                    return unsafe { avx2($($arg),*) };
+                match $crate::simd::FloatIsa::in_use() {
+                    // SAFETY: the path in use is one the CPU has (FloatIsa::choose checks).
+                    $crate::simd::FloatIsa::Avx512 => return unsafe { avx512($($arg),*) },
+                    // SAFETY: as above.
+                    $crate::simd::FloatIsa::Avx2 => return unsafe { avx2($($arg),*) },
+                    $crate::simd::FloatIsa::Baseline => {}
                 }
             }
             body($($arg),*)

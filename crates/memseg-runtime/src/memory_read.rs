@@ -160,18 +160,18 @@ impl MemoryRead {
     }
 }
 
-/// The read of a chunk of pixels (whole rows of `m.d` values), in place, on the widest path the
-/// CPU has.
+/// The read of a chunk of pixels (whole rows of `m.d` values), in place, on the float path in
+/// use.
 fn read_rows(m: &MemoryRead, x: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        use std::arch::is_x86_feature_detected as has;
-        if has!("avx512f") && has!("avx2") && has!("fma") {
-            // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked just above).
+        use memseg_nn::simd::FloatIsa;
+        if FloatIsa::avx512() {
+            // SAFETY: the float path in use, which the CPU has, is AVX-512 (with AVX2 and FMA).
             return unsafe { x86::read_rows_avx512(m, x) };
         }
-        if has!("avx2") && has!("fma") {
-            // SAFETY: the CPU has AVX2 and FMA (checked just above).
+        if FloatIsa::avx2() {
+            // SAFETY: the float path in use, which the CPU has, has AVX2 and FMA.
             return unsafe { x86::read_rows_avx2(m, x) };
         }
     }
@@ -713,7 +713,7 @@ fn query_code(v: f32, factor: f32) -> u8 {
 }
 
 /// Each pixel's unit query codes ([`query_code`]; pixel stride `.1` in `codes`) and its 1 / ‖x‖
-/// into `inv_norms`, on the widest path.
+/// into `inv_norms`, on the float path in use.
 fn query_codes(x: &[f32], d: usize, (codes, step): (&mut [u8], usize), inv_norms: &mut [f32]) {
     let rows = inv_norms.len();
     assert!(
@@ -722,12 +722,13 @@ fn query_codes(x: &[f32], d: usize, (codes, step): (&mut [u8], usize), inv_norms
     );
     #[cfg(target_arch = "x86_64")]
     {
-        use std::arch::is_x86_feature_detected as has;
-        if has!("avx512f") && has!("avx2") && has!("fma") {
-            // SAFETY: the CPU has the features (checked just above); the sizes were checked.
+        use memseg_nn::simd::FloatIsa;
+        if FloatIsa::avx512() {
+            // SAFETY: the float path in use, which the CPU has, is AVX-512 (with AVX2
+            // and FMA); the sizes were checked.
             return unsafe { x86::query_codes_avx512(x, d, (codes, step), inv_norms) };
         }
-        if has!("avx2") && has!("fma") {
+        if FloatIsa::avx2() {
             // SAFETY: as above.
             return unsafe { x86::query_codes_avx2(x, d, (codes, step), inv_norms) };
         }
@@ -741,7 +742,7 @@ fn query_codes(x: &[f32], d: usize, (codes, step): (&mut [u8], usize), inv_norms
     }
 }
 
-/// `rows` rows of scores in place: exp(score - max) over each row's `k`, on the widest path.
+/// `rows` rows of scores in place: exp(score - max) over each row's `k`, on the float path in use.
 fn exps(scores: &mut [f32], (stride, k): (usize, usize), rows: usize) {
     assert!(
         scores.len() >= rows * stride && stride.is_multiple_of(LANES) && k <= stride,
@@ -749,12 +750,13 @@ fn exps(scores: &mut [f32], (stride, k): (usize, usize), rows: usize) {
     );
     #[cfg(target_arch = "x86_64")]
     {
-        use std::arch::is_x86_feature_detected as has;
-        if has!("avx512f") && has!("avx2") && has!("fma") {
-            // SAFETY: the CPU has the features (checked just above); the rows were checked.
+        use memseg_nn::simd::FloatIsa;
+        if FloatIsa::avx512() {
+            // SAFETY: the float path in use, which the CPU has, is AVX-512 (with AVX2
+            // and FMA); the rows were checked.
             return unsafe { x86::exps_avx512(scores, (stride, k), rows) };
         }
-        if has!("avx2") && has!("fma") {
+        if FloatIsa::avx2() {
             // SAFETY: as above.
             return unsafe { x86::exps_avx2(scores, (stride, k), rows) };
         }

@@ -80,7 +80,28 @@ pub fn rerun_on_older_cpus(args: &[&str]) {
         return;
     }
     let exe = std::env::current_exe().expect("the test binary's path");
-    let listed = Command::new(&exe)
+    let selected = count_selected(&exe, args);
+    for (cpu, expect) in OLDER_CPUS {
+        let mut cmd = Command::new("qemu-x86_64");
+        cmd.args(["-cpu", cpu]).arg(&exe).args(args).arg("--nocapture").env(EXPECT_CPU, expect);
+        run_selected(cmd, &format!("qemu -cpu {cpu} ({expect})"), selected);
+    }
+}
+
+/// Runs this test binary again natively with the environment `vars` and the libtest arguments
+/// `args`, and asserts that every test those arguments select ran and passed: for tests that
+/// must start in a fresh process (a kernel path chosen before any kernel runs).
+pub fn rerun_with_env(args: &[&str], vars: &[(&str, &str)]) {
+    let exe = std::env::current_exe().expect("the test binary's path");
+    let selected = count_selected(&exe, args);
+    let mut cmd = std::process::Command::new(&exe);
+    cmd.args(args).arg("--nocapture").envs(vars.iter().copied());
+    run_selected(cmd, &format!("{vars:?}"), selected);
+}
+
+/// How many tests the libtest arguments `args` select in the binary `exe`.
+fn count_selected(exe: &std::path::Path, args: &[&str]) -> usize {
+    let listed = std::process::Command::new(exe)
         .args(args)
         .arg("--list")
         .output()
@@ -90,27 +111,26 @@ pub fn rerun_on_older_cpus(args: &[&str]) {
         .filter(|l| l.ends_with(": test"))
         .count();
     assert!(selected > 0, "{args:?} selects no test");
-    for (cpu, expect) in OLDER_CPUS {
-        let mut cmd = Command::new("qemu-x86_64");
-        cmd.args(["-cpu", cpu]).arg(&exe).args(args).arg("--nocapture");
-        let out = cmd.env(EXPECT_CPU, expect).output().expect("running qemu-x86_64");
-        let text = format!(
-            "{}{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        );
-        eprintln!("--- qemu -cpu {cpu}:\n{text}");
-        assert!(out.status.success(), "qemu -cpu {cpu} ({expect}) failed:\n{text}");
-        let passed = text
-            .lines()
-            .find_map(|l| l.strip_prefix("test result: ok. "))
-            .and_then(|rest| rest.split(' ').next()?.parse::<usize>().ok())
-            .unwrap_or(0);
-        assert_eq!(
-            passed, selected,
-            "qemu -cpu {cpu}: {passed} tests passed of the {selected} selected:\n{text}"
-        );
-    }
+    selected
+}
+
+/// Runs `cmd` (a test binary with its arguments) and asserts that it passed `selected` tests;
+/// `what` names the run in the log and the panic.
+fn run_selected(mut cmd: std::process::Command, what: &str, selected: usize) {
+    let out = cmd.output().unwrap_or_else(|e| panic!("running {what}: {e}"));
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    eprintln!("--- {what}:\n{text}");
+    assert!(out.status.success(), "{what} failed:\n{text}");
+    let passed = text
+        .lines()
+        .find_map(|l| l.strip_prefix("test result: ok. "))
+        .and_then(|rest| rest.split(' ').next()?.parse::<usize>().ok())
+        .unwrap_or(0);
+    assert_eq!(passed, selected, "{what}: {passed} tests passed of the {selected} selected:\n{text}");
 }
 
 /// Defines, in a test binary (or a unit-test module), the two tests that run its other tests

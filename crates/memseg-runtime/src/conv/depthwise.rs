@@ -145,9 +145,9 @@ mod avx2 {
     use super::{Conv, RowTap};
     use std::arch::x86_64::*;
 
-    /// Whether this CPU runs the kernel on `c` channels (whole 8-lane vectors).
+    /// Whether the float path in use runs the kernel on `c` channels (whole 8-lane vectors).
     pub(super) fn takes_kernel(c: usize) -> bool {
-        c.is_multiple_of(8) && std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        c.is_multiple_of(8) && memseg_nn::simd::FloatIsa::avx2()
     }
 
     pub(super) fn depthwise_row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
@@ -186,10 +186,9 @@ mod avx512 {
     use super::{Conv, RowTap};
     use std::arch::x86_64::*;
 
-    /// Whether this CPU runs the kernel on `c` channels (whole 8-lane vectors).
+    /// Whether the float path in use runs the kernel on `c` channels (whole 8-lane vectors).
     pub(super) fn takes_kernel(c: usize) -> bool {
-        use std::arch::is_x86_feature_detected as has;
-        c.is_multiple_of(8) && has!("avx512f") && has!("avx2") && has!("fma")
+        c.is_multiple_of(8) && memseg_nn::simd::FloatIsa::avx512()
     }
 
     pub(super) fn depthwise_row(conv: &Conv, src: &[f32], w_in: usize, taps: &[RowTap], dst: &mut [f32]) {
@@ -370,6 +369,24 @@ unsafe fn vector_block<F: crate::simd::Vector, const V: usize>(
     }
 }
 
+/// The explicit kernels the float path in use runs on `c` channels (the tests run each).
+#[cfg(test)]
+pub(crate) fn kernels(c: usize) -> Vec<&'static str> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        [("avx512", avx512::takes_kernel(c)), ("avx2", avx2::takes_kernel(c))]
+            .into_iter()
+            .filter(|(_, runs)| *runs)
+            .map(|(name, _)| name)
+            .collect()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = c;
+        Vec::new()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -484,22 +501,5 @@ mod tests {
             }
         }
         println!("worst relative difference {:.2e}, max abs {:.2e}", worst.0, worst.1);
-    }
-
-    /// The explicit kernels this CPU runs on `c` channels.
-    fn kernels(c: usize) -> Vec<&'static str> {
-        #[cfg(target_arch = "x86_64")]
-        {
-            [("avx512", avx512::takes_kernel(c)), ("avx2", avx2::takes_kernel(c))]
-                .into_iter()
-                .filter(|(_, runs)| *runs)
-                .map(|(name, _)| name)
-                .collect()
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            let _ = c;
-            Vec::new()
-        }
     }
 }

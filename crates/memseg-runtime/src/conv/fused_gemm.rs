@@ -14,6 +14,7 @@
 
 use super::Act;
 use super::gemm::{epilogue_rows, gemm_raw};
+use memseg_nn::simd::FloatIsa;
 
 /// Output channels per panel; a layer whose channel count is an odd multiple of 8 ends with an
 /// 8-wide one.
@@ -113,7 +114,8 @@ pub(crate) enum PanelIsa {
 }
 
 impl PanelIsa {
-    /// Whether this CPU runs the kernel.
+    /// Whether this CPU runs the kernel (the tests run each that it does).
+    #[cfg(test)]
     pub(crate) fn supported(self) -> bool {
         #[cfg(target_arch = "x86_64")]
         {
@@ -126,14 +128,13 @@ impl PanelIsa {
         }
     }
 
-    /// The widest kernel this CPU runs, found once.
+    /// The kernel of the float path in use ([`FloatIsa::in_use`]).
     pub(crate) fn best() -> Option<PanelIsa> {
-        static BEST: std::sync::OnceLock<Option<PanelIsa>> = std::sync::OnceLock::new();
-        *BEST.get_or_init(|| {
-            [PanelIsa::Avx512, PanelIsa::Avx2]
-                .into_iter()
-                .find(|isa| isa.supported())
-        })
+        match FloatIsa::in_use() {
+            FloatIsa::Avx512 => Some(PanelIsa::Avx512),
+            FloatIsa::Avx2 => Some(PanelIsa::Avx2),
+            FloatIsa::Baseline => None,
+        }
     }
 }
 
@@ -231,7 +232,7 @@ pub(super) mod x86 {
     /// `dst`, `ldc` floats apart, on `isa`'s tiles.
     ///
     /// # Safety
-    /// The CPU runs `isa` ([`PanelIsa::supported`]); `a` points to m rows of the panels' k
+    /// The CPU runs `isa`; `a` points to m rows of the panels' k
     /// floats, `bias` holds their n floats, `dst` m rows of n writable floats nothing else
     /// accesses.
     pub(crate) unsafe fn gemm_panels(

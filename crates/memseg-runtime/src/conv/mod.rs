@@ -391,6 +391,46 @@ impl Conv {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use memseg_nn::simd::FloatIsa;
+
+    /// The variable that tells [`a_chosen_float_path_steers_the_kernels`] which path to choose.
+    const CHOSEN_FLOAT_PATH: &str = "MEMSEG_TEST_FLOAT_PATH";
+
+    /// Every float path narrower than this CPU's widest (`MEMSEG_F32_ISA`) is what the explicit
+    /// kernels, the panel GEMMs and the int8 kernels' default then take, each checked in a fresh
+    /// process of this binary (the path is fixed at the first kernel).
+    #[test]
+    fn every_narrower_float_path_steers_the_kernels() {
+        for isa in FloatIsa::ALL.into_iter().filter(|i| i.supported() && *i < FloatIsa::widest()) {
+            memseg_test_support::rerun_with_env(
+                &["--exact", "conv::tests::a_chosen_float_path_steers_the_kernels", "--ignored"],
+                &[(CHOSEN_FLOAT_PATH, isa.name())],
+            );
+        }
+    }
+
+    #[test]
+    #[ignore = "run by every_narrower_float_path_steers_the_kernels in a fresh process"]
+    fn a_chosen_float_path_steers_the_kernels() {
+        let isa: FloatIsa = std::env::var(CHOSEN_FLOAT_PATH).expect(CHOSEN_FLOAT_PATH).parse().unwrap();
+        isa.choose().unwrap();
+        assert_eq!(FloatIsa::in_use(), isa);
+        let wider = FloatIsa::ALL.into_iter().find(|i| *i > isa).unwrap();
+        assert!(wider.choose().unwrap_err().contains("already run"));
+        let (panels, depthwise, int8_cap) = match isa {
+            FloatIsa::Avx512 => unreachable!("only narrower paths are chosen"),
+            FloatIsa::Avx2 => (Some(fused_gemm::PanelIsa::Avx2), vec!["avx2"], crate::quant::Isa::AvxVnni),
+            FloatIsa::Baseline => (None, vec![], crate::quant::Isa::Portable),
+        };
+        assert_eq!(fused_gemm::PanelIsa::best(), panels);
+        assert_eq!(depthwise::kernels(16), depthwise);
+        assert_eq!(thin_input::has_kernel(), isa == FloatIsa::Avx2);
+        assert!(crate::quant::Isa::in_use() <= int8_cap, "{}", crate::quant::Isa::in_use());
+        // A network compiled on the chosen path still runs.
+        let (conv, _, _) = conv3x3((16, 16), (1, 1), Act::Relu, (1, 2));
+        let x = Feat::new(1, 5, 6, 16, lcg(5 * 6 * 16, 3));
+        assert!(conv.forward(&x).data.iter().all(|v| v.is_finite()));
+    }
 
     /// A dense stride-1 3x3 convolution (no Winograd) with lcg weights and bias from the
     /// seeds `(weight, bias)`, and those weights (`[cout, cin, 3, 3]`) and bias.

@@ -45,10 +45,10 @@ impl Conv {
     }
 }
 
-fn has_kernel() -> bool {
+pub(super) fn has_kernel() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        memseg_nn::simd::FloatIsa::avx2()
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -67,18 +67,18 @@ fn row_sources(conv: &Conv, x: &Feat, (b, oy): (usize, usize)) -> Vec<(usize, us
         .collect()
 }
 
-/// Output row `oy` of image `b` into `dst` (ow x cout), on the widest kernel the CPU has.
+/// Output row `oy` of image `b` into `dst` (ow x cout), on the float path in use.
 fn thin_row(conv: &Conv, x: &Feat, (b, oy): (usize, usize), dst: &mut [f32]) {
     let rows = row_sources(conv, x, (b, oy));
     #[cfg(target_arch = "x86_64")]
     {
-        use std::arch::is_x86_feature_detected as has;
-        if has!("avx512f") && has!("avx2") && has!("fma") {
-            // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked just above).
+        use memseg_nn::simd::FloatIsa;
+        if FloatIsa::avx512() {
+            // SAFETY: the float path in use, which the CPU has, is AVX-512 (with AVX2 and FMA).
             return unsafe { x86::row_avx512(conv, x, &rows, dst) };
         }
-        if has!("avx2") && has!("fma") {
-            // SAFETY: the CPU has AVX2 and FMA (checked just above).
+        if FloatIsa::avx2() {
+            // SAFETY: the float path in use, which the CPU has, has AVX2 and FMA.
             return unsafe { x86::row_avx2(conv, x, &rows, dst) };
         }
     }

@@ -7,6 +7,7 @@
 //! The widest path the CPU runs is taken unless [`Isa::choose`] picked another first (the CLI's
 //! `MEMSEG_INT8_ISA`), so that the paths can be timed against each other on one machine.
 
+use memseg_nn::simd::FloatIsa;
 use std::fmt;
 use std::str::FromStr;
 use std::sync::OnceLock;
@@ -58,12 +59,19 @@ impl Isa {
         }
     }
 
-    /// The widest path this CPU runs.
+    /// The widest path this CPU runs within the float loops' path ([`FloatIsa::in_use`]): a
+    /// process whose float loops are capped at AVX2 (`MEMSEG_F32_ISA`) runs the int8 kernels
+    /// as an AVX2 CPU would, on AVX-VNNI where the CPU has it.
     pub fn widest() -> Isa {
+        let cap = match FloatIsa::in_use() {
+            FloatIsa::Avx512 => Isa::Avx512Vnni,
+            FloatIsa::Avx2 => Isa::AvxVnni,
+            FloatIsa::Baseline => Isa::Portable,
+        };
         Self::ALL
             .into_iter()
             .rev()
-            .find(|isa| isa.supported())
+            .find(|isa| *isa <= cap && isa.supported())
             .unwrap_or(Isa::Portable)
     }
 
@@ -158,7 +166,9 @@ mod tests {
         let available = Isa::available();
         eprintln!("int8 paths on this CPU: {available:?}");
         assert_eq!(available.first(), Some(&Isa::Portable));
-        assert_eq!(available.last(), Some(&Isa::widest()));
+        if FloatIsa::in_use() == FloatIsa::widest() {
+            assert_eq!(available.last(), Some(&Isa::widest()));
+        }
         // A VNNI path implies the plain path of its width.
         assert!(!Isa::Avx512Vnni.supported() || Isa::Avx512Bw.supported());
         assert!(!Isa::AvxVnni.supported() || Isa::Avx2.supported());

@@ -233,14 +233,14 @@ impl Produced {
 pub(crate) fn quantize_run(dst: &mut [u8], src: &[f32], q: ActQuant) {
     assert_eq!(dst.len(), src.len(), "quantize_run lengths");
     #[cfg(target_arch = "x86_64")]
-    let done = if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F, checked just above (and so AVX2).
+    let done = if memseg_nn::simd::FloatIsa::avx512() {
+        // SAFETY: the float path in use, which the CPU has, is AVX-512 (with AVX2).
         unsafe {
             let done = quantize_run_avx512(dst, src, q);
             done + quantize_run_avx2(&mut dst[done..], &src[done..], q)
         }
-    } else if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, checked just above.
+    } else if memseg_nn::simd::FloatIsa::avx2() {
+        // SAFETY: the float path in use, which the CPU has, has AVX2.
         unsafe { quantize_run_avx2(dst, src, q) }
     } else {
         0
