@@ -43,7 +43,7 @@ pub fn run(a: QuantizeArgs) -> Result<()> {
     quantize::save(&calibration, name, &source, &path)?;
     let quantised = calibration.ranges.iter().filter(|r| r.is_some()).count();
     println!(
-        "{name}: input ranges for the {quantised} of {} convolutions int8 runs (MobileNetV2's thin blocks only where the CPU has VNNI; the other thin ones, and the depthwise ones not between two int8 layers, stay f32), from {source}; wrote {}",
+        "{name}: input ranges for the {quantised} of {} convolutions int8 runs (MobileNetV2's thin blocks only where the CPU has VNNI, the 3x3 ones of up to 128 channels not on AVX2 without VNNI, where f32 Winograd F(4x4) is faster; the other thin ones, and the depthwise ones not between two int8 layers, stay f32), from {source}; wrote {}",
         calibration.ranges.len(),
         path.display()
     );

@@ -70,12 +70,21 @@ impl FloatIsa {
     /// dispatched loop, and kept).
     pub fn choose(self) -> Result<(), String> {
         if !self.supported() {
-            let have: Vec<&str> = Self::ALL.into_iter().filter(|i| i.supported()).map(FloatIsa::name).collect();
-            return Err(format!("this CPU has no {self} float path (it has {})", have.join(", ")));
+            let have: Vec<&str> = Self::ALL
+                .into_iter()
+                .filter(|i| i.supported())
+                .map(FloatIsa::name)
+                .collect();
+            return Err(format!(
+                "this CPU has no {self} float path (it has {})",
+                have.join(", ")
+            ));
         }
         match *FLOAT_IN_USE.get_or_init(|| self) {
             chosen if chosen == self => Ok(()),
-            chosen => Err(format!("the float loops already run {chosen}; {self} must be chosen before")),
+            chosen => Err(format!(
+                "the float loops already run {chosen}; {self} must be chosen before"
+            )),
         }
     }
 

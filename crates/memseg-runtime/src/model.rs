@@ -502,6 +502,11 @@ impl FastModel {
         } else {
             self.thin_block_convs()
         };
+        // Where int8 loses to f32 Winograd F(4x4), those layers stay f32 in that form (with
+        // the default policies only: a policy asked for is kept as asked).
+        let keep_f4 = layers == Int8Layers::Paying
+            && winograd == WinogradPolicy::Auto
+            && !quant::Isa::in_use().int8_beats_winograd_f4();
         let mut convs = self.convs_mut();
         if convs.len() != calibration.ranges.len() {
             return Err(format!(
@@ -513,6 +518,13 @@ impl FastModel {
         for (i, (c, r)) in convs.iter_mut().zip(&calibration.ranges).enumerate() {
             let Some((lo, hi)) = *r else { continue };
             if thin.contains(&(&**c as *const Conv as usize)) {
+                continue;
+            }
+            if keep_f4
+                && c.cin * c.cout <= quant::MAX_KEPT_F4_CHANNELS
+                && c.f32_winograd_tile(WinogradPolicy::Auto) == Some(crate::winograd::Tile::F4)
+            {
+                c.switch_to_winograd(crate::winograd::Tile::F4);
                 continue;
             }
             if !(quant::int8_capable(c) || c.depthwise) || c.winograd.is_some() {
@@ -860,7 +872,9 @@ fn block_conv_keys(b: &InvertedResidual) -> impl Iterator<Item = usize> + '_ {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Int8Layers {
     /// Those whose int8 form pays on this CPU's int8 path: MobileNetV2's thin blocks only where
-    /// it has VNNI ([`quant::Isa::thin_blocks_pay`]). What the int8 engine runs.
+    /// it has VNNI ([`quant::Isa::thin_blocks_pay`]); on AVX2 without VNNI, stride-1 3x3 layers
+    /// of up to [`quant::MAX_KEPT_F4_CHANNELS`] stay in f32 Winograd F(4x4)
+    /// ([`quant::Isa::int8_beats_winograd_f4`]). What the int8 engine runs.
     Paying,
     /// Every layer the calibration has a range for, on every CPU: what the QDQ export writes.
     Calibrated,
@@ -906,6 +920,60 @@ mod tests {
             }
             assert_eq!(thin, 6, "MobileNetV2's thin blocks");
             assert!(q.logits(&x).data.iter().all(|v| v.is_finite()));
+        }
+    }
+
+    /// On an int8 path that does not beat f32 Winograd F(4x4) (AVX2, portable: the qemu runs
+    /// of these tests), the int8 ResNet18 keeps its stride-1 3x3 layers of up to
+    /// [`quant::MAX_KEPT_F4_CHANNELS`] in f32 F(4x4), the others int8; on the wider paths, and
+    /// with a Winograd policy asked for, every layer with a range is int8. The ASPP's layers
+    /// dilated past the Winograd limit run on the direct int8 kernel even where int8 Winograd
+    /// pays. Each network stays within quantisation error of the f32 one.
+    #[test]
+    fn int8_layers_that_lose_to_winograd_f4_stay_f32() {
+        let (spec, _) = lookup("resnet18-os16-deeplabv3").unwrap();
+        let model = fill_by_formula(Segmentor::new(spec, &BuildOptions::new(5), &Device::flex()));
+        let x = Feat::new(
+            1,
+            37,
+            45,
+            3,
+            (0..37 * 45 * 3).map(|i| (i as f32 * 0.37).sin()).collect(),
+        );
+        let f32_net = FastModel::compile_with(&model, WinogradPolicy::Auto);
+        let want = f32_net.logits(&x);
+        let calibration = FastModel::compile_with(&model, WinogradPolicy::Off).calibrate([&x]);
+        let beats = quant::Isa::in_use().int8_beats_winograd_f4();
+        for policy in [WinogradPolicy::Auto, WinogradPolicy::F2] {
+            let mut q = FastModel::compile_int8(&model, &calibration, policy).unwrap();
+            let (mut kept, mut int8) = (0, 0);
+            for c in q.convs_mut() {
+                let stays = !beats
+                    && policy == WinogradPolicy::Auto
+                    && c.cin * c.cout <= quant::MAX_KEPT_F4_CHANNELS
+                    && c.f32_winograd_tile(WinogradPolicy::Auto) == Some(crate::winograd::Tile::F4);
+                let (k, s, d) = (c.k, c.stride, c.dilation);
+                let shape = format!("{k}x{k} s{s} d{d} {}->{}", c.cin, c.cout);
+                if stays {
+                    kept += 1;
+                    assert!(c.int8.is_none(), "{policy:?} {shape}: int8");
+                    assert_eq!(
+                        c.winograd.as_ref().map(|w| w.tile),
+                        Some(crate::winograd::Tile::F4),
+                        "{shape}"
+                    );
+                } else {
+                    int8 += 1;
+                    let q = c.int8.as_ref().unwrap_or_else(|| panic!("{policy:?} {shape}: f32"));
+                    assert!(!(q.is_winograd() && d > crate::conv::WINOGRAD_MAX_DILATION), "{shape}");
+                }
+            }
+            let expect_kept = if beats || policy != WinogradPolicy::Auto { 0 } else { 7 };
+            assert_eq!(kept, expect_kept, "{policy:?}: the 64- and 128-channel 3x3 layers");
+            assert!(int8 > 0);
+            let want: Vec<f64> = want.data.iter().map(|&v| v as f64).collect();
+            let case = format!("{policy:?}, {kept} layers kept f32, {int8} int8: logits against f32");
+            memseg_nn::compare::assert_close(&case, &q.logits(&x).data, &want, 0.01);
         }
     }
 }

@@ -83,7 +83,11 @@ pub fn rerun_on_older_cpus(args: &[&str]) {
     let selected = count_selected(&exe, args);
     for (cpu, expect) in OLDER_CPUS {
         let mut cmd = Command::new("qemu-x86_64");
-        cmd.args(["-cpu", cpu]).arg(&exe).args(args).arg("--nocapture").env(EXPECT_CPU, expect);
+        cmd.args(["-cpu", cpu])
+            .arg(&exe)
+            .args(args)
+            .arg("--nocapture")
+            .env(EXPECT_CPU, expect);
         run_selected(cmd, &format!("qemu -cpu {cpu} ({expect})"), selected);
     }
 }
@@ -99,17 +103,26 @@ pub fn rerun_with_env(args: &[&str], vars: &[(&str, &str)]) {
     run_selected(cmd, &format!("{vars:?}"), selected);
 }
 
-/// How many tests the libtest arguments `args` select in the binary `exe`.
+/// How many tests the libtest arguments `args` select to run in the binary `exe` (`--list`
+/// names the ignored ones too, which run only with `--ignored`).
 fn count_selected(exe: &std::path::Path, args: &[&str]) -> usize {
-    let listed = std::process::Command::new(exe)
-        .args(args)
-        .arg("--list")
-        .output()
-        .expect("listing this binary's tests");
-    let selected = String::from_utf8_lossy(&listed.stdout)
-        .lines()
-        .filter(|l| l.ends_with(": test"))
-        .count();
+    let listed = |extra: &[&str]| {
+        let out = std::process::Command::new(exe)
+            .args(args)
+            .args(extra)
+            .arg("--list")
+            .output()
+            .expect("listing this binary's tests");
+        String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .filter(|l| l.ends_with(": test"))
+            .count()
+    };
+    let selected = if args.contains(&"--ignored") {
+        listed(&[])
+    } else {
+        listed(&[]) - listed(&["--ignored"])
+    };
     assert!(selected > 0, "{args:?} selects no test");
     selected
 }
@@ -130,7 +143,10 @@ fn run_selected(mut cmd: std::process::Command, what: &str, selected: usize) {
         .find_map(|l| l.strip_prefix("test result: ok. "))
         .and_then(|rest| rest.split(' ').next()?.parse::<usize>().ok())
         .unwrap_or(0);
-    assert_eq!(passed, selected, "{what}: {passed} tests passed of the {selected} selected:\n{text}");
+    assert_eq!(
+        passed, selected,
+        "{what}: {passed} tests passed of the {selected} selected:\n{text}"
+    );
 }
 
 /// Defines, in a test binary (or a unit-test module), the two tests that run its other tests

@@ -152,7 +152,24 @@ impl WinogradPolicy {
 const WINOGRAD_MIN_CHANNELS: usize = 32;
 /// Dilations above this leave sub-grids too short for whole tiles on typical maps (the ASPP's
 /// 12 and 18 on a 43x32 map), where dropping padded taps from the GEMM saves more.
-const WINOGRAD_MAX_DILATION: usize = 6;
+pub(crate) const WINOGRAD_MAX_DILATION: usize = 6;
+
+/// The Winograd tile `policy` gives a convolution of kernel `k`, stride, dilation, kind and
+/// channels `(cin, cout)`: stride-1 3x3 dense ones, wide enough, not dilated past
+/// [`WINOGRAD_MAX_DILATION`].
+fn winograd_tile(
+    policy: WinogradPolicy,
+    (k, stride, dilation, depthwise): (usize, usize, usize, bool),
+    (cin, cout): (usize, usize),
+) -> Option<Tile> {
+    policy.tile(cin, cout).filter(|_| {
+        k == 3
+            && stride == 1
+            && !depthwise
+            && dilation <= WINOGRAD_MAX_DILATION
+            && cin.min(cout) >= WINOGRAD_MIN_CHANNELS
+    })
+}
 
 impl Conv {
     /// Packs PyTorch/Burn-layout weights `[cout, cin/groups, k, k]` with an optional per-channel
@@ -181,13 +198,7 @@ impl Conv {
         let (scale, shift) = affine.unwrap_or((&ones, &zeros));
         let per_out = if depthwise { 1 } else { cin };
         let taps = k * k;
-        let tile = winograd.tile(cin, cout).filter(|_| {
-            k == 3
-                && stride == 1
-                && !depthwise
-                && dilation <= WINOGRAD_MAX_DILATION
-                && cin.min(cout) >= WINOGRAD_MIN_CHANNELS
-        });
+        let tile = winograd_tile(winograd, (k, stride, dilation, depthwise), (cin, cout));
         // Written straight in the panel layout where the fused kernel will read them: packing
         // a copy would leave the plain buffer behind as a hole in the heap.
         let packed = !depthwise
@@ -241,6 +252,28 @@ impl Conv {
         }
     }
 
+    /// The Winograd tile this convolution's f32 form takes under `policy` (whatever form it is
+    /// compiled in now).
+    pub(crate) fn f32_winograd_tile(&self, policy: WinogradPolicy) -> Option<Tile> {
+        winograd_tile(
+            policy,
+            (self.k, self.stride, self.dilation, self.depthwise),
+            (self.cin, self.cout),
+        )
+    }
+
+    /// Switches an f32 convolution compiled without Winograd to Winograd `tile` (which
+    /// [`Self::f32_winograd_tile`] allows): the transformed weights replace the plain ones.
+    pub(crate) fn switch_to_winograd(&mut self, tile: Tile) {
+        assert!(
+            self.winograd.is_none() && self.int8.is_none() && self.k == 3 && self.stride == 1 && !self.depthwise,
+            "only a plain stride-1 3x3 f32 convolution switches to Winograd"
+        );
+        let weight = self.dense_weight().into_owned();
+        self.winograd = Some(Winograd::new(&weight, self.cin, self.cout, tile));
+        (self.weight, self.panels) = (Vec::new(), None);
+    }
+
     /// The f32 weights in `weight`'s layout, unpacked from the panels where they are held there
     /// (for the ONNX export and the int8 quantiser). Empty for Winograd and int8 convolutions.
     pub fn dense_weight(&self) -> std::borrow::Cow<'_, [f32]> {
@@ -283,7 +316,13 @@ impl Conv {
         let q = if self.depthwise {
             Int8Conv::new_depthwise(&self.weight, taps, self.cout, input)
         } else {
-            let winograd = winograd && self.k == 3 && self.stride == 1 && crate::quant::Int8Winograd::takes(self.cin);
+            // Not past the f32 rule's dilation either: there most taps fall in the padding,
+            // which the direct kernel skips and the transforms do not.
+            let winograd = winograd
+                && self.k == 3
+                && self.stride == 1
+                && self.dilation <= WINOGRAD_MAX_DILATION
+                && crate::quant::Int8Winograd::takes(self.cin);
             Int8Conv::new(&self.dense_weight(), taps, self.cin, self.cout, input, winograd)
         };
         self.int8 = Some(Box::new(q));
@@ -303,19 +342,19 @@ impl Conv {
         crate::profile::timed(
             || {
                 let kind = if self.depthwise { "depthwise" } else { "conv" };
-                let wino = if self.winograd.is_some() {
-                    " winograd".to_string()
-                } else if let Some(q) = &self.int8 {
-                    let wino = if q.is_winograd() { " winograd" } else { "" };
-                    format!(" int8{wino} {}->{} at {}x{}", self.cin, self.cout, x.h, x.w)
-                } else if self.depthwise {
-                    format!(" {} at {}x{}", self.cout, x.h, x.w)
-                } else if self.pointwise() {
-                    format!(" {}->{} at {}x{}", self.cin, self.cout, x.h, x.w)
-                } else {
-                    String::new()
+                let form = match (&self.int8, &self.winograd) {
+                    (Some(q), _) if q.is_winograd() => " int8 winograd".to_string(),
+                    (Some(_), _) => " int8".to_string(),
+                    (None, Some(w)) => format!(" winograd {:?}", w.tile),
+                    (None, None) => String::new(),
                 };
-                format!("{kind} {0}x{0} s{1} d{2}{wino}", self.k, self.stride, self.dilation)
+                let channels = if self.depthwise {
+                    format!("{}", self.cout)
+                } else {
+                    format!("{}->{}", self.cin, self.cout)
+                };
+                let (k, s, d) = (self.k, self.stride, self.dilation);
+                format!("{kind} {k}x{k} s{s} d{d}{form} {channels} at {}x{}", x.h, x.w)
             },
             || self.forward_untimed(x),
         )
@@ -401,9 +440,16 @@ pub(crate) mod tests {
     /// process of this binary (the path is fixed at the first kernel).
     #[test]
     fn every_narrower_float_path_steers_the_kernels() {
-        for isa in FloatIsa::ALL.into_iter().filter(|i| i.supported() && *i < FloatIsa::widest()) {
+        for isa in FloatIsa::ALL
+            .into_iter()
+            .filter(|i| i.supported() && *i < FloatIsa::widest())
+        {
             memseg_test_support::rerun_with_env(
-                &["--exact", "conv::tests::a_chosen_float_path_steers_the_kernels", "--ignored"],
+                &[
+                    "--exact",
+                    "conv::tests::a_chosen_float_path_steers_the_kernels",
+                    "--ignored",
+                ],
                 &[(CHOSEN_FLOAT_PATH, isa.name())],
             );
         }
@@ -412,20 +458,31 @@ pub(crate) mod tests {
     #[test]
     #[ignore = "run by every_narrower_float_path_steers_the_kernels in a fresh process"]
     fn a_chosen_float_path_steers_the_kernels() {
-        let isa: FloatIsa = std::env::var(CHOSEN_FLOAT_PATH).expect(CHOSEN_FLOAT_PATH).parse().unwrap();
+        let isa: FloatIsa = std::env::var(CHOSEN_FLOAT_PATH)
+            .expect(CHOSEN_FLOAT_PATH)
+            .parse()
+            .unwrap();
         isa.choose().unwrap();
         assert_eq!(FloatIsa::in_use(), isa);
         let wider = FloatIsa::ALL.into_iter().find(|i| *i > isa).unwrap();
         assert!(wider.choose().unwrap_err().contains("already run"));
         let (panels, depthwise, int8_cap) = match isa {
             FloatIsa::Avx512 => unreachable!("only narrower paths are chosen"),
-            FloatIsa::Avx2 => (Some(fused_gemm::PanelIsa::Avx2), vec!["avx2"], crate::quant::Isa::AvxVnni),
+            FloatIsa::Avx2 => (
+                Some(fused_gemm::PanelIsa::Avx2),
+                vec!["avx2"],
+                crate::quant::Isa::AvxVnni,
+            ),
             FloatIsa::Baseline => (None, vec![], crate::quant::Isa::Portable),
         };
         assert_eq!(fused_gemm::PanelIsa::best(), panels);
         assert_eq!(depthwise::kernels(16), depthwise);
         assert_eq!(thin_input::has_kernel(), isa == FloatIsa::Avx2);
-        assert!(crate::quant::Isa::in_use() <= int8_cap, "{}", crate::quant::Isa::in_use());
+        assert!(
+            crate::quant::Isa::in_use() <= int8_cap,
+            "{}",
+            crate::quant::Isa::in_use()
+        );
         // A network compiled on the chosen path still runs.
         let (conv, _, _) = conv3x3((16, 16), (1, 1), Act::Relu, (1, 2));
         let x = Feat::new(1, 5, 6, 16, lcg(5 * 6 * 16, 3));

@@ -122,6 +122,17 @@ impl Isa {
         matches!(self, Isa::Portable | Isa::Avx2)
     }
 
+    /// Whether this path's int8 form of a stride-1 3x3 convolution is faster than f32
+    /// Winograd F(4x4), which multiplies 4x fewer times than the direct kernel: not on AVX2,
+    /// whose int8 products (two instructions per 32, or int8 Winograd F(2x2) on i16 pairs) do
+    /// not make up for it. Measured on a 2-core AMD EPYC (Zen 5), ResNet18-DeepLabv3 at 688x512,
+    /// the f32 layers on AVX2: its 64- and 128-channel layers took 1.32x and 1.19x f32 F(4x4)'s
+    /// time in int8 on AVX2, 0.70x and 0.80x on AVX-VNNI, 0.78x and 0.98x on AVX-512BW (the f32
+    /// layers there on AVX-512). Where it is not, the int8 engine keeps those layers f32.
+    pub fn int8_beats_winograd_f4(self) -> bool {
+        !matches!(self, Isa::Portable | Isa::Avx2)
+    }
+
     /// Whether MobileNetV2's thin blocks (expand layers of [`super::MIN_FUSED_EXPAND`] to
     /// [`super::MIN_REDUCTION`] inputs) run in int8 on this path. Their epilogues take as many
     /// instructions as their products; VNNI's one-instruction multiply-accumulate leaves room

@@ -706,6 +706,14 @@ pub(crate) fn quantizable(c: &Conv) -> bool {
 /// depthwise and project layers gain more than the thin expand layer loses.
 pub const MIN_FUSED_EXPAND: usize = 16;
 
+/// The most channels (cin x cout) of a stride-1 3x3 layer that the int8 engine keeps in f32
+/// Winograd F(4x4) on a path where int8 does not beat it ([`Isa::int8_beats_winograd_f4`]).
+/// Measured on a 2-core AMD EPYC (Zen 5) on AVX2, ResNet18-DeepLabv3: int8 took 1.32x f32
+/// F(4x4)'s time on its 64-channel layers, 1.19x on its 128-channel ones and the same on its
+/// 256-channel ones, whose F(4x4) weights (4x the f32 ones, 16x the int8 ones) are not worth
+/// keeping for no gain.
+pub const MAX_KEPT_F4_CHANNELS: usize = 128 * 128;
+
 /// Whether a dense convolution can run in int8: the [`quantizable`] ones, and 1x1 layers of
 /// at least [`MIN_FUSED_EXPAND`] inputs (the thin blocks' expand layers).
 pub(crate) fn int8_capable(c: &Conv) -> bool {
