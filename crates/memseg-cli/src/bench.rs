@@ -10,7 +10,7 @@ use burn::tensor::{Device, Distribution, Tensor};
 use clap::Args;
 use memseg_models::{BuildOptions, Segmentor, lookup};
 use memseg_runtime::onnx::{OnnxOptions, OnnxOutput};
-use memseg_runtime::{FastModel, WinogradPolicy};
+use memseg_runtime::{FastModel, Int8Layers, WinogradPolicy};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -492,11 +492,7 @@ impl Setup<'_> {
         if engine != "int8" {
             return FastModel::compile_with(model, crate::settings::winograd());
         }
-        let mut fast = FastModel::compile_with(model, WinogradPolicy::Off);
-        let calibration = fast.calibrate([input]);
-        fast.apply_calibration(&calibration, crate::settings::winograd())
-            .expect("a calibration of this very network applies");
-        fast
+        calibrated_int8(model, input, crate::settings::winograd(), Int8Layers::Paying)
     }
 
     /// The deployment peers' labels: each runtime on the f32 file, and with the int8 engine
@@ -678,8 +674,24 @@ fn interleaved(s: &Setup, alone: &[Row], threads: usize) -> Result<Vec<Row>> {
     Ok(out)
 }
 
+/// `model`'s int8 network calibrated on `input`, int8 Winograd as `winograd` says, the layers
+/// `layers` names in int8.
+fn calibrated_int8(
+    model: &Segmentor,
+    input: &memseg_runtime::Feat,
+    winograd: WinogradPolicy,
+    layers: Int8Layers,
+) -> FastModel {
+    let mut fast = FastModel::compile_with(model, WinogradPolicy::Off);
+    let calibration = fast.calibrate([input]);
+    fast.apply_calibration_to(&calibration, winograd, layers)
+        .expect("a calibration of this very network applies");
+    fast
+}
+
 /// Every side, loaded and warmed up: PyTorch's modes, then each variant's deployment peers
-/// (on the ONNX file of the very network memseg's engines run) and memseg's engines.
+/// (on the ONNX files of the network memseg's engines run: f32, and the int8 QDQ file `memseg
+/// export onnx --int8` writes) and memseg's engines.
 fn start_turns<'a>(s: &'a Setup, files: &OnnxFiles, threads: usize) -> Result<Vec<Turn<'a>>> {
     let (a, names, (h, w)) = (s.a, &s.names, s.hw);
     let mut turns: Vec<Turn> = Vec::new();
@@ -703,7 +715,10 @@ fn start_turns<'a>(s: &'a Setup, files: &OnnxFiles, threads: usize) -> Result<Ve
             // The f32 file, and with the int8 engine the QDQ file of the network it runs.
             let mut exported = vec![(files.write(name, &model, (h, w))?, "")];
             if s.engines.contains(&"int8") {
-                let int8 = s.compile(&model, "int8", &s.fast_input(s.input()));
+                // What `memseg export onnx --int8` writes: every calibrated layer, whichever
+                // this CPU's int8 engine keeps f32.
+                let x = s.fast_input(s.input());
+                let int8 = calibrated_int8(&model, &x, WinogradPolicy::Off, Int8Layers::Calibrated);
                 exported.push((files.write_compiled(name, &int8, (h, w), "int8-qdq-mask")?, " int8"));
             }
             for (path, suffix) in &exported {
