@@ -1,6 +1,7 @@
 //! Times the runtime's memory read alone at a network's feature size (default: MobileNetV2 at
 //! 688x512, OS 16: 43x32 pixels, 320 channels, 24 items), in f32 and in int8 (the int8
-//! networks' read): `cargo run --release -p memseg-runtime --example memory_read_bench [H W D K]`.
+//! networks' read): `cargo run --release -p memseg-runtime --example memory_read_bench [H W D K]`
+//! (`MEMSEG_F32_ISA`, `MEMSEG_INT8_ISA`: as for the CLI).
 
 use memseg_runtime::Feat;
 use memseg_runtime::memory_read::MemoryRead;
@@ -10,6 +11,15 @@ fn main() {
     // As the compiled model does: freed buffers stay in the heap instead of going back to the
     // kernel, so a forward's allocations do not page-fault.
     memseg_nn::alloc::keep_freed_memory();
+    // The CLI's path choices, so that the narrower paths can be timed here too.
+    if let Ok(v) = std::env::var("MEMSEG_F32_ISA") {
+        let isa: memseg_nn::simd::FloatIsa = v.parse().expect("MEMSEG_F32_ISA");
+        isa.choose().expect("MEMSEG_F32_ISA");
+    }
+    if let Ok(v) = std::env::var("MEMSEG_INT8_ISA") {
+        let isa: memseg_runtime::quant::Isa = v.parse().expect("MEMSEG_INT8_ISA");
+        isa.choose().expect("MEMSEG_INT8_ISA");
+    }
     let a: Vec<usize> = std::env::args().skip(1).map(|s| s.parse().expect("a number")).collect();
     let (h, w, d, k) = match a.as_slice() {
         [h, w, d, k] => (*h, *w, *d, *k),

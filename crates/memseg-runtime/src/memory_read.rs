@@ -259,11 +259,7 @@ mod x86 {
     #[target_feature(enable = "avx512f,avx2,fma")]
     pub(super) unsafe fn exps_avx512(scores: &mut [f32], (stride, k): (usize, usize), rows: usize) {
         // SAFETY: the caller's contract: `rows` rows of `stride` floats, whole registers.
-        unsafe {
-            for r in 0..rows {
-                softmax_tile::<__m512, 1, false>(scores.as_mut_ptr().add(r * stride), (stride, k), &[1.0], 1.0);
-            }
-        }
+        unsafe { exp_rows::<__m512>(scores, (stride, k), rows) }
     }
 
     /// The unit query's codes of each of `rows` pixels ([`super::query_code`]), and its
@@ -318,9 +314,43 @@ mod x86 {
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn exps_avx2(scores: &mut [f32], (stride, k): (usize, usize), rows: usize) {
         // SAFETY: as for exps_avx512.
+        unsafe { exp_rows::<__m256>(scores, (stride, k), rows) }
+    }
+
+    /// [`exps_avx512`]'s rows on `V`: the lanes past `k` are masked in the registers by
+    /// adding -inf (a score is finite, so it stays itself where 0 is added), never stored
+    /// first: scalar stores just before a vector load of the same row stall its forwarding,
+    /// and took more time than the exponentials.
+    ///
+    /// # Safety
+    /// The CPU has `V`'s instructions and FMA; `rows` rows of `stride` floats (a multiple of
+    /// `V::LANES`, at least `k`) lie in `scores`.
+    #[inline(always)]
+    unsafe fn exp_rows<V: Vector>(scores: &mut [f32], (stride, k): (usize, usize), rows: usize) {
+        let registers = k.div_ceil(V::LANES);
+        let last = (registers - 1) * V::LANES;
+        // What the last register adds: 0 on the lanes below k, -inf past it.
+        let mut penalty = [0.0f32; 16];
+        for (l, p) in penalty.iter_mut().enumerate().take(V::LANES) {
+            *p = if last + l < k { 0.0 } else { f32::NEG_INFINITY };
+        }
+        // SAFETY: the caller's contract; `registers` whole registers lie in each row.
         unsafe {
+            let penalty = V::load(penalty.as_ptr());
             for r in 0..rows {
-                softmax_tile::<__m256, 1, false>(scores.as_mut_ptr().add(r * stride), (stride, k), &[1.0], 1.0);
+                let row = scores.as_mut_ptr().add(r * stride);
+                let masked = |i: usize| {
+                    let v = V::load(row.add(i * V::LANES));
+                    if i == registers - 1 { V::add(v, penalty) } else { v }
+                };
+                let mut max = masked(0);
+                for i in 1..registers {
+                    max = V::max(max, masked(i));
+                }
+                let max = V::splat(max.reduce_max());
+                for i in 0..registers {
+                    exp_nonpositive(V::sub(masked(i), max)).store(row.add(i * V::LANES));
+                }
             }
         }
     }
