@@ -317,6 +317,18 @@ mod x86 {
         unsafe { exp_rows::<__m256>(scores, (stride, k), rows) }
     }
 
+    /// What the last register of a row of `k` scores adds, `lanes` wide: 0 on the lanes below
+    /// k, -inf past it.
+    #[inline(always)]
+    fn last_register_penalty(k: usize, lanes: usize) -> [f32; 16] {
+        let last = (k.div_ceil(lanes) - 1) * lanes;
+        let mut penalty = [0.0f32; 16];
+        for (l, p) in penalty.iter_mut().enumerate().take(lanes) {
+            *p = if last + l < k { 0.0 } else { f32::NEG_INFINITY };
+        }
+        penalty
+    }
+
     /// [`exps_avx512`]'s rows on `V`: the lanes past `k` are masked in the registers by
     /// adding -inf (a score is finite, so it stays itself where 0 is added), never stored
     /// first: scalar stores just before a vector load of the same row stall its forwarding,
@@ -328,15 +340,9 @@ mod x86 {
     #[inline(always)]
     unsafe fn exp_rows<V: Vector>(scores: &mut [f32], (stride, k): (usize, usize), rows: usize) {
         let registers = k.div_ceil(V::LANES);
-        let last = (registers - 1) * V::LANES;
-        // What the last register adds: 0 on the lanes below k, -inf past it.
-        let mut penalty = [0.0f32; 16];
-        for (l, p) in penalty.iter_mut().enumerate().take(V::LANES) {
-            *p = if last + l < k { 0.0 } else { f32::NEG_INFINITY };
-        }
         // SAFETY: the caller's contract; `registers` whole registers lie in each row.
         unsafe {
-            let penalty = V::load(penalty.as_ptr());
+            let penalty = V::load(last_register_penalty(k, V::LANES).as_ptr());
             for r in 0..rows {
                 let row = scores.as_mut_ptr().add(r * stride);
                 let masked = |i: usize| {
@@ -456,15 +462,17 @@ mod x86 {
         let registers = k.div_ceil(V::LANES);
         // SAFETY: the caller's contract; `registers` whole registers fit in a row.
         unsafe {
+            // The lanes past k become -inf in the registers (see `exp_rows`).
+            let penalty = V::load(last_register_penalty(k, V::LANES).as_ptr());
             for (p, &scale) in scales.iter().enumerate() {
                 let row = scores.add(p * stride);
-                for j in k..registers * V::LANES {
-                    *row.add(j) = f32::NEG_INFINITY;
-                }
                 let scale = V::splat(scale);
                 let mut max = V::splat(f32::NEG_INFINITY);
                 for r in 0..registers {
-                    let s = V::mul(V::load(row.add(r * V::LANES)), scale);
+                    let mut s = V::mul(V::load(row.add(r * V::LANES)), scale);
+                    if r == registers - 1 {
+                        s = V::add(s, penalty);
+                    }
                     s.store(row.add(r * V::LANES));
                     max = V::max(max, s);
                 }
