@@ -51,15 +51,9 @@ pub(crate) struct Int8Read {
 }
 
 /// The unit query's quantisation in the int8 read.
-pub(crate) const QUERY_QUANT: ActQuant = ActQuant {
-    scale: 1.0 / 127.0,
-    zero_point: 128,
-};
+pub(crate) const QUERY_QUANT: ActQuant = ActQuant::new(1.0 / 127.0, 128);
 /// The quantisation of the exponentials in the int8 read: in (0, 1], so codes up to 127.
-pub(crate) const WEIGHT_QUANT: ActQuant = ActQuant {
-    scale: 1.0 / 127.0,
-    zero_point: 0,
-};
+pub(crate) const WEIGHT_QUANT: ActQuant = ActQuant::new(1.0 / 127.0, 0);
 
 /// Lanes of the softmax's registers: each pixel's K scores are stored padded to a multiple.
 const LANES: usize = 16;

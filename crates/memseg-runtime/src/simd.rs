@@ -76,12 +76,12 @@ pub(crate) trait Vector: Copy {
     /// # Safety
     /// The CPU has the vector's instructions; `p` holds LANES readable bytes.
     unsafe fn load_codes(p: *const u8) -> Self;
-    /// The lanes' u8 codes `clamp(round_half_even(v / scale) + zero_point, 0, 255)` (NaN gives
-    /// 0) into LANES bytes at `p`: [`crate::quant::ActQuant::quantize`]'s steps.
+    /// The lanes' u8 codes `clamp(round_half_even(v · inv_scale) + zero_point, 0, 255)` (NaN
+    /// gives 0) into LANES bytes at `p`: [`crate::quant::ActQuant::quantize`]'s steps.
     ///
     /// # Safety
     /// The CPU has the vector's instructions; `p` holds LANES writable bytes.
-    unsafe fn store_codes(self, p: *mut u8, scale: Self, zero_point: Self);
+    unsafe fn store_codes(self, p: *mut u8, inv_scale: Self, zero_point: Self);
     /// [`Vector::store_codes`] of lanes already divided by the scale:
     /// `clamp(round_half_even(v) + zero_point, 0, 255)`.
     ///
@@ -212,9 +212,9 @@ impl_vector!(
             unsafe { _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(_mm_loadl_epi64(p as *const __m128i))) }
         }
         #[inline(always)]
-        unsafe fn store_codes(self, p: *mut u8, scale: Self, zero_point: Self) {
+        unsafe fn store_codes(self, p: *mut u8, inv_scale: Self, zero_point: Self) {
             // SAFETY: the caller's contract (8 bytes).
-            unsafe { _mm256_div_ps(self, scale).store_rounded_codes(p, zero_point) }
+            unsafe { _mm256_mul_ps(self, inv_scale).store_rounded_codes(p, zero_point) }
         }
         #[inline(always)]
         unsafe fn store_rounded_codes(self, p: *mut u8, zero_point: Self) {
@@ -279,9 +279,9 @@ impl_vector!(
             unsafe { _mm512_cvtepi32_ps(_mm512_cvtepu8_epi32(_mm_loadu_si128(p as *const __m128i))) }
         }
         #[inline(always)]
-        unsafe fn store_codes(self, p: *mut u8, scale: Self, zero_point: Self) {
+        unsafe fn store_codes(self, p: *mut u8, inv_scale: Self, zero_point: Self) {
             // SAFETY: the caller's contract (16 bytes).
-            unsafe { _mm512_div_ps(self, scale).store_rounded_codes(p, zero_point) }
+            unsafe { _mm512_mul_ps(self, inv_scale).store_rounded_codes(p, zero_point) }
         }
         #[inline(always)]
         unsafe fn store_rounded_codes(self, p: *mut u8, zero_point: Self) {

@@ -209,7 +209,7 @@ impl RowOut {
                 RowOut::F32 { ptr, pixel } => y.store(ptr.add(px * pixel + ch)),
                 RowOut::Codes { ptr, pixel, quant } => y.store_codes(
                     ptr.add(px * pixel + ch),
-                    F::splat(quant.scale),
+                    F::splat(quant.inv_scale()),
                     F::splat(quant.zero_point as f32),
                 ),
             }
@@ -758,7 +758,7 @@ mod x86 {
                 if CODES {
                     y.store_codes(
                         self.ptr.add(at),
-                        F::<S>::splat(self.quant.scale),
+                        F::<S>::splat(self.quant.inv_scale()),
                         F::<S>::splat(self.quant.zero_point as f32),
                     );
                 } else {

@@ -31,12 +31,16 @@ pub const WEIGHT_MAX: i32 = 63;
 /// in f32 at 8 bits ([`depthwise`]).
 pub const DEPTHWISE_WEIGHT_MAX: i32 = 127;
 
-/// An activation's u8 quantisation: `q = clamp(round_half_even(x / scale) + zero_point, 0, 255)`,
-/// `x ≈ (q - zero_point) * scale` (ONNX QuantizeLinear / DequantizeLinear).
+/// An activation's u8 quantisation: `q = clamp(round_half_even(x · (1 / scale)) + zero_point, 0,
+/// 255)`, `x ≈ (q - zero_point) * scale` (ONNX QuantizeLinear / DequantizeLinear, whose
+/// `x / scale` is taken as a multiply by the reciprocal, rounded once: a vector division took
+/// about a tenth of an int8 forward in the epilogues that write codes. The two differ by one
+/// code only where `x / scale` lies within an ulp of a half-integer.)
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ActQuant {
     pub scale: f32,
     pub zero_point: u8,
+    inv_scale: f32,
 }
 
 impl ActQuant {
@@ -50,12 +54,26 @@ impl ActQuant {
             1.0
         };
         let zero_point = (-lo / scale).round_ties_even().clamp(0.0, 255.0) as u8;
-        Self { scale, zero_point }
+        Self::new(scale, zero_point)
+    }
+
+    pub const fn new(scale: f32, zero_point: u8) -> Self {
+        Self {
+            scale,
+            zero_point,
+            inv_scale: 1.0 / scale,
+        }
+    }
+
+    /// 1 / scale, what the codes are computed with.
+    #[inline(always)]
+    pub fn inv_scale(self) -> f32 {
+        self.inv_scale
     }
 
     #[inline(always)]
     pub fn quantize(self, x: f32) -> u8 {
-        ((x / self.scale).round_ties_even() + self.zero_point as f32).clamp(0.0, 255.0) as u8
+        ((x * self.inv_scale).round_ties_even() + self.zero_point as f32).clamp(0.0, 255.0) as u8
     }
 }
 
@@ -262,13 +280,13 @@ pub(crate) fn quantize_run(dst: &mut [u8], src: &[f32], q: ActQuant) {
 pub(crate) unsafe fn quantize_run_vector<V: crate::simd::Vector>(dst: &mut [u8], src: &[f32], q: ActQuant) -> usize {
     let whole = src.len() / V::LANES * V::LANES;
     // SAFETY: the caller's contract.
-    let (scale, zero_point) = unsafe { (V::splat(q.scale), V::splat(q.zero_point as f32)) };
+    let (inv_scale, zero_point) = unsafe { (V::splat(q.inv_scale), V::splat(q.zero_point as f32)) };
     for (d, s) in dst[..whole]
         .chunks_exact_mut(V::LANES)
         .zip(src[..whole].chunks_exact(V::LANES))
     {
         // SAFETY: LANES floats read from `s`, LANES bytes written to `d`.
-        unsafe { V::load(s.as_ptr()).store_codes(d.as_mut_ptr(), scale, zero_point) };
+        unsafe { V::load(s.as_ptr()).store_codes(d.as_mut_ptr(), inv_scale, zero_point) };
     }
     whole
 }
@@ -740,18 +758,21 @@ pub(crate) mod tests {
         assert_eq!(q.quantize(0.0), 64);
         assert_eq!(q.quantize(-5.0), 0);
         assert_eq!(q.quantize(5.0), 255);
-        // Half-way cases round to even.
-        assert_eq!(q.quantize(0.5 * q.scale), 64);
-        assert_eq!(q.quantize(1.5 * q.scale), 66);
+        // Half-way cases round to even (a scale of 1/16, exact with its reciprocal, so that
+        // the products are exact halves); x / scale is taken as x · (1 / scale).
+        let p = ActQuant::from_range(-8.0, 7.9375);
+        assert_eq!((p.scale, p.inv_scale(), p.zero_point), (0.0625, 16.0, 128));
+        assert_eq!(p.quantize(0.5 * p.scale), 128);
+        assert_eq!(p.quantize(1.5 * p.scale), 130);
+        assert_eq!(p.quantize(-2.5 * p.scale), 126);
+        assert_eq!(q.inv_scale(), 1.0 / q.scale);
+        assert_eq!(
+            q.quantize(1.6),
+            ((1.6 * (1.0 / q.scale)).round_ties_even() + 64.0) as u8
+        );
         // A range that excludes 0 is widened to hold it; an empty one gets scale 1.
         assert_eq!(ActQuant::from_range(2.0, 4.0).zero_point, 0);
-        assert_eq!(
-            ActQuant::from_range(0.0, 0.0),
-            ActQuant {
-                scale: 1.0,
-                zero_point: 0
-            }
-        );
+        assert_eq!(ActQuant::from_range(0.0, 0.0), ActQuant::new(1.0, 0));
     }
 
     /// The vector quantisation gives the scalar definition's bytes: ties, the clamps, NaN and
