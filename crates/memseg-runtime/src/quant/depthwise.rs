@@ -187,6 +187,7 @@ unsafe fn row_portable(job: &Row, out: RowOut) {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
+    use super::super::kernel::{OutAs, act_of, epilogue_kinds};
     use super::{PX, Row, RowOut};
     use crate::simd::Vector;
     use std::arch::x86_64::*;
@@ -196,18 +197,24 @@ mod x86 {
     /// and contract hold.
     #[target_feature(enable = "avx512f,avx2,fma")]
     pub(super) unsafe fn row_avx512(job: &Row, out: RowOut) {
-        let mut c0 = 0;
-        // SAFETY: the caller's contract; blocks of whole 16-channel vectors inside c.
-        unsafe {
-            while c0 < job.c {
-                c0 += match (job.c - c0) / 16 {
-                    1 => block::<__m512, 1>(job, c0, out),
-                    2 => block::<__m512, 2>(job, c0, out),
-                    3 => block::<__m512, 3>(job, c0, out),
-                    _ => block::<__m512, 4>(job, c0, out),
-                };
-            }
+        macro_rules! row_as {
+            ($act:literal, $codes:literal) => {{
+                let out = OutAs::<$codes>::new(out);
+                let mut c0 = 0;
+                // SAFETY: the caller's contract; blocks of whole 16-channel vectors inside c.
+                unsafe {
+                    while c0 < job.c {
+                        c0 += match (job.c - c0) / 16 {
+                            1 => block::<__m512, 1, $act, $codes>(job, c0, out),
+                            2 => block::<__m512, 2, $act, $codes>(job, c0, out),
+                            3 => block::<__m512, 3, $act, $codes>(job, c0, out),
+                            _ => block::<__m512, 4, $act, $codes>(job, c0, out),
+                        };
+                    }
+                }
+            }};
         }
+        epilogue_kinds!(job.act, out, row_as)
     }
 
     /// # Safety
@@ -215,35 +222,47 @@ mod x86 {
     /// contract hold.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn row_avx2(job: &Row, out: RowOut) {
-        let mut c0 = 0;
-        // SAFETY: the caller's contract; blocks of whole 8-channel vectors inside c.
-        unsafe {
-            while c0 < job.c {
-                c0 += if job.c - c0 >= 16 {
-                    block::<__m256, 2>(job, c0, out)
-                } else {
-                    block::<__m256, 1>(job, c0, out)
-                };
-            }
+        macro_rules! row_as {
+            ($act:literal, $codes:literal) => {{
+                let out = OutAs::<$codes>::new(out);
+                let mut c0 = 0;
+                // SAFETY: the caller's contract; blocks of whole 8-channel vectors inside c.
+                unsafe {
+                    while c0 < job.c {
+                        c0 += if job.c - c0 >= 16 {
+                            block::<__m256, 2, $act, $codes>(job, c0, out)
+                        } else {
+                            block::<__m256, 1, $act, $codes>(job, c0, out)
+                        };
+                    }
+                }
+            }};
         }
+        epilogue_kinds!(job.act, out, row_as)
     }
 
     /// Channels `c0..c0 + V·LANES` of the whole row, in tiles of [`PX`] pixels and then one by
-    /// one; returns how many channels.
+    /// one; returns how many channels. The activation (`ACT`, [`act_of`]) and the kind of
+    /// destination are fixed at compile time: with a branch on them per vector the tile's
+    /// accumulators went through the stack.
     ///
     /// # Safety
     /// As for the row functions, with the channels inside `c`.
     #[inline(always)]
-    unsafe fn block<F: Vector, const V: usize>(job: &Row, c0: usize, out: RowOut) -> usize {
+    unsafe fn block<F: Vector, const V: usize, const ACT: u8, const CODES: bool>(
+        job: &Row,
+        c0: usize,
+        out: OutAs<CODES>,
+    ) -> usize {
         let mut ox = 0;
         // SAFETY: the caller's contract, for pixels inside the row.
         unsafe {
             while ox + PX <= job.ow {
-                tile::<F, V, PX>(job, (ox, c0), out);
+                tile::<F, V, PX, ACT, CODES>(job, (ox, c0), out);
                 ox += PX;
             }
             while ox < job.ow {
-                tile::<F, V, 1>(job, (ox, c0), out);
+                tile::<F, V, 1, ACT, CODES>(job, (ox, c0), out);
                 ox += 1;
             }
         }
@@ -257,7 +276,11 @@ mod x86 {
     /// # Safety
     /// As for [`block`], with the pixels inside the row.
     #[inline(always)]
-    unsafe fn tile<F: Vector, const V: usize, const P: usize>(job: &Row, (ox0, c0): (usize, usize), out: RowOut) {
+    unsafe fn tile<F: Vector, const V: usize, const P: usize, const ACT: u8, const CODES: bool>(
+        job: &Row,
+        (ox0, c0): (usize, usize),
+        out: OutAs<CODES>,
+    ) {
         let (c, lanes) = (job.c, F::LANES);
         // SAFETY: every read lies inside the row's input (checked by run_row) and the
         // operands (c channels each); the writes are the caller's.
@@ -284,7 +307,7 @@ mod x86 {
                 for (p, acc) in acc.iter().enumerate() {
                     // (sum - offset) is exact; then the multiply and the add rounded apart, as
                     // the scalar epilogue does.
-                    let y = F::add(F::mul(F::sub(acc[v], offset), multiplier), bias).activate(job.act);
+                    let y = F::add(F::mul(F::sub(acc[v], offset), multiplier), bias).activate(act_of(ACT));
                     out.store_vector(ox0 + p, ch, y);
                 }
             }

@@ -172,6 +172,85 @@ unsafe impl Send for RowOut {}
 // SAFETY: as for Send.
 unsafe impl Sync for RowOut {}
 
+/// A [`RowOut`] whose kind is fixed at compile time (`CODES`: u8 codes, else f32), so that an
+/// epilogue stores each vector without a branch on it: the kernels' epilogues instantiated per
+/// kind ([`epilogue_kinds`]).
+#[derive(Clone, Copy)]
+pub(crate) struct OutAs<const CODES: bool> {
+    ptr: *mut u8,
+    pixel: usize,
+    inv_scale: f32,
+    zero_point: f32,
+}
+
+impl<const CODES: bool> OutAs<CODES> {
+    #[inline(always)]
+    pub(crate) fn new(out: RowOut) -> Self {
+        debug_assert_eq!(CODES, matches!(out, RowOut::Codes { .. }), "the destination's kind");
+        match out {
+            RowOut::F32 { ptr, pixel } => Self {
+                ptr: ptr.cast::<u8>(),
+                pixel,
+                inv_scale: 1.0,
+                zero_point: 0.0,
+            },
+            RowOut::Codes { ptr, pixel, quant } => Self {
+                ptr,
+                pixel,
+                inv_scale: quant.inv_scale(),
+                zero_point: quant.zero_point as f32,
+            },
+        }
+    }
+
+    /// Writes the lanes of `y` to channels `ch..ch + LANES` of pixel `px` (as codes: the bytes
+    /// of [`ActQuant::quantize`], by [`crate::simd::Vector::store_codes`]).
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions; those channels of that pixel lie inside the
+    /// destination and nothing else accesses them.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) unsafe fn store_vector<F: crate::simd::Vector>(self, px: usize, ch: usize, y: F) {
+        let at = px * self.pixel + ch;
+        // SAFETY: the caller's contract.
+        unsafe {
+            if CODES {
+                y.store_codes(self.ptr.add(at), F::splat(self.inv_scale), F::splat(self.zero_point));
+            } else {
+                y.store(self.ptr.cast::<f32>().add(at));
+            }
+        }
+    }
+}
+
+/// The activation an epilogue's `ACT` parameter names (0 none, 1 ReLU, 2 ReLU6).
+#[inline(always)]
+pub(crate) const fn act_of(code: u8) -> Act {
+    match code {
+        0 => Act::None,
+        1 => Act::Relu,
+        _ => Act::Relu6,
+    }
+}
+
+/// Runs `$body!(ACT, CODES)` for the activation `$act` and the destination `$out` (a
+/// [`RowOut`]): one instantiation per kind of epilogue, chosen once per row instead of per
+/// vector.
+macro_rules! epilogue_kinds {
+    ($act:expr, $out:expr, $body:ident) => {
+        match ($act, matches!($out, $crate::quant::kernel::RowOut::Codes { .. })) {
+            ($crate::conv::Act::None, false) => $body!(0, false),
+            ($crate::conv::Act::Relu, false) => $body!(1, false),
+            ($crate::conv::Act::Relu6, false) => $body!(2, false),
+            ($crate::conv::Act::None, true) => $body!(0, true),
+            ($crate::conv::Act::Relu, true) => $body!(1, true),
+            ($crate::conv::Act::Relu6, true) => $body!(2, true),
+        }
+    };
+}
+pub(crate) use epilogue_kinds;
+
 impl RowOut {
     /// The destination `pixels` pixels further on.
     ///
@@ -190,28 +269,6 @@ impl RowOut {
                     pixel,
                     quant,
                 },
-            }
-        }
-    }
-
-    /// Writes the lanes of `y` to channels `ch..ch + LANES` of pixel `px` (as codes: the bytes
-    /// of [`ActQuant::quantize`], by [`crate::simd::Vector::store_codes`]).
-    ///
-    /// # Safety
-    /// The CPU has the vector's instructions; those channels of that pixel lie inside the
-    /// destination and nothing else accesses them.
-    #[cfg(target_arch = "x86_64")]
-    #[inline(always)]
-    pub(crate) unsafe fn store_vector<F: crate::simd::Vector>(self, px: usize, ch: usize, y: F) {
-        // SAFETY: the caller's contract.
-        unsafe {
-            match self {
-                RowOut::F32 { ptr, pixel } => y.store(ptr.add(px * pixel + ch)),
-                RowOut::Codes { ptr, pixel, quant } => y.store_codes(
-                    ptr.add(px * pixel + ch),
-                    F::splat(quant.inv_scale()),
-                    F::splat(quant.zero_point as f32),
-                ),
             }
         }
     }
@@ -650,8 +707,7 @@ unsafe fn tile_lanes16_pair<V: Lanes16, const R: usize>(
 /// is compiled for its own target features).
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Finish, Isa, RowJob, RowOut, Sums, Tile, TileEpilogue, row_body, tile_lanes16};
-    use crate::conv::Act;
+    use super::{Finish, Isa, OutAs, RowJob, RowOut, Sums, Tile, TileEpilogue, row_body, tile_lanes16};
     use crate::simd::Vector;
     use std::arch::x86_64::*;
 
@@ -721,20 +777,16 @@ mod x86 {
     /// than the products.
     pub(super) struct FinishAs<'a, const ACT: u8, const CODES: bool> {
         fin: &'a Finish<'a>,
-        ptr: *mut u8,
-        pixel: usize,
-        quant: crate::quant::ActQuant,
+        out: OutAs<CODES>,
     }
 
     impl<'a, const ACT: u8, const CODES: bool> FinishAs<'a, ACT, CODES> {
         #[inline(always)]
         pub(super) fn new(fin: &'a Finish<'a>) -> Self {
-            let (ptr, pixel, quant) = match fin.out {
-                RowOut::F32 { ptr, pixel } => (ptr.cast::<u8>(), pixel, crate::quant::ActQuant::from_range(0.0, 0.0)),
-                RowOut::Codes { ptr, pixel, quant } => (ptr, pixel, quant),
-            };
-            debug_assert_eq!(CODES, matches!(fin.out, RowOut::Codes { .. }), "the destination's kind");
-            Self { fin, ptr, pixel, quant }
+            Self {
+                fin,
+                out: OutAs::new(fin.out),
+            }
         }
     }
 
@@ -743,27 +795,13 @@ mod x86 {
         unsafe fn apply<S: SumVector>(&self, r: usize, ch: usize, sums: S) {
             type F<S> = <S as SumVector>::Float;
             let f = self.fin;
-            let act = match ACT {
-                0 => Act::None,
-                1 => Act::Relu,
-                _ => Act::Relu6,
-            };
             // SAFETY: the caller's contract: the channels lie inside the operands and the
             // destination.
             unsafe {
                 let v = sums.minus_as_float(f.offset.as_ptr().add(ch));
                 let v = F::<S>::mul(v, F::<S>::load(f.multiplier.as_ptr().add(ch)));
-                let y = F::<S>::add(v, F::<S>::load(f.bias.as_ptr().add(ch))).activate(act);
-                let at = (f.ox + r) * self.pixel + f.c0 + ch;
-                if CODES {
-                    y.store_codes(
-                        self.ptr.add(at),
-                        F::<S>::splat(self.quant.inv_scale()),
-                        F::<S>::splat(self.quant.zero_point as f32),
-                    );
-                } else {
-                    y.store(self.ptr.cast::<f32>().add(at));
-                }
+                let y = F::<S>::add(v, F::<S>::load(f.bias.as_ptr().add(ch))).activate(super::act_of(ACT));
+                self.out.store_vector(f.ox + r, f.c0 + ch, y);
             }
         }
     }
@@ -801,14 +839,7 @@ mod x86 {
                             )
                         };
                     }
-                    match (job.act, matches!(out, RowOut::Codes { .. })) {
-                        (Act::None, false) => row_as!(0, false),
-                        (Act::Relu, false) => row_as!(1, false),
-                        (Act::Relu6, false) => row_as!(2, false),
-                        (Act::None, true) => row_as!(0, true),
-                        (Act::Relu, true) => row_as!(1, true),
-                        (Act::Relu6, true) => row_as!(2, true),
-                    }
+                    super::epilogue_kinds!(job.act, out, row_as)
                 };
             }
 
