@@ -198,21 +198,10 @@ mod x86 {
     #[target_feature(enable = "avx512f,avx2,fma")]
     pub(super) unsafe fn row_avx512(job: &Row, out: RowOut) {
         macro_rules! row_as {
-            ($act:literal, $codes:literal) => {{
-                let out = OutAs::<$codes>::new(out);
-                let mut c0 = 0;
-                // SAFETY: the caller's contract; blocks of whole 16-channel vectors inside c.
-                unsafe {
-                    while c0 < job.c {
-                        c0 += match (job.c - c0) / 16 {
-                            1 => block::<__m512, 1, $act, $codes>(job, c0, out),
-                            2 => block::<__m512, 2, $act, $codes>(job, c0, out),
-                            3 => block::<__m512, 3, $act, $codes>(job, c0, out),
-                            _ => block::<__m512, 4, $act, $codes>(job, c0, out),
-                        };
-                    }
-                }
-            }};
+            ($act:literal, $codes:literal) => {
+                // SAFETY: the caller's contract.
+                unsafe { row::<__m512, 4, $act, $codes>(job, OutAs::new(out)) }
+            };
         }
         epilogue_kinds!(job.act, out, row_as)
     }
@@ -223,22 +212,40 @@ mod x86 {
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn row_avx2(job: &Row, out: RowOut) {
         macro_rules! row_as {
-            ($act:literal, $codes:literal) => {{
-                let out = OutAs::<$codes>::new(out);
-                let mut c0 = 0;
-                // SAFETY: the caller's contract; blocks of whole 8-channel vectors inside c.
-                unsafe {
-                    while c0 < job.c {
-                        c0 += if job.c - c0 >= 16 {
-                            block::<__m256, 2, $act, $codes>(job, c0, out)
-                        } else {
-                            block::<__m256, 1, $act, $codes>(job, c0, out)
-                        };
-                    }
-                }
-            }};
+            ($act:literal, $codes:literal) => {
+                // SAFETY: the caller's contract.
+                unsafe { row::<__m256, 2, $act, $codes>(job, OutAs::new(out)) }
+            };
         }
         epilogue_kinds!(job.act, out, row_as)
+    }
+
+    /// The row in blocks of up to `MAX_V` registers of channels (4 of the 32 512-bit registers'
+    /// worth, 2 of the 16 256-bit ones), the rest in smaller blocks.
+    ///
+    /// # Safety
+    /// The CPU has `F`'s instructions and FMA, `c` is a multiple of `F::LANES`, and
+    /// [`super::run_row`]'s checks and contract hold.
+    #[inline(always)]
+    unsafe fn row<F: Vector, const MAX_V: usize, const ACT: u8, const CODES: bool>(job: &Row, out: OutAs<CODES>) {
+        let mut c0 = 0;
+        // SAFETY: the caller's contract; blocks of whole vectors inside c.
+        unsafe {
+            while c0 < job.c {
+                // Tested from the widest down, so that the blocks wider than MAX_V are not
+                // compiled in.
+                let vectors = ((job.c - c0) / F::LANES).min(MAX_V);
+                c0 += if vectors >= 4 {
+                    block::<F, 4, ACT, CODES>(job, c0, out)
+                } else if vectors == 3 {
+                    block::<F, 3, ACT, CODES>(job, c0, out)
+                } else if vectors == 2 {
+                    block::<F, 2, ACT, CODES>(job, c0, out)
+                } else {
+                    block::<F, 1, ACT, CODES>(job, c0, out)
+                };
+            }
+        }
     }
 
     /// Channels `c0..c0 + V·LANES` of the whole row, in tiles of [`PX`] pixels and then one by
