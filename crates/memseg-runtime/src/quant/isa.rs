@@ -139,7 +139,9 @@ impl Isa {
     /// for them. On a 2-core AMD EPYC (Zen 5), MobileNetV2-Upsampling at 688x512 with those
     /// blocks int8 took 0.84-0.91x the time with them f32 on AVX-512 VNNI, 0.98-1.08x on
     /// AVX-VNNI, 0.95-1.10x on AVX-512BW and 1.09-1.12x on AVX2 (its f32 layers running AVX-512
-    /// in every case; on a CPU whose widest path is AVX-VNNI they run 256-bit too).
+    /// in every case). With the f32 layers on AVX2 too, as on a CPU whose widest path is
+    /// AVX-VNNI (`MEMSEG_F32_ISA=avx2`): 0.89-0.97x in seven of eight alternated pairs on
+    /// AVX-VNNI, 1.12x in one.
     pub fn thin_blocks_pay(self) -> bool {
         matches!(self, Isa::AvxVnni | Isa::Avx512Vnni)
     }
