@@ -545,6 +545,9 @@ pub fn bench(a: BenchArgs) -> Result<()> {
     if a.plot.is_some() && duration.is_none() {
         bail!("--plot draws a sustained run's latencies: give --duration too");
     }
+    if let Some(note) = capped_paths_note(&peers.onnx, std::env::var("ONEDNN_MAX_CPU_ISA").ok()) {
+        tracing::warn!("{note}");
+    }
     if let Some(n) = a.threads {
         if n == 0 {
             bail!("--threads must be at least 1");
@@ -672,6 +675,38 @@ fn interleaved(s: &Setup, alone: &[Row], threads: usize) -> Result<Vec<Row>> {
     }
     out.extend(derived);
     Ok(out)
+}
+
+/// With memseg's kernels held below this CPU's widest paths (`MEMSEG_F32_ISA`,
+/// `MEMSEG_INT8_ISA`) and deployment peers beside them: what the peers run instead, so that an
+/// emulated AVX2 figure is not read against an AVX-512 one unawares. `onednn_cap` is
+/// `ONEDNN_MAX_CPU_ISA`, OpenVINO's own cap.
+fn capped_paths_note(peers: &[&str], onednn_cap: Option<String>) -> Option<String> {
+    use memseg_nn::simd::FloatIsa;
+    use memseg_runtime::quant::Isa;
+    let (float, int8) = (FloatIsa::in_use(), Isa::in_use());
+    let int8_widest = Isa::ALL
+        .into_iter()
+        .rev()
+        .find(|i| i.supported())
+        .unwrap_or(Isa::Portable);
+    if peers.is_empty() || (float == FloatIsa::widest() && int8 == int8_widest) {
+        return None;
+    }
+    let mut note = format!(
+        "memseg's kernels run below this CPU's widest paths (float {float}, int8 {int8}); the peers are not held there:"
+    );
+    if peers.contains(&"onnxruntime") {
+        note.push_str(" ONNX Runtime has no such cap and runs its widest kernels;");
+    }
+    if peers.contains(&"openvino") {
+        match onednn_cap {
+            Some(cap) => note.push_str(&format!(" OpenVINO runs at most ONEDNN_MAX_CPU_ISA={cap};")),
+            None => note.push_str(" OpenVINO runs its widest kernels unless ONEDNN_MAX_CPU_ISA is set (e.g. AVX2);"),
+        }
+    }
+    note.pop();
+    Some(note)
 }
 
 /// `model`'s int8 network calibrated on `input`, int8 Winograd as `winograd` says, the layers

@@ -1457,12 +1457,18 @@ fn bench_against_stand_in(dir: &std::path::Path, extra: &[&str]) -> std::process
 /// `memseg ARGS` with the reference scripts taken from `dir` (shell stand-ins, run by
 /// `--python /bin/sh`) and their requests logged to `dir/requests.log`.
 fn with_stand_ins(dir: &std::path::Path, args: &[&str]) -> std::process::Output {
+    with_stand_ins_env(dir, args, &[])
+}
+
+/// [`with_stand_ins`] with the environment `vars` too.
+fn with_stand_ins_env(dir: &std::path::Path, args: &[&str], vars: &[(&str, &str)]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_memseg"))
         .args(args)
         .args(["--python", "/bin/sh"])
         .env("MEMSEG_LOG", "warn")
         .env("MEMSEG_REFERENCE_DIR", dir)
         .env("REQUEST_LOG", dir.join("requests.log"))
+        .envs(vars.iter().copied())
         .output()
         .unwrap()
 }
@@ -1566,6 +1572,16 @@ fn bench_vs_pytorch_reports_a_pytorch_side_that_fails() {
 /// `memseg bench --json` of MobileNetV2-Upsampling at 32x48 on `engine` against the ONNX peers
 /// `vs` (the stand-ins in `dir`): 3 rounds of 2 forwards, one thread; its rows.
 fn bench_vs_stand_ins(dir: &Path, engine: &str, vs: &str) -> Vec<serde_json::Value> {
+    bench_vs_stand_ins_env(dir, engine, vs, &[]).0
+}
+
+/// [`bench_vs_stand_ins`] with the environment `vars`: the rows and what memseg wrote to stderr.
+fn bench_vs_stand_ins_env(
+    dir: &Path,
+    engine: &str,
+    vs: &str,
+    vars: &[(&str, &str)],
+) -> (Vec<serde_json::Value>, String) {
     let args = [
         "bench",
         "--model",
@@ -1586,10 +1602,10 @@ fn bench_vs_stand_ins(dir: &Path, engine: &str, vs: &str) -> Vec<serde_json::Val
         "1",
         "--json",
     ];
-    let out = with_stand_ins(dir, &args);
-    let err = String::from_utf8_lossy(&out.stderr);
+    let out = with_stand_ins_env(dir, &args, vars);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "{err}");
-    serde_json::from_slice(&out.stdout).unwrap()
+    (serde_json::from_slice(&out.stdout).unwrap(), err)
 }
 
 /// `bench --engine fast,int8 --vs onnxruntime`: the peer also runs the QDQ file of the int8
@@ -1657,15 +1673,11 @@ echo "{\"ready\": true, \"framework\": \"stand-in $1\", \"threads\": $THREADS}""
     }
 }
 
-/// `bench --vs onnxruntime,openvino` with a stand-in for bench_onnx.py (a shell script speaking
-/// its `--serve` protocol, with fixed times per runtime and variant): each peer loads the ONNX
-/// file memseg exported for the variant, the sides take turns, and each ratio is ours over that
-/// peer's (or the faster peer's) time in the same round.
-#[test]
-fn bench_vs_onnx_peers_times_memsegs_export_in_rounds() {
-    let dir = tempfile::tempdir().unwrap();
+/// A stand-in for bench_onnx.py (a shell script speaking its `--serve` protocol) with fixed
+/// times per runtime and variant, logging each file it loads.
+fn write_onnx_stand_in(dir: &Path) {
     std::fs::write(
-        dir.path().join("bench_onnx.py"),
+        dir.join("bench_onnx.py"),
         stand_in_server(
             r#"# engine file HxW warmup --serve
 [ "$5" = "--serve" ] || exit 3
@@ -1682,7 +1694,41 @@ echo "{\"ready\": true, \"framework\": \"stand-in $1\", \"threads\": $THREADS}""
         ),
     )
     .unwrap();
-    let rows = bench_vs_stand_ins(dir.path(), "fast", "onnxruntime,openvino");
+}
+
+/// With memseg's float path capped (`MEMSEG_F32_ISA`) and peers beside it, the benchmark says
+/// what the peers run instead: ONNX Runtime its widest kernels, OpenVINO what
+/// `ONEDNN_MAX_CPU_ISA` allows, or its widest without it.
+#[test]
+fn bench_says_the_peers_are_not_held_to_a_capped_path() {
+    let dir = tempfile::tempdir().unwrap();
+    write_onnx_stand_in(dir.path());
+    let capped = [("MEMSEG_F32_ISA", "baseline")];
+    let (_, err) = bench_vs_stand_ins_env(dir.path(), "fast", "onnxruntime,openvino", &capped);
+    for want in [
+        "float baseline",
+        "int8 portable",
+        "ONNX Runtime has no such cap",
+        "unless ONEDNN_MAX_CPU_ISA is set",
+    ] {
+        assert!(err.contains(want), "{want:?} in {err}");
+    }
+    let with_cap = [("MEMSEG_F32_ISA", "baseline"), ("ONEDNN_MAX_CPU_ISA", "AVX2")];
+    let (_, err) = bench_vs_stand_ins_env(dir.path(), "fast", "openvino", &with_cap);
+    assert!(err.contains("OpenVINO runs at most ONEDNN_MAX_CPU_ISA=AVX2"), "{err}");
+    assert!(!err.contains("ONNX Runtime"), "{err}");
+}
+
+/// `bench --vs onnxruntime,openvino` with a stand-in for bench_onnx.py (a shell script speaking
+/// its `--serve` protocol, with fixed times per runtime and variant): each peer loads the ONNX
+/// file memseg exported for the variant, the sides take turns, and each ratio is ours over that
+/// peer's (or the faster peer's) time in the same round.
+#[test]
+fn bench_vs_onnx_peers_times_memsegs_export_in_rounds() {
+    let dir = tempfile::tempdir().unwrap();
+    write_onnx_stand_in(dir.path());
+    let (rows, err) = bench_vs_stand_ins_env(dir.path(), "fast", "onnxruntime,openvino", &[]);
+    assert!(!err.contains("widest paths"), "no cap, no note: {err}");
     let inter = rows_of(&rows, "interleaved");
     let sides: Vec<(&str, &str)> = inter
         .iter()
