@@ -685,12 +685,7 @@ fn capped_paths_note(peers: &[&str], onednn_cap: Option<String>) -> Option<Strin
     use memseg_nn::simd::FloatIsa;
     use memseg_runtime::quant::Isa;
     let (float, int8) = (FloatIsa::in_use(), Isa::in_use());
-    let int8_widest = Isa::ALL
-        .into_iter()
-        .rev()
-        .find(|i| i.supported())
-        .unwrap_or(Isa::Portable);
-    if peers.is_empty() || (float == FloatIsa::widest() && int8 == int8_widest) {
+    if peers.is_empty() || (float == FloatIsa::widest() && int8 == Isa::cpu_widest()) {
         return None;
     }
     let mut note = format!(

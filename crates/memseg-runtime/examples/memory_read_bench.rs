@@ -12,11 +12,12 @@ fn main() {
     // kernel, so a forward's allocations do not page-fault.
     memseg_nn::alloc::keep_freed_memory();
     // The CLI's path choices, so that the narrower paths can be timed here too.
-    if let Ok(v) = std::env::var("MEMSEG_F32_ISA") {
+    let path = |var: &str| std::env::var(var).ok().filter(|v| v != "auto");
+    if let Some(v) = path("MEMSEG_F32_ISA") {
         let isa: memseg_nn::simd::FloatIsa = v.parse().expect("MEMSEG_F32_ISA");
         isa.choose().expect("MEMSEG_F32_ISA");
     }
-    if let Ok(v) = std::env::var("MEMSEG_INT8_ISA") {
+    if let Some(v) = path("MEMSEG_INT8_ISA") {
         let isa: memseg_runtime::quant::Isa = v.parse().expect("MEMSEG_INT8_ISA");
         isa.choose().expect("MEMSEG_INT8_ISA");
     }

@@ -414,7 +414,7 @@ mod x86 {
                     r += 1;
                 }
             }
-            softmax_tile::<V, P, true>(scores.as_mut_ptr(), (stride, k), &inv_norms, m.gamma);
+            softmax_tile::<V, P>(scores.as_mut_ptr(), (stride, k), &inv_norms, m.gamma);
             let base = if m.normalize_query { inv_norms } else { [1.0; P] };
             let (w, items) = (scores.as_ptr(), m.items.as_ptr());
             let mut c0 = 0;
@@ -440,14 +440,13 @@ mod x86 {
     }
 
     /// Each of `P` rows of scores (stride `stride`, `k` used) in place: γ·softmax(row · scale),
-    /// or without `NORMALIZE` exp(row · scale - max), on registers, the lanes past `k` set to
-    /// -inf so they weigh 0. The rows are independent,
+    /// on registers, the lanes past `k` made -inf so they weigh 0. The rows are independent,
     /// so one's chain of dependent steps overlaps the next's.
     ///
     /// # Safety
     /// As [`read_tile`].
     #[inline(always)]
-    unsafe fn softmax_tile<V: Vector, const P: usize, const NORMALIZE: bool>(
+    unsafe fn softmax_tile<V: Vector, const P: usize>(
         scores: *mut f32,
         (stride, k): (usize, usize),
         scales: &[f32; P],
@@ -476,9 +475,6 @@ mod x86 {
                     let e = exp_nonpositive(V::sub(V::load(row.add(r * V::LANES)), max));
                     e.store(row.add(r * V::LANES));
                     sum = V::add(sum, e);
-                }
-                if !NORMALIZE {
-                    continue;
                 }
                 let norm = V::splat(gamma / sum.reduce_add());
                 for r in 0..registers {

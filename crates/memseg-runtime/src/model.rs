@@ -941,7 +941,7 @@ mod tests {
             (0..37 * 45 * 3).map(|i| (i as f32 * 0.37).sin()).collect(),
         );
         let f32_net = FastModel::compile_with(&model, WinogradPolicy::Auto);
-        let want = f32_net.logits(&x);
+        let want: Vec<f64> = f32_net.logits(&x).data.iter().map(|&v| v as f64).collect();
         let calibration = FastModel::compile_with(&model, WinogradPolicy::Off).calibrate([&x]);
         let beats = quant::Isa::in_use().int8_beats_winograd_f4();
         for policy in [WinogradPolicy::Auto, WinogradPolicy::F2] {
@@ -971,7 +971,6 @@ mod tests {
             let expect_kept = if beats || policy != WinogradPolicy::Auto { 0 } else { 7 };
             assert_eq!(kept, expect_kept, "{policy:?}: the 64- and 128-channel 3x3 layers");
             assert!(int8 > 0);
-            let want: Vec<f64> = want.data.iter().map(|&v| v as f64).collect();
             let case = format!("{policy:?}, {kept} layers kept f32, {int8} int8: logits against f32");
             memseg_nn::compare::assert_close(&case, &q.logits(&x).data, &want, 0.01);
         }

@@ -63,11 +63,20 @@ impl Isa {
     /// process whose float loops are capped at AVX2 (`MEMSEG_F32_ISA`) runs the int8 kernels
     /// as an AVX2 CPU would, on AVX-VNNI where the CPU has it.
     pub fn widest() -> Isa {
-        let cap = match FloatIsa::in_use() {
+        Self::widest_up_to(match FloatIsa::in_use() {
             FloatIsa::Avx512 => Isa::Avx512Vnni,
             FloatIsa::Avx2 => Isa::AvxVnni,
             FloatIsa::Baseline => Isa::Portable,
-        };
+        })
+    }
+
+    /// The widest path this CPU runs, whatever the float loops' path.
+    pub fn cpu_widest() -> Isa {
+        Self::widest_up_to(Isa::Avx512Vnni)
+    }
+
+    /// The widest path this CPU runs at most as wide as `cap`.
+    fn widest_up_to(cap: Isa) -> Isa {
         Self::ALL
             .into_iter()
             .rev()

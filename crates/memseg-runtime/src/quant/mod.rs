@@ -33,9 +33,10 @@ pub const DEPTHWISE_WEIGHT_MAX: i32 = 127;
 
 /// An activation's u8 quantisation: `q = clamp(round_half_even(x · (1 / scale)) + zero_point, 0,
 /// 255)`, `x ≈ (q - zero_point) * scale` (ONNX QuantizeLinear / DequantizeLinear, whose
-/// `x / scale` is taken as a multiply by the reciprocal, rounded once: a vector division took
-/// about a tenth of an int8 forward in the epilogues that write codes. The two differ by one
-/// code only where `x / scale` lies within an ulp of a half-integer.)
+/// `x / scale` is taken as a multiply by the reciprocal, rounded once: a vector division per 16
+/// codes made MobileNetV2's int8 forward about 5% slower. The two differ by one code only where
+/// `x / scale` lies within an ulp of a half-integer.) `inv_scale` is derived from `scale` once,
+/// in [`ActQuant::new`]; set both through it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ActQuant {
     pub scale: f32,
