@@ -113,73 +113,183 @@ pub fn resize_bilinear(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> F
 /// The final bilinear resize of the logits fused with the argmax: full-size logits are never
 /// stored. Returns one class id per pixel, row-major per image.
 ///
-/// Separable: each task takes consecutive output rows, which share their source rows (about s
-/// output rows per source row when upsampling by s), interpolates each source row along x once
-/// into a class-major row, and per output row interpolates between two such rows and takes the
-/// argmax, 16 pixels per step with a running maximum per lane. The arithmetic is
-/// [`resize_bilinear`]'s, operation for operation (no fused multiply-adds; the x pass is the
-/// same expression on the same inputs), so the chosen class is exactly the argmax of its
-/// logits (the first, on ties).
+/// Most output pixels lie inside a region: one class is the first maximum at the four source
+/// pixels they interpolate, ahead of every other class by far more than the interpolation's
+/// rounding can move ([`SURE_LEAD`]), and then it is their argmax. Those pixels' classes come
+/// from the source pixels' leaders ([`Leader`]), found once per image. Only the 16-pixel steps
+/// that hold a pixel near a boundary (or a tie, or a value not finite) are interpolated: each
+/// task takes consecutive output rows, which share their two source rows (about s output
+/// rows per source row when upsampling by s), interpolates those steps of the two rows along
+/// x once, and per output row between them along y, taking the argmax with a running maximum
+/// per lane. The arithmetic is [`resize_bilinear`]'s, operation for operation (no fused
+/// multiply-adds), so the chosen class is exactly the argmax of its logits (the first, on
+/// ties).
 pub fn resize_argmax(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> Vec<u8> {
     assert!(x.c <= 256, "class ids are bytes");
     let (ty, tx) = (taps(x.h, oh, align_corners), taps(x.w, ow, align_corners));
-    let c = x.c;
-    // Class-major rows padded to whole 16-pixel steps.
-    let stride = ow.div_ceil(16) * 16;
+    let leaders: Vec<Leader> = x.data.chunks_exact(x.c).map(Leader::of).collect();
     let rows = x.n * oh;
     let per_task = rows.div_ceil(4 * rayon::current_num_threads().max(1)).max(1);
     let mut out = vec![0u8; rows * ow];
     crate::pool::chunks_mut(&mut out, ow * per_task, |task, dst| {
-        // The two source rows last interpolated along x: (image row, values).
-        let mut slots: [(usize, Vec<f32>); 2] =
-            [(usize::MAX, vec![0.0; c * stride]), (usize::MAX, vec![0.0; c * stride])];
+        let mut plan = RowPairPlan::new(x.c, ow);
         for (i, drow) in dst.chunks_mut(ow).enumerate() {
             let row = task * per_task + i;
             let (b, oy) = (row / oh, row % oh);
             let (y0, y1, fy) = ty[oy];
-            let (k0, k1) = (b * x.h + y0, b * x.h + y1);
-            let mut slot_of = |key: usize, keep: usize| -> usize {
-                if let Some(i) = slots.iter().position(|s| s.0 == key) {
-                    return i;
-                }
-                let i = if slots[0].0 == keep { 1 } else { 0 };
-                let src = &x.data[key * x.w * c..(key + 1) * x.w * c];
-                resize_x_class_major(src, &tx, c, stride, &mut slots[i].1);
-                slots[i].0 = key;
-                i
-            };
-            let i0 = slot_of(k0, k1);
-            let i1 = slot_of(k1, k0);
-            resize_argmax_row(&slots[i0].1, &slots[i1].1, fy, c, stride, drow);
+            let pair = (b * x.h + y0, b * x.h + y1);
+            if plan.rows != Some(pair) {
+                plan.prepare(x, &leaders, &tx, pair);
+            }
+            plan.write_row(fy, drow);
         }
     });
     out
 }
 
+/// How far, relative to the largest magnitude among the logits of the four source pixels an
+/// output pixel interpolates, one class must lead at each of them for it to be that pixel's
+/// argmax without interpolating. The exact bilinear value of every class is the same convex
+/// combination of its four corners, so the leader's exact lead is at least its smallest lead
+/// at a corner. Each of the six roundings of `top = a + (b - a)·fx`, `bot = c + (d - c)·fx`,
+/// `top + (bot - top)·fy` is at most 2⁻²⁴ of an operand at most twice that magnitude: each
+/// computed logit lies within about 10·2⁻²⁴ of its exact value, two of them within 2⁻¹⁹ of
+/// their exact difference. 2⁻¹⁶ leaves a factor of 8.
+const SURE_LEAD: f32 = 1.0 / 65536.0;
+/// An absolute floor for that lead, above the rounding of subnormal values.
+const SURE_LEAD_FLOOR: f32 = 1e-30;
+/// Magnitudes from which `b - a` can overflow: those pixels are always interpolated.
+const SURE_MAGNITUDE_MAX: f32 = 1e37;
+
+/// A source pixel's first maximum: its class, how far it leads the runner-up, and the largest
+/// magnitude among the pixel's logits. NaNs neither lead nor count, as in the per-lane argmax,
+/// where a NaN never wins.
+#[derive(Clone, Copy)]
+struct Leader {
+    class: u8,
+    lead: f32,
+    magnitude: f32,
+}
+
+impl Leader {
+    fn of(logits: &[f32]) -> Self {
+        let (mut best, mut second, mut class, mut magnitude) = (f32::NEG_INFINITY, f32::NEG_INFINITY, 0, 0.0f32);
+        for (k, &v) in logits.iter().enumerate() {
+            if v > best {
+                (second, best, class) = (best, v, k);
+            } else if v > second {
+                second = v;
+            }
+            if v.abs() > magnitude {
+                magnitude = v.abs();
+            }
+        }
+        // A tie leads by 0; all NaN by NaN: neither is sure.
+        Self {
+            class: class as u8,
+            lead: best - second,
+            magnitude,
+        }
+    }
+}
+
+/// What [`resize_argmax`] knows of the output rows between two source rows.
+struct RowPairPlan {
+    c: usize,
+    /// The two source rows (image row indices), once prepared.
+    rows: Option<(usize, usize)>,
+    /// Per output column, its class where its step is sure.
+    classes: Vec<u8>,
+    /// Per step of 16 columns: whether every column in it is sure.
+    sure: Vec<bool>,
+    /// The steps that are not, and per such step its 16 columns of the two rows interpolated
+    /// along x, class-major (the upper row's c x 16 values, then the lower row's).
+    unsure: Vec<usize>,
+    values: Vec<f32>,
+}
+
+impl RowPairPlan {
+    fn new(c: usize, ow: usize) -> Self {
+        Self {
+            c,
+            rows: None,
+            classes: vec![0; ow],
+            sure: vec![false; ow.div_ceil(16)],
+            unsure: Vec::new(),
+            values: Vec::new(),
+        }
+    }
+
+    /// Decides every column between the source rows `rows` of `x` from the source pixels'
+    /// leaders, and interpolates the steps left undecided along x.
+    fn prepare(&mut self, x: &Feat, leaders: &[Leader], tx: &[(usize, usize, f32)], rows: (usize, usize)) {
+        let (c, w) = (self.c, x.w);
+        let (upper, lower) = (
+            &leaders[rows.0 * w..(rows.0 + 1) * w],
+            &leaders[rows.1 * w..(rows.1 + 1) * w],
+        );
+        self.unsure.clear();
+        self.values.clear();
+        for (step, (cols, taps)) in self.classes.chunks_mut(16).zip(tx.chunks(16)).enumerate() {
+            let mut every = true;
+            for (class, &(x0, x1, _)) in cols.iter_mut().zip(taps) {
+                let corners = [upper[x0], upper[x1], lower[x0], lower[x1]];
+                let magnitude = corners.iter().fold(0.0f32, |m, l| m.max(l.magnitude));
+                let need = magnitude * SURE_LEAD + SURE_LEAD_FLOOR;
+                // False where a lead is NaN, and where a value is infinite (need is then too).
+                every &= magnitude < SURE_MAGNITUDE_MAX
+                    && corners.iter().all(|l| l.class == corners[0].class && l.lead > need);
+                *class = corners[0].class;
+            }
+            self.sure[step] = every;
+            if !every {
+                self.unsure.push(step);
+                let at = self.values.len();
+                self.values.resize(at + 2 * c * 16, 0.0);
+                let (top, bot) = self.values[at..].split_at_mut(c * 16);
+                interpolate_step_x(&x.data[rows.0 * w * c..(rows.0 + 1) * w * c], taps, c, top);
+                interpolate_step_x(&x.data[rows.1 * w * c..(rows.1 + 1) * w * c], taps, c, bot);
+            }
+        }
+        self.rows = Some(rows);
+    }
+
+    /// One output row at `fy` between the two source rows.
+    fn write_row(&self, fy: f32, dst: &mut [u8]) {
+        for (step, out) in dst.chunks_mut(16).enumerate() {
+            if self.sure[step] {
+                out.copy_from_slice(&self.classes[step * 16..step * 16 + out.len()]);
+            }
+        }
+        argmax_steps(&self.values, &self.unsure, self.c, fy, dst);
+    }
+}
+
 crate::simd::multiversion! {
-    /// One source row (`w` pixels of `c` classes, NHWC) interpolated along x at the output
-    /// columns `tx`, into `dst` class-major: class k's values at `k * stride ..`.
-    fn resize_x_class_major(src: &[f32], tx: &[(usize, usize, f32)], c: usize, stride: usize, dst: &mut [f32]) {
-        for (ox, &(x0, x1, fx)) in tx.iter().enumerate() {
+    /// The columns `tx` (at most 16) of one source row (`w` pixels of `c` classes, NHWC)
+    /// interpolated along x, into `dst` class-major: class k's values at `k * 16 ..`.
+    fn interpolate_step_x(src: &[f32], tx: &[(usize, usize, f32)], c: usize, dst: &mut [f32]) {
+        for (j, &(x0, x1, fx)) in tx.iter().enumerate() {
             let (a, b) = (&src[x0 * c..x0 * c + c], &src[x1 * c..x1 * c + c]);
             for k in 0..c {
-                dst[k * stride + ox] = a[k] + (b[k] - a[k]) * fx;
+                dst[k * 16 + j] = a[k] + (b[k] - a[k]) * fx;
             }
         }
     }
 }
 
 crate::simd::multiversion! {
-    /// One output row of [`resize_argmax`] from two class-major rows interpolated along x:
-    /// per 16 pixels, one class at a time, with a running maximum per lane.
-    fn resize_argmax_row(top: &[f32], bot: &[f32], fy: f32, c: usize, stride: usize, dst: &mut [u8]) {
-        for (step, out) in dst.chunks_mut(16).enumerate() {
-            let o = step * 16;
+    /// The argmax of the steps `steps` of one output row, at `fy` between the two rows of
+    /// each step's values (as [`RowPairPlan::values`] holds them): one class at a time, with a
+    /// running maximum per lane.
+    fn argmax_steps(values: &[f32], steps: &[usize], c: usize, fy: f32, dst: &mut [u8]) {
+        for (&step, block) in steps.iter().zip(values.chunks_exact(2 * c * 16)) {
+            let (top, bot) = block.split_at(c * 16);
             let mut best = [f32::NEG_INFINITY; 16];
             let mut arg = [0u32; 16];
             for k in 0..c {
-                let t: &[f32; 16] = top[k * stride + o..k * stride + o + 16].try_into().expect("padded row");
-                let u: &[f32; 16] = bot[k * stride + o..k * stride + o + 16].try_into().expect("padded row");
+                let t: &[f32; 16] = top[k * 16..k * 16 + 16].try_into().expect("a step");
+                let u: &[f32; 16] = bot[k * 16..k * 16 + 16].try_into().expect("a step");
                 for l in 0..16 {
                     let v = t[l] + (u[l] - t[l]) * fy;
                     let better = v > best[l];
@@ -187,6 +297,8 @@ crate::simd::multiversion! {
                     arg[l] = if better { k as u32 } else { arg[l] };
                 }
             }
+            let end = (step * 16 + 16).min(dst.len());
+            let out = &mut dst[step * 16..end];
             for (d, a) in out.iter_mut().zip(arg) {
                 *d = a as u8;
             }
@@ -313,5 +425,123 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The first maximum of [`resize_bilinear`]'s logits per pixel.
+    fn argmax_of_resized(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> Vec<u8> {
+        resize_bilinear(x, oh, ow, align_corners)
+            .data
+            .chunks_exact(x.c)
+            .map(|px| {
+                let best = px.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                px.iter().position(|&v| v == best).unwrap_or(0) as u8
+            })
+            .collect()
+    }
+
+    /// Logits of regions, as a segmentation network gives: each source pixel's class from a
+    /// few discs and bands, that class `lead` ahead, plus noise of `noise`.
+    fn region_logits(n: usize, h: usize, w: usize, c: usize, (lead, noise): (f32, f32)) -> Feat {
+        let jitter = lcg(n * h * w * c, 7);
+        let mut data = Vec::with_capacity(n * h * w * c);
+        for b in 0..n {
+            for y in 0..h {
+                for x in 0..w {
+                    let (fy, fx) = (y as f32 / h as f32, x as f32 / w as f32);
+                    let disc = ((fy - 0.4).powi(2) + (fx - 0.3 - 0.1 * b as f32).powi(2)).sqrt() < 0.25;
+                    let class = if disc { 1 } else { 2 + (fy * 3.0 + fx) as usize } % c;
+                    for k in 0..c {
+                        let i = data.len();
+                        data.push(if k == class { lead } else { 0.0 } + noise * jitter[i]);
+                    }
+                }
+            }
+        }
+        Feat::new(n, h, w, c, data)
+    }
+
+    /// On region logits most steps are decided once per pair of source rows (the path that
+    /// test must cover), and the mask is still exactly the argmax: at the network's size and
+    /// an odd one, with logits near zero (the absolute floor), huge ones, ties and non-finite
+    /// values.
+    #[test]
+    fn resize_argmax_of_regions_is_the_argmax_of_the_resized_logits() {
+        for &(n, h, w, c, oh, ow) in &[(1, 32, 43, 24, 512, 688), (2, 9, 7, 5, 61, 45)] {
+            for (lead, noise) in [(4.0, 1.0), (1e-33, 1e-34), (3e30, 1e30), (1.5e38, 1e37), (0.5, 0.0)] {
+                let mut x = region_logits(n, h, w, c, (lead, noise));
+                if lead == 4.0 {
+                    x.data[5 * c + 2] = f32::NAN;
+                    x.data[9 * c] = f32::INFINITY;
+                    x.data[13 * c + 1] = f32::NEG_INFINITY;
+                }
+                for align_corners in [false, true] {
+                    let want = argmax_of_resized(&x, oh, ow, align_corners);
+                    let got = resize_argmax(&x, oh, ow, align_corners);
+                    let differ = got.iter().zip(&want).filter(|(a, b)| a != b).count();
+                    assert_eq!(
+                        differ, 0,
+                        "{n}x{h}x{w}x{c} to {oh}x{ow}, lead {lead}, align {align_corners}"
+                    );
+                }
+            }
+        }
+        // The network's case: most steps are decided from the leaders.
+        let x = region_logits(1, 32, 43, 24, (4.0, 1.0));
+        let leaders: Vec<Leader> = x.data.chunks_exact(24).map(Leader::of).collect();
+        let tx = taps(43, 688, false);
+        let (mut sure, mut steps) = (0, 0);
+        for (y0, y1, _) in taps(32, 512, false) {
+            let mut plan = RowPairPlan::new(24, 688);
+            plan.prepare(&x, &leaders, &tx, (y0, y1));
+            sure += plan.sure.iter().filter(|&&s| s).count();
+            steps += plan.sure.len();
+        }
+        assert!(sure * 2 > steps, "{sure} of {steps} steps sure");
+    }
+
+    /// Where a class's difference between two source pixels overflows, its interpolation is
+    /// infinite and wins even though another class leads at every corner: such pixels are
+    /// interpolated, whatever the leads.
+    #[test]
+    fn resize_argmax_keeps_an_overflow_exact() {
+        // Class 1 at 3e38 everywhere; class 0 at 0 in the upper row, at -3e38 and 1e38 in the
+        // lower one (whose difference overflows to inf).
+        let (upper, lower) = ([0.0f32, 3e38, 0.0, 3e38], [-3e38f32, 3e38, 1e38, 3e38]);
+        let x = Feat::new(1, 2, 2, 2, [upper, lower].concat());
+        let want = argmax_of_resized(&x, 4, 8, false);
+        assert!(
+            want.contains(&0) && want.contains(&1),
+            "the overflow wins somewhere: {want:?}"
+        );
+        assert_eq!(resize_argmax(&x, 4, 8, false), want);
+    }
+
+    /// Where a class leads in both source rows by an ulp, the y step's rounding can still tie
+    /// it with a lower class, which then wins: such pixels are interpolated per row. Each
+    /// column below is such a case (found by searching float32 arithmetic), the lower class
+    /// winning at one output row.
+    #[test]
+    fn resize_argmax_keeps_a_lead_of_an_ulp_exact() {
+        // Per column: (upper row: class 0, class 1), (lower row: class 0, class 1).
+        let cases: [([f32; 2], [f32; 2]); 4] = [
+            ([-0.118_472_21, -0.118_472_2], [3.845_897_4, 3.845_897_7]),
+            ([-3.804_074_8, -3.804_074_5], [1.387_678_7, 1.387_679_1]),
+            ([2.482_194_7, 2.482_195], [-1.265_642_4, -1.265_642_2]),
+            ([3.797_542_3, 3.797_542_6], [1.002_091_6, 1.002_091_9]),
+        ];
+        let w = cases.len();
+        let mut data = vec![0.0f32; 2 * w * 2];
+        for (col, (upper, lower)) in cases.iter().enumerate() {
+            data[col * 2..col * 2 + 2].copy_from_slice(upper);
+            data[(w + col) * 2..(w + col) * 2 + 2].copy_from_slice(lower);
+        }
+        // Same width: the x pass keeps the values exactly.
+        let x = Feat::new(1, 2, w, 2, data);
+        let want = argmax_of_resized(&x, 32, w, false);
+        assert!(
+            (0..w).all(|col| (0..32).any(|row| want[row * w + col] == 0)),
+            "each column has a row where class 0 ties and wins"
+        );
+        assert_eq!(resize_argmax(&x, 32, w, false), want);
     }
 }
