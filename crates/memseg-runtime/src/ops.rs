@@ -202,10 +202,24 @@ struct RowPairPlan {
     classes: Vec<u8>,
     /// Per step of 16 columns: whether every column in it is sure.
     sure: Vec<bool>,
-    /// The steps that are not, and per such step its 16 columns of the two rows interpolated
-    /// along x, class-major (the upper row's c x 16 values, then the lower row's).
-    unsure: Vec<usize>,
+    /// The steps that are not.
+    unsure: Vec<UnsureStep>,
+    /// The unsure steps' candidate classes, in increasing order.
+    candidates: Vec<u8>,
+    /// Per unsure step, its 16 columns of the two rows interpolated along x for each candidate,
+    /// class-major (the upper row's, then the lower row's).
     values: Vec<f32>,
+    /// Per class, its least and greatest logit among the source pixels of a step.
+    low: Vec<f32>,
+    high: Vec<f32>,
+}
+
+/// A step of [`RowPairPlan`] to interpolate: its index, its candidates (a range of
+/// [`RowPairPlan::candidates`]) and where its values start.
+struct UnsureStep {
+    step: usize,
+    candidates: std::ops::Range<usize>,
+    values: usize,
 }
 
 impl RowPairPlan {
@@ -216,40 +230,77 @@ impl RowPairPlan {
             classes: vec![0; ow],
             sure: vec![false; ow.div_ceil(16)],
             unsure: Vec::new(),
+            candidates: Vec::new(),
             values: Vec::new(),
+            low: vec![0.0; c],
+            high: vec![0.0; c],
         }
     }
 
     /// Decides every column between the source rows `rows` of `x` from the source pixels'
-    /// leaders, and interpolates the steps left undecided along x.
+    /// leaders, and interpolates the steps left undecided along x, for their candidates only.
     fn prepare(&mut self, x: &Feat, leaders: &[Leader], tx: &[(usize, usize, f32)], rows: (usize, usize)) {
         let (c, w) = (self.c, x.w);
         let (upper, lower) = (
             &leaders[rows.0 * w..(rows.0 + 1) * w],
             &leaders[rows.1 * w..(rows.1 + 1) * w],
         );
+        let row_values = |r: usize| &x.data[r * w * c..(r + 1) * w * c];
         self.unsure.clear();
+        self.candidates.clear();
         self.values.clear();
+        // The decision of the last source columns met: upsampled, runs of columns share them.
+        let mut last: Option<((usize, usize), (bool, u8))> = None;
         for (step, (cols, taps)) in self.classes.chunks_mut(16).zip(tx.chunks(16)).enumerate() {
             let mut every = true;
             for (class, &(x0, x1, _)) in cols.iter_mut().zip(taps) {
-                let corners = [upper[x0], upper[x1], lower[x0], lower[x1]];
-                let magnitude = corners.iter().fold(0.0f32, |m, l| m.max(l.magnitude));
-                let need = magnitude * SURE_LEAD + SURE_LEAD_FLOOR;
-                // False where a lead is NaN, and where a value is infinite (need is then too).
-                every &= magnitude < SURE_MAGNITUDE_MAX
-                    && corners.iter().all(|l| l.class == corners[0].class && l.lead > need);
-                *class = corners[0].class;
+                let (sure, leader) = match last {
+                    Some((at, decision)) if at == (x0, x1) => decision,
+                    _ => {
+                        let corners = [upper[x0], upper[x1], lower[x0], lower[x1]];
+                        let magnitude = corners.iter().fold(0.0f32, |m, l| m.max(l.magnitude));
+                        let need = magnitude * SURE_LEAD + SURE_LEAD_FLOOR;
+                        // False where a lead is NaN, and where a value is infinite (need is
+                        // then too).
+                        let sure = magnitude < SURE_MAGNITUDE_MAX
+                            && corners.iter().all(|l| l.class == corners[0].class && l.lead > need);
+                        let decision = (sure, corners[0].class);
+                        last = Some(((x0, x1), decision));
+                        decision
+                    }
+                };
+                every &= sure;
+                *class = leader;
             }
             self.sure[step] = every;
-            if !every {
-                self.unsure.push(step);
-                let at = self.values.len();
-                self.values.resize(at + 2 * c * 16, 0.0);
-                let (top, bot) = self.values[at..].split_at_mut(c * 16);
-                interpolate_step_x(&x.data[rows.0 * w * c..(rows.0 + 1) * w * c], taps, c, top);
-                interpolate_step_x(&x.data[rows.1 * w * c..(rows.1 + 1) * w * c], taps, c, bot);
+            if every {
+                continue;
             }
+            // The taps grow with the column: every pixel of the step interpolates source
+            // pixels of these columns.
+            let span = taps[0].0..=taps[taps.len() - 1].1;
+            let first = self.candidates.len();
+            let bounds = (&mut self.low[..], &mut self.high[..]);
+            push_candidates(
+                &[row_values(rows.0), row_values(rows.1)],
+                span,
+                c,
+                bounds,
+                &mut self.candidates,
+            );
+            let candidates = first..self.candidates.len();
+            let at = self.values.len();
+            let m = candidates.len();
+            self.values.resize(at + 2 * m * 16, 0.0);
+            let (top, bot) = self.values[at..].split_at_mut(m * 16);
+            let classes = &self.candidates[candidates.clone()];
+            interpolate_step_x(row_values(rows.0), taps, classes, c, top);
+            interpolate_step_x(row_values(rows.1), taps, classes, c, bot);
+            self.unsure.push(UnsureStep {
+                step,
+                candidates,
+                values: at,
+            });
         }
         self.rows = Some(rows);
     }
@@ -261,35 +312,91 @@ impl RowPairPlan {
                 out.copy_from_slice(&self.classes[step * 16..step * 16 + out.len()]);
             }
         }
-        argmax_steps(&self.values, &self.unsure, self.c, fy, dst);
+        argmax_steps(self, fy, dst);
+    }
+}
+
+/// Appends to `candidates` the classes that can be the argmax somewhere between the source
+/// pixels of columns `span` of the two rows `rows` (`c` classes per pixel). Every pixel there
+/// takes a convex combination of those pixels, so each class's value lies between its least
+/// and greatest logit among them (`low`, `high`), and the argmax's value is at least the
+/// greatest least logit: a class whose greatest logit falls short of that by more than twice
+/// the rounding ([`SURE_LEAD`]) can neither win nor tie. Every class where a value is not
+/// finite or is too large.
+fn push_candidates(
+    rows: &[&[f32]; 2],
+    span: std::ops::RangeInclusive<usize>,
+    c: usize,
+    (low, high): (&mut [f32], &mut [f32]),
+    candidates: &mut Vec<u8>,
+) {
+    low.fill(f32::INFINITY);
+    high.fill(f32::NEG_INFINITY);
+    let magnitudes = rows.map(|row| bound_classes(&row[span.start() * c..(span.end() + 1) * c], c, low, high));
+    let floor = low.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let magnitude = if magnitudes[0] > magnitudes[1] {
+        magnitudes[0]
+    } else {
+        magnitudes[1]
+    };
+    let slack = magnitude * SURE_LEAD + SURE_LEAD_FLOOR;
+    // False where a value is NaN or infinite (its row's magnitude is then NaN or infinite).
+    let bounded = magnitudes.iter().all(|&m| m < SURE_MAGNITUDE_MAX);
+    for (k, &high) in high.iter().enumerate() {
+        if !bounded || high >= floor - slack {
+            candidates.push(k as u8);
+        }
+    }
+}
+
+crate::simd::multiversion! {
+    /// Lowers `low` and raises `high` (per class) to the logits of `pixels` (`c` classes each),
+    /// and returns the largest magnitude among them: NaN where one is NaN.
+    fn bound_classes(pixels: &[f32], c: usize, low: &mut [f32], high: &mut [f32]) -> f32 {
+        let mut magnitude = 0.0f32;
+        let mut nan = false;
+        for px in pixels.chunks_exact(c) {
+            for ((low, high), &v) in low.iter_mut().zip(high.iter_mut()).zip(px) {
+                *low = if v < *low { v } else { *low };
+                *high = if v > *high { v } else { *high };
+                let a = v.abs();
+                magnitude = if a > magnitude { a } else { magnitude };
+                nan |= v.is_nan();
+            }
+        }
+        if nan { f32::NAN } else { magnitude }
     }
 }
 
 crate::simd::multiversion! {
     /// The columns `tx` (at most 16) of one source row (`w` pixels of `c` classes, NHWC)
-    /// interpolated along x, into `dst` class-major: class k's values at `k * 16 ..`.
-    fn interpolate_step_x(src: &[f32], tx: &[(usize, usize, f32)], c: usize, dst: &mut [f32]) {
+    /// interpolated along x for the classes `classes`, into `dst` class-major: the i-th
+    /// class's values at `i * 16 ..`.
+    fn interpolate_step_x(src: &[f32], tx: &[(usize, usize, f32)], classes: &[u8], c: usize, dst: &mut [f32]) {
         for (j, &(x0, x1, fx)) in tx.iter().enumerate() {
             let (a, b) = (&src[x0 * c..x0 * c + c], &src[x1 * c..x1 * c + c]);
-            for k in 0..c {
-                dst[k * 16 + j] = a[k] + (b[k] - a[k]) * fx;
+            for (i, &k) in classes.iter().enumerate() {
+                let k = k as usize;
+                dst[i * 16 + j] = a[k] + (b[k] - a[k]) * fx;
             }
         }
     }
 }
 
 crate::simd::multiversion! {
-    /// The argmax of the steps `steps` of one output row, at `fy` between the two rows of
-    /// each step's values (as [`RowPairPlan::values`] holds them): one class at a time, with a
-    /// running maximum per lane.
-    fn argmax_steps(values: &[f32], steps: &[usize], c: usize, fy: f32, dst: &mut [u8]) {
-        for (&step, block) in steps.iter().zip(values.chunks_exact(2 * c * 16)) {
-            let (top, bot) = block.split_at(c * 16);
+    /// The argmax of `plan`'s unsure steps on one output row, at `fy` between the two rows of
+    /// each step's values: one candidate at a time, in increasing class order, with a running
+    /// maximum per lane.
+    fn argmax_steps(plan: &RowPairPlan, fy: f32, dst: &mut [u8]) {
+        for s in &plan.unsure {
+            let classes = &plan.candidates[s.candidates.clone()];
+            let m = classes.len();
+            let (top, bot) = plan.values[s.values..s.values + 2 * m * 16].split_at(m * 16);
             let mut best = [f32::NEG_INFINITY; 16];
             let mut arg = [0u32; 16];
-            for k in 0..c {
-                let t: &[f32; 16] = top[k * 16..k * 16 + 16].try_into().expect("a step");
-                let u: &[f32; 16] = bot[k * 16..k * 16 + 16].try_into().expect("a step");
+            for (i, &k) in classes.iter().enumerate() {
+                let t: &[f32; 16] = top[i * 16..i * 16 + 16].try_into().expect("a step");
+                let u: &[f32; 16] = bot[i * 16..i * 16 + 16].try_into().expect("a step");
                 for l in 0..16 {
                     let v = t[l] + (u[l] - t[l]) * fy;
                     let better = v > best[l];
@@ -297,9 +404,8 @@ crate::simd::multiversion! {
                     arg[l] = if better { k as u32 } else { arg[l] };
                 }
             }
-            let end = (step * 16 + 16).min(dst.len());
-            let out = &mut dst[step * 16..end];
-            for (d, a) in out.iter_mut().zip(arg) {
+            let end = (s.step * 16 + 16).min(dst.len());
+            for (d, a) in dst[s.step * 16..end].iter_mut().zip(arg) {
                 *d = a as u8;
             }
         }
