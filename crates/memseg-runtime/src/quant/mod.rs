@@ -113,26 +113,31 @@ pub(crate) struct CodeMap {
 }
 
 impl CodeMap {
-    /// A map of zero points (the value 0 everywhere).
-    pub(crate) fn zeros((n, h, w, c): (usize, usize, usize, usize), pad: usize, quant: ActQuant) -> Self {
-        let c4 = c.next_multiple_of(4);
+    /// The map's shape, with no bytes yet.
+    fn shape((n, h, w, c): (usize, usize, usize, usize), pad: usize, quant: ActQuant) -> Self {
         Self {
-            data: vec![quant.zero_point; n * (h + 2 * pad) * (w + 2 * pad) * c4],
+            data: Vec::new(),
             n,
             h,
             w,
             c,
-            c4,
+            c4: c.next_multiple_of(4),
             pad,
             quant,
         }
     }
 
-    /// `x` quantised.
+    /// `x` quantised. Each padded row is filled and quantised by one task while it is in
+    /// cache (the map is not filled with the zero point first).
     pub(crate) fn quantize(x: &Feat, quant: ActQuant, pad: usize) -> Self {
-        let mut m = Self::zeros((x.n, x.h, x.w, x.c), pad, quant);
-        let (hp, wp, c4) = (m.hp(), m.wp(), m.c4);
-        crate::pool::chunks_mut(&mut m.data, wp * c4, |row, dst| {
+        let mut m = Self::shape((x.n, x.h, x.w, x.c), pad, quant);
+        let (len, hp, wp, c4) = (m.len(), m.hp(), m.wp(), m.c4);
+        m.data = Vec::with_capacity(len);
+        let zero = std::mem::MaybeUninit::new(quant.zero_point);
+        crate::pool::chunks_mut(&mut m.data.spare_capacity_mut()[..len], wp * c4, |row, dst| {
+            dst.fill(zero);
+            // SAFETY: every byte of the row was just written.
+            let dst = unsafe { &mut *(dst as *mut [std::mem::MaybeUninit<u8>] as *mut [u8]) };
             let (b, y) = (row / hp, row % hp);
             if y < pad || y >= pad + x.h {
                 return;
@@ -140,6 +145,8 @@ impl CodeMap {
             let src = &x.data[(b * x.h + y - pad) * x.w * x.c..][..x.w * x.c];
             quantize_pixels(&mut dst[pad * c4..], src, x.c, quant);
         });
+        // SAFETY: every row of the len bytes was filled above.
+        unsafe { m.data.set_len(len) };
         m
     }
 
@@ -153,23 +160,9 @@ impl CodeMap {
         self.w + 2 * self.pad
     }
 
-    /// Where the map's own rows go: pixel `(b, y, x)` at `b·image + y·row + x` pixels from
-    /// the first one inside the padding.
-    fn rows(&mut self) -> OutRows {
-        let (hp, wp, c4, pad) = (self.hp(), self.wp(), self.c4, self.pad);
-        let first = (pad * wp + pad) * c4;
-        // SAFETY: the first pixel inside the padding lies in the buffer (or is its end, for an
-        // empty map, which nothing writes).
-        let ptr = unsafe { self.data.as_mut_ptr().add(first.min(self.data.len())) };
-        OutRows {
-            first: RowOut::Codes {
-                ptr,
-                pixel: c4,
-                quant: self.quant,
-            },
-            row: wp,
-            image: hp * wp,
-        }
+    /// The bytes of the map with the padding.
+    fn len(&self) -> usize {
+        self.n * self.hp() * self.wp() * self.c4
     }
 
     /// The values the codes stand for, without the padding (for tests).
@@ -191,6 +184,73 @@ impl CodeMap {
             }
         }
         Feat::new(self.n, self.h, self.w, self.c, out)
+    }
+}
+
+/// An int8 convolution's output codes while its kernels write them: the padding (the rows and
+/// columns around each image, and the channels from `c` up to `c4`) holds the zero point, and
+/// the kernels write every other byte through [`Self::rows`] before [`Self::finish`]. Filling
+/// the whole map with the zero point first (one thread, before the kernels) took 2% of
+/// MobileNetV2's int8 forward.
+pub(crate) struct CodesUnderway {
+    /// `map.data` has the map's length as capacity, and no length until finished.
+    map: CodeMap,
+}
+
+impl CodesUnderway {
+    pub(crate) fn new(dims: (usize, usize, usize, usize), pad: usize, quant: ActQuant) -> Self {
+        let mut map = CodeMap::shape(dims, pad, quant);
+        let (len, hp, wp, c4, (h, w, c)) = (map.len(), map.hp(), map.wp(), map.c4, (map.h, map.w, map.c));
+        map.data = Vec::with_capacity(len);
+        let zero = std::mem::MaybeUninit::new(quant.zero_point);
+        let spare = &mut map.data.spare_capacity_mut()[..len];
+        for (y, row) in spare.chunks_exact_mut(wp * c4).enumerate() {
+            if y % hp < pad || y % hp >= pad + h {
+                row.fill(zero);
+                continue;
+            }
+            row[..pad * c4].fill(zero);
+            row[(pad + w) * c4..].fill(zero);
+            if c4 > c {
+                for px in row[pad * c4..(pad + w) * c4].chunks_exact_mut(c4) {
+                    px[c..].fill(zero);
+                }
+            }
+        }
+        Self { map }
+    }
+
+    /// Where the map's own rows go: pixel `(b, y, x)` at `b·image + y·row + x` pixels from
+    /// the first one inside the padding.
+    pub(crate) fn rows(&mut self) -> OutRows {
+        let m = &mut self.map;
+        let (hp, wp, c4, pad) = (m.hp(), m.wp(), m.c4, m.pad);
+        let first = (pad * wp + pad) * c4;
+        // SAFETY: the first pixel inside the padding lies in the allocation (or is its end,
+        // for an empty map, which nothing writes).
+        let ptr = unsafe { m.data.as_mut_ptr().add(first.min(m.data.capacity())) };
+        OutRows {
+            first: RowOut::Codes {
+                ptr,
+                pixel: c4,
+                quant: m.quant,
+            },
+            row: wp,
+            image: hp * wp,
+        }
+    }
+
+    /// The map, once written.
+    ///
+    /// # Safety
+    /// The kernels wrote channels `0..c` of every pixel inside the padding through
+    /// [`Self::rows`].
+    pub(crate) unsafe fn finish(mut self) -> CodeMap {
+        let len = self.map.len();
+        // SAFETY: the padding was filled in `new`, the rest by the kernels (the caller's
+        // contract), within the capacity `new` reserved.
+        unsafe { self.map.data.set_len(len) };
+        self.map
     }
 }
 
@@ -619,7 +679,7 @@ impl Int8Conv {
                     image: oh * ow,
                 }
             }
-            Emit::Codes { quant, pad } => codes.insert(CodeMap::zeros(dims, pad, quant)).rows(),
+            Emit::Codes { quant, pad } => codes.insert(CodesUnderway::new(dims, pad, quant)).rows(),
         };
         match &self.weights {
             Int8Weights::Direct(p) => self.direct(conv, p, input, rows),
@@ -650,7 +710,8 @@ impl Int8Conv {
             }
         }
         match codes {
-            Some(c) => Produced::Codes(c),
+            // SAFETY: the kernels wrote every channel of every output pixel.
+            Some(c) => Produced::Codes(unsafe { c.finish() }),
             None => {
                 // SAFETY: the kernels wrote every one of the len floats.
                 unsafe { values.set_len(len) };
