@@ -108,13 +108,18 @@ impl MemoryRead {
     /// neither copied nor a second one allocated.
     pub fn forward(&self, mut f: Feat) -> Feat {
         assert_eq!(f.c, self.d, "memory dimension");
-        let rows = f.pixels();
-        // Whole tiles of pixels per chunk (24 is a multiple of every kernel's tile: 8 and 3),
-        // so only the last chunk can end in a part tile.
-        let chunk = rows
+        // Whole tiles of the kernel's pixels per chunk, so that only the last chunk can end in
+        // a part tile; four chunks a thread, as even as that allows (MobileNetV2's 1376 pixels
+        // on two threads: 704 and 672 pixels; in multiples of 24 they were 768 and 608).
+        let tile = match &self.int8 {
+            Some(_) => Isa::in_use().tile_rows(),
+            None => f32_tile_pixels(),
+        };
+        let chunk = f
+            .pixels()
             .div_ceil(4 * rayon::current_num_threads().max(1))
             .clamp(24, 264)
-            .next_multiple_of(24);
+            .next_multiple_of(tile);
         match &self.int8 {
             Some(q) => crate::pool::chunks_mut(&mut f.data, chunk * self.d, |_, x| {
                 read_rows_int8(self, q, Isa::in_use(), x)
@@ -151,6 +156,18 @@ impl MemoryRead {
                 best as u32
             })
             .collect()
+    }
+}
+
+/// Pixels a tile of the f32 read's kernel on the float path in use takes ([`read_rows`]).
+fn f32_tile_pixels() -> usize {
+    use memseg_nn::simd::FloatIsa;
+    if FloatIsa::avx512() {
+        8
+    } else if FloatIsa::avx2() {
+        3
+    } else {
+        1
     }
 }
 
