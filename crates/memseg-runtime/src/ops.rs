@@ -127,10 +127,10 @@ pub fn resize_bilinear(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> F
 pub fn resize_argmax(x: &Feat, oh: usize, ow: usize, align_corners: bool) -> Vec<u8> {
     assert!(x.c <= 256, "class ids are bytes");
     let (ty, tx) = (taps(x.h, oh, align_corners), taps(x.w, ow, align_corners));
-    let leaders: Vec<Leader> = x.data.chunks_exact(x.c).map(Leader::of).collect();
     let rows = x.n * oh;
     let per_task = rows.div_ceil(4 * rayon::current_num_threads().max(1)).max(1);
     let mut out = vec![0u8; rows * ow];
+    let leaders: Vec<Leader> = x.data.chunks_exact(x.c).map(Leader::of).collect();
     crate::pool::chunks_mut(&mut out, ow * per_task, |task, dst| {
         let mut plan = RowPairPlan::new(x.c, ow);
         for (i, drow) in dst.chunks_mut(ow).enumerate() {
@@ -231,7 +231,7 @@ impl RowPairPlan {
             sure: vec![false; ow.div_ceil(16)],
             unsure: Vec::new(),
             candidates: Vec::new(),
-            values: Vec::new(),
+            values: room_for_every_step(c, ow),
             low: vec![0.0; c],
             high: vec![0.0; c],
         }
@@ -314,6 +314,17 @@ impl RowPairPlan {
         }
         argmax_steps(self, fy, dst);
     }
+}
+
+/// An empty buffer with room for every step's values at once (2 rows x c classes x 16
+/// columns each), allocated zeroed. Grown pair by pair, or reserved without zeroing, the
+/// buffer left ResNet18-DeepLabv3's peak RSS 20-40 MB higher in some benchmark runs (the
+/// heap's layout between forwards); allocated so, it stays where the rows' buffers of the
+/// earlier kernel left it.
+fn room_for_every_step(c: usize, ow: usize) -> Vec<f32> {
+    let mut v = vec![0.0f32; 2 * c * ow.div_ceil(16) * 16];
+    v.clear();
+    v
 }
 
 /// Appends to `candidates` the classes that can be the argmax somewhere between the source
