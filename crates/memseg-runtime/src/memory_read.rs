@@ -311,7 +311,16 @@ mod x86 {
                 let factor = inv * 127.0;
                 let dst = codes.as_mut_ptr().add(r * step);
                 let f = V::splat(factor);
-                for i in (0..whole).step_by(V::LANES) {
+                let four = d / (4 * V::LANES) * 4 * V::LANES;
+                for i in (0..four).step_by(4 * V::LANES) {
+                    // (No closure: it would not inherit the target features.)
+                    let mut v = [V::zero(); 4];
+                    for (k, v) in v.iter_mut().enumerate() {
+                        *v = V::mul(V::load(px.as_ptr().add(i + k * V::LANES)), f);
+                    }
+                    V::store_rounded_codes_4(v, dst.add(i), zero_point);
+                }
+                for i in (four..whole).step_by(V::LANES) {
                     V::mul(V::load(px.as_ptr().add(i)), f).store_rounded_codes(dst.add(i), zero_point);
                 }
                 for (i, &v) in px.iter().enumerate().skip(whole) {

@@ -88,6 +88,12 @@ pub(crate) trait Vector: Copy {
     /// # Safety
     /// As for [`Vector::store_codes`].
     unsafe fn store_rounded_codes(self, p: *mut u8, zero_point: Self);
+    /// [`Vector::store_rounded_codes`] of four vectors into the 4·LANES bytes at `p`, in
+    /// order: the same bytes, packed together where that takes fewer instructions.
+    ///
+    /// # Safety
+    /// The CPU has the vector's instructions; `p` holds 4·LANES writable bytes.
+    unsafe fn store_rounded_codes_4(v: [Self; 4], p: *mut u8, zero_point: Self);
 }
 
 /// One impl per vector type: the intrinsics named for each method.
@@ -236,6 +242,32 @@ impl_vector!(
                 (p as *mut i64).write_unaligned(_mm256_extract_epi64::<0>(b));
             }
         }
+        #[inline(always)]
+        unsafe fn store_rounded_codes_4(v: [Self; 4], p: *mut u8, zero_point: Self) {
+            // SAFETY: the caller's contract (32 bytes).
+            unsafe {
+                // min(255, x) keeps a NaN (its second operand) and takes a value past 255 to
+                // 255; the conversion gives i32::MIN for a NaN or a value below i32's range,
+                // which the unsigned packs saturate to 0, as they do every negative value, and
+                // they keep 0..=255 exactly: the bytes of `store_rounded_codes`, without its
+                // max and its per-vector packs.
+                let top = _mm256_set1_ps(255.0);
+                // No closure: it would not inherit the caller's target features.
+                let mut i = [_mm256_setzero_si256(); 4];
+                for (i, x) in i.iter_mut().zip(v) {
+                    let x = _mm256_add_ps(
+                        _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x),
+                        zero_point,
+                    );
+                    *i = _mm256_cvtps_epi32(_mm256_min_ps(top, x));
+                }
+                // Per 128-bit lane, the packs leave four codes of each vector in turn: the
+                // permute puts each vector's two quarters together.
+                let b = _mm256_packus_epi16(_mm256_packus_epi32(i[0], i[1]), _mm256_packus_epi32(i[2], i[3]));
+                let b = _mm256_permutevar8x32_epi32(b, _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7));
+                _mm256_storeu_si256(p as *mut __m256i, b);
+            }
+        }
     }
 );
 #[cfg(target_arch = "x86_64")]
@@ -295,6 +327,16 @@ impl_vector!(
                 // max(v, 0) gives 0 for NaN (the second operand), as `NaN as u8` does.
                 let v = _mm512_min_ps(_mm512_max_ps(v, _mm512_setzero_ps()), _mm512_set1_ps(255.0));
                 _mm_storeu_si128(p as *mut __m128i, _mm512_cvtepi32_epi8(_mm512_cvtps_epi32(v)));
+            }
+        }
+        #[inline(always)]
+        unsafe fn store_rounded_codes_4(v: [Self; 4], p: *mut u8, zero_point: Self) {
+            // SAFETY: the caller's contract (64 bytes); each store is one vector's own
+            // (`vpmovdb` already packs a vector in one instruction).
+            unsafe {
+                for (k, x) in v.into_iter().enumerate() {
+                    x.store_rounded_codes(p.add(16 * k), zero_point);
+                }
             }
         }
     }

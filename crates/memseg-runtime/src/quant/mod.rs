@@ -339,12 +339,29 @@ pub(crate) fn quantize_run(dst: &mut [u8], src: &[f32], q: ActQuant) {
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 pub(crate) unsafe fn quantize_run_vector<V: crate::simd::Vector>(dst: &mut [u8], src: &[f32], q: ActQuant) -> usize {
-    let whole = src.len() / V::LANES * V::LANES;
+    let (four, whole) = (
+        src.len() / (4 * V::LANES) * 4 * V::LANES,
+        src.len() / V::LANES * V::LANES,
+    );
     // SAFETY: the caller's contract.
     let (inv_scale, zero_point) = unsafe { (V::splat(q.inv_scale), V::splat(q.zero_point as f32)) };
-    for (d, s) in dst[..whole]
+    for (d, s) in dst[..four]
+        .chunks_exact_mut(4 * V::LANES)
+        .zip(src[..four].chunks_exact(4 * V::LANES))
+    {
+        // SAFETY: 4·LANES floats read from `s`, 4·LANES bytes written to `d`.
+        // (No closures: they would not inherit the caller's target features.)
+        unsafe {
+            let mut v = [V::zero(); 4];
+            for (k, v) in v.iter_mut().enumerate() {
+                *v = V::mul(V::load(s.as_ptr().add(k * V::LANES)), inv_scale);
+            }
+            V::store_rounded_codes_4(v, d.as_mut_ptr(), zero_point);
+        }
+    }
+    for (d, s) in dst[four..whole]
         .chunks_exact_mut(V::LANES)
-        .zip(src[..whole].chunks_exact(V::LANES))
+        .zip(src[four..whole].chunks_exact(V::LANES))
     {
         // SAFETY: LANES floats read from `s`, LANES bytes written to `d`.
         unsafe { V::load(s.as_ptr()).store_codes(d.as_mut_ptr(), inv_scale, zero_point) };
@@ -838,7 +855,8 @@ pub(crate) mod tests {
     }
 
     /// The vector quantisation gives the scalar definition's bytes: ties, the clamps, NaN and
-    /// the infinities, and lengths that leave a scalar tail.
+    /// the infinities, in the runs of four vectors and in single ones, and lengths that leave a
+    /// scalar tail.
     #[test]
     fn vector_quantisation_equals_the_definition() {
         log_cpu();
@@ -858,11 +876,16 @@ pub(crate) mod tests {
             3.0,
             -1.0,
         ]);
-        for len in [0, 5, 8, 16, 17, 33, src.len()] {
-            let mut got = vec![7u8; len];
-            quantize_run(&mut got, &src[..len], q);
-            let want: Vec<u8> = src[..len].iter().map(|&v| q.quantize(v)).collect();
-            assert_eq!(got, want, "{len} values");
+        // Also with the special values first, inside the runs of four vectors packed together.
+        let mut first = src[203..].to_vec();
+        first.extend(&src[..203]);
+        for src in [&src, &first] {
+            for len in [0, 5, 8, 16, 17, 33, 64, 65, src.len()] {
+                let mut got = vec![7u8; len];
+                quantize_run(&mut got, &src[..len], q);
+                let want: Vec<u8> = src[..len].iter().map(|&v| q.quantize(v)).collect();
+                assert_eq!(got, want, "{len} values");
+            }
         }
         // Pixels of 3 channels into pixels of 4: the fourth byte is left alone.
         let mut got = vec![7u8; src.len() / 3 * 4];
