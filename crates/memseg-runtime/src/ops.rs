@@ -317,10 +317,10 @@ impl RowPairPlan {
 }
 
 /// An empty buffer with room for every step's values at once (2 rows x c classes x 16
-/// columns each), allocated zeroed. Grown pair by pair, or reserved without zeroing, the
-/// buffer left ResNet18-DeepLabv3's peak RSS 20-40 MB higher in some benchmark runs (the
-/// heap's layout between forwards); allocated so, it stays where the rows' buffers of the
-/// earlier kernel left it.
+/// columns each), allocated zeroed, as the earlier kernel's row buffers were. Grown pair by
+/// pair, or reserved without zeroing, it left ResNet18-DeepLabv3's peak RSS 20-40 MB higher in
+/// benchmark runs (the heap's layout between forwards, not the bytes it holds); allocated so,
+/// the peak stays within 1-3 MB of the earlier kernel's.
 fn room_for_every_step(c: usize, ow: usize) -> Vec<f32> {
     let mut v = vec![0.0f32; 2 * c * ow.div_ceil(16) * 16];
     v.clear();
