@@ -159,13 +159,17 @@ impl MemoryRead {
     }
 }
 
+/// Pixels a tile of the f32 read's explicit kernels takes: on AVX-512, and on AVX2.
+const AVX512_TILE: usize = 8;
+const AVX2_TILE: usize = 3;
+
 /// Pixels a tile of the f32 read's kernel on the float path in use takes ([`read_rows`]).
 fn f32_tile_pixels() -> usize {
     use memseg_nn::simd::FloatIsa;
     if FloatIsa::avx512() {
-        8
+        AVX512_TILE
     } else if FloatIsa::avx2() {
-        3
+        AVX2_TILE
     } else {
         1
     }
@@ -192,7 +196,7 @@ fn read_rows(m: &MemoryRead, x: &mut [f32]) {
 /// The explicit kernels: P pixels at a time, each step on registers of `V`.
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{MemoryRead, inv_norm, sum_of_squares};
+    use super::{AVX2_TILE, AVX512_TILE, MemoryRead, inv_norm, sum_of_squares};
     use crate::quant::kernel::{SumVector, TileEpilogue};
     use crate::simd::{Vector, exp_nonpositive};
     use std::arch::x86_64::{__m256, __m512};
@@ -253,7 +257,7 @@ mod x86 {
     /// accumulators of the 32 registers.
     #[target_feature(enable = "avx512f,avx2,fma")]
     pub(super) unsafe fn read_rows_avx512(m: &MemoryRead, x: &mut [f32]) {
-        read_tiles::<__m512, 8, 2, 2>(m, x)
+        read_tiles::<__m512, AVX512_TILE, 2, 2>(m, x)
     }
 
     /// Tiles of 3 pixels; scores in threes of registers (24 items), sums in 24 channels: 9
@@ -262,7 +266,7 @@ mod x86 {
     /// a Zen 5 with the AVX-512 one switched off, docs/history/runtime.md).
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn read_rows_avx2(m: &MemoryRead, x: &mut [f32]) {
-        read_tiles::<__m256, 3, 3, 3>(m, x)
+        read_tiles::<__m256, AVX2_TILE, 3, 3>(m, x)
     }
 
     /// `rows` rows of scores (stride `stride`, `k` used) in place: exp(score - max), the
@@ -293,11 +297,9 @@ mod x86 {
     /// (pixel stride `.1` ≥ d) and `inv_norms` one row each.
     #[inline(always)]
     unsafe fn query_codes<V: Vector>(x: &[f32], d: usize, (codes, step): (&mut [u8], usize), inv_norms: &mut [f32]) {
-        let whole = d / V::LANES * V::LANES;
         // SAFETY: the caller's contract; every access lies inside a pixel's d values and its
         // codes.
         unsafe {
-            let zero_point = V::splat(super::QUERY_QUANT.zero_point as f32);
             match inv_norms.len() {
                 8 => inv_norms.copy_from_slice(&super::inv_norms_tile::<8>(x, d)),
                 4 => inv_norms.copy_from_slice(&super::inv_norms_tile::<4>(x, d)),
@@ -309,22 +311,10 @@ mod x86 {
             }
             for (r, (px, &inv)) in x.chunks_exact(d).zip(inv_norms.iter()).enumerate() {
                 let factor = inv * 127.0;
-                let dst = codes.as_mut_ptr().add(r * step);
-                let f = V::splat(factor);
-                let four = d / (4 * V::LANES) * 4 * V::LANES;
-                for i in (0..four).step_by(4 * V::LANES) {
-                    // (No closure: it would not inherit the target features.)
-                    let mut v = [V::zero(); 4];
-                    for (k, v) in v.iter_mut().enumerate() {
-                        *v = V::mul(V::load(px.as_ptr().add(i + k * V::LANES)), f);
-                    }
-                    V::store_rounded_codes_4(v, dst.add(i), zero_point);
-                }
-                for i in (four..whole).step_by(V::LANES) {
-                    V::mul(V::load(px.as_ptr().add(i)), f).store_rounded_codes(dst.add(i), zero_point);
-                }
-                for (i, &v) in px.iter().enumerate().skip(whole) {
-                    *dst.add(i) = super::query_code(v, factor);
+                let dst = &mut codes[r * step..r * step + d];
+                let done = crate::quant::scaled_codes_vector::<V>(dst, px, factor, super::QUERY_QUANT.zero_point);
+                for (c, &v) in dst.iter_mut().zip(px).skip(done) {
+                    *c = super::query_code(v, factor);
                 }
             }
         }

@@ -339,32 +339,42 @@ pub(crate) fn quantize_run(dst: &mut [u8], src: &[f32], q: ActQuant) {
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 pub(crate) unsafe fn quantize_run_vector<V: crate::simd::Vector>(dst: &mut [u8], src: &[f32], q: ActQuant) -> usize {
-    let (four, whole) = (
-        src.len() / (4 * V::LANES) * 4 * V::LANES,
-        src.len() / V::LANES * V::LANES,
-    );
     // SAFETY: the caller's contract.
-    let (inv_scale, zero_point) = unsafe { (V::splat(q.inv_scale), V::splat(q.zero_point as f32)) };
-    for (d, s) in dst[..four]
-        .chunks_exact_mut(4 * V::LANES)
-        .zip(src[..four].chunks_exact(4 * V::LANES))
-    {
-        // SAFETY: 4·LANES floats read from `s`, 4·LANES bytes written to `d`.
-        // (No closures: they would not inherit the caller's target features.)
-        unsafe {
+    unsafe { scaled_codes_vector::<V>(dst, src, q.inv_scale, q.zero_point) }
+}
+
+/// `dst[i] = clamp(round_half_even(src[i] · factor) + zero_point, 0, 255)` for the values of
+/// `src` in whole vectors, four at a time where four remain (packed together,
+/// [`crate::simd::Vector::store_rounded_codes_4`]); returns how many it wrote. The input
+/// quantisation (`factor` = 1 / scale) and the memory read's query codes (127 / ‖x‖) share it.
+///
+/// # Safety
+/// The CPU has `V`'s instructions.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(crate) unsafe fn scaled_codes_vector<V: crate::simd::Vector>(
+    dst: &mut [u8],
+    src: &[f32],
+    factor: f32,
+    zero_point: u8,
+) -> usize {
+    let n = src.len().min(dst.len());
+    let (four, whole) = (n / (4 * V::LANES) * 4 * V::LANES, n / V::LANES * V::LANES);
+    // SAFETY: the caller's contract; every access lies inside the first `whole` values of both.
+    // (No closures: they would not inherit the caller's target features.)
+    unsafe {
+        let (f, zero_point) = (V::splat(factor), V::splat(zero_point as f32));
+        let (d, s) = (dst.as_mut_ptr(), src.as_ptr());
+        for i in (0..four).step_by(4 * V::LANES) {
             let mut v = [V::zero(); 4];
             for (k, v) in v.iter_mut().enumerate() {
-                *v = V::mul(V::load(s.as_ptr().add(k * V::LANES)), inv_scale);
+                *v = V::mul(V::load(s.add(i + k * V::LANES)), f);
             }
-            V::store_rounded_codes_4(v, d.as_mut_ptr(), zero_point);
+            V::store_rounded_codes_4(v, d.add(i), zero_point);
         }
-    }
-    for (d, s) in dst[four..whole]
-        .chunks_exact_mut(V::LANES)
-        .zip(src[four..whole].chunks_exact(V::LANES))
-    {
-        // SAFETY: LANES floats read from `s`, LANES bytes written to `d`.
-        unsafe { V::load(s.as_ptr()).store_codes(d.as_mut_ptr(), inv_scale, zero_point) };
+        for i in (four..whole).step_by(V::LANES) {
+            V::mul(V::load(s.add(i)), f).store_rounded_codes(d.add(i), zero_point);
+        }
     }
     whole
 }
