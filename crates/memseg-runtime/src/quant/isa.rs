@@ -47,8 +47,9 @@ impl Isa {
             use std::arch::is_x86_feature_detected as has;
             match self {
                 Isa::Portable => true,
-                Isa::Avx2 => has!("avx2"),
-                Isa::AvxVnni => has!("avx2") && has!("avxvnni"),
+                // FMA for the epilogues' float steps (every AVX2 CPU has it).
+                Isa::Avx2 => has!("avx2") && has!("fma"),
+                Isa::AvxVnni => has!("avx2") && has!("fma") && has!("avxvnni"),
                 Isa::Avx512Bw => has!("avx512f") && has!("avx512bw"),
                 Isa::Avx512Vnni => has!("avx512f") && has!("avx512bw") && has!("avx512vnni"),
             }

@@ -874,7 +874,7 @@ mod x86 {
         row_avx2,
         dot_avx2,
         into_avx2,
-        "avx2",
+        "avx2,fma",
         Isa::Avx2,
         tile256,
         |acc, a, w| { _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(a, w), _mm256_set1_epi16(1))) },
@@ -884,7 +884,7 @@ mod x86 {
         row_avx_vnni,
         dot_avx_vnni,
         into_avx_vnni,
-        "avx2,avxvnni",
+        "avx2,fma,avxvnni",
         Isa::AvxVnni,
         tile256,
         |acc, a, w| { _mm256_dpbusd_avx_epi32(acc, a, w) },
@@ -973,11 +973,12 @@ mod x86 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::quant::lanes::Emulated;
 
-    fn bytes(n: usize, seed: u64) -> Vec<u8> {
+    /// `n` pseudo-random bytes from `seed`.
+    pub(crate) fn bytes(n: usize, seed: u64) -> Vec<u8> {
         let mut s = seed;
         (0..n)
             .map(|_| {
