@@ -126,12 +126,21 @@ struct Row<'a> {
 #[cfg(target_arch = "x86_64")]
 const PX: usize = 4;
 
-/// Runs `job` into `out` on the widest path the int8 kernels run ([`Isa::in_use`]) that takes
-/// its channel count.
+/// Runs `job` into `out` on the path the int8 kernels run ([`Isa::in_use`]), or the widest
+/// narrower one that takes its channel count.
 ///
 /// # Safety
 /// `out` holds the row's `ow` pixels of `c` channels, and nothing else accesses them.
 unsafe fn run_row(job: &Row, out: RowOut) {
+    // SAFETY: the caller's contract; the path in use is one the CPU has.
+    unsafe { run_row_on(Isa::in_use(), job, out) }
+}
+
+/// [`run_row`] on the path `isa` (the tests take every path the CPU has).
+///
+/// # Safety
+/// As for [`run_row`], and the CPU has `isa`.
+unsafe fn run_row_on(isa: Isa, job: &Row, out: RowOut) {
     let reach = job.taps.iter().max().map_or(0, |t| t + job.c);
     assert!(
         job.ow == 0 || (job.ow - 1) * job.pixel_step + reach <= job.src.len(),
@@ -145,11 +154,11 @@ unsafe fn run_row(job: &Row, out: RowOut) {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::is_x86_feature_detected as has;
-        let wide = matches!(Isa::in_use(), Isa::Avx512Bw | Isa::Avx512Vnni);
-        let narrow = wide || matches!(Isa::in_use(), Isa::Avx2 | Isa::AvxVnni);
+        let wide = matches!(isa, Isa::Avx512Bw | Isa::Avx512Vnni);
+        let narrow = wide || matches!(isa, Isa::Avx2 | Isa::AvxVnni);
         if wide && job.c.is_multiple_of(16) && has!("fma") {
-            // SAFETY: the path in use has AVX-512F, and FMA was checked; the reads were
-            // checked above, the writes are the caller's contract.
+            // SAFETY: the path `isa`, which the CPU has, has AVX-512F, and FMA was checked;
+            // the reads were checked above, the writes are the caller's contract.
             return unsafe { x86::row_avx512(job, out) };
         }
         if narrow && job.c.is_multiple_of(8) && has!("fma") {
@@ -344,6 +353,93 @@ mod tests {
             act,
             WinogradPolicy::Off,
         )
+    }
+
+    /// On every path this CPU runs (not only the one in use), a 3x3 row gives the integer
+    /// definition's values bit for bit ([`super::row_portable`]), f32 and codes: codes and
+    /// weights at both ends of their ranges, strides 1 and 2, dilations 1 to 20, part tiles
+    /// of pixels, channel counts of 1 to 20 vectors of 16 and of 8.
+    #[test]
+    fn int8_depthwise_rows_are_the_integer_definition() {
+        use super::super::kernel::RowOut;
+        use super::super::kernel::tests::bytes;
+        log_cpu();
+        let paths = super::super::Isa::available();
+        for &(c, stride, d, ow) in &[
+            (64usize, 1usize, 1usize, 43usize),
+            (80, 1, 2, 90),
+            (48, 2, 1, 37),
+            (16, 1, 4, 5),
+            (32, 2, 2, 30),
+            (8, 1, 1, 11),
+            (16, 1, 19, 5),
+            (24, 1, 20, 3),
+            (320, 1, 1, 2),
+        ] {
+            let c4 = c.next_multiple_of(4);
+            let wp = (ow - 1) * stride + 2 * d + 1;
+            let rows = 2 * d + 1;
+            let src: Vec<u8> = bytes(rows * wp * c4, c as u64)
+                .into_iter()
+                .enumerate()
+                .map(|(i, b)| [255, 0].get(i % 7).copied().unwrap_or(b))
+                .collect();
+            let q: Vec<i8> = bytes(9 * c, 7 + c as u64)
+                .into_iter()
+                .enumerate()
+                .map(|(i, b)| [127, -127].get(i % 5).copied().unwrap_or((b as i32 % 255 - 127) as i8))
+                .collect();
+            let tap_offsets: Vec<i32> = q.iter().map(|&w| 3 * w as i32).collect();
+            let weights = super::DepthwiseWeights::new(&q, &tap_offsets, c);
+            let taps: Vec<usize> = (0..9).map(|t| ((t / 3) * d * wp + (t % 3) * d) * c4).collect();
+            let multiplier: Vec<f32> = (0..c).map(|i| 1e-4 * (1.0 + i as f32 / 7.0)).collect();
+            let bias: Vec<f32> = (0..c).map(|i| (i as f32 - 20.0) / 9.0).collect();
+            for act in [Act::Relu6, Act::None] {
+                let job = super::Row {
+                    src: &src,
+                    taps: &taps,
+                    pixel_step: stride * c4,
+                    ow,
+                    c,
+                    weights: &weights.q,
+                    offset: &weights.offset,
+                    multiplier: &multiplier,
+                    bias: &bias,
+                    act,
+                };
+                let mut want = vec![0.0f32; ow * c];
+                let out = |v: &mut Vec<f32>| RowOut::F32 {
+                    ptr: v.as_mut_ptr(),
+                    pixel: c,
+                };
+                // SAFETY: the destination holds the row's ow pixels of c channels.
+                unsafe { super::row_portable(&job, out(&mut want)) };
+                let codes_of = |v: &mut Vec<u8>| RowOut::Codes {
+                    ptr: v.as_mut_ptr(),
+                    pixel: c,
+                    quant: ActQuant::from_range(-1.0, 6.0),
+                };
+                let mut want_codes = vec![0u8; ow * c];
+                // SAFETY: as above.
+                unsafe { super::row_portable(&job, codes_of(&mut want_codes)) };
+                for &isa in &paths {
+                    let case = format!("{c} ch s{stride} d{d} {ow} px {act:?} on {isa:?}");
+                    let mut got = vec![f32::NAN; ow * c];
+                    // SAFETY: as above, on a path the CPU has.
+                    unsafe { super::run_row_on(isa, &job, out(&mut got)) };
+                    let differ = got
+                        .iter()
+                        .zip(&want)
+                        .filter(|(a, b)| a.to_bits() != b.to_bits())
+                        .count();
+                    assert_eq!(differ, 0, "{case}: values differ from the integer definition");
+                    let mut got_codes = vec![7u8; ow * c];
+                    // SAFETY: as above, on a path the CPU has.
+                    unsafe { super::run_row_on(isa, &job, codes_of(&mut got_codes)) };
+                    assert_eq!(got_codes, want_codes, "{case}: codes");
+                }
+            }
+        }
     }
 
     /// The int8 depthwise convolution equals the f32 one on the dequantised input and weights in
