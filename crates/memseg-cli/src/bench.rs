@@ -548,15 +548,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
     if let Some(note) = capped_paths_note(&peers.onnx, std::env::var("ONEDNN_MAX_CPU_ISA").ok()) {
         tracing::warn!("{note}");
     }
-    if let Some(n) = a.threads {
-        if n == 0 {
-            bail!("--threads must be at least 1");
-        }
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .build_global()
-            .map_err(|e| anyhow::anyhow!("--threads {n}: {e}"))?;
-    }
+    use_threads(a.threads)?;
     let base = a.model.strip_suffix("-mem").unwrap_or(&a.model).to_string();
     let s = Setup {
         a: &a,
@@ -657,6 +649,19 @@ pub fn bench(a: BenchArgs) -> Result<()> {
     }
     print_tables(&s, &rows, threads);
     Ok(())
+}
+
+/// `--threads`: the global pool's size for memseg's work (the peers are started with the
+/// pool's size), where given; else RAYON_NUM_THREADS or every core.
+pub(crate) fn use_threads(threads: Option<usize>) -> Result<()> {
+    let Some(n) = threads else { return Ok(()) };
+    if n == 0 {
+        bail!("--threads must be at least 1");
+    }
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build_global()
+        .map_err(|e| anyhow::anyhow!("--threads {n}: {e}"))
 }
 
 /// Rounds of `--iters` forwards of every variant of ours and of every peer, in turn (the order

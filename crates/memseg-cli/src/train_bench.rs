@@ -51,6 +51,9 @@ pub struct TrainBenchArgs {
     /// The Python with torch for --vs-pytorch (else $MEMSEG_PYTHON, else python3 on PATH).
     #[arg(long)]
     pub python: Option<PathBuf>,
+    /// Threads for memseg and for PyTorch (default: RAYON_NUM_THREADS, else every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// Print the rows as a JSON array instead of tables.
     #[arg(long)]
     pub json: bool,
@@ -77,6 +80,8 @@ struct StepRow {
     device: String,
     /// The host CPU's model and vector extensions.
     cpu: String,
+    /// Threads on each side.
+    threads: usize,
     batch: usize,
     input: [usize; 2],
     rounds: usize,
@@ -231,6 +236,7 @@ pub fn run(a: TrainBenchArgs) -> Result<()> {
     let base = a.model.strip_suffix("-mem").unwrap_or(&a.model).to_string();
     memseg_models::lookup(&base).map_err(anyhow::Error::msg)?;
     let device = crate::device::parse(&a.device)?;
+    crate::bench::use_threads(a.threads)?;
     let threads = rayon::current_num_threads();
     let variants = [(base.clone(), false), (format!("{base}-mem"), true)];
     memseg_nn::set_cpu_kernels(!a.burn_ops);
@@ -348,6 +354,7 @@ fn rows(a: &TrainBenchArgs, input: [usize; 2], runners: Vec<Runner>) -> Result<V
             framework: r.framework,
             device: a.device.clone(),
             cpu: cpu_description(),
+            threads: rayon::current_num_threads(),
             batch: a.batch,
             input,
             rounds: a.rounds,

@@ -1295,6 +1295,8 @@ fn bench_train_reports_both_variants() {
         "2",
         "--rounds",
         "2",
+        "--threads",
+        "1",
         "--json",
     ]);
     assert!(ok, "{err}");
@@ -1310,6 +1312,7 @@ fn bench_train_reports_both_variants() {
         assert!(ms > 0.0 && (ips - 2e3 / ms).abs() < 1e-6 * ips, "{r}");
         assert_eq!(floats_of(&r["round_medians_ms"]).len(), 2, "{r}");
         assert!(r["peak_mb"].as_f64().unwrap() > 0.0, "{r}");
+        assert_eq!(r["threads"].as_u64(), Some(1), "--threads 1: {r}");
     }
     // The memory's cost is the difference of the two variants within each round.
     let cost = rows_of(&rows, "memory_cost");
@@ -1338,6 +1341,7 @@ fn bench_train_reports_both_variants() {
         &["--batch, --iters and --rounds must be at least 1"],
     );
     assert_clean_failure(&["bench-train", "--model", "resnet7-os16-upsampling"], &["resnet7"]);
+    assert_clean_failure(&["bench-train", "--threads", "0"], &["--threads must be at least 1"]);
 }
 
 /// `bench-train --vs-pytorch` with a stand-in for train_bench_pytorch.py (a shell script speaking
