@@ -6,7 +6,7 @@
 //! (the per-pixel maximum, then the sum of exponentials) and keeps both per pixel; the backward
 //! writes the gradient in one pass.
 
-use crate::flex::{kernels_run_on, tensor, values};
+use crate::flex::{kernels_run_on, pixel_chunks, tensor, values};
 use crate::simd::exp_nonpositive;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -237,21 +237,13 @@ fn backward(
     stats: &SoftmaxStats,
     grad: f32,
 ) -> Vec<f32> {
-    let (b, c, plane) = dims;
+    let (_, c, plane) = dims;
     // Not zeroed first: every value is written below. Each task takes one chunk of pixels of one
     // image across all its class planes (the chunk's per-pixel values stay in cache), as the
     // chunk's run of each plane: disjoint slices, collected per chunk.
     let mut out: Vec<f32> = Vec::with_capacity(xs.len());
     let per_image = plane.div_ceil(CHUNK);
-    let mut by_chunk: Vec<Vec<&mut [MaybeUninit<f32>]>> = (0..b * per_image).map(|_| Vec::with_capacity(c)).collect();
-    for (ik, class_plane) in out.spare_capacity_mut()[..xs.len()]
-        .chunks_mut(plane.max(1))
-        .enumerate()
-    {
-        for (q, run) in class_plane.chunks_mut(CHUNK).enumerate() {
-            by_chunk[(ik / c) * per_image + q].push(run);
-        }
-    }
+    let by_chunk = pixel_chunks(&mut out.spare_capacity_mut()[..xs.len()], dims, CHUNK);
     by_chunk.into_par_iter().enumerate().for_each(|(n, mut runs)| {
         let (i, p0) = (n / per_image, (n % per_image) * CHUNK);
         let first = i * plane + p0;

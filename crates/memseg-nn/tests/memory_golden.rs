@@ -1,6 +1,7 @@
 //! The memory module against the PyTorch reference of tools/reference/memory_golden.py, for both
-//! variants: outputs, written items, both losses and the gradients with respect to the features
-//! and gamma. Regenerate the fixture with the command in that script's docstring.
+//! variants and both paths (fused on Flex, Burn's operations): outputs, written items, both losses
+//! and the gradients with respect to the features and gamma. Regenerate the fixture with the
+//! command in that script's docstring.
 
 use burn::tensor::{Device, Tensor, TensorData};
 use memseg_nn::compare::assert_close;
@@ -52,15 +53,36 @@ fn check(case: &str, variant: &str) {
     let mut memory = Memory::new(k, d, options, 0, &device);
     memory.set_items(items0(k, d, &device));
 
-    let f = Tensor::<4>::from_data(TensorData::new(features(b, d, h, w, scale), [b, d, h, w]), &device).require_grad();
-    let out = memory.forward_train(f.clone(), &Group::solo());
+    // On Flex in f32 `forward_train` runs the fused read and losses; the composed one is Burn's
+    // operations (other backends and dtypes).
+    for composed in [false, true] {
+        check_path(c, case, variant, &memory, composed, (b, d, h, w, scale), &device);
+    }
+}
+
+fn check_path(
+    c: &Value,
+    case: &str,
+    variant: &str,
+    memory: &Memory,
+    composed: bool,
+    (b, d, h, w, scale): (usize, usize, usize, usize, f64),
+    device: &Device,
+) {
+    let f = Tensor::<4>::from_data(TensorData::new(features(b, d, h, w, scale), [b, d, h, w]), device).require_grad();
+    let out = if composed {
+        memory.forward_train_composed(f.clone(), &Group::solo())
+    } else {
+        memory.forward_train(f.clone(), &Group::solo())
+    };
     let n = b * d * h * w;
     let lw: Vec<f32> = (0..n).map(|i| (0.13 * i as f64).cos() as f32).collect();
-    let lw = Tensor::<4>::from_data(TensorData::new(lw, [b, d, h, w]), &device);
+    let lw = Tensor::<4>::from_data(TensorData::new(lw, [b, d, h, w]), device);
     let total = (out.features.clone() * lw).sum() + out.triplet.clone() + out.compact.clone();
     let grads = total.backward();
 
-    let tag = |t: &str| format!("{case}/{variant}/{t}");
+    let path = if composed { "composed" } else { "fused" };
+    let tag = |t: &str| format!("{case}/{variant}/{path}/{t}");
     assert_close(&tag("output"), &to_vec(out.features), &floats(&c["output"]), TOL);
     assert_close(
         &tag("triplet"),

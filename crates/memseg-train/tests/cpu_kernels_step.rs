@@ -1,5 +1,5 @@
 //! memseg's CPU training kernels (convolution, fused batch norm + activation, bilinear resize,
-//! masked cross entropy)
+//! masked cross entropy, the memory's read and losses)
 //! against Burn's own operations, over whole f32 training steps of the two benchmark networks
 //! with memory, from the same weights and batch: the losses, and per tensor the weight changes
 //! (so the gradients and momentum buffers), memory items and batch norm statistics.

@@ -6,10 +6,13 @@
 //! the paper's numbers (the default), [`MemoryOptions::paper`] the equations as written.
 //! `docs/fidelity.md` lists them point by point.
 
+pub mod fused;
+
 use crate::dist;
+use crate::flex::kernels_run_on;
 use burn::module::{Module, Param};
 use burn::tensor::activation::softmax;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{DType, Device, Int, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -236,7 +239,19 @@ impl Memory {
     /// compactness loss), then the write (Eq. 5-9), whose items the optimiser step installs.
     /// With several ranks in `group`, the losses are each rank's share of the global batch's,
     /// and with `sync_memory` the write is one from the global batch.
+    ///
+    /// While training on Flex in f32 the read and the losses are fused operations
+    /// ([`fused`]); elsewhere (and as their reference) they are Burn's operations,
+    /// [`Memory::forward_train_composed`].
     pub fn forward_train(&self, features: Tensor<4>, group: &dist::Group) -> MemoryTrainOutput {
+        if kernels_run_on(&features.device()) && features.dtype() == DType::F32 {
+            return self.forward_train_fused(features, group);
+        }
+        self.forward_train_composed(features, group)
+    }
+
+    /// [`Memory::forward_train`] from Burn's operations, on N x D query rows.
+    pub fn forward_train_composed(&self, features: Tensor<4>, group: &dist::Group) -> MemoryTrainOutput {
         let dims = features.dims();
         let (query, items, scores, refined) = self.read_rows(features);
         let n = query.dims()[0];
@@ -247,7 +262,8 @@ impl Memory {
         let nearest = top.clone().narrow(1, 0, 1).reshape([n]);
         let second = top.narrow(1, 1, 1).reshape([n]);
         let (triplet, compact) = self.losses(&query, &items, nearest.clone(), second, dims, group);
-        let new_items = self.write(query.detach(), items, scores.detach(), nearest.clone(), dims, group);
+        let v_tilde = self.write_weights(scores.detach(), nearest.clone(), dims, group);
+        let new_items = Self::written(items, v_tilde.transpose().matmul(query.detach()), group);
         MemoryTrainOutput {
             features: Self::unrows(refined, dims),
             triplet,
@@ -255,6 +271,69 @@ impl Memory {
             new_items,
             assignment: nearest,
         }
+    }
+
+    /// [`Memory::forward_train`] with the fused read and losses: the features stay B x D x h x w
+    /// (no N x D copy), and the write's sum over positions is one batched product with them.
+    fn forward_train_fused(&self, features: Tensor<4>, group: &dist::Group) -> MemoryTrainOutput {
+        let dims @ [b, d, h, w] = features.dims();
+        let (n, k) = (b * h * w, self.num_items());
+        let (triplet_divisor, compact_divisor) = self.loss_divisors(n, d, [b, h, w], group);
+        let items = self.items.val().detach();
+        let op = fused::ReadOp {
+            items: items
+                .clone()
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .expect("f32 items")
+                .into(),
+            k,
+            normalize_query: self.options.normalize_query,
+            detach_read_weights: self.options.detach_read_weights,
+            margin: self.options.margin as f32,
+            triplet_divisor,
+            compact_divisor,
+        };
+        let read = fused::read_train(features.clone(), self.gamma.val(), op);
+        let v_tilde = self.write_weights(read.scores, read.nearest.clone(), dims, group);
+        // Σ_i v~_ij base_i with base_i = f_i / |f_i| (or f_i): per image, F (D x hw) times
+        // v~ / |f| (hw x K).
+        let v = if self.options.normalize_query {
+            v_tilde / read.norms.reshape([n, 1])
+        } else {
+            v_tilde
+        };
+        let weighted_sum = features
+            .detach()
+            .reshape([b, d, h * w])
+            .matmul(v.reshape([b, h * w, k]))
+            .sum_dim(0)
+            .reshape([d, k])
+            .transpose();
+        MemoryTrainOutput {
+            features: read.refined,
+            triplet: read.losses.clone().narrow(0, 0, 1),
+            compact: read.losses.narrow(0, 1, 1),
+            new_items: Self::written(items, weighted_sum, group),
+            assignment: read.nearest,
+        }
+    }
+
+    /// What the triplet loss's and the compactness loss's sums are divided by: positions (or
+    /// images, for `Reduction::Sum`) and positions x D, over the global batch on several ranks.
+    fn loss_divisors(&self, n: usize, d: usize, [_, h, w]: [usize; 3], group: &dist::Group) -> (f64, f64) {
+        let positions = if group.world() == 1 {
+            n as f64
+        } else {
+            dist::sum_scalar(group, n as f64)
+        };
+        // Every rank's maps are h x w, so the image count is positions / (h w).
+        let triplet = match self.options.triplet_reduction {
+            Reduction::Mean => positions,
+            Reduction::Sum => positions / (h * w) as f64,
+        };
+        (triplet, positions * d as f64)
     }
 
     /// The triplet loss (Eq. 11) and the compactness loss (mean squared distance to the nearest
@@ -287,28 +366,25 @@ impl Memory {
             return (triplet, squared.mean());
         }
         // Each rank's share of the global batch's mean, so that the ranks' gradients sum to the
-        // gradient of the global loss. Every rank's maps are h x w, so the global image count
-        // is positions / (h w).
-        let positions = dist::sum_scalar(group, n as f64);
-        let triplet = match self.options.triplet_reduction {
-            Reduction::Mean => per_position.sum().div_scalar(positions),
-            Reduction::Sum => per_position.sum().div_scalar(positions / (h * w) as f64),
-        };
-        (triplet, squared.sum().div_scalar(positions * d as f64))
+        // gradient of the global loss.
+        let (triplet_divisor, compact_divisor) = self.loss_divisors(n, d, [b, h, w], group);
+        (
+            per_position.sum().div_scalar(triplet_divisor),
+            squared.sum().div_scalar(compact_divisor),
+        )
     }
 
-    /// The write (Eq. 5-9) on detached values: the new K x D items from the items read, the
-    /// query rows, their scores and each row's nearest item.
-    fn write(
+    /// The write's weights (Eq. 5-8) on detached values: v~ (N x K) from the scores and each
+    /// row's nearest item, zero outside the sets A_j.
+    fn write_weights(
         &self,
-        query: Tensor<2>,
-        items: Tensor<2>,
         scores: Tensor<2>,
         nearest: Tensor<1, Int>,
         [b, _, h, w]: [usize; 4],
         group: &dist::Group,
     ) -> Tensor<2> {
         let [n, k] = scores.dims();
+        let device = scores.device();
         // With several ranks and `sync_memory`, every step that spans the batch spans the
         // global batch: the softmax's maxima and denominators, the maxima of Eq. 8, the sum.
         let global = group.writes_memory_globally();
@@ -323,7 +399,7 @@ impl Memory {
             SoftmaxScope::Image => softmax(scores.reshape([b, h * w, k]), 1).reshape([n, k]),
         };
         // Eq. 5: membership of A_j, N x K (1 where item j is the position's nearest).
-        let item_ids = Tensor::<1, Int>::arange(0..k as i64, &query.device()).reshape([1, k]);
+        let item_ids = Tensor::<1, Int>::arange(0..k as i64, &device).reshape([1, k]);
         let in_set = nearest.reshape([n, 1]).equal(item_ids).float();
         // Eq. 8: v~_ji = v_ji / max_{n in A_j} v_jn (the official code: the max over all n).
         let mut max_v = match self.options.write_max {
@@ -333,10 +409,13 @@ impl Memory {
         if global {
             max_v = dist::max_detached(group, max_v);
         }
-        let v_tilde = v / max_v.clamp_min(f32::MIN_POSITIVE) * in_set;
-        // Eq. 9: m~_j = h(m_j + sum_{i in A_j} v~_ji f_i).
-        let mut weighted_sum = v_tilde.transpose().matmul(query);
-        if global {
+        v / max_v.clamp_min(f32::MIN_POSITIVE) * in_set
+    }
+
+    /// Eq. 9, m~_j = h(m_j + sum_{i in A_j} v~_ji f_i), from the items read and that sum (K x D),
+    /// summed over the ranks when the write is global.
+    fn written(items: Tensor<2>, mut weighted_sum: Tensor<2>, group: &dist::Group) -> Tensor<2> {
+        if group.writes_memory_globally() {
             weighted_sum = dist::sum_detached(group, weighted_sum);
         }
         l2_normalize(items + weighted_sum, 1).detach()
