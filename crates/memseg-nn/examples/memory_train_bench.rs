@@ -6,7 +6,8 @@
 //! both medians and their ratio.
 //!
 //! `cargo run --release -p memseg-nn --example memory_train_bench [ROUNDS] [fused|composed]`
-//! (a path named: that path alone, for a profiler).
+//! (a path named: that path alone, for a profiler). `MEMSEG_F32_ISA` caps the float loops as for
+//! the CLI (`avx2`, `baseline`).
 
 use burn::tensor::{Device, Tensor, TensorData};
 use memseg_nn::dist::Group;
@@ -37,6 +38,10 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() {
     memseg_nn::alloc::keep_freed_memory();
+    if let Some(isa) = std::env::var("MEMSEG_F32_ISA").ok().filter(|v| v != "auto") {
+        let isa: memseg_nn::simd::FloatIsa = isa.parse().expect("MEMSEG_F32_ISA");
+        isa.choose().expect("MEMSEG_F32_ISA");
+    }
     let rounds: usize = std::env::args().nth(1).map_or(7, |a| a.parse().expect("ROUNDS"));
     let only = std::env::args().nth(2);
     let paths: Vec<bool> = match only.as_deref() {
