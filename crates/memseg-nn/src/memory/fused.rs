@@ -128,10 +128,12 @@ impl PerPosition {
     }
 }
 
-/// The forward's state for the backward passes: the features' (B, D, h·w) and every position's
-/// values.
+/// The forward's state for the backward passes: the features' (B, D, h·w), the items as the
+/// passes read them and every position's values.
 struct Saved {
     dims: (usize, usize, usize),
+    /// The items transposed, D x K, for the passes' per-channel item values.
+    items_t: Vec<f32>,
     at: PerPosition,
 }
 
@@ -161,6 +163,26 @@ fn tiles(b: usize, plane: usize) -> Vec<(usize, usize, usize)> {
 /// The D channel runs of one tile of an NCHW tensor.
 fn tile_rows(xs: &[f32], (d, plane): (usize, usize), (i, p0, len): (usize, usize, usize)) -> Vec<&[f32]> {
     (0..d).map(|c| &xs[(i * d + c) * plane + p0..][..len]).collect()
+}
+
+/// A new B x D x plane tensor written tile by tile in parallel: `tile` gets each tile's D
+/// output runs and its (image, first position, length), and must write every value of those
+/// runs (the kernels here do). The tensor and the tiles' results, in position order.
+fn per_tile<R: Send>(
+    dims @ (b, _, plane): (usize, usize, usize),
+    tile: impl Fn(&mut [&mut [MaybeUninit<f32>]], (usize, usize, usize)) -> R + Sync,
+) -> (Vec<f32>, Vec<R>) {
+    let len = dims.0 * dims.1 * dims.2;
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    let runs = pixel_chunks(&mut out.spare_capacity_mut()[..len], dims, tile_len(b, plane));
+    let results = runs
+        .into_par_iter()
+        .zip(tiles(b, plane))
+        .map(|(mut runs, t)| tile(&mut runs, t))
+        .collect();
+    // SAFETY: the tiles' runs cover every value, and `tile` writes each of them.
+    unsafe { out.set_len(len) };
+    (out, results)
 }
 
 crate::multiversion! {
@@ -334,7 +356,7 @@ fn tile_forward(
 /// The forward over all tiles: G (NCHW), the triplet and compactness losses, and what the
 /// backward passes keep.
 fn forward(xs: &[f32], dims: (usize, usize, usize), op: &ReadOp, gamma: f32) -> (Vec<f32>, [f32; 2], Saved) {
-    let (b, d, plane) = dims;
+    let (_, d, plane) = dims;
     assert!(
         op.k >= 2,
         "the memory's triplet loss needs at least 2 items, not {}",
@@ -346,15 +368,9 @@ fn forward(xs: &[f32], dims: (usize, usize, usize), op: &ReadOp, gamma: f32) -> 
         "the items are K x D, the features have D = {d}"
     );
     let (items_t, sums) = (transposed(&op.items, op.k, d), item_sums(&op.items, d));
-    let mut out: Vec<f32> = Vec::with_capacity(xs.len());
-    let runs = pixel_chunks(&mut out.spare_capacity_mut()[..xs.len()], dims, tile_len(b, plane));
-    let parts: Vec<(PerPosition, f64, f64)> = runs
-        .into_par_iter()
-        .zip(tiles(b, plane))
-        .map(|(mut out, tile)| tile_forward(&tile_rows(xs, (d, plane), tile), &mut out, op, (&items_t, &sums), gamma))
-        .collect();
-    // SAFETY: the tiles' runs cover every value, and `tile_combine` writes each of them.
-    unsafe { out.set_len(xs.len()) };
+    let (out, parts) = per_tile(dims, |out, tile| {
+        tile_forward(&tile_rows(xs, (d, plane), tile), out, op, (&items_t, &sums), gamma)
+    });
     let mut at = PerPosition::default();
     let (mut triplet, mut compact) = (0.0f64, 0.0f64);
     for (part, t, c) in parts {
@@ -366,7 +382,7 @@ fn forward(xs: &[f32], dims: (usize, usize, usize), op: &ReadOp, gamma: f32) -> 
         (triplet / op.triplet_divisor) as f32,
         (compact / op.compact_divisor) as f32,
     ];
-    (out, losses, Saved { dims, at })
+    (out, losses, Saved { dims, items_t, at })
 }
 
 /// The read's backward: the features' gradient (NCHW) and gamma's, from G's gradient g.
@@ -375,67 +391,54 @@ fn forward(xs: &[f32], dims: (usize, usize, usize), op: &ReadOp, gamma: f32) -> 
 /// u·m_j: dγ = Σ_j w_j (g·m_j); ds_j = γ w_j (g·m_j − Σ_k w_k g·m_k); and u passes du / n −
 /// x (u·du) / n² (nothing through the norm where it was clamped).
 fn read_backward(xs: &[f32], grad: &[f32], saved: &Saved, op: &ReadOp, gamma: f32) -> (Vec<f32>, f32) {
-    let (b, d, plane) = saved.dims;
-    let k = op.k;
-    let items_t = transposed(&op.items, k, d);
-    let mut out: Vec<f32> = Vec::with_capacity(xs.len());
-    let runs = pixel_chunks(
-        &mut out.spare_capacity_mut()[..xs.len()],
-        saved.dims,
-        tile_len(b, plane),
-    );
-    let dgamma: f64 = runs
-        .into_par_iter()
-        .zip(tiles(b, plane))
-        .map(|(mut out, tile @ (i, p0, len))| {
-            let (x, g) = (tile_rows(xs, (d, plane), tile), tile_rows(grad, (d, plane), tile));
-            let (mut xg, mut gm) = (vec![0.0f32; len], vec![0.0f32; k * len]);
-            let mut x_sum = vec![0.0f32; len];
-            tile_dots(&x, &g, &items_t, (&mut xg, &mut x_sum), &mut gm);
-            let first = i * plane + p0;
-            let (mut cg, mut bx) = (vec![0.0f32; len], vec![0.0f32; len]);
-            // a·ds_j, the items' coefficients (none when the weights are detached).
-            let mut via_scores = if op.detach_read_weights {
-                Vec::new()
-            } else {
-                vec![0.0f32; k * len]
-            };
-            let mut dgamma = 0.0f64;
-            for l in 0..len {
-                let pos = first + l;
-                let w = &saved.at.weights[pos * k..][..k];
-                let s = &saved.at.scores[pos * k..][..k];
-                let g_read: f32 = (0..k).map(|j| w[j] * gm[j * len + l]).sum();
-                dgamma += f64::from(g_read);
-                let n = saved.at.clamped_norm(pos);
-                let mut ds_dot_s = 0.0f32;
-                if !via_scores.is_empty() {
-                    for j in 0..k {
-                        let ds = gamma * w[j] * (gm[j * len + l] - g_read);
-                        via_scores[j * len + l] = ds / n;
-                        ds_dot_s += ds * s[j];
-                    }
+    let (_, d, plane) = saved.dims;
+    let (k, items_t) = (op.k, &saved.items_t[..]);
+    let (out, dgammas) = per_tile(saved.dims, |out, tile @ (i, p0, len)| {
+        let (x, g) = (tile_rows(xs, (d, plane), tile), tile_rows(grad, (d, plane), tile));
+        let (mut xg, mut gm) = (vec![0.0f32; len], vec![0.0f32; k * len]);
+        let mut x_sum = vec![0.0f32; len];
+        tile_dots(&x, &g, items_t, (&mut xg, &mut x_sum), &mut gm);
+        let first = i * plane + p0;
+        let (mut cg, mut bx) = (vec![0.0f32; len], vec![0.0f32; len]);
+        // a·ds_j, the items' coefficients (none when the weights are detached).
+        let mut via_scores = if op.detach_read_weights {
+            Vec::new()
+        } else {
+            vec![0.0f32; k * len]
+        };
+        let mut dgamma = 0.0f64;
+        for l in 0..len {
+            let pos = first + l;
+            let w = &saved.at.weights[pos * k..][..k];
+            let s = &saved.at.scores[pos * k..][..k];
+            let g_read: f32 = (0..k).map(|j| w[j] * gm[j * len + l]).sum();
+            dgamma += f64::from(g_read);
+            let n = saved.at.clamped_norm(pos);
+            let mut ds_dot_s = 0.0f32;
+            if !via_scores.is_empty() {
+                for j in 0..k {
+                    let ds = gamma * w[j] * (gm[j * len + l] - g_read);
+                    via_scores[j * len + l] = ds / n;
+                    ds_dot_s += ds * s[j];
                 }
-                let u_dot_du = if op.normalize_query {
-                    xg[l] / n + ds_dot_s
-                } else {
-                    ds_dot_s
-                };
-                cg[l] = if op.normalize_query { 1.0 / n } else { 1.0 };
-                bx[l] = if saved.at.norms[pos] < NORM_EPS {
-                    0.0
-                } else {
-                    -u_dot_du / (n * n)
-                };
             }
-            let zero = vec![0.0f32; len];
-            tile_combine(&g, &x, (&cg, &bx, &zero), &via_scores, &items_t, &mut out);
-            dgamma
-        })
-        .sum();
-    // SAFETY: the tiles' runs cover every value, and `tile_combine` writes each of them.
-    unsafe { out.set_len(xs.len()) };
-    (out, dgamma as f32)
+            let u_dot_du = if op.normalize_query {
+                xg[l] / n + ds_dot_s
+            } else {
+                ds_dot_s
+            };
+            cg[l] = if op.normalize_query { 1.0 / n } else { 1.0 };
+            bx[l] = if saved.at.norms[pos] < NORM_EPS {
+                0.0
+            } else {
+                -u_dot_du / (n * n)
+            };
+        }
+        let zero = vec![0.0f32; len];
+        tile_combine(&g, &x, (&cg, &bx, &zero), &via_scores, items_t, out);
+        dgamma
+    });
+    (out, dgammas.iter().sum::<f64>() as f32)
 }
 
 /// The losses' backward: the features' gradient (NCHW) from the triplet's and the compactness
@@ -447,61 +450,50 @@ fn read_backward(xs: &[f32], grad: &[f32], saved: &Saved, op: &ReadOp, gamma: f3
 /// normalised the projection (g − u (u·g)) / n, where u·g = α |u|² + β Σu − Σ_j A_j s_j comes
 /// from the forward's sums: one pass.
 fn losses_backward(xs: &[f32], grad: [f32; 2], saved: &Saved, op: &ReadOp) -> Vec<f32> {
-    let (b, d, plane) = saved.dims;
-    let k = op.k;
-    let items_t = transposed(&op.items, k, d);
+    let (_, d, plane) = saved.dims;
+    let (k, items_t) = (op.k, &saved.items_t[..]);
     let kt = (f64::from(grad[0]) / op.triplet_divisor) as f32;
     let kc = (2.0 * f64::from(grad[1]) / op.compact_divisor) as f32;
-    let mut out: Vec<f32> = Vec::with_capacity(xs.len());
-    let runs = pixel_chunks(
-        &mut out.spare_capacity_mut()[..xs.len()],
-        saved.dims,
-        tile_len(b, plane),
-    );
-    runs.into_par_iter()
-        .zip(tiles(b, plane))
-        .for_each(|(mut out, tile @ (i, p0, len))| {
-            let x = tile_rows(xs, (d, plane), tile);
-            let (mut ax, mut constant) = (vec![0.0f32; len], vec![0.0f32; len]);
-            let mut item_coefficients = vec![0.0f32; k * len];
-            for l in 0..len {
-                let pos = i * plane + p0 + l;
-                let at = &saved.at;
-                let active = at.triplet_terms[pos] > 0.0;
-                let (cp, cq) = if active {
-                    (kt / at.near_distance[pos], kt / at.second_distance[pos])
-                } else {
-                    (0.0, 0.0)
-                };
-                let (p, q) = (at.nearest[pos] as usize, at.second[pos] as usize);
-                let alpha = cp - cq + kc;
-                let beta = (cp - cq) * DISTANCE_EPS;
-                let (a_p, a_q) = (cp + kc, -cq);
-                if !op.normalize_query {
-                    ax[l] = alpha;
-                    constant[l] = beta;
-                    item_coefficients[p * len + l] = -a_p;
-                    item_coefficients[q * len + l] = -a_q;
-                    continue;
-                }
-                let n = at.clamped_norm(pos);
-                let s = &at.scores[pos * k..][..k];
-                let u_dot_g = if at.norms[pos] < NORM_EPS {
-                    0.0
-                } else {
-                    let u2 = (at.norms[pos] / n) * (at.norms[pos] / n);
-                    alpha * u2 + beta * at.sums[pos] / n - a_p * s[p] - a_q * s[q]
-                };
-                ax[l] = (alpha - u_dot_g) / (n * n);
-                constant[l] = beta / n;
-                item_coefficients[p * len + l] = -a_p / n;
-                item_coefficients[q * len + l] = -a_q / n;
+    let (out, _) = per_tile(saved.dims, |out, tile @ (i, p0, len)| {
+        let x = tile_rows(xs, (d, plane), tile);
+        let (mut ax, mut constant) = (vec![0.0f32; len], vec![0.0f32; len]);
+        let mut item_coefficients = vec![0.0f32; k * len];
+        for l in 0..len {
+            let pos = i * plane + p0 + l;
+            let at = &saved.at;
+            let active = at.triplet_terms[pos] > 0.0;
+            let (cp, cq) = if active {
+                (kt / at.near_distance[pos], kt / at.second_distance[pos])
+            } else {
+                (0.0, 0.0)
+            };
+            let (p, q) = (at.nearest[pos] as usize, at.second[pos] as usize);
+            let alpha = cp - cq + kc;
+            let beta = (cp - cq) * DISTANCE_EPS;
+            let (a_p, a_q) = (cp + kc, -cq);
+            if !op.normalize_query {
+                ax[l] = alpha;
+                constant[l] = beta;
+                item_coefficients[p * len + l] = -a_p;
+                item_coefficients[q * len + l] = -a_q;
+                continue;
             }
-            let zero = vec![0.0f32; len];
-            tile_combine(&x, &[], (&ax, &zero, &constant), &item_coefficients, &items_t, &mut out);
-        });
-    // SAFETY: the tiles' runs cover every value, and `tile_combine` writes each of them.
-    unsafe { out.set_len(xs.len()) };
+            let n = at.clamped_norm(pos);
+            let s = &at.scores[pos * k..][..k];
+            let u_dot_g = if at.norms[pos] < NORM_EPS {
+                0.0
+            } else {
+                let u2 = (at.norms[pos] / n) * (at.norms[pos] / n);
+                alpha * u2 + beta * at.sums[pos] / n - a_p * s[p] - a_q * s[q]
+            };
+            ax[l] = (alpha - u_dot_g) / (n * n);
+            constant[l] = beta / n;
+            item_coefficients[p * len + l] = -a_p / n;
+            item_coefficients[q * len + l] = -a_q / n;
+        }
+        let zero = vec![0.0f32; len];
+        tile_combine(&x, &[], (&ax, &zero, &constant), &item_coefficients, items_t, out);
+    });
     out
 }
 
