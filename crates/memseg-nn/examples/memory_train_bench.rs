@@ -38,10 +38,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() {
     memseg_nn::alloc::keep_freed_memory();
-    if let Some(isa) = std::env::var("MEMSEG_F32_ISA").ok().filter(|v| v != "auto") {
-        let isa: memseg_nn::simd::FloatIsa = isa.parse().expect("MEMSEG_F32_ISA");
-        isa.choose().expect("MEMSEG_F32_ISA");
-    }
+    memseg_nn::simd::choose_from_env("MEMSEG_F32_ISA", memseg_nn::simd::FloatIsa::choose).expect("the float path");
     let rounds: usize = std::env::args().nth(1).map_or(7, |a| a.parse().expect("ROUNDS"));
     let only = std::env::args().nth(2);
     let paths: Vec<bool> = match only.as_deref() {

@@ -107,6 +107,20 @@ impl FloatIsa {
     }
 }
 
+/// Chooses the path `var` names (see [`FloatIsa::choose`]): unset or `auto` keeps the default
+/// (the widest), any other value must name a path the CPU has. The CLI's and the examples'
+/// reading of `MEMSEG_F32_ISA` and `MEMSEG_INT8_ISA`.
+pub fn choose_from_env<T: FromStr<Err = String>>(var: &str, choose: fn(T) -> Result<(), String>) -> Result<(), String> {
+    match std::env::var(var) {
+        Err(_) => Ok(()),
+        Ok(v) if v == "auto" => Ok(()),
+        Ok(v) => {
+            let isa: T = v.parse().map_err(|e| format!("{var}: {e}"))?;
+            choose(isa).map_err(|e| format!("{var}={v}: {e}"))
+        }
+    }
+}
+
 impl fmt::Display for FloatIsa {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())

@@ -1,8 +1,8 @@
 //! Times the runtime's depthwise 3x3 convolution alone on MobileNetV2's shapes at 688x512 (OS
 //! 16), in f32 and in int8: `cargo run --release -p memseg-runtime --example depthwise_bench`
-//! (`MEMSEG_INT8_ISA`: as for the CLI). Each line gives the median of 200 calls and the
-//! multiply rate; the int8 calls take f32 in and out, so they include the input's
-//! quantisation.
+//! (`MEMSEG_F32_ISA`, `MEMSEG_INT8_ISA`: as for the CLI). Each line gives the median of 200
+//! calls and the multiply rate; the int8 calls take f32 in and out, so they include the
+//! input's quantisation.
 
 use memseg_runtime::Feat;
 use memseg_runtime::conv::{Act, Conv, WinogradPolicy};
@@ -11,10 +11,7 @@ use std::time::Instant;
 fn main() {
     // As the compiled model does: freed buffers stay in the heap, so outputs do not page-fault.
     memseg_nn::alloc::keep_freed_memory();
-    if let Some(v) = std::env::var("MEMSEG_INT8_ISA").ok().filter(|v| v != "auto") {
-        let isa: memseg_runtime::quant::Isa = v.parse().expect("MEMSEG_INT8_ISA");
-        isa.choose().expect("MEMSEG_INT8_ISA");
-    }
+    memseg_runtime::quant::Isa::choose_paths_from_env().expect("the kernel paths");
     // (height, width, channels, dilation): the 1/16 map's widest layers at both dilations, the
     // 1/4 and 1/2 maps' (which the fused blocks run in windows of rows).
     for &(h, w, c, d) in &[

@@ -12,15 +12,7 @@ fn main() {
     // kernel, so a forward's allocations do not page-fault.
     memseg_nn::alloc::keep_freed_memory();
     // The CLI's path choices, so that the narrower paths can be timed here too.
-    let path = |var: &str| std::env::var(var).ok().filter(|v| v != "auto");
-    if let Some(v) = path("MEMSEG_F32_ISA") {
-        let isa: memseg_nn::simd::FloatIsa = v.parse().expect("MEMSEG_F32_ISA");
-        isa.choose().expect("MEMSEG_F32_ISA");
-    }
-    if let Some(v) = path("MEMSEG_INT8_ISA") {
-        let isa: memseg_runtime::quant::Isa = v.parse().expect("MEMSEG_INT8_ISA");
-        isa.choose().expect("MEMSEG_INT8_ISA");
-    }
+    memseg_runtime::quant::Isa::choose_paths_from_env().expect("the kernel paths");
     let a: Vec<usize> = std::env::args().skip(1).map(|s| s.parse().expect("a number")).collect();
     let (h, w, d, k) = match a.as_slice() {
         [h, w, d, k] => (*h, *w, *d, *k),

@@ -101,6 +101,13 @@ impl Isa {
         }
     }
 
+    /// The float and int8 paths `MEMSEG_F32_ISA` and `MEMSEG_INT8_ISA` name (unset or `auto`:
+    /// the widest), the float one first, since the int8 default follows it.
+    pub fn choose_paths_from_env() -> Result<(), String> {
+        memseg_nn::simd::choose_from_env("MEMSEG_F32_ISA", FloatIsa::choose)?;
+        memseg_nn::simd::choose_from_env("MEMSEG_INT8_ISA", Isa::choose)
+    }
+
     /// The path the int8 kernels run: the one [`Isa::choose`] picked, else the widest.
     pub fn in_use() -> Isa {
         *IN_USE.get_or_init(Self::widest)
@@ -151,7 +158,8 @@ impl Isa {
     /// AVX-VNNI, 0.95-1.10x on AVX-512BW and 1.09-1.12x on AVX2 (its f32 layers running AVX-512
     /// in every case). With the f32 layers on AVX2 too, as on a CPU whose widest path is
     /// AVX-VNNI (`MEMSEG_F32_ISA=avx2`): 0.89-0.97x in seven of eight alternated pairs on
-    /// AVX-VNNI, 1.12x in one.
+    /// AVX-VNNI, 1.12x in one; on AVX2 0.967-0.987x in four runs of the `int8_layers_bench`
+    /// example (single rounds 0.83-1.08x), no clear gain, so they stay f32 there.
     pub fn thin_blocks_pay(self) -> bool {
         matches!(self, Isa::AvxVnni | Isa::Avx512Vnni)
     }
