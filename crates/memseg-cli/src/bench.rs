@@ -3,7 +3,7 @@
 //! tools/reference/bench_pytorch.py; ONNX Runtime and OpenVINO on memseg's ONNX export through
 //! tools/reference/bench_onnx.py), and the peak-RSS helpers the training benchmark shares.
 
-use crate::peers::{Server, alternate_rounds, median_p90, median_range};
+use crate::peers::{Server, alternate_rounds, median_interval, median_p90, median_range};
 use anyhow::{Result, bail};
 use burn::module::Module;
 use burn::tensor::{Device, Distribution, Tensor};
@@ -348,6 +348,8 @@ struct RatioRow {
     against: String,
     per_round: Vec<f64>,
     median: f64,
+    /// The bootstrap 95% interval of the median over the rounds.
+    interval: [f64; 2],
     /// The smallest and largest per-round ratio.
     range: [f64; 2],
 }
@@ -362,6 +364,7 @@ impl RatioRow {
             model: model.to_string(),
             engine: engine.to_string(),
             against,
+            interval: median_interval(&per_round),
             per_round,
             median,
             range: [lo, hi],
@@ -378,6 +381,8 @@ struct MemoryCostRow {
     per_round_ms: Vec<f64>,
     median_ms: f64,
     median_percent: f64,
+    /// The bootstrap 95% interval of `median_percent` over the rounds.
+    interval_percent: [f64; 2],
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -895,6 +900,7 @@ fn derived_rows(s: &Setup, turns: &[Turn]) -> Vec<Row> {
             engine: engine.to_string(),
             median_ms: median_p90(&mut per_round_ms.clone()).0,
             per_round_ms,
+            interval_percent: median_interval(&per_round_pct),
             median_percent: median_p90(&mut per_round_pct).0,
         }));
     }
@@ -1001,17 +1007,19 @@ fn print_tables(s: &Setup, rows: &[Row], threads: usize) {
     for r in rows {
         match r {
             Row::MemoryCost(r) => println!(
-                "{}: memory adds {:+.1} ms ({:+.1}%), median of the rounds' differences",
-                r.engine, r.median_ms, r.median_percent
+                "{}: memory adds {:+.1} ms ({:+.1}%), median of the rounds' differences (95% interval {:+.1}% to {:+.1}%)",
+                r.engine, r.median_ms, r.median_percent, r.interval_percent[0], r.interval_percent[1]
             ),
             Row::Ratio(r) => {
                 let per_round: Vec<String> = r.per_round.iter().map(|x| format!("{x:.2}")).collect();
                 println!(
-                    "{} {} / {}: {:.2}x, range {:.2}-{:.2} (rounds: {})",
+                    "{} {} / {}: {:.2}x (95% interval {:.2}-{:.2}), range {:.2}-{:.2} (rounds: {})",
                     r.model,
                     r.engine,
                     r.against,
                     r.median,
+                    r.interval[0],
+                    r.interval[1],
                     r.range[0],
                     r.range[1],
                     per_round.join(" ")

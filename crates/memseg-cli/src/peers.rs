@@ -203,15 +203,16 @@ pub(crate) fn nearest_rank(sorted: &[f64], q: f64) -> f64 {
     sorted[rank.clamp(1, sorted.len()) - 1]
 }
 
+/// The bootstrap 95% interval of the median of a benchmark's per-round figures (2000
+/// resamples, a fixed seed, so that a run's report is reproducible from its rounds).
+pub(crate) fn median_interval(values: &[f64]) -> [f64; 2] {
+    memseg_train::bootstrap::median_interval(values, 2000, 0.95, 0)
+}
+
 /// Median (the mean of the middle two for an even count), smallest and largest of `values`.
 pub(crate) fn median_range(values: &[f64]) -> (f64, f64, f64) {
-    let mut v = values.to_vec();
-    v.sort_by(|p, q| p.total_cmp(q));
-    let n = v.len();
-    let median = if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    };
-    (median, v[0], v[n - 1])
+    let (lo, hi) = values.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+        (lo.min(v), hi.max(v))
+    });
+    (memseg_train::bootstrap::median(values), lo, hi)
 }

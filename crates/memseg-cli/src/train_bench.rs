@@ -4,7 +4,7 @@
 //! ratio is taken within a round, because the machine's speed drifts over minutes.
 
 use crate::bench::{cpu_description, peak_rss, reset_peak_rss};
-use crate::peers::{Server, alternate_rounds, median_p90, median_range};
+use crate::peers::{Server, alternate_rounds, median_interval, median_p90, median_range};
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use clap::Args;
@@ -102,6 +102,8 @@ struct RatioRow {
     model: String,
     per_round: Vec<f64>,
     median: f64,
+    /// The bootstrap 95% interval of the median over the rounds.
+    interval: [f64; 2],
     min: f64,
     max: f64,
 }
@@ -116,6 +118,8 @@ struct MemoryCostRow {
     per_round_percent: Vec<f64>,
     median_ms: f64,
     median_percent: f64,
+    /// The bootstrap 95% interval of `median_percent` over the rounds.
+    interval_percent: [f64; 2],
     min_percent: f64,
     max_percent: f64,
 }
@@ -379,6 +383,7 @@ fn rows(a: &TrainBenchArgs, input: [usize; 2], runners: Vec<Runner>) -> Result<V
         derived.push(Row::Ratio(RatioRow {
             kind: "ratio",
             model: mine.model.clone(),
+            interval: median_interval(&per_round),
             per_round,
             median,
             min,
@@ -394,6 +399,7 @@ fn rows(a: &TrainBenchArgs, input: [usize; 2], runners: Vec<Runner>) -> Result<V
             kind: "memory_cost",
             framework: side[0].framework.clone(),
             median_ms: median_range(&per_round_ms).0,
+            interval_percent: median_interval(&per_round_percent),
             per_round_ms,
             per_round_percent,
             median_percent,
@@ -429,16 +435,24 @@ fn print_tables(a: &TrainBenchArgs, [h, w]: [usize; 2], threads: usize, rows: &[
                 r.peak_mb.map(|v| format!("{v:.0}")).unwrap_or_else(|| "-".into()),
             ),
             Row::Ratio(r) => println!(
-                "{}: memseg / PyTorch step time {:.2}x, median of {} rounds (range {:.2}-{:.2}x)",
+                "{}: memseg / PyTorch step time {:.2}x, median of {} rounds (95% interval {:.2}-{:.2}x; range {:.2}-{:.2}x)",
                 r.model,
                 r.median,
                 r.per_round.len(),
+                r.interval[0],
+                r.interval[1],
                 r.min,
                 r.max
             ),
             Row::MemoryCost(r) => println!(
-                "{}: memory adds {:+.1} ms ({:+.1}%) per step, median of the rounds' differences (range {:+.1}% to {:+.1}%)",
-                r.framework, r.median_ms, r.median_percent, r.min_percent, r.max_percent
+                "{}: memory adds {:+.1} ms ({:+.1}%) per step, median of the rounds' differences (95% interval {:+.1}% to {:+.1}%; range {:+.1}% to {:+.1}%)",
+                r.framework,
+                r.median_ms,
+                r.median_percent,
+                r.interval_percent[0],
+                r.interval_percent[1],
+                r.min_percent,
+                r.max_percent
             ),
         }
     }

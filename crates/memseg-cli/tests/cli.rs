@@ -1406,6 +1406,8 @@ echo '{"ready": true, "framework": "stand-in", "device": "cpu"}'"#,
         .find(|r| r["framework"] == "stand-in")
         .unwrap();
     assert_eq!(floats_of(&torch_cost["per_round_percent"]), [25.0; 3]);
+    // Every round the same: the median's bootstrap interval is that value.
+    assert_eq!(floats_of(&torch_cost["interval_percent"]), [25.0; 2]);
     let requests = std::fs::read_to_string(dir.path().join("requests.log")).unwrap();
     assert_eq!(
         requests.lines().collect::<Vec<_>>(),
@@ -1809,6 +1811,13 @@ fn bench_vs_onnx_peers_times_memsegs_export_in_rounds() {
         let lo = per_round.iter().copied().fold(f64::INFINITY, f64::min);
         let hi = per_round.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         assert_eq!(range, [lo, hi]);
+        // The median's bootstrap interval: inside the range, around the median.
+        let interval = floats_of(&r["interval"]);
+        let median = r["median"].as_f64().unwrap();
+        assert!(
+            lo <= interval[0] && interval[0] <= median && median <= interval[1] && interval[1] <= hi,
+            "{r}"
+        );
     }
     let costs = rows_of(&rows, "memory_cost");
     let engines: Vec<&str> = costs.iter().map(|r| r["engine"].as_str().unwrap()).collect();

@@ -1,6 +1,8 @@
-//! Paired bootstrap over evaluation frames: how sure a difference in mIoU between two arms is,
-//! given which frames happened to be in the test split. Both arms are scored on the same
-//! resampled frames each time, so what the frames share (an easy sequence, a hard one) cancels.
+//! Bootstrap intervals. Paired over evaluation frames: how sure a difference in mIoU between two
+//! arms is, given which frames happened to be in the test split (both arms are scored on the same
+//! resampled frames each time, so what the frames share, an easy sequence or a hard one, cancels).
+//! Over a benchmark's rounds: how far the median of its per-round figures could move had other
+//! rounds been drawn.
 
 use crate::metrics::{ConfusionMatrix, MiouConvention};
 use rand::{Rng, SeedableRng};
@@ -74,6 +76,39 @@ pub fn paired_miou_difference(
     }
 }
 
+/// The median of `values`: the middle one, or the mean of the two middle ones (NaN if empty).
+pub fn median(values: &[f64]) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(|p, q| p.total_cmp(q));
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
+/// Percentile bootstrap interval at `level` of the median of `values` (e.g. a benchmark's
+/// per-round ratios): each resample draws as many values with replacement. `seed` makes it
+/// reproducible; no values give NaNs.
+pub fn median_interval(values: &[f64], resamples: usize, level: f64, seed: u64) -> [f64; 2] {
+    let n = values.len();
+    if n == 0 || resamples == 0 {
+        return [f64::NAN; 2];
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut draw = vec![0.0; n];
+    let mut medians: Vec<f64> = (0..resamples)
+        .map(|_| {
+            draw.iter_mut().for_each(|d| *d = values[rng.random_range(0..n)]);
+            median(&draw)
+        })
+        .collect();
+    medians.sort_by(|p, q| p.total_cmp(q));
+    let tail = (1.0 - level) / 2.0;
+    let at = |q: f64| medians[((q * resamples as f64).floor() as usize).min(resamples - 1)];
+    [at(tail), at(1.0 - tail)]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -85,6 +120,40 @@ mod tests {
             classes: 2,
             counts: vec![right0, n / 2 - right0, 0, n / 2],
         }
+    }
+
+    #[test]
+    fn medians_of_odd_and_even_counts() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
+        assert!(median(&[]).is_nan());
+    }
+
+    #[test]
+    fn the_median_interval_holds_the_median_and_narrows_with_rounds() {
+        // Constant rounds: every resample has the same median.
+        assert_eq!(median_interval(&[0.7; 5], 500, 0.95, 1), [0.7, 0.7]);
+        assert!(median_interval(&[], 500, 0.95, 1).iter().all(|v| v.is_nan()));
+        // Rounds spread evenly over [0.5, 1.5): the interval lies inside the range, holds the
+        // median, and is narrower with 4x the rounds.
+        let rounds = |n: usize| -> Vec<f64> { (0..n).map(|i| 0.5 + (i * 7 % n) as f64 / n as f64).collect() };
+        let width = |n: usize| {
+            let v = rounds(n);
+            let [lo, hi] = median_interval(&v, 2000, 0.95, 3);
+            let m = median(&v);
+            assert!(
+                0.5 <= lo && lo <= m && m <= hi && hi < 1.5,
+                "{n} rounds: [{lo}, {hi}], median {m}"
+            );
+            hi - lo
+        };
+        let (few, many) = (width(11), width(44));
+        assert!(many < 0.7 * few, "11 rounds: {few}, 44 rounds: {many}");
+        // The same seed gives the same interval.
+        assert_eq!(
+            median_interval(&rounds(11), 300, 0.9, 5),
+            median_interval(&rounds(11), 300, 0.9, 5)
+        );
     }
 
     #[test]
