@@ -1,5 +1,7 @@
 //! Settings the CLI takes from the environment: read once, at start-up, so that a bad value is
-//! an error before any work; the libraries get them as arguments.
+//! an error before any work. The libraries get them as arguments, except the kernel paths,
+//! which are fixed for the whole process (`Isa::choose_paths_from_env`, shared with the
+//! benchmark examples).
 
 use anyhow::{Result, anyhow};
 use memseg_runtime::WinogradPolicy;

@@ -55,7 +55,7 @@ pub fn paired_miou_difference(
     let all = vec![1u64; frames];
     let difference = arm_miou(b, &all, convention) - arm_miou(a, &all, convention);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut diffs: Vec<f64> = (0..resamples)
+    let diffs: Vec<f64> = (0..resamples)
         .map(|_| {
             let mut weights = vec![0u64; frames];
             for _ in 0..frames {
@@ -64,16 +64,23 @@ pub fn paired_miou_difference(
             arm_miou(b, &weights, convention) - arm_miou(a, &weights, convention)
         })
         .collect();
-    diffs.sort_by(|p, q| p.total_cmp(q));
-    let tail = (1.0 - level) / 2.0;
-    let at = |q: f64| diffs[((q * resamples as f64).floor() as usize).min(resamples - 1)];
+    let [low, high] = percentile_interval(diffs, level);
     PairedInterval {
         difference,
-        low: at(tail),
-        high: at(1.0 - tail),
+        low,
+        high,
         level,
         resamples,
     }
+}
+
+/// The percentile interval at `level` of a bootstrap's resampled statistics (at least one).
+fn percentile_interval(mut stats: Vec<f64>, level: f64) -> [f64; 2] {
+    stats.sort_by(|p, q| p.total_cmp(q));
+    let n = stats.len();
+    let tail = (1.0 - level) / 2.0;
+    let at = |q: f64| stats[((q * n as f64).floor() as usize).min(n - 1)];
+    [at(tail), at(1.0 - tail)]
 }
 
 /// The median of `values`: the middle one, or the mean of the two middle ones (NaN if empty).
@@ -97,16 +104,13 @@ pub fn median_interval(values: &[f64], resamples: usize, level: f64, seed: u64) 
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut draw = vec![0.0; n];
-    let mut medians: Vec<f64> = (0..resamples)
+    let medians: Vec<f64> = (0..resamples)
         .map(|_| {
             draw.iter_mut().for_each(|d| *d = values[rng.random_range(0..n)]);
             median(&draw)
         })
         .collect();
-    medians.sort_by(|p, q| p.total_cmp(q));
-    let tail = (1.0 - level) / 2.0;
-    let at = |q: f64| medians[((q * resamples as f64).floor() as usize).min(resamples - 1)];
-    [at(tail), at(1.0 - tail)]
+    percentile_interval(medians, level)
 }
 
 #[cfg(test)]
